@@ -1,0 +1,55 @@
+# Bus Eco-CACC pipeline. `make help` lists the targets.
+PYTHON ?= python3
+VENV := .venv
+PY := $(VENV)/bin/python
+VENV_STAMP := $(VENV)/.installed-$(shell cat requirements.lock pyproject.toml | cksum | cut -d' ' -f1)
+
+RAW_DIR ?=
+DB ?= data_clean/warehouse.duckdb
+REPORTS_DIR ?= reports
+CONFIG ?=
+ROWS ?= 10M
+JOB_ARGS = $(if $(RAW_DIR),--raw-dir $(RAW_DIR)) --db $(DB) --reports-dir $(REPORTS_DIR) $(if $(CONFIG),--config $(CONFIG))
+
+.DEFAULT_GOAL := help
+.PHONY: help all setup calibrate study-report eco-cacc sample-data test lint bench clean
+
+help: ## List the targets
+	@grep -E '^[a-zA-Z_-]+:.*## ' $(MAKEFILE_LIST) | awk -F':.*## ' '{printf "  %-14s %s\n", $$1, $$2}'
+	@echo "  Variables: RAW_DIR=dir DB=file REPORTS_DIR=dir CONFIG=file.toml ROWS=10M (bench)"
+
+$(VENV_STAMP): requirements.lock pyproject.toml
+	$(PYTHON) -m venv $(VENV)
+	$(VENV)/bin/python -m pip install --quiet --disable-pip-version-check -r requirements.lock
+	rm -f $(VENV)/.installed-*
+	touch $@
+
+setup: $(VENV_STAMP) ## Create .venv with the locked dependencies
+
+all: calibrate study-report eco-cacc ## Run every job on data_raw/ (or the bundled sample)
+
+calibrate: $(VENV_STAMP) ## Calibrate the fuel models (RAW_DIR, DB, REPORTS_DIR, CONFIG)
+	$(PY) -m pipeline calibrate $(JOB_ARGS)
+
+study-report: $(VENV_STAMP) ## Analyse the driving-simulator study (RAW_DIR, DB, REPORTS_DIR, CONFIG)
+	$(PY) -m pipeline study-report $(JOB_ARGS)
+
+eco-cacc: $(VENV_STAMP) ## Evaluate the Eco-CACC advisor on the calibrated models (DB, REPORTS_DIR)
+	$(PY) -m pipeline eco-cacc --db $(DB) --reports-dir $(REPORTS_DIR)
+
+sample-data: $(VENV_STAMP) ## (Re)write the synthetic sample data into data_sample/
+	$(PY) -m pipeline sample-data
+
+test: $(VENV_STAMP) ## Run the test suite
+	$(PY) -m pytest
+
+lint: $(VENV_STAMP) ## Lint with ruff
+	$(VENV)/bin/ruff check .
+
+bench: $(VENV_STAMP) ## Benchmarks (not tests): eco-cacc throughput; ROWS=10M for the fleet bench
+	$(PY) bench/bench_eco_cacc.py
+	@if [ -f bench/bench_fleet.py ]; then $(PY) bench/bench_fleet.py --rows $(ROWS); fi
+
+clean: ## Remove generated data, warehouse and reports (never data_raw/)
+	rm -rf data_sample data_clean/* reports/* .pytest_cache
+	touch data_clean/.gitkeep reports/.gitkeep

@@ -1,0 +1,317 @@
+"""VT-CPFM fuel model (study.md equation 8): evaluation and fits from sufficient statistics."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+PUBLISHED_COEFFICIENTS = {
+    # study.md section 2: (a0 L/s, a1 L/(s kW), a2 L/(s kW^2))
+    "diesel": (1.66e-03, 8.68e-05, 1.00e-08),
+    "hybrid": (1.00e-03, 5.18e-05, 1.00e-08),
+}
+
+
+@dataclass(frozen=True)
+class QuadraticFuelModel:
+    """FC = a0 + a1*P + a2*P^2 for P >= 0 and a0 for P < 0 (L/s, P in kW)."""
+
+    a0: float
+    a1: float
+    a2: float
+
+    def fuel_rate_lps(self, power_kw):
+        """Fuel rate in L/s for power in kW (equation 8)."""
+        return vt_cpfm_fuel_rate_lps(power_kw, self.a0, self.a1, self.a2)
+
+
+def vt_cpfm_fuel_rate_lps(power_kw, a0: float, a1: float, a2: float):
+    """Equation (8): fuel rate (L/s) from engine power (kW).
+
+    Parameters
+    ----------
+    power_kw : float or array
+        Engine power P(t), kW.
+    a0, a1, a2 : float
+        Coefficients in L/s, L/(s kW) and L/(s kW^2).
+
+    Returns
+    -------
+    Fuel rate, L/s: a0 + a1 P + a2 P^2 where P >= 0, else a0.
+    """
+    p = np.maximum(np.asarray(power_kw, dtype=float), 0.0)
+    return a0 + a1 * p + a2 * p * p
+
+
+# --------------------------------------------------------------------------------------
+# Sufficient statistics: means and co-moments, computed by DuckDB, combined exactly here.
+# --------------------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class Moments:
+    """Count, means and centred co-moments of variables (features..., response).
+
+    ``comoment[j, k] = sum_i (v_ij - mean_j) (v_ik - mean_k)``. The response is the last
+    variable. Combining groups with :func:`combine_moments` is exact (Chan et al.), so
+    per-group statistics from one pass can be pooled into any coarser scope.
+    """
+
+    n: int
+    mean: np.ndarray
+    comoment: np.ndarray
+
+    @property
+    def n_features(self) -> int:
+        return len(self.mean) - 1
+
+
+def combine_moments(parts: list[Moments]) -> Moments:
+    """Pool moments of disjoint groups (pairwise update of Chan, Golub and LeVeque).
+
+    Raises
+    ------
+    ValueError
+        No parts, or parts with different variables.
+    """
+    parts = [p for p in parts if p.n > 0]
+    if not parts:
+        raise ValueError("no non-empty groups to combine")
+    n, mean, com = parts[0].n, parts[0].mean.copy(), parts[0].comoment.copy()
+    for p in parts[1:]:
+        if p.mean.shape != mean.shape:
+            raise ValueError("cannot combine moments of different variables")
+        total = n + p.n
+        delta = p.mean - mean
+        mean = mean + delta * (p.n / total)
+        com = com + p.comoment + np.outer(delta, delta) * (n * p.n / total)
+        n = total
+    return Moments(n=n, mean=mean, comoment=com)
+
+
+def moments_select_sql(feature_exprs: list[str], response_expr: str) -> str:
+    """SELECT-list of count, means and co-moments for features and response.
+
+    DuckDB's ``avg`` and ``covar_pop`` are single-pass and numerically stable (online
+    co-moment updates), so no raw power sums are formed. Column names: ``n``, ``m{j}``,
+    ``c{j}_{k}`` (j <= k) over variables ``v0..v{p}``, the response last.
+    """
+    exprs = list(feature_exprs) + [response_expr]
+    cols = ["count(*) AS n"]
+    cols += [f"avg({e}) AS m{j}" for j, e in enumerate(exprs)]
+    for j, ej in enumerate(exprs):
+        for k in range(j, len(exprs)):
+            ek = exprs[k]
+            agg = f"var_pop({ej})" if j == k else f"covar_pop({ej}, {ek})"
+            cols.append(f"{agg} * count(*) AS c{j}_{k}")
+    return ", ".join(cols)
+
+
+def moments_from_row(row: dict, n_vars: int) -> Moments:
+    """A :class:`Moments` from one result row of :func:`moments_select_sql`."""
+    mean = np.array([float(row[f"m{j}"]) for j in range(n_vars)])
+    com = np.zeros((n_vars, n_vars))
+    for j in range(n_vars):
+        for k in range(j, n_vars):
+            value = row[f"c{j}_{k}"]
+            com[j, k] = com[k, j] = 0.0 if value is None else float(value)
+    return Moments(n=int(row["n"]), mean=mean, comoment=com)
+
+
+@dataclass(frozen=True)
+class LinearFit:
+    """Least-squares coefficients on the features the moments were taken of."""
+
+    intercept: float
+    slopes: np.ndarray
+    sse: float
+    n: int
+
+
+def ols_from_moments(m: Moments) -> LinearFit:
+    """Ordinary least squares of the response on all features, from moments.
+
+    Solves the centred normal equations after scaling them to a correlation matrix
+    (unit diagonal), which keeps the solve well conditioned whatever the units.
+
+    Raises
+    ------
+    ValueError
+        Fewer observations than parameters, or a constant feature.
+    """
+    p = m.n_features
+    if m.n <= p:
+        raise ValueError(f"{m.n} observations cannot fit {p + 1} parameters")
+    sxx = m.comoment[:p, :p]
+    sxy = m.comoment[:p, p]
+    scale = np.sqrt(np.diag(sxx))
+    if np.any(scale <= 0):
+        raise ValueError("a feature is constant: its coefficient is not identifiable")
+    corr = sxx / np.outer(scale, scale)
+    slopes = np.linalg.solve(corr, sxy / scale) / scale
+    intercept = m.mean[p] - slopes @ m.mean[:p]
+    return LinearFit(intercept=float(intercept), slopes=slopes,
+                     sse=sse_from_moments(m, float(intercept), slopes), n=m.n)
+
+
+def sse_from_moments(m: Moments, intercept: float, slopes: np.ndarray) -> float:
+    """Sum of squared residuals of ``intercept + slopes . features`` from moments.
+
+    Uses centred co-moments: SSE = w' C w + n (mean residual)^2 with w = (-slopes, 1).
+    """
+    w = np.append(-np.asarray(slopes, dtype=float), 1.0)
+    spread = float(w @ m.comoment @ w)
+    bias = float(m.mean[-1] - intercept - np.asarray(slopes) @ m.mean[:-1])
+    return max(spread, 0.0) + m.n * bias * bias
+
+
+def polynomial_in_x(intercept: float, slopes: np.ndarray, shift: float, scale: float
+                    ) -> np.ndarray:
+    """Coefficients (c0, c1, ...) in x of a polynomial fitted in z = (x - shift) / scale."""
+    coef_z = np.concatenate([[intercept], np.asarray(slopes, dtype=float)])
+    out = np.zeros_like(coef_z)
+    # sum_k b_k ((x - c)/s)^k expanded by the binomial theorem
+    from math import comb
+    for k, bk in enumerate(coef_z):
+        for j in range(k + 1):
+            out[j] += bk * comb(k, j) * (-shift) ** (k - j) / scale ** k
+    return out
+
+
+# --------------------------------------------------------------------------------------
+# VT-CPFM fits. Features are z = max(P, 0) / scale and z^2; response y = fuel rate (L/s).
+# Fitting over all rows with max(P, 0) is exactly the least-squares fit of equation (8),
+# whose prediction for P < 0 is a0.
+# --------------------------------------------------------------------------------------
+
+def unconstrained_fit(m: Moments, power_scale_kw: float) -> QuadraticFuelModel:
+    """Least-squares (a0, a1, a2) of equation (8); a2 may come out negative (concave)."""
+    fit = ols_from_moments(m)
+    a0, a1, a2 = polynomial_in_x(fit.intercept, fit.slopes, 0.0, power_scale_kw)
+    return QuadraticFuelModel(float(a0), float(a1), float(a2))
+
+
+def linear_fit(m: Moments, power_scale_kw: float) -> QuadraticFuelModel:
+    """Least-squares (a0, a1) with a2 = 0 and a0, a1 >= 0."""
+    return fixed_a2_fit(m, 0.0, power_scale_kw)
+
+
+def _moments_without_quadratic(m: Moments, a2_z: float) -> Moments:
+    """Moments of (z, y - a2_z z^2) from moments of (z, z^2, y)."""
+    t = np.array([[1.0, 0.0, 0.0], [0.0, -a2_z, 1.0]])
+    return Moments(n=m.n, mean=t @ m.mean, comoment=t @ m.comoment @ t.T)
+
+
+def fixed_a2_fit(m: Moments, a2: float, power_scale_kw: float) -> QuadraticFuelModel:
+    """Best (a0, a1) with a0 >= 0 and a1 >= 0 for a fixed a2 (non-negative least squares).
+
+    Enumerates the active sets of the two bound constraints (closed form for each) and
+    keeps the feasible candidate with the least SSE, which is the exact NNLS solution.
+    """
+    a2_z = a2 * power_scale_kw ** 2
+    r = _moments_without_quadratic(m, a2_z)
+    z_mean, y_mean = r.mean
+    szz, szy = r.comoment[0, 0], r.comoment[0, 1]
+    candidates = []
+    if szz > 0:
+        b1 = szy / szz
+        candidates.append((y_mean - b1 * z_mean, b1))
+        through_origin = (szy + r.n * z_mean * y_mean) / (szz + r.n * z_mean * z_mean)
+        candidates.append((0.0, max(through_origin, 0.0)))
+    candidates.append((max(y_mean, 0.0), 0.0))
+    candidates.append((0.0, 0.0))
+    best = None
+    for b0, b1 in candidates:
+        if b0 < 0 or b1 < 0:
+            continue
+        sse = sse_from_moments(r, b0, np.array([b1]))
+        if best is None or sse < best[0] - 1e-300:
+            best = (sse, b0, b1)
+    _, b0, b1 = best
+    return QuadraticFuelModel(float(b0), float(b1 / power_scale_kw), float(a2))
+
+
+def model_sse(m: Moments, model: QuadraticFuelModel, power_scale_kw: float) -> float:
+    """SSE of a VT-CPFM model on the rows the moments describe (L/s)^2."""
+    slopes = np.array([model.a1 * power_scale_kw, model.a2 * power_scale_kw ** 2])
+    return sse_from_moments(m, model.a0, slopes)
+
+
+def r2_from_sse(m: Moments, sse: float) -> float:
+    """Coefficient of determination 1 - SSE/SST (SST about the response mean)."""
+    sst = m.comoment[-1, -1]
+    return float("nan") if sst <= 0 else 1.0 - sse / sst
+
+
+@dataclass(frozen=True)
+class SweepPoint:
+    """One a2 of the convex sweep with its refitted a0, a1 and errors."""
+
+    a2: float
+    model: QuadraticFuelModel
+    calibration_rmse_lps: float
+    calibration_r2: float
+    validation_rmse_lps: float
+    validation_r2: float
+    chosen: bool
+
+
+def convex_sweep(calibration: Moments, validation: Moments | None, a2_grid: tuple[float, ...],
+                 power_scale_kw: float, rmse_tolerance: float) -> list[SweepPoint]:
+    """Sweep a2 over ``a2_grid``, refit a0, a1 >= 0 for each, and choose one a2.
+
+    Rule (documented in the README): among the swept values, choose the LARGEST a2 (the
+    most convex model) whose calibration RMSE is within ``rmse_tolerance`` (a fraction)
+    of the smallest calibration RMSE of the sweep. The validation trips play no part in
+    the choice, so validation metrics of the chosen model stay out-of-sample.
+    """
+    rows = []
+    for a2 in sorted(a2_grid):
+        model = fixed_a2_fit(calibration, a2, power_scale_kw)
+        sse_c = model_sse(calibration, model, power_scale_kw)
+        if validation is not None and validation.n > 0:
+            sse_v = model_sse(validation, model, power_scale_kw)
+            v_rmse, v_r2 = np.sqrt(sse_v / validation.n), r2_from_sse(validation, sse_v)
+        else:
+            v_rmse = v_r2 = float("nan")
+        rows.append((a2, model, np.sqrt(sse_c / calibration.n), r2_from_sse(calibration, sse_c),
+                     v_rmse, v_r2))
+    best = min(r[2] for r in rows)
+    chosen_a2 = max(r[0] for r in rows if r[2] <= best * (1.0 + rmse_tolerance))
+    return [SweepPoint(a2, model, float(rc), float(r2c), float(rv), float(r2v), a2 == chosen_a2)
+            for a2, model, rc, r2c, rv, r2v in rows]
+
+
+# --------------------------------------------------------------------------------------
+# MOVES-style operating-mode bins (baseline model): mean fuel rate per bin.
+# --------------------------------------------------------------------------------------
+
+MPH_TO_KMH = 1.609344
+OPMODE_BRAKING_MPS2 = -2.0 * MPH_TO_KMH / 3.6
+"""Braking: deceleration of 2 mph/s or more (MOVES operating mode 0)."""
+OPMODE_IDLE_KMH = 1.0 * MPH_TO_KMH
+"""Idle: speed below 1 mph (operating mode 1)."""
+OPMODE_SPEED_BANDS = (
+    # (upper speed km/h, [(upper STP kW/t, opmode), ...]) as in MOVES (bands 1-25, 25-50, 50+ mph)
+    (25 * MPH_TO_KMH, [(0, 11), (3, 12), (6, 13), (9, 14), (12, 15), (None, 16)]),
+    (50 * MPH_TO_KMH, [(0, 21), (3, 22), (6, 23), (9, 24), (12, 25), (18, 27), (24, 28),
+                       (30, 29), (None, 30)]),
+    (None, [(6, 33), (12, 35), (18, 37), (24, 38), (30, 39), (None, 40)]),
+)
+
+
+def opmode_macro_sql() -> str:
+    """DuckDB macro ``moves_opmode(speed_kmh, accel_mps2, stp_kw_per_t)`` from the bin table.
+
+    STP here is engine power per tonne of the bus's mass (kW/t).
+    """
+    bands = []
+    for upper_speed, bins in OPMODE_SPEED_BANDS:
+        inner = " ".join(f"WHEN stp_kw_per_t < {hi} THEN {mode}" for hi, mode in bins
+                         if hi is not None)
+        inner = f"CASE {inner} ELSE {bins[-1][1]} END"
+        cond = f"WHEN speed_kmh < {upper_speed!r}" if upper_speed else "ELSE"
+        bands.append(f"{cond} THEN {inner}" if upper_speed else f"ELSE {inner}")
+    return ("CREATE OR REPLACE MACRO moves_opmode(speed_kmh, accel_mps2, stp_kw_per_t) AS "
+            f"CASE WHEN accel_mps2 <= {OPMODE_BRAKING_MPS2!r} THEN 0 "
+            f"WHEN speed_kmh < {OPMODE_IDLE_KMH!r} THEN 1 " + " ".join(bands) + " END")

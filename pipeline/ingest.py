@@ -1,0 +1,283 @@
+"""Ingest: find raw files, map their columns onto the raw contract, expose them to SQL.
+
+Every raw file becomes a SELECT producing the same VARCHAR columns (``raw_bus_log``),
+with lineage (``source_file``, ``source_line``) and the unit each value was logged in.
+Typing and unit conversion happen in ``sql/staging`` — nothing here trusts a sniffed type.
+
+CSV files are read line by line (every line numbered as in the file; the header is line
+1) and split on the delimiter, so a garbled line is kept and quarantined with its line
+number instead of vanishing. Fields may be wrapped in double quotes; quoted delimiters
+are not supported (logs are numeric). Parquet rows are numbered from 1 in file order.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+from pipeline.warehouse import PipelineError, quote_literal
+
+BUS_FILE_SUFFIXES = (".csv", ".parquet")
+
+SPEED_UNITS = {"speed_kmh": "kmh", "speed_mph": "mph", "speed_mps": "mps"}
+FUEL_UNITS = {"fuel_rate_lph": "lph", "fuel_rate_gph": "gph", "fuel_rate_mls": "mls",
+              "fuel_rate_lps": "lps", "fuel_rate_gps": "gps"}
+ALTITUDE_UNITS = {"altitude_m": "m", "altitude_ft": "ft"}
+OPTIONAL_PLAIN = ("trip_id", "latitude", "longitude", "road_grade", "acceleration_mps2")
+
+VEHICLE_REQUIRED = ("bus_id", "vehicle_type", "mass_kg", "drag_coefficient", "frontal_area_m2",
+                    "cr0", "cr1", "cr2", "driveline_efficiency")
+VEHICLE_OPTIONAL = ("altitude_factor", "rotational_mass_factor", "max_power_kw",
+                    "tractive_axle_mass_kg", "road_adhesion", "fuel_density_kg_per_l")
+
+RAW_COLUMNS = ("source_file", "source_line", "field_error", "raw_values", "bus_id", "trip_id",
+               "timestamp", "speed_value", "speed_unit", "fuel_value", "fuel_unit",
+               "altitude_value", "altitude_unit", "latitude", "longitude", "road_grade",
+               "acceleration_mps2")
+
+
+class InputError(PipelineError):
+    """A raw input file cannot be used as a whole."""
+
+
+@dataclass(frozen=True)
+class BusFile:
+    """A raw bus log file and how its columns map onto the contract."""
+
+    path: Path
+    display: str
+    fmt: str
+    header: tuple[str, ...]
+    mapping: dict
+    """canonical name -> original column name (or index for CSV)."""
+    speed_unit: str
+    fuel_unit: str
+    altitude_unit: str | None
+
+
+def file_sha256(path: Path) -> str:
+    """SHA-256 of a file's bytes (hex)."""
+    digest = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for chunk in iter(lambda: fh.read(1 << 20), b""):
+            digest.update(chunk)
+    return digest.hexdigest()
+
+
+def cached_file_hashes(paths: list[Path], cache_path: Path | None) -> dict[str, str]:
+    """SHA-256 per file, reusing a cache keyed on (path, size, mtime_ns).
+
+    Parameters
+    ----------
+    paths : files to hash.
+    cache_path : JSON cache file (created or refreshed); ``None`` disables caching.
+    """
+    cache = {}
+    if cache_path and cache_path.exists():
+        try:
+            cache = json.loads(cache_path.read_text())
+        except (OSError, ValueError):
+            cache = {}
+    out, fresh = {}, {}
+    for path in paths:
+        st = path.stat()
+        key = f"{path.resolve()}|{st.st_size}|{st.st_mtime_ns}"
+        digest = cache.get(key) or file_sha256(path)
+        fresh[key] = digest
+        out[str(path)] = digest
+    if cache_path:
+        cache_path.parent.mkdir(parents=True, exist_ok=True)
+        cache_path.write_text(json.dumps(fresh, sort_keys=True))
+    return out
+
+
+def bus_files(raw_dir: Path) -> list[Path]:
+    """The raw bus log files of ``raw_dir/bus`` in a stable order."""
+    folder = raw_dir / "bus"
+    if not folder.is_dir():
+        return []
+    return sorted(p for p in folder.iterdir()
+                  if p.is_file() and p.suffix.lower() in BUS_FILE_SUFFIXES)
+
+
+def _csv_header(path: Path, display: str) -> tuple[str, ...]:
+    try:
+        with open(path, encoding="utf-8", newline="") as fh:
+            first = fh.readline()
+    except UnicodeDecodeError as exc:
+        raise InputError(f"{display}: not a UTF-8 text CSV file") from exc
+    except OSError as exc:
+        raise InputError(f"{display}: cannot read file ({exc.strerror})") from exc
+    if not first.strip():
+        raise InputError(f"{display}: empty file (no header line)")
+    return tuple(c.strip().strip('"').strip() for c in first.rstrip("\r\n").split(","))
+
+
+def _parquet_header(con, path: Path, display: str) -> tuple[str, ...]:
+    try:
+        rows = con.execute(f"DESCRIBE SELECT * FROM read_parquet({quote_literal(str(path))})"
+                           ).fetchall()
+    except Exception as exc:  # duckdb raises several types for unreadable files
+        first = str(exc).strip().splitlines()[0]
+        raise InputError(f"{display}: unreadable Parquet file ({first})") from exc
+    return tuple(r[0] for r in rows)
+
+
+def _pick_one(names: dict[str, str], options: dict[str, str], display: str, what: str,
+              required: bool) -> tuple[str | None, str | None]:
+    found = [k for k in options if k in names]
+    if len(found) > 1:
+        raise InputError(f"{display}: more than one {what} column ({', '.join(found)}); keep one")
+    if not found:
+        if required:
+            raise InputError(f"{display}: no {what} column with a recognisable unit "
+                             f"(expected one of {', '.join(options)})")
+        return None, None
+    return names[found[0]], options[found[0]]
+
+
+def map_bus_file(con, path: Path, display: str) -> BusFile:
+    """Read a bus file's header and map it onto the raw contract.
+
+    Raises
+    ------
+    InputError
+        Empty/unreadable file, missing required column, no recognisable unit.
+    """
+    fmt = "parquet" if path.suffix.lower() == ".parquet" else "csv"
+    if path.stat().st_size == 0:
+        raise InputError(f"{display}: empty file")
+    header = _csv_header(path, display) if fmt == "csv" else _parquet_header(con, path, display)
+    lowered: dict[str, str] = {}
+    for name in header:
+        key = name.lower()
+        if key in lowered:
+            raise InputError(f"{display}: duplicate column '{name}' (names are case-insensitive)")
+        lowered[key] = name
+    for required in ("bus_id", "timestamp"):
+        if required not in lowered:
+            raise InputError(f"{display}: missing required column '{required}'")
+    speed_col, speed_unit = _pick_one(lowered, SPEED_UNITS, display, "speed", True)
+    fuel_col, fuel_unit = _pick_one(lowered, FUEL_UNITS, display, "fuel rate", True)
+    alt_col, alt_unit = _pick_one(lowered, ALTITUDE_UNITS, display, "altitude", False)
+    if alt_col is None and "road_grade" not in lowered:
+        raise InputError(f"{display}: needs terrain: an altitude_m/altitude_ft or a road_grade "
+                         "column")
+    mapping = {"bus_id": lowered["bus_id"], "timestamp": lowered["timestamp"],
+               "speed_value": speed_col, "fuel_value": fuel_col}
+    if alt_col:
+        mapping["altitude_value"] = alt_col
+    for name in OPTIONAL_PLAIN:
+        if name in lowered:
+            mapping[name] = lowered[name]
+    return BusFile(path=path, display=display, fmt=fmt, header=header, mapping=mapping,
+                   speed_unit=speed_unit, fuel_unit=fuel_unit, altitude_unit=alt_unit)
+
+
+def _csv_select(bf: BusFile) -> str:
+    index = {name: i + 1 for i, name in enumerate(bf.header)}
+    n_fields = len(bf.header)
+
+    def field_expr(col: str) -> str:
+        return f"nullif(trim(trim(f[{index[col]}]), '\"'), '')"
+
+    cols = {canon: field_expr(orig) for canon, orig in bf.mapping.items()}
+    return _select_list(bf, cols, "line",
+                        f"CASE WHEN len(f) <> {n_fields} THEN 'malformed line: expected "
+                        f"{n_fields} fields, found ' || len(f) END",
+                        source=(f"(SELECT line, row_number() OVER () AS ln, "
+                                f"string_split(line, ',') AS f FROM read_csv("
+                                f"{quote_literal(str(bf.path))}, columns = {{'line': 'VARCHAR'}}, "
+                                "header = false, delim = '\x01', quote = '', escape = '', "
+                                "auto_detect = false, strict_mode = false, "
+                                "null_padding = false)) AS src WHERE ln > 1"),
+                        line_expr="ln")
+
+
+def _parquet_select(bf: BusFile) -> str:
+    cols = {canon: f"nullif(trim(CAST(\"{orig}\" AS VARCHAR)), '')"
+            for canon, orig in bf.mapping.items()}
+    raw = " || ',' || ".join(f"coalesce(CAST(\"{c}\" AS VARCHAR), '')" for c in bf.header)
+    return _select_list(bf, cols, raw, "NULL",
+                        source=f"read_parquet({quote_literal(str(bf.path))}, "
+                               "file_row_number = true) AS src",
+                        line_expr="file_row_number + 1")
+
+
+def _select_list(bf: BusFile, cols: dict[str, str], raw_expr: str, field_error: str,
+                 source: str, line_expr: str) -> str:
+    trip_default = quote_literal(bf.path.stem)
+    values = {
+        "source_file": quote_literal(bf.display),
+        "source_line": f"CAST({line_expr} AS BIGINT)",
+        "field_error": field_error,
+        "raw_values": raw_expr,
+        "bus_id": cols["bus_id"],
+        "trip_id": f"coalesce({cols['trip_id']}, {trip_default})" if "trip_id" in cols
+        else trip_default,
+        "timestamp": cols["timestamp"],
+        "speed_value": cols["speed_value"],
+        "speed_unit": quote_literal(bf.speed_unit),
+        "fuel_value": cols["fuel_value"],
+        "fuel_unit": quote_literal(bf.fuel_unit),
+        "altitude_value": cols.get("altitude_value", "NULL"),
+        "altitude_unit": quote_literal(bf.altitude_unit) if bf.altitude_unit else "NULL",
+        "latitude": cols.get("latitude", "NULL"),
+        "longitude": cols.get("longitude", "NULL"),
+        "road_grade": cols.get("road_grade", "NULL"),
+        "acceleration_mps2": cols.get("acceleration_mps2", "NULL"),
+    }
+    select = ",\n  ".join(f"CAST({values[c]} AS VARCHAR) AS {c}" if c != "source_line"
+                          else f"{values[c]} AS {c}" for c in RAW_COLUMNS)
+    return f"SELECT\n  {select}\nFROM {source}"
+
+
+def bus_file_select(bf: BusFile) -> str:
+    """The SELECT turning one raw file into ``raw_bus_log`` columns (all VARCHAR)."""
+    return _csv_select(bf) if bf.fmt == "csv" else _parquet_select(bf)
+
+
+def create_raw_bus_view(con, files: list[BusFile]) -> None:
+    """Create ``build.raw_bus_log`` as the union of every raw file's SELECT."""
+    con.execute("CREATE SCHEMA IF NOT EXISTS build")
+    union = "\nUNION ALL\n".join(bus_file_select(bf) for bf in files)
+    con.execute(f"CREATE OR REPLACE VIEW build.raw_bus_log AS\n{union}")
+
+
+def count_data_rows(con, bf: BusFile) -> int:
+    """Number of data rows (lines after the header, or Parquet rows) in one raw file."""
+    if bf.fmt == "csv":
+        sql = (f"SELECT count(*) - 1 FROM read_csv({quote_literal(str(bf.path))}, "
+               "columns = {'line': 'VARCHAR'}, header = false, delim = '\x01', quote = '', "
+               "escape = '', auto_detect = false)")
+    else:
+        sql = f"SELECT count(*) FROM read_parquet({quote_literal(str(bf.path))})"
+    return int(con.execute(sql).fetchall()[0][0])
+
+
+def create_raw_vehicle_view(con, path: Path, display: str) -> None:
+    """Create ``build.raw_vehicle``: the catalog as VARCHAR columns, names lower-cased.
+
+    Raises
+    ------
+    InputError
+        Missing file, empty file or a missing required column.
+    """
+    if not path.is_file():
+        raise InputError(f"{display}: vehicle catalog not found")
+    header = _csv_header(path, display)
+    lowered = {h.lower(): h for h in header}
+    missing = [c for c in VEHICLE_REQUIRED if c not in lowered]
+    if missing:
+        raise InputError(f"{display}: missing required column '{missing[0]}'")
+    cols = [f"nullif(trim(\"{lowered[c]}\"), '') AS {c}" for c in VEHICLE_REQUIRED]
+    cols += [f"nullif(trim(\"{lowered[c]}\"), '') AS {c}" if c in lowered else f"NULL AS {c}"
+             for c in VEHICLE_OPTIONAL]
+    con.execute("CREATE SCHEMA IF NOT EXISTS build")
+    con.execute(
+        "CREATE OR REPLACE TABLE build.raw_vehicle AS SELECT "
+        f"{quote_literal(display)} AS source_file, " + ", ".join(cols) +
+        f" FROM read_csv({quote_literal(str(path))}, all_varchar = true, header = true, "
+        "delim = ',')")

@@ -1,0 +1,81 @@
+"""Provenance: code version, package versions, input hashes, build keys and the manifest."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import subprocess
+from importlib import metadata
+from pathlib import Path
+
+from pipeline.config import PROJECT_ROOT
+
+PACKAGES = ("duckdb", "pandas", "numpy", "scipy", "statsmodels", "matplotlib", "pyarrow",
+            "Markdown")
+
+
+def package_versions() -> dict[str, str]:
+    """Installed versions of the packages the results depend on."""
+    out = {}
+    for name in PACKAGES:
+        try:
+            out[name] = metadata.version(name)
+        except metadata.PackageNotFoundError:
+            out[name] = "not installed"
+    return out
+
+
+def git_commit() -> str:
+    """The checked-out commit, with ``-dirty`` when tracked files differ; 'unknown' outside git."""
+    try:
+        head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=PROJECT_ROOT, check=True,
+                              capture_output=True, text=True, timeout=10).stdout.strip()
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"],
+                               cwd=PROJECT_ROOT, check=True, capture_output=True, text=True,
+                               timeout=10).stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+    return head + ("-dirty" if dirty else "")
+
+
+def code_hash() -> str:
+    """SHA-256 over the pipeline's Python and SQL sources (what decides the outputs)."""
+    digest = hashlib.sha256()
+    files = sorted(list((PROJECT_ROOT / "pipeline").rglob("*.py"))
+                   + list((PROJECT_ROOT / "sql").rglob("*.sql")))
+    for path in files:
+        digest.update(str(path.relative_to(PROJECT_ROOT)).encode())
+        digest.update(path.read_bytes())
+    return digest.hexdigest()
+
+
+def build_key(job: str, input_hashes: dict[str, str], params: dict, extra: dict | None = None
+              ) -> str:
+    """A key that changes whenever anything deciding the job's outputs changes."""
+    payload = {"job": job, "inputs": input_hashes, "params": params, "code": code_hash(),
+               "packages": package_versions(), "extra": extra or {}}
+    return hashlib.sha256(json.dumps(payload, sort_keys=True, default=str).encode()).hexdigest()
+
+
+def read_stamp(path: Path) -> dict | None:
+    """The JSON stamp of a job's last successful run, or None."""
+    try:
+        return json.loads(path.read_text())
+    except (OSError, ValueError):
+        return None
+
+
+def write_json(path: Path, payload: dict) -> None:
+    """Write JSON deterministically (sorted keys, fixed indent, trailing newline)."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(payload, indent=2, sort_keys=True, default=str) + "\n")
+    tmp.replace(path)
+
+
+def update_manifest(path: Path, job: str, section: dict) -> dict:
+    """Replace one job's section of ``reports/manifest.json`` and return the whole manifest."""
+    manifest = read_stamp(path) or {}
+    manifest[job] = section
+    write_json(path, manifest)
+    return manifest

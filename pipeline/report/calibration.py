@@ -1,0 +1,330 @@
+"""The calibration report: reads only the warehouse (read-only) and the job's manifest."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import matplotlib.pyplot as plt
+import numpy as np
+
+from pipeline.config import DuckDBSettings
+from pipeline.fuel_model import PUBLISHED_COEFFICIENTS, vt_cpfm_fuel_rate_lps
+from pipeline.provenance import update_manifest
+from pipeline.report import (
+    SYNTHETIC_BANNER,
+    fmt_num,
+    md_table,
+    provenance_section,
+    save_figure,
+    write_report,
+)
+from pipeline.warehouse import connect
+
+COLORS = {"diesel": "#1f77b4", "hybrid": "#2ca02c"}
+
+
+def _records(con, sql: str, params=None) -> list[dict]:
+    cur = con.execute(sql, params or [])
+    names = [c[0] for c in cur.description]
+    return [dict(zip(names, row, strict=True)) for row in cur.fetchall()]
+
+
+def _example_trips(con) -> list[dict]:
+    """The longest validation trip of each vehicle type (ties by bus, trip)."""
+    return _records(con, """
+        SELECT vehicle_type, bus_id, trip_id FROM (
+            SELECT v.vehicle_type, s.bus_id, s.trip_id,
+                   row_number() OVER (PARTITION BY v.vehicle_type
+                                      ORDER BY s.n_samples DESC, s.bus_id, s.trip_id) AS r
+            FROM trip_split AS s JOIN vehicle AS v USING (bus_id)
+            WHERE s.split = 'validation')
+        WHERE r = 1 ORDER BY vehicle_type""")
+
+
+def _trip_series(con, bus_id: str, trip_id: str, model: str = "convex"):
+    return con.execute("""
+        SELECT epoch(c.ts) - min(epoch(c.ts)) OVER () AS t, c.speed_kmh, c.fuel_rate_lps,
+               c.fuel_rate_aligned_lps AS y,
+               m.a0 + m.a1 * greatest(c.power_kw, 0) + m.a2 * pow(greatest(c.power_kw, 0), 2)
+                   AS yhat,
+               c.power_kw, c.grade
+        FROM bus_log_clean AS c
+        JOIN fuel_model AS m ON m.scope = 'vehicle_type' AND m.scope_id = c.vehicle_type
+                            AND m.model = ?
+        WHERE c.bus_id = ? AND c.trip_id = ? ORDER BY c.ts""", [model, bus_id, trip_id]).df()
+
+
+def figure_time_series(con, trips, fig_dir: Path) -> Path:
+    fig, axes = plt.subplots(2 * len(trips), 1, figsize=(10, 3.2 * len(trips)), sharex=False)
+    axes = np.atleast_1d(axes)
+    for i, trip in enumerate(trips):
+        d = _trip_series(con, trip["bus_id"], trip["trip_id"])
+        ax_v, ax_f = axes[2 * i], axes[2 * i + 1]
+        ax_v.plot(d.t, d.speed_kmh, color="k", lw=0.7)
+        ax_v.set_ylabel("speed (km/h)")
+        ax_v.set_title(f"{trip['vehicle_type']} bus {trip['bus_id']}, trip {trip['trip_id']}")
+        ax_f.plot(d.t, d.fuel_rate_lps * 1000, color=COLORS.get(trip["vehicle_type"], "C0"),
+                  lw=0.7)
+        ax_f.set_ylabel("fuel rate (mL/s)")
+        ax_f.set_xlabel("time since trip start (s)")
+    fig.tight_layout()
+    return save_figure(fig, fig_dir / "trip_time_series.png")
+
+
+def figure_validation_trip(con, trips, fig_dir: Path) -> Path:
+    fig, axes = plt.subplots(len(trips), 1, figsize=(10, 3 * len(trips)))
+    axes = np.atleast_1d(axes)
+    for ax, trip in zip(axes, trips, strict=True):
+        d = _trip_series(con, trip["bus_id"], trip["trip_id"])
+        window = d[(d.t >= 300) & (d.t < 900)]
+        ax.plot(window.t, window.y * 1000, color="k", lw=0.8, label="measured (lag-aligned)")
+        ax.plot(window.t, window.yhat * 1000, color=COLORS.get(trip["vehicle_type"], "C0"),
+                lw=0.8, label="convex VT-CPFM")
+        ax.set_ylabel("fuel rate (mL/s)")
+        ax.set_title(f"validation trip {trip['trip_id']} ({trip['vehicle_type']}), "
+                     "10 minutes")
+        ax.legend(loc="upper right")
+    axes[-1].set_xlabel("time since trip start (s)")
+    fig.tight_layout()
+    return save_figure(fig, fig_dir / "validation_trip.png")
+
+
+def _validation_sample(con, vehicle_type: str, model: str = "convex"):
+    # every 5th validation sample keeps the scatter readable and deterministic
+    return con.execute("""
+        SELECT c.power_kw, c.fuel_rate_aligned_lps AS y,
+               m.a0 + m.a1 * greatest(c.power_kw, 0) + m.a2 * pow(greatest(c.power_kw, 0), 2)
+                   AS yhat
+        FROM bus_log_clean AS c
+        JOIN fuel_model AS m ON m.scope = 'vehicle_type' AND m.scope_id = c.vehicle_type
+                            AND m.model = ?
+        WHERE c.vehicle_type = ? AND c.split = 'validation'
+          AND c.fuel_rate_aligned_lps IS NOT NULL AND c.source_line % 5 = 0
+        ORDER BY c.bus_id, c.trip_id, c.ts""", [model, vehicle_type]).df()
+
+
+def figure_scatter(con, types, fig_dir: Path) -> Path:
+    fig, axes = plt.subplots(1, len(types), figsize=(5 * len(types), 4.5), squeeze=False)
+    for ax, vt in zip(axes[0], types, strict=True):
+        d = _validation_sample(con, vt)
+        ax.scatter(d.yhat * 1000, d.y * 1000, s=3, alpha=0.3, color=COLORS.get(vt, "C0"))
+        top = float(max(d.y.max(), d.yhat.max()) * 1000) if len(d) else 1.0
+        ax.plot([0, top], [0, top], color="k", lw=1, label="1:1")
+        ax.set_xlabel("estimated fuel rate, convex model (mL/s)")
+        ax.set_ylabel("measured fuel rate (mL/s)")
+        ax.set_title(f"{vt}: validation trips")
+        ax.legend()
+    fig.tight_layout()
+    return save_figure(fig, fig_dir / "measured_vs_estimated.png")
+
+
+def figure_fuel_vs_power(con, types, fig_dir: Path) -> Path:
+    fig, axes = plt.subplots(1, len(types), figsize=(5 * len(types), 4.5), squeeze=False)
+    models = {(r["scope_id"], r["model"]): r for r in _records(
+        con, "SELECT * FROM fuel_model WHERE scope = 'vehicle_type'")}
+    for ax, vt in zip(axes[0], types, strict=True):
+        bins = con.execute("""
+            SELECT floor(power_kw / 10) * 10 + 5 AS p, avg(fuel_rate_aligned_lps) AS y,
+                   count(*) AS n
+            FROM bus_log_clean WHERE vehicle_type = ? AND split = 'calibration'
+              AND fuel_rate_aligned_lps IS NOT NULL
+            GROUP BY 1 HAVING count(*) >= 20 ORDER BY 1""", [vt]).df()
+        d = _validation_sample(con, vt)
+        ax.scatter(d.power_kw, d.y * 1000, s=2, alpha=0.15, color="grey", label="validation samples")
+        ax.plot(bins.p, bins.y * 1000, "o", ms=3, color="k", label="calibration bin means")
+        p = np.linspace(min(-20.0, float(bins.p.min()) if len(bins) else -20.0),
+                        float(bins.p.max()) if len(bins) else 200.0, 200)
+        for name, style in (("convex", "-"), ("unconstrained", "--")):
+            m = models.get((vt, name))
+            if m:
+                ax.plot(p, vt_cpfm_fuel_rate_lps(p, m["a0"], m["a1"], m["a2"]) * 1000, style,
+                        color=COLORS.get(vt, "C0"), lw=1.5,
+                        label=f"{name} (a2 = {m['a2']:.2e})")
+        if vt in PUBLISHED_COEFFICIENTS:
+            a = PUBLISHED_COEFFICIENTS[vt]
+            ax.plot(p, vt_cpfm_fuel_rate_lps(p, *a) * 1000, ":", color="r", lw=1.2,
+                    label="published")
+        ax.set_xlabel("engine power P (kW)")
+        ax.set_ylabel("fuel rate (mL/s)")
+        ax.set_title(vt)
+        ax.legend(fontsize=7)
+    fig.tight_layout()
+    return save_figure(fig, fig_dir / "fuel_vs_power.png")
+
+
+def figure_sweep(sweep_rows, types, fig_dir: Path) -> Path:
+    fig, ax = plt.subplots(figsize=(6.5, 4.2))
+    for vt in types:
+        rows = [r for r in sweep_rows if r["scope_id"] == vt]
+        a2 = [r["a2"] for r in rows]
+        ax.plot(a2, [r["calibration_rmse_mls"] for r in rows], "o--", color=COLORS.get(vt),
+                label=f"{vt} calibration", alpha=0.6)
+        ax.plot(a2, [r["rmse_mls"] for r in rows], "o-", color=COLORS.get(vt),
+                label=f"{vt} validation")
+        for r in rows:
+            if r["chosen"]:
+                ax.plot([r["a2"]], [r["rmse_mls"]], "*", ms=14, color=COLORS.get(vt),
+                        markeredgecolor="k")
+    ax.set_xscale("log")
+    ax.set_yscale("log")
+    ax.set_xlabel("a2 (L/s/kW², fixed)")
+    ax.set_ylabel("RMSE (mL/s)")
+    ax.set_title("Convexity vs accuracy (star = chosen)")
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    return save_figure(fig, fig_dir / "a2_sweep.png")
+
+
+def figure_residuals(con, types, fig_dir: Path) -> Path:
+    fig, axes = plt.subplots(1, len(types), figsize=(5 * len(types), 4), squeeze=False)
+    for ax, vt in zip(axes[0], types, strict=True):
+        d = _validation_sample(con, vt)
+        ax.scatter(d.power_kw, (d.y - d.yhat) * 1000, s=2, alpha=0.2, color=COLORS.get(vt, "C0"))
+        binned = con.execute("""
+            SELECT floor(c.power_kw / 10) * 10 + 5 AS p,
+                   avg(c.fuel_rate_aligned_lps - (m.a0 + m.a1 * greatest(c.power_kw, 0)
+                       + m.a2 * pow(greatest(c.power_kw, 0), 2))) AS r
+            FROM bus_log_clean AS c JOIN fuel_model AS m
+              ON m.scope = 'vehicle_type' AND m.scope_id = c.vehicle_type AND m.model = 'convex'
+            WHERE c.vehicle_type = ? AND c.split = 'validation'
+              AND c.fuel_rate_aligned_lps IS NOT NULL
+            GROUP BY 1 HAVING count(*) >= 20 ORDER BY 1""", [vt]).df()
+        ax.plot(binned.p, binned.r * 1000, "k-o", ms=3, label="bin mean")
+        ax.axhline(0, color="k", lw=0.8)
+        ax.set_xlabel("engine power P (kW)")
+        ax.set_ylabel("measured - convex estimate (mL/s)")
+        ax.set_title(f"{vt}: validation residuals")
+        ax.legend()
+    fig.tight_layout()
+    return save_figure(fig, fig_dir / "residuals.png")
+
+
+def _pct(v) -> str:
+    return fmt_num(v, 2, "f")
+
+
+def build_markdown(con, section: dict, figures: dict[str, str]) -> str:
+    types = [r["vehicle_type"] for r in _records(
+        con, "SELECT DISTINCT vehicle_type FROM vehicle ORDER BY 1")]
+    metrics = _records(con, "SELECT * FROM fuel_model_metrics ORDER BY scope DESC, scope_id, "
+                            "split DESC, model")
+    models = _records(con, "SELECT * FROM fuel_model ORDER BY scope DESC, scope_id, model")
+    sweep = _records(con, "SELECT * FROM fuel_model_a2_sweep ORDER BY scope DESC, scope_id, a2")
+    lags = _records(con, "SELECT * FROM fuel_lag_scan WHERE chosen ORDER BY bus_id")
+    counts = section["rows"]
+    out = ["# Calibration of convex VT-CPFM fuel models for transit buses", ""]
+    if section.get("synthetic_sample"):
+        out += [SYNTHETIC_BANNER, ""]
+    out += ["Fuel model (study.md eq. 8): FC = a0 + a1·P + a2·P² for P ≥ 0, FC = a0 for P < 0; "
+            "FC in L/s, P in kW from equations (3) and (9). All fits minimise squared error of "
+            "equation (8) over every calibration sample (P < 0 samples inform a0). Trips, not "
+            "samples, are split into calibration and validation.", ""]
+    # model comparison (Table 1 role)
+    out += ["## Model comparison (validation trips, pooled per vehicle type)", ""]
+    cols = [("scope_id", "vehicle type"), ("model", "model"), ("n", "n"), ("r2", "R²"),
+            ("rmse_mls", "RMSE (mL/s)"), ("mae_mls", "MAE (mL/s)"), ("slope", "slope"),
+            ("total_fuel_error_pct", "total fuel error %"),
+            ("trip_fuel_mape_pct", "trip fuel MAPE %"), ("n_trips", "trips"),
+            ("is_convex", "convex")]
+    fmts = {"r2": lambda v: fmt_num(v, 4, "f"), "rmse_mls": lambda v: fmt_num(v, 4, "f"),
+            "mae_mls": lambda v: fmt_num(v, 4, "f"), "slope": lambda v: fmt_num(v, 3, "f"),
+            "total_fuel_error_pct": _pct, "trip_fuel_mape_pct": _pct, "model": str,
+            "scope_id": str}
+    val_type = [m for m in metrics if m["scope"] == "vehicle_type" and m["split"] == "validation"]
+    out += [md_table(val_type, cols, fmts), ""]
+    out += ["Calibration-trip metrics of the same models (in-sample):", ""]
+    cal_type = [m for m in metrics if m["scope"] == "vehicle_type" and m["split"] == "calibration"]
+    out += [md_table(cal_type, cols, fmts), ""]
+    # coefficients beside published
+    out += ["## Fitted coefficients beside the published ones", "",
+            "Published values: study.md section 2 (diesel series 19XX, hybrid series 601X).", ""]
+    rows = []
+    for m in models:
+        if m["model"] == "opmode":
+            continue
+        pub = PUBLISHED_COEFFICIENTS.get(m["scope_id"]) if m["scope"] == "vehicle_type" else None
+        rows.append({**m, "scope_label": f"{m['scope']} {m['scope_id']}",
+                     "pub": "{:.3e} / {:.3e} / {:.2e}".format(*pub) if pub and
+                     m["model"] == "convex" else ""})
+    out += [md_table(rows, [("scope_label", "scope"), ("model", "model"), ("a0", "a0 (L/s)"),
+                            ("a1", "a1 (L/s/kW)"), ("a2", "a2 (L/s/kW²)"),
+                            ("n_calibration", "n"), ("lag_s", "lag (s)"),
+                            ("pub", "published a0 / a1 / a2")],
+                     {"scope_label": str, "model": str, "pub": str,
+                      "a0": lambda v: fmt_num(v, 4, "e"), "a1": lambda v: fmt_num(v, 4, "e"),
+                      "a2": lambda v: fmt_num(v, 3, "e"),
+                      "lag_s": lambda v: "—" if v is None else str(int(v))}), ""]
+    out += ["Per-bus validation metrics of the convex model:", ""]
+    bus_val = [m for m in metrics if m["scope"] == "bus" and m["split"] == "validation"
+               and m["model"] == "convex"]
+    out += [md_table(bus_val, cols, fmts), ""]
+    # sweep
+    out += ["## Convexity: the a2 sweep", "",
+            "a2 is fixed at each order of magnitude and a0, a1 ≥ 0 are refitted. Rule: choose the "
+            "largest a2 whose calibration RMSE is within "
+            f"{section['parameters']['a2_rmse_tolerance'] * 100:g}% of the best calibration RMSE "
+            "of the sweep (validation trips take no part in the choice).", ""]
+    sweep_types = [r for r in sweep if r["scope"] == "vehicle_type"]
+    out += [md_table(sweep_types, [("scope_id", "vehicle type"), ("a2", "a2"), ("a0", "a0"),
+                                   ("a1", "a1"), ("calibration_rmse_mls", "cal. RMSE (mL/s)"),
+                                   ("rmse_mls", "val. RMSE (mL/s)"), ("r2", "val. R²"),
+                                   ("chosen", "chosen")],
+                     {"scope_id": str, "a2": lambda v: fmt_num(v, 0, "e"),
+                      "a0": lambda v: fmt_num(v, 4, "e"), "a1": lambda v: fmt_num(v, 4, "e"),
+                      "calibration_rmse_mls": lambda v: fmt_num(v, 4, "f"),
+                      "rmse_mls": lambda v: fmt_num(v, 4, "f"),
+                      "r2": lambda v: fmt_num(v, 4, "f")}), ""]
+    out += [f"![a2 sweep]({figures['sweep']})", ""]
+    # figures
+    out += ["## Figures", "",
+            f"![speed and fuel rate of a validation trip per vehicle type]({figures['series']})",
+            "", f"![measured vs estimated over a validation trip]({figures['trip']})", "",
+            f"![measured vs estimated scatter]({figures['scatter']})", "",
+            f"![fuel rate vs power with the fitted curves]({figures['power']})", "",
+            f"![validation residuals]({figures['residuals']})", ""]
+    # data quality
+    out += ["## Data: rows, quarantine and sensor lag", "",
+            f"Raw rows {counts['raw_total']:,} = clean {counts['clean_total']:,} + quarantined "
+            f"{counts['rejected_total']:,}.", ""]
+    out += [md_table(counts["per_file"], [("source_file", "file"), ("raw_rows", "raw"),
+                                         ("clean_rows", "clean"), ("rejected_rows", "rejected")],
+                     {"source_file": str}), ""]
+    reasons = [{"reason": k, "n": v} for k, v in counts["rejected_by_reason"].items()]
+    out += [md_table(reasons, [("reason", "quarantine reason"), ("n", "rows")], {"reason": str}),
+            ""]
+    out += ["Fuel-sensor lag (the lag maximising the correlation of fuel rate with positive "
+            "power; fuel is shifted by it before fitting):", ""]
+    out += [md_table(lags, [("bus_id", "bus"), ("lag_s", "lag (s)"),
+                            ("correlation", "correlation"), ("n", "pairs")],
+                     {"bus_id": str, "correlation": lambda v: fmt_num(v, 4, "f")}), ""]
+    out += [provenance_section(section)]
+    out += ["Tables in the warehouse: " + ", ".join(f"`{t}`" for t in section["tables"]) + ".",
+            ""]
+    del types
+    return "\n".join(out)
+
+
+def write_calibration_report(db_path: Path, reports_dir: Path, section: dict) -> None:
+    """Write calibration.md/.html, figures and the manifest from the warehouse."""
+    con = connect(db_path, DuckDBSettings(threads=1, memory_limit="1GB"), read_only=True)
+    try:
+        fig_dir = reports_dir / "figures"
+        types = [r[0] for r in con.execute(
+            "SELECT DISTINCT vehicle_type FROM vehicle ORDER BY 1").fetchall()]
+        trips = _example_trips(con)
+        figures = {
+            "series": figure_time_series(con, trips, fig_dir),
+            "trip": figure_validation_trip(con, trips, fig_dir),
+            "scatter": figure_scatter(con, types, fig_dir),
+            "power": figure_fuel_vs_power(con, types, fig_dir),
+            "sweep": figure_sweep(_records(con, "SELECT * FROM fuel_model_a2_sweep WHERE scope = "
+                                                "'vehicle_type' ORDER BY scope_id, a2"),
+                                  types, fig_dir),
+            "residuals": figure_residuals(con, types, fig_dir),
+        }
+        figures = {k: str(v.relative_to(reports_dir)) for k, v in figures.items()}
+        text = build_markdown(con, section, figures)
+    finally:
+        con.close()
+    write_report(text, reports_dir, "calibration", "Bus VT-CPFM calibration")
+    update_manifest(reports_dir / "manifest.json", "calibrate", section)

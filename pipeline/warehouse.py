@@ -1,0 +1,290 @@
+"""The DuckDB warehouse: connections, SQL models with their checks and docs, atomic swap.
+
+A SQL model is one file under ``sql/``. Its header comments declare what the runner
+needs; the body is a single SELECT (CTEs ending in a ``final`` select)::
+
+    -- model: stg_bus_log            (table name; default: the file stem)
+    -- materialized: table           (table | view; default table)
+    -- schema: build                 (build = internal, dropped at the end; main = contract)
+    -- description: One row per raw sample, typed, in SI/km/h units.
+    -- column bus_id: Bus identifier as in the vehicle catalog.
+    -- check: not_null(bus_id)
+    -- check: unique(bus_id, trip_id, ts)
+    -- check: accepted_values(split: 'calibration', 'validation')
+    -- check: expression(speed_kmh >= 0)
+
+Checks run right after the model is built and fail the stage (``CheckFailed``) naming
+the model, the check and a few offending rows. Parameters reach SQL as DuckDB variables
+(``getvariable('gap_s')``).
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import shutil
+from collections.abc import Iterator, Mapping
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import duckdb
+
+from pipeline.config import SQL_DIR, DuckDBSettings
+
+
+class PipelineError(Exception):
+    """An error the user can act on; the CLI prints it as one line."""
+
+
+class CheckFailed(PipelineError):
+    """A declared data check of a SQL model failed."""
+
+
+@dataclass(frozen=True)
+class Check:
+    """One declared check of a model."""
+
+    kind: str
+    args: str
+
+    def failing_rows_sql(self, relation: str) -> str:
+        """A query returning the rows that violate the check (empty when it passes)."""
+        if self.kind == "not_null":
+            cols = _split_cols(self.args)
+            cond = " OR ".join(f"{c} IS NULL" for c in cols)
+            return f"SELECT {', '.join(cols)} FROM {relation} WHERE {cond}"
+        if self.kind == "unique":
+            cols = ", ".join(_split_cols(self.args))
+            return (f"SELECT {cols}, count(*) AS n FROM {relation} "
+                    f"GROUP BY ALL HAVING count(*) > 1")
+        if self.kind == "accepted_values":
+            col, _, values = self.args.partition(":")
+            col = col.strip()
+            return (f"SELECT DISTINCT {col} FROM {relation} "
+                    f"WHERE {col} IS NOT NULL AND {col} NOT IN ({values.strip()})")
+        if self.kind == "expression":
+            return f"SELECT * FROM {relation} WHERE NOT coalesce(({self.args}), false)"
+        raise ValueError(f"unknown check kind '{self.kind}'")
+
+    def __str__(self) -> str:
+        return f"{self.kind}({self.args})"
+
+
+def _split_cols(args: str) -> list[str]:
+    return [c.strip() for c in args.split(",") if c.strip()]
+
+
+@dataclass(frozen=True)
+class SqlModel:
+    """A parsed SQL model file."""
+
+    path: Path
+    name: str
+    schema: str
+    materialized: str
+    description: str
+    columns: Mapping[str, str]
+    checks: tuple[Check, ...]
+    body: str
+
+    @property
+    def relation(self) -> str:
+        return f"{self.schema}.{self.name}"
+
+
+_HEADER = re.compile(r"^--\s*(model|materialized|schema|description|column\s+\w+|check)\s*:\s*(.*)$")
+_CHECK = re.compile(r"^(\w+)\((.*)\)\s*$")
+
+
+def parse_model(path: Path) -> SqlModel:
+    """Parse a SQL model file's header declarations and body.
+
+    Raises
+    ------
+    ValueError
+        A malformed check declaration or materialization.
+    """
+    meta: dict[str, str] = {}
+    columns: dict[str, str] = {}
+    checks: list[Check] = []
+    body_lines: list[str] = []
+    for line in path.read_text().splitlines():
+        m = _HEADER.match(line.strip())
+        if not m:
+            body_lines.append(line)
+            continue
+        key, value = m.group(1), m.group(2).strip()
+        if key.startswith("column"):
+            columns[key.split()[1]] = value
+        elif key == "check":
+            cm = _CHECK.match(value)
+            if not cm:
+                raise ValueError(f"{path.name}: malformed check '{value}'")
+            checks.append(Check(cm.group(1), cm.group(2)))
+        elif key == "description" and "description" in meta:
+            meta[key] += " " + value
+        else:
+            meta[key] = value
+    materialized = meta.get("materialized", "table")
+    if materialized not in {"table", "view"}:
+        raise ValueError(f"{path.name}: materialized must be table or view")
+    return SqlModel(path=path, name=meta.get("model", path.stem), schema=meta.get("schema", "main"),
+                    materialized=materialized, description=meta.get("description", ""),
+                    columns=columns, checks=tuple(checks), body="\n".join(body_lines).strip())
+
+
+def models_in(folder: str) -> list[SqlModel]:
+    """The models of ``sql/<folder>`` in file-name order (prefix files with numbers)."""
+    return [parse_model(p) for p in sorted((SQL_DIR / folder).glob("*.sql"))]
+
+
+def connect(db_path: Path | str, settings: DuckDBSettings, read_only: bool = False):
+    """A DuckDB connection with the job's resource limits and UTC time zone.
+
+    Parameters
+    ----------
+    db_path : database file (``:memory:`` for tests).
+    settings : memory_limit, threads and temp_directory to apply.
+    read_only : open the file read-only (report stage, analysts).
+    """
+    con = duckdb.connect(str(db_path), read_only=read_only)
+    temp_dir = settings.temp_directory or (
+        str(Path(db_path).parent / "duckdb_tmp") if str(db_path) != ":memory:" else "")
+    con.execute(f"SET memory_limit = '{settings.memory_limit}'")
+    con.execute(f"SET threads = {int(settings.threads)}")
+    if temp_dir:
+        con.execute(f"SET temp_directory = '{temp_dir}'")
+    con.execute("SET TimeZone = 'UTC'")
+    con.execute("SET preserve_insertion_order = true")
+    return con
+
+
+def set_variables(con, variables: Mapping[str, object]) -> None:
+    """Expose parameters to SQL as ``getvariable('name')``."""
+    for name, value in variables.items():
+        if isinstance(value, str):
+            con.execute(f"SET VARIABLE {name} = ?", [value])
+        else:
+            con.execute(f"SET VARIABLE {name} = {float(value)!r}")
+
+
+def quote_literal(text: str) -> str:
+    """A SQL string literal."""
+    return "'" + str(text).replace("'", "''") + "'"
+
+
+def run_model(con, model: SqlModel) -> int:
+    """Build one model, run its checks and attach its comments; return its row count.
+
+    Raises
+    ------
+    CheckFailed
+        A declared check found violating rows.
+    PipelineError
+        The SQL failed (message names the model file).
+    """
+    con.execute(f"CREATE SCHEMA IF NOT EXISTS {model.schema}")
+    kind = "VIEW" if model.materialized == "view" else "TABLE"
+    try:
+        con.execute(f"CREATE OR REPLACE {kind} {model.relation} AS\n{model.body}")
+    except duckdb.Error as exc:
+        first = str(exc).strip().splitlines()[0]
+        raise PipelineError(f"sql/{model.path.parent.name}/{model.path.name}: {first}") from exc
+    for check in model.checks:
+        sql = check.failing_rows_sql(model.relation)
+        bad = con.execute(f"SELECT * FROM ({sql}) LIMIT 3").fetchall()
+        if bad:
+            raise CheckFailed(f"check {check} failed on {model.relation} "
+                              f"(sql/{model.path.parent.name}/{model.path.name}); e.g. {bad[0]}")
+    comment_model(con, model)
+    if model.materialized == "view":
+        return -1
+    return con.execute(f"SELECT count(*) FROM {model.relation}").fetchall()[0][0]
+
+
+def comment_model(con, model: SqlModel) -> None:
+    """``COMMENT ON`` the model's table and its documented columns."""
+    kind = "VIEW" if model.materialized == "view" else "TABLE"
+    if model.description:
+        con.execute(f"COMMENT ON {kind} {model.relation} IS {quote_literal(model.description)}")
+    for column, text in model.columns.items():
+        con.execute(f"COMMENT ON COLUMN {model.relation}.{column} IS {quote_literal(text)}")
+
+
+def comment_table(con, table: str, description: str, columns: Mapping[str, str]) -> None:
+    """``COMMENT ON`` a table written from Python and its columns."""
+    con.execute(f"COMMENT ON TABLE {table} IS {quote_literal(description)}")
+    for column, text in columns.items():
+        con.execute(f"COMMENT ON COLUMN {table}.{column} IS {quote_literal(text)}")
+
+
+def run_models(con, folder: str) -> dict[str, int]:
+    """Build every model of ``sql/<folder>`` in order; return row counts by relation."""
+    return {m.relation: run_model(con, m) for m in models_in(folder)}
+
+
+@dataclass
+class Build:
+    """A warehouse under construction in a temporary file."""
+
+    final_path: Path
+    temp_path: Path
+    con: object = field(repr=False)
+
+
+@contextmanager
+def atomic_build(db_path: Path, settings: DuckDBSettings, keep_existing: bool = True
+                 ) -> Iterator[Build]:
+    """Build the warehouse in a temporary file; swap it into place only on success.
+
+    The temporary file starts as a copy of the current warehouse when ``keep_existing``
+    (so one job's tables survive another job's run). On any exception the temporary file
+    is removed and the previous warehouse is left untouched. ``os.replace`` makes the
+    swap atomic: a reader sees either the old or the new file, never a half-built one.
+    """
+    db_path = Path(db_path)
+    db_path.parent.mkdir(parents=True, exist_ok=True)
+    temp_path = db_path.with_name(f".{db_path.name}.building-{os.getpid()}")
+    _remove_db_files(temp_path)
+    if keep_existing and db_path.exists():
+        shutil.copyfile(db_path, temp_path)
+    con = connect(temp_path, settings)
+    build = Build(final_path=db_path, temp_path=temp_path, con=con)
+    try:
+        yield build
+        con.execute("DROP SCHEMA IF EXISTS build CASCADE")
+        con.execute("CHECKPOINT")
+        con.close()
+        os.replace(temp_path, db_path)
+    except BaseException:
+        try:
+            con.close()
+        finally:
+            _remove_db_files(temp_path)
+        raise
+
+
+def _remove_db_files(path: Path) -> None:
+    for p in (path, path.with_name(path.name + ".wal")):
+        p.unlink(missing_ok=True)
+
+
+def table_documentation(con, tables: list[str]) -> list[dict]:
+    """Comments of the given tables and their columns, as stored in the warehouse."""
+    out = []
+    for table in tables:
+        row = first_row(con.execute("SELECT comment FROM duckdb_tables() WHERE table_name = ? "
+                          "AND schema_name = 'main'", [table]))
+        cols = con.execute("SELECT column_name, data_type, comment FROM duckdb_columns() "
+                           "WHERE table_name = ? AND schema_name = 'main' ORDER BY column_index",
+                           [table]).fetchall()
+        out.append({"table": table, "comment": row[0] if row else None,
+                    "columns": [{"name": c, "type": t, "comment": m} for c, t, m in cols]})
+    return out
+
+
+def first_row(cursor):
+    """The first row of a result (or None), consuming the whole result."""
+    rows = cursor.fetchall()
+    return rows[0] if rows else None
