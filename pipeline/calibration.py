@@ -181,10 +181,13 @@ def fit_scopes(groups: pd.DataFrame, lags: dict[str, int], params: CalibrationPa
         if cal is None:
             raise PipelineError(f"{scope} {scope_id}: no calibration samples to fit")
         lag = lags.get(scope_id) if scope == "bus" else None
-        sweep = fm.convex_sweep(cal, val, params.a2_grid, scale, params.a2_rmse_tolerance)
-        chosen = next(p for p in sweep if p.chosen)
-        fitted = {"convex": chosen.model, "unconstrained": fm.unconstrained_fit(cal, scale),
-                  "linear": fm.linear_fit(cal, scale)}
+        try:
+            sweep = fm.convex_sweep(cal, val, params.a2_grid, scale, params.a2_rmse_tolerance)
+            fitted = {"convex": next(p for p in sweep if p.chosen).model,
+                      "unconstrained": fm.unconstrained_fit(cal, scale),
+                      "linear": fm.linear_fit(cal, scale)}
+        except ValueError as exc:
+            raise PipelineError(f"{scope} {scope_id}: cannot fit the fuel model ({exc})") from exc
         for name in MODELS[:3]:
             m = fitted[name]
             models.append({"scope": scope, "scope_id": scope_id, "model": name,

@@ -115,6 +115,12 @@ def _csv_header(path: Path, display: str) -> tuple[str, ...]:
     return tuple(c.strip().strip('"').strip() for c in first.rstrip("\r\n").split(","))
 
 
+def _csv_has_data(path: Path) -> bool:
+    with open(path, encoding="utf-8", errors="replace", newline="") as fh:
+        fh.readline()
+        return any(line.strip() for line in fh)
+
+
 def _parquet_header(con, path: Path, display: str) -> tuple[str, ...]:
     try:
         rows = con.execute(f"DESCRIBE SELECT * FROM read_parquet({quote_literal(str(path))})"
@@ -150,6 +156,11 @@ def map_bus_file(con, path: Path, display: str) -> BusFile:
     if path.stat().st_size == 0:
         raise InputError(f"{display}: empty file")
     header = _csv_header(path, display) if fmt == "csv" else _parquet_header(con, path, display)
+    if fmt == "csv" and not _csv_has_data(path):
+        raise InputError(f"{display}: no data rows (header only)")
+    if fmt == "parquet" and con.execute(
+            f"SELECT count(*) FROM read_parquet({quote_literal(str(path))})").fetchall()[0][0] == 0:
+        raise InputError(f"{display}: no data rows")
     lowered: dict[str, str] = {}
     for name in header:
         key = name.lower()

@@ -30,14 +30,14 @@ def _records(con, sql: str, params=None) -> list[dict]:
 
 
 def _example_trips(con) -> list[dict]:
-    """The longest validation trip of each vehicle type (ties by bus, trip)."""
+    """The longest validation trip of each vehicle type (a calibration trip if none)."""
     return _records(con, """
-        SELECT vehicle_type, bus_id, trip_id FROM (
-            SELECT v.vehicle_type, s.bus_id, s.trip_id,
+        SELECT vehicle_type, bus_id, trip_id, split FROM (
+            SELECT v.vehicle_type, s.bus_id, s.trip_id, s.split,
                    row_number() OVER (PARTITION BY v.vehicle_type
-                                      ORDER BY s.n_samples DESC, s.bus_id, s.trip_id) AS r
-            FROM trip_split AS s JOIN vehicle AS v USING (bus_id)
-            WHERE s.split = 'validation')
+                                      ORDER BY s.split = 'validation' DESC, s.n_samples DESC,
+                                               s.bus_id, s.trip_id) AS r
+            FROM trip_split AS s JOIN vehicle AS v USING (bus_id))
         WHERE r = 1 ORDER BY vehicle_type""")
 
 
@@ -81,7 +81,7 @@ def figure_validation_trip(con, trips, fig_dir: Path) -> Path:
         ax.plot(window.t, window.yhat * 1000, color=COLORS.get(trip["vehicle_type"], "C0"),
                 lw=0.8, label="convex VT-CPFM")
         ax.set_ylabel("fuel rate (mL/s)")
-        ax.set_title(f"validation trip {trip['trip_id']} ({trip['vehicle_type']}), "
+        ax.set_title(f"{trip['split']} trip {trip['trip_id']} ({trip['vehicle_type']}), "
                      "10 minutes")
         ax.legend(loc="upper right")
     axes[-1].set_xlabel("time since trip start (s)")
@@ -98,9 +98,10 @@ def _validation_sample(con, vehicle_type: str, model: str = "convex"):
         FROM bus_log_clean AS c
         JOIN fuel_model AS m ON m.scope = 'vehicle_type' AND m.scope_id = c.vehicle_type
                             AND m.model = ?
-        WHERE c.vehicle_type = ? AND c.split = 'validation'
+        WHERE c.vehicle_type = ? AND c.split = (
+              SELECT max(split) FROM bus_log_clean WHERE vehicle_type = ?)
           AND c.fuel_rate_aligned_lps IS NOT NULL AND c.source_line % 5 = 0
-        ORDER BY c.bus_id, c.trip_id, c.ts""", [model, vehicle_type]).df()
+        ORDER BY c.bus_id, c.trip_id, c.ts""", [model, vehicle_type, vehicle_type]).df()
 
 
 def figure_scatter(con, types, fig_dir: Path) -> Path:

@@ -1,0 +1,254 @@
+"""Raw contract: units, lineage, quarantine, bad input and reproducibility."""
+
+from __future__ import annotations
+
+import hashlib
+import shutil
+from pathlib import Path
+
+import duckdb
+import numpy as np
+import pandas as pd
+import pytest
+
+from pipeline.calibration import run_calibrate
+from tests.conftest import VEHICLE_HEADER, run_cli, vehicle_row, write_vtcpfm_logs
+
+
+def _sha(path: Path) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def _query(db: Path, sql: str) -> pd.DataFrame:
+    con = duckdb.connect(str(db), read_only=True)
+    try:
+        return con.execute(sql).df()
+    finally:
+        con.close()
+
+
+# ------------------------------------------------------------------------ units --
+
+def _unit_variants(raw: Path) -> None:
+    """The same 1 Hz trip logged by six buses in six unit/timestamp conventions."""
+    (raw / "bus").mkdir(parents=True)
+    n = 400
+    t = np.arange(n)
+    kmh = 30 + 20 * np.sin(t / 30.0)
+    lps = 0.002 + 0.00004 * kmh
+    alt_m = 600 + 0.01 * np.cumsum(kmh / 3.6)
+    epoch = 1_772_456_400 + t  # 2026-03-02T13:00:00Z
+    iso_offset = pd.to_datetime(epoch, unit="s", utc=True).tz_convert("-05:00")
+    variants = {
+        "KMH": ("speed_kmh", kmh, "fuel_rate_lph", lps * 3600, "altitude_m", alt_m,
+                [str(e) for e in epoch]),
+        "MPH": ("speed_mph", kmh / 1.609344, "fuel_rate_gph", lps * 3600 / 3.785411784,
+                "altitude_ft", alt_m / 0.3048, [ts.isoformat() for ts in iso_offset]),
+        "MPS": ("speed_mps", kmh / 3.6, "fuel_rate_mls", lps * 1000, "altitude_m", alt_m,
+                [pd.Timestamp(e, unit="s").strftime("%Y-%m-%d %H:%M:%S") for e in epoch]),
+        "LPS": ("speed_kmh", kmh, "fuel_rate_lps", lps, "altitude_m", alt_m,
+                [pd.Timestamp(e, unit="s").strftime("%Y-%m-%dT%H:%M:%SZ") for e in epoch]),
+        "GPS": ("speed_kmh", kmh, "fuel_rate_gps", lps * 0.84 * 1000, "altitude_m", alt_m,
+                [str(e) for e in epoch]),
+    }
+    catalog = VEHICLE_HEADER
+    for bus, (sc, sv, fc, fv, ac, av, ts) in variants.items():
+        frame = pd.DataFrame({"Bus_ID": bus, "TIMESTAMP": ts, sc.upper(): sv, fc: fv, ac: av})
+        frame.to_csv(raw / "bus" / f"{bus}.csv", index=False, float_format="%.12g")
+        catalog += vehicle_row(bus)
+    pq = pd.DataFrame({"bus_id": "PQ", "trip_id": "t1", "timestamp": epoch.astype(float),
+                       "speed_kmh": kmh, "fuel_rate_lps": lps, "altitude_m": alt_m})
+    pq.to_parquet(raw / "bus" / "PQ.parquet", index=False)
+    catalog += vehicle_row("PQ")
+    (raw / "vehicles.csv").write_text(catalog)
+
+
+def test_units_and_timestamps_normalise_identically(tmp_path):
+    # Conversions: 1 mph = 1.609344 km/h, 1 m/s = 3.6 km/h, 1 US gal = 3.785411784 L,
+    # 1 ft = 0.3048 m, g/s -> L/s through the catalog density (default 0.84 kg/L).
+    raw = tmp_path / "raw"
+    _unit_variants(raw)
+    db = tmp_path / "wh.duckdb"
+    run_calibrate(raw, db, tmp_path / "rep")
+    clean = _query(db, "SELECT bus_id, epoch(ts) AS t, speed_kmh, fuel_rate_lps, grade, "
+                       "distance_m FROM bus_log_clean ORDER BY bus_id, ts")
+    ref = clean[clean.bus_id == "KMH"].reset_index(drop=True)
+    assert len(ref) == 400 and ref.t.iloc[0] == 1_772_456_400
+    for bus in ("MPH", "MPS", "LPS", "GPS", "PQ"):
+        other = clean[clean.bus_id == bus].reset_index(drop=True)
+        assert len(other) == 400, bus
+        np.testing.assert_allclose(other.t, ref.t, rtol=0, atol=1e-6, err_msg=bus)
+        for col in ("speed_kmh", "fuel_rate_lps", "distance_m"):
+            np.testing.assert_allclose(other[col], ref[col], rtol=1e-9, atol=1e-12,
+                                       err_msg=f"{bus} {col}")
+        # grade is a slope of altitude differences: the 12 digits the CSV keeps of the
+        # altitude in feet leave ~1e-8 relative differences after the regression
+        np.testing.assert_allclose(other.grade, ref.grade, rtol=1e-6, atol=1e-12, err_msg=bus)
+    # trip_id defaults to the file stem when the column is absent
+    trips = _query(db, "SELECT DISTINCT bus_id, trip_id FROM bus_log_clean ORDER BY 1")
+    assert dict(zip(trips.bus_id, trips.trip_id, strict=True))["MPH"] == "MPH"
+    assert dict(zip(trips.bus_id, trips.trip_id, strict=True))["PQ"] == "t1"
+
+
+# ------------------------------------------------------------------- quarantine --
+
+def _garbage_raw(raw: Path) -> Path:
+    path = write_vtcpfm_logs(raw, n_trips=3, n_per_trip=300)
+    lines = path.read_text().splitlines()
+    # line numbers are 1-based with the header as line 1
+    lines[10] = "B1,T0,1772000009"                                   # line 11: too few fields
+    lines[20] = lines[20].replace(lines[20].split(",")[3], "ERR", 1)  # line 21: text speed
+    fields = lines[30].split(",")
+    fields[4] = "-0.5"
+    lines[30] = ",".join(fields)                                     # line 31: negative fuel
+    fields = lines[40].split(",")
+    fields[3] = "250"
+    lines[40] = ",".join(fields)                                     # line 41: 250 km/h
+    lines.insert(51, lines[50])                                      # line 52: duplicate
+    path.write_text("\n".join(lines) + "\n")
+    return path
+
+
+def test_garbage_rows_are_quarantined_with_reasons(tmp_path):
+    raw = tmp_path / "raw"
+    _garbage_raw(raw)
+    db = tmp_path / "wh.duckdb"
+    run_calibrate(raw, db, tmp_path / "rep")
+    rejects = _query(db, "SELECT source_line, reason FROM bus_log_rejects ORDER BY 1")
+    got = dict(zip(rejects.source_line, rejects.reason, strict=True))
+    assert got[11].startswith("malformed line: expected 7 fields, found 3")
+    assert got[21] == "unparseable speed"
+    assert got[31] == "negative fuel rate"
+    assert got[41].startswith("impossible speed")
+    assert got[52] == "duplicate timestamp"
+    assert len(got) == 5
+    counts = _query(db, "SELECT * FROM calibration_file_counts")
+    assert int(counts.raw_rows.iloc[0]) == 3 * 300 + 1
+    assert int(counts.raw_rows.iloc[0]) == int(counts.clean_rows.iloc[0] + counts.rejected_rows.iloc[0])
+    # lineage: line 100 holds the sample logged at t0 + 97 s (line 2 is t0; one line
+    # was inserted at 52)
+    row = _query(db, "SELECT source_line, epoch(ts) AS t FROM bus_log_clean "
+                     "WHERE source_line = 100")
+    assert row.t.iloc[0] == 1_772_000_000 + 97
+
+
+def test_gps_spike_is_quarantined(tmp_path):
+    raw = tmp_path / "raw"
+    (raw / "bus").mkdir(parents=True)
+    (raw / "vehicles.csv").write_text(VEHICLE_HEADER + vehicle_row("G1"))
+    n = 200
+    speed = 10.0 + 3.0 * np.sin(np.arange(n) / 20.0)    # m/s, northwards
+    lat = 37.23 + np.cumsum(speed) / 111_195.0
+    lat[100] += 0.005                                    # a 556 m spike
+    frame = pd.DataFrame({"bus_id": "G1", "timestamp": 1_772_000_000 + np.arange(n),
+                          "speed_mps": speed, "fuel_rate_lps": 0.002 + 0.0001 * speed,
+                          "latitude": lat,
+                          "longitude": -80.42, "altitude_m": 600.0})
+    frame.to_csv(raw / "bus" / "g.csv", index=False, float_format="%.9f")
+    db = tmp_path / "wh.duckdb"
+    run_calibrate(raw, db, tmp_path / "rep")
+    rejects = _query(db, "SELECT source_line, reason FROM bus_log_rejects")
+    assert list(rejects.source_line) == [102]
+    assert rejects.reason.iloc[0].startswith("GPS jump")
+
+
+# -------------------------------------------------------------------- bad input --
+
+def _good_then(tmp_path) -> tuple[Path, Path, Path, str]:
+    raw = tmp_path / "raw"
+    write_vtcpfm_logs(raw, n_trips=3, n_per_trip=200)
+    db = tmp_path / "wh.duckdb"
+    rep = tmp_path / "rep"
+    run_calibrate(raw, db, rep)
+    return raw, db, rep, _sha(db)
+
+
+def _assert_one_line_error(proc, *fragments):
+    assert proc.returncode == 2, proc.stderr
+    lines = [ln for ln in proc.stderr.strip().splitlines() if ln.strip()]
+    assert len(lines) == 1, proc.stderr
+    assert "Traceback" not in proc.stderr
+    for f in fragments:
+        assert f in lines[0], lines[0]
+
+
+@pytest.mark.parametrize("case", ["missing_column", "no_unit", "unknown_bus", "empty_file",
+                                  "unreadable_parquet", "header_only"])
+def test_bad_input_fails_cleanly_and_keeps_previous_warehouse(tmp_path, case):
+    raw, db, rep, before = _good_then(tmp_path)
+    bus = raw / "bus"
+    if case == "missing_column":
+        (bus / "x.csv").write_text("bus_id,speed_kmh,fuel_rate_lps,altitude_m\nB1,1,0.1,600\n")
+        expect = ("bus/x.csv", "missing required column 'timestamp'")
+    elif case == "no_unit":
+        (bus / "x.csv").write_text("bus_id,timestamp,speed,fuel_rate_lps,altitude_m\n"
+                                   "B1,1,1,0.1,600\n")
+        expect = ("bus/x.csv", "no speed column")
+    elif case == "unknown_bus":
+        (bus / "x.csv").write_text("bus_id,timestamp,speed_kmh,fuel_rate_lps,altitude_m\n"
+                                   "ZZ9,1772000000,1,0.001,600\n")
+        expect = ("bus/x.csv", "bus_id 'ZZ9'", "not in vehicles.csv")
+    elif case == "empty_file":
+        (bus / "x.csv").write_text("")
+        expect = ("bus/x.csv", "empty file")
+    elif case == "header_only":
+        (bus / "x.csv").write_text("bus_id,timestamp,speed_kmh,fuel_rate_lps,altitude_m\n")
+        expect = ("bus/x.csv", "no data rows")
+    else:
+        (bus / "x.parquet").write_bytes(b"PAR1 this is not parquet")
+        expect = ("bus/x.parquet", "unreadable Parquet file")
+    proc = run_cli("calibrate", "--raw-dir", str(raw), "--db", str(db), "--reports-dir",
+                   str(rep))
+    _assert_one_line_error(proc, *expect)
+    assert _sha(db) == before
+
+
+def test_user_raw_dir_with_empty_bus_folder(tmp_path):
+    raw = tmp_path / "raw"
+    (raw / "bus").mkdir(parents=True)
+    proc = run_cli("calibrate", "--raw-dir", str(raw), "--db", str(tmp_path / "w.duckdb"),
+                   "--reports-dir", str(tmp_path / "rep"))
+    _assert_one_line_error(proc, "bus", "no bus log files")
+    assert not (tmp_path / "w.duckdb").exists()
+
+
+def test_bad_catalog_value_names_the_catalog(tmp_path):
+    raw = tmp_path / "raw"
+    write_vtcpfm_logs(raw, n_trips=2, n_per_trip=100)
+    text = (raw / "vehicles.csv").read_text().replace("12840.0", "heavy")
+    (raw / "vehicles.csv").write_text(text)
+    proc = run_cli("calibrate", "--raw-dir", str(raw), "--db", str(tmp_path / "w.duckdb"),
+                   "--reports-dir", str(tmp_path / "rep"))
+    _assert_one_line_error(proc, "vehicles.csv")
+
+
+# --------------------------------------------------------------- reproducibility --
+
+def test_rerun_is_byte_identical_and_unchanged_rerun_does_nothing(tmp_path):
+    raw = tmp_path / "raw"
+    write_vtcpfm_logs(raw, n_trips=3, n_per_trip=300)
+    db = tmp_path / "wh.duckdb"
+    rep = tmp_path / "rep"
+
+    def snapshot():
+        files = {p.relative_to(rep): _sha(p) for p in sorted(rep.rglob("*")) if p.is_file()}
+        con = duckdb.connect(str(db), read_only=True)
+        tables = {}
+        for (t,) in con.execute("SELECT table_name FROM duckdb_tables() WHERE schema_name = "
+                                "'main' ORDER BY 1").fetchall():
+            csv = con.execute(f"SELECT * FROM {t} ORDER BY ALL").df().to_csv(index=False)
+            tables[t] = hashlib.sha256(csv.encode()).hexdigest()
+        con.close()
+        parquet = _sha(db.parent / "bus_log_clean.parquet")
+        return files, tables, parquet
+
+    run_calibrate(raw, db, rep)
+    first = snapshot()
+    shutil.rmtree(rep)
+    run_calibrate(raw, db, rep, force=True)
+    second = snapshot()
+    assert first == second
+    mtime = db.stat().st_mtime_ns
+    proc = run_cli("calibrate", "--raw-dir", str(raw), "--db", str(db), "--reports-dir", str(rep))
+    assert proc.returncode == 0 and "up to date" in proc.stderr
+    assert db.stat().st_mtime_ns == mtime
