@@ -7,8 +7,7 @@ import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
-
-import pandas as pd
+from typing import TYPE_CHECKING
 
 from pipeline import fuel_model as fm
 from pipeline import ingest, physics, provenance
@@ -22,6 +21,10 @@ from pipeline.config import (
     load_params,
     params_as_dict,
 )
+
+if TYPE_CHECKING:
+    import pandas as pd
+
 from pipeline.warehouse import (
     PipelineError,
     atomic_build,
@@ -37,6 +40,12 @@ CONTRACT_TABLES = ("bus_log_clean", "bus_log_rejects", "vehicle", "trip_split", 
                    "fuel_model", "fuel_model_opmode", "fuel_model_metrics", "fuel_model_a2_sweep",
                    "calibration_file_counts")
 MODELS = ("convex", "unconstrained", "linear", "opmode")
+CODE_SOURCES = ("pipeline/__init__.py", "pipeline/calibration.py", "pipeline/config.py",
+                "pipeline/fuel_model.py", "pipeline/ingest.py", "pipeline/physics.py",
+                "pipeline/provenance.py", "pipeline/warehouse.py", "pipeline/report/__init__.py",
+                "pipeline/report/calibration.py", "pipeline/sample_data/bus.py",
+                "sql/macros.sql", "sql/staging", "sql/intermediate", "sql/marts")
+"""The code that decides the calibration's outputs (its build key and manifest hash)."""
 
 
 @dataclass(frozen=True)
@@ -114,6 +123,8 @@ def _check_catalog(con) -> None:
 
 def file_counts(con, files: list[ingest.BusFile]) -> pd.DataFrame:
     """Raw, clean and quarantined rows per file; raises if they do not add up."""
+    import pandas as pd
+
     raw = pd.DataFrame({"source_file": [f.display for f in files],
                         "raw_rows": [ingest.count_data_rows(con, f) for f in files]})
     con.register("raw_counts_df", raw)
@@ -170,6 +181,8 @@ def fit_scopes(groups: pd.DataFrame, lags: dict[str, int], params: CalibrationPa
     -------
     (fuel_model, fuel_model_a2_sweep, fuel_model_opmode) frames.
     """
+    import pandas as pd
+
     scopes = [("bus", b, groups[groups.bus_id == b]) for b in sorted(groups.bus_id.unique())]
     scopes += [("vehicle_type", t, groups[groups.vehicle_type == t])
                for t in sorted(groups.vehicle_type.unique())]
@@ -304,7 +317,8 @@ def run_calibrate(raw_dir: Path | None, db_path: Path, reports_dir: Path,
     params_dict = params_as_dict(params)
     key = provenance.build_key(JOB, input_hashes, params_dict,
                                {"db": str(Path(db_path).resolve()),
-                                "reports": str(Path(reports_dir).resolve())})
+                                "reports": str(Path(reports_dir).resolve())},
+                               sources=CODE_SOURCES)
     stamp_path = Path(db_path).with_name(Path(db_path).name + f".{JOB}.stamp")
     stamp = provenance.read_stamp(stamp_path)
     if (not force and stamp and stamp.get("build_key") == key and Path(db_path).exists()
@@ -375,7 +389,7 @@ def run_calibrate(raw_dir: Path | None, db_path: Path, reports_dir: Path,
             },
             "fuel_sensor_lag_s": {k: int(v) for k, v in sorted(lags.items())},
             "code_version": provenance.git_commit(),
-            "code_sha256": provenance.code_hash(),
+            "code_sha256": provenance.code_hash(CODE_SOURCES),
             "packages": provenance.package_versions(),
             "python": sys.version.split()[0],
             "tables": list(CONTRACT_TABLES),

@@ -38,21 +38,32 @@ def git_commit() -> str:
     return head + ("-dirty" if dirty else "")
 
 
-def code_hash() -> str:
-    """SHA-256 over the pipeline's Python and SQL sources (what decides the outputs)."""
+def code_hash(sources: tuple[str, ...] = ("pipeline", "sql")) -> str:
+    """SHA-256 over the Python and SQL sources that decide a job's outputs.
+
+    Parameters
+    ----------
+    sources : files or folders relative to the project root (folders: every .py/.sql).
+    """
     digest = hashlib.sha256()
-    files = sorted(list((PROJECT_ROOT / "pipeline").rglob("*.py"))
-                   + list((PROJECT_ROOT / "sql").rglob("*.sql")))
-    for path in files:
+    files = set()
+    for source in sources:
+        path = PROJECT_ROOT / source
+        if path.is_dir():
+            files.update(p for p in path.rglob("*") if p.suffix in {".py", ".sql"})
+        elif path.exists():
+            files.add(path)
+    for path in sorted(files):
         digest.update(str(path.relative_to(PROJECT_ROOT)).encode())
         digest.update(path.read_bytes())
     return digest.hexdigest()
 
 
-def build_key(job: str, input_hashes: dict[str, str], params: dict, extra: dict | None = None
-              ) -> str:
+def build_key(job: str, input_hashes: dict[str, str], params: dict, extra: dict | None = None,
+              sources: tuple[str, ...] = ("pipeline", "sql")) -> str:
     """A key that changes whenever anything deciding the job's outputs changes."""
-    payload = {"job": job, "inputs": input_hashes, "params": params, "code": code_hash(),
+    payload = {"job": job, "inputs": input_hashes, "params": params,
+               "code": code_hash(sources),
                "packages": package_versions(), "extra": extra or {}}
     return hashlib.sha256(json.dumps(payload, sort_keys=True, default=str).encode()).hexdigest()
 
