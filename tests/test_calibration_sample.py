@@ -1,0 +1,82 @@
+"""The calibrate job on the bundled synthetic sample, as a newcomer runs it."""
+
+from __future__ import annotations
+
+import json
+
+import duckdb
+import pytest
+
+from pipeline.calibration import CONTRACT_TABLES, run_calibrate
+from pipeline.fuel_model import PUBLISHED_COEFFICIENTS
+from pipeline.sample_data.bus import write_bus_sample
+
+
+@pytest.fixture(scope="module")
+def sample_run(tmp_path_factory):
+    root = tmp_path_factory.mktemp("sample")
+    raw = root / "raw"
+    write_bus_sample(raw)
+    db = root / "wh.duckdb"
+    reports = root / "reports"
+    run_calibrate(raw, db, reports)
+    return raw, db, reports
+
+
+def test_every_contract_table_and_column_is_documented(sample_run):
+    _, db, _ = sample_run
+    con = duckdb.connect(str(db), read_only=True)
+    for table in CONTRACT_TABLES:
+        comment = con.execute("SELECT comment FROM duckdb_tables() WHERE schema_name = 'main' "
+                              "AND table_name = ?", [table]).fetchall()
+        assert comment and comment[0][0], table
+        undocumented = con.execute(
+            "SELECT column_name FROM duckdb_columns() WHERE schema_name = 'main' AND "
+            "table_name = ? AND (comment IS NULL OR comment = '')", [table]).fetchall()
+        assert not undocumented, (table, undocumented)
+        assert con.execute(f"SELECT count(*) FROM {table}").fetchall()[0][0] > 0, table
+    # no internal build tables are left for analysts
+    assert con.execute("SELECT count(*) FROM duckdb_tables() WHERE schema_name = 'build'"
+                       ).fetchall()[0][0] == 0
+    con.close()
+
+
+def test_sample_fits_land_near_published_and_are_convex(sample_run):
+    # study.md section 2 published convex coefficients; the sample's own engine model is
+    # not VT-CPFM, so "near" means within 20 % for a0 and a1.
+    _, db, _ = sample_run
+    con = duckdb.connect(str(db), read_only=True)
+    rows = con.execute("SELECT scope_id, a0, a1, a2 FROM fuel_model WHERE scope = 'vehicle_type' "
+                       "AND model = 'convex'").fetchall()
+    metrics = dict(con.execute("SELECT scope_id, r2 FROM fuel_model_metrics WHERE scope = "
+                               "'vehicle_type' AND model = 'convex' AND split = 'validation'"
+                               ).fetchall())
+    lags = dict(con.execute("SELECT bus_id, lag_s FROM fuel_lag_scan WHERE chosen").fetchall())
+    con.close()
+    assert {r[0] for r in rows} == {"diesel", "hybrid"}
+    for vt, a0, a1, a2 in rows:
+        pub = PUBLISHED_COEFFICIENTS[vt]
+        assert a0 == pytest.approx(pub[0], rel=0.2), vt
+        assert a1 == pytest.approx(pub[1], rel=0.2), vt
+        assert a2 > 0
+        assert metrics[vt] > 0.7, vt
+    # the generator's true sensor dead times (SAMPLE_DATA.json) are recovered
+    assert lags == {"1901": 2, "1902": 2, "6011": 1, "6012": 1}
+
+
+def test_sample_report_and_manifest(sample_run):
+    raw, _, reports = sample_run
+    md = (reports / "calibration.md").read_text()
+    assert "Synthetic sample data" in md
+    html = (reports / "calibration.html").read_text()
+    assert "data:image/png;base64," in html and 'src="figures/' not in html
+    for fig in ("trip_time_series", "validation_trip", "measured_vs_estimated", "fuel_vs_power",
+                "a2_sweep", "residuals"):
+        assert (reports / "figures" / f"{fig}.png").stat().st_size > 5000, fig
+    manifest = json.loads((reports / "manifest.json").read_text())["calibrate"]
+    assert manifest["synthetic_sample"] is True
+    assert set(manifest["inputs_sha256"]) >= {"vehicles.csv", "bus/6012.parquet"}
+    rows = manifest["rows"]
+    assert rows["raw_total"] == rows["clean_total"] + rows["rejected_total"]
+    truth = json.loads((raw / "SAMPLE_DATA.json").read_text())
+    assert rows["raw_total"] == truth["rows"]
