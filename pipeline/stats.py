@@ -1,0 +1,1407 @@
+"""Statistics of the driving-simulator study (study.md section 5), SPSS conventions.
+
+Pure functions over NumPy arrays and pandas objects: no I/O, no printing, inputs are
+never modified. Invalid input raises :class:`ValueError`. Results are frozen
+dataclasses whose field names say what they hold.
+
+Conventions
+-----------
+* Groups are analysed in sorted label order (category order for a pandas
+  ``Categorical``); pairwise comparisons are every pair ``i < j`` in that order and
+  a mean difference is always ``mean_i - mean_j`` (SPSS "I - J").
+* Standard deviations use ``ddof=1``.
+* Sums of squares are computed from centred data in two passes (with the
+  Chan-Golub-LeVeque correction term) after subtracting a common shift, so data
+  with many constant leading digits (NIST StRD ``AtmWtAg``) keep their precision.
+* The t-test, ANOVA, Welch ANOVA, Tukey HSD and Games-Howell each have a
+  summary-statistics twin (``*_from_summary``, from N / mean / SD alone, used to
+  reproduce published tables); both call the same private core, so each formula is
+  written once.
+"""
+
+from __future__ import annotations
+
+import math
+import warnings
+from collections.abc import Hashable, Sequence
+from dataclasses import dataclass, fields
+from functools import lru_cache
+from itertools import combinations
+
+import numpy as np
+import pandas as pd
+from scipy import special
+from scipy import stats as sps
+
+__all__ = [
+    "GroupSummary",
+    "LeveneResult",
+    "MeanDifferenceTest",
+    "TwoSampleTTestResult",
+    "AnovaResult",
+    "WelchAnovaResult",
+    "PairwiseComparison",
+    "PairedTTestResult",
+    "FixedEffect",
+    "MixedModelResult",
+    "describe_groups",
+    "levene_test",
+    "independent_ttest",
+    "ttest_from_summary",
+    "one_way_anova",
+    "anova_from_summary",
+    "welch_anova",
+    "welch_anova_from_summary",
+    "tukey_hsd",
+    "tukey_from_summary",
+    "studentized_range_p",
+    "games_howell",
+    "games_howell_from_summary",
+    "paired_ttest",
+    "holm_adjust",
+    "mixed_model_random_intercept",
+    "format_p_apa",
+    "apa_t",
+    "apa_f",
+    "apa_chi2",
+    "frequency_table",
+    "results_frame",
+]
+
+
+# ---------------------------------------------------------------------------
+# Result types
+# ---------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class GroupSummary:
+    """Descriptive statistics of one group.
+
+    Attributes
+    ----------
+    label : Hashable
+        Group label.
+    n : int
+        Number of observations.
+    mean : float
+        Arithmetic mean.
+    sd : float
+        Standard deviation, ``ddof=1`` (NaN when ``n == 1``).
+    se : float
+        Standard error of the mean, ``sd / sqrt(n)``.
+    """
+
+    label: Hashable
+    n: int
+    mean: float
+    sd: float
+    se: float
+
+
+@dataclass(frozen=True)
+class LeveneResult:
+    """Levene's test of equal variances, based on the mean (SPSS "Based on Mean").
+
+    Attributes
+    ----------
+    f : float
+        Levene statistic (an F statistic).
+    df1, df2 : int
+        Numerator ``k - 1`` and denominator ``N - k`` degrees of freedom.
+    p : float
+        Upper-tail p-value of ``f`` on ``F(df1, df2)``.
+    """
+
+    f: float
+    df1: int
+    df2: int
+    p: float
+
+
+@dataclass(frozen=True)
+class MeanDifferenceTest:
+    """One row of the SPSS independent-samples test table.
+
+    Attributes
+    ----------
+    t : float
+        t statistic, ``mean_diff / se_diff``.
+    df : float
+        Degrees of freedom (``n1 + n2 - 2`` pooled, Welch-Satterthwaite otherwise).
+    p : float
+        Two-sided p-value.
+    mean_diff : float
+        ``mean_a - mean_b``.
+    se_diff : float
+        Standard error of the difference.
+    ci_low, ci_high : float
+        Confidence interval of the difference at ``confidence``.
+    confidence : float
+        Confidence level of the interval.
+    """
+
+    t: float
+    df: float
+    p: float
+    mean_diff: float
+    se_diff: float
+    ci_low: float
+    ci_high: float
+    confidence: float
+
+
+@dataclass(frozen=True)
+class TwoSampleTTestResult:
+    """Independent-samples t-test, both SPSS rows plus effect sizes.
+
+    Attributes
+    ----------
+    group_a, group_b : GroupSummary
+        Descriptives of the two samples.
+    mean_diff : float
+        ``mean_a - mean_b``.
+    pooled : MeanDifferenceTest
+        "Equal variances assumed" (Student) row.
+    welch : MeanDifferenceTest
+        "Equal variances not assumed" (Welch) row.
+    levene : LeveneResult or None
+        Levene's test based on the mean; ``None`` when computed from summary
+        statistics (it needs the raw data).
+    cohens_d : float
+        ``mean_diff / pooled SD`` (pooled SD with ``n1 + n2 - 2`` df).
+    hedges_g : float
+        ``cohens_d * J(df)`` with the exact small-sample correction
+        ``J(df) = Gamma(df/2) / (sqrt(df/2) * Gamma((df-1)/2))``, ``df = n1 + n2 - 2``
+        (Hedges 1981), not the approximation ``1 - 3/(4 df - 1)``.
+    """
+
+    group_a: GroupSummary
+    group_b: GroupSummary
+    mean_diff: float
+    pooled: MeanDifferenceTest
+    welch: MeanDifferenceTest
+    levene: LeveneResult | None
+    cohens_d: float
+    hedges_g: float
+
+
+@dataclass(frozen=True)
+class AnovaResult:
+    """Classical one-way ANOVA table.
+
+    Attributes
+    ----------
+    groups : tuple of GroupSummary
+        Descriptives per group, in analysis order.
+    ss_between, ss_within, ss_total : float
+        Sums of squares; ``ss_total = ss_between + ss_within``.
+    df_between, df_within, df_total : int
+        ``k - 1``, ``N - k``, ``N - 1``.
+    ms_between, ms_within : float
+        Mean squares; ``ms_within`` is the pooled error variance (MSE).
+    f : float
+        ``ms_between / ms_within``.
+    p : float
+        Upper-tail p-value on ``F(df_between, df_within)``.
+    eta_squared : float
+        ``ss_between / ss_total`` (equals the R-squared of the one-way model).
+    omega_squared : float
+        ``(ss_between - df_between * ms_within) / (ss_total + ms_within)``.
+    residual_sd : float
+        ``sqrt(ms_within)``.
+    """
+
+    groups: tuple[GroupSummary, ...]
+    ss_between: float
+    ss_within: float
+    ss_total: float
+    df_between: int
+    df_within: int
+    df_total: int
+    ms_between: float
+    ms_within: float
+    f: float
+    p: float
+    eta_squared: float
+    omega_squared: float
+    residual_sd: float
+
+
+@dataclass(frozen=True)
+class WelchAnovaResult:
+    """Welch's heteroscedastic one-way ANOVA (Welch 1951; SPSS "Robust Tests").
+
+    Attributes
+    ----------
+    groups : tuple of GroupSummary
+        Descriptives per group.
+    f : float
+        Welch's F statistic.
+    df1 : int
+        ``k - 1``.
+    df2 : float
+        Welch's denominator degrees of freedom.
+    p : float
+        Upper-tail p-value on ``F(df1, df2)``.
+    """
+
+    groups: tuple[GroupSummary, ...]
+    f: float
+    df1: int
+    df2: float
+    p: float
+
+
+@dataclass(frozen=True)
+class PairwiseComparison:
+    """One row of an SPSS multiple-comparisons table (Tukey HSD or Games-Howell).
+
+    Attributes
+    ----------
+    group_i, group_j : Hashable
+        Labels; ``group_i`` precedes ``group_j`` in analysis order.
+    mean_diff : float
+        ``mean_i - mean_j``.
+    std_error : float
+        SPSS "Std. Error" of the difference: ``sqrt(MSE (1/n_i + 1/n_j))`` for Tukey,
+        ``sqrt(s_i^2/n_i + s_j^2/n_j)`` for Games-Howell.
+    t : float
+        ``mean_diff / std_error``.
+    q : float
+        Studentized-range statistic ``|t| * sqrt(2)``.
+    df : float
+        Error df: ``N - k`` for Tukey, Welch-Satterthwaite df of the pair for
+        Games-Howell.
+    p_adj : float
+        ``P(Q_{k, df} >= q)``, the family-wise adjusted p-value.
+    ci_low, ci_high : float
+        Simultaneous interval ``mean_diff -/+ q_crit * std_error / sqrt(2)``.
+    confidence : float
+        Confidence level of the interval.
+    """
+
+    group_i: Hashable
+    group_j: Hashable
+    mean_diff: float
+    std_error: float
+    t: float
+    q: float
+    df: float
+    p_adj: float
+    ci_low: float
+    ci_high: float
+    confidence: float
+
+
+@dataclass(frozen=True)
+class PairedTTestResult:
+    """Paired-samples t-test on ``a - b``.
+
+    Attributes
+    ----------
+    n : int
+        Number of pairs.
+    mean_a, mean_b : float
+        Means of the two measurements.
+    mean_diff : float
+        Mean of ``a - b``.
+    sd_diff : float
+        SD of ``a - b`` (``ddof=1``).
+    se_diff : float
+        ``sd_diff / sqrt(n)``.
+    t : float
+        ``mean_diff / se_diff``.
+    df : int
+        ``n - 1``.
+    p : float
+        Two-sided p-value.
+    ci_low, ci_high : float
+        Confidence interval of the mean difference.
+    confidence : float
+        Confidence level.
+    cohens_dz : float
+        ``mean_diff / sd_diff``.
+    """
+
+    n: int
+    mean_a: float
+    mean_b: float
+    mean_diff: float
+    sd_diff: float
+    se_diff: float
+    t: float
+    df: int
+    p: float
+    ci_low: float
+    ci_high: float
+    confidence: float
+    cohens_dz: float
+
+
+@dataclass(frozen=True)
+class FixedEffect:
+    """One fixed-effect coefficient of a mixed model (Wald inference).
+
+    Attributes
+    ----------
+    term : str
+        ``"Intercept"`` or ``"<factor>[T.<level>]"`` (treatment coding).
+    estimate, std_error, z, p : float
+        Estimate, standard error, ``estimate / std_error`` and its two-sided normal
+        p-value.
+    ci_low, ci_high : float
+        Normal-theory confidence interval at ``confidence``.
+    """
+
+    term: str
+    estimate: float
+    std_error: float
+    z: float
+    p: float
+    ci_low: float
+    ci_high: float
+
+
+@dataclass(frozen=True)
+class MixedModelResult:
+    """Random-intercept linear mixed model ``outcome ~ C(factor) + (1 | subject)``.
+
+    Attributes
+    ----------
+    outcome, factor, subject : str
+        Column names used.
+    reference_level : Hashable
+        Level of ``factor`` absorbed in the intercept (first in sorted order).
+    fixed_effects : tuple of FixedEffect
+        Intercept first, then one treatment contrast per other level.
+    random_intercept_variance : float
+        Between-subject variance of the intercept.
+    residual_variance : float
+        Within-subject (residual) variance.
+    icc : float
+        ``random_intercept_variance / (random_intercept_variance + residual_variance)``.
+    n_obs, n_groups : int
+        Observations and subjects used.
+    converged : bool
+        True when an optimizer converged with a positive-definite Hessian.
+    method : str
+        Optimizer whose fit is reported.
+    reml : bool
+        Whether the criterion was REML.
+    log_likelihood : float
+        (Restricted) log-likelihood at the estimate.
+    wald_chi2 : float
+        Joint Wald chi-square of all non-intercept terms (omnibus test of the factor).
+    wald_df : int
+        Number of non-intercept terms.
+    wald_p : float
+        Upper-tail p-value of ``wald_chi2``.
+    warnings : tuple of str
+        ``"<method>: <message>"`` for every warning or error of every optimizer tried
+        (earlier failed attempts included).
+    """
+
+    outcome: str
+    factor: str
+    subject: str
+    reference_level: Hashable
+    fixed_effects: tuple[FixedEffect, ...]
+    random_intercept_variance: float
+    residual_variance: float
+    icc: float
+    n_obs: int
+    n_groups: int
+    converged: bool
+    method: str
+    reml: bool
+    log_likelihood: float
+    wald_chi2: float
+    wald_df: int
+    wald_p: float
+    warnings: tuple[str, ...]
+
+
+def results_frame(rows: Sequence[object]) -> pd.DataFrame:
+    """Turn a sequence of result dataclasses (e.g. pairwise comparisons) into a frame.
+
+    Parameters
+    ----------
+    rows : sequence of dataclass instances
+        All of the same type.
+
+    Returns
+    -------
+    pandas.DataFrame
+        One row per element, one column per (non-nested) field.
+    """
+    rows = list(rows)
+    if not rows:
+        return pd.DataFrame()
+    names = [f.name for f in fields(rows[0])]
+    return pd.DataFrame([[getattr(r, n) for n in names] for r in rows], columns=names)
+
+
+# ---------------------------------------------------------------------------
+# Input handling and numerically careful moments
+# ---------------------------------------------------------------------------
+
+
+def _finite_vector(values, name: str) -> np.ndarray:
+    """Copy ``values`` to a 1-D float64 array, rejecting non-finite entries."""
+    try:
+        arr = np.array(values, dtype=np.float64)  # np.array copies: inputs stay untouched
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"{name} must be numeric") from exc
+    if arr.ndim != 1:
+        raise ValueError(f"{name} must be one-dimensional, got shape {arr.shape}")
+    if not np.all(np.isfinite(arr)):
+        raise ValueError(f"{name} contains NaN or infinite values")
+    return arr
+
+
+def _check_confidence(confidence: float) -> float:
+    confidence = float(confidence)
+    if not 0.0 < confidence < 1.0:
+        raise ValueError(f"confidence must be in (0, 1), got {confidence}")
+    return confidence
+
+
+def _split_groups(values, groups) -> tuple[list[Hashable], list[np.ndarray], float]:
+    """Split ``values`` by ``groups``.
+
+    Returns the labels in sorted order, the per-group arrays *shifted by a common
+    constant* ``c`` (the median) and ``c`` itself. For data sharing leading digits
+    the subtraction is exact (Sterbenz lemma) and removes those digits before any
+    sum is formed; all cores use only differences of means, which the shift leaves
+    unchanged.
+    """
+    y = _finite_vector(values, "values")
+    if isinstance(groups, pd.Series):
+        g = groups.array  # keeps a Categorical's category order
+    elif isinstance(groups, (pd.Index, pd.Categorical, np.ndarray)):
+        g = groups
+    else:
+        g = np.asarray(groups)
+    if np.ndim(g) != 1 or len(g) != y.size:
+        raise ValueError(f"groups must be 1-D with one label per value ({y.size})")
+    if y.size == 0:
+        raise ValueError("no observations")
+    if np.asarray(pd.isna(g)).any():
+        raise ValueError("groups contains missing labels")
+    try:
+        codes, uniques = pd.factorize(g, sort=True)
+    except TypeError as exc:
+        raise ValueError("group labels cannot be sorted") from exc
+    labels = list(uniques.tolist() if hasattr(uniques, "tolist") else uniques)
+    shift = float(np.median(y))
+    shifted = y - shift
+    parts = [shifted[codes == i] for i in range(len(labels))]
+    return labels, parts, shift
+
+
+def _centred_moments(x: np.ndarray) -> tuple[int, float, float]:
+    """``n``, mean and sum of squared deviations by the corrected two-pass algorithm."""
+    n = x.size
+    mean = float(np.mean(x))
+    dev = x - mean
+    correction = float(np.sum(dev))
+    ss = float(np.dot(dev, dev)) - correction * correction / n
+    return n, mean + correction / n, max(ss, 0.0)
+
+
+def _group_moments(parts: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    ns, means, ss = zip(*(_centred_moments(p) for p in parts), strict=True)
+    return np.array(ns, dtype=np.int64), np.array(means), np.array(ss)
+
+
+def _summaries(labels, ns, means, variances) -> tuple[GroupSummary, ...]:
+    out = []
+    for label, n, m, v in zip(labels, ns, means, variances, strict=True):
+        sd = math.sqrt(v) if n > 1 else math.nan
+        out.append(GroupSummary(label=label, n=int(n), mean=float(m), sd=sd,
+                                se=sd / math.sqrt(n)))
+    return tuple(out)
+
+
+def _raw_groups(values, groups, min_groups: int = 2, min_n: int = 1):
+    """Labels, descriptives and shifted moments of raw grouped data."""
+    labels, parts, shift = _split_groups(values, groups)
+    if len(labels) < min_groups:
+        raise ValueError(f"need at least {min_groups} groups, got {len(labels)}")
+    ns, means, ss = _group_moments(parts)
+    if np.any(ns < min_n):
+        raise ValueError(f"every group needs at least {min_n} observations")
+    with np.errstate(invalid="ignore", divide="ignore"):
+        variances = np.where(ns > 1, ss / np.maximum(ns - 1, 1), np.nan)
+    return labels, ns, means, ss, variances, shift
+
+
+def _summary_inputs(ns, means, sds, min_groups: int = 2, min_n: int = 2):
+    """Validate summary-statistic inputs and return float arrays."""
+    ns_f = _finite_vector(ns, "ns")
+    means = _finite_vector(means, "means")
+    sds = _finite_vector(sds, "sds")
+    if not (ns_f.size == means.size == sds.size):
+        raise ValueError("ns, means and sds must have the same length")
+    if ns_f.size < min_groups:
+        raise ValueError(f"need at least {min_groups} groups, got {ns_f.size}")
+    if np.any(ns_f != np.round(ns_f)) or np.any(ns_f < min_n):
+        raise ValueError(f"every n must be an integer >= {min_n}")
+    if np.any(sds < 0):
+        raise ValueError("standard deviations must be non-negative")
+    return ns_f.astype(np.int64), means, sds
+
+
+def _default_labels(labels, k: int) -> list[Hashable]:
+    if labels is None:
+        return list(range(1, k + 1))
+    labels = list(labels)
+    if len(labels) != k:
+        raise ValueError(f"expected {k} labels, got {len(labels)}")
+    return labels
+
+
+def describe_groups(values, groups) -> tuple[GroupSummary, ...]:
+    """Per-group n, mean, SD (``ddof=1``) and standard error.
+
+    Parameters
+    ----------
+    values : array_like of float
+        Observations (finite).
+    groups : array_like
+        Group label of each observation, same length as ``values``.
+
+    Returns
+    -------
+    tuple of GroupSummary
+        In sorted label order (category order for a pandas Categorical).
+    """
+    labels, ns, means, _, variances, shift = _raw_groups(values, groups, min_groups=1)
+    return _summaries(labels, ns, means + shift, variances)
+
+
+# ---------------------------------------------------------------------------
+# Two independent samples
+# ---------------------------------------------------------------------------
+
+
+def _student_row(diff: float, se: float, df: float, confidence: float) -> MeanDifferenceTest:
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t = float(np.divide(diff, se))  # +-inf for se == 0 < |diff|, NaN for 0 / 0
+    p = float(2.0 * sps.t.sf(abs(t), df))
+    half = float(sps.t.ppf(0.5 + confidence / 2.0, df)) * se
+    return MeanDifferenceTest(t=t, df=float(df), p=p, mean_diff=diff, se_diff=se,
+                              ci_low=diff - half, ci_high=diff + half, confidence=confidence)
+
+
+def _hedges_correction(df: float) -> float:
+    """Exact J(df) = Gamma(df/2) / (sqrt(df/2) Gamma((df-1)/2)) via log-gamma."""
+    if df <= 1:
+        return math.nan
+    return math.exp(special.gammaln(df / 2.0) - special.gammaln((df - 1.0) / 2.0)
+                    - 0.5 * math.log(df / 2.0))
+
+
+def _two_sample_core(group_a: GroupSummary, group_b: GroupSummary, diff: float,
+                     levene: LeveneResult | None, confidence: float) -> TwoSampleTTestResult:
+    n1, n2 = group_a.n, group_b.n
+    v1, v2 = group_a.sd ** 2, group_b.sd ** 2
+    df_pooled = n1 + n2 - 2
+    var_pooled = ((n1 - 1) * v1 + (n2 - 1) * v2) / df_pooled
+    se_pooled = math.sqrt(var_pooled * (1.0 / n1 + 1.0 / n2))
+    pooled = _student_row(diff, se_pooled, df_pooled, confidence)
+
+    w1, w2 = v1 / n1, v2 / n2
+    se_welch = math.sqrt(w1 + w2)
+    denom = w1 * w1 / (n1 - 1) + w2 * w2 / (n2 - 1)
+    df_welch = (w1 + w2) ** 2 / denom if denom > 0 else math.nan
+    welch = _student_row(diff, se_welch, df_welch, confidence)
+
+    sd_pooled = math.sqrt(var_pooled)
+    d = diff / sd_pooled if sd_pooled > 0 else math.nan
+    return TwoSampleTTestResult(group_a=group_a, group_b=group_b, mean_diff=diff,
+                                pooled=pooled, welch=welch, levene=levene, cohens_d=d,
+                                hedges_g=d * _hedges_correction(df_pooled))
+
+
+def levene_test(values, groups) -> LeveneResult:
+    """Levene's test of homogeneity of variance centred on the group means (SPSS).
+
+    Parameters
+    ----------
+    values : array_like of float
+        Observations.
+    groups : array_like
+        Group labels.
+
+    Returns
+    -------
+    LeveneResult
+        Computed with ``scipy.stats.levene(center='mean')``.
+    """
+    labels, parts, _ = _split_groups(values, groups)
+    if len(labels) < 2:
+        raise ValueError("Levene's test needs at least 2 groups")
+    n_total = sum(p.size for p in parts)
+    if n_total - len(labels) < 1:
+        raise ValueError("Levene's test needs more observations than groups")
+    with np.errstate(invalid="ignore", divide="ignore"):
+        res = sps.levene(*parts, center="mean")
+    return LeveneResult(f=float(res.statistic), df1=len(labels) - 1,
+                        df2=n_total - len(labels), p=float(res.pvalue))
+
+
+def independent_ttest(a, b, *, confidence: float = 0.95,
+                      labels: tuple[Hashable, Hashable] = ("a", "b")) -> TwoSampleTTestResult:
+    """SPSS-style independent-samples t-test of ``a`` against ``b``.
+
+    Parameters
+    ----------
+    a, b : array_like of float
+        The two samples (each at least 2 finite values).
+    confidence : float, default 0.95
+        Level of the confidence intervals of the difference.
+    labels : tuple of two labels, default ("a", "b")
+        Labels stored in the group summaries.
+
+    Returns
+    -------
+    TwoSampleTTestResult
+        Descriptives, Levene's test (mean-centred), the pooled and Welch rows, and
+        Cohen's d / Hedges' g (exact gamma-function correction).
+    """
+    confidence = _check_confidence(confidence)
+    a = _finite_vector(a, "a")
+    b = _finite_vector(b, "b")
+    if a.size < 2 or b.size < 2:
+        raise ValueError("each sample needs at least 2 observations")
+    values = np.concatenate([a, b])
+    codes = np.repeat([0, 1], [a.size, b.size])
+    _, ns, means, _, variances, shift = _raw_groups(values, codes, min_n=2)
+    summaries = _summaries(list(labels), ns, means + shift, variances)
+    levene = levene_test(values, codes)
+    return _two_sample_core(summaries[0], summaries[1], float(means[0] - means[1]), levene,
+                            confidence)
+
+
+def ttest_from_summary(n1: int, m1: float, s1: float, n2: int, m2: float, s2: float, *,
+                       confidence: float = 0.95,
+                       labels: tuple[Hashable, Hashable] = ("a", "b")) -> TwoSampleTTestResult:
+    """Independent-samples t-test (pooled and Welch) from N, mean and SD alone.
+
+    Parameters
+    ----------
+    n1, m1, s1 : int, float, float
+        Size, mean and SD (``ddof=1``) of the first group.
+    n2, m2, s2 : int, float, float
+        The same for the second group.
+    confidence : float, default 0.95
+        Level of the confidence intervals.
+    labels : tuple of two labels, default ("a", "b")
+        Labels stored in the group summaries.
+
+    Returns
+    -------
+    TwoSampleTTestResult
+        As :func:`independent_ttest` with ``levene=None``.
+    """
+    confidence = _check_confidence(confidence)
+    ns, means, sds = _summary_inputs([n1, n2], [m1, m2], [s1, s2])
+    summaries = _summaries(list(labels), ns, means, sds ** 2)
+    return _two_sample_core(summaries[0], summaries[1], float(means[0] - means[1]), None,
+                            confidence)
+
+
+# ---------------------------------------------------------------------------
+# One-way ANOVA
+# ---------------------------------------------------------------------------
+
+
+def _weighted_centre(ns: np.ndarray, means: np.ndarray) -> float:
+    """Grand mean ``sum(n m) / N`` with one refinement pass."""
+    total = float(ns.sum())
+    centre = float(np.dot(ns, means)) / total
+    return centre + float(np.dot(ns, means - centre)) / total
+
+
+def _anova_core(groups: tuple[GroupSummary, ...], ns: np.ndarray, means: np.ndarray,
+                ss_within: float) -> AnovaResult:
+    """ANOVA table from group sizes, (possibly shifted) means and the within SS."""
+    k = ns.size
+    n_total = int(ns.sum())
+    df_between, df_within = k - 1, n_total - k
+    if df_within < 1:
+        raise ValueError("one-way ANOVA needs more observations than groups")
+    centre = _weighted_centre(ns, means)
+    ss_between = float(np.dot(ns, (means - centre) ** 2))
+    ss_total = ss_between + ss_within
+    ms_between = ss_between / df_between
+    ms_within = ss_within / df_within
+    with np.errstate(divide="ignore", invalid="ignore"):
+        f = float(np.divide(ms_between, ms_within))
+        eta2 = float(np.divide(ss_between, ss_total))
+        omega2 = float(np.divide(ss_between - df_between * ms_within, ss_total + ms_within))
+    p = float(sps.f.sf(f, df_between, df_within)) if math.isfinite(f) else math.nan
+    return AnovaResult(groups=groups, ss_between=ss_between, ss_within=ss_within,
+                       ss_total=ss_total, df_between=df_between, df_within=df_within,
+                       df_total=n_total - 1, ms_between=ms_between, ms_within=ms_within,
+                       f=f, p=p, eta_squared=eta2, omega_squared=omega2,
+                       residual_sd=math.sqrt(ms_within))
+
+
+def one_way_anova(values, groups) -> AnovaResult:
+    """Classical one-way ANOVA of ``values`` by ``groups``.
+
+    Parameters
+    ----------
+    values : array_like of float
+        Observations.
+    groups : array_like
+        Group labels (at least 2 distinct).
+
+    Returns
+    -------
+    AnovaResult
+        Sums of squares from shifted, centred data (two-pass), so the NIST StRD
+        one-way ANOVA problems are reproduced to 10+ significant digits.
+    """
+    labels, ns, means, ss, variances, shift = _raw_groups(values, groups)
+    groups_out = _summaries(labels, ns, means + shift, variances)
+    return _anova_core(groups_out, ns, means, float(ss.sum()))
+
+
+def anova_from_summary(ns, means, sds, labels: Sequence[Hashable] | None = None) -> AnovaResult:
+    """One-way ANOVA from group sizes, means and SDs.
+
+    Parameters
+    ----------
+    ns : array_like of int
+        Group sizes (each >= 2).
+    means, sds : array_like of float
+        Group means and SDs (``ddof=1``).
+    labels : sequence, optional
+        Group labels; default ``1..k``.
+
+    Returns
+    -------
+    AnovaResult
+        ``ss_within = sum((n_i - 1) s_i^2)``, ``ss_between = sum(n_i (m_i - m)^2)``.
+    """
+    ns, means, sds = _summary_inputs(ns, means, sds)
+    groups = _summaries(_default_labels(labels, ns.size), ns, means, sds ** 2)
+    return _anova_core(groups, ns, means, float(np.dot(ns - 1, sds ** 2)))
+
+
+def _welch_core(groups, ns: np.ndarray, means: np.ndarray,
+                variances: np.ndarray) -> WelchAnovaResult:
+    k = ns.size
+    if np.any(variances <= 0):
+        raise ValueError("Welch's ANOVA needs a positive variance in every group")
+    w = ns / variances
+    w_sum = float(w.sum())
+    centre = float(np.dot(w, means)) / w_sum
+    centre += float(np.dot(w, means - centre)) / w_sum
+    a = float(np.dot(w, (means - centre) ** 2)) / (k - 1)
+    lam = float(np.sum((1.0 - w / w_sum) ** 2 / (ns - 1)))
+    b = 1.0 + 2.0 * (k - 2) / (k * k - 1.0) * lam
+    f = a / b
+    df2 = (k * k - 1.0) / (3.0 * lam)
+    return WelchAnovaResult(groups=groups, f=f, df1=k - 1, df2=df2,
+                            p=float(sps.f.sf(f, k - 1, df2)))
+
+
+def welch_anova(values, groups) -> WelchAnovaResult:
+    """Welch's one-way ANOVA for unequal variances (R ``oneway.test(var.equal=FALSE)``).
+
+    Parameters
+    ----------
+    values : array_like of float
+        Observations.
+    groups : array_like
+        Group labels; every group needs >= 2 observations and positive variance.
+
+    Returns
+    -------
+    WelchAnovaResult
+    """
+    labels, ns, means, _, variances, shift = _raw_groups(values, groups, min_n=2)
+    return _welch_core(_summaries(labels, ns, means + shift, variances), ns, means, variances)
+
+
+def welch_anova_from_summary(ns, means, sds,
+                             labels: Sequence[Hashable] | None = None) -> WelchAnovaResult:
+    """Welch's one-way ANOVA from group sizes, means and SDs.
+
+    Parameters
+    ----------
+    ns : array_like of int
+        Group sizes (each >= 2).
+    means, sds : array_like of float
+        Group means and SDs (``ddof=1``, positive).
+    labels : sequence, optional
+        Group labels; default ``1..k``.
+
+    Returns
+    -------
+    WelchAnovaResult
+    """
+    ns, means, sds = _summary_inputs(ns, means, sds)
+    groups = _summaries(_default_labels(labels, ns.size), ns, means, sds ** 2)
+    return _welch_core(groups, ns, means, sds ** 2)
+
+
+# ---------------------------------------------------------------------------
+# Post-hoc comparisons
+# ---------------------------------------------------------------------------
+
+
+def studentized_range_p(mean_diff: float, std_error: float, n_groups: int, df: float) -> float:
+    """Tukey / Games-Howell adjusted p-value of one pairwise difference.
+
+    Parameters
+    ----------
+    mean_diff : float
+        Difference of the two means.
+    std_error : float
+        SPSS "Std. Error" of the difference (NOT divided by sqrt(2)).
+    n_groups : int
+        Number of means in the family, ``k >= 2``.
+    df : float
+        Error degrees of freedom.
+
+    Returns
+    -------
+    float
+        ``P(Q >= |mean_diff| * sqrt(2) / std_error)`` for the studentized range
+        ``Q`` with ``k`` means and ``df`` degrees of freedom.
+    """
+    if n_groups < 2:
+        raise ValueError("n_groups must be at least 2")
+    if not std_error > 0 or not df > 0:
+        raise ValueError("std_error and df must be positive")
+    q = abs(mean_diff) * math.sqrt(2.0) / std_error
+    return float(sps.studentized_range.sf(q, n_groups, df))
+
+
+@lru_cache(maxsize=512)
+def _studentized_range_quantile(confidence: float, n_groups: int, df: float) -> float:
+    """``q_crit`` of the studentized range (cached: the root-finding is slow)."""
+    return float(sps.studentized_range.ppf(confidence, n_groups, df))
+
+
+def _pair_row(label_i, label_j, diff: float, se: float, k: int, df: float, q_crit: float,
+              confidence: float) -> PairwiseComparison:
+    half = q_crit * se / math.sqrt(2.0)
+    t = diff / se
+    return PairwiseComparison(group_i=label_i, group_j=label_j, mean_diff=diff, std_error=se,
+                              t=t, q=abs(t) * math.sqrt(2.0), df=float(df),
+                              p_adj=studentized_range_p(diff, se, k, df),
+                              ci_low=diff - half, ci_high=diff + half, confidence=confidence)
+
+
+def _tukey_core(labels, ns: np.ndarray, means: np.ndarray, mse: float, df_within: int,
+                confidence: float) -> tuple[PairwiseComparison, ...]:
+    k = ns.size
+    if not mse > 0:
+        raise ValueError("Tukey HSD needs a positive error mean square")
+    q_crit = _studentized_range_quantile(confidence, k, df_within)
+    rows = []
+    for i, j in combinations(range(k), 2):
+        se = math.sqrt(mse * (1.0 / ns[i] + 1.0 / ns[j]))
+        rows.append(_pair_row(labels[i], labels[j], float(means[i] - means[j]), se, k,
+                              df_within, q_crit, confidence))
+    return tuple(rows)
+
+
+def tukey_hsd(values, groups, *, confidence: float = 0.95) -> tuple[PairwiseComparison, ...]:
+    """Tukey HSD (Tukey-Kramer for unequal n) in SPSS convention.
+
+    Parameters
+    ----------
+    values : array_like of float
+        Observations.
+    groups : array_like
+        Group labels (at least 2).
+    confidence : float, default 0.95
+        Simultaneous confidence level.
+
+    Returns
+    -------
+    tuple of PairwiseComparison
+        Every pair ``i < j`` in sorted order; ``std_error = sqrt(MSE (1/n_i + 1/n_j))``
+        (the SPSS "Std. Error"), ``q = |diff| / (std_error / sqrt(2))`` referred to the
+        studentized range with ``k`` means and ``N - k`` df.
+    """
+    confidence = _check_confidence(confidence)
+    labels, ns, means, ss, _, _ = _raw_groups(values, groups)
+    df_within = int(ns.sum()) - ns.size
+    if df_within < 1:
+        raise ValueError("Tukey HSD needs more observations than groups")
+    return _tukey_core(labels, ns, means, float(ss.sum()) / df_within, df_within, confidence)
+
+
+def tukey_from_summary(ns, means, sds, labels: Sequence[Hashable] | None = None, *,
+                       confidence: float = 0.95) -> tuple[PairwiseComparison, ...]:
+    """Tukey HSD from group sizes, means and SDs (MSE pooled from the SDs).
+
+    Parameters
+    ----------
+    ns : array_like of int
+        Group sizes (each >= 2).
+    means, sds : array_like of float
+        Group means and SDs (``ddof=1``).
+    labels : sequence, optional
+        Group labels in the order given (no sorting); default ``1..k``.
+    confidence : float, default 0.95
+        Simultaneous confidence level.
+
+    Returns
+    -------
+    tuple of PairwiseComparison
+        As :func:`tukey_hsd`.
+    """
+    confidence = _check_confidence(confidence)
+    ns, means, sds = _summary_inputs(ns, means, sds)
+    df_within = int(ns.sum()) - ns.size
+    mse = float(np.dot(ns - 1, sds ** 2)) / df_within
+    return _tukey_core(_default_labels(labels, ns.size), ns, means, mse, df_within, confidence)
+
+
+def _games_howell_core(labels, ns: np.ndarray, means: np.ndarray, variances: np.ndarray,
+                       confidence: float) -> tuple[PairwiseComparison, ...]:
+    k = ns.size
+    if np.any(variances <= 0):
+        raise ValueError("Games-Howell needs a positive variance in every group")
+    rows = []
+    for i, j in combinations(range(k), 2):
+        wi, wj = variances[i] / ns[i], variances[j] / ns[j]
+        se = math.sqrt(wi + wj)
+        df = (wi + wj) ** 2 / (wi * wi / (ns[i] - 1) + wj * wj / (ns[j] - 1))
+        q_crit = _studentized_range_quantile(confidence, k, float(df))
+        rows.append(_pair_row(labels[i], labels[j], float(means[i] - means[j]), se, k, df,
+                              q_crit, confidence))
+    return tuple(rows)
+
+
+def games_howell(values, groups, *, confidence: float = 0.95) -> tuple[PairwiseComparison, ...]:
+    """Games-Howell pairwise comparisons (unequal variances), SPSS convention.
+
+    Parameters
+    ----------
+    values : array_like of float
+        Observations.
+    groups : array_like
+        Group labels; each group needs >= 2 observations and positive variance.
+    confidence : float, default 0.95
+        Simultaneous confidence level.
+
+    Returns
+    -------
+    tuple of PairwiseComparison
+        ``std_error = sqrt(s_i^2/n_i + s_j^2/n_j)``, Welch df per pair, p-value from
+        the studentized range with ``k`` means and that df.
+    """
+    confidence = _check_confidence(confidence)
+    labels, ns, means, _, variances, _ = _raw_groups(values, groups, min_n=2)
+    return _games_howell_core(labels, ns, means, variances, confidence)
+
+
+def games_howell_from_summary(ns, means, sds, labels: Sequence[Hashable] | None = None, *,
+                              confidence: float = 0.95) -> tuple[PairwiseComparison, ...]:
+    """Games-Howell comparisons from group sizes, means and SDs.
+
+    Parameters
+    ----------
+    ns : array_like of int
+        Group sizes (each >= 2).
+    means, sds : array_like of float
+        Group means and SDs (``ddof=1``, positive).
+    labels : sequence, optional
+        Group labels in the order given; default ``1..k``.
+    confidence : float, default 0.95
+        Simultaneous confidence level.
+
+    Returns
+    -------
+    tuple of PairwiseComparison
+    """
+    confidence = _check_confidence(confidence)
+    ns, means, sds = _summary_inputs(ns, means, sds)
+    return _games_howell_core(_default_labels(labels, ns.size), ns, means, sds ** 2,
+                              confidence)
+
+
+# ---------------------------------------------------------------------------
+# Paired samples and multiplicity
+# ---------------------------------------------------------------------------
+
+
+def paired_ttest(a, b, *, confidence: float = 0.95) -> PairedTTestResult:
+    """Paired-samples t-test of ``a - b``.
+
+    Parameters
+    ----------
+    a, b : array_like of float
+        Paired measurements, same length (>= 2).
+    confidence : float, default 0.95
+        Level of the confidence interval of the mean difference.
+
+    Returns
+    -------
+    PairedTTestResult
+        Includes Cohen's ``d_z = mean_diff / sd_diff``.
+    """
+    confidence = _check_confidence(confidence)
+    a = _finite_vector(a, "a")
+    b = _finite_vector(b, "b")
+    if a.size != b.size:
+        raise ValueError(f"a ({a.size}) and b ({b.size}) must have the same length")
+    if a.size < 2:
+        raise ValueError("a paired t-test needs at least 2 pairs")
+    n, mean_diff, ss = _centred_moments(a - b)
+    sd = math.sqrt(ss / (n - 1))
+    row = _student_row(mean_diff, sd / math.sqrt(n), n - 1, confidence)
+    return PairedTTestResult(n=n, mean_a=_centred_moments(a)[1], mean_b=_centred_moments(b)[1],
+                             mean_diff=mean_diff, sd_diff=sd, se_diff=row.se_diff, t=row.t,
+                             df=n - 1, p=row.p, ci_low=row.ci_low, ci_high=row.ci_high,
+                             confidence=confidence,
+                             cohens_dz=mean_diff / sd if sd > 0 else math.nan)
+
+
+def holm_adjust(pvalues) -> np.ndarray:
+    """Holm (1979) step-down adjusted p-values.
+
+    Parameters
+    ----------
+    pvalues : array_like of float
+        Raw p-values in [0, 1], 1-D.
+
+    Returns
+    -------
+    numpy.ndarray
+        Adjusted p-values in the input order (a new array).
+    """
+    from statsmodels.stats.multitest import multipletests
+
+    p = _finite_vector(pvalues, "pvalues")
+    if np.any((p < 0) | (p > 1)):
+        raise ValueError("p-values must lie in [0, 1]")
+    if p.size == 0:
+        return p
+    return np.asarray(multipletests(p, method="holm")[1], dtype=np.float64)
+
+
+# ---------------------------------------------------------------------------
+# Linear mixed model
+# ---------------------------------------------------------------------------
+
+_BOUNDARY_MESSAGE = "on the boundary"
+_RETRY_MESSAGE = "Retrying MixedLM"
+
+
+def mixed_model_random_intercept(frame: pd.DataFrame, outcome: str, factor: str, subject: str,
+                                 *, reml: bool = True, confidence: float = 0.95,
+                                 methods: Sequence[str] = ("lbfgs", "powell", "nm", "bfgs"),
+                                 ) -> MixedModelResult:
+    """Random-intercept model ``outcome ~ C(factor)`` with ``groups=subject`` (statsmodels).
+
+    The design is built explicitly (intercept plus treatment dummies against the first
+    sorted level), which is the model of the formula ``outcome ~ C(factor)``. The fit
+    is deterministic (fixed start values); each optimizer in ``methods`` is tried in
+    turn until one converges with a positive-definite Hessian. Warnings are captured,
+    never raised; the "MLE may be on the boundary" warning (statsmodels emits it for
+    any variance below 0.01) is reported but does not by itself mean non-convergence.
+
+    Parameters
+    ----------
+    frame : pandas.DataFrame
+        Long data, one row per observation; the three columns must have no missing
+        values (drop them beforehand, explicitly).
+    outcome, factor, subject : str
+        Column names of the response, the fixed factor and the subject identifier.
+    reml : bool, default True
+        Restricted maximum likelihood (True) or ML.
+    confidence : float, default 0.95
+        Level of the Wald confidence intervals.
+    methods : sequence of str
+        Optimizers passed to ``MixedLM.fit(method=...)``, tried in order.
+
+    Returns
+    -------
+    MixedModelResult
+        Fixed effects with Wald z tests, variance components, ICC, and the joint
+        Wald chi-square of the factor. If no optimizer produced a clean fit, the
+        first successful fit is returned with ``converged=False``; if every
+        optimizer raised, estimates are NaN and ``converged=False``.
+    """
+    from statsmodels.regression.mixed_linear_model import MixedLM
+    from statsmodels.tools.sm_exceptions import ConvergenceWarning
+
+    confidence = _check_confidence(confidence)
+    if not isinstance(frame, pd.DataFrame):
+        raise ValueError("frame must be a pandas DataFrame")
+    for col in (outcome, factor, subject):
+        if col not in frame.columns:
+            raise ValueError(f"column {col!r} not in frame")
+    if len({outcome, factor, subject}) != 3:
+        raise ValueError("outcome, factor and subject must be three different columns")
+    data = frame[[outcome, factor, subject]]
+    if data.isna().to_numpy().any():
+        raise ValueError("outcome, factor and subject must not contain missing values")
+    y = _finite_vector(data[outcome].to_numpy(), outcome)
+    codes, levels = pd.factorize(data[factor], sort=True)
+    levels = list(levels.tolist() if hasattr(levels, "tolist") else levels)
+    if len(levels) < 2:
+        raise ValueError(f"factor {factor!r} needs at least 2 levels")
+    subj_codes, subjects = pd.factorize(data[subject], sort=True)
+    if len(subjects) < 2:
+        raise ValueError(f"subject {subject!r} needs at least 2 distinct values")
+    if not methods:
+        raise ValueError("methods must name at least one optimizer")
+
+    n_fe = len(levels)
+    exog = np.zeros((y.size, n_fe))
+    exog[:, 0] = 1.0
+    for j in range(1, n_fe):
+        exog[codes == j, j] = 1.0
+    terms = ["Intercept"] + [f"{factor}[T.{lev}]" for lev in levels[1:]]
+
+    fits = []
+    for method in methods:
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            try:
+                model = MixedLM(y, exog, groups=subj_codes, exog_re=np.ones((y.size, 1)))
+                res = model.fit(reml=reml, method=method)
+            except (np.linalg.LinAlgError, ValueError, FloatingPointError) as exc:
+                fits.append((method, None, (f"{type(exc).__name__}: {exc}",), False))
+                continue
+        messages = tuple(str(w.message) for w in caught)
+        bad = [str(w.message) for w in caught
+               if issubclass(w.category, ConvergenceWarning)
+               and _BOUNDARY_MESSAGE not in str(w.message)
+               and _RETRY_MESSAGE not in str(w.message)]
+        clean = bool(res.converged) and not bad and bool(np.all(np.isfinite(res.bse_fe)))
+        fits.append((method, res, messages, clean))
+        if clean:
+            break
+
+    chosen = next((f for f in fits if f[3]), None) or next((f for f in fits if f[1] is not None),
+                                                          None)
+    level_ref = levels[0]
+    n_obs, n_groups = int(y.size), len(subjects)
+    if chosen is None:
+        nan = math.nan
+        effects = tuple(FixedEffect(t, nan, nan, nan, nan, nan, nan) for t in terms)
+        all_msgs = tuple(f"{m}: {msg}" for m, _, msgs, _ in fits for msg in msgs)
+        return MixedModelResult(outcome=outcome, factor=factor, subject=subject,
+                                reference_level=level_ref, fixed_effects=effects,
+                                random_intercept_variance=nan, residual_variance=nan, icc=nan,
+                                n_obs=n_obs, n_groups=n_groups, converged=False,
+                                method=",".join(methods), reml=reml, log_likelihood=nan,
+                                wald_chi2=nan, wald_df=n_fe - 1, wald_p=nan, warnings=all_msgs)
+
+    method, res, _, clean = chosen
+    messages = tuple(f"{m}: {msg}" for m, _, msgs, _ in fits for msg in msgs)
+    beta = np.asarray(res.fe_params, dtype=np.float64)
+    cov = np.asarray(res.cov_params(), dtype=np.float64)[:n_fe, :n_fe]
+    se = np.sqrt(np.diag(cov))
+    z_crit = float(sps.norm.ppf(0.5 + confidence / 2.0))
+    effects = []
+    for term, b, s in zip(terms, beta, se, strict=True):
+        z = b / s
+        effects.append(FixedEffect(term=term, estimate=float(b), std_error=float(s),
+                                   z=float(z), p=float(2.0 * sps.norm.sf(abs(z))),
+                                   ci_low=float(b - z_crit * s), ci_high=float(b + z_crit * s)))
+    contrast = beta[1:]
+    try:
+        wald = float(contrast @ np.linalg.solve(cov[1:, 1:], contrast))
+    except np.linalg.LinAlgError:
+        wald = math.nan
+    wald_df = n_fe - 1
+    var_re = float(np.asarray(res.cov_re)[0, 0])
+    scale = float(res.scale)
+    return MixedModelResult(outcome=outcome, factor=factor, subject=subject,
+                            reference_level=level_ref, fixed_effects=tuple(effects),
+                            random_intercept_variance=var_re, residual_variance=scale,
+                            icc=var_re / (var_re + scale), n_obs=n_obs, n_groups=n_groups,
+                            converged=clean, method=method, reml=reml,
+                            log_likelihood=float(res.llf), wald_chi2=wald, wald_df=wald_df,
+                            wald_p=float(sps.chi2.sf(wald, wald_df)) if math.isfinite(wald)
+                            else math.nan,
+                            warnings=messages)
+
+
+# ---------------------------------------------------------------------------
+# APA formatting
+# ---------------------------------------------------------------------------
+
+
+def _check_p(p: float) -> float:
+    p = float(p)
+    if not 0.0 <= p <= 1.0:  # also rejects NaN
+        raise ValueError(f"p must lie in [0, 1], got {p}")
+    return p
+
+
+def _strip_zero(text: str) -> str:
+    """APA: no leading zero for values that cannot exceed 1 ('0.034' -> '.034')."""
+    return text.replace("0.", ".", 1) if text.startswith(("0.", "-0.")) else text
+
+
+def format_p_apa(p: float) -> str:
+    """Format a p-value the APA way.
+
+    Parameters
+    ----------
+    p : float
+        p-value in [0, 1].
+
+    Returns
+    -------
+    str
+        ``'p < .001'`` below .001, ``'p > .999'`` when three decimals would print
+        1.000 (p >= .9995), otherwise ``'p = .034'`` (three decimals, no leading
+        zero). Never ``'p = .000'`` nor ``'p = 1.000'``.
+    """
+    p = _check_p(p)
+    if p < 0.001:
+        return "p < .001"
+    text = f"{p:.3f}"
+    if text == "1.000":  # p >= .9995 would print as 1.000
+        return "p > .999"
+    return f"p = {_strip_zero(text)}"
+
+
+def _format_df(df: float) -> str:
+    df = float(df)
+    if not math.isfinite(df) or df <= 0:
+        raise ValueError(f"degrees of freedom must be positive, got {df}")
+    return str(int(round(df))) if abs(df - round(df)) < 1e-9 else f"{df:.2f}"
+
+
+def _format_stat(value: float, decimals: int) -> str:
+    value = float(value)
+    if not math.isfinite(value):
+        raise ValueError(f"statistic must be finite, got {value}")
+    text = f"{value:.{decimals}f}"
+    return "0." + "0" * decimals if float(text) == 0 else text  # no '-0.00'
+
+
+def apa_t(t: float, df: float, p: float, decimals: int = 2) -> str:
+    """APA t-test sentence fragment, e.g. ``'t(411) = -8.28, p < .001'``.
+
+    Parameters
+    ----------
+    t : float
+        t statistic.
+    df : float
+        Degrees of freedom; non-integer (Welch) df are printed with two decimals.
+    p : float
+        p-value.
+    decimals : int, default 2
+        Decimals of the statistic.
+
+    Returns
+    -------
+    str
+    """
+    return f"t({_format_df(df)}) = {_format_stat(t, decimals)}, {format_p_apa(p)}"
+
+
+def apa_f(f: float, df1: float, df2: float, p: float, decimals: int = 2) -> str:
+    """APA F-test fragment, e.g. ``'F(2, 820) = 18.79, p < .001'``.
+
+    Parameters
+    ----------
+    f : float
+        F statistic.
+    df1, df2 : float
+        Numerator and denominator degrees of freedom.
+    p : float
+        p-value.
+    decimals : int, default 2
+        Decimals of the statistic.
+
+    Returns
+    -------
+    str
+    """
+    return (f"F({_format_df(df1)}, {_format_df(df2)}) = {_format_stat(f, decimals)}, "
+            f"{format_p_apa(p)}")
+
+
+def apa_chi2(chi2: float, df: float, p: float, decimals: int = 2) -> str:
+    """APA chi-square fragment, e.g. ``'χ²(2) = 12.34, p = .002'``.
+
+    Parameters
+    ----------
+    chi2 : float
+        Chi-square statistic.
+    df : float
+        Degrees of freedom.
+    p : float
+        p-value.
+    decimals : int, default 2
+        Decimals of the statistic.
+
+    Returns
+    -------
+    str
+    """
+    return f"χ²({_format_df(df)}) = {_format_stat(chi2, decimals)}, {format_p_apa(p)}"
+
+
+# ---------------------------------------------------------------------------
+# Frequencies
+# ---------------------------------------------------------------------------
+
+
+def frequency_table(series, categories: Sequence[Hashable] | None = None) -> pd.DataFrame:
+    """Counts and percentages of a categorical variable (Table 4 style).
+
+    Parameters
+    ----------
+    series : pandas.Series or array_like
+        One value per respondent.
+    categories : sequence, optional
+        Categories in display order; categories with no respondents get a 0 row and a
+        value outside ``categories`` raises ValueError. Default: the categories of a
+        pandas Categorical, else the sorted distinct values.
+
+    Returns
+    -------
+    pandas.DataFrame
+        Columns ``category``, ``n``, ``percent`` (of all rows, so percentages sum to
+        100). Missing values, if any, form a last row with category ``"Missing"``.
+    """
+    s = series if isinstance(series, pd.Series) else pd.Series(list(series), dtype=object)
+    missing = int(s.isna().sum())
+    present = s[s.notna()]
+    if categories is None:
+        if isinstance(s.dtype, pd.CategoricalDtype):
+            cats = list(s.cat.categories)
+        else:
+            distinct = list(pd.unique(present))
+            try:
+                cats = sorted(distinct)
+            except TypeError:
+                cats = distinct
+    else:
+        cats = list(categories)
+        if len(set(cats)) != len(cats):
+            raise ValueError("categories contains duplicates")
+        unknown = set(pd.unique(present)) - set(cats)
+        if unknown:
+            raise ValueError(f"values not in categories: {sorted(map(str, unknown))}")
+    counts = present.value_counts(sort=False)
+    n = [int(counts.get(c, 0)) for c in cats]
+    labels: list[Hashable] = list(cats)
+    if missing:
+        labels.append("Missing")
+        n.append(missing)
+    total = len(s)
+    percent = [100.0 * k / total if total else math.nan for k in n]
+    return pd.DataFrame({"category": pd.Series(labels, dtype=object), "n": n,
+                         "percent": percent})

@@ -1,0 +1,784 @@
+"""Tests of pipeline.stats against certified / published answers.
+
+Every test names its reference in a comment. External reference data lives in
+``tests/reference`` (NIST StRD one-way ANOVA files, ``tukey_case.json``); small data
+sets quoted from other test suites are reproduced inline with their source.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import re
+import warnings
+from decimal import Decimal
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+from scipy import stats as sps
+
+from pipeline import published as pub
+from pipeline import stats as st
+
+REFERENCE = Path(__file__).parent / "reference"
+
+
+# ---------------------------------------------------------------------------
+# NIST StRD one-way ANOVA files
+# ---------------------------------------------------------------------------
+
+_CERT_ROW = re.compile(
+    r"^\s*(Between|Within)\s+\S+\s+(\d+)\s+(\S+)\s+(\S+)(?:\s+(\S+))?\s*$")
+
+
+def read_nist_anova(name: str) -> dict:
+    """Parse a NIST StRD ANOVA ``.dat`` file: certified values block + data block.
+
+    The header states ``Data (lines a to b)`` and ``N Observations``; the certified
+    block holds the Between / Within rows (df, SS, MS, F), the R-squared and the
+    residual standard deviation.
+    """
+    lines = (REFERENCE / f"{name}.dat").read_text().splitlines()
+    header = "\n".join(lines[:30])
+    first, last = map(int, re.search(r"Data\s+\(lines\s+(\d+)\s+to\s+(\d+)\)", header).groups())
+    n_obs = int(re.search(r"(\d+)\s+Observations", header).group(1))
+    certified: dict[str, float] = {}
+    for line in lines[:first - 1]:
+        m = _CERT_ROW.match(line)
+        if m:
+            src = m.group(1).lower()
+            certified[f"df_{src}"] = int(m.group(2))
+            certified[f"ss_{src}"] = float(m.group(3))
+            certified[f"ms_{src}"] = float(m.group(4))
+            if m.group(5):
+                certified["f"] = float(m.group(5))
+        m = re.match(r"\s*Certified R-Squared\s+(\S+)", line)
+        if m:
+            certified["r_squared"] = float(m.group(1))
+        m = re.match(r"\s*Standard Deviation\s+(\S+)\s*$", line)
+        if m:
+            certified["residual_sd"] = float(m.group(1))
+    rows = [line.split() for line in lines[first - 1:last] if line.strip()]
+    assert len(rows) == n_obs, f"{name}: parsed {len(rows)} rows, header says {n_obs}"
+    assert len(certified) == 9, f"{name}: certified block incomplete: {sorted(certified)}"
+    return {"groups": np.array([r[0] for r in rows]),
+            "values": np.array([float(r[1]) for r in rows]),
+            "certified": certified}
+
+
+NIST_ANOVA = ["SiRstv", "SmLs01", "SmLs02", "SmLs03", "AtmWtAg"]
+
+
+@pytest.mark.parametrize("name", NIST_ANOVA)
+def test_one_way_anova_reproduces_nist_certified_values(name):
+    # NIST StRD one-way ANOVA, certified df, SS, MS, F, R^2 and residual SD of each file.
+    # AtmWtAg (7 constant leading digits) is the ill-conditioned one here: exact rational
+    # arithmetic on the float64-parsed data itself only agrees with the certified SS to
+    # ~10.2 digits (between) / ~10.9 (within), so rtol=1e-9 is about the limit of the
+    # input, not of the algorithm. (The SmLs01-03 files are NIST's *lower* difficulty
+    # SmLs problems, values 1.3..1.5; the 1000000000000.4 ones are SmLs07-09.)
+    data = read_nist_anova(name)
+    res = st.one_way_anova(data["values"], data["groups"])
+    cert = data["certified"]
+    assert res.df_between == cert["df_between"]
+    assert res.df_within == cert["df_within"]
+    got = {"ss_between": res.ss_between, "ss_within": res.ss_within,
+           "ms_between": res.ms_between, "ms_within": res.ms_within, "f": res.f,
+           "r_squared": res.eta_squared, "residual_sd": res.residual_sd}
+    for key, value in got.items():
+        assert value == pytest.approx(cert[key], rel=1e-9, abs=0), key
+
+
+# ---------------------------------------------------------------------------
+# Tukey HSD
+# ---------------------------------------------------------------------------
+
+
+def _tukey_case() -> dict:
+    return json.loads((REFERENCE / "tukey_case.json").read_text())
+
+
+def _long(data: dict) -> tuple[list[float], list[str]]:
+    values, groups = [], []
+    for label, vals in data.items():
+        values += list(vals)
+        groups += [label] * len(vals)
+    return values, groups
+
+
+def _half_unit_last_digit(x: float) -> float:
+    """Half a unit in the last printed decimal of ``x`` (its shortest repr)."""
+    exponent = Decimal(repr(x)).as_tuple().exponent
+    return 0.5 * 10.0 ** exponent
+
+
+def test_tukey_hsd_matches_matlab_primary_case():
+    # tukey_case.json "primary": MATLAB multcompare(CType='hsd') p and CI (as asserted in
+    # scipy's TestTukeyHSD, atol=1e-7), SE = sqrt(MSE (1/ni + 1/nj)) (SPSS Std. Error).
+    # MATLAB's own q_crit is good to ~7e-8 in the CI, its p to ~4e-11 (per the json).
+    case = _tukey_case()["primary"]
+    values, groups = _long(case["data"])
+    rows = st.tukey_hsd(values, groups)
+    anova = st.one_way_anova(values, groups)
+    assert anova.ms_within == pytest.approx(case["mse_within"], rel=1e-12)
+    assert anova.df_within == case["df_within"]
+    assert [g.n for g in anova.groups] == case["group_n"]
+    assert len(rows) == len(case["comparisons_expected"])
+    for row, exp in zip(rows, case["comparisons_expected"], strict=True):
+        assert (row.group_i, row.group_j) == (exp["group_i"], exp["group_j"])
+        assert row.mean_diff == pytest.approx(exp["mean_diff"], abs=1e-12)
+        assert row.std_error == pytest.approx(exp["std_error_spss_derived"], rel=1e-12)
+        assert row.p_adj == pytest.approx(exp["p_adj"], abs=1e-10)
+        assert row.ci_low == pytest.approx(exp["ci95_low"], abs=1e-7)
+        assert row.ci_high == pytest.approx(exp["ci95_high"], abs=1e-7)
+        assert row.df == case["df_within"]
+        # halfwidth = q_crit * SE / sqrt(2) (json note)
+        assert (row.ci_high - row.ci_low) / 2 == pytest.approx(
+            case["q_crit_0.95"] * row.std_error / math.sqrt(2), rel=1e-12)
+
+
+def test_tukey_hsd_matches_sas_primary_case():
+    # tukey_case.json "primary" sas_expected: SAS PROC ANOVA MEANS/TUKEY CLDIFF, 10 digits
+    # (SAS prints pairs as 2-1 etc.; I-J reverses sign and swaps the limits).
+    case = _tukey_case()["primary"]
+    values, groups = _long(case["data"])
+    rows = {(r.group_i, r.group_j): r for r in st.tukey_hsd(values, groups)}
+    for exp in case["sas_expected"]:
+        key = (exp["group_i"], exp["group_j"])
+        sign = 1.0
+        if key not in rows:
+            key, sign = key[::-1], -1.0
+        row = rows[key]
+        low, high = sorted([sign * row.ci_low, sign * row.ci_high])
+        assert sign * row.mean_diff == pytest.approx(exp["diff"], abs=1e-12)
+        # SAS's limits are 1.1e-7 from ours. Ours use scipy's q_crit, which an independent
+        # nested-quadrature evaluation of the studentized-range CDF confirms to ~1e-15 in
+        # probability (cdf(3.6733776588970946; 3, 15) - 0.95 = -1.1e-15), so the gap is
+        # SAS's (and MATLAB's, 7e-8) q_crit, not ours: allow 2e-7.
+        assert low == pytest.approx(exp["lower"], abs=2e-7)
+        assert high == pytest.approx(exp["upper"], abs=2e-7)
+
+
+def test_tukey_hsd_matches_r_secondary_case_at_99_percent():
+    # tukey_case.json "secondary": R stats::TukeyHSD(conf.level=0.99) values quoted in
+    # statsmodels' test_pairwise.py (TestTuckeyHSD2s); R's pair "b-a" is our (a, b) with
+    # the opposite sign. Tolerance: half a unit in R's last printed digit.
+    case = _tukey_case()["secondary"]
+    values, groups = case["data"]["y"], case["data"]["group"]
+    rows = {(r.group_i, r.group_j): r for r in st.tukey_hsd(values, groups, confidence=0.99)}
+    assert list(rows) == [("medical", "mental"), ("medical", "physical"),
+                          ("mental", "physical")]
+    for exp in case["comparisons_expected"]:
+        later, earlier = exp["pair"].split("-")
+        row = rows[(earlier, later)]
+        assert -row.mean_diff == pytest.approx(exp["diff"], abs=1e-12)
+        assert -row.ci_high == pytest.approx(exp["lwr99"], abs=_half_unit_last_digit(exp["lwr99"]))
+        assert -row.ci_low == pytest.approx(exp["upr99"], abs=_half_unit_last_digit(exp["upr99"]))
+        assert row.p_adj == pytest.approx(exp["p_adj"], abs=_half_unit_last_digit(exp["p_adj"]))
+        assert row.confidence == 0.99
+
+
+# Pain threshold by hair colour, McClave & Dietrich (1991); the data are pingouin's
+# datasets/mcclave1991.csv ("anova") and JASP's "Pain Thresholds" library file.
+HAIR = {
+    "Light Blond": [62, 60, 71, 55, 48],
+    "Dark Blond": [63, 57, 52, 41, 43],
+    "Light Brunette": [42, 50, 41, 37],
+    "Dark Brunette": [32, 39, 51, 30, 35],
+}
+
+
+def test_tukey_hsd_matches_jasp_on_hair_colour_data():
+    # JASP Tukey p-values quoted in pingouin/tests/test_pairwise.py (test_pairwise_tukey):
+    # [0.0741, 0.4356, 0.4147, 0.0037, 0.7893, 0.0366], pairs in sorted order, 4 decimals.
+    values, groups = _long(HAIR)
+    p = [r.p_adj for r in st.tukey_hsd(values, groups)]
+    np.testing.assert_allclose(p, [0.0741, 0.4356, 0.4147, 0.0037, 0.7893, 0.0366],
+                               rtol=0, atol=5e-5)
+
+
+def test_tukey_from_summary_equals_raw_data_version():
+    # Shared core: the summary-statistics path must reproduce the raw-data path
+    # (tukey_case.json primary data).
+    values, groups = _long(_tukey_case()["primary"]["data"])
+    desc = st.describe_groups(values, groups)
+    raw = st.tukey_hsd(values, groups)
+    summ = st.tukey_from_summary([g.n for g in desc], [g.mean for g in desc],
+                                 [g.sd for g in desc], labels=[g.label for g in desc])
+    for a, b in zip(raw, summ, strict=True):
+        assert (a.group_i, a.group_j) == (b.group_i, b.group_j)
+        for name in ("mean_diff", "std_error", "p_adj", "ci_low", "ci_high"):
+            assert getattr(a, name) == pytest.approx(getattr(b, name), rel=1e-10, abs=1e-13)
+
+
+# ---------------------------------------------------------------------------
+# Games-Howell and Welch ANOVA
+# ---------------------------------------------------------------------------
+
+
+def test_games_howell_matches_jasp_and_userfriendlyscience_on_hair_colour_data():
+    # pingouin/tests/test_pairwise.py (test_pairwise_gameshowell): |T| and df from R
+    # package userfriendlyscience (2 decimals), p-values from JASP (4 decimals).
+    values, groups = _long(HAIR)
+    rows = st.games_howell(values, groups)
+    np.testing.assert_allclose([abs(r.t) for r in rows], [2.47, 1.42, 1.75, 4.09, 1.11, 3.56],
+                               rtol=0, atol=0.005 + 1e-12)
+    np.testing.assert_allclose([r.df for r in rows], [7.91, 7.94, 6.56, 8.0, 6.82, 6.77],
+                               rtol=0, atol=0.005 + 1e-12)
+    np.testing.assert_allclose([r.p_adj for r in rows],
+                               [0.1401, 0.5228, 0.3715, 0.0148, 0.6980, 0.0378],
+                               rtol=0, atol=5e-5)
+    # the CI contains 0 exactly when p_adj >= .05
+    for r in rows:
+        assert (r.ci_low <= 0 <= r.ci_high) == (r.p_adj >= 0.05)
+
+
+def test_games_howell_with_two_groups_is_welch_t_test():
+    # Identity: for k = 2 the studentized range is sqrt(2)|T|, so Games-Howell p equals
+    # the two-sided Welch p (scipy.stats.ttest_ind(equal_var=False)).
+    values, groups = _long({k: HAIR[k] for k in ("Light Blond", "Light Brunette")})
+    (row,) = st.games_howell(values, groups)
+    ref = sps.ttest_ind(HAIR["Light Blond"], HAIR["Light Brunette"], equal_var=False)
+    assert row.t == pytest.approx(ref.statistic, rel=1e-12)
+    assert row.df == pytest.approx(ref.df, rel=1e-12)
+    assert row.p_adj == pytest.approx(ref.pvalue, rel=1e-7)
+    ci = ref.confidence_interval(0.95)
+    assert (row.ci_low, row.ci_high) == pytest.approx((ci.low, ci.high), rel=1e-7)
+
+
+# R stats::oneway.test on the three samples of statsmodels/stats/tests/
+# test_robust_compare.py (class TestTrimmedRAnova), results recorded there.
+R_ONEWAY = [
+    [452, 874, 554, 447, 356, 754, 558, 574, 664, 682, 547, 435, 245],
+    [546, 547, 774, 465, 459, 665, 467, 365, 589, 534, 456, 651, 654, 665, 546, 537],
+    [785, 458, 886, 536, 669, 857, 821, 772, 732, 689, 654, 597, 830, 827],
+]
+
+
+def test_games_howell_from_summary_equals_raw_data_version():
+    # Shared core (first two R oneway.test samples above; two groups keep it fast).
+    values = np.concatenate(R_ONEWAY[:2])
+    groups = np.repeat([1, 2], [len(x) for x in R_ONEWAY[:2]])
+    desc = st.describe_groups(values, groups)
+    raw = st.games_howell(values, groups)
+    summ = st.games_howell_from_summary([g.n for g in desc], [g.mean for g in desc],
+                                        [g.sd for g in desc], labels=[g.label for g in desc])
+    for a, b in zip(raw, summ, strict=True):
+        assert a.p_adj == pytest.approx(b.p_adj, rel=1e-10)
+        assert a.df == pytest.approx(b.df, rel=1e-12)
+        assert a.ci_low == pytest.approx(b.ci_low, rel=1e-9)
+
+
+def test_welch_anova_matches_r_oneway_test():
+    # R oneway.test(y ~ g, var.equal = FALSE): F = 8.02355212103924,
+    # df = (2, 24.272320628139), p = 0.00211423625518082.
+    values = np.concatenate(R_ONEWAY)
+    groups = np.repeat([1, 2, 3], [len(x) for x in R_ONEWAY])
+    res = st.welch_anova(values, groups)
+    assert res.f == pytest.approx(8.02355212103924, rel=1e-12)
+    assert res.df1 == 2
+    assert res.df2 == pytest.approx(24.272320628139, rel=1e-12)
+    assert res.p == pytest.approx(0.00211423625518082, rel=1e-10)
+    summ = st.welch_anova_from_summary([g.n for g in res.groups], [g.mean for g in res.groups],
+                                       [g.sd for g in res.groups])
+    assert summ.f == pytest.approx(res.f, rel=1e-12)
+
+
+def test_one_way_anova_matches_r_oneway_test_equal_variances():
+    # R oneway.test(y ~ g, var.equal = TRUE): F = 7.47403193349076, df = (2, 40),
+    # p = 0.00174643304119871 (same source as above).
+    values = np.concatenate(R_ONEWAY)
+    groups = np.repeat([1, 2, 3], [len(x) for x in R_ONEWAY])
+    res = st.one_way_anova(values, groups)
+    assert (res.df_between, res.df_within) == (2, 40)
+    assert res.f == pytest.approx(7.47403193349076, rel=1e-12)
+    assert res.p == pytest.approx(0.00174643304119871, rel=1e-10)
+    # effect sizes by their definitions
+    assert res.eta_squared == pytest.approx(res.ss_between / res.ss_total, rel=1e-14)
+    assert res.omega_squared == pytest.approx(
+        (res.ss_between - 2 * res.ms_within) / (res.ss_total + res.ms_within), rel=1e-14)
+    summ = st.anova_from_summary([g.n for g in res.groups], [g.mean for g in res.groups],
+                                 [g.sd for g in res.groups])
+    assert summ.f == pytest.approx(res.f, rel=1e-12)
+
+
+# ---------------------------------------------------------------------------
+# Two-sample, paired, multiplicity
+# ---------------------------------------------------------------------------
+
+
+def _two_samples():
+    rng = np.random.default_rng(20240501)
+    return rng.normal(0.70, 0.16, 206), rng.normal(0.80, 0.11, 207)
+
+
+def test_independent_ttest_matches_scipy():
+    # scipy.stats.ttest_ind(equal_var=True / False): t, df, p and the CI of the difference;
+    # scipy.stats.levene(center='mean') for Levene (SPSS "based on mean").
+    a, b = _two_samples()
+    a_before, b_before = a.copy(), b.copy()
+    res = st.independent_ttest(a, b)
+    np.testing.assert_array_equal(a, a_before)  # inputs untouched
+    np.testing.assert_array_equal(b, b_before)
+    for row, equal_var in ((res.pooled, True), (res.welch, False)):
+        ref = sps.ttest_ind(a, b, equal_var=equal_var)
+        ci = ref.confidence_interval(0.95)
+        assert row.t == pytest.approx(ref.statistic, rel=1e-11)
+        assert row.df == pytest.approx(ref.df, rel=1e-11)
+        assert row.p == pytest.approx(ref.pvalue, rel=1e-8)
+        assert row.ci_low == pytest.approx(ci.low, rel=1e-10)
+        assert row.ci_high == pytest.approx(ci.high, rel=1e-10)
+    lev = sps.levene(a, b, center="mean")
+    assert res.levene.f == pytest.approx(lev.statistic, rel=1e-10)
+    assert res.levene.p == pytest.approx(lev.pvalue, rel=1e-10)
+    assert (res.levene.df1, res.levene.df2) == (1, a.size + b.size - 2)
+    assert res.group_a.n == 206 and res.group_b.n == 207
+    assert res.group_a.sd == pytest.approx(np.std(a, ddof=1), rel=1e-13)
+
+
+def test_levene_is_anova_of_absolute_deviations_from_group_means():
+    # Levene (1960) / Brown-Forsythe (1974) definition: Levene's W is the one-way ANOVA F
+    # of |y_ij - mean_i| (hair colour data).
+    values, groups = _long(HAIR)
+    y, g = np.array(values, float), np.array(groups)
+    dev = np.empty_like(y)
+    for label in np.unique(g):
+        dev[g == label] = np.abs(y[g == label] - y[g == label].mean())
+    ref = st.one_way_anova(dev, g)
+    lev = st.levene_test(values, groups)
+    assert lev.f == pytest.approx(ref.f, rel=1e-12)
+    assert lev.p == pytest.approx(ref.p, rel=1e-10)
+    assert (lev.df1, lev.df2) == (3, 15)
+
+
+def test_cohens_d_and_hedges_g_hand_computed():
+    # Hand computation: a = 1..5, b = 3..7: means 3 and 5, both variances 2.5, so the
+    # pooled SD is sqrt(2.5) and d = -2 / sqrt(2.5). df = 8 and the exact correction
+    # J(8) = Gamma(4) / (sqrt(4) Gamma(3.5)) = 6 / (2 * (15/8) sqrt(pi)) = 1.6 / sqrt(pi).
+    res = st.independent_ttest([1, 2, 3, 4, 5], [3, 4, 5, 6, 7])
+    d = -2 / math.sqrt(2.5)
+    assert res.cohens_d == pytest.approx(d, rel=1e-14)
+    assert res.hedges_g == pytest.approx(d * 1.6 / math.sqrt(math.pi), rel=1e-13)
+    assert res.mean_diff == pytest.approx(-2.0, abs=1e-15)
+    # t = -2 / sqrt(2.5 * 2 / 5) = -2 exactly; df 8
+    assert res.pooled.t == pytest.approx(-2.0, rel=1e-14)
+    assert res.pooled.df == 8
+
+
+def test_ttest_from_summary_equals_raw_data_version():
+    # Shared core: summary path reproduces the raw-data path on the same data.
+    a, b = _two_samples()
+    raw = st.independent_ttest(a, b)
+    summ = st.ttest_from_summary(a.size, a.mean(), a.std(ddof=1), b.size, b.mean(),
+                                 b.std(ddof=1))
+    assert summ.levene is None
+    for name in ("t", "df", "p", "ci_low", "ci_high"):
+        assert getattr(summ.pooled, name) == pytest.approx(getattr(raw.pooled, name), rel=1e-9)
+        assert getattr(summ.welch, name) == pytest.approx(getattr(raw.welch, name), rel=1e-9)
+    assert summ.hedges_g == pytest.approx(raw.hedges_g, rel=1e-9)
+
+
+def test_paired_ttest_matches_scipy():
+    # scipy.stats.ttest_rel (t, df, p, CI); d_z = mean(diff) / sd(diff) by definition.
+    rng = np.random.default_rng(7)
+    a = rng.normal(0.7, 0.1, 60)
+    b = a + rng.normal(0.03, 0.05, 60)
+    res = st.paired_ttest(a, b)
+    ref = sps.ttest_rel(a, b)
+    ci = ref.confidence_interval(0.95)
+    assert res.t == pytest.approx(ref.statistic, rel=1e-11)
+    assert res.df == ref.df == 59
+    assert res.p == pytest.approx(ref.pvalue, rel=1e-8)
+    assert (res.ci_low, res.ci_high) == pytest.approx((ci.low, ci.high), rel=1e-10)
+    d = a - b
+    assert res.cohens_dz == pytest.approx(d.mean() / d.std(ddof=1), rel=1e-12)
+
+
+def test_holm_adjust_known_example():
+    # Hand computation of Holm (1979): sorted p 0.005, 0.01, 0.03, 0.04 times 4, 3, 2, 1
+    # = 0.02, 0.03, 0.06, 0.04 -> running max 0.02, 0.03, 0.06, 0.06 (same as R
+    # p.adjust(c(0.01, 0.04, 0.03, 0.005), "holm")).
+    p = np.array([0.01, 0.04, 0.03, 0.005])
+    np.testing.assert_allclose(st.holm_adjust(p), [0.03, 0.06, 0.06, 0.02], rtol=1e-14)
+    np.testing.assert_array_equal(p, [0.01, 0.04, 0.03, 0.005])
+    np.testing.assert_allclose(st.holm_adjust([0.5, 0.9]), [1.0, 1.0])  # capped at 1
+    with pytest.raises(ValueError):
+        st.holm_adjust([0.2, 1.5])
+
+
+# ---------------------------------------------------------------------------
+# Published Tables 5-9 (study.md section 5) from their printed N, mean and SD
+# ---------------------------------------------------------------------------
+# Tolerance policy: the printed inputs are rounded, so a statistic recomputed from them
+# can differ from the published one (computed by SPSS from unrounded data) by up to the
+# propagated input rounding plus the rounding of the published statistic itself. The
+# propagated part is the first-order worst case sum_i |f(x + h_i e_i) - f(x - h_i e_i)| / 2
+# with h_i half a unit of the last printed decimal of input i.
+
+
+def _half(decimals: int) -> float:
+    return 0.5 * 10.0 ** -decimals
+
+
+def _propagated_rounding(fn, inputs, halfwidths):
+    """First-order worst-case change of ``fn`` (scalar or array) over the rounding box."""
+    x = np.asarray(inputs, dtype=float)
+    spread = 0.0
+    for i, h in enumerate(halfwidths):
+        if h:
+            up, down = x.copy(), x.copy()
+            up[i] += h
+            down[i] -= h
+            spread = spread + np.abs(np.asarray(fn(up)) - np.asarray(fn(down))) / 2.0
+    return spread
+
+
+def _rounding_tolerance(fn, inputs, halfwidths, output_decimals):
+    """Propagated input rounding + rounding of the published output."""
+    return _propagated_rounding(fn, inputs, halfwidths) + _half(output_decimals)
+
+
+def _assert_within(computed: float, published: float, tol: float, what: str):
+    assert abs(computed - published) <= tol, (
+        f"{what}: computed {computed:.6g} vs published {published} (tolerance {tol:.3g})")
+
+
+def test_table5_t_tests_reproduce_from_summary():
+    # study.md section 5 Table 5: t = -8.284 (equal variances), -8.276 (not assumed),
+    # p = .000. Means printed to 4 decimals, SDs to 5: tolerance ~0.0082 in t (propagated
+    # 0.0077 + .0005); computed -8.2815 / -8.2736, i.e. 0.0025 from the printed values.
+    t5 = pub.TABLE5
+    (g1, g2) = t5.groups
+    x0 = [g1.mean, g1.sd, g2.mean, g2.sd]
+    h = [_half(t5.mean_decimals), _half(t5.sd_decimals)] * 2
+
+    def run(x):
+        return st.ttest_from_summary(g1.n, x[0], x[1], g2.n, x[2], x[3])
+
+    res = run(x0)
+    for attr, published in (("pooled", t5.t_equal_var), ("welch", t5.t_unequal_var)):
+        tol = _rounding_tolerance(lambda x, a=attr: getattr(run(x), a).t, x0, h,
+                                  t5.stat_decimals)
+        assert tol < 0.01
+        _assert_within(getattr(res, attr).t, published, tol, f"Table 5 {attr} t")
+        assert getattr(res, attr).p < _half(t5.p_decimals)  # printed .000
+    assert res.pooled.df == g1.n + g2.n - 2 == 411
+
+
+@pytest.mark.parametrize("table", [pub.TABLE6, pub.TABLE8], ids=["Table 6", "Table 8"])
+def test_anova_tables_reproduce_from_summary(table):
+    # study.md section 5 Table 6 (F = 18.788, p = .000) and Table 8 (F = 0.509,
+    # p = .602). Table 6 prints means and SDs to 3 decimals only, which alone allows
+    # |dF| ~ 0.55 (computed 18.970, off by 0.18); Table 8 (4-5 decimals) allows
+    # |dF| ~ 0.0065 (computed 0.5045, off by 0.0045) and |dp| ~ 0.004 (0.6046 vs .602).
+    # The tighter checks through the 5-decimal Tukey tables are further down.
+    ns = [g.n for g in table.groups]
+    x0 = [g.mean for g in table.groups] + [g.sd for g in table.groups]
+    h = [_half(table.mean_decimals)] * 3 + [_half(table.sd_decimals)] * 3
+
+    def run(x):
+        return st.anova_from_summary(ns, x[:3], x[3:])
+
+    res = run(x0)
+    assert (res.df_between, res.df_within) == (2, sum(ns) - 3)
+    _assert_within(res.f, table.f, _rounding_tolerance(lambda x: run(x).f, x0, h,
+                                                       table.stat_decimals), f"{table.table} F")
+    if table.p == 0.0:
+        assert res.p < _half(table.p_decimals)
+    else:
+        _assert_within(res.p, table.p, _rounding_tolerance(lambda x: run(x).p, x0, h,
+                                                           table.p_decimals), f"{table.table} p")
+    # printed SE = SD / sqrt(N)
+    for g, summary in zip(table.groups, res.groups, strict=True):
+        _assert_within(summary.se, g.se, _half(table.se_decimals)
+                       + _half(table.sd_decimals) / math.sqrt(g.n), f"{table.table} SE")
+
+
+@pytest.mark.parametrize(("anova", "tukey"), [(pub.TABLE6, pub.TABLE7), (pub.TABLE8, pub.TABLE9)],
+                         ids=["Table 7", "Table 9"])
+def test_tukey_tables_reproduce_from_summary(anova, tukey):
+    # study.md section 5 Tables 7 and 9 recomputed from the N/mean/SD of Tables 6 and 8.
+    # Mean differences and SEs within the propagated rounding of those inputs; the SE
+    # also within the 1e-4 asked for. p within propagated rounding (for Table 7's 2-3
+    # pair that is ~0.03: a 3-decimal mean difference of 0.007 vs 0.00714 printed gives
+    # p = .896 vs .892; Table 9's p tolerances are 0.0025-0.004).
+    ns = [g.n for g in anova.groups]
+    labels = [g.label for g in anova.groups]
+    df = sum(ns) - 3
+    x0 = [g.mean for g in anova.groups] + [g.sd for g in anova.groups]
+    h = [_half(anova.mean_decimals)] * 3 + [_half(anova.sd_decimals)] * 3
+    pairs = [(0, 1), (0, 2), (1, 2)]
+
+    def diff_se(x):  # rows x (diff, SE); SE = sqrt(MSE (1/ni + 1/nj)), MSE pooled from SDs
+        mse = st.anova_from_summary(ns, x[:3], x[3:]).ms_within
+        return np.array([[x[i] - x[j], math.sqrt(mse * (1 / ns[i] + 1 / ns[j]))]
+                         for i, j in pairs])
+
+    rows = st.tukey_from_summary(ns, x0[:3], x0[3:], labels=labels)
+    np.testing.assert_allclose([[r.mean_diff, r.std_error] for r in rows], diff_se(x0),
+                               rtol=1e-12)
+    spread = _propagated_rounding(diff_se, x0, h)  # rows x (diff, SE)
+    for k, (row, exp) in enumerate(zip(rows, tukey.rows, strict=True)):
+        assert (row.group_i, row.group_j) == (exp.group_i, exp.group_j)
+        name = f"{tukey.table} {row.group_i}-{row.group_j}"
+        _assert_within(row.mean_diff, exp.mean_diff,
+                       spread[k, 0] + _half(tukey.diff_decimals), f"{name} diff")
+        _assert_within(row.std_error, exp.se, spread[k, 1] + _half(tukey.se_decimals),
+                       f"{name} SE")
+        assert abs(row.std_error - exp.se) < 1e-4
+        if exp.p == 0.0:
+            assert row.p_adj < _half(tukey.p_decimals)
+        else:  # p depends on the inputs only through (diff, SE): chain the two bounds
+            tol = _rounding_tolerance(lambda d: st.studentized_range_p(d[0], d[1], 3, df),
+                                      [row.mean_diff, row.std_error], spread[k],
+                                      tukey.p_decimals)
+            _assert_within(row.p_adj, exp.p, tol, f"{name} p")
+
+
+@pytest.mark.parametrize("tukey", [pub.TABLE7, pub.TABLE9], ids=["Table 7", "Table 9"])
+def test_tukey_p_from_published_difference_and_se(tukey):
+    # study.md section 5 Tables 7 and 9 are internally consistent: the printed p follows
+    # from the printed 5-decimal difference and SE with k = 3 means and N - 3 df
+    # (SPSS: q = |diff| / (SE / sqrt 2)). Tolerance: p rounding (.0005) plus propagated
+    # 5-decimal rounding of diff and SE (<= 0.0002 here).
+    anova = pub.TABLE6 if tukey is pub.TABLE7 else pub.TABLE8
+    df = sum(g.n for g in anova.groups) - 3
+    for row in tukey.rows:
+        x0 = [row.mean_diff, row.se]
+        h = [_half(tukey.diff_decimals), _half(tukey.se_decimals)]
+
+        def p_of(x):
+            return st.studentized_range_p(x[0], x[1], 3, df)
+
+        if row.p == 0.0:
+            assert p_of(x0) < _half(tukey.p_decimals)
+        else:
+            _assert_within(p_of(x0), row.p, _rounding_tolerance(p_of, x0, h, tukey.p_decimals),
+                           f"{tukey.table} {row.group_i}-{row.group_j} p")
+    # the three differences are consistent: (1-3) - (1-2) = (2-3), up to 5-decimal rounding
+    d12, d13, d23 = (r.mean_diff for r in tukey.rows)
+    assert abs((d13 - d12) - d23) <= 3 * _half(tukey.diff_decimals) + 1e-12
+
+
+def test_table6_f_reproduces_from_table7_precision():
+    # study.md section 5: Table 6's F = 18.788 is reproduced (18.786) when the group
+    # means are taken from Table 7's 5-decimal differences and the MSE from Table 7's
+    # SE (MSE = SE^2 / (1/n1 + 1/n2)); the 3-decimal means of Table 6 give 18.970.
+    # Tolerance: propagated 5-decimal rounding of d12, d13 and SE (~0.014) + .0005.
+    ns = [g.n for g in pub.TABLE6.groups]
+    r12, r13, _ = pub.TABLE7.rows
+
+    def f_of(x):
+        d12, d13, se12 = x
+        mse = se12 ** 2 / (1 / ns[0] + 1 / ns[1])
+        return st.anova_from_summary(ns, [0.0, -d12, -d13], [math.sqrt(mse)] * 3).f
+
+    x0 = [r12.mean_diff, r13.mean_diff, r12.se]
+    tol = _rounding_tolerance(f_of, x0, [_half(5)] * 3, pub.TABLE6.stat_decimals)
+    assert tol < 0.05
+    _assert_within(f_of(x0), pub.TABLE6.f, tol, "Table 6 F via Table 7")
+
+
+def test_table8_f_reproduces_from_table9_differences():
+    # study.md section 5: Table 8's F = 0.509 with means from Table 9's 5-decimal
+    # differences and Table 8's SDs (computed 0.5088; printed means give 0.5045).
+    ns = [g.n for g in pub.TABLE8.groups]
+    r12, r13, _ = pub.TABLE9.rows
+
+    def f_of(x):
+        return st.anova_from_summary(ns, [0.0, -x[0], -x[1]], x[2:]).f
+
+    x0 = [r12.mean_diff, r13.mean_diff] + [g.sd for g in pub.TABLE8.groups]
+    tol = _rounding_tolerance(f_of, x0, [_half(5)] * 5, pub.TABLE8.stat_decimals)
+    assert tol < 0.005
+    _assert_within(f_of(x0), pub.TABLE8.f, tol, "Table 8 F via Table 9")
+
+
+def test_table4_counts_sum_to_70():
+    # study.md section 5, Table 4 demographics (n = 70; "4+" adults = 8).
+    assert set(pub.TABLE4_COUNTS) == {"gender", "age_group", "ethnicity", "education",
+                                      "employment", "license", "vehicle_type", "income",
+                                      "adults", "children"}
+    for variable, counts in pub.TABLE4_COUNTS.items():
+        assert sum(counts.values()) == pub.N_PARTICIPANTS, variable
+        assert all(isinstance(c, str) for c in counts), variable
+    assert pub.TABLE4_COUNTS["adults"]["4+"] == 8
+    assert round(100 * 8 / 70, 1) == 11.4  # the printed percentage
+
+
+# ---------------------------------------------------------------------------
+# Mixed model
+# ---------------------------------------------------------------------------
+
+
+def _simulated_repeated_measures(effects=(0.0, 0.4, -0.2), sd_subject=0.5, sd_resid=0.3,
+                                 n_subjects=40, reps=4, seed=11) -> pd.DataFrame:
+    rng = np.random.default_rng(seed)
+    rows = []
+    for s in range(n_subjects):
+        u = rng.normal(0.0, sd_subject)
+        for level, effect in zip("ABC", effects, strict=True):
+            for _ in range(reps):
+                rows.append((f"S{s:02d}", level, 1.0 + effect + u + rng.normal(0.0, sd_resid)))
+    return pd.DataFrame(rows, columns=["participant", "intersection", "follow"])
+
+
+@pytest.fixture(scope="module")
+def simulated_fit():
+    frame = _simulated_repeated_measures()
+    before = frame.copy()
+    res = st.mixed_model_random_intercept(frame, "follow", "intersection", "participant")
+    pd.testing.assert_frame_equal(frame, before)  # input untouched
+    return frame, res
+
+
+def test_mixed_model_recovers_simulated_random_intercept(simulated_fit):
+    # Simulation with known truth: intercept 1, effects B +0.4 and C -0.2, random-
+    # intercept variance 0.25, residual variance 0.09 (ICC 0.735).
+    frame, res = simulated_fit
+    assert res.converged is True
+    assert (res.n_obs, res.n_groups) == (480, 40)
+    assert res.reference_level == "A"
+    fe = {e.term: e for e in res.fixed_effects}
+    assert list(fe) == ["Intercept", "intersection[T.B]", "intersection[T.C]"]
+    for term, truth in (("intersection[T.B]", 0.4), ("intersection[T.C]", -0.2)):
+        assert abs(fe[term].estimate - truth) < 4 * fe[term].std_error
+        assert fe[term].ci_low < truth < fe[term].ci_high
+    assert res.random_intercept_variance == pytest.approx(0.25, rel=0.5)
+    assert res.residual_variance == pytest.approx(0.09, rel=0.25)
+    assert res.icc == pytest.approx(0.25 / 0.34, abs=0.1)
+    assert res.wald_df == 2
+    assert res.wald_p < 1e-10
+    # joint Wald test of one contrast equals that contrast's z^2
+    one = frame[frame["intersection"] != "C"]
+    res1 = st.mixed_model_random_intercept(one, "follow", "intersection", "participant")
+    assert res1.wald_chi2 == pytest.approx(res1.fixed_effects[1].z ** 2, rel=1e-10)
+
+
+def test_mixed_model_matches_statsmodels_formula_fit(simulated_fit):
+    # statsmodels smf.mixedlm("follow ~ C(intersection)", groups=participant), REML: the
+    # explicit treatment-coded design is the same model (estimates equal; SEs equal up to
+    # the optimizer's tolerance, the formula default being bfgs).
+    import statsmodels.formula.api as smf
+
+    frame, res = simulated_fit
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        ref = smf.mixedlm("follow ~ C(intersection)", frame,
+                          groups=frame["participant"]).fit(reml=True)
+    np.testing.assert_allclose([e.estimate for e in res.fixed_effects], ref.fe_params,
+                               rtol=1e-6, atol=1e-8)
+    np.testing.assert_allclose([e.std_error for e in res.fixed_effects], ref.bse_fe, rtol=1e-4)
+    assert res.random_intercept_variance == pytest.approx(float(ref.cov_re.iloc[0, 0]), rel=1e-4)
+
+
+def test_mixed_model_without_subject_variance_does_not_raise():
+    # Degenerate case (no between-subject variance, truth ICC = 0): statsmodels warns
+    # (boundary / singular covariance); the function must return, not raise, and record
+    # the warnings. Null factor effect: the Wald test must not be significant here.
+    frame = _simulated_repeated_measures(effects=(0.0, 0.0, 0.0), sd_subject=0.0, seed=3)
+    res = st.mixed_model_random_intercept(frame, "follow", "intersection", "participant")
+    assert isinstance(res.converged, bool)
+    assert res.warnings
+    assert res.random_intercept_variance < 0.01
+    assert res.wald_p > 0.01
+    assert math.isfinite(res.fixed_effects[0].estimate)
+
+
+def test_mixed_model_validation():
+    # Input contract: ValueError, never assert.
+    frame = _simulated_repeated_measures(n_subjects=3, reps=1)
+    with pytest.raises(ValueError):
+        st.mixed_model_random_intercept(frame, "nope", "intersection", "participant")
+    bad = frame.copy()
+    bad.loc[0, "follow"] = np.nan
+    with pytest.raises(ValueError):
+        st.mixed_model_random_intercept(bad, "follow", "intersection", "participant")
+
+
+# ---------------------------------------------------------------------------
+# Formatting, frequencies, validation
+# ---------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize(("p", "text"), [
+    (1e-20, "p < .001"), (0.0, "p < .001"), (0.0004, "p < .001"), (0.00099999, "p < .001"),
+    (0.001, "p = .001"), (0.03449, "p = .034"), (0.5, "p = .500"), (0.602, "p = .602"),
+    (0.9994, "p = .999"), (0.9996, "p > .999"), (0.9999, "p > .999"), (1.0, "p > .999"),
+])
+def test_format_p_apa(p, text):
+    # APA 7th ed. (section 6.36): exact p to 2-3 decimals without leading zero, p < .001
+    # below .001; never "p = .000" (nor "p = 1.000").
+    assert st.format_p_apa(p) == text
+    assert ".000" not in st.format_p_apa(p)
+
+
+def test_format_p_apa_never_prints_zero_on_a_grid():
+    # Exhaustive check of the rule above on a log grid down to 1e-300.
+    for p in np.concatenate([np.logspace(-300, 0, 2000), np.linspace(0, 1, 2001)]):
+        text = st.format_p_apa(float(p))
+        assert text not in ("p = .000", "p = 1.000")
+
+
+def test_apa_sentences():
+    # APA style examples: t(df) = stat, p; F(df1, df2) = stat, p; Welch df two decimals.
+    assert st.apa_t(-8.284, 411, 1.7e-15) == "t(411) = -8.28, p < .001"
+    assert st.apa_t(-8.276, 358.4321, 2e-15) == "t(358.43) = -8.28, p < .001"
+    assert st.apa_f(18.788, 2, 820, 1e-8) == "F(2, 820) = 18.79, p < .001"
+    assert st.apa_f(0.509, 2, 204, 0.602) == "F(2, 204) = 0.51, p = .602"
+    assert st.apa_chi2(12.3456, 2, 0.0021) == "χ²(2) = 12.35, p = .002"
+    assert st.apa_t(-0.001, 10, 0.999) == "t(10) = 0.00, p = .999"
+    for bad in (-0.1, 1.1, float("nan")):
+        with pytest.raises(ValueError):
+            st.format_p_apa(bad)
+
+
+def test_frequency_table_table4_style():
+    # Table 4 of study.md section 5: gender F 41 / M 29 -> 58.6 % / 41.4 %.
+    s = pd.Series(["F"] * 41 + ["M"] * 29)
+    tab = st.frequency_table(s)
+    assert list(tab.columns) == ["category", "n", "percent"]
+    assert tab["category"].tolist() == ["F", "M"]
+    assert tab["n"].tolist() == [41, 29]
+    np.testing.assert_allclose(tab["percent"], [100 * 41 / 70, 100 * 29 / 70])
+    lic = pub.TABLE4_COUNTS["license"]
+    s2 = pd.Series([c for c, n in lic.items() for _ in range(n)] + [None])
+    tab2 = st.frequency_table(s2, categories=list(lic) + ["Unknown"])
+    assert tab2["category"].tolist() == ["None", "Learner", "Class C", "Class A", "Unknown",
+                                         "Missing"]
+    assert tab2["n"].tolist() == [2, 6, 59, 3, 0, 1]
+    assert tab2["percent"].sum() == pytest.approx(100.0)
+    with pytest.raises(ValueError):
+        st.frequency_table(s, categories=["F"])
+
+
+def test_describe_groups_and_validation():
+    # describe_groups: n, mean, sd (ddof=1), se = sd/sqrt(n), sorted groups (hand values).
+    desc = st.describe_groups([1.0, 2.0, 3.0, 10.0, 14.0], ["b", "b", "b", "a", "a"])
+    assert [g.label for g in desc] == ["a", "b"]
+    assert desc[0].mean == 12.0 and desc[0].sd == pytest.approx(math.sqrt(8.0), rel=1e-15)
+    assert desc[1].se == pytest.approx(1.0 / math.sqrt(3.0), rel=1e-15)
+    cat = pd.Series(pd.Categorical(["lo", "hi", "lo", "hi"], categories=["lo", "hi"]))
+    assert [g.label for g in st.describe_groups([1, 2, 3, 4], cat)] == ["lo", "hi"]
+    with pytest.raises(ValueError):
+        st.one_way_anova([1.0, 2.0, np.nan], [1, 1, 2])
+    with pytest.raises(ValueError):
+        st.one_way_anova([1.0, 2.0, 3.0], [1, 1])
+    with pytest.raises(ValueError):
+        st.one_way_anova([1.0, 2.0, 3.0], [1, 1, 1])
+    with pytest.raises(ValueError):
+        st.ttest_from_summary(1, 0.5, 0.1, 10, 0.4, 0.1)
+    with pytest.raises(ValueError):
+        st.paired_ttest([1, 2, 3], [1, 2])
+    with pytest.raises(ValueError):
+        st.tukey_hsd([1, 2, 3, 4], [1, 1, 2, 2], confidence=1.5)
+
+
+def test_results_frame():
+    # Convenience: pairwise rows -> DataFrame, one column per field.
+    values, groups = _long(HAIR)
+    frame = st.results_frame(st.tukey_hsd(values, groups))
+    assert len(frame) == 6
+    assert {"group_i", "group_j", "mean_diff", "std_error", "p_adj"} <= set(frame.columns)
