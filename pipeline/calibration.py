@@ -38,7 +38,7 @@ from pipeline.warehouse import (
 JOB = "calibrate"
 CONTRACT_TABLES = ("bus_log_clean", "bus_log_rejects", "vehicle", "trip_split", "fuel_lag_scan",
                    "fuel_model", "fuel_model_opmode", "fuel_model_metrics", "fuel_model_a2_sweep",
-                   "calibration_file_counts")
+                   "calibration_file_counts", "calibration_run")
 MODELS = ("convex", "unconstrained", "linear", "opmode")
 CODE_SOURCES = ("pipeline/__init__.py", "pipeline/calibration.py", "pipeline/config.py",
                 "pipeline/fuel_model.py", "pipeline/ingest.py", "pipeline/physics.py",
@@ -394,6 +394,17 @@ def run_calibrate(raw_dir: Path | None, db_path: Path, reports_dir: Path,
             "python": sys.version.split()[0],
             "tables": list(CONTRACT_TABLES),
         }
+        run_info = pd_frame({"synthetic_sample": [source.synthetic],
+                             "raw_dir": [str(source.raw_dir)],
+                             "code_version": [section["code_version"]],
+                             "raw_rows": [section["rows"]["raw_total"]]})
+        _write_table(con, "calibration_run", run_info,
+                     "synthetic_sample BOOLEAN, raw_dir VARCHAR, code_version VARCHAR, "
+                     "raw_rows BIGINT",
+                     "The calibration run the fuel-model tables come from (one row).",
+                     {"synthetic_sample": "True when the inputs are the synthetic sample.",
+                      "raw_dir": "Raw directory read.", "code_version": "Git commit.",
+                      "raw_rows": "Raw bus-log rows read."})
         _export_parquet(con, Path(db_path).parent)
     t = lap("warehouse_swap", t)
     from pipeline.report.calibration import write_calibration_report
@@ -403,6 +414,13 @@ def run_calibrate(raw_dir: Path | None, db_path: Path, reports_dir: Path,
     provenance.write_json(stamp_path, {"build_key": key, "timings_s": timings})
     provenance.write_json(Path(db_path).parent / f"{JOB}_timings.json", timings)
     return section
+
+
+def pd_frame(data: dict):
+    """A pandas DataFrame (pandas imported on use: the no-op path must stay fast)."""
+    import pandas as pd
+
+    return pd.DataFrame(data)
 
 
 def _export_parquet(con, out_dir: Path) -> None:

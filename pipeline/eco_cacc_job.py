@@ -1,0 +1,298 @@
+"""The eco-cacc job: evaluate the Eco-CACC advisor on the calibrated convex bus models.
+
+Reads ``vehicle`` and ``fuel_model`` from the warehouse (running the calibration first
+when the warehouse has no convex models), evaluates a grid of approaches for every vehicle
+type against a base driver and a plain green-light speed advisory (GLOSA), and writes
+``eco_cacc_eval``, ``eco_cacc_saving`` and ``eco_cacc_profile`` plus the report.
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+from pipeline import provenance
+from pipeline.config import CONFIG_DIR, SQL_DIR, DuckDBSettings, load_params, params_as_dict
+from pipeline.warehouse import PipelineError, atomic_build, comment_table, connect
+
+JOB = "eco-cacc"
+CODE_SOURCES = ("pipeline/eco_cacc.py", "pipeline/eco_cacc_job.py", "pipeline/physics.py",
+                "pipeline/fuel_model.py", "pipeline/warehouse.py", "pipeline/provenance.py",
+                "pipeline/report/__init__.py", "pipeline/report/eco_cacc.py")
+
+
+@dataclass(frozen=True)
+class EcoCaccParams:
+    """The evaluation grid and the documented profile subset."""
+
+    speeds_kmh: tuple[float, ...] = tuple(float(v) for v in range(20, 66, 5))
+    times_to_green_s: tuple[float, ...] = tuple(float(t) for t in range(0, 46, 5))
+    d_up_m: tuple[float, ...] = (150.0, 200.0, 250.0, 300.0)
+    speed_limit_kmh: float = 65.0
+    heatmap_d_up_m: float = 250.0
+    """The d_up of the saving heatmaps in the report."""
+    profile_speed_kmh: float = 50.0
+    """Profiles stored for this arrival speed ..."""
+    profile_times_to_green_s: tuple[float, ...] = (0.0, 10.0, 20.0, 30.0)
+    """... these times to green ..."""
+    profile_d_up_m: float = 250.0
+    """... and this d_up, for every vehicle type and strategy (0.1 s steps)."""
+    duckdb: DuckDBSettings = DuckDBSettings()
+
+
+EVAL_DOC = {
+    "vehicle_type": "Vehicle type whose convex fuel model and mean catalog parameters are used.",
+    "initial_speed_kmh": "Speed at the zone entry, km/h.",
+    "time_to_green_s": "Time until the signal turns green at zone entry, s (0 = green now).",
+    "d_up_m": "Zone entry to stop line, m.",
+    "d_down_m": "Stop line to zone exit, m (distance to reach the limit from 0 at throttle 0.3).",
+    "strategy": "eco_cacc (optimised), base (holds speed, stops on red) or glosa (plain "
+                "green-light speed advisory).",
+    "case": "green_pass, 1 (cruise at min(d_up/t_r, u_f)), 2 (decelerate, cruise, "
+            "accelerate) or infeasible.",
+    "decel_mps2": "Deceleration used, m/s^2 (NULL if none or infeasible).",
+    "throttle": "Throttle of the dynamics-model phases (NULL if infeasible).",
+    "fuel_ml": "Fuel over the whole zone (d_up + d_down), mL.",
+    "travel_time_s": "Time to cover the zone, s.",
+    "stops": "Number of stops.",
+    "feasible": "False when no valid profile exists; see reason.",
+    "reason": "Why the approach is infeasible ('' when feasible).",
+}
+SAVING_DOC = {
+    "vehicle_type": "Vehicle type.", "initial_speed_kmh": "Arrival speed, km/h.",
+    "time_to_green_s": "Time to green, s.", "d_up_m": "Zone entry to stop line, m.",
+    "versus": "The strategy Eco-CACC is compared with (base or glosa).",
+    "fuel_ml_eco": "Eco-CACC fuel over the zone, mL.",
+    "fuel_ml_other": "The other strategy's fuel over the same zone, mL.",
+    "saving_pct": "100 * (other - eco) / other.",
+    "time_cost_s": "Eco-CACC travel time minus the other strategy's, s.",
+}
+PROFILE_DOC = {
+    "vehicle_type": "Vehicle type.", "strategy": "Strategy.",
+    "initial_speed_kmh": "Arrival speed, km/h.", "time_to_green_s": "Time to green, s.",
+    "d_up_m": "Zone entry to stop line, m.", "case": "Case of the chosen plan.",
+    "step": "Sample index (0.1 s steps; the last step is cut to end the phase exactly).",
+    "time_s": "Time since zone entry, s.", "distance_m": "Distance from the zone entry, m.",
+    "speed_kmh": "Speed, km/h.", "accel_mps2": "Acceleration of the step, m/s^2.",
+    "fuel_rate_lps": "Fuel rate of the step (equation 8), L/s.",
+}
+
+
+def _vehicles_and_models(db_path: Path, settings: DuckDBSettings):
+    """Mean catalog parameters and the convex model of every vehicle type."""
+    from pipeline.fuel_model import QuadraticFuelModel
+    from pipeline.physics import Vehicle
+
+    if not Path(db_path).exists():
+        return {}
+    con = connect(db_path, settings, read_only=True)
+    try:
+        tables = {r[0] for r in con.execute(
+            "SELECT table_name FROM duckdb_tables() WHERE schema_name = 'main'").fetchall()}
+        if not {"vehicle", "fuel_model"} <= tables:
+            return {}
+        rows = con.execute("""
+            SELECT v.vehicle_type, avg(mass_kg), avg(drag_coefficient), avg(frontal_area_m2),
+                   avg(cr0), avg(cr1), avg(cr2), avg(driveline_efficiency),
+                   avg(altitude_factor), avg(rotational_mass_factor), avg(max_power_kw),
+                   avg(tractive_axle_mass_kg), avg(road_adhesion), any_value(m.a0),
+                   any_value(m.a1), any_value(m.a2)
+            FROM vehicle AS v
+            JOIN fuel_model AS m ON m.scope = 'vehicle_type' AND m.scope_id = v.vehicle_type
+                                AND m.model = 'convex'
+            GROUP BY v.vehicle_type ORDER BY v.vehicle_type""").fetchall()
+    finally:
+        con.close()
+    out = {}
+    for r in rows:
+        optional = {k: v for k, v in (("max_power_kw", r[10]), ("tractive_axle_mass_kg", r[11]),
+                                      ("road_adhesion", r[12])) if v is not None}
+        vehicle = Vehicle(mass_kg=r[1], drag_coefficient=r[2], frontal_area_m2=r[3], cr0=r[4],
+                          cr1=r[5], cr2=r[6], driveline_efficiency=r[7], altitude_factor=r[8],
+                          rotational_mass_factor=r[9], **optional)
+        out[r[0]] = (vehicle, QuadraticFuelModel(r[13], r[14], r[15]))
+    return out
+
+
+def saving_frame(evaluation):
+    """Eco-CACC against each other strategy per approach (feasible pairs only)."""
+    import pandas as pd
+
+    keys = ["vehicle_type", "initial_speed_kmh", "time_to_green_s", "d_up_m"]
+    ok = evaluation[evaluation.feasible]
+    eco = ok[ok.strategy == "eco_cacc"][keys + ["fuel_ml", "travel_time_s"]]
+    parts = []
+    for other in ("base", "glosa"):
+        oth = ok[ok.strategy == other][keys + ["fuel_ml", "travel_time_s"]]
+        both = eco.merge(oth, on=keys, suffixes=("_eco", "_other"))
+        parts.append(pd.DataFrame({
+            **{k: both[k] for k in keys}, "versus": other,
+            "fuel_ml_eco": both.fuel_ml_eco, "fuel_ml_other": both.fuel_ml_other,
+            "saving_pct": 100.0 * (both.fuel_ml_other - both.fuel_ml_eco) / both.fuel_ml_other,
+            "time_cost_s": both.travel_time_s_eco - both.travel_time_s_other}))
+    return pd.concat(parts, ignore_index=True)
+
+
+def _round_frame(frame, digits: int = 12):
+    from pipeline.calibration import _round_sig
+
+    out = frame.copy()
+    for col in out.columns:
+        if out[col].dtype.kind == "f":
+            out[col] = [_round_sig(float(x), digits) for x in out[col]]
+    return out
+
+
+def run_eco_cacc(db_path: Path, reports_dir: Path, config_path: Path | None = None,
+                 force: bool = False) -> dict:
+    """Run the eco-cacc job (calibrating first when the warehouse has no convex model)."""
+    import pandas as pd
+
+    from pipeline import eco_cacc
+
+    started = time.perf_counter()
+    if config_path is None and (CONFIG_DIR / "eco_cacc.toml").exists():
+        config_path = CONFIG_DIR / "eco_cacc.toml"
+    params = load_params(EcoCaccParams, config_path)
+    models = _vehicles_and_models(db_path, params.duckdb)
+    if not models:
+        from pipeline.calibration import run_calibrate
+        print("eco-cacc: no calibrated convex models in the warehouse; running calibrate",
+              file=sys.stderr)
+        run_calibrate(None, Path(db_path), Path(reports_dir))
+        models = _vehicles_and_models(db_path, params.duckdb)
+    if not models:
+        raise PipelineError(f"{db_path}: no convex fuel model per vehicle type to evaluate")
+    inputs = {vt: repr((v, m)) for vt, (v, m) in sorted(models.items())}
+    key = provenance.build_key(JOB, inputs, params_as_dict(params),
+                               {"db": str(Path(db_path).resolve()),
+                                "reports": str(Path(reports_dir).resolve())},
+                               sources=CODE_SOURCES)
+    stamp_path = Path(db_path).with_name(Path(db_path).name + f".{JOB}.stamp")
+    stamp = provenance.read_stamp(stamp_path)
+    if (not force and stamp and stamp.get("build_key") == key
+            and (Path(reports_dir) / "eco_cacc.md").exists()):
+        print("eco-cacc: up to date (models, parameters and code unchanged)", file=sys.stderr)
+        return stamp
+
+    frames, profiles = [], []
+    timings = {}
+    for vt, (vehicle, model) in sorted(models.items()):
+        t0 = time.perf_counter()
+        grid = eco_cacc.evaluation_grid(vehicle, model, params.speeds_kmh,
+                                        params.times_to_green_s, params.d_up_m,
+                                        params.speed_limit_kmh)
+        timings[f"grid_{vt}_s"] = round(time.perf_counter() - t0, 3)
+        timings[f"grid_{vt}_approaches"] = int(len(grid))
+        frames.append(grid.assign(vehicle_type=vt))
+        for ttg in params.profile_times_to_green_s:
+            for strategy in eco_cacc.STRATEGIES:
+                approach = eco_cacc.Approach(params.profile_speed_kmh, ttg, params.profile_d_up_m,
+                                             speed_limit_kmh=params.speed_limit_kmh)
+                res = eco_cacc.evaluate_approach(vehicle, model, approach, strategy)
+                if not res.feasible:
+                    continue
+                prof = res.profile.to_frame()
+                prof.insert(0, "step", range(len(prof)))
+                profiles.append(prof.assign(vehicle_type=vt, strategy=strategy,
+                                            initial_speed_kmh=params.profile_speed_kmh,
+                                            time_to_green_s=ttg, d_up_m=params.profile_d_up_m,
+                                            case=res.case))
+    evaluation = pd.concat(frames, ignore_index=True)
+    evaluation = evaluation[["vehicle_type"] + [c for c in eco_cacc.EVAL_COLUMNS]]
+    savings = saving_frame(evaluation)
+    profile = pd.concat(profiles, ignore_index=True)[list(PROFILE_DOC)]
+    with atomic_build(Path(db_path), params.duckdb, keep_existing=True) as build:
+        con = build.con
+        con.execute((SQL_DIR / "macros.sql").read_text())
+        _write(con, "eco_cacc_eval", _round_frame(evaluation),
+               "vehicle_type VARCHAR, initial_speed_kmh DOUBLE, time_to_green_s DOUBLE, "
+               "d_up_m DOUBLE, d_down_m DOUBLE, strategy VARCHAR, \"case\" VARCHAR, "
+               "decel_mps2 DOUBLE, throttle DOUBLE, fuel_ml DOUBLE, travel_time_s DOUBLE, "
+               "stops INTEGER, feasible BOOLEAN, reason VARCHAR",
+               "Eco-CACC, base driver and GLOSA over a grid of approaches per vehicle type; "
+               "every strategy covers the same zone d_up + d_down.", EVAL_DOC)
+        _write(con, "eco_cacc_saving", _round_frame(savings),
+               "vehicle_type VARCHAR, initial_speed_kmh DOUBLE, time_to_green_s DOUBLE, "
+               "d_up_m DOUBLE, versus VARCHAR, fuel_ml_eco DOUBLE, fuel_ml_other DOUBLE, "
+               "saving_pct DOUBLE, time_cost_s DOUBLE",
+               "Fuel saving and time cost of Eco-CACC against base and GLOSA per approach.",
+               SAVING_DOC)
+        _write(con, "eco_cacc_profile", _round_frame(profile),
+               "vehicle_type VARCHAR, strategy VARCHAR, initial_speed_kmh DOUBLE, "
+               "time_to_green_s DOUBLE, d_up_m DOUBLE, \"case\" VARCHAR, step INTEGER, "
+               "time_s DOUBLE, distance_m DOUBLE, speed_kmh DOUBLE, accel_mps2 DOUBLE, "
+               "fuel_rate_lps DOUBLE",
+               f"Speed profiles (0.1 s steps) of arrival speed {params.profile_speed_kmh:g} km/h, "
+               f"d_up {params.profile_d_up_m:g} m and times to green "
+               f"{', '.join(f'{t:g}' for t in params.profile_times_to_green_s)} s, every "
+               "strategy and vehicle type.", PROFILE_DOC)
+        con.execute(SUMMARY_SQL)
+        comment_table(con, "main.eco_cacc_summary",
+                      "Summed fuel of Eco-CACC against base and GLOSA per vehicle type, overall "
+                      "and per Eco-CACC case, over the feasible approaches of eco_cacc_saving.",
+                      SUMMARY_DOC)
+        synthetic = con.execute("SELECT any_value(synthetic_sample) FROM calibration_run"
+                                ).fetchall()[0][0] if _has_table(con, "calibration_run") else None
+    section = {"job": JOB, "synthetic_sample": bool(synthetic), "models": inputs, "parameters": params_as_dict(params),
+               "code_version": provenance.git_commit(),
+               "code_sha256": provenance.code_hash(CODE_SOURCES),
+               "packages": provenance.package_versions(), "python": sys.version.split()[0],
+               "rows": {"eco_cacc_eval": int(len(evaluation)),
+                        "eco_cacc_profile": int(len(profile))}}
+    from pipeline.report.eco_cacc import write_eco_cacc_report
+    write_eco_cacc_report(Path(db_path), Path(reports_dir), section)
+    timings["total_s"] = round(time.perf_counter() - started, 3)
+    provenance.write_json(stamp_path, {"build_key": key, "timings": timings})
+    provenance.write_json(Path(db_path).parent / "eco_cacc_timings.json", timings)
+    return section
+
+
+SUMMARY_SQL = """
+CREATE OR REPLACE TABLE main.eco_cacc_summary AS
+WITH joined AS (
+    SELECT s.*, e."case"
+    FROM main.eco_cacc_saving AS s
+    JOIN main.eco_cacc_eval AS e
+      ON e.vehicle_type = s.vehicle_type AND e.strategy = 'eco_cacc'
+     AND e.initial_speed_kmh = s.initial_speed_kmh AND e.time_to_green_s = s.time_to_green_s
+     AND e.d_up_m = s.d_up_m
+),
+final AS (
+    SELECT vehicle_type, versus, coalesce("case", 'all') AS "case",
+           count(*) AS approaches,
+           round_sig(sum(fuel_ml_eco), 12) AS fuel_ml_eco,
+           round_sig(sum(fuel_ml_other), 12) AS fuel_ml_other,
+           round_sig(100.0 * (sum(fuel_ml_other) - sum(fuel_ml_eco)) / sum(fuel_ml_other), 12)
+               AS saving_pct,
+           round_sig(avg(time_cost_s), 12) AS mean_time_cost_s
+    FROM joined
+    GROUP BY GROUPING SETS ((vehicle_type, versus, "case"), (vehicle_type, versus))
+)
+SELECT * FROM final ORDER BY vehicle_type, versus, "case" = 'all' DESC, "case"
+"""
+SUMMARY_DOC = {
+    "vehicle_type": "Vehicle type.", "versus": "base or glosa.",
+    '"case"': "Eco-CACC case of the approaches summed ('all' = every case).",
+    "approaches": "Approaches feasible for both strategies.",
+    "fuel_ml_eco": "Summed Eco-CACC fuel, mL.", "fuel_ml_other": "Summed fuel of the other, mL.",
+    "saving_pct": "100 * (other - eco) / other on the sums.",
+    "mean_time_cost_s": "Mean Eco-CACC travel time minus the other's, s.",
+}
+
+
+def _has_table(con, name: str) -> bool:
+    return bool(con.execute("SELECT count(*) FROM duckdb_tables() WHERE schema_name = 'main' "
+                            "AND table_name = ?", [name]).fetchall()[0][0])
+
+
+def _write(con, name, frame, ddl, description, docs) -> None:
+    con.execute(f"CREATE OR REPLACE TABLE main.{name} ({ddl})")
+    con.register("frame_df", frame)
+    cols = ", ".join(f'"{c}"' for c in frame.columns)
+    con.execute(f"INSERT INTO main.{name} ({cols}) SELECT {cols} FROM frame_df")
+    con.unregister("frame_df")
+    comment_table(con, f"main.{name}", description, {f'"{k}"' if k == "case" else k: v
+                                                      for k, v in docs.items()})

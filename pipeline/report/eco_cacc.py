@@ -1,0 +1,142 @@
+"""The Eco-CACC report: profiles (study Figures 1-2 style), saving heatmaps, time cost."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import matplotlib.pyplot as plt
+import numpy as np
+
+from pipeline.config import DuckDBSettings
+from pipeline.provenance import update_manifest
+from pipeline.report import SYNTHETIC_BANNER, fmt_num, md_table, save_figure, write_report
+from pipeline.warehouse import connect
+
+STYLE = {"eco_cacc": ("-", "#d62728"), "base": ("--", "k"), "glosa": (":", "#1f77b4")}
+
+
+def _records(con, sql, params=None):
+    cur = con.execute(sql, params or [])
+    names = [c[0] for c in cur.description]
+    return [dict(zip(names, r, strict=True)) for r in cur.fetchall()]
+
+
+def figure_profiles(con, fig_dir: Path) -> Path:
+    types = [r[0] for r in con.execute(
+        "SELECT DISTINCT vehicle_type FROM eco_cacc_profile ORDER BY 1").fetchall()]
+    ttgs = [r[0] for r in con.execute(
+        "SELECT DISTINCT time_to_green_s FROM eco_cacc_profile ORDER BY 1").fetchall()]
+    fig, axes = plt.subplots(len(types), len(ttgs), figsize=(3.6 * len(ttgs), 3.2 * len(types)),
+                             squeeze=False, sharey=True)
+    for i, vt in enumerate(types):
+        for j, ttg in enumerate(ttgs):
+            ax = axes[i][j]
+            for strategy, (ls, color) in STYLE.items():
+                d = con.execute("SELECT time_s, speed_kmh, \"case\" FROM eco_cacc_profile "
+                                "WHERE vehicle_type = ? AND time_to_green_s = ? AND strategy = ? "
+                                "ORDER BY step", [vt, ttg, strategy]).df()
+                if len(d):
+                    ax.plot(d.time_s, d.speed_kmh, ls, color=color, lw=1.3,
+                            label=f"{strategy} (case {d['case'].iloc[0]})")
+            if ttg > 0:
+                ax.axvline(ttg, color="g", lw=0.8, alpha=0.6)
+            ax.set_title(f"{vt}, green in {ttg:g} s", fontsize=9)
+            ax.set_xlabel("time since zone entry (s)")
+            if j == 0:
+                ax.set_ylabel("speed (km/h)")
+            ax.legend(fontsize=6)
+    fig.tight_layout()
+    return save_figure(fig, fig_dir / "eco_cacc_profiles.png")
+
+
+def figure_heatmaps(con, d_up: float, fig_dir: Path) -> Path:
+    types = [r[0] for r in con.execute(
+        "SELECT DISTINCT vehicle_type FROM eco_cacc_saving ORDER BY 1").fetchall()]
+    fig, axes = plt.subplots(len(types), 2, figsize=(10, 3.8 * len(types)), squeeze=False)
+    for i, vt in enumerate(types):
+        for j, versus in enumerate(("base", "glosa")):
+            d = con.execute("SELECT initial_speed_kmh, time_to_green_s, saving_pct FROM "
+                            "eco_cacc_saving WHERE vehicle_type = ? AND versus = ? AND d_up_m = ? "
+                            "ORDER BY 1, 2", [vt, versus, d_up]).df()
+            ax = axes[i][j]
+            if not len(d):
+                ax.set_axis_off()
+                continue
+            grid = d.pivot(index="time_to_green_s", columns="initial_speed_kmh",
+                           values="saving_pct")
+            lim = float(np.nanmax(np.abs(grid.values))) or 1.0
+            im = ax.imshow(grid.values, origin="lower", aspect="auto", cmap="RdBu",
+                           vmin=-lim, vmax=lim,
+                           extent=[grid.columns.min() - 2.5, grid.columns.max() + 2.5,
+                                   grid.index.min() - 2.5, grid.index.max() + 2.5])
+            fig.colorbar(im, ax=ax, label="fuel saving (%)")
+            ax.set_xlabel("arrival speed (km/h)")
+            ax.set_ylabel("time to green (s)")
+            ax.set_title(f"{vt}: Eco-CACC vs {versus} (d_up = {d_up:g} m)", fontsize=9)
+            ax.grid(False)
+    fig.tight_layout()
+    return save_figure(fig, fig_dir / "eco_cacc_saving_heatmaps.png")
+
+
+def build_markdown(con, section: dict, figures: dict) -> str:
+    summary = _records(con, "SELECT * FROM eco_cacc_summary")
+    infeasible = _records(con, """SELECT vehicle_type, strategy, reason, count(*) AS n
+        FROM eco_cacc_eval WHERE NOT feasible GROUP BY ALL ORDER BY ALL""")
+    p = section["parameters"]
+    out = ["# Eco-CACC speed advice for buses", "",
+           *([SYNTHETIC_BANNER, ""] if section.get("synthetic_sample") else []),
+           "Computed from the convex VT-CPFM models in the warehouse (`fuel_model`, scope "
+           "vehicle_type) and the mean catalog parameters of each type.", "",
+           "Strategies, every one over the same zone d_up + d_down (d_down: the distance to "
+           "reach the limit from rest at throttle 0.3):",
+           "- **eco_cacc**: case 1 cruises at u_c = min(d_up/t_r, u_f) reached at throttle "
+           "0.6; case 2 decelerates at a, cruises to reach the line exactly at green, then "
+           "accelerates at throttle f_p; (a, f_p) minimise the zone's fuel over a grid "
+           "(a ≤ 5.9 m/s², f_p 0.4–0.8) refined around the best a.",
+           "- **base**: holds speed, brakes at 1.5 m/s² to stop at the line on red, pulls "
+           "away at throttle 0.5.",
+           "- **glosa**: matches arrival to green at 1.5 m/s² deceleration, no fuel "
+           "optimisation, throttle 0.5.", "",
+           f"Grid: arrival speeds {min(p['speeds_kmh']):g}–{max(p['speeds_kmh']):g} km/h, "
+           f"time to green {min(p['times_to_green_s']):g}–{max(p['times_to_green_s']):g} s, "
+           f"d_up {', '.join(f'{d:g}' for d in p['d_up_m'])} m, limit "
+           f"{p['speed_limit_kmh']:g} km/h.", "",
+           "## Fuel saving of Eco-CACC and its travel-time cost", "",
+           md_table(summary, [("vehicle_type", "vehicle type"), ("versus", "versus"),
+                              ("case", "Eco-CACC case"), ("approaches", "approaches"),
+                              ("fuel_ml_eco", "Eco-CACC fuel (mL)"),
+                              ("fuel_ml_other", "other (mL)"), ("saving_pct", "saving %"),
+                              ("mean_time_cost_s", "mean time cost (s)")],
+                    {"vehicle_type": str, "versus": str, "case": str,
+                     "fuel_ml_eco": lambda v: fmt_num(v, 1, "f"),
+                     "fuel_ml_other": lambda v: fmt_num(v, 1, "f"),
+                     "saving_pct": lambda v: fmt_num(v, 2, "f"),
+                     "mean_time_cost_s": lambda v: fmt_num(v, 2, "f")}), "",
+           "A negative time cost means Eco-CACC covers the zone faster.", "",
+           f"![speed profiles]({figures['profiles']})", "",
+           f"![saving heatmaps]({figures['heatmaps']})", ""]
+    if infeasible:
+        out += ["## Infeasible approaches", "",
+                md_table(infeasible, [("vehicle_type", "vehicle type"), ("strategy", "strategy"),
+                                      ("reason", "reason"), ("n", "approaches")],
+                         {"vehicle_type": str, "strategy": str, "reason": str}), ""]
+    out += ["## Provenance", "", f"- Code version: `{section['code_version']}`",
+            "- Packages: " + ", ".join(f"{k} {v}" for k, v in sorted(section["packages"].items())),
+            "- Models used: " + "; ".join(f"{k}: `{v}`" for k, v in section["models"].items()),
+            ""]
+    return "\n".join(out)
+
+
+def write_eco_cacc_report(db_path: Path, reports_dir: Path, section: dict) -> None:
+    con = connect(db_path, DuckDBSettings(threads=1, memory_limit="1GB"), read_only=True)
+    try:
+        fig_dir = reports_dir / "figures"
+        figures = {"profiles": figure_profiles(con, fig_dir),
+                   "heatmaps": figure_heatmaps(con, section["parameters"]["heatmap_d_up_m"],
+                                               fig_dir)}
+        figures = {k: str(v.relative_to(reports_dir)) for k, v in figures.items()}
+        text = build_markdown(con, section, figures)
+    finally:
+        con.close()
+    write_report(text, reports_dir, "eco_cacc", "Eco-CACC for buses")
+    update_manifest(reports_dir / "manifest.json", "eco-cacc", section)
