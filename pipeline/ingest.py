@@ -17,6 +17,8 @@ import json
 from dataclasses import dataclass
 from pathlib import Path
 
+import duckdb
+
 from pipeline.warehouse import PipelineError, quote_literal
 
 BUS_FILE_SUFFIXES = (".csv", ".parquet")
@@ -36,6 +38,12 @@ RAW_COLUMNS = ("source_file", "source_line", "field_error", "raw_values", "bus_i
                "timestamp", "speed_value", "speed_unit", "fuel_value", "fuel_unit",
                "altitude_value", "altitude_unit", "latitude", "longitude", "road_grade",
                "acceleration_mps2")
+
+
+CSV_LINE_OPTIONS = ("columns = {'line': 'VARCHAR'}, header = false, delim = '\x01', quote = '', "
+                    "escape = '', auto_detect = false, strict_mode = false, null_padding = false")
+"""``read_csv`` options returning every line of a file whole, as text (the line-by-line read:
+no delimiter, quote or type sniffing; a blank line comes back as NULL)."""
 
 
 class InputError(PipelineError):
@@ -200,10 +208,8 @@ def _csv_select(bf: BusFile) -> str:
                         f"{n_fields} fields, found ' || len(f) END",
                         source=(f"(SELECT line, row_number() OVER () AS ln, "
                                 f"string_split(line, ',') AS f FROM read_csv("
-                                f"{quote_literal(str(bf.path))}, columns = {{'line': 'VARCHAR'}}, "
-                                "header = false, delim = '\x01', quote = '', escape = '', "
-                                "auto_detect = false, strict_mode = false, "
-                                "null_padding = false)) AS src WHERE ln > 1"),
+                                f"{quote_literal(str(bf.path))}, {CSV_LINE_OPTIONS})) AS src "
+                                "WHERE ln > 1"),
                         line_expr="ln")
 
 
@@ -287,8 +293,16 @@ def create_raw_vehicle_view(con, path: Path, display: str) -> None:
     cols += [f"nullif(trim(\"{lowered[c]}\"), '') AS {c}" if c in lowered else f"NULL AS {c}"
              for c in VEHICLE_OPTIONAL]
     con.execute("CREATE SCHEMA IF NOT EXISTS build")
+    try:
+        _create_raw_vehicle_table(con, path, cols)
+    except duckdb.Error as exc:
+        first = str(exc).strip().splitlines()[0]
+        raise InputError(f"{display}: unreadable vehicle catalog ({first})") from exc
+
+
+def _create_raw_vehicle_table(con, path: Path, cols: list[str]) -> None:
     con.execute(
         "CREATE OR REPLACE TABLE build.raw_vehicle AS SELECT "
-        f"{quote_literal(display)} AS source_file, " + ", ".join(cols) +
+        "'vehicles.csv' AS source_file, " + ", ".join(cols) +
         f" FROM read_csv({quote_literal(str(path))}, all_varchar = true, header = true, "
         "delim = ',')")
