@@ -21,6 +21,7 @@ from pipeline.config import (
     load_params,
     params_as_dict,
 )
+from pipeline.progress import Progress
 
 if TYPE_CHECKING:
     import pandas as pd
@@ -43,6 +44,7 @@ MODELS = ("convex", "unconstrained", "linear", "opmode")
 CODE_SOURCES = ("pipeline/__init__.py", "pipeline/calibration.py", "pipeline/config.py",
                 "pipeline/fuel_model.py", "pipeline/ingest.py", "pipeline/physics.py",
                 "pipeline/provenance.py", "pipeline/warehouse.py", "pipeline/report/__init__.py",
+                "pipeline/progress.py",
                 "pipeline/report/calibration.py", "pipeline/sample_data/bus.py",
                 "sql/macros.sql", "sql/staging", "sql/intermediate", "sql/marts")
 """The code that decides the calibration's outputs (its build key and manifest hash)."""
@@ -112,6 +114,29 @@ def _run(con, relative: str) -> int:
     return run_model(con, model)
 
 
+INGEST_CODE = ("pipeline/ingest.py", "sql/staging/02_stg_bus_file.sql")
+
+
+def ingest_all(con, raw_dir: Path, paths: list[Path], hashes: dict[str, str], cache_root: Path
+               ) -> list[ingest.IngestedFile]:
+    """Ingest every raw file through the content-addressed cache (parsing only new ones)."""
+    stage = parse_model(SQL_DIR / "staging/02_stg_bus_file.sql")
+    code = provenance.code_hash(INGEST_CODE)
+    cache_dir = cache_root / "ingest_cache"
+    progress = Progress("ingest", len(paths))
+    out = []
+    for path in paths:
+        bf = ingest.map_bus_file(con, path, _display(path, raw_dir))
+        key = ingest.ingest_cache_key(bf, hashes[str(path)], code)
+        item = ingest.ingest_file(con, bf, key, cache_dir, lambda: run_model(con, stage))
+        out.append(item)
+        progress.advance(item.raw_rows, "(cached)" if item.from_cache else "")
+    progress.close()
+    ingest.prune_ingest_cache(cache_dir, {f.parquet for f in out})
+    ingest.create_cached_bus_view(con, out)
+    return out
+
+
 def _check_catalog(con) -> None:
     row = first_row(con.execute("SELECT source_file, source_line, bus_id FROM build.stg_bus_log "
                       "WHERE bus_id IS NOT NULL AND NOT in_catalog "
@@ -121,12 +146,12 @@ def _check_catalog(con) -> None:
                                 "vehicles.csv")
 
 
-def file_counts(con, files: list[ingest.BusFile]) -> pd.DataFrame:
+def file_counts(con, ingested: list[ingest.IngestedFile]) -> pd.DataFrame:
     """Raw, clean and quarantined rows per file; raises if they do not add up."""
     import pandas as pd
 
-    raw = pd.DataFrame({"source_file": [f.display for f in files],
-                        "raw_rows": [ingest.count_data_rows(con, f) for f in files]})
+    raw = pd.DataFrame({"source_file": [f.bus_file.display for f in ingested],
+                        "raw_rows": [f.raw_rows for f in ingested]})
     con.register("raw_counts_df", raw)
     counts = con.execute("""
         SELECT r.source_file, CAST(r.raw_rows AS BIGINT) AS raw_rows,
@@ -343,9 +368,11 @@ def run_calibrate(raw_dir: Path | None, db_path: Path, reports_dir: Path,
             _run(con, "staging/01_stg_vehicle.sql")
         except PipelineError as exc:
             raise ingest.InputError(f"vehicles.csv: {exc}") from exc
-        files = [ingest.map_bus_file(con, p, _display(p, source.raw_dir)) for p in paths]
-        ingest.create_raw_bus_view(con, files)
-        stage_rows = {"staged": _run(con, "staging/02_stg_bus_log.sql")}
+        ingested = ingest_all(con, source.raw_dir, paths, hashes, Path(db_path).parent)
+        stage_rows = {"staged": _run(con, "staging/03_stg_bus_log.sql")}
+        # run state, not output: kept out of the (byte-reproducible) manifest
+        timings["files_from_cache"] = sum(f.from_cache for f in ingested)
+        timings["files_parsed"] = sum(not f.from_cache for f in ingested)
         _check_catalog(con)
         t = lap("ingest", t)
         for name in ("01_int_bus_log_deduped", "02_int_bus_log_rejects", "03_int_bus_log_derived"):
@@ -356,7 +383,7 @@ def run_calibrate(raw_dir: Path | None, db_path: Path, reports_dir: Path,
         stage_rows["trips"] = _run(con, "intermediate/06_trip_split.sql")
         stage_rows["bus_log_clean"] = _run(con, "marts/01_bus_log_clean.sql")
         t = lap("power_split", t)
-        counts = file_counts(con, files)
+        counts = file_counts(con, ingested)
         _write_table(con, "calibration_file_counts", counts,
                      "source_file VARCHAR, raw_rows BIGINT, clean_rows BIGINT, "
                      "rejected_rows BIGINT",

@@ -256,22 +256,72 @@ def bus_file_select(bf: BusFile) -> str:
     return _csv_select(bf) if bf.fmt == "csv" else _parquet_select(bf)
 
 
-def create_raw_bus_view(con, files: list[BusFile]) -> None:
-    """Create ``build.raw_bus_log`` as the union of every raw file's SELECT."""
-    con.execute("CREATE SCHEMA IF NOT EXISTS build")
-    union = "\nUNION ALL\n".join(bus_file_select(bf) for bf in files)
-    con.execute(f"CREATE OR REPLACE VIEW build.raw_bus_log AS\n{union}")
+@dataclass(frozen=True)
+class IngestedFile:
+    """A raw file's typed rows, stored once per content in the ingest cache."""
+
+    bus_file: BusFile
+    parquet: Path
+    raw_rows: int
+    """Data lines (CSV, after the header) or rows (Parquet) read from the raw file."""
+    from_cache: bool
 
 
-def count_data_rows(con, bf: BusFile) -> int:
-    """Number of data rows (lines after the header, or Parquet rows) in one raw file."""
-    if bf.fmt == "csv":
-        sql = (f"SELECT count(*) - 1 FROM read_csv({quote_literal(str(bf.path))}, "
-               "columns = {'line': 'VARCHAR'}, header = false, delim = '\x01', quote = '', "
-               "escape = '', auto_detect = false)")
-    else:
-        sql = f"SELECT count(*) FROM read_parquet({quote_literal(str(bf.path))})"
-    return int(con.execute(sql).fetchall()[0][0])
+def ingest_cache_key(bf: BusFile, content_sha256: str, code_sha256: str) -> str:
+    """Cache key of a file: its content, its display name (lineage) and the ingest code."""
+    text = f"{content_sha256}|{bf.display}|{code_sha256}"
+    return hashlib.sha256(text.encode()).hexdigest()[:40]
+
+
+def ingest_file(con, bf: BusFile, key: str, cache_dir: Path, stage) -> IngestedFile:
+    """Parse and type one raw file into ``cache_dir/<key>.parquet`` unless already there.
+
+    Parameters
+    ----------
+    con : DuckDB connection of the build.
+    bf : the mapped raw file.
+    key : :func:`ingest_cache_key` of the file.
+    cache_dir : folder of the ingest cache.
+    stage : callable building ``build.stg_bus_file`` from ``build.raw_bus_file`` and
+        returning its row count (the staging model runner).
+    """
+    target = cache_dir / f"{key}.parquet"
+    meta = cache_dir / f"{key}.json"
+    if target.exists() and meta.exists():
+        try:
+            return IngestedFile(bf, target, int(json.loads(meta.read_text())["raw_rows"]), True)
+        except (OSError, ValueError, KeyError):
+            pass
+    cache_dir.mkdir(parents=True, exist_ok=True)
+    con.execute(f"CREATE OR REPLACE VIEW build.raw_bus_file AS\n{bus_file_select(bf)}")
+    rows = stage()
+    tmp = cache_dir / f".{key}.parquet.tmp"
+    con.execute(f"COPY build.stg_bus_file TO {quote_literal(str(tmp))} "
+                "(FORMAT parquet, COMPRESSION zstd)")
+    con.execute("DROP TABLE build.stg_bus_file")
+    tmp.replace(target)
+    meta.write_text(json.dumps({"raw_rows": rows, "source_file": bf.display}))
+    return IngestedFile(bf, target, rows, False)
+
+
+def prune_ingest_cache(cache_dir: Path, keep: set[Path]) -> int:
+    """Delete cache entries no file of this run uses; return how many were removed."""
+    removed = 0
+    if not cache_dir.is_dir():
+        return 0
+    keep_stems = {p.stem for p in keep}
+    for path in cache_dir.iterdir():
+        if path.suffix in {".parquet", ".json"} and path.stem not in keep_stems:
+            path.unlink(missing_ok=True)
+            removed += path.suffix == ".parquet"
+    return removed
+
+
+def create_cached_bus_view(con, ingested: list[IngestedFile]) -> None:
+    """Create ``build.bus_file_cache`` over the cached typed rows of every raw file."""
+    paths = ", ".join(quote_literal(str(f.parquet)) for f in ingested)
+    con.execute(f"CREATE OR REPLACE VIEW build.bus_file_cache AS "
+                f"SELECT * FROM read_parquet([{paths}])")
 
 
 def create_raw_vehicle_view(con, path: Path, display: str) -> None:

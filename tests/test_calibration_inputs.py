@@ -252,3 +252,35 @@ def test_rerun_is_byte_identical_and_unchanged_rerun_does_nothing(tmp_path):
     proc = run_cli("calibrate", "--raw-dir", str(raw), "--db", str(db), "--reports-dir", str(rep))
     assert proc.returncode == 0 and "up to date" in proc.stderr
     assert db.stat().st_mtime_ns == mtime
+
+
+# ------------------------------------------------------------- incremental ingest --
+
+def test_only_new_or_changed_files_are_parsed(tmp_path):
+    import json
+
+    raw = tmp_path / "raw"
+    write_vtcpfm_logs(raw, n_trips=3, n_per_trip=200, bus_id="B1")
+    write_vtcpfm_logs(tmp_path / "other", n_trips=2, n_per_trip=200, bus_id="B2", seed=9)
+    db, rep = tmp_path / "wh.duckdb", tmp_path / "rep"
+    timings = tmp_path / "calibrate_timings.json"
+    run_calibrate(raw, db, rep)
+    assert json.loads(timings.read_text())["files_parsed"] == 1
+    # a new day of logs: only the new file is parsed
+    shutil.copy(tmp_path / "other" / "bus" / "B2.csv", raw / "bus" / "B2.csv")
+    (raw / "vehicles.csv").write_text((raw / "vehicles.csv").read_text()
+                                      + (tmp_path / "other" / "vehicles.csv").read_text()
+                                      .splitlines()[1] + "\n")
+    run_calibrate(raw, db, rep)
+    t = json.loads(timings.read_text())
+    assert (t["files_parsed"], t["files_from_cache"]) == (1, 1)
+    # changing one file re-parses that file alone, and the result follows the change
+    lines = (raw / "bus" / "B1.csv").read_text().splitlines()
+    (raw / "bus" / "B1.csv").write_text("\n".join(lines[:-50]) + "\n")
+    run_calibrate(raw, db, rep)
+    t = json.loads(timings.read_text())
+    assert (t["files_parsed"], t["files_from_cache"]) == (1, 1)
+    counts = _query(db, "SELECT source_file, raw_rows FROM calibration_file_counts ORDER BY 1")
+    assert list(counts.raw_rows) == [3 * 200 - 50, 2 * 200]
+    # the cache holds exactly the files in use
+    assert len(list((tmp_path / "ingest_cache").glob("*.parquet"))) == 2

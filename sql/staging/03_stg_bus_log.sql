@@ -1,0 +1,64 @@
+-- model: stg_bus_log
+-- schema: build
+-- description: Every raw bus-log row (the union of the cached per-file stages), units converted to km/h, L/s and m, with the row-level reason it cannot be used (NULL when usable).
+-- check: not_null(source_file, source_line)
+-- check: unique(source_file, source_line)
+-- check: expression(reject_reason IS NOT NULL OR (bus_id IS NOT NULL AND t_s IS NOT NULL AND speed_kmh IS NOT NULL AND fuel_rate_lps IS NOT NULL))
+with source as (
+    select * from build.bus_file_cache
+),
+
+converted as (
+    select
+        s.*,
+        s.speed_value * case s.speed_unit
+            when 'kmh' then 1.0 when 'mph' then 1.609344 when 'mps' then 3.6 end as speed_kmh,
+        case s.fuel_unit
+            when 'lph' then s.fuel_value / 3600.0
+            when 'gph' then s.fuel_value * 3.785411784 / 3600.0
+            when 'mls' then s.fuel_value / 1000.0
+            when 'lps' then s.fuel_value
+            when 'gps' then s.fuel_value / (v.fuel_density_kg_per_l * 1000.0)
+        end as fuel_rate_lps,
+        s.altitude_value * case s.altitude_unit when 'ft' then 0.3048 else 1.0 end as altitude_m,
+        v.bus_id is not null as in_catalog
+    from source as s
+    left join main.vehicle as v on v.bus_id = s.bus_id
+),
+
+reasons as (
+    select
+        c.*,
+        nullif(concat_ws('; ',
+            c.parse_reason,
+            case when not isfinite(c.speed_kmh) or not isfinite(c.fuel_rate_lps) then 'non-finite value' end,
+            case when c.speed_kmh < 0 then 'negative speed' end,
+            case when c.speed_kmh > getvariable('max_speed_kmh') then 'impossible speed (> ' || getvariable('max_speed_kmh') || ' km/h)' end,
+            case when c.fuel_rate_lps < 0 then 'negative fuel rate' end,
+            case when c.fuel_rate_lps > getvariable('max_fuel_rate_lps') then 'impossible fuel rate (> ' || getvariable('max_fuel_rate_lps') || ' L/s)' end,
+            case when abs(c.latitude) > 90 or abs(c.longitude) > 180 then 'impossible GPS position' end
+        ), '') as reject_reason
+    from converted as c
+),
+
+final as (
+    select
+        source_file,
+        source_line,
+        raw_values,
+        bus_id,
+        trip_id,
+        t_s,
+        speed_kmh,
+        fuel_rate_lps,
+        altitude_m,
+        latitude,
+        longitude,
+        road_grade,
+        acceleration_mps2,
+        in_catalog,
+        reject_reason
+    from reasons
+)
+
+select * from final
