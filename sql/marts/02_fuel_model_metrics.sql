@@ -27,54 +27,88 @@ with samples as (
     where fuel_rate_aligned_lps is not null
 ),
 
-scoped as (
-    select 'bus' as scope, bus_id as scope_id, trip_id, split, opmode, p, y from samples
-    union all
-    select 'vehicle_type', vehicle_type, trip_id, split, opmode, p, y from samples
-),
-
-predicted as materialized (
+coefficients as (
     select
-        s.scope, s.scope_id, m.model, s.split, s.trip_id, s.y,
-        case
-            when m.model = 'opmode' then coalesce(o.fuel_rate_lps, fallback.fuel_rate_lps)
-            else m.a0 + m.a1 * s.p + m.a2 * s.p * s.p
-        end as yhat
-    from scoped as s
-    join main.fuel_model as m on m.scope = s.scope and m.scope_id = s.scope_id
-    left join main.fuel_model_opmode as o
-        on m.model = 'opmode' and o.scope = s.scope and o.scope_id = s.scope_id
-        and o.opmode = s.opmode
-    left join main.fuel_model_opmode as fallback
-        on m.model = 'opmode' and fallback.scope = s.scope and fallback.scope_id = s.scope_id
-        and fallback.opmode = -1
+        scope, scope_id,
+        max(a0) filter (model = 'convex') as c0, max(a1) filter (model = 'convex') as c1,
+        max(a2) filter (model = 'convex') as c2,
+        max(a0) filter (model = 'unconstrained') as u0,
+        max(a1) filter (model = 'unconstrained') as u1,
+        max(a2) filter (model = 'unconstrained') as u2,
+        max(a0) filter (model = 'linear') as l0, max(a1) filter (model = 'linear') as l1,
+        max(a2) filter (model = 'linear') as l2
+    from main.fuel_model
+    group by scope, scope_id
 ),
 
-per_trip as (
-    select scope, scope_id, model, split, trip_id, sum(y) as fuel, sum(yhat) as fuel_hat
+opmode_means as (
+    select o.scope, o.scope_id, o.opmode, o.fuel_rate_lps
+    from main.fuel_model_opmode as o
+),
+
+-- one row per sample with the predictions of all eight (scope x model) fits; streamed,
+-- never materialized
+predicted as (
+    select
+        s.bus_id, s.vehicle_type, s.trip_id, s.split, s.y,
+        b.c0 + b.c1 * s.p + b.c2 * s.p * s.p as bus_convex,
+        b.u0 + b.u1 * s.p + b.u2 * s.p * s.p as bus_unconstrained,
+        b.l0 + b.l1 * s.p + b.l2 * s.p * s.p as bus_linear,
+        coalesce(bo.fuel_rate_lps, bf.fuel_rate_lps) as bus_opmode,
+        t.c0 + t.c1 * s.p + t.c2 * s.p * s.p as vehicle_type_convex,
+        t.u0 + t.u1 * s.p + t.u2 * s.p * s.p as vehicle_type_unconstrained,
+        t.l0 + t.l1 * s.p + t.l2 * s.p * s.p as vehicle_type_linear,
+        coalesce(tbo.fuel_rate_lps, tbf.fuel_rate_lps) as vehicle_type_opmode
+    from samples as s
+    join coefficients as b on b.scope = 'bus' and b.scope_id = s.bus_id
+    join coefficients as t on t.scope = 'vehicle_type' and t.scope_id = s.vehicle_type
+    left join opmode_means as bo
+        on bo.scope = 'bus' and bo.scope_id = s.bus_id and bo.opmode = s.opmode
+    left join opmode_means as bf
+        on bf.scope = 'bus' and bf.scope_id = s.bus_id and bf.opmode = -1
+    left join opmode_means as tbo
+        on tbo.scope = 'vehicle_type' and tbo.scope_id = s.vehicle_type and tbo.opmode = s.opmode
+    left join opmode_means as tbf
+        on tbf.scope = 'vehicle_type' and tbf.scope_id = s.vehicle_type and tbf.opmode = -1
+),
+
+long as (
+    select
+        case when name like 'bus\_%' escape '\' then 'bus' else 'vehicle_type' end as scope,
+        case when name like 'bus\_%' escape '\' then bus_id else vehicle_type end as scope_id,
+        regexp_replace(name, '^(bus|vehicle_type)_', '') as model,
+        split, trip_id, y, yhat
     from predicted
-    group by all
+    unpivot (yhat for name in (bus_convex, bus_unconstrained, bus_linear, bus_opmode,
+                               vehicle_type_convex, vehicle_type_unconstrained,
+                               vehicle_type_linear, vehicle_type_opmode))
 ),
 
-trip_errors as (
+-- sums per trip: everything the metrics need (one pass)
+per_trip as (
     select
-        scope, scope_id, model, split,
-        count(*) as n_trips,
-        avg(abs(fuel_hat - fuel) / nullif(fuel, 0)) * 100.0 as trip_fuel_mape_pct
-    from per_trip
+        scope, scope_id, model, split, trip_id,
+        count(*) as n,
+        sum(y) as sy, sum(yhat) as sh,
+        sum(y * y) as syy, sum(yhat * yhat) as shh, sum(y * yhat) as syh,
+        sum((y - yhat) * (y - yhat)) as sse, sum(abs(y - yhat)) as sae
+    from long
     group by all
 ),
 
 overall as (
     select
         scope, scope_id, model, split,
-        count(*) as n,
-        1.0 - sum(pow(y - yhat, 2)) / nullif(var_pop(y) * count(*), 0) as r2,
-        sqrt(avg(pow(y - yhat, 2))) * 1000.0 as rmse_mls,
-        avg(abs(y - yhat)) * 1000.0 as mae_mls,
-        covar_pop(yhat, y) / nullif(var_pop(yhat), 0) as slope,
-        (sum(yhat) - sum(y)) / nullif(sum(y), 0) * 100.0 as total_fuel_error_pct
-    from predicted
+        sum(n) as n,
+        count(*) as n_trips,
+        1.0 - sum(sse) / nullif(sum(syy) - sum(sy) * sum(sy) / sum(n), 0) as r2,
+        sqrt(sum(sse) / sum(n)) * 1000.0 as rmse_mls,
+        sum(sae) / sum(n) * 1000.0 as mae_mls,
+        (sum(syh) - sum(sy) * sum(sh) / sum(n))
+            / nullif(sum(shh) - sum(sh) * sum(sh) / sum(n), 0) as slope,
+        (sum(sh) - sum(sy)) / nullif(sum(sy), 0) * 100.0 as total_fuel_error_pct,
+        avg(abs(sh - sy) / nullif(sy, 0)) * 100.0 as trip_fuel_mape_pct
+    from per_trip
     group by all
 ),
 
@@ -84,17 +118,16 @@ final as (
         o.scope_id,
         o.model,
         o.split,
-        o.n,
+        cast(o.n as bigint) as n,
         round_sig(o.r2, 12) as r2,
         round_sig(o.rmse_mls, 12) as rmse_mls,
         round_sig(o.mae_mls, 12) as mae_mls,
         round_sig(o.slope, 12) as slope,
         round_sig(o.total_fuel_error_pct, 12) as total_fuel_error_pct,
-        round_sig(t.trip_fuel_mape_pct, 12) as trip_fuel_mape_pct,
-        t.n_trips,
+        round_sig(o.trip_fuel_mape_pct, 12) as trip_fuel_mape_pct,
+        o.n_trips,
         case when o.model = 'opmode' then null else m.a2 > 0 end as is_convex
     from overall as o
-    join trip_errors as t using (scope, scope_id, model, split)
     join main.fuel_model as m using (scope, scope_id, model)
 )
 
