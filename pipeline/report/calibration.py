@@ -258,7 +258,7 @@ def build_markdown(con, section: dict, figures: dict[str, str]) -> str:
     out += ["Per-bus validation metrics of the convex model:", ""]
     bus_val = [m for m in metrics if m["scope"] == "bus" and m["split"] == "validation"
                and m["model"] == "convex"]
-    out += [md_table(bus_val, cols, fmts), ""]
+    out += [md_table(bus_val, [("scope_id", "bus")] + cols[1:], fmts), ""]
     # sweep
     out += ["## Convexity: the a2 sweep", "",
             "a2 is fixed at each order of magnitude and a0, a1 ≥ 0 are refitted. Rule: choose the "
