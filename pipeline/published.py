@@ -187,8 +187,9 @@ TABLE9 = PublishedTukey(
 )
 
 # Table 4 -- pre-survey demographics, counts out of 70 (study.md section 5). Category
-# labels are fixed strings used by the sample-data generator; note the licence category
-# is the *string* "None" (not Python None), and "4+" adults is 8: printed as 4 but
+# labels are fixed strings used by the sample-data generator; the licence category
+# "none" is spelled "No license" (a CSV reader would take "None" for a missing value),
+# and "4+" adults is 8: printed as 4 but
 # 11.4 % of 70, and 8 makes the adults counts add up to 70.
 TABLE4_COUNTS: dict[str, dict[str, int]] = {
     "gender": {"F": 41, "M": 29},
@@ -203,7 +204,7 @@ TABLE4_COUNTS: dict[str, dict[str, int]] = {
         "Professional": 3,
     },
     "employment": {"Unemployed": 11, "Part time": 19, "Full time": 40},
-    "license": {"None": 2, "Learner": 6, "Class C": 59, "Class A": 3},
+    "license": {"No license": 2, "Learner": 6, "Class C": 59, "Class A": 3},
     "vehicle_type": {
         "Sedan": 40,
         "Midsize SUV": 11,

@@ -190,17 +190,24 @@ def run_model(con, model: SqlModel) -> int:
         con.execute(f"CREATE OR REPLACE {kind} {model.relation} AS\n{model.body}")
     except duckdb.Error as exc:
         first = str(exc).strip().splitlines()[0]
-        raise PipelineError(f"sql/{model.path.parent.name}/{model.path.name}: {first}") from exc
+        raise PipelineError(f"{_model_file(model)}: {first}") from exc
     for check in model.checks:
         sql = check.failing_rows_sql(model.relation)
         bad = con.execute(f"SELECT * FROM ({sql}) LIMIT 3").fetchall()
         if bad:
             raise CheckFailed(f"check {check} failed on {model.relation} "
-                              f"(sql/{model.path.parent.name}/{model.path.name}); e.g. {bad[0]}")
+                              f"({_model_file(model)}); e.g. {bad[0]}")
     comment_model(con, model)
     if model.materialized == "view":
         return -1
     return con.execute(f"SELECT count(*) FROM {model.relation}").fetchall()[0][0]
+
+
+def _model_file(model: SqlModel) -> str:
+    try:
+        return f"sql/{model.path.relative_to(SQL_DIR)}"
+    except ValueError:
+        return str(model.path)
 
 
 def comment_model(con, model: SqlModel) -> None:

@@ -746,7 +746,7 @@ def test_frequency_table_table4_style():
     lic = pub.TABLE4_COUNTS["license"]
     s2 = pd.Series([c for c, n in lic.items() for _ in range(n)] + [None])
     tab2 = st.frequency_table(s2, categories=list(lic) + ["Unknown"])
-    assert tab2["category"].tolist() == ["None", "Learner", "Class C", "Class A", "Unknown",
+    assert tab2["category"].tolist() == ["No license", "Learner", "Class C", "Class A", "Unknown",
                                          "Missing"]
     assert tab2["n"].tolist() == [2, 6, 59, 3, 0, 1]
     assert tab2["percent"].sum() == pytest.approx(100.0)

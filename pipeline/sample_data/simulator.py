@@ -58,6 +58,7 @@ from pipeline.physics import (
     tractive_force_n,
     vehicle_resistance_n,
 )
+from pipeline.published import TABLE4_COUNTS
 
 DEFAULT_SEED = 20261213
 MPS_PER_MPH = 0.44704
@@ -102,22 +103,9 @@ SCENARIOS = pd.DataFrame({
 """Table 3 of the study."""
 
 # Table 4 (n = 70). Order of the labels is the order of the table.
-DEMOGRAPHICS: dict[str, dict[str, int]] = {
-    "gender": {"F": 41, "M": 29},
-    "age_group": {"18-25": 23, "26-35": 20, "36-45": 8, "46-55": 10, "56-65": 9},
-    "ethnicity": {"White": 11, "Black": 47, "Asian": 4, "Hispanic": 2, "Other": 6},
-    "education": {"HS or less": 13, "College student": 7, "Associate": 4, "Bachelor": 17,
-                  "Graduate": 26, "Professional": 3},
-    "employment": {"Unemployed": 11, "Part time": 19, "Full time": 40},
-    "license": {"No license": 2, "Learner": 6, "Class C": 59, "Class A": 3},
-    "vehicle_type": {"Sedan": 40, "Midsize SUV": 11, "Large SUV": 5, "Hatchback": 2,
-                     "Small truck": 3, "Crossover large truck": 2, "Large truck": 6,
-                     "Other": 1},
-    "income": {"<20K": 20, "20-30K": 9, "30-50K": 10, "50-75K": 13, "75-100K": 5,
-               ">100K": 13},
-    "adults": {"1": 24, "2": 28, "3": 10, "4+": 8},
-    "children": {"0": 49, "1": 14, "2": 4, ">2": 3},
-}
+DEMOGRAPHICS: dict[str, dict[str, int]] = TABLE4_COUNTS
+"""Table 4 counts (study.md section 5), the single copy in :mod:`pipeline.published`."""
+
 
 CAR = Vehicle(mass_kg=1450.0, drag_coefficient=0.30, frontal_area_m2=2.2, cr0=1.75,
               cr1=0.0328, cr2=4.575, driveline_efficiency=0.92, rotational_mass_factor=0.04,

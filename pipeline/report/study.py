@@ -1,0 +1,854 @@
+"""The study report: reads only the warehouse (read-only) and the job's manifest section.
+
+Every number shown is read from a warehouse table; this module only formats them, draws
+figures from stored rows and box-plot statistics, and chooses words from stored flags.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import matplotlib.pyplot as plt
+import numpy as np
+
+from pipeline import stats as st
+from pipeline.config import DuckDBSettings
+from pipeline.provenance import update_manifest
+from pipeline.report import (
+    SYNTHETIC_BANNER,
+    fmt_num,
+    md_table,
+    provenance_section,
+    save_figure,
+    write_report,
+)
+from pipeline.warehouse import connect
+
+INFO_LABEL = {"none": "no information", "recommended_speed_voice": "recommended-speed voice",
+              "speed_change_voice": "speed-change voice"}
+INFO_COLOR = {"none": "#7f7f7f", "recommended_speed_voice": "#1f77b4",
+              "speed_change_voice": "#d62728"}
+METRIC_LABEL = {"stops": "stops per pass", "min_speed_mph": "minimum speed (mph)",
+                "fuel_ml": "bus fuel per pass (mL)", "mean_speed_mph": "mean speed (mph)",
+                "duration_s": "travel time (s)", "stopped_s": "time stopped (s)",
+                "positive_energy_kwh": "positive tractive energy (kWh)"}
+
+
+def _records(con, sql: str, params=None) -> list[dict]:
+    cur = con.execute(sql, params or [])
+    names = [c[0] for c in cur.description]
+    return [dict(zip(names, row, strict=True)) for row in cur.fetchall()]
+
+
+def _finite(x) -> bool:
+    return x is not None and isinstance(x, int | float) and math.isfinite(x)
+
+
+def fmt_p(p) -> str:
+    """A p-value for a table: '< .001' below .001, else three decimals without the zero."""
+    if not _finite(p):
+        return "—"
+    if p < 0.001:
+        return "< .001"
+    text = f"{p:.3f}"
+    return text[1:] if text.startswith("0") else text
+
+
+def _f(d: int):
+    return lambda v: fmt_num(v, d, "f")
+
+
+def _apa_p(p) -> str:
+    return st.format_p_apa(p) if _finite(p) and 0 <= p <= 1 else "p not computable"
+
+
+def _apa_t(t, df, p) -> str:
+    if _finite(t) and _finite(df) and df > 0 and _finite(p):
+        return st.apa_t(t, df, p)
+    return "t not computable"
+
+
+def _apa_f(f, df1, df2, p) -> str:
+    if all(_finite(x) for x in (f, df1, df2, p)) and df1 > 0 and df2 > 0:
+        return st.apa_f(f, df1, df2, p)
+    return "F not computable"
+
+
+def _df(v) -> str:
+    """Degrees of freedom: whole numbers as such, Welch df with two decimals."""
+    if not _finite(v):
+        return "—"
+    return str(int(round(v))) if abs(v - round(v)) < 1e-9 else f"{v:.2f}"
+
+
+def _m(x, d: int = 2) -> str:
+    return fmt_num(x, d, "f")
+
+
+def _analyses(section: dict) -> list[dict]:
+    return section.get("parameters", {}).get("analyses", [])
+
+
+def _title(a: dict) -> str:
+    return a.get("title") or a["name"]
+
+
+def _scenario_info(con) -> dict[int, dict]:
+    return {r["scenario"]: r for r in _records(con, "SELECT * FROM scenario ORDER BY 1")}
+
+
+# ---------------------------------------------------------------------------- figures --
+
+def _jitter(n: int, seed: int) -> np.ndarray:
+    return np.random.default_rng(seed).uniform(-0.18, 0.18, n)
+
+
+def _boxes(ax, stats_rows: list[dict], positions, colors) -> None:
+    boxes = [{"med": r["median"], "q1": r["q1"], "q3": r["q3"], "whislo": r["whisker_low"],
+              "whishi": r["whisker_high"], "mean": r["mean"], "fliers": []}
+             for r in stats_rows]
+    art = ax.bxp(boxes, positions=positions, widths=0.5, showmeans=True, showfliers=False,
+                 patch_artist=True, meanprops={"marker": "D", "markerfacecolor": "white",
+                                               "markeredgecolor": "k", "markersize": 5})
+    for patch, color in zip(art["boxes"], colors, strict=True):
+        patch.set_facecolor(color)
+        patch.set_alpha(0.35)
+
+
+def _follow_points(con, a: dict, level) -> np.ndarray:
+    where = [f"{a['factor']} = ?"]
+    params = [int(level)]
+    if a.get("scenarios"):
+        where.append("scenario IN (" + ", ".join(str(int(s)) for s in a["scenarios"]) + ")")
+    rows = con.execute("SELECT follow_pct FROM follow_pct WHERE " + " AND ".join(where)
+                       + " ORDER BY participant_id, scenario, intersection", params).fetchall()
+    return np.array([r[0] for r in rows], dtype=float)
+
+
+def figure_follow_by_guidance(con, section, info, fig_dir: Path) -> Path | None:
+    tests = [a for a in _analyses(section) if a["kind"] == "ttest"]
+    if not tests:
+        return None
+    fig, axes = plt.subplots(1, len(tests), figsize=(4.8 * len(tests), 4.2), squeeze=False)
+    for ax, a in zip(axes[0], tests, strict=True):
+        dist = _records(con, "SELECT * FROM figure_distribution WHERE figure = "
+                             "'follow_by_guidance' AND panel = ? ORDER BY grp", [a["name"]])
+        order = [str(g) for g in a["groups"]]
+        dist = sorted(dist, key=lambda r: order.index(r["grp"]))
+        colors = [INFO_COLOR.get(info.get(int(r["grp"]), {}).get("information"), "C0")
+                  if a["factor"] == "scenario" else "C0" for r in dist]
+        _boxes(ax, dist, range(len(dist)), colors)
+        for i, r in enumerate(dist):
+            y = _follow_points(con, a, r["grp"])
+            ax.scatter(i + _jitter(y.size, 11 + i), y, s=6, alpha=0.45, color=colors[i],
+                       edgecolor="none")
+        labels = []
+        for r in dist:
+            if a["factor"] == "scenario":
+                inf = info.get(int(r["grp"]), {}).get("information", "")
+                labels.append(f"scenario {r['grp']}\n{INFO_LABEL.get(inf, inf)}\n(n = {r['n']})")
+            else:
+                labels.append(f"{a['factor']} {r['grp']}\n(n = {r['n']})")
+        ax.set_xticks(range(len(dist)), labels)
+        ax.set_ylabel("follow percentage (proportion of eligible time)")
+        ax.set_ylim(-0.03, 1.03)
+        ax.set_title(_title(a), fontsize=8)
+    fig.tight_layout()
+    return save_figure(fig, fig_dir / "study_follow_by_guidance.png")
+
+
+def figure_follow_by_intersection(con, section, fig_dir: Path) -> Path | None:
+    anovas = [a for a in _analyses(section) if a["kind"] == "anova"]
+    if not anovas:
+        return None
+    fig, axes = plt.subplots(1, len(anovas), figsize=(4.8 * len(anovas), 4.2), squeeze=False,
+                             sharey=True)
+    for k, (ax, a) in enumerate(zip(axes[0], anovas, strict=True)):
+        dist = _records(con, "SELECT * FROM figure_distribution WHERE figure = "
+                             "'follow_by_intersection' AND panel = ? ORDER BY grp", [a["name"]])
+        colors = [f"C{k}"] * len(dist)
+        _boxes(ax, dist, range(len(dist)), colors)
+        for i, r in enumerate(dist):
+            y = _follow_points(con, a, r["grp"])
+            ax.scatter(i + _jitter(y.size, 31 + i), y, s=5, alpha=0.35, color=f"C{k}",
+                       edgecolor="none")
+        ax.set_xticks(range(len(dist)), [f"{a['factor']} {r['grp']}\n(n = {r['n']})"
+                                         for r in dist])
+        ax.set_ylim(-0.03, 1.03)
+        ax.set_title(_title(a), fontsize=8)
+    axes[0][0].set_ylabel("follow percentage (proportion of eligible time)")
+    fig.tight_layout()
+    return save_figure(fig, fig_dir / "study_follow_by_intersection.png")
+
+
+def figure_spaghetti(con, section, fig_dir: Path) -> Path | None:
+    anovas = [a for a in _analyses(section) if a["kind"] == "anova"]
+    if not anovas:
+        return None
+    fig, axes = plt.subplots(1, len(anovas), figsize=(4.8 * len(anovas), 4.2), squeeze=False,
+                             sharey=True)
+    for k, (ax, a) in enumerate(zip(axes[0], anovas, strict=True)):
+        rows = _records(con, "SELECT participant_id, grp, follow_pct_mean FROM "
+                             "follow_participant_mean WHERE analysis = ? "
+                             "ORDER BY participant_id, grp", [a["name"]])
+        by_pid: dict[str, list] = {}
+        for r in rows:
+            by_pid.setdefault(r["participant_id"], []).append(r)
+        for series in by_pid.values():
+            ax.plot([int(r["grp"]) for r in series], [r["follow_pct_mean"] for r in series],
+                    color="grey", lw=0.6, alpha=0.45, marker="o", ms=2)
+        groups = _records(con, "SELECT grp, mean, se FROM anova_group WHERE analysis = ? "
+                               "ORDER BY grp", [a["name"]])
+        ax.errorbar([int(g["grp"]) for g in groups], [g["mean"] for g in groups],
+                    yerr=[g["se"] for g in groups], color=f"C{k}", lw=2.2, marker="s",
+                    capsize=4, label="mean ± SE (all cells)")
+        ax.set_xticks([int(g["grp"]) for g in groups])
+        ax.set_xlabel(a["factor"])
+        ax.set_ylim(-0.03, 1.03)
+        ax.set_title(f"{_title(a)}\n(one line per participant: mean over its cells)",
+                     fontsize=8)
+        ax.legend(fontsize=7, loc="lower right")
+    axes[0][0].set_ylabel("follow percentage")
+    fig.tight_layout()
+    return save_figure(fig, fig_dir / "study_participant_change.png")
+
+
+def figure_speed_profile(con, info, fig_dir: Path) -> Path | None:
+    scenarios = sorted(info)
+    if not scenarios:
+        return None
+    ncol = 3
+    nrow = math.ceil(len(scenarios) / ncol)
+    fig, axes = plt.subplots(nrow, ncol, figsize=(12, 3.0 * nrow), squeeze=False, sharex=True,
+                             sharey=True)
+    for ax, s in zip(axes.flat, scenarios, strict=False):
+        d = con.execute("SELECT distance_bin_m, mean_speed_mph, sd_speed_mph, "
+                        "mean_recommended_speed_mph FROM speed_profile WHERE scenario = ? "
+                        "ORDER BY distance_bin_m", [s]).df()
+        inf = info[s]["information"]
+        color = INFO_COLOR.get(inf, "C0")
+        if len(d):
+            ax.plot(d.distance_bin_m, d.mean_speed_mph, color=color, lw=1.5, label="mean speed")
+            sd = d.sd_speed_mph.fillna(0.0)
+            ax.fill_between(d.distance_bin_m, d.mean_speed_mph - sd, d.mean_speed_mph + sd,
+                            color=color, alpha=0.15, lw=0, label="± 1 SD over passes")
+            if d.mean_recommended_speed_mph.notna().any():
+                ax.plot(d.distance_bin_m, d.mean_recommended_speed_mph, "--", color="k",
+                        lw=1.0, label="mean recommended speed")
+        ax.axvline(0, color="k", lw=0.8)
+        ax.set_title(f"scenario {s}: {INFO_LABEL.get(inf, inf)}, {info[s]['road']}, "
+                     f"traffic {info[s]['traffic']}", fontsize=8)
+        ax.legend(fontsize=6, loc="lower left")
+    for ax in axes.flat[len(scenarios):]:
+        ax.set_visible(False)
+    for ax in axes[-1]:
+        ax.set_xlabel("distance to the stop bar (m; + before, − after)")
+    axes[0][0].invert_xaxis()  # shared x: driving direction left to right
+    for row in axes:
+        row[0].set_ylabel("speed (mph)")
+    fig.tight_layout()
+    return save_figure(fig, fig_dir / "study_speed_profile.png")
+
+
+def figure_pass_metrics(con, section, fig_dir: Path) -> Path | None:
+    effects = [a for a in _analyses(section) if a["kind"] == "guidance_effect"]
+    if not effects:
+        return None
+    metrics = effects[0]["metrics"]
+    order = ["none", "recommended_speed_voice", "speed_change_voice"]
+    fig, axes = plt.subplots(1, len(metrics), figsize=(4.3 * len(metrics), 4.0), squeeze=False)
+    for k, (ax, metric) in enumerate(zip(axes[0], metrics, strict=True)):
+        dist = _records(con, "SELECT * FROM figure_distribution WHERE figure = 'pass_metrics' "
+                             "AND panel = ?", [metric])
+        dist = sorted(dist, key=lambda r: order.index(r["grp"]) if r["grp"] in order else 9)
+        colors = [INFO_COLOR.get(r["grp"], "C0") for r in dist]
+        _boxes(ax, dist, range(len(dist)), colors)
+        for i, r in enumerate(dist):
+            y = np.array([v[0] for v in con.execute(
+                f"SELECT {metric} FROM pass_energy WHERE complete AND information = ? "
+                "ORDER BY participant_id, scenario, intersection", [r["grp"]]).fetchall()],
+                dtype=float)
+            ax.scatter(i + _jitter(y.size, 51 + 7 * k + i), y, s=4, alpha=0.25,
+                       color=colors[i], edgecolor="none")
+        ax.set_xticks(range(len(dist)), [f"{INFO_LABEL.get(r['grp'], r['grp'])}\n(n = {r['n']})"
+                                         for r in dist], fontsize=7)
+        ax.set_ylabel(METRIC_LABEL.get(metric, metric))
+    fig.suptitle("Per intersection pass (complete passes), by information type", fontsize=9)
+    fig.tight_layout()
+    return save_figure(fig, fig_dir / "study_pass_metrics.png")
+
+
+# --------------------------------------------------------------------------- sections --
+
+def _summary(con) -> dict[str, int]:
+    return {r["item"]: r["value"] for r in _records(con, "SELECT item, value FROM study_summary")}
+
+
+def _params(con) -> dict[str, object]:
+    return {r["name"]: json.loads(r["value"]) for r in _records(
+        con, "SELECT name, value FROM study_parameter")}
+
+
+def section_data(con, summary: dict) -> list[str]:
+    out = ["## Data", ""]
+    missing = [r["participant_id"] for r in _records(
+        con, "SELECT participant_id FROM participant WHERE NOT has_logs ORDER BY 1")]
+    out += [f"- Participants in the pre-survey: {summary['participants_surveyed']}; with "
+            f"simulator logs: {summary['participants_with_logs']}; surveyed but without logs: "
+            f"{summary['participants_without_logs']}"
+            + (f" ({', '.join(missing)})" if missing else "") + ". A participant without logs "
+            "is normal (counted in Table 4, absent from the follow analyses).",
+            f"- Post-survey respondents: {summary['post_survey_respondents']}.",
+            f"- Simulator files: {summary['simulator_files']}; data lines "
+            f"{summary['simulator_raw_lines']:,} = clean samples {summary['clean_samples']:,} + "
+            f"quarantined {summary['rejected_lines']:,} (checked per file).",
+            f"- Runs (participant × scenario): {summary['runs']}; intersection passes with "
+            f"samples in the Eco-Speed-Control area: {summary['passes']} (incomplete: "
+            f"{summary['incomplete_passes']}).",
+            f"- Voice-scenario cells (participant × scenario × intersection) with samples in "
+            f"the area: {summary['voice_cells_in_zone']}; with a follow percentage: "
+            f"{summary['follow_cells']}; without any eligible sample (no follow percentage, "
+            f"not zero): {summary['voice_cells_without_eligible']}.", ""]
+    files = _records(con, "SELECT * FROM study_file_counts WHERE kind <> 'simulator' OR "
+                          "rejected_rows > 0 ORDER BY kind <> 'scenarios', kind <> 'pre_survey',"
+                          " kind <> 'post_survey', source_file")
+    out += ["Input files (all non-simulator files, and simulator files with quarantined lines; "
+            f"the other {summary['simulator_files_all_clean']} simulator files are entirely "
+            "clean — every file's counts are in `study_file_counts`):", ""]
+    out += [md_table(files, [("source_file", "file"), ("kind", "kind"), ("raw_rows", "raw"),
+                             ("clean_rows", "clean"), ("rejected_rows", "rejected / skipped")],
+                     {"source_file": str, "kind": str}), ""]
+    reasons = _records(con, "SELECT substr(item, 11) AS reason, value FROM study_summary "
+                            "WHERE item LIKE 'rejected: %' ORDER BY item")
+    if reasons:
+        out += ["Quarantined simulator lines by reason (table `sim_log_rejects`):", "",
+                md_table(reasons, [("reason", "reason"), ("value", "lines")],
+                         {"reason": str}), ""]
+    out += ["Whole-file problems stop the run instead (unknown scenario, intersection out of "
+            "range, unknown signal colour or advice word, participant not in the pre-survey, "
+            "time running backwards within a run, a run split over two files).", ""]
+    return out
+
+
+def section_definition(params: dict) -> list[str]:
+    p = params
+    return [
+        "## Follow percentage: definition used", "",
+        "The paper does not define it operationally; this is the project's definition "
+        "(every threshold is a parameter of `config/study.toml`; values used here):", "",
+        f"- **Eco-Speed-Control area**: −{p['zone_downstream_m']:g} m ≤ distance to the stop "
+        f"bar ≤ {p['zone_upstream_m']:g} m.",
+        "- **Weight**: each sample counts for dt = the time to the next sample of the same run "
+        "(participant × scenario); the last sample of a run gets the run's median dt. "
+        "follow % = Σ dt (following) / Σ dt (eligible), per participant × scenario × "
+        "intersection.",
+        "- **Recommended-speed scenarios**: eligible where a recommended speed is present; "
+        f"follows when |speed − recommended| ≤ {p['recommended_speed_tolerance_mph']:g} mph.",
+        "- **Speed-change scenario**: eligible where advice is present and the run has a "
+        f"sample at least {p['speed_change_window_s']:g} s earlier; dv = speed now − speed "
+        f"{p['speed_change_window_s']:g} s earlier (linear interpolation in time); follows "
+        f"when *increase* and dv ≥ +{p['speed_change_threshold_mph']:g} mph, *decrease* and "
+        f"dv ≤ −{p['speed_change_threshold_mph']:g} mph, *no change* and |dv| < "
+        f"{p['speed_change_threshold_mph']:g} mph.",
+        "- Cells with no eligible sample get no follow percentage (not zero). Values are "
+        "proportions 0–1, as in the paper's tables.",
+        f"- Conclusions use α = {p['alpha']:g}; intervals are {p['confidence'] * 100:g} %.", ""]
+
+
+def section_descriptives(con) -> list[str]:
+    rows = _records(con, "SELECT * FROM descriptives ORDER BY scenario, intersection NULLS LAST")
+    for r in rows:
+        r["intersection"] = "all" if r["intersection"] is None else str(r["intersection"])
+        r["information"] = INFO_LABEL.get(r["information"], r["information"])
+    return ["### Follow percentage per scenario and intersection (table `descriptives`)", "",
+            md_table(rows, [("scenario", "scenario"), ("information", "information"),
+                            ("intersection", "intersection"), ("n", "N"), ("mean", "mean"),
+                            ("sd", "SD"), ("se", "SE"), ("median", "median"), ("q1", "Q1"),
+                            ("q3", "Q3")],
+                     {"information": str, "intersection": str, "mean": _f(4), "sd": _f(4),
+                      "se": _f(4), "median": _f(4), "q1": _f(4), "q3": _f(4)}), ""]
+
+
+def section_frequencies(con, section) -> list[str]:
+    out = []
+    for a in [a for a in _analyses(section) if a["kind"] == "frequencies"]:
+        rows = _records(con, "SELECT * FROM survey_frequency WHERE analysis = ? "
+                             "ORDER BY variable, sort_order", [a["name"]])
+        pub = a.get("published")
+        out += [f"## {pub + ' — ' if pub else ''}{_title(a)}", ""]
+        if not rows:
+            out += ["No answers (no survey file or no variables).", ""]
+            continue
+        last = None
+        for r in rows:
+            r["var_label"] = r["variable"] if r["variable"] != last else ""
+            last = r["variable"]
+        cols = [("var_label", "variable"), ("category", "category"), ("n", "n"),
+                ("percent", "%")]
+        if pub:
+            cols += [("published_n", "published n"), ("published_percent", "published %"),
+                     ("difference_n", "n − published")]
+            out += ["Frequencies over everyone in the pre-survey, beside the paper's counts "
+                    "(published percentages are of the paper's n). A category spelled "
+                    "differently from the paper's has no published count.", ""]
+        out += [md_table(rows, cols, {"var_label": str, "category": str, "percent": _f(1),
+                                      "published_percent": _f(1)}), ""]
+    return out
+
+
+def _paper_rows(con, table: str) -> list[dict]:
+    return _records(con, "SELECT * FROM paper_comparison WHERE table_name = ? "
+                         "ORDER BY sort_order", [table])
+
+
+def _paper_layout(rows: list[dict], stats_order: list[str], item_label=str) -> str:
+    """Rows 'this data' / 'published' / 'difference' per item, a column per statistic."""
+    items: dict[str, dict] = {}
+    for r in rows:
+        items.setdefault(r["item"], {})[r["statistic"]] = r
+    stats_order = [s for s in stats_order if any(s in v for v in items.values())]
+    out = []
+    for item, cells in items.items():
+        for source, key in (("this data", "ours"), ("published", "published"),
+                            ("difference", "difference")):
+            if key != "ours" and all(cells.get(s, {}).get("published") is None
+                                     for s in stats_order):
+                continue
+            row = {"item": item_label(item) if key == "ours" else "", "source": source}
+            for stat in stats_order:
+                value = cells.get(stat, {}).get(key)
+                row[stat] = (value, key == "difference")
+            out.append(row)
+
+    def cell(fmt):
+        def show(pair):
+            value, is_difference = pair
+            return _f(5)(value) if is_difference and fmt is fmt_p else fmt(value)
+        return show
+    fmts = {"item": str, "source": str}
+    for stat in stats_order:
+        if stat.startswith("p") or stat == "Levene p":
+            fmts[stat] = cell(fmt_p)
+        elif stat in ("N", "df between", "df within"):
+            fmts[stat] = cell(lambda v: fmt_num(v, 0, "f"))
+        elif stat == "df":
+            fmts[stat] = cell(_df)
+        else:
+            fmts[stat] = cell(_f(5))
+    return md_table(out, [("item", ""), ("source", ""), *[(s, s) for s in stats_order]], fmts)
+
+
+def _checks_text(con, analysis: str, alpha: float) -> str:
+    checks = {r["check_name"]: r for r in _records(
+        con, "SELECT * FROM assumption_check WHERE analysis = ?", [analysis])}
+    parts = []
+    lev = checks.get("levene")
+    if lev:
+        parts.append(f"Levene's test (mean-centred): {_apa_f(lev['statistic'], lev['df1'], lev['df2'], lev['p'])}"
+                     + (" — equal variances hold." if lev["holds"] else
+                        f" — **variances differ** (p < {alpha:g}): read the Welch / "
+                        "Games-Howell results."))
+    sw = checks.get("shapiro_residuals")
+    if sw:
+        parts.append(f"Shapiro-Wilk on the residuals: W = {_m(sw['statistic'], 3)}, "
+                     f"{_apa_p(sw['p'])}, n = {sw['n']}"
+                     + (" — normality holds." if sw["holds"] else
+                        " — **normality fails**; with groups this large the t and F tests are "
+                        "robust to it (central limit theorem), and the mixed model and paired "
+                        "tests below are a check, but bounded proportions (many cells at 0 or "
+                        "1) mean p-values are approximate."))
+    return " ".join(parts)
+
+
+def section_ttests(con, section, info, alpha: float) -> list[str]:
+    out = []
+    for a in [a for a in _analyses(section) if a["kind"] == "ttest"]:
+        t = _records(con, "SELECT * FROM ttest_result WHERE analysis = ?", [a["name"]])
+        if not t:
+            continue
+        t = t[0]
+        pub = a.get("published")
+        out += [f"## {pub + ' — ' if pub else ''}{_title(a)}", ""]
+
+        def lab(level, factor=a["factor"]):
+            if factor == "scenario":
+                inf = info.get(int(level), {}).get("information", "")
+                return f"scenario {level} ({INFO_LABEL.get(inf, inf)})"
+            return f"{factor} {level}"
+        if pub:
+            rows = _paper_rows(con, pub)
+            out += ["Group statistics (this data beside the paper):", "",
+                    _paper_layout([r for r in rows if r["statistic"] in ("N", "Mean", "SD", "SE")],
+                                  ["N", "Mean", "SD", "SE"]), "",
+                    "Independent samples test:", "",
+                    _paper_layout([r for r in rows if r["statistic"] not in
+                                   ("N", "Mean", "SD", "SE")],
+                                  ["Levene F", "Levene p", "t", "df", "p (2-tailed)",
+                                   "Mean difference", "SE difference", "CI lower",
+                                   "CI upper"]), ""]
+        else:
+            out += [md_table([t], [("n_a", "N a"), ("mean_a", "mean a"), ("sd_a", "SD a"),
+                                   ("n_b", "N b"), ("mean_b", "mean b"), ("sd_b", "SD b"),
+                                   ("t_pooled", "t"), ("df_pooled", "df"),
+                                   ("p_pooled", "p"), ("t_welch", "t Welch"),
+                                   ("df_welch", "df Welch"), ("p_welch", "p Welch")],
+                            {"p_pooled": fmt_p, "p_welch": fmt_p}), ""]
+        welch = t["variances_differ"]
+        tt, df, p = ((t["t_welch"], t["df_welch"], t["p_welch"]) if welch
+                     else (t["t_pooled"], t["df_pooled"], t["p_pooled"]))
+        lo, hi = ((t["ci_low_welch"], t["ci_high_welch"]) if welch else (t["ci_low"], t["ci_high"]))
+        direction = ("lower" if t["mean_diff"] < 0 else "higher") if _finite(t["mean_diff"]) else ""
+        sig = _finite(p) and p < alpha
+        out += [f"Follow percentages with {lab(t['group_a'])} (M = {_m(t['mean_a'])}, "
+                f"SD = {_m(t['sd_a'])}, n = {t['n_a']}) were {direction} than with "
+                f"{lab(t['group_b'])} (M = {_m(t['mean_b'])}, SD = {_m(t['sd_b'])}, "
+                f"n = {t['n_b']}); the difference of {_m(t['mean_diff'], 3)} "
+                f"({t['confidence'] * 100:g} % CI [{_m(lo, 3)}, {_m(hi, 3)}]) is "
+                f"{'statistically significant' if sig else 'not statistically significant'}, "
+                f"{_apa_t(tt, df, p)} ({'Welch, equal variances not assumed' if welch else 'equal variances assumed'}); "
+                f"Cohen's d = {_m(t['cohens_d'])}, Hedges' g = {_m(t['hedges_g'])}.", "",
+                "Assumptions: " + _checks_text(con, a["name"], alpha), ""]
+    return out
+
+
+def section_anovas(con, section, alpha: float) -> list[str]:
+    out = []
+    for a in [a for a in _analyses(section) if a["kind"] == "anova"]:
+        res = _records(con, "SELECT * FROM anova_result WHERE analysis = ?", [a["name"]])
+        if not res:
+            continue
+        r = res[0]
+        pub, post = a.get("published"), a.get("published_posthoc")
+        heading = " and ".join(x for x in (pub, post) if x)
+        out += [f"## {heading + ' — ' if heading else ''}{_title(a)}", ""]
+        out += [f"Scenarios pooled: {r['scenarios'] or 'all'}; one follow percentage per "
+                f"participant × scenario × {a['factor']}.", ""]
+        groups = _records(con, "SELECT * FROM anova_group WHERE analysis = ? ORDER BY grp",
+                          [a["name"]])
+        if pub:
+            rows = _paper_rows(con, pub)
+            out += ["Descriptives (this data beside the paper):", "",
+                    _paper_layout([x for x in rows if x["item"] != "between groups"],
+                                  ["N", "Mean", "SD", "SE"]), ""]
+        else:
+            out += [md_table(groups, [("grp", a["factor"]), ("n", "N"), ("mean", "mean"),
+                                      ("sd", "SD"), ("se", "SE")],
+                             {"grp": str, "mean": _f(4), "sd": _f(4), "se": _f(4)}), ""]
+        anova_rows = [
+            {"source": "between groups", "ss": r["ss_between"], "df": r["df_between"],
+             "ms": r["ms_between"], "f": r["f"], "p": r["p"]},
+            {"source": "within groups", "ss": r["ss_within"], "df": r["df_within"],
+             "ms": r["ms_within"]},
+            {"source": "Welch (robust)", "df": r["welch_df2"], "f": r["welch_f"],
+             "p": r["welch_p"]}]
+        out += ["ANOVA:", "", md_table(anova_rows, [("source", ""), ("ss", "sum of squares"),
+                                                    ("df", "df"), ("ms", "mean square"),
+                                                    ("f", "F"), ("p", "p")],
+                                       {"source": str, "ss": _f(4), "ms": _f(5), "f": _f(3),
+                                        "p": fmt_p, "df": _df}), "",
+                f"η² = {_m(r['eta2'], 4)}, ω² = {_m(r['omega2'], 4)}. (Welch row: df1 = "
+                f"{fmt_num(r['welch_df1'], 0, 'f')}, df2 shown.)", ""]
+        if pub:
+            out += ["Omnibus test beside the paper:", "",
+                    _paper_layout([x for x in _paper_rows(con, pub)
+                                   if x["item"] == "between groups"],
+                                  ["F", "df between", "df within", "p", "eta squared",
+                                   "omega squared"]), ""]
+        if post:
+            out += [f"{post} — Tukey HSD (SPSS convention, mean difference = I − J):", "",
+                    _paper_layout(_paper_rows(con, post), ["Mean difference", "SE", "p"],
+                                  lambda item: item.replace(" - ", " − ")), ""]
+        tukey = _records(con, "SELECT * FROM tukey_result WHERE analysis = ? "
+                              "ORDER BY group_i, group_j", [a["name"]])
+        gh = _records(con, "SELECT * FROM games_howell_result WHERE analysis = ? "
+                           "ORDER BY group_i, group_j", [a["name"]])
+        pair_cols = [("group_i", "I"), ("group_j", "J"), ("mean_diff", "mean diff (I − J)"),
+                     ("se", "SE"), ("df", "df"), ("p_adj", "p"), ("ci_low", "CI lower"),
+                     ("ci_high", "CI upper")]
+        pair_fmt = {"group_i": str, "group_j": str, "mean_diff": _f(5), "se": _f(5),
+                    "df": _df, "p_adj": fmt_p, "ci_low": _f(5), "ci_high": _f(5)}
+        out += ["Tukey HSD with simultaneous confidence intervals:", "",
+                md_table(tukey, pair_cols, pair_fmt), ""]
+        if gh:
+            out += [("Games-Howell (variances differ, so these are the comparisons to read):"
+                     if r["variances_differ"] else
+                     "Games-Howell (for reference; variances do not differ):"), "",
+                    md_table(gh, pair_cols, pair_fmt), ""]
+        welch = r["variances_differ"]
+        ff, d1, d2, p = ((r["welch_f"], r["welch_df1"], r["welch_df2"], r["welch_p"]) if welch
+                         else (r["f"], r["df_between"], r["df_within"], r["p"]))
+        sig = _finite(p) and p < alpha
+        means = ", ".join(f"{a['factor']} {g['grp']}: M = {_m(g['mean'])}, SD = {_m(g['sd'])}"
+                          for g in groups)
+        posts = gh if welch else tukey
+        sig_pairs = [f"{x['group_i']} vs {x['group_j']} ({_apa_p(x['p_adj'])})" for x in posts
+                     if _finite(x["p_adj"]) and x["p_adj"] < alpha]
+        out += [f"A one-way {'Welch ' if welch else ''}ANOVA "
+                f"{'found' if sig else 'did not find'} a statistically significant effect of "
+                f"{a['factor']} on the follow percentage, {_apa_f(ff, d1, d2, p)}, "
+                f"η² = {_m(r['eta2'], 3)} ({means}). "
+                + (f"{'Games-Howell' if welch else 'Tukey HSD'} comparisons: "
+                   + ("; ".join(sig_pairs) + " differ" if sig_pairs else "no pair differs")
+                   + f" at α = {alpha:g}." if posts else ""), "",
+                "Assumptions: " + _checks_text(con, a["name"], alpha), ""]
+    return out
+
+
+def section_within(con, alpha: float, section) -> list[str]:
+    titles = {a["name"]: _title(a) for a in _analyses(section)}
+    mixed = _records(con, "SELECT * FROM mixed_model_result ORDER BY analysis")
+    if not mixed:
+        return []
+    out = ["## Within-subject re-analysis", "",
+           "Each participant contributes several follow percentages (three intersections, "
+           "several scenarios), so the independent-groups tests of the paper treat correlated "
+           "observations as independent. Re-analysis: a linear mixed model with a random "
+           "intercept per participant for each comparison, paired t-tests where observations "
+           "pair (scenario 5 vs 9 per participant × intersection; intersections within "
+           "participant, averaging a participant's scenarios), and Holm's adjustment over the "
+           "whole within-subject family (every paired test and mixed-model Wald test).", ""]
+    out += [md_table(mixed, [("analysis", "analysis"), ("n_obs", "obs"),
+                             ("n_groups", "participants"),
+                             ("random_intercept_variance", "participant variance"),
+                             ("residual_variance", "residual variance"), ("icc", "ICC"),
+                             ("wald_chi2", "Wald χ²"), ("wald_df", "df"), ("wald_p", "p"),
+                             ("wald_p_holm", "Holm p"), ("converged", "converged")],
+                     {"analysis": str, "random_intercept_variance": _f(5),
+                      "residual_variance": _f(5), "icc": _f(3), "wald_chi2": _f(2),
+                      "wald_p": fmt_p, "wald_p_holm": fmt_p}), ""]
+    warn = [m for m in mixed if m["warnings"] or not m["converged"]]
+    for m in warn:
+        notes = (m["warnings"] or "").split("; ")
+        own = sorted({n.split(": ", 1)[1] for n in notes if n.startswith(f"{m['method']}: ")})
+        failed = sorted({n.split(": ", 1)[0] for n in notes if ": " in n
+                         and not n.startswith(f"{m['method']}: ")})
+        out += [f"- `{m['analysis']}`: fit by the {m['method']} optimizer"
+                + (" (converged)" if m["converged"] else " — **did not converge cleanly**")
+                + (f"; earlier optimizers that failed: {', '.join(failed)}" if failed else "")
+                + (f"; its warnings: {' '.join(own)}" if own else "")
+                + " (all messages in `mixed_model_result.warnings`)."]
+    if warn:
+        out += ["", "A variance component on the boundary (\"MLE may be on the boundary\") means "
+                "the participant variance is small next to the residual variance; the fixed "
+                "effects are still estimated.", ""]
+    effects = _records(con, "SELECT * FROM mixed_model_effect ORDER BY analysis, term")
+    out += ["Fixed effects (treatment coding against the first level):", "",
+            md_table(effects, [("analysis", "analysis"), ("term", "term"),
+                               ("estimate", "estimate"), ("std_error", "SE"), ("z", "z"),
+                               ("p", "p"), ("ci_low", "CI lower"), ("ci_high", "CI upper")],
+                     {"analysis": str, "term": str, "estimate": _f(4), "std_error": _f(4),
+                      "z": _f(2), "p": fmt_p, "ci_low": _f(4), "ci_high": _f(4)}), ""]
+    paired = _records(con, "SELECT * FROM paired_test_result ORDER BY analysis, group_a, group_b")
+    out += ["Paired t-tests (mean difference = a − b):", "",
+            md_table(paired, [("analysis", "analysis"), ("group_a", "a"), ("group_b", "b"),
+                              ("pair_on", "paired on"), ("n_pairs", "pairs"),
+                              ("n_unpaired", "unpaired"), ("mean_diff", "mean diff"),
+                              ("sd_diff", "SD diff"), ("t", "t"), ("df", "df"), ("p", "p"),
+                              ("p_holm", "Holm p"), ("cohens_dz", "d_z")],
+                     {"analysis": str, "group_a": str, "group_b": str, "pair_on": str,
+                      "mean_diff": _f(4), "sd_diff": _f(4), "t": _f(2), "p": fmt_p,
+                      "p_holm": fmt_p, "cohens_dz": _f(2)}), ""]
+    comp = _records(con, "SELECT * FROM within_subject_comparison ORDER BY analysis, "
+                         "comparison = 'omnibus' DESC, comparison")
+
+    def sig(flag) -> str:
+        return "—" if flag is None else ("significant" if flag else "not significant")
+    table = [{**c, "b": sig(c["between_significant"]), "pw": sig(c["paired_significant"]),
+              "mx": sig(c["mixed_significant"])} for c in comp]
+    out += [f"Conclusions at α = {alpha:g}:", "",
+            md_table(table, [("analysis", "analysis"), ("comparison", "comparison"),
+                             ("between_method", "between-subjects test"), ("between_p", "p"),
+                             ("b", "conclusion"), ("paired_p_holm", "paired Holm p"),
+                             ("pw", "paired"), ("mixed_p_holm", "mixed Holm p"),
+                             ("mx", "mixed model"), ("agree", "agree")],
+                     {"analysis": str, "comparison": str, "between_method": str,
+                      "between_p": fmt_p, "b": str, "paired_p_holm": fmt_p, "pw": str,
+                      "mixed_p_holm": fmt_p, "mx": str}), ""]
+    words = []
+    for c in comp:
+        name = titles.get(c["analysis"], c["analysis"])
+        what = "the omnibus test" if c["comparison"] == "omnibus" else c["comparison"]
+        within = [x for x in (c["paired_significant"], c["mixed_significant"]) if x is not None]
+        if c["agree"]:
+            verdict = ("a difference" if c["between_significant"] else "no difference")
+            words.append(f"*{name}*, {what}: the conclusion holds — both the "
+                         f"between-subjects test ({_apa_p(c['between_p'])}) and the "
+                         f"within-subject analysis find {verdict}.")
+        else:
+            b = "a difference" if c["between_significant"] else "no difference"
+            w = ("a difference" if any(within) else "no difference") if within else "—"
+            extra = "" if c["same_direction"] is not False else " (and the direction flips)"
+            words.append(f"*{name}*, {what}: **the conclusion changes** — the "
+                         f"between-subjects test finds {b} ({_apa_p(c['between_p'])}), the "
+                         f"within-subject analysis finds {w}{extra}.")
+    out += ["In plain words: " + " ".join(words), ""]
+    return out
+
+
+def section_guidance(con, section, alpha: float, figure: str | None) -> list[str]:
+    effects = [a for a in _analyses(section) if a["kind"] == "guidance_effect"]
+    if not effects:
+        return []
+    em = _records(con, "SELECT * FROM energy_model")[0]
+    out = ["## Guidance effect: stops, minimum speed and bus energy per intersection pass", "",
+           "Per pass through the Eco-Speed-Control area of an intersection: stops (runs of "
+           "samples below the stop speed), minimum speed, and the fuel a diesel bus would burn "
+           "on the driven speed trace — power from equations (3) and (9) with the scenario "
+           "grade (acceleration as logged), fuel from the convex VT-CPFM model, integrated "
+           "over dt. Each voice scenario is compared with the no-information scenario of the "
+           "same road and traffic, paired per participant × intersection (complete passes "
+           "only; mean difference = voice − none; Holm over all rows).", "",
+           f"Energy model used: **{em['fuel_source']}**: a0 = {fmt_num(em['a0'], 4, 'e')} L/s, "
+           f"a1 = {fmt_num(em['a1'], 4, 'e')} L/(s·kW), a2 = {fmt_num(em['a2'], 3, 'e')} "
+           f"L/(s·kW²). Vehicle: **{em['vehicle_source']}**: mass {fmt_num(em['mass_kg'], 6, 'g')} kg, "
+           f"C_d {fmt_num(em['drag_coefficient'], 4, 'g')}, A_f {fmt_num(em['frontal_area_m2'], 4, 'g')} m², "
+           f"c_r0 {fmt_num(em['cr0'], 4, 'g')}, c_r1 {fmt_num(em['cr1'], 4, 'g')}, "
+           f"c_r2 {fmt_num(em['cr2'], 4, 'g')}, η_d {fmt_num(em['driveline_efficiency'], 4, 'g')}, "
+           f"λ {fmt_num(em['rotational_mass_factor'], 3, 'g')}. The simulator vehicle is a "
+           "car; the bus energy is what the same speed trace would cost a bus.", ""]
+    for a in effects:
+        rows = _records(con, "SELECT * FROM guidance_effect WHERE analysis = ? ORDER BY "
+                             "comparison = 'pooled', comparison, metric", [a["name"]])
+        for r in rows:
+            r["metric"] = METRIC_LABEL.get(r["metric"], r["metric"])
+            r["pair"] = f"{r['scenarios_none']} → {r['scenarios_voice']}"
+        out += [md_table(rows, [("comparison", "comparison"), ("road", "road"),
+                                ("traffic", "traffic"), ("metric", "metric"),
+                                ("n_pairs", "pairs"), ("n_unpaired", "unpaired"),
+                                ("mean_none", "none"), ("mean_voice", "voice"),
+                                ("mean_diff", "voice − none"), ("ci_low", "CI lower"),
+                                ("ci_high", "CI upper"), ("t", "t"), ("p", "p"),
+                                ("p_holm", "Holm p")],
+                        {"comparison": str, "road": str, "traffic": str, "metric": str,
+                         "mean_none": _f(3), "mean_voice": _f(3), "mean_diff": _f(3),
+                         "ci_low": _f(3), "ci_high": _f(3), "t": _f(2), "p": fmt_p,
+                         "p_holm": fmt_p}), ""]
+        sig = [r for r in rows if _finite(r["p_holm"]) and r["p_holm"] < alpha]
+        out += [("After Holm's adjustment, voice guidance changed: " + "; ".join(
+            f"{r['metric']} in {r['comparison']} by {_m(r['mean_diff'], 3)} "
+            f"({_apa_t(r['t'], r['df'], r['p'])}, Holm {_apa_p(r['p_holm'])})" for r in sig)
+                 + "." if sig else
+                 f"After Holm's adjustment no comparison differs at α = {alpha:g}."), ""]
+    if figure:
+        out += [f"![stops and energy per pass by information type]({figure})", ""]
+    return out
+
+
+def section_reproduction(con) -> list[str]:
+    rows = _records(con, "SELECT * FROM paper_reproduction ORDER BY table_name, sort_order")
+    if not rows:
+        return []
+    # N, mean and SD are the inputs (reproduced exactly); show what is derived from them
+    rows = [r for r in rows if r["statistic"] not in ("N", "Mean", "SD")]
+    rows = [r for r in rows if r["published"] is not None or r["statistic"] in
+            ("df", "df between", "df within", "eta squared", "omega squared",
+             "Mean difference", "SE difference")]
+    for r in rows:
+        r["item"] = r["item"].replace(" - ", " − ")
+    fmts = {"table_name": str, "item": str, "statistic": str,
+            "published": lambda v: fmt_num(v, 6, "g"), "reproduced": lambda v: fmt_num(v, 6, "g"),
+            "difference": lambda v: fmt_num(v, 3, "e") if _finite(v) and v != 0 else
+            fmt_num(v, 1, "f")}
+    return ["## Reproduction of Tables 5–9 from the published summary statistics", "",
+            "The printed N, mean and SD of each group, fed to the summary-statistics twins of "
+            "the tests (`ttest_from_summary`, `anova_from_summary`, `tukey_from_summary`), "
+            "beside the printed statistics. Differences of the order of the printed rounding "
+            "mean the published tests follow from the published descriptives; SPSS's "
+            "'.000' is stored as 0 (the reproduced p is below .0005 in those rows).", "",
+            md_table(rows, [("table_name", "table"), ("item", "row"), ("statistic", "statistic"),
+                            ("published", "published"), ("reproduced", "reproduced"),
+                            ("difference", "reproduced − published")], fmts), ""]
+
+
+def section_checks(con) -> list[str]:
+    rows = _records(con, "SELECT * FROM assumption_check ORDER BY analysis, check_name")
+    return ["## Assumption checks (all analyses)", "",
+            md_table(rows, [("analysis", "analysis"), ("check_name", "check"),
+                            ("statistic", "statistic"), ("df1", "df1"), ("df2", "df2"),
+                            ("n", "n"), ("p", "p"), ("holds", "holds")],
+                     {"analysis": str, "check_name": str, "statistic": _f(4), "p": fmt_p}),
+            ""]
+
+
+def _provenance_view(section: dict) -> dict:
+    """The section with the simulator files' hashes folded into one combined digest (all
+    of them are in manifest.json)."""
+    view = dict(section)
+    hashes = section.get("inputs_sha256", {})
+    view["inputs_sha256"] = {k: v for k, v in hashes.items() if not k.startswith("simulator/")}
+    combined = section.get("simulator_inputs_sha256")
+    if combined:
+        view["inputs_sha256"][f"simulator/*.csv ({combined['files']} files; sha256 of the "
+                              "sorted 'name hash' lines, each file in manifest.json)"] = \
+            combined["sha256"]
+    view["parameters"] = {k: v for k, v in section.get("parameters", {}).items()
+                          if k != "analyses"}
+    return view
+
+
+def build_markdown(con, section: dict, figures: dict[str, str | None]) -> str:
+    params = _params(con)
+    alpha = float(params["alpha"])
+    info = _scenario_info(con)
+    summary = _summary(con)
+    out = ["# Driving-simulator study: following of voice speed advice"
+           + (" (synthetic sample data)" if section.get("synthetic_sample") else ""), ""]
+    if section.get("synthetic_sample"):
+        out += [SYNTHETIC_BANNER, ""]
+    out += ["Analysis of the manual Eco-CACC simulator study (study.md section 5): drivers "
+            "approached three signalised intersections in nine scenarios, with no information, "
+            "an exact recommended speed by voice, or speed-change advice by voice. Tables are "
+            "laid out like the paper's, with this data's numbers beside the published ones.",
+            "", "Scenarios (table `scenario`):", "",
+            md_table(list(info.values()), [("scenario", "scenario"),
+                                           ("information", "information"),
+                                           ("traffic", "traffic"), ("road", "road"),
+                                           ("lanes", "lanes"), ("grade", "grade")],
+                     {"information": str, "traffic": str, "road": str,
+                      "grade": lambda v: fmt_num(v, 3, "g")}), ""]
+    out += section_data(con, summary)
+    out += section_definition(params)
+    out += section_descriptives(con)
+    if figures.get("speed"):
+        out += [f"![mean speed against distance to the stop bar per scenario]({figures['speed']})",
+                ""]
+    out += section_frequencies(con, section)
+    out += section_ttests(con, section, info, alpha)
+    if figures.get("guidance"):
+        out += [f"![follow percentage by guidance type]({figures['guidance']})", ""]
+    out += section_anovas(con, section, alpha)
+    if figures.get("intersection"):
+        out += [f"![follow percentage by intersection]({figures['intersection']})", ""]
+    out += section_within(con, alpha, section)
+    if figures.get("spaghetti"):
+        out += [f"![per-participant change across intersections]({figures['spaghetti']})", ""]
+    out += section_guidance(con, section, alpha, figures.get("passes"))
+    out += section_reproduction(con)
+    out += section_checks(con)
+    out += [provenance_section(_provenance_view(section))]
+    out += ["Tables in the warehouse (each with `COMMENT ON` documentation): "
+            + ", ".join(f"`{t}`" for t in section["tables"]) + ".", ""]
+    return "\n".join(out)
+
+
+def write_study_report(db_path: Path, reports_dir: Path, section: dict) -> None:
+    """Write study.md/.html, the study_* figures and the manifest section from the warehouse."""
+    con = connect(db_path, DuckDBSettings(threads=1, memory_limit="1GB"), read_only=True)
+    try:
+        fig_dir = reports_dir / "figures"
+        info = _scenario_info(con)
+        figures = {
+            "guidance": figure_follow_by_guidance(con, section, info, fig_dir),
+            "intersection": figure_follow_by_intersection(con, section, fig_dir),
+            "spaghetti": figure_spaghetti(con, section, fig_dir),
+            "speed": figure_speed_profile(con, info, fig_dir),
+            "passes": figure_pass_metrics(con, section, fig_dir),
+        }
+        figures = {k: str(v.relative_to(reports_dir)) if v else None for k, v in figures.items()}
+        text = build_markdown(con, section, figures)
+    finally:
+        con.close()
+    write_report(text, reports_dir, "study", "Driving-simulator study")
+    update_manifest(reports_dir / "manifest.json", "study-report", section)

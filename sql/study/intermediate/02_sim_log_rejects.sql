@@ -1,0 +1,29 @@
+-- model: sim_log_rejects
+-- schema: main
+-- description: Quarantined simulator-log lines: every data line of a simulator file that is not in sim_log_clean is here, with the reason.
+-- column source_file: Raw file the line came from (relative to the raw directory).
+-- column source_line: Line number in the file (header = line 1).
+-- column reason: Why the line cannot be used (several reasons joined by '; ').
+-- column raw_line: The line as written in the file (NULL for a blank line).
+-- check: not_null(source_file, source_line, reason)
+-- check: unique(source_file, source_line)
+with staged as (
+    select source_file, source_line, reject_reason as reason, raw_line
+    from build.stg_sim_log
+    where reject_reason is not null
+),
+
+duplicates as (
+    select source_file, source_line, 'duplicate time_s in the run (first line kept)' as reason,
+           raw_line
+    from build.int_sim_log_ordered
+    where is_duplicate
+),
+
+final as (
+    select * from staged
+    union all
+    select * from duplicates
+)
+
+select * from final order by source_file, source_line

@@ -1,0 +1,92 @@
+-- model: int_sim_log_kinematics
+-- schema: build
+-- description: Clean simulator samples per run (participant x scenario) in time order with the sample's duration dt_s (time to the next sample; the last sample of a run gets the run's median dt), acceleration (logged, else central differences of speed) and the speed speed_change_window_s earlier, linearly interpolated in time between the two samples around that instant (ASOF join).
+-- check: not_null(participant_id, scenario, time_s, dt_s, accel_mps2)
+with clean as (
+    select
+        participant_id, scenario, intersection, time_s, distance_to_stopbar_m, speed_mph,
+        signal_color, signal_phase, throttle, acceleration_mps2, recommended_speed_mph, advice,
+        source_file, source_line
+    from build.int_sim_log_ordered
+    where not is_duplicate
+),
+
+runs as (
+    -- windows run over narrow rows (a numeric run id, no text payload): much faster
+    select
+        participant_id,
+        scenario,
+        cast(row_number() over (order by participant_id, scenario) as integer) as run_id
+    from (select distinct participant_id, scenario from clean)
+),
+
+narrow as (
+    select r.run_id, c.time_s, c.speed_mph, c.acceleration_mps2, c.source_file, c.source_line
+    from clean as c join runs as r using (participant_id, scenario)
+),
+
+neighbours as (
+    select
+        run_id, time_s, speed_mph, acceleration_mps2, source_file, source_line,
+        lag(time_s) over w as t_prev,
+        lead(time_s) over w as t_next,
+        lag(speed_mph) over w as v_prev,
+        lead(speed_mph) over w as v_next,
+        min(time_s) over (partition by run_id) as t_first
+    from narrow
+    window w as (partition by run_id order by time_s)
+),
+
+spacing as (
+    select
+        *,
+        coalesce(
+            t_next - time_s,
+            median(t_next - time_s) over (partition by run_id),
+            0.0
+        ) as dt_s,
+        coalesce(
+            acceleration_mps2,
+            (coalesce(v_next, speed_mph) - coalesce(v_prev, speed_mph)) * 0.44704
+                / nullif(coalesce(t_next, time_s) - coalesce(t_prev, time_s), 0),
+            0.0
+        ) as accel_mps2
+    from neighbours
+),
+
+earlier as (
+    -- the latest sample at or before time_s - window (1e-9 s absorbs decimal-to-binary error)
+    select a.source_file, a.source_line, a.time_s, a.t_first, a.dt_s, a.accel_mps2,
+           b.time_s as t0, b.speed_mph as v0, b.t_next as t1, b.v_next as v1
+    from spacing as a
+    asof left join neighbours as b
+        on a.run_id = b.run_id
+        and a.time_s - getvariable('speed_change_window_s') + 1e-9 >= b.time_s
+),
+
+interpolated as (
+    select
+        source_file,
+        source_line,
+        dt_s,
+        accel_mps2,
+        case
+            when time_s - getvariable('speed_change_window_s') < t_first - 1e-9 then null
+            when t1 is null or t1 <= t0 then v0
+            else v0 + (v1 - v0) * greatest(0.0, least(1.0,
+                (time_s - getvariable('speed_change_window_s') - t0) / (t1 - t0)))
+        end as speed_before_mph
+    from earlier
+),
+
+final as (
+    select
+        c.participant_id, c.scenario, c.intersection, c.time_s, i.dt_s,
+        c.distance_to_stopbar_m, c.speed_mph, c.signal_color, c.signal_phase, c.throttle,
+        c.acceleration_mps2, i.accel_mps2, c.recommended_speed_mph, c.advice,
+        i.speed_before_mph, c.source_file, c.source_line
+    from clean as c
+    join interpolated as i using (source_file, source_line)
+)
+
+select * from final

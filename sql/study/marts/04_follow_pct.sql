@@ -1,0 +1,43 @@
+-- model: follow_pct
+-- schema: main
+-- description: The unit of analysis: one follow percentage per participant x scenario x intersection, the time-weighted share of eligible samples that followed the advice. Cells without an eligible sample have no row (no follow percentage, not zero).
+-- column participant_id: Participant identifier.
+-- column scenario: Scenario number.
+-- column intersection: Intersection (1-3).
+-- column follow_pct: Sum of dt_s over following samples / sum of dt_s over eligible samples: a proportion 0-1, as in the paper's tables.
+-- column eligible_s: Sum of dt_s over the eligible samples of the cell, s.
+-- column n_samples: Eligible samples of the cell.
+-- check: unique(participant_id, scenario, intersection)
+-- check: not_null(participant_id, scenario, intersection, follow_pct, eligible_s, n_samples)
+-- check: expression(follow_pct >= 0 AND follow_pct <= 1 AND eligible_s > 0)
+with eligible as (
+    select participant_id, scenario, intersection, dt_s, follows
+    from main.sim_log_clean
+    where eligible
+),
+
+cells as (
+    select
+        participant_id,
+        scenario,
+        intersection,
+        sum(case when follows then dt_s else 0.0 end) as following_s,
+        sum(dt_s) as eligible_s,
+        count(*) as n_samples
+    from eligible
+    group by participant_id, scenario, intersection
+),
+
+final as (
+    select
+        participant_id,
+        scenario,
+        intersection,
+        round_sig(following_s / eligible_s, 12) as follow_pct,
+        round_sig(eligible_s, 12) as eligible_s,
+        n_samples
+    from cells
+    where eligible_s > 0
+)
+
+select * from final order by participant_id, scenario, intersection

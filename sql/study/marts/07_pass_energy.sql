@@ -1,0 +1,98 @@
+-- model: pass_energy
+-- schema: main
+-- description: One row per intersection pass (participant x scenario x intersection, samples inside the Eco-Speed-Control area): travel time, speeds, stops and the energy a diesel bus would use on the driven speed trace (power from equations (3) and (9) with the scenario grade; fuel from the convex VT-CPFM model of table energy_model), integrated with dt_s.
+-- column participant_id: Participant identifier.
+-- column scenario: Scenario number.
+-- column information: Voice information of the scenario.
+-- column traffic: Traffic of the scenario.
+-- column road: Road of the scenario.
+-- column grade: Grade used for power, rise/run (the scenario's).
+-- column intersection: Intersection (1-3).
+-- column n_samples: Samples of the pass.
+-- column duration_s: Sum of dt_s over the pass, s.
+-- column distance_covered_m: Largest minus smallest distance_to_stopbar_m of the pass, m.
+-- column complete: The pass covers the whole area: it starts within pass_complete_tolerance_m of zone_upstream_m and ends within it of -zone_downstream_m.
+-- column min_speed_mph: Lowest speed of the pass, mph.
+-- column mean_speed_mph: Time-weighted mean speed, mph.
+-- column stops: Number of stops: runs of consecutive samples below stop_speed_mph (a pass starting stopped counts one).
+-- column stopped_s: Time below stop_speed_mph, s.
+-- column fuel_ml: Bus fuel over the pass, mL: sum of FC(P) * dt_s with FC = a0 + a1 P + a2 P^2 (P >= 0), a0 (P < 0).
+-- column positive_energy_kwh: Sum of max(P, 0) * dt_s, kWh (tractive energy of the bus at the wheels / eta).
+-- column has_follow_pct: The pass has a follow percentage (table follow_pct).
+-- check: unique(participant_id, scenario, intersection)
+-- check: not_null(participant_id, scenario, information, intersection, n_samples, duration_s, min_speed_mph, stops, fuel_ml, complete)
+-- check: expression(fuel_ml >= 0 AND stops >= 0)
+with zone as (
+    select c.*, s.traffic, s.road, s.grade
+    from main.sim_log_clean as c
+    join main.scenario as s using (scenario)
+    where c.in_zone
+),
+
+powered as (
+    select
+        *,
+        tractive_power_kw(speed_mph * 1.609344, accel_mps2, grade,
+                          getvariable('bus_mass_kg'), getvariable('bus_drag_coefficient'),
+                          getvariable('bus_frontal_area_m2'), getvariable('bus_cr0'),
+                          getvariable('bus_cr1'), getvariable('bus_cr2'),
+                          getvariable('bus_driveline_efficiency'),
+                          getvariable('bus_altitude_factor'),
+                          getvariable('bus_rotational_mass_factor')) as power_kw,
+        speed_mph < getvariable('stop_speed_mph') as stopped,
+        lag(speed_mph < getvariable('stop_speed_mph')) over (
+            partition by participant_id, scenario, intersection order by time_s
+        ) as stopped_before
+    from zone
+),
+
+fuelled as (
+    select
+        *,
+        -- equation (8), as in sql/marts/02_fuel_model_metrics.sql
+        getvariable('fuel_a0') + getvariable('fuel_a1') * greatest(power_kw, 0.0)
+            + getvariable('fuel_a2') * greatest(power_kw, 0.0) * greatest(power_kw, 0.0)
+            as fuel_rate_lps
+    from powered
+),
+
+passes as (
+    select
+        participant_id, scenario, information, traffic, road, grade, intersection,
+        count(*) as n_samples,
+        sum(dt_s) as duration_s,
+        max(distance_to_stopbar_m) - min(distance_to_stopbar_m) as distance_covered_m,
+        max(distance_to_stopbar_m) >= getvariable('zone_upstream_m')
+            - getvariable('pass_complete_tolerance_m')
+        and min(distance_to_stopbar_m) <= -getvariable('zone_downstream_m')
+            + getvariable('pass_complete_tolerance_m') as complete,
+        min(speed_mph) as min_speed_mph,
+        case when sum(dt_s) > 0 then sum(speed_mph * dt_s) / sum(dt_s) else avg(speed_mph) end
+            as mean_speed_mph,
+        count(*) filter (where stopped and not coalesce(stopped_before, false)) as stops,
+        coalesce(sum(dt_s) filter (where stopped), 0.0) as stopped_s,
+        sum(fuel_rate_lps * dt_s) * 1000.0 as fuel_ml,
+        sum(greatest(power_kw, 0.0) * dt_s) / 3600.0 as positive_energy_kwh
+    from fuelled
+    group by participant_id, scenario, information, traffic, road, grade, intersection
+),
+
+final as (
+    select
+        p.participant_id, p.scenario, p.information, p.traffic, p.road, p.grade,
+        p.intersection, p.n_samples,
+        round_sig(p.duration_s, 12) as duration_s,
+        round_sig(p.distance_covered_m, 12) as distance_covered_m,
+        p.complete,
+        p.min_speed_mph,
+        round_sig(p.mean_speed_mph, 12) as mean_speed_mph,
+        p.stops,
+        round_sig(p.stopped_s, 12) as stopped_s,
+        round_sig(p.fuel_ml, 12) as fuel_ml,
+        round_sig(p.positive_energy_kwh, 12) as positive_energy_kwh,
+        f.participant_id is not null as has_follow_pct
+    from passes as p
+    left join main.follow_pct as f using (participant_id, scenario, intersection)
+)
+
+select * from final order by participant_id, scenario, intersection

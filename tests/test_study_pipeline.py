@@ -1,0 +1,286 @@
+"""The study-report job end to end: tables and comments, reproducibility, bad input, energy."""
+
+from __future__ import annotations
+
+import hashlib
+import shutil
+from pathlib import Path
+
+import duckdb
+import numpy as np
+import pytest
+
+from pipeline import study
+from pipeline.fuel_model import PUBLISHED_COEFFICIENTS, vt_cpfm_fuel_rate_lps
+from pipeline.physics import Vehicle, vehicle_power_kw
+from tests.conftest import run_cli
+from tests.test_study_follow import stage, write_catalogs, write_run
+
+STOP_BARS_M = (210.0, 630.0, 1050.0)
+
+
+def write_tiny_study(raw: Path, n_participants: int = 6, seed: int = 3) -> list[str]:
+    """A small, deterministic study: every participant drives all nine scenarios through
+    three intersections at irregular 0.3-0.7 s sampling; voice scenarios carry a
+    recommended speed (5-8) or speed-change advice (9) inside the area. One extra
+    participant is surveyed but never drove. Returns the participants with logs."""
+    rng = np.random.default_rng(seed)
+    pids = [f"P{i:02d}" for i in range(1, n_participants + 1)]
+    write_catalogs(raw, pids + ["P99"])
+    for k, pid in enumerate(pids):
+        for scen in range(1, 10):
+            t, x, rows = 0.0, 0.0, []
+            cruise = 27.0 + k * 0.8 + rng.normal(0, 0.5)
+            while x < STOP_BARS_M[-1] + 210.0:
+                idx = int(np.clip(np.floor((x - STOP_BARS_M[0]) / 420.0 + 0.5), 0, 2))
+                d = STOP_BARS_M[idx] - x
+                v = max(0.0, cruise + 4.0 * np.sin(t / (6.0 + k)) + 3.0 * np.sin(t / 2.3 + scen)
+                        - (cruise - 1.0) * np.exp(-((d - 15.0) / 25.0) ** 2) * (scen % 3 == 0)
+                        + rng.normal(0, 0.4))
+                in_zone = abs(d) <= 200
+                rec = (int(round(cruise + 2 * np.sin(d / 40.0))) if 5 <= scen <= 8 and in_zone
+                       else None)
+                advice = (["increase", "decrease", "no change"][int(t / 3.0) % 3]
+                          if scen == 9 and in_zone else None)
+                colour = "red" if (scen % 3 == 0 and 0 < d < 60) else "green"
+                rows.append((pid, scen, f"{t:.3f}", idx + 1, f"{d:.2f}", f"{v:.3f}", colour,
+                             rec, advice))
+                dt = float(rng.uniform(0.3, 0.7))
+                t += dt
+                x += max(v, 0.5) * 0.44704 * dt
+            write_run(raw, f"{pid}_S{scen}.csv", rows)
+    return pids
+
+
+def _sha(path: Path) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def _snapshot(db: Path, rep: Path) -> tuple[dict, dict]:
+    files = {str(p.relative_to(rep)): _sha(p) for p in sorted(rep.rglob("*")) if p.is_file()}
+    con = duckdb.connect(str(db), read_only=True)
+    tables = {}
+    for (t,) in con.execute("SELECT table_name FROM duckdb_tables() WHERE schema_name = 'main' "
+                            "ORDER BY 1").fetchall():
+        csv = con.execute(f"SELECT * FROM {t} ORDER BY ALL").df().to_csv(index=False)
+        tables[t] = hashlib.sha256(csv.encode()).hexdigest()
+    con.close()
+    return files, tables
+
+
+@pytest.fixture(scope="module")
+def built(tmp_path_factory):
+    """One good run on the tiny study (shared by the end-to-end and bad-input tests)."""
+    root = tmp_path_factory.mktemp("study")
+    raw = root / "raw"
+    pids = write_tiny_study(raw)
+    db, rep = root / "wh.duckdb", root / "rep"
+    section = study.run_study(raw, db, rep)
+    return {"root": root, "raw": raw, "db": db, "rep": rep, "pids": pids, "section": section}
+
+
+def test_tables_exist_with_comments(built):
+    con = duckdb.connect(str(built["db"]), read_only=True)
+    try:
+        comments = dict(con.execute("SELECT table_name, comment FROM duckdb_tables() WHERE "
+                                    "schema_name = 'main'").fetchall())
+        for table in study.CONTRACT_TABLES:
+            assert comments.get(table), f"{table} has no COMMENT"
+            cols = con.execute("SELECT column_name, comment FROM duckdb_columns() WHERE "
+                               "schema_name = 'main' AND table_name = ?", [table]).fetchall()
+            missing = [c for c, m in cols if not m]
+            assert not missing, f"{table}: columns without COMMENT {missing}"
+        # the unit of analysis and the counts
+        n_follow = con.execute("SELECT count(*) FROM follow_pct").fetchall()[0][0]
+        assert n_follow == len(built["pids"]) * 5 * 3
+        counts = con.execute("SELECT sum(raw_rows), sum(clean_rows) + sum(rejected_rows) FROM "
+                             "study_file_counts WHERE kind = 'simulator'").fetchall()[0]
+        assert counts[0] == counts[1] > 0
+        no_logs = con.execute("SELECT participant_id FROM participant WHERE NOT has_logs"
+                              ).fetchall()
+        assert no_logs == [("P99",)]
+        assert con.execute("SELECT count(*) FROM ttest_result").fetchall()[0][0] == 1
+        assert con.execute("SELECT count(*) FROM anova_result").fetchall()[0][0] == 2
+        assert con.execute("SELECT count(*) FROM tukey_result").fetchall()[0][0] == 6
+        assert con.execute("SELECT count(*) FROM paper_reproduction WHERE table_name = "
+                           "'Table 5' AND statistic = 't'").fetchall()[0][0] == 2
+        source = con.execute("SELECT fuel_source, vehicle_source FROM energy_model"
+                             ).fetchall()[0]
+        assert source[0].startswith("published") and source[1].startswith("documented")
+    finally:
+        con.close()
+    text = (built["rep"] / "study.md").read_text()
+    assert "p = .000" not in text
+    assert "P99" in text  # surveyed without logs: named
+    for fig in ("study_follow_by_guidance", "study_follow_by_intersection",
+                "study_participant_change", "study_speed_profile", "study_pass_metrics"):
+        assert (built["rep"] / "figures" / f"{fig}.png").exists()
+    html = (built["rep"] / "study.html").read_text()
+    assert "data:image/png;base64" in html and 'src="figures/' not in html
+    manifest = (built["rep"] / "manifest.json").read_text()
+    assert '"study-report"' in manifest
+
+
+def test_rerun_is_a_noop_and_a_forced_rebuild_is_identical(built):
+    raw, db, rep = built["raw"], built["db"], built["rep"]
+    first = _snapshot(db, rep)
+    mtime = db.stat().st_mtime_ns
+    proc = run_cli("study-report", "--raw-dir", str(raw), "--db", str(db), "--reports-dir",
+                   str(rep))
+    assert proc.returncode == 0 and "up to date" in proc.stderr, proc.stderr
+    assert db.stat().st_mtime_ns == mtime
+    study.run_study(raw, db, rep, force=True)
+    assert _snapshot(db, rep) == first
+
+
+def test_study_keeps_the_calibration_tables(tmp_path, built):
+    db = tmp_path / "wh.duckdb"
+    con = duckdb.connect(str(db))
+    con.execute("CREATE TABLE fuel_model AS SELECT 'vehicle_type' AS scope, 'diesel' AS "
+                "scope_id, 'convex' AS model, 1.5e-3 AS a0, 8e-5 AS a1, 1e-8 AS a2")
+    con.execute("CREATE TABLE vehicle AS SELECT 'B7' AS bus_id, 'diesel' AS vehicle_type, "
+                "13000.0 AS mass_kg, 0.7 AS drag_coefficient, 7.0 AS frontal_area_m2, "
+                "1.25 AS cr0, 0.0328 AS cr1, 4.575 AS cr2, 0.93 AS driveline_efficiency, "
+                "1.0 AS altitude_factor, 0.1 AS rotational_mass_factor")
+    con.close()
+    study.run_study(built["raw"], db, tmp_path / "rep")
+    con = duckdb.connect(str(db), read_only=True)
+    try:
+        assert con.execute("SELECT count(*) FROM fuel_model").fetchall()[0][0] == 1
+        em = con.execute("SELECT fuel_source, a0, vehicle_source, bus_id, mass_kg FROM "
+                         "energy_model").fetchall()[0]
+    finally:
+        con.close()
+    assert em[0].startswith("calibrated") and em[1] == pytest.approx(1.5e-3)
+    assert "B7" in em[2] and em[3] == "B7" and em[4] == 13000.0
+
+
+def test_pass_energy_matches_the_python_equations(tmp_path):
+    raw = tmp_path / "raw"
+    write_catalogs(raw, ["P1"])
+    t = np.array([0.0, 0.4, 1.1, 1.5, 2.6, 3.0])
+    v = np.array([20.0, 21.0, 23.0, 22.5, 10.0, 1.5])
+    a = np.array([0.5, 0.6, 0.2, -0.4, -1.2, -0.8])
+    d = np.array([180.0, 176.0, 169.0, 165.0, 150.0, 148.0])
+    rows = [("P1", 1, f"{ti:.1f}", 1, di, vi, "green", None, None)
+            for ti, di, vi in zip(t, d, v, strict=True)]
+    path = write_run(raw, "P1_S1.csv", rows)
+    text = path.read_text().splitlines()
+    text[0] += ",acceleration_mps2"
+    text[1:] = [line + f",{ai}" for line, ai in zip(text[1:], a, strict=True)]
+    path.write_text("\n".join(text) + "\n")
+    con = stage(raw)
+    got = con.execute("SELECT fuel_ml, positive_energy_kwh, stops, min_speed_mph, duration_s "
+                      "FROM pass_energy").fetchall()
+    con.close()
+    dt = np.append(np.diff(t), np.median(np.diff(t)))
+    bus = Vehicle(mass_kg=12840.0, drag_coefficient=0.78, frontal_area_m2=7.4, cr0=1.25,
+                  cr1=0.0328, cr2=4.575, driveline_efficiency=0.94)
+    power = vehicle_power_kw(bus, v * 1.609344, a, 0.03)
+    fuel = vt_cpfm_fuel_rate_lps(power, *PUBLISHED_COEFFICIENTS["diesel"])
+    assert got[0][0] == pytest.approx(float(np.sum(fuel * dt) * 1000), rel=1e-10)
+    assert got[0][1] == pytest.approx(float(np.sum(np.maximum(power, 0) * dt) / 3600), rel=1e-10)
+    assert got[0][2] == 1 and got[0][3] == 1.5  # one stop (speed < 2 mph)
+    assert got[0][4] == pytest.approx(float(dt.sum()), rel=1e-12)
+
+
+def test_unparseable_speed_is_quarantined_and_counted(tmp_path):
+    raw = tmp_path / "raw"
+    write_catalogs(raw, ["P1"])
+    rows = [("P1", 9, f"{0.5 * i:.1f}", 1, 150 - 5 * i, "25", "green", None, "increase")
+            for i in range(6)]
+    rows[2] = ("P1", 9, "1.0", 1, 140, "ERR", "green", None, "increase")
+    rows[3] = ("P1", 9, "1.5", 1, 135, "NaN", "green", None, "increase")
+    path = write_run(raw, "P1_S9.csv", rows)
+    path.write_text(path.read_text() + "P1,9,9.9\n\n")  # a short line and a blank line
+    con = stage(raw)
+    rejects = con.execute("SELECT source_line, reason FROM sim_log_rejects ORDER BY 1").fetchall()
+    counts = study.file_counts(con)
+    con.close()
+    assert rejects == [(4, "unparseable speed"), (5, "non-finite speed"),
+                       (8, "malformed line: expected 9 fields, found 3"), (9, "blank line")]
+    sim = counts[counts.kind == "simulator"].iloc[0]
+    assert (sim.raw_rows, sim.clean_rows, sim.rejected_rows) == (8, 4, 4)
+
+
+# ------------------------------------------------------------------------ bad input --
+
+def _assert_one_line_error(proc, *fragments):
+    assert proc.returncode == 2, proc.stderr
+    lines = [ln for ln in proc.stderr.strip().splitlines() if ln.strip()]
+    assert len(lines) == 1, proc.stderr
+    assert "Traceback" not in proc.stderr
+    for f in fragments:
+        assert f in lines[0], lines[0]
+
+
+def _edit(path: Path, line_no: int, column: str, value: str) -> None:
+    lines = path.read_text().splitlines()
+    header = lines[0].split(",")
+    fields = lines[line_no - 1].split(",")
+    fields[header.index(column)] = value
+    lines[line_no - 1] = ",".join(fields)
+    path.write_text("\n".join(lines) + "\n")
+
+
+@pytest.mark.parametrize("case", ["unknown_scenario", "missing_column", "unknown_participant",
+                                  "time_backwards", "bad_advice", "duplicated_run"])
+def test_bad_input_fails_cleanly_and_keeps_previous_warehouse(built, tmp_path, case):
+    raw = tmp_path / "raw"
+    shutil.copytree(built["raw"], raw)
+    db = tmp_path / "wh.duckdb"
+    shutil.copyfile(built["db"], db)
+    before = _sha(db)
+    sim = raw / "simulator"
+    if case == "unknown_scenario":
+        _edit(sim / "P01_S1.csv", 5, "scenario", "12")
+        expect = ("simulator/P01_S1.csv", "line 5", "unknown scenario 12")
+    elif case == "missing_column":
+        lines = (sim / "P02_S3.csv").read_text().splitlines()
+        cut = [",".join(f for j, f in enumerate(ln.split(",")) if j != 5) for ln in lines]
+        (sim / "P02_S3.csv").write_text("\n".join(cut) + "\n")
+        expect = ("simulator/P02_S3.csv", "missing required column 'speed_mph'")
+    elif case == "unknown_participant":
+        text = (sim / "P03_S2.csv").read_text().replace("P03,", "P77,")
+        (sim / "P77_S2.csv").write_text(text)
+        (sim / "P03_S2.csv").unlink()
+        expect = ("simulator/P77_S2.csv", "participant 'P77' is not in surveys/pre_survey.csv")
+    elif case == "time_backwards":
+        _edit(sim / "P04_S4.csv", 10, "time_s", "0.100")
+        expect = ("simulator/P04_S4.csv", "line 10", "time must increase")
+    elif case == "bad_advice":
+        lines = (sim / "P05_S9.csv").read_text().splitlines()
+        k = next(i for i, ln in enumerate(lines) if ln.endswith(",increase"))
+        lines[k] = lines[k][: -len("increase")] + "speed up"
+        (sim / "P05_S9.csv").write_text("\n".join(lines) + "\n")
+        expect = ("simulator/P05_S9.csv", f"line {k + 1}",
+                  "advice 'speed up' is not one of increase, decrease, no change")
+    else:
+        shutil.copyfile(sim / "P06_S7.csv", sim / "P06_S7_again.csv")
+        expect = ("simulator/P06_S7.csv", "duplicated run", "scenario 7",
+                  "simulator/P06_S7_again.csv")
+    proc = run_cli("study-report", "--raw-dir", str(raw), "--db", str(db), "--reports-dir",
+                   str(tmp_path / "rep"))
+    _assert_one_line_error(proc, *expect)
+    assert _sha(db) == before
+    assert not (tmp_path / "rep" / "study.md").exists()
+
+
+def test_config_errors_are_one_line(tmp_path, built):
+    cfg = tmp_path / "bad.toml"
+    cfg.write_text("zone_upstream_m = -5\n")
+    proc = run_cli("study-report", "--raw-dir", str(built["raw"]), "--db",
+                   str(tmp_path / "w.duckdb"), "--reports-dir", str(tmp_path / "rep"),
+                   "--config", str(cfg))
+    _assert_one_line_error(proc, "bad.toml", "zone_upstream_m")
+    cfg.write_text('[[analysis]]\nname = "x"\nkind = "ttest"\nfactor = "scenario"\n'
+                   'groups = [5]\npair_on = ["participant_id"]\n')
+    proc = run_cli("study-report", "--raw-dir", str(built["raw"]), "--db",
+                   str(tmp_path / "w.duckdb"), "--reports-dir", str(tmp_path / "rep"),
+                   "--config", str(cfg))
+    _assert_one_line_error(proc, "bad.toml", "exactly two groups")
+
+
+def test_defaults_in_code_match_config_file():
+    from pipeline.config import CONFIG_DIR
+    assert study.load_study_params(CONFIG_DIR / "study.toml") == study.load_study_params(None)
