@@ -124,15 +124,14 @@ def ingest_all(con, raw_dir: Path, paths: list[Path], hashes: dict[str, str], ca
     code = provenance.code_hash(INGEST_CODE)
     cache_dir = cache_root / "ingest_cache"
     progress = Progress("ingest", len(paths))
-    out = []
+    mapped = []
     for path in paths:
         bf = ingest.map_bus_file(con, path, _display(path, raw_dir))
-        key = ingest.ingest_cache_key(bf, hashes[str(path)], code)
-        item = ingest.ingest_file(con, bf, key, cache_dir, lambda: run_model(con, stage))
-        out.append(item)
-        progress.advance(item.raw_rows, "(cached)" if item.from_cache else "")
+        mapped.append((bf, ingest.ingest_cache_key(bf, hashes[str(path)], code)))
+    out = ingest.ingest_files(con, mapped, cache_dir, lambda: run_model(con, stage),
+                              on_file=lambda f: progress.advance(f.raw_rows))
     progress.close()
-    ingest.prune_ingest_cache(cache_dir, {f.parquet for f in out})
+    ingest.prune_ingest_cache(cache_dir, {f.key for f in out})
     ingest.create_cached_bus_view(con, out)
     return out
 

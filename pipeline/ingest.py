@@ -34,7 +34,7 @@ VEHICLE_REQUIRED = ("bus_id", "vehicle_type", "mass_kg", "drag_coefficient", "fr
 VEHICLE_OPTIONAL = ("altitude_factor", "rotational_mass_factor", "max_power_kw",
                     "tractive_axle_mass_kg", "road_adhesion", "fuel_density_kg_per_l")
 
-RAW_COLUMNS = ("source_file", "source_line", "field_error", "raw_values", "bus_id", "trip_id",
+RAW_COLUMNS = ("cache_key", "source_file", "source_line", "field_error", "raw_values", "bus_id", "trip_id",
                "timestamp", "speed_value", "speed_unit", "fuel_value", "fuel_unit",
                "altitude_value", "altitude_unit", "latitude", "longitude", "road_grade",
                "acceleration_mps2")
@@ -63,6 +63,8 @@ class BusFile:
     speed_unit: str
     fuel_unit: str
     altitude_unit: str | None
+    header_line: str = ""
+    """The CSV header exactly as in the file (guards the line numbering); '' for Parquet."""
 
 
 def file_sha256(path: Path) -> str:
@@ -121,6 +123,11 @@ def _csv_header(path: Path, display: str) -> tuple[str, ...]:
     if not first.strip():
         raise InputError(f"{display}: empty file (no header line)")
     return tuple(c.strip().strip('"').strip() for c in first.rstrip("\r\n").split(","))
+
+
+def _csv_first_line(path: Path) -> str:
+    with open(path, encoding="utf-8", errors="replace", newline="") as fh:
+        return fh.readline().rstrip("\r\n")
 
 
 def _csv_has_data(path: Path) -> bool:
@@ -191,43 +198,98 @@ def map_bus_file(con, path: Path, display: str) -> BusFile:
     for name in OPTIONAL_PLAIN:
         if name in lowered:
             mapping[name] = lowered[name]
+    header_line = _csv_first_line(path) if fmt == "csv" else ""
     return BusFile(path=path, display=display, fmt=fmt, header=header, mapping=mapping,
-                   speed_unit=speed_unit, fuel_unit=fuel_unit, altitude_unit=alt_unit)
+                   speed_unit=speed_unit, fuel_unit=fuel_unit, altitude_unit=alt_unit,
+                   header_line=header_line)
 
 
-def _csv_select(bf: BusFile) -> str:
+SPLIT_FIELDS = ("string_split(CASE WHEN contains(line, '\"') OR contains(line, ' ') "
+                "THEN trim(replace(regexp_replace(line, '\\s*,\\s*', ',', 'g'), '\"', '')) "
+                "ELSE line END, ',')")
+"""A line's fields: blanks around delimiters and double quotes removed (only on lines
+that hold any: the regular expression is the costly part of the parse)."""
+
+
+def _csv_fields(bf: BusFile) -> tuple[dict[str, str], str]:
     index = {name: i + 1 for i, name in enumerate(bf.header)}
     n_fields = len(bf.header)
 
     def field_expr(col: str) -> str:
-        return f"nullif(trim(trim(f[{index[col]}]), '\"'), '')"
+        return f"nullif(f[{index[col]}], '')"
 
     cols = {canon: field_expr(orig) for canon, orig in bf.mapping.items()}
-    return _select_list(bf, cols, "line",
-                        f"CASE WHEN len(f) <> {n_fields} THEN 'malformed line: expected "
-                        f"{n_fields} fields, found ' || len(f) END",
+    error = (f"CASE WHEN len(f) <> {n_fields} THEN 'malformed line: expected {n_fields} "
+             "fields, found ' || len(f) END")
+    return cols, error
+
+
+def _csv_select(bf: BusFile, key: str) -> str:
+    cols, error = _csv_fields(bf)
+    return _select_list(bf, _literal_ident(bf, key), cols, "line", error,
                         source=(f"(SELECT line, row_number() OVER () AS ln, "
-                                f"string_split(line, ',') AS f FROM read_csv("
+                                f"{SPLIT_FIELDS} AS f FROM read_csv("
                                 f"{quote_literal(str(bf.path))}, {CSV_LINE_OPTIONS})) AS src "
                                 "WHERE ln > 1"),
                         line_expr="ln")
 
 
-def _parquet_select(bf: BusFile) -> str:
+def _values(rows: list[tuple]) -> str:
+    return ", ".join("(" + ", ".join(quote_literal(v) for v in r) + ")" for r in rows)
+
+
+def csv_group_select(con, group: list[tuple[BusFile, str]], table: str) -> str:
+    """One SELECT over CSV files sharing a header, read by ONE multi-file scan.
+
+    Lines are numbered by a streaming ``row_number() OVER ()`` over the scan (DuckDB keeps
+    file and line order with ``preserve_insertion_order``) minus each file's first number;
+    every file's line 1 is then checked against the header Python read, which guards the
+    numbering (a mismatch is an internal error, never a silent shift of lineage).
+    """
+    listing = "[" + ", ".join(quote_literal(str(bf.path)) for bf, _ in group) + "]"
+    con.execute(f"CREATE OR REPLACE TABLE {table} AS SELECT filename, line, "
+                "CAST(rn - min(rn) OVER (PARTITION BY filename) + 1 AS BIGINT) AS ln "
+                "FROM (SELECT filename, line, row_number() OVER () AS rn "
+                f"FROM read_csv({listing}, {CSV_LINE_OPTIONS}, filename = true))")
+    expected = _values([(str(bf.path), bf.header_line, bf.display) for bf, _ in group])
+    bad = con.execute(f"SELECT m.display FROM (VALUES {expected}) AS m(p, h, display) "
+                      f"LEFT JOIN {table} AS l ON l.filename = m.p AND l.ln = 1 "
+                      "WHERE l.line IS NULL OR rtrim(l.line, chr(13)) <> m.h LIMIT 1").fetchall()
+    if bad:
+        raise PipelineError(f"{bad[0][0]}: lines could not be numbered reliably "
+                            "(internal error)")
+    mapping = _values([(str(bf.path), key, bf.display, bf.path.stem) for bf, key in group])
+    cols, error = _csv_fields(group[0][0])
+    ident = {"cache_key": "src.cache_key", "source_file": "src.source_file",
+             "trip_default": "src.trip_default"}
+    source = (f"(SELECT l.line, l.ln, {SPLIT_FIELDS} AS f, m.cache_key, "
+              f"m.source_file, m.trip_default FROM {table} AS l JOIN (VALUES {mapping}) "
+              "AS m(filename, cache_key, source_file, trip_default) USING (filename) "
+              "WHERE l.ln > 1) AS src")
+    return _select_list(group[0][0], ident, cols, "line", error, source, "ln")
+
+
+def _parquet_select(bf: BusFile, key: str) -> str:
     cols = {canon: f"nullif(trim(CAST(\"{orig}\" AS VARCHAR)), '')"
             for canon, orig in bf.mapping.items()}
     raw = " || ',' || ".join(f"coalesce(CAST(\"{c}\" AS VARCHAR), '')" for c in bf.header)
-    return _select_list(bf, cols, raw, "NULL",
+    return _select_list(bf, _literal_ident(bf, key), cols, raw, "NULL",
                         source=f"read_parquet({quote_literal(str(bf.path))}, "
                                "file_row_number = true) AS src",
                         line_expr="file_row_number + 1")
 
 
-def _select_list(bf: BusFile, cols: dict[str, str], raw_expr: str, field_error: str,
-                 source: str, line_expr: str) -> str:
-    trip_default = quote_literal(bf.path.stem)
+def _literal_ident(bf: BusFile, key: str) -> dict[str, str]:
+    return {"cache_key": quote_literal(key), "source_file": quote_literal(bf.display),
+            "trip_default": quote_literal(bf.path.stem)}
+
+
+def _select_list(bf: BusFile, ident: dict[str, str], cols: dict[str, str], raw_expr: str,
+                 field_error: str, source: str, line_expr: str) -> str:
+    trip_default = ident["trip_default"]
     values = {
-        "source_file": quote_literal(bf.display),
+        "cache_key": ident["cache_key"],
+        "source_file": ident["source_file"],
         "source_line": f"CAST({line_expr} AS BIGINT)",
         "field_error": field_error,
         "raw_values": raw_expr,
@@ -251,9 +313,13 @@ def _select_list(bf: BusFile, cols: dict[str, str], raw_expr: str, field_error: 
     return f"SELECT\n  {select}\nFROM {source}"
 
 
-def bus_file_select(bf: BusFile) -> str:
-    """The SELECT turning one raw file into ``raw_bus_log`` columns (all VARCHAR)."""
-    return _csv_select(bf) if bf.fmt == "csv" else _parquet_select(bf)
+def bus_file_select(bf: BusFile, key: str) -> str:
+    """The SELECT turning one raw file into ``raw_bus_file`` columns (all VARCHAR).
+
+    ``key`` (the file's cache key) is carried as a column so that a batch of files can be
+    staged in one statement and written to one cache entry per file.
+    """
+    return _csv_select(bf, key) if bf.fmt == "csv" else _parquet_select(bf, key)
 
 
 @dataclass(frozen=True)
@@ -262,9 +328,11 @@ class IngestedFile:
 
     bus_file: BusFile
     parquet: Path
+    """The cache batch file holding this file's rows (among other files')."""
     raw_rows: int
     """Data lines (CSV, after the header) or rows (Parquet) read from the raw file."""
     from_cache: bool
+    key: str
 
 
 def ingest_cache_key(bf: BusFile, content_sha256: str, code_sha256: str) -> str:
@@ -273,55 +341,124 @@ def ingest_cache_key(bf: BusFile, content_sha256: str, code_sha256: str) -> str:
     return hashlib.sha256(text.encode()).hexdigest()[:40]
 
 
-def ingest_file(con, bf: BusFile, key: str, cache_dir: Path, stage) -> IngestedFile:
-    """Parse and type one raw file into ``cache_dir/<key>.parquet`` unless already there.
+def _cached(bf: BusFile, key: str, cache_dir: Path) -> IngestedFile | None:
+    meta = cache_dir / f"{key}.json"
+    try:
+        info = json.loads(meta.read_text())
+        batch = cache_dir / info["batch"]
+        if batch.exists():
+            return IngestedFile(bf, batch, int(info["raw_rows"]), True, key)
+    except (OSError, ValueError, KeyError):
+        return None
+    return None
+
+
+def ingest_files(con, files: list[tuple[BusFile, str]], cache_dir: Path, stage,
+                 batch_files: int = 256, on_file=None) -> list[IngestedFile]:
+    """Parse and type raw files into the ingest cache, skipping files already there.
+
+    New files are staged in batches: one statement per batch (DuckDB reads the files of a
+    batch in parallel) writes one Parquet file ``batch-<hash>.parquet`` holding every
+    file's rows with its ``cache_key``; ``<key>.json`` records, per raw file, its batch and
+    row count. Readers select a file's rows by its key, so a changed file's old rows are
+    simply never read again (and go when :func:`prune_ingest_cache` finds their batch dead).
 
     Parameters
     ----------
     con : DuckDB connection of the build.
-    bf : the mapped raw file.
-    key : :func:`ingest_cache_key` of the file.
+    files : (mapped raw file, :func:`ingest_cache_key`) pairs.
     cache_dir : folder of the ingest cache.
     stage : callable building ``build.stg_bus_file`` from ``build.raw_bus_file`` and
-        returning its row count (the staging model runner).
+        returning its row count (the staging model runner, with its checks).
+    batch_files : files per batch.
+    on_file : optional callback(IngestedFile) for progress.
     """
-    target = cache_dir / f"{key}.parquet"
-    meta = cache_dir / f"{key}.json"
-    if target.exists() and meta.exists():
-        try:
-            return IngestedFile(bf, target, int(json.loads(meta.read_text())["raw_rows"]), True)
-        except (OSError, ValueError, KeyError):
-            pass
     cache_dir.mkdir(parents=True, exist_ok=True)
-    con.execute(f"CREATE OR REPLACE VIEW build.raw_bus_file AS\n{bus_file_select(bf)}")
-    rows = stage()
-    tmp = cache_dir / f".{key}.parquet.tmp"
-    con.execute(f"COPY build.stg_bus_file TO {quote_literal(str(tmp))} "
-                "(FORMAT parquet, COMPRESSION zstd)")
-    con.execute("DROP TABLE build.stg_bus_file")
-    tmp.replace(target)
-    meta.write_text(json.dumps({"raw_rows": rows, "source_file": bf.display}))
-    return IngestedFile(bf, target, rows, False)
+    done: dict[str, IngestedFile] = {}
+    todo = []
+    for bf, key in files:
+        hit = _cached(bf, key, cache_dir)
+        if hit:
+            done[key] = hit
+            if on_file:
+                on_file(hit)
+        else:
+            todo.append((bf, key))
+    for start in range(0, len(todo), batch_files):
+        batch = todo[start:start + batch_files]
+        name = "batch-" + hashlib.sha256("|".join(k for _, k in batch).encode()).hexdigest()[:24]
+        con.execute(f"CREATE OR REPLACE VIEW build.raw_bus_file AS\n{batch_select(con, batch)}")
+        stage()
+        counts = dict(con.execute("SELECT cache_key, count(*) FROM build.stg_bus_file "
+                                  "GROUP BY 1").fetchall())
+        target = cache_dir / f"{name}.parquet"
+        tmp = cache_dir / f".{name}.parquet.tmp"
+        con.execute(f"COPY build.stg_bus_file TO {quote_literal(str(tmp))} "
+                    "(FORMAT parquet, COMPRESSION zstd)")
+        con.execute("DROP TABLE build.stg_bus_file")
+        con.execute("DROP VIEW build.raw_bus_file")
+        for (table,) in con.execute("SELECT table_name FROM duckdb_tables() WHERE schema_name = "
+                                    "'build' AND table_name LIKE 'raw_lines_%'").fetchall():
+            con.execute(f"DROP TABLE build.{table}")
+        tmp.replace(target)
+        for bf, key in batch:
+            (cache_dir / f"{key}.json").write_text(json.dumps(
+                {"raw_rows": int(counts[key]), "source_file": bf.display, "batch": target.name}))
+            done[key] = IngestedFile(bf, target, int(counts[key]), False, key)
+            if on_file:
+                on_file(done[key])
+    return [done[key] for _, key in files]
 
 
-def prune_ingest_cache(cache_dir: Path, keep: set[Path]) -> int:
-    """Delete cache entries no file of this run uses; return how many were removed."""
-    removed = 0
+def batch_select(con, batch: list[tuple[BusFile, str]]) -> str:
+    """One SELECT over a batch of raw files: one multi-file scan per CSV header, plus one
+    SELECT per Parquet file (which numbers its own rows)."""
+    groups: dict[tuple[str, ...], list[tuple[BusFile, str]]] = {}
+    parts = []
+    for bf, key in batch:
+        if bf.fmt == "csv":
+            groups.setdefault(bf.header, []).append((bf, key))
+        else:
+            parts.append(bus_file_select(bf, key))
+    for i, group in enumerate(groups.values()):
+        parts.append(csv_group_select(con, group, f"build.raw_lines_{i}"))
+    return "\nUNION ALL\n".join(parts)
+
+
+def prune_ingest_cache(cache_dir: Path, keep: set[str]) -> int:
+    """Delete the entries of keys not in ``keep`` and batches no kept key uses.
+
+    Returns the number of batch files removed.
+    """
     if not cache_dir.is_dir():
         return 0
-    keep_stems = {p.stem for p in keep}
-    for path in cache_dir.iterdir():
-        if path.suffix in {".parquet", ".json"} and path.stem not in keep_stems:
-            path.unlink(missing_ok=True)
-            removed += path.suffix == ".parquet"
+    live_batches = set()
+    for meta in cache_dir.glob("*.json"):
+        if meta.stem not in keep:
+            meta.unlink(missing_ok=True)
+            continue
+        try:
+            live_batches.add(json.loads(meta.read_text())["batch"])
+        except (OSError, ValueError, KeyError):
+            meta.unlink(missing_ok=True)
+    removed = 0
+    for batch in cache_dir.glob("batch-*.parquet"):
+        if batch.name not in live_batches:
+            batch.unlink(missing_ok=True)
+            removed += 1
     return removed
 
 
 def create_cached_bus_view(con, ingested: list[IngestedFile]) -> None:
-    """Create ``build.bus_file_cache`` over the cached typed rows of every raw file."""
-    paths = ", ".join(quote_literal(str(f.parquet)) for f in ingested)
+    """Create ``build.bus_file_cache``: the cached typed rows of exactly these files."""
+    batches = sorted({str(f.parquet) for f in ingested})
+    paths = ", ".join(quote_literal(p) for p in batches)
+    keys = ", ".join(f"({quote_literal(f.key)})" for f in ingested)
+    con.execute(f"CREATE OR REPLACE TABLE build.live_cache_key AS SELECT * FROM (VALUES {keys}) "
+                "AS t(cache_key)")
     con.execute(f"CREATE OR REPLACE VIEW build.bus_file_cache AS "
-                f"SELECT * FROM read_parquet([{paths}])")
+                f"SELECT c.* FROM read_parquet([{paths}]) AS c "
+                "SEMI JOIN build.live_cache_key AS k USING (cache_key)")
 
 
 def create_raw_vehicle_view(con, path: Path, display: str) -> None:

@@ -14,3 +14,14 @@ CREATE OR REPLACE MACRO haversine_m(lat1, lon1, lat2, lon2) AS
 CREATE OR REPLACE MACRO round_sig(x, d) AS
     CASE WHEN x IS NULL OR x = 0 OR NOT isfinite(x) THEN x
          ELSE round(x, cast(d - ceil(log10(abs(x))) AS INTEGER)) END;
+
+-- The parsed values of a bus-log row as name=value text (for quarantined rows whose raw
+-- line is not kept: rows rejected after parsing).
+CREATE OR REPLACE MACRO parsed_values(bus_id, trip_id, t_s, speed_kmh, fuel_rate_lps, latitude,
+                                      longitude, altitude_m) AS
+    concat_ws(', ', 'bus_id=' || bus_id, 'trip_id=' || trip_id,
+              'timestamp=' || strftime(make_timestamp(cast(round(t_s * 1000000) AS BIGINT)),
+                                       '%Y-%m-%dT%H:%M:%S.%gZ'),
+              'speed_kmh=' || round(speed_kmh, 4), 'fuel_rate_lps=' || round(fuel_rate_lps, 8),
+              'latitude=' || latitude, 'longitude=' || longitude,
+              'altitude_m=' || round(altitude_m, 3));

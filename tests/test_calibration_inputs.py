@@ -283,4 +283,6 @@ def test_only_new_or_changed_files_are_parsed(tmp_path):
     counts = _query(db, "SELECT source_file, raw_rows FROM calibration_file_counts ORDER BY 1")
     assert list(counts.raw_rows) == [3 * 200 - 50, 2 * 200]
     # the cache holds exactly the files in use
-    assert len(list((tmp_path / "ingest_cache").glob("*.parquet"))) == 2
+    cache = tmp_path / "ingest_cache"
+    assert len(list(cache.glob("*.json"))) == 2
+    assert len(list(cache.glob("batch-*.parquet"))) == 2  # the first B1 batch was pruned

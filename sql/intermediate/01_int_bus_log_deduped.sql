@@ -45,7 +45,6 @@ final as (
     select
         source_file,
         source_line,
-        raw_values,
         bus_id,
         trip_id,
         t_s,

@@ -1,6 +1,6 @@
 -- model: stg_bus_file
 -- schema: build
--- description: One raw bus-log file, typed by explicit casts, with the reasons a line cannot be parsed. Written once per file content to the ingest cache (Parquet), so unchanged files are never parsed again.
+-- description: A batch of raw bus-log files, typed by explicit casts, with the reasons a line cannot be parsed. Written once per file content to the ingest cache (Parquet), so unchanged files are never parsed again.
 -- check: not_null(source_file, source_line)
 -- check: unique(source_file, source_line)
 -- check: expression(parse_reason IS NOT NULL OR (bus_id IS NOT NULL AND t_s IS NOT NULL AND speed_value IS NOT NULL AND fuel_value IS NOT NULL))
@@ -10,6 +10,7 @@ with source as (
 
 typed as (
     select
+        s.cache_key,
         s.source_file,
         s.source_line,
         s.field_error,
@@ -45,29 +46,41 @@ typed as (
 reasons as (
     select
         t.*,
-        nullif(concat_ws('; ',
-            t.field_error,
-            case when t.field_error is null and t.bus_id is null then 'missing bus_id' end,
-            case when t.field_error is null and t.timestamp_raw is null then 'missing timestamp' end,
-            case when t.timestamp_raw is not null and t.t_s is null then 'unparseable timestamp' end,
-            case when t.field_error is null and t.speed_text is null then 'missing speed' end,
-            case when t.speed_text is not null and t.speed_value is null then 'unparseable speed' end,
-            case when t.field_error is null and t.fuel_text is null then 'missing fuel rate' end,
-            case when t.fuel_text is not null and t.fuel_value is null then 'unparseable fuel rate' end,
-            case when t.altitude_text is not null and t.altitude_value is null then 'unparseable altitude' end,
-            case when t.latitude_text is not null and t.latitude is null then 'unparseable latitude' end,
-            case when t.longitude_text is not null and t.longitude is null then 'unparseable longitude' end,
-            case when t.grade_text is not null and t.road_grade is null then 'unparseable road_grade' end,
-            case when t.accel_text is not null and t.acceleration_mps2 is null then 'unparseable acceleration' end
-        ), '') as parse_reason
+        case when t.field_error is null and t.bus_id is not null and t.t_s is not null
+                  and t.speed_value is not null and t.fuel_value is not null
+                  and (t.altitude_text is null or t.altitude_value is not null)
+                  and (t.latitude_text is null or t.latitude is not null)
+                  and (t.longitude_text is null or t.longitude is not null)
+                  and (t.grade_text is null or t.road_grade is not null)
+                  and (t.accel_text is null or t.acceleration_mps2 is not null)
+             then null
+             else
+            nullif(concat_ws('; ',
+                t.field_error,
+                case when t.field_error is null and t.bus_id is null then 'missing bus_id' end,
+                case when t.field_error is null and t.timestamp_raw is null then 'missing timestamp' end,
+                case when t.timestamp_raw is not null and t.t_s is null then 'unparseable timestamp' end,
+                case when t.field_error is null and t.speed_text is null then 'missing speed' end,
+                case when t.speed_text is not null and t.speed_value is null then 'unparseable speed' end,
+                case when t.field_error is null and t.fuel_text is null then 'missing fuel rate' end,
+                case when t.fuel_text is not null and t.fuel_value is null then 'unparseable fuel rate' end,
+                case when t.altitude_text is not null and t.altitude_value is null then 'unparseable altitude' end,
+                case when t.latitude_text is not null and t.latitude is null then 'unparseable latitude' end,
+                case when t.longitude_text is not null and t.longitude is null then 'unparseable longitude' end,
+                case when t.grade_text is not null and t.road_grade is null then 'unparseable road_grade' end,
+                case when t.accel_text is not null and t.acceleration_mps2 is null then 'unparseable acceleration' end
+            ), '')
+        end as parse_reason
     from typed as t
 ),
 
 final as (
     select
+        cache_key,
         source_file,
         source_line,
-        raw_values,
+        -- the raw line is kept only where it cannot be parsed (costly to store for all)
+        case when parse_reason is not null then raw_values end as raw_values,
         bus_id,
         trip_id,
         t_s,
@@ -85,4 +98,4 @@ final as (
     from reasons
 )
 
-select * from final order by source_line
+select * from final
