@@ -107,6 +107,7 @@ def register_macros(con) -> None:
     con.execute(f"CREATE OR REPLACE MACRO tractive_power_kw({args}) AS "
                 f"{physics.tractive_power_sql(vehicle_prefix='')}")
     con.execute(fm.opmode_macro_sql())
+    con.execute(fm.vt_cpfm_macro_sql())
 
 
 def _run(con, relative: str) -> int:

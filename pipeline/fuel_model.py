@@ -41,7 +41,22 @@ def vt_cpfm_fuel_rate_lps(power_kw, a0: float, a1: float, a2: float):
     Fuel rate, L/s: a0 + a1 P + a2 P^2 where P >= 0, else a0.
     """
     p = np.maximum(np.asarray(power_kw, dtype=float), 0.0)
-    return a0 + a1 * p + a2 * p * p
+    return _vt_cpfm_of_positive_power(p, a0, a1, a2)
+
+
+def _vt_cpfm_of_positive_power(p_pos, a0, a1, a2):
+    """a0 + a1 P + a2 P^2 for P >= 0; arithmetic only, so it also renders as SQL."""
+    return a0 + a1 * p_pos + a2 * p_pos * p_pos
+
+
+def vt_cpfm_macro_sql() -> str:
+    """DuckDB macro ``vt_cpfm_fuel_rate_lps(power_kw, a0, a1, a2)``: equation (8) rendered
+    from :func:`vt_cpfm_fuel_rate_lps`'s own arithmetic (L/s, P in kW)."""
+    from pipeline.physics import SqlExpr
+
+    body = _vt_cpfm_of_positive_power(SqlExpr("greatest(power_kw, 0.0)"), SqlExpr("a0"),
+                                      SqlExpr("a1"), SqlExpr("a2"))
+    return f"CREATE OR REPLACE MACRO vt_cpfm_fuel_rate_lps(power_kw, a0, a1, a2) AS {body.sql}"
 
 
 # --------------------------------------------------------------------------------------

@@ -45,8 +45,7 @@ def _trip_series(con, bus_id: str, trip_id: str, model: str = "convex"):
     return con.execute("""
         SELECT epoch(c.ts) - min(epoch(c.ts)) OVER () AS t, c.speed_kmh, c.fuel_rate_lps,
                c.fuel_rate_aligned_lps AS y,
-               m.a0 + m.a1 * greatest(c.power_kw, 0) + m.a2 * pow(greatest(c.power_kw, 0), 2)
-                   AS yhat,
+               vt_cpfm_fuel_rate_lps(c.power_kw, m.a0, m.a1, m.a2) AS yhat,
                c.power_kw, c.grade
         FROM bus_log_clean AS c
         JOIN fuel_model AS m ON m.scope = 'vehicle_type' AND m.scope_id = c.vehicle_type
@@ -93,8 +92,7 @@ def _validation_sample(con, vehicle_type: str, model: str = "convex"):
     # every 5th validation sample keeps the scatter readable and deterministic
     return con.execute("""
         SELECT c.power_kw, c.fuel_rate_aligned_lps AS y,
-               m.a0 + m.a1 * greatest(c.power_kw, 0) + m.a2 * pow(greatest(c.power_kw, 0), 2)
-                   AS yhat
+               vt_cpfm_fuel_rate_lps(c.power_kw, m.a0, m.a1, m.a2) AS yhat
         FROM bus_log_clean AS c
         JOIN fuel_model AS m ON m.scope = 'vehicle_type' AND m.scope_id = c.vehicle_type
                             AND m.model = ?
@@ -183,8 +181,8 @@ def figure_residuals(con, types, fig_dir: Path) -> Path:
         ax.scatter(d.power_kw, (d.y - d.yhat) * 1000, s=2, alpha=0.2, color=COLORS.get(vt, "C0"))
         binned = con.execute("""
             SELECT floor(c.power_kw / 10) * 10 + 5 AS p,
-                   avg(c.fuel_rate_aligned_lps - (m.a0 + m.a1 * greatest(c.power_kw, 0)
-                       + m.a2 * pow(greatest(c.power_kw, 0), 2))) AS r
+                   avg(c.fuel_rate_aligned_lps
+                       - vt_cpfm_fuel_rate_lps(c.power_kw, m.a0, m.a1, m.a2)) AS r
             FROM bus_log_clean AS c JOIN fuel_model AS m
               ON m.scope = 'vehicle_type' AND m.scope_id = c.vehicle_type AND m.model = 'convex'
             WHERE c.vehicle_type = ? AND c.split = 'validation'

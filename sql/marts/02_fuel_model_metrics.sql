@@ -51,13 +51,13 @@ opmode_means as (
 predicted as (
     select
         s.bus_id, s.vehicle_type, s.trip_id, s.split, s.y,
-        b.c0 + b.c1 * s.p + b.c2 * s.p * s.p as bus_convex,
-        b.u0 + b.u1 * s.p + b.u2 * s.p * s.p as bus_unconstrained,
-        b.l0 + b.l1 * s.p + b.l2 * s.p * s.p as bus_linear,
+        vt_cpfm_fuel_rate_lps(s.p, b.c0, b.c1, b.c2) as bus_convex,
+        vt_cpfm_fuel_rate_lps(s.p, b.u0, b.u1, b.u2) as bus_unconstrained,
+        vt_cpfm_fuel_rate_lps(s.p, b.l0, b.l1, b.l2) as bus_linear,
         coalesce(bo.fuel_rate_lps, bf.fuel_rate_lps) as bus_opmode,
-        t.c0 + t.c1 * s.p + t.c2 * s.p * s.p as vehicle_type_convex,
-        t.u0 + t.u1 * s.p + t.u2 * s.p * s.p as vehicle_type_unconstrained,
-        t.l0 + t.l1 * s.p + t.l2 * s.p * s.p as vehicle_type_linear,
+        vt_cpfm_fuel_rate_lps(s.p, t.c0, t.c1, t.c2) as vehicle_type_convex,
+        vt_cpfm_fuel_rate_lps(s.p, t.u0, t.u1, t.u2) as vehicle_type_unconstrained,
+        vt_cpfm_fuel_rate_lps(s.p, t.l0, t.l1, t.l2) as vehicle_type_linear,
         coalesce(tbo.fuel_rate_lps, tbf.fuel_rate_lps) as vehicle_type_opmode
     from samples as s
     join coefficients as b on b.scope = 'bus' and b.scope_id = s.bus_id

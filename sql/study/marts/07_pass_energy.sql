@@ -50,8 +50,8 @@ fuelled as (
     select
         *,
         -- equation (8), as in sql/marts/02_fuel_model_metrics.sql
-        getvariable('fuel_a0') + getvariable('fuel_a1') * greatest(power_kw, 0.0)
-            + getvariable('fuel_a2') * greatest(power_kw, 0.0) * greatest(power_kw, 0.0)
+        vt_cpfm_fuel_rate_lps(power_kw, getvariable('fuel_a0'), getvariable('fuel_a1'),
+                              getvariable('fuel_a2'))
             as fuel_rate_lps
     from powered
 ),
