@@ -20,6 +20,7 @@ the model, the check and a few offending rows. Parameters reach SQL as DuckDB va
 
 from __future__ import annotations
 
+import fcntl
 import os
 import re
 import shutil
@@ -245,13 +246,24 @@ def atomic_build(db_path: Path, settings: DuckDBSettings, keep_existing: bool = 
                  ) -> Iterator[Build]:
     """Build the warehouse in a temporary file; swap it into place only on success.
 
-    The temporary file starts as a copy of the current warehouse when ``keep_existing``
+    Builds of one warehouse are serialised by an exclusive lock on ``<db>.lock``. The
+    temporary file starts as a copy of the current warehouse when ``keep_existing``
     (so one job's tables survive another job's run). On any exception the temporary file
     is removed and the previous warehouse is left untouched. ``os.replace`` makes the
     swap atomic: a reader sees either the old or the new file, never a half-built one.
     """
     db_path = Path(db_path)
     db_path.parent.mkdir(parents=True, exist_ok=True)
+    with open(db_path.with_name(db_path.name + ".lock"), "w") as lock:
+        # one build at a time: a second job waits, then builds on the first one's result
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        with _atomic_build_locked(db_path, settings, keep_existing) as build:
+            yield build
+
+
+@contextmanager
+def _atomic_build_locked(db_path: Path, settings: DuckDBSettings, keep_existing: bool
+                         ) -> Iterator[Build]:
     temp_path = db_path.with_name(f".{db_path.name}.building-{os.getpid()}")
     _remove_db_files(temp_path)
     if keep_existing and db_path.exists():
