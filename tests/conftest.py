@@ -67,6 +67,17 @@ def run_cli(*args: str, cwd: Path = ROOT) -> subprocess.CompletedProcess:
                           capture_output=True, text=True, timeout=600)
 
 
+def assert_one_line_error(proc: subprocess.CompletedProcess, *fragments: str) -> None:
+    """A bad-input failure as the contract wants it: exit 2, one line naming the problem,
+    no traceback."""
+    assert proc.returncode == 2, proc.stderr
+    lines = [ln for ln in proc.stderr.strip().splitlines() if ln.strip()]
+    assert len(lines) == 1, proc.stderr
+    assert "Traceback" not in proc.stderr
+    for fragment in fragments:
+        assert fragment in lines[0], lines[0]
+
+
 @pytest.fixture
 def vtcpfm_raw(tmp_path) -> Path:
     raw = tmp_path / "raw"

@@ -12,7 +12,13 @@ import pandas as pd
 import pytest
 
 from pipeline.calibration import run_calibrate
-from tests.conftest import VEHICLE_HEADER, run_cli, vehicle_row, write_vtcpfm_logs
+from tests.conftest import (
+    VEHICLE_HEADER,
+    assert_one_line_error,
+    run_cli,
+    vehicle_row,
+    write_vtcpfm_logs,
+)
 
 
 def _sha(path: Path) -> str:
@@ -163,15 +169,6 @@ def _good_then(tmp_path) -> tuple[Path, Path, Path, str]:
     return raw, db, rep, _sha(db)
 
 
-def _assert_one_line_error(proc, *fragments):
-    assert proc.returncode == 2, proc.stderr
-    lines = [ln for ln in proc.stderr.strip().splitlines() if ln.strip()]
-    assert len(lines) == 1, proc.stderr
-    assert "Traceback" not in proc.stderr
-    for f in fragments:
-        assert f in lines[0], lines[0]
-
-
 @pytest.mark.parametrize("case", ["missing_column", "no_unit", "unknown_bus", "empty_file",
                                   "unreadable_parquet", "header_only"])
 def test_bad_input_fails_cleanly_and_keeps_previous_warehouse(tmp_path, case):
@@ -199,7 +196,7 @@ def test_bad_input_fails_cleanly_and_keeps_previous_warehouse(tmp_path, case):
         expect = ("bus/x.parquet", "unreadable Parquet file")
     proc = run_cli("calibrate", "--raw-dir", str(raw), "--db", str(db), "--reports-dir",
                    str(rep))
-    _assert_one_line_error(proc, *expect)
+    assert_one_line_error(proc, *expect)
     assert _sha(db) == before
 
 
@@ -208,7 +205,7 @@ def test_user_raw_dir_with_empty_bus_folder(tmp_path):
     (raw / "bus").mkdir(parents=True)
     proc = run_cli("calibrate", "--raw-dir", str(raw), "--db", str(tmp_path / "w.duckdb"),
                    "--reports-dir", str(tmp_path / "rep"))
-    _assert_one_line_error(proc, "bus", "no bus log files")
+    assert_one_line_error(proc, "bus", "no bus log files")
     assert not (tmp_path / "w.duckdb").exists()
 
 
@@ -219,7 +216,7 @@ def test_bad_catalog_value_names_the_catalog(tmp_path):
     (raw / "vehicles.csv").write_text(text)
     proc = run_cli("calibrate", "--raw-dir", str(raw), "--db", str(tmp_path / "w.duckdb"),
                    "--reports-dir", str(tmp_path / "rep"))
-    _assert_one_line_error(proc, "vehicles.csv")
+    assert_one_line_error(proc, "vehicles.csv")
 
 
 # --------------------------------------------------------------- reproducibility --

@@ -13,7 +13,7 @@ import pytest
 from pipeline import study
 from pipeline.fuel_model import PUBLISHED_COEFFICIENTS, vt_cpfm_fuel_rate_lps
 from pipeline.physics import Vehicle, vehicle_power_kw
-from tests.conftest import run_cli
+from tests.conftest import assert_one_line_error, run_cli
 from tests.test_study_follow import stage, write_catalogs, write_run
 
 STOP_BARS_M = (210.0, 630.0, 1050.0)
@@ -205,15 +205,6 @@ def test_unparseable_speed_is_quarantined_and_counted(tmp_path):
 
 # ------------------------------------------------------------------------ bad input --
 
-def _assert_one_line_error(proc, *fragments):
-    assert proc.returncode == 2, proc.stderr
-    lines = [ln for ln in proc.stderr.strip().splitlines() if ln.strip()]
-    assert len(lines) == 1, proc.stderr
-    assert "Traceback" not in proc.stderr
-    for f in fragments:
-        assert f in lines[0], lines[0]
-
-
 def _edit(path: Path, line_no: int, column: str, value: str) -> None:
     lines = path.read_text().splitlines()
     header = lines[0].split(",")
@@ -261,7 +252,7 @@ def test_bad_input_fails_cleanly_and_keeps_previous_warehouse(built, tmp_path, c
                   "simulator/P06_S7_again.csv")
     proc = run_cli("study-report", "--raw-dir", str(raw), "--db", str(db), "--reports-dir",
                    str(tmp_path / "rep"))
-    _assert_one_line_error(proc, *expect)
+    assert_one_line_error(proc, *expect)
     assert _sha(db) == before
     assert not (tmp_path / "rep" / "study.md").exists()
 
@@ -272,13 +263,13 @@ def test_config_errors_are_one_line(tmp_path, built):
     proc = run_cli("study-report", "--raw-dir", str(built["raw"]), "--db",
                    str(tmp_path / "w.duckdb"), "--reports-dir", str(tmp_path / "rep"),
                    "--config", str(cfg))
-    _assert_one_line_error(proc, "bad.toml", "zone_upstream_m")
+    assert_one_line_error(proc, "bad.toml", "zone_upstream_m")
     cfg.write_text('[[analysis]]\nname = "x"\nkind = "ttest"\nfactor = "scenario"\n'
                    'groups = [5]\npair_on = ["participant_id"]\n')
     proc = run_cli("study-report", "--raw-dir", str(built["raw"]), "--db",
                    str(tmp_path / "w.duckdb"), "--reports-dir", str(tmp_path / "rep"),
                    "--config", str(cfg))
-    _assert_one_line_error(proc, "bad.toml", "exactly two groups")
+    assert_one_line_error(proc, "bad.toml", "exactly two groups")
 
 
 def test_defaults_in_code_match_config_file():
