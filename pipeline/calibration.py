@@ -460,12 +460,3 @@ def _export_parquet(con, out_dir: Path) -> None:
         con.execute(f"COPY (SELECT * FROM main.{table} ORDER BY {order}) TO '{tmp}' "
                     "(FORMAT parquet, COMPRESSION zstd)")
         tmp.replace(target)
-
-
-def fitted_coefficients(con, scope: str = "vehicle_type", model: str = "convex"
-                        ) -> dict[str, tuple[float, float, float]]:
-    """(a0, a1, a2) per scope id of one model, from the warehouse."""
-    rows = con.execute("SELECT scope_id, a0, a1, a2 FROM main.fuel_model WHERE scope = ? "
-                       "AND model = ? ORDER BY scope_id", [scope, model]).fetchall()
-    return {r[0]: (r[1], r[2], r[3]) for r in rows}
-

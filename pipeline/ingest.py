@@ -1,7 +1,8 @@
 """Ingest: find raw files, map their columns onto the raw contract, expose them to SQL.
 
-Every raw file becomes a SELECT producing the same VARCHAR columns (``raw_bus_log``),
-with lineage (``source_file``, ``source_line``) and the unit each value was logged in.
+Every raw file becomes rows of the same VARCHAR columns (``build.raw_bus_file``), with
+lineage (``source_file``, ``source_line``), its cache key and the unit each value was
+logged in; new files are staged in batches into the content-addressed ingest cache.
 Typing and unit conversion happen in ``sql/staging`` — nothing here trusts a sniffed type.
 
 CSV files are read line by line (every line numbered as in the file; the header is line
@@ -224,16 +225,6 @@ def _csv_fields(bf: BusFile) -> tuple[dict[str, str], str]:
     return cols, error
 
 
-def _csv_select(bf: BusFile, key: str) -> str:
-    cols, error = _csv_fields(bf)
-    return _select_list(bf, _literal_ident(bf, key), cols, "line", error,
-                        source=(f"(SELECT line, row_number() OVER () AS ln, "
-                                f"{SPLIT_FIELDS} AS f FROM read_csv("
-                                f"{quote_literal(str(bf.path))}, {CSV_LINE_OPTIONS})) AS src "
-                                "WHERE ln > 1"),
-                        line_expr="ln")
-
-
 def _values(rows: list[tuple]) -> str:
     return ", ".join("(" + ", ".join(quote_literal(v) for v in r) + ")" for r in rows)
 
@@ -311,15 +302,6 @@ def _select_list(bf: BusFile, ident: dict[str, str], cols: dict[str, str], raw_e
     select = ",\n  ".join(f"CAST({values[c]} AS VARCHAR) AS {c}" if c != "source_line"
                           else f"{values[c]} AS {c}" for c in RAW_COLUMNS)
     return f"SELECT\n  {select}\nFROM {source}"
-
-
-def bus_file_select(bf: BusFile, key: str) -> str:
-    """The SELECT turning one raw file into ``raw_bus_file`` columns (all VARCHAR).
-
-    ``key`` (the file's cache key) is carried as a column so that a batch of files can be
-    staged in one statement and written to one cache entry per file.
-    """
-    return _csv_select(bf, key) if bf.fmt == "csv" else _parquet_select(bf, key)
 
 
 @dataclass(frozen=True)
@@ -419,7 +401,7 @@ def batch_select(con, batch: list[tuple[BusFile, str]]) -> str:
         if bf.fmt == "csv":
             groups.setdefault(bf.header, []).append((bf, key))
         else:
-            parts.append(bus_file_select(bf, key))
+            parts.append(_parquet_select(bf, key))
     for i, group in enumerate(groups.values()):
         parts.append(csv_group_select(con, group, f"build.raw_lines_{i}"))
     return "\nUNION ALL\n".join(parts)

@@ -135,11 +135,6 @@ def parse_model(path: Path) -> SqlModel:
                     columns=columns, checks=tuple(checks), body="\n".join(body_lines).strip())
 
 
-def models_in(folder: str) -> list[SqlModel]:
-    """The models of ``sql/<folder>`` in file-name order (prefix files with numbers)."""
-    return [parse_model(p) for p in sorted((SQL_DIR / folder).glob("*.sql"))]
-
-
 def connect(db_path: Path | str, settings: DuckDBSettings, read_only: bool = False):
     """A DuckDB connection with the job's resource limits and UTC time zone.
 
@@ -227,11 +222,6 @@ def comment_table(con, table: str, description: str, columns: Mapping[str, str])
         con.execute(f"COMMENT ON COLUMN {table}.{column} IS {quote_literal(text)}")
 
 
-def run_models(con, folder: str) -> dict[str, int]:
-    """Build every model of ``sql/<folder>`` in order; return row counts by relation."""
-    return {m.relation: run_model(con, m) for m in models_in(folder)}
-
-
 @dataclass
 class Build:
     """A warehouse under construction in a temporary file."""
@@ -287,20 +277,6 @@ def _atomic_build_locked(db_path: Path, settings: DuckDBSettings, keep_existing:
 def _remove_db_files(path: Path) -> None:
     for p in (path, path.with_name(path.name + ".wal")):
         p.unlink(missing_ok=True)
-
-
-def table_documentation(con, tables: list[str]) -> list[dict]:
-    """Comments of the given tables and their columns, as stored in the warehouse."""
-    out = []
-    for table in tables:
-        row = first_row(con.execute("SELECT comment FROM duckdb_tables() WHERE table_name = ? "
-                          "AND schema_name = 'main'", [table]))
-        cols = con.execute("SELECT column_name, data_type, comment FROM duckdb_columns() "
-                           "WHERE table_name = ? AND schema_name = 'main' ORDER BY column_index",
-                           [table]).fetchall()
-        out.append({"table": table, "comment": row[0] if row else None,
-                    "columns": [{"name": c, "type": t, "comment": m} for c, t, m in cols]})
-    return out
 
 
 def first_row(cursor):

@@ -7,7 +7,6 @@ import sys
 from pathlib import Path
 
 import numpy as np
-import pytest
 
 from pipeline.physics import Vehicle, vehicle_power_kw
 
@@ -76,10 +75,3 @@ def assert_one_line_error(proc: subprocess.CompletedProcess, *fragments: str) ->
     assert "Traceback" not in proc.stderr
     for fragment in fragments:
         assert fragment in lines[0], lines[0]
-
-
-@pytest.fixture
-def vtcpfm_raw(tmp_path) -> Path:
-    raw = tmp_path / "raw"
-    write_vtcpfm_logs(raw)
-    return raw
