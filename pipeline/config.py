@@ -30,7 +30,8 @@ class ConfigError(ValueError):
 class DuckDBSettings:
     """Resource limits for every DuckDB connection of a job."""
 
-    memory_limit: str = "4GB"
+    memory_limit: str = "3GB"
+    """DuckDB's own limit; the process peaks about 0.1 GB above it (3.08 GiB at 10M rows)."""
     threads: int = 2
     temp_directory: str = ""
     """Spill directory; empty means ``<db dir>/duckdb_tmp``."""
