@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import math
 import sys
 import time
 from dataclasses import dataclass
@@ -22,6 +21,7 @@ from pipeline.config import (
     params_as_dict,
 )
 from pipeline.progress import Progress
+from pipeline.provenance import round_sig
 
 if TYPE_CHECKING:
     import pandas as pd
@@ -29,11 +29,11 @@ if TYPE_CHECKING:
 from pipeline.warehouse import (
     PipelineError,
     atomic_build,
-    comment_table,
     first_row,
     parse_model,
     run_model,
     set_variables,
+    write_frame,
 )
 
 JOB = "calibrate"
@@ -192,12 +192,6 @@ def _pool(groups: pd.DataFrame) -> fm.Moments | None:
     return fm.combine_moments(parts) if parts else None
 
 
-def _round_sig(x: float, digits: int = 12) -> float:
-    if x is None or not math.isfinite(x) or x == 0:
-        return x
-    return round(x, digits - int(math.ceil(math.log10(abs(x)))))
-
-
 def fit_scopes(groups: pd.DataFrame, lags: dict[str, int], params: CalibrationParams
                ) -> tuple[pd.DataFrame, pd.DataFrame, pd.DataFrame]:
     """Fit every model per bus and per vehicle type from the moment groups.
@@ -229,26 +223,26 @@ def fit_scopes(groups: pd.DataFrame, lags: dict[str, int], params: CalibrationPa
         for name in MODELS[:3]:
             m = fitted[name]
             models.append({"scope": scope, "scope_id": scope_id, "model": name,
-                           "a0": _round_sig(m.a0), "a1": _round_sig(m.a1), "a2": _round_sig(m.a2),
+                           "a0": round_sig(m.a0), "a1": round_sig(m.a1), "a2": round_sig(m.a2),
                            "n_calibration": cal.n, "lag_s": lag})
         models.append({"scope": scope, "scope_id": scope_id, "model": "opmode", "a0": None,
                        "a1": None, "a2": None, "n_calibration": cal.n, "lag_s": lag})
         for p in sweep:
             sweeps.append({"scope": scope, "scope_id": scope_id, "a2": p.a2,
-                           "a0": _round_sig(p.model.a0), "a1": _round_sig(p.model.a1),
-                           "calibration_r2": _round_sig(p.calibration_r2),
-                           "calibration_rmse_mls": _round_sig(p.calibration_rmse_lps * 1000),
-                           "r2": _round_sig(p.validation_r2),
-                           "rmse_mls": _round_sig(p.validation_rmse_lps * 1000),
+                           "a0": round_sig(p.model.a0), "a1": round_sig(p.model.a1),
+                           "calibration_r2": round_sig(p.calibration_r2),
+                           "calibration_rmse_mls": round_sig(p.calibration_rmse_lps * 1000),
+                           "r2": round_sig(p.validation_r2),
+                           "rmse_mls": round_sig(p.validation_rmse_lps * 1000),
                            "chosen": p.chosen})
         cal_groups = g[g.split == "calibration"]
         for mode, mg in cal_groups.groupby("opmode", sort=True):
             n = int(mg.n.sum())
             mean = float((mg.n * mg.m2).sum() / n)
             opmodes.append({"scope": scope, "scope_id": scope_id, "opmode": int(mode),
-                            "n_calibration": n, "fuel_rate_lps": _round_sig(mean)})
+                            "n_calibration": n, "fuel_rate_lps": round_sig(mean)})
         opmodes.append({"scope": scope, "scope_id": scope_id, "opmode": -1,
-                        "n_calibration": cal.n, "fuel_rate_lps": _round_sig(float(cal.mean[-1]))})
+                        "n_calibration": cal.n, "fuel_rate_lps": round_sig(float(cal.mean[-1]))})
     return pd.DataFrame(models), pd.DataFrame(sweeps), pd.DataFrame(opmodes)
 
 
@@ -286,32 +280,21 @@ COUNTS_DOC = {
 }
 
 
-def _write_table(con, name: str, frame: pd.DataFrame, ddl: str, description: str,
-                 docs: dict) -> None:
-    con.execute(f"CREATE OR REPLACE TABLE main.{name} ({ddl})")
-    if len(frame):
-        con.register("frame_df", frame)
-        cols = ", ".join(frame.columns)
-        con.execute(f"INSERT INTO main.{name} ({cols}) SELECT {cols} FROM frame_df")
-        con.unregister("frame_df")
-    comment_table(con, f"main.{name}", description, docs)
-
-
 def write_fit_tables(con, models: pd.DataFrame, sweep: pd.DataFrame, opmodes: pd.DataFrame
                      ) -> None:
     """Store the fits with explicit column types and documentation."""
-    _write_table(con, "fuel_model", models,
+    write_frame(con, "fuel_model", models,
                  "scope VARCHAR, scope_id VARCHAR, model VARCHAR, a0 DOUBLE, a1 DOUBLE, "
                  "a2 DOUBLE, n_calibration BIGINT, lag_s INTEGER",
                  "Fitted VT-CPFM fuel models FC = a0 + a1 P + a2 P^2 (P >= 0), a0 (P < 0); "
                  "L/s with P in kW; per bus and pooled per vehicle type.", FUEL_MODEL_DOC)
-    _write_table(con, "fuel_model_a2_sweep", sweep,
+    write_frame(con, "fuel_model_a2_sweep", sweep,
                  "scope VARCHAR, scope_id VARCHAR, a2 DOUBLE, a0 DOUBLE, a1 DOUBLE, "
                  "calibration_r2 DOUBLE, calibration_rmse_mls DOUBLE, r2 DOUBLE, "
                  "rmse_mls DOUBLE, chosen BOOLEAN",
                  "The convex fit's sweep of a2 over orders of magnitude with a0, a1 refitted "
                  "and the errors of each; one row is chosen.", SWEEP_DOC)
-    _write_table(con, "fuel_model_opmode", opmodes,
+    write_frame(con, "fuel_model_opmode", opmodes,
                  "scope VARCHAR, scope_id VARCHAR, opmode INTEGER, n_calibration BIGINT, "
                  "fuel_rate_lps DOUBLE",
                  "MOVES-style baseline: mean fuel rate per operating-mode bin on the "
@@ -345,9 +328,9 @@ def run_calibrate(raw_dir: Path | None, db_path: Path, reports_dir: Path,
                                 "reports": str(Path(reports_dir).resolve())},
                                sources=CODE_SOURCES)
     stamp_path = Path(db_path).with_name(Path(db_path).name + f".{JOB}.stamp")
-    stamp = provenance.read_stamp(stamp_path)
-    if (not force and stamp and stamp.get("build_key") == key and Path(db_path).exists()
-            and (Path(reports_dir) / "calibration.md").exists()):
+    stamp = provenance.up_to_date_stamp(stamp_path, key,
+                                        [Path(db_path), Path(reports_dir) / "calibration.md"])
+    if not force and stamp:
         print("calibrate: up to date (inputs, parameters and code unchanged)", file=sys.stderr)
         return stamp
 
@@ -384,7 +367,7 @@ def run_calibrate(raw_dir: Path | None, db_path: Path, reports_dir: Path,
         stage_rows["bus_log_clean"] = _run(con, "marts/01_bus_log_clean.sql")
         t = lap("power_split", t)
         counts = file_counts(con, ingested)
-        _write_table(con, "calibration_file_counts", counts,
+        write_frame(con, "calibration_file_counts", counts,
                      "source_file VARCHAR, raw_rows BIGINT, clean_rows BIGINT, "
                      "rejected_rows BIGINT",
                      "Rows per raw bus file: raw = clean + rejected.", COUNTS_DOC)
@@ -425,7 +408,7 @@ def run_calibrate(raw_dir: Path | None, db_path: Path, reports_dir: Path,
                              "raw_dir": [str(source.raw_dir)],
                              "code_version": [section["code_version"]],
                              "raw_rows": [section["rows"]["raw_total"]]})
-        _write_table(con, "calibration_run", run_info,
+        write_frame(con, "calibration_run", run_info,
                      "synthetic_sample BOOLEAN, raw_dir VARCHAR, code_version VARCHAR, "
                      "raw_rows BIGINT",
                      "The calibration run the fuel-model tables come from (one row).",

@@ -15,7 +15,7 @@ from pathlib import Path
 
 from pipeline import provenance
 from pipeline.config import CONFIG_DIR, SQL_DIR, DuckDBSettings, load_params, params_as_dict
-from pipeline.warehouse import PipelineError, atomic_build, comment_table, connect
+from pipeline.warehouse import PipelineError, atomic_build, comment_table, connect, write_frame
 
 JOB = "eco-cacc"
 CODE_SOURCES = ("pipeline/eco_cacc.py", "pipeline/eco_cacc_job.py", "pipeline/physics.py",
@@ -136,12 +136,10 @@ def saving_frame(evaluation):
 
 
 def _round_frame(frame, digits: int = 12):
-    from pipeline.calibration import _round_sig
-
     out = frame.copy()
     for col in out.columns:
         if out[col].dtype.kind == "f":
-            out[col] = [_round_sig(float(x), digits) for x in out[col]]
+            out[col] = [provenance.round_sig(float(x), digits) for x in out[col]]
     return out
 
 
@@ -171,9 +169,8 @@ def run_eco_cacc(db_path: Path, reports_dir: Path, config_path: Path | None = No
                                 "reports": str(Path(reports_dir).resolve())},
                                sources=CODE_SOURCES)
     stamp_path = Path(db_path).with_name(Path(db_path).name + f".{JOB}.stamp")
-    stamp = provenance.read_stamp(stamp_path)
-    if (not force and stamp and stamp.get("build_key") == key
-            and (Path(reports_dir) / "eco_cacc.md").exists()):
+    stamp = provenance.up_to_date_stamp(stamp_path, key, [Path(reports_dir) / "eco_cacc.md"])
+    if not force and stamp:
         print("eco-cacc: up to date (models, parameters and code unchanged)", file=sys.stderr)
         return stamp
 
@@ -207,20 +204,20 @@ def run_eco_cacc(db_path: Path, reports_dir: Path, config_path: Path | None = No
     with atomic_build(Path(db_path), params.duckdb, keep_existing=True) as build:
         con = build.con
         con.execute((SQL_DIR / "macros.sql").read_text())
-        _write(con, "eco_cacc_eval", _round_frame(evaluation),
+        write_frame(con, "eco_cacc_eval", _round_frame(evaluation),
                "vehicle_type VARCHAR, initial_speed_kmh DOUBLE, time_to_green_s DOUBLE, "
                "d_up_m DOUBLE, d_down_m DOUBLE, strategy VARCHAR, \"case\" VARCHAR, "
                "decel_mps2 DOUBLE, throttle DOUBLE, fuel_ml DOUBLE, travel_time_s DOUBLE, "
                "stops INTEGER, feasible BOOLEAN, reason VARCHAR",
                "Eco-CACC, base driver and GLOSA over a grid of approaches per vehicle type; "
                "every strategy covers the same zone d_up + d_down.", EVAL_DOC)
-        _write(con, "eco_cacc_saving", _round_frame(savings),
+        write_frame(con, "eco_cacc_saving", _round_frame(savings),
                "vehicle_type VARCHAR, initial_speed_kmh DOUBLE, time_to_green_s DOUBLE, "
                "d_up_m DOUBLE, versus VARCHAR, fuel_ml_eco DOUBLE, fuel_ml_other DOUBLE, "
                "saving_pct DOUBLE, time_cost_s DOUBLE",
                "Fuel saving and time cost of Eco-CACC against base and GLOSA per approach.",
                SAVING_DOC)
-        _write(con, "eco_cacc_profile", _round_frame(profile),
+        write_frame(con, "eco_cacc_profile", _round_frame(profile),
                "vehicle_type VARCHAR, strategy VARCHAR, initial_speed_kmh DOUBLE, "
                "time_to_green_s DOUBLE, d_up_m DOUBLE, \"case\" VARCHAR, step INTEGER, "
                "time_s DOUBLE, distance_m DOUBLE, speed_kmh DOUBLE, accel_mps2 DOUBLE, "
@@ -286,13 +283,3 @@ SUMMARY_DOC = {
 def _has_table(con, name: str) -> bool:
     return bool(con.execute("SELECT count(*) FROM duckdb_tables() WHERE schema_name = 'main' "
                             "AND table_name = ?", [name]).fetchall()[0][0])
-
-
-def _write(con, name, frame, ddl, description, docs) -> None:
-    con.execute(f"CREATE OR REPLACE TABLE main.{name} ({ddl})")
-    con.register("frame_df", frame)
-    cols = ", ".join(f'"{c}"' for c in frame.columns)
-    con.execute(f"INSERT INTO main.{name} ({cols}) SELECT {cols} FROM frame_df")
-    con.unregister("frame_df")
-    comment_table(con, f"main.{name}", description, {f'"{k}"' if k == "case" else k: v
-                                                      for k, v in docs.items()})

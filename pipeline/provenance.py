@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
 import subprocess
 from importlib import metadata
 from pathlib import Path
@@ -66,6 +67,22 @@ def build_key(job: str, input_hashes: dict[str, str], params: dict, extra: dict 
                "code": code_hash(sources),
                "packages": package_versions(), "extra": extra or {}}
     return hashlib.sha256(json.dumps(payload, sort_keys=True, default=str).encode()).hexdigest()
+
+
+def round_sig(x, digits: int = 12):
+    """``x`` rounded to ``digits`` significant digits (stored results: byte-identical reruns
+    whatever order parallel aggregation added terms in); None, 0 and non-finite pass."""
+    if x is None or not math.isfinite(x) or x == 0:
+        return x
+    return round(x, digits - int(math.ceil(math.log10(abs(x)))))
+
+
+def up_to_date_stamp(stamp_path: Path, key: str, outputs: list[Path]) -> dict | None:
+    """The last run's stamp when its build key is ``key`` and every output exists."""
+    stamp = read_stamp(stamp_path)
+    if stamp and stamp.get("build_key") == key and all(Path(p).exists() for p in outputs):
+        return stamp
+    return None
 
 
 def read_stamp(path: Path) -> dict | None:

@@ -1614,9 +1614,8 @@ def run_study(raw_dir: Path | None, db_path: Path, reports_dir: Path,
                                 "energy_model": _energy_for_key(db_path, params),
                                 "synthetic": source.synthetic})
     stamp_path = db_path.with_name(db_path.name + f".{JOB}.stamp")
-    stamp = provenance.read_stamp(stamp_path)
-    if (not force and stamp and stamp.get("build_key") == key and db_path.exists()
-            and (reports_dir / "study.md").exists()):
+    stamp = provenance.up_to_date_stamp(stamp_path, key, [db_path, reports_dir / "study.md"])
+    if not force and stamp:
         print("study-report: up to date (inputs, parameters and code unchanged)", file=sys.stderr)
         return stamp
 

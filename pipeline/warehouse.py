@@ -215,11 +215,29 @@ def comment_model(con, model: SqlModel) -> None:
         con.execute(f"COMMENT ON COLUMN {model.relation}.{column} IS {quote_literal(text)}")
 
 
+def quote_ident(name: str) -> str:
+    """A SQL identifier, double-quoted (so reserved words such as ``case`` work)."""
+    return name if name.startswith('"') else '"' + name.replace('"', '""') + '"'
+
+
 def comment_table(con, table: str, description: str, columns: Mapping[str, str]) -> None:
     """``COMMENT ON`` a table written from Python and its columns."""
     con.execute(f"COMMENT ON TABLE {table} IS {quote_literal(description)}")
     for column, text in columns.items():
-        con.execute(f"COMMENT ON COLUMN {table}.{column} IS {quote_literal(text)}")
+        con.execute(f"COMMENT ON COLUMN {table}.{quote_ident(column)} IS {quote_literal(text)}")
+
+
+def write_frame(con, name: str, frame, ddl: str, description: str,
+                docs: Mapping[str, str]) -> None:
+    """Create ``main.<name>`` with the explicit column types ``ddl``, insert ``frame``
+    (a pandas DataFrame, by column name) and document table and columns."""
+    con.execute(f"CREATE OR REPLACE TABLE main.{name} ({ddl})")
+    if len(frame):
+        con.register("frame_df", frame)
+        cols = ", ".join(quote_ident(str(c)) for c in frame.columns)
+        con.execute(f"INSERT INTO main.{name} ({cols}) SELECT {cols} FROM frame_df")
+        con.unregister("frame_df")
+    comment_table(con, f"main.{name}", description, docs)
 
 
 @dataclass
