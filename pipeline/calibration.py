@@ -4,12 +4,12 @@ from __future__ import annotations
 
 import sys
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+from pipeline import clean_store, ingest, physics, provenance
 from pipeline import fuel_model as fm
-from pipeline import ingest, physics, provenance
 from pipeline.config import (
     CONFIG_DIR,
     DEFAULT_RAW_DIR,
@@ -26,11 +26,13 @@ from pipeline.provenance import round_sig
 if TYPE_CHECKING:
     import pandas as pd
 
+    from pipeline import fit_pass, ingest_clean
+
 from pipeline.warehouse import (
     PipelineError,
     atomic_build,
-    first_row,
     parse_model,
+    quote_literal,
     run_model,
     set_variables,
     write_frame,
@@ -39,11 +41,15 @@ from pipeline.warehouse import (
 JOB = "calibrate"
 CONTRACT_TABLES = ("bus_log_clean", "bus_log_rejects", "vehicle", "trip_split", "fuel_lag_scan",
                    "fuel_model", "fuel_model_opmode", "fuel_model_metrics", "fuel_model_a2_sweep",
-                   "calibration_file_counts", "calibration_run")
+                   "calibration_file_counts", "calibration_component", "calibration_run",
+                   "calibration_figure_bins", "calibration_figure_sample",
+                   "calibration_example_trip")
 MODELS = ("convex", "unconstrained", "linear", "opmode")
 CODE_SOURCES = ("pipeline/__init__.py", "pipeline/calibration.py", "pipeline/config.py",
                 "pipeline/fuel_model.py", "pipeline/ingest.py", "pipeline/physics.py",
                 "pipeline/provenance.py", "pipeline/warehouse.py", "pipeline/report/__init__.py",
+                "pipeline/clean.py", "pipeline/clean_store.py", "pipeline/ingest_clean.py",
+                "pipeline/fit_pass.py",
                 "pipeline/progress.py",
                 "pipeline/report/calibration.py", "pipeline/sample_data/bus.py",
                 "sql/macros.sql", "sql/staging", "sql/intermediate", "sql/marts")
@@ -115,86 +121,143 @@ def _run(con, relative: str) -> int:
     return run_model(con, model)
 
 
-INGEST_CODE = ("pipeline/ingest.py", "sql/staging/02_stg_bus_file.sql")
+CLEAN_CODE = ("pipeline/ingest.py", "pipeline/ingest_clean.py", "pipeline/clean.py",
+              "pipeline/clean_store.py", "pipeline/physics.py", "pipeline/fuel_model.py",
+              "pipeline/warehouse.py", "sql/macros.sql", "sql/staging")
+"""The code that decides a file's clean rows (part of its store key)."""
+CLEAN_PARAMS = ("max_speed_kmh", "max_fuel_rate_lps", "gap_s", "gps_jump_m",
+                "altitude_median_window", "grade_window_m", "grade_min_span_m", "max_abs_grade",
+                "max_lag_s", "default_fuel_density_kg_per_l")
 
 
-def ingest_all(con, raw_dir: Path, paths: list[Path], hashes: dict[str, str], cache_root: Path
-               ) -> list[ingest.IngestedFile]:
-    """Ingest every raw file through the content-addressed cache (parsing only new ones)."""
-    stage = parse_model(SQL_DIR / "staging/02_stg_bus_file.sql")
-    code = provenance.code_hash(INGEST_CODE)
-    cache_dir = cache_root / "ingest_cache"
-    progress = Progress("ingest", len(paths))
-    mapped = []
-    for path in paths:
-        bf = ingest.map_bus_file(con, path, _display(path, raw_dir))
-        mapped.append((bf, ingest.ingest_cache_key(bf, hashes[str(path)], code)))
-    out = ingest.ingest_files(con, mapped, cache_dir, lambda: run_model(con, stage),
-                              on_file=lambda f: progress.advance(f.raw_rows))
-    progress.close()
-    ingest.prune_ingest_cache(cache_dir, {f.key for f in out})
-    ingest.create_cached_bus_view(con, out)
-    return out
+def clean_digest(params: CalibrationParams, vehicles_sha256: str) -> str:
+    """What, besides a file's own content and name, decides its clean rows: the cleaning
+    code, the cleaning parameters and the vehicle catalog."""
+    import hashlib
+    import json
+
+    text = json.dumps({"code": provenance.code_hash(CLEAN_CODE), "catalog": vehicles_sha256,
+                       "params": {k: getattr(params, k) for k in CLEAN_PARAMS}}, sort_keys=True)
+    return hashlib.sha256(text.encode()).hexdigest()
 
 
-def _check_catalog(con) -> None:
-    row = first_row(con.execute("SELECT source_file, source_line, bus_id FROM build.stg_bus_log "
-                      "WHERE bus_id IS NOT NULL AND NOT in_catalog "
-                      "ORDER BY source_file, source_line LIMIT 1"))
-    if row:
-        raise ingest.InputError(f"{row[0]}: bus_id '{row[2]}' (line {row[1]}) is not in "
-                                "vehicles.csv")
+def clean_settings(params: CalibrationParams) -> ingest_clean.CleanSettings:
+    """The cleaning parameters of a run."""
+    from pipeline import ingest_clean
+
+    return ingest_clean.CleanSettings(
+        gap_s=params.gap_s, gps_jump_m=params.gps_jump_m,
+        altitude_median_window=params.altitude_median_window,
+        grade_window_m=params.grade_window_m, grade_min_span_m=params.grade_min_span_m,
+        max_abs_grade=params.max_abs_grade, max_lag_s=params.max_lag_s)
 
 
-def file_counts(con, ingested: list[ingest.IngestedFile]) -> pd.DataFrame:
-    """Raw, clean and quarantined rows per file; raises if they do not add up."""
+LAG_SCAN_DOC = {
+    "bus_id": "Bus identifier.",
+    "lag_s": "Candidate lag of the fuel sensor behind power, s.",
+    "correlation": "Pearson correlation of fuel rate at t + lag_s with max(P(t), 0).",
+    "n": "Number of sample pairs.",
+    "chosen": "True for the lag used for this bus.",
+}
+
+
+def lag_scan(entries: list[clean_store.ComponentEntry], max_lag_s: int) -> pd.DataFrame:
+    """Fuel-sensor lag scan per bus from the components' moments: the lag with the highest
+    correlation (rounded to 12 digits; the smallest lag on a tie) is chosen."""
     import pandas as pd
 
-    raw = pd.DataFrame({"source_file": [f.bus_file.display for f in ingested],
-                        "raw_rows": [f.raw_rows for f in ingested]})
-    con.register("raw_counts_df", raw)
-    counts = con.execute("""
-        SELECT r.source_file, CAST(r.raw_rows AS BIGINT) AS raw_rows,
-               coalesce(c.n, 0) AS clean_rows, coalesce(q.n, 0) AS rejected_rows
-        FROM raw_counts_df AS r
-        LEFT JOIN (SELECT source_file, count(*) AS n FROM main.bus_log_clean GROUP BY ALL) AS c
-            USING (source_file)
-        LEFT JOIN (SELECT source_file, count(*) AS n FROM main.bus_log_rejects GROUP BY ALL) AS q
-            USING (source_file)
-        ORDER BY r.source_file""").df()
-    con.unregister("raw_counts_df")
-    bad = counts[counts.raw_rows != counts.clean_rows + counts.rejected_rows]
-    if len(bad):
-        row = bad.iloc[0]
-        raise PipelineError(f"{row.source_file}: {row.raw_rows} raw rows but {row.clean_rows} "
-                            f"clean + {row.rejected_rows} rejected (rows lost: internal error)")
-    return counts
+    pooled: dict[str, list[list]] = {}
+    for e in entries:
+        for bus, per_lag in e.lag_moments.items():
+            acc = pooled.setdefault(bus, [[] for _ in range(max_lag_s + 1)])
+            for lag, m in enumerate(per_lag[:max_lag_s + 1]):
+                if m is not None:
+                    acc[lag].append(clean_store.moments_from_list(m))
+    rows = []
+    for bus in sorted(pooled):
+        scan = []
+        for lag, parts in enumerate(pooled[bus]):
+            m = fm.combine_moments(parts) if parts else None
+            corr = None
+            if m is not None and m.comoment[0, 0] > 0 and m.comoment[1, 1] > 0:
+                corr = round_sig(float(m.comoment[0, 1]
+                                       / (m.comoment[0, 0] * m.comoment[1, 1]) ** 0.5))
+            scan.append((lag, corr, m.n if m else 0))
+        finite = [(c, -lag) for lag, c, _ in scan if c is not None]
+        best = -max(finite)[1] if finite else 0
+        rows += [{"bus_id": bus, "lag_s": lag, "correlation": c, "n": n, "chosen": lag == best}
+                 for lag, c, n in scan]
+    return pd.DataFrame(rows)
 
 
-# ---------------------------------------------------------------------------- fits --
+def trip_summary(entries: list[clean_store.ComponentEntry]) -> pd.DataFrame:
+    """Clean samples and first/last time of every trip (the input of the split)."""
+    import pandas as pd
 
-def moment_groups(con, power_scale_kw: float) -> pd.DataFrame:
-    """One pass over the clean rows: moments of (z, z^2, y) per bus, split and opmode.
-
-    z = max(P, 0) / power_scale_kw, y = lag-aligned fuel rate (L/s).
-    """
-    z = f"(greatest(power_kw, 0.0) / {float(power_scale_kw)!r})"
-    select = fm.moments_select_sql([z, f"({z} * {z})"], "fuel_rate_aligned_lps")
-    return con.execute(f"""
-        SELECT bus_id, vehicle_type, split, opmode, {select}
-        FROM main.bus_log_clean
-        WHERE fuel_rate_aligned_lps IS NOT NULL
-        GROUP BY ALL ORDER BY bus_id, split, opmode""").df()
+    rows = [t for e in entries for t in e.trips]
+    return pd.DataFrame(rows, columns=["bus_id", "trip_id", "n_samples", "t0", "t1"])
 
 
-def _pool(groups: pd.DataFrame) -> fm.Moments | None:
-    parts = [fm.moments_from_row(r, 3) for r in groups.to_dict("records")]
+def file_counts(entries: list[clean_store.ComponentEntry]) -> pd.DataFrame:
+    """Raw, clean and quarantined rows per raw file (checked to add up)."""
+    import pandas as pd
+
+    from pipeline import ingest_clean
+
+    ingest_clean.check_counts(entries)
+    rows = [{k: f[k] for k in ("source_file", "raw_rows", "clean_rows", "rejected_rows")}
+            for e in entries for f in e.files]
+    return pd.DataFrame(rows).sort_values("source_file", ignore_index=True)
+
+
+def _parquet_list(paths: list[Path]) -> str:
+    return "[" + ", ".join(quote_literal(str(p)) for p in paths) + "]"
+
+
+def stored_rows_sql(con, cache_dir: Path, entries: list[clean_store.ComponentEntry],
+                    kind: str) -> str:
+    """SELECT of the live stored rows (``kind`` clean or rejects): batch files whose every
+    component is live are read whole, others filtered by main.calibration_component."""
+    import pyarrow.parquet as pq
+
+    attr = "clean_batch" if kind == "clean" else "rejects_batch"
+    live = {}
+    for e in entries:
+        live.setdefault(getattr(e, attr), set()).add(e.key)
+    whole, partial = [], []
+    for name, keys in sorted(live.items()):
+        table = pq.read_table(cache_dir / name, columns=["component"])
+        stored = set(table.column("component").unique().to_pylist())
+        (whole if stored <= keys else partial).append((cache_dir / name).resolve())
+    parts = []
+    if whole:
+        parts.append(f"SELECT * FROM read_parquet({_parquet_list(whole)})")
+    if partial:
+        parts.append(f"SELECT * FROM read_parquet({_parquet_list(partial)}) SEMI JOIN "
+                     "main.calibration_component USING (component)")
+    return "\n    UNION ALL\n    ".join(parts)
+
+
+COMPONENT_DOC = {
+    "component": "Key of a set of raw files cleaned together (files sharing a trip).",
+    "n_files": "Raw files in the component.",
+    "clean_batch": "Parquet file of data_clean/calibration_cache/ holding its clean rows.",
+}
+
+
+def _pool(records: list[dict]) -> fm.Moments | None:
+    parts = [r["moments"] for r in records]
     return fm.combine_moments(parts) if parts else None
 
 
-def fit_scopes(groups: pd.DataFrame, lags: dict[str, int], params: CalibrationParams
+def fit_scopes(groups: list[dict], lags: dict[str, int], params: CalibrationParams
                ) -> tuple[pd.DataFrame, pd.DataFrame, pd.DataFrame]:
     """Fit every model per bus and per vehicle type from the moment groups.
+
+    Parameters
+    ----------
+    groups : records of :func:`pipeline.fit_pass.fit_moment_groups` (bus_id, vehicle_type,
+        split, opmode, moments of (z, z^2, y)).
 
     Returns
     -------
@@ -202,14 +265,16 @@ def fit_scopes(groups: pd.DataFrame, lags: dict[str, int], params: CalibrationPa
     """
     import pandas as pd
 
-    scopes = [("bus", b, groups[groups.bus_id == b]) for b in sorted(groups.bus_id.unique())]
-    scopes += [("vehicle_type", t, groups[groups.vehicle_type == t])
-               for t in sorted(groups.vehicle_type.unique())]
+    scopes = [("bus", b, [g for g in groups if g["bus_id"] == b])
+              for b in sorted({g["bus_id"] for g in groups})]
+    scopes += [("vehicle_type", t, [g for g in groups if g["vehicle_type"] == t])
+               for t in sorted({g["vehicle_type"] for g in groups})]
     models, sweeps, opmodes = [], [], []
     scale = params.power_scale_kw
     for scope, scope_id, g in scopes:
-        cal = _pool(g[g.split == "calibration"])
-        val = _pool(g[g.split == "validation"])
+        cal_groups = [r for r in g if r["split"] == "calibration"]
+        cal = _pool(cal_groups)
+        val = _pool([r for r in g if r["split"] == "validation"])
         if cal is None:
             raise PipelineError(f"{scope} {scope_id}: no calibration samples to fit")
         lag = lags.get(scope_id) if scope == "bus" else None
@@ -235,12 +300,11 @@ def fit_scopes(groups: pd.DataFrame, lags: dict[str, int], params: CalibrationPa
                            "r2": round_sig(p.validation_r2),
                            "rmse_mls": round_sig(p.validation_rmse_lps * 1000),
                            "chosen": p.chosen})
-        cal_groups = g[g.split == "calibration"]
-        for mode, mg in cal_groups.groupby("opmode", sort=True):
-            n = int(mg.n.sum())
-            mean = float((mg.n * mg.m2).sum() / n)
+        for mode in sorted({r["opmode"] for r in cal_groups}):
+            pooled = _pool([r for r in cal_groups if r["opmode"] == mode])
             opmodes.append({"scope": scope, "scope_id": scope_id, "opmode": int(mode),
-                            "n_calibration": n, "fuel_rate_lps": round_sig(mean)})
+                            "n_calibration": pooled.n,
+                            "fuel_rate_lps": round_sig(float(pooled.mean[-1]))})
         opmodes.append({"scope": scope, "scope_id": scope_id, "opmode": -1,
                         "n_calibration": cal.n, "fuel_rate_lps": round_sig(float(cal.mean[-1]))})
     return pd.DataFrame(models), pd.DataFrame(sweeps), pd.DataFrame(opmodes)
@@ -320,7 +384,8 @@ def run_calibrate(raw_dir: Path | None, db_path: Path, reports_dir: Path,
     paths = ingest.bus_files(source.raw_dir)
     vehicles_path = source.raw_dir / "vehicles.csv"
     hash_paths = paths + ([vehicles_path] if vehicles_path.exists() else [])
-    hashes = ingest.cached_file_hashes(hash_paths, Path(db_path).parent / ".hash_cache.json")
+    hashes, line_stats = ingest.cached_file_facts(hash_paths,
+                                                  Path(db_path).parent / ".hash_cache.json")
     input_hashes = {_display(Path(p), source.raw_dir): h for p, h in hashes.items()}
     params_dict = params_as_dict(params)
     key = provenance.build_key(JOB, input_hashes, params_dict,
@@ -333,6 +398,8 @@ def run_calibrate(raw_dir: Path | None, db_path: Path, reports_dir: Path,
     if not force and stamp:
         print("calibrate: up to date (inputs, parameters and code unchanged)", file=sys.stderr)
         return stamp
+
+    from pipeline import fit_pass, ingest_clean
 
     timings: dict[str, float] = {}
 
@@ -351,32 +418,60 @@ def run_calibrate(raw_dir: Path | None, db_path: Path, reports_dir: Path,
             _run(con, "staging/01_stg_vehicle.sql")
         except PipelineError as exc:
             raise ingest.InputError(f"vehicles.csv: {exc}") from exc
-        ingested = ingest_all(con, source.raw_dir, paths, hashes, Path(db_path).parent)
-        stage_rows = {"staged": _run(con, "staging/03_stg_bus_log.sql")}
+        cache_dir = Path(db_path).parent / clean_store.CACHE_DIRNAME
+        digest = clean_digest(params, hashes.get(str(vehicles_path), ""))
+        files = [(p, _display(p, source.raw_dir),
+                  ingest_clean.file_key(hashes[str(p)], _display(p, source.raw_dir), digest))
+                 for p in paths]
+        progress = Progress("ingest + clean", len(files))
+        outcome = ingest_clean.ingest_and_clean(con, files, line_stats, cache_dir,
+                                                clean_settings(params), progress)
+        progress.close()
+        entries = outcome.entries
         # run state, not output: kept out of the (byte-reproducible) manifest
-        timings["files_from_cache"] = sum(f.from_cache for f in ingested)
-        timings["files_parsed"] = sum(not f.from_cache for f in ingested)
-        _check_catalog(con)
-        t = lap("ingest", t)
-        for name in ("01_int_bus_log_deduped", "02_int_bus_log_rejects", "03_int_bus_log_derived"):
-            stage_rows[name[3:]] = _run(con, f"intermediate/{name}.sql")
-        t = lap("clean", t)
-        stage_rows["power"] = _run(con, "intermediate/04_int_bus_log_power.sql")
-        _run(con, "intermediate/05_fuel_lag_scan.sql")
-        stage_rows["trips"] = _run(con, "intermediate/06_trip_split.sql")
-        stage_rows["bus_log_clean"] = _run(con, "marts/01_bus_log_clean.sql")
-        t = lap("power_split", t)
-        counts = file_counts(con, ingested)
+        timings["files_from_cache"] = outcome.files_from_cache
+        timings["files_parsed"] = outcome.files_parsed
+        t = lap("ingest_clean", t)
+        counts = file_counts(entries)
         write_frame(con, "calibration_file_counts", counts,
-                     "source_file VARCHAR, raw_rows BIGINT, clean_rows BIGINT, "
-                     "rejected_rows BIGINT",
-                     "Rows per raw bus file: raw = clean + rejected.", COUNTS_DOC)
-        lags = dict(con.execute("SELECT bus_id, lag_s FROM main.fuel_lag_scan WHERE chosen"
-                                ).fetchall())
-        groups = moment_groups(con, params.power_scale_kw)
+                    "source_file VARCHAR, raw_rows BIGINT, clean_rows BIGINT, "
+                    "rejected_rows BIGINT",
+                    "Rows per raw bus file: raw = clean + rejected.", COUNTS_DOC)
+        write_frame(con, "calibration_component",
+                    pd_frame({"component": [e.key for e in entries],
+                              "n_files": [len(e.files) for e in entries],
+                              "clean_batch": [e.clean_batch for e in entries]}),
+                    "component VARCHAR, n_files INTEGER, clean_batch VARCHAR",
+                    "The cleaned components (sets of raw files sharing trips) this build "
+                    "reads from the store.", COMPONENT_DOC)
+        scan = lag_scan(entries, params.max_lag_s)
+        write_frame(con, "fuel_lag_scan", scan,
+                    "bus_id VARCHAR, lag_s INTEGER, correlation DOUBLE, n BIGINT, "
+                    "chosen BOOLEAN",
+                    "Fuel-sensor lag scan per bus: correlation of the fuel rate lag_s seconds "
+                    "later with positive engine power; the lag with the highest correlation "
+                    "is chosen and used to align fuel with power.", LAG_SCAN_DOC)
+        lags = {r.bus_id: int(r.lag_s) for r in scan.itertuples() if r.chosen}
+        con.register("trip_summary_df", trip_summary(entries))
+        con.execute("CREATE OR REPLACE TABLE build.trip_summary AS SELECT bus_id, trip_id, "
+                    "CAST(n_samples AS BIGINT) AS n_samples, t0, t1 FROM trip_summary_df")
+        con.unregister("trip_summary_df")
+        stage_rows = {"trips": _run(con, "intermediate/01_trip_split.sql")}
+        con.execute("CREATE OR REPLACE VIEW build.stored_rejects AS "
+                    + stored_rows_sql(con, cache_dir, entries, "rejects"))
+        stage_rows["bus_log_rejects"] = _run(con, "marts/03_bus_log_rejects.sql")
+        view = parse_model(SQL_DIR / "marts/01_bus_log_clean.sql")
+        run_model(con, replace(view, body=view.body.replace(
+            "__STORED_CLEAN_ROWS__", stored_rows_sql(con, cache_dir, entries, "clean"))))
+        ctx = fleet_context(con, lags)
+        t = lap("lags_split", t)
+        groups = fit_pass.fit_moment_groups(cache_dir, entries, ctx, params.power_scale_kw)
         models, sweep, opmodes = fit_scopes(groups, lags, params)
         write_fit_tables(con, models, sweep, opmodes)
         t = lap("fit", t)
+        evaluation = fit_pass.evaluate(cache_dir, entries, ctx, predictors(models, opmodes),
+                                       example_trips(con), sample_every(con))
+        write_evaluation(con, evaluation)
         _run(con, "marts/02_fuel_model_metrics.sql")
         t = lap("metrics", t)
         rejects_by_reason = con.execute(
@@ -415,8 +510,10 @@ def run_calibrate(raw_dir: Path | None, db_path: Path, reports_dir: Path,
                      {"synthetic_sample": "True when the inputs are the synthetic sample.",
                       "raw_dir": "Raw directory read.", "code_version": "Git commit.",
                       "raw_rows": "Raw bus-log rows read."})
-        _export_parquet(con, Path(db_path).parent)
+        _export_rejects(con, Path(db_path).parent)
     t = lap("warehouse_swap", t)
+    clean_store.prune(cache_dir, {e.key for e in entries},
+                      previous_batches(Path(db_path).parent, entries))
     from pipeline.report.calibration import write_calibration_report
     write_calibration_report(Path(db_path), Path(reports_dir), section)
     lap("report", t)
@@ -433,13 +530,131 @@ def pd_frame(data: dict):
     return pd.DataFrame(data)
 
 
-def _export_parquet(con, out_dir: Path) -> None:
-    """Write the clean and rejected rows as Parquet beside the warehouse, ordered."""
+def _export_rejects(con, out_dir: Path) -> None:
+    """Write the quarantined rows as Parquet beside the warehouse, ordered (the clean rows
+    are already Parquet: the store's batch files the view bus_log_clean reads)."""
     out_dir.mkdir(parents=True, exist_ok=True)
-    for table, order in (("bus_log_clean", "bus_id, trip_id, ts"),
-                         ("bus_log_rejects", "source_file, source_line")):
-        target = out_dir / f"{table}.parquet"
-        tmp = out_dir / f".{table}.parquet.tmp"
-        con.execute(f"COPY (SELECT * FROM main.{table} ORDER BY {order}) TO '{tmp}' "
-                    "(FORMAT parquet, COMPRESSION zstd)")
-        tmp.replace(target)
+    target = out_dir / "bus_log_rejects.parquet"
+    tmp = out_dir / ".bus_log_rejects.parquet.tmp"
+    con.execute(f"COPY (SELECT * FROM main.bus_log_rejects ORDER BY source_file, source_line) "
+                f"TO '{tmp}' (FORMAT parquet, COMPRESSION zstd)")
+    tmp.replace(target)
+
+
+def previous_batches(out_dir: Path, entries: list[clean_store.ComponentEntry]) -> set[str]:
+    """The batch files the previous build read (kept one more build, for readers still on
+    it), and record this build's for the next."""
+    import json
+
+    record = out_dir / clean_store.CACHE_DIRNAME / "previous_build.json"
+    try:
+        before = set(json.loads(record.read_text()))
+    except (OSError, ValueError):
+        before = set()
+    now = sorted({b for e in entries for b in (e.clean_batch, e.rejects_batch)})
+    record.write_text(json.dumps(now))
+    return before | set(now)
+
+
+def fleet_context(con, lags: dict[str, int]) -> fit_pass.FleetContext:
+    """Lags, trip splits and vehicle types as the passes look them up."""
+    from pipeline import fit_pass
+
+    split = {(b, t): s for b, t, s in con.execute(
+        "SELECT bus_id, trip_id, split FROM main.trip_split").fetchall()}
+    types = dict(con.execute("SELECT bus_id, vehicle_type FROM main.vehicle").fetchall())
+    return fit_pass.FleetContext(lag_s=lags, split=split, vehicle_type=types)
+
+
+def predictors(models: pd.DataFrame, opmodes: pd.DataFrame) -> list[fit_pass.Predictor]:
+    """Every fitted (scope, model) as the evaluation pass applies it."""
+    from pipeline import fit_pass
+
+    out = []
+    for r in models.itertuples():
+        if r.model == "opmode":
+            mine = opmodes[(opmodes.scope == r.scope) & (opmodes.scope_id == r.scope_id)]
+            means = {int(m): float(v) for m, v in zip(mine.opmode, mine.fuel_rate_lps,
+                                                      strict=True)}
+            out.append(fit_pass.Predictor(r.scope, r.scope_id, r.model, None, means))
+        else:
+            out.append(fit_pass.Predictor(r.scope, r.scope_id, r.model,
+                                          (float(r.a0), float(r.a1), float(r.a2)), None))
+    return out
+
+
+def example_trips(con) -> dict[str, tuple[str, str]]:
+    """The trip the report plots per vehicle type: its longest validation trip (else its
+    longest calibration trip)."""
+    rows = con.execute("""
+        SELECT vehicle_type, bus_id, trip_id FROM (
+            SELECT v.vehicle_type, s.bus_id, s.trip_id,
+                   row_number() OVER (PARTITION BY v.vehicle_type
+                                      ORDER BY s.split = 'validation' DESC, s.n_samples DESC,
+                                               s.bus_id, s.trip_id) AS r
+            FROM main.trip_split AS s JOIN main.vehicle AS v USING (bus_id))
+        WHERE r = 1 ORDER BY vehicle_type""").fetchall()
+    return {vt: (b, t) for vt, b, t in rows}
+
+
+def sample_every(con) -> dict[str, int]:
+    """Per vehicle type, k such that validation rows with source_line % k = 0 give about
+    fit_pass.FIGURE_SAMPLE_POINTS points (at least every 5th row)."""
+    from pipeline import fit_pass
+
+    rows = con.execute("""
+        SELECT v.vehicle_type, sum(s.n_samples) FROM main.trip_split AS s
+        JOIN main.vehicle AS v USING (bus_id) WHERE s.split = 'validation'
+        GROUP BY 1""").fetchall()
+    return {vt: max(5, -(-int(n) // fit_pass.FIGURE_SAMPLE_POINTS)) for vt, n in rows}
+
+
+TRIP_SUMS_DDL = ("scope VARCHAR, scope_id VARCHAR, model VARCHAR, split VARCHAR, "
+                 "bus_id VARCHAR, trip_id VARCHAR, n BIGINT, sy DOUBLE, sh DOUBLE, syy DOUBLE, "
+                 "shh DOUBLE, syh DOUBLE, sse DOUBLE, sae DOUBLE")
+FIGURE_TABLES = {
+    "calibration_figure_bins": (
+        "bins", "vehicle_type VARCHAR, split VARCHAR, power_bin_kw DOUBLE, n BIGINT, "
+                "fuel_mean_lps DOUBLE, residual_mean_lps DOUBLE",
+        "Report figure data: lag-aligned fuel rate and convex-model residual per 10 kW power "
+        "bin, per vehicle type and split.",
+        {"vehicle_type": "Vehicle type.", "split": "calibration or validation.",
+         "power_bin_kw": "Centre of the 10 kW bin of engine power P, kW.",
+         "n": "Samples in the bin.", "fuel_mean_lps": "Mean lag-aligned fuel rate, L/s.",
+         "residual_mean_lps": "Mean of measured - convex (vehicle-type) estimate, L/s."}),
+    "calibration_figure_sample": (
+        "sample", "vehicle_type VARCHAR, bus_id VARCHAR, trip_id VARCHAR, t_s DOUBLE, "
+                  "power_kw DOUBLE, fuel_rate_aligned_lps DOUBLE, predicted_lps DOUBLE",
+        "Report figure data: a deterministic thinning of the validation samples (rows whose "
+        "source_line is a multiple of k, k chosen for about 20,000 points per type).",
+        {"vehicle_type": "Vehicle type.", "bus_id": "Bus.", "trip_id": "Trip.",
+         "t_s": "Sample time, s since the epoch.", "power_kw": "Engine power P, kW.",
+         "fuel_rate_aligned_lps": "Lag-aligned fuel rate, L/s.",
+         "predicted_lps": "Convex vehicle-type model estimate, L/s."}),
+    "calibration_example_trip": (
+        "example", "vehicle_type VARCHAR, bus_id VARCHAR, trip_id VARCHAR, t_s DOUBLE, "
+                   "speed_kmh DOUBLE, fuel_rate_lps DOUBLE, fuel_rate_aligned_lps DOUBLE, "
+                   "predicted_lps DOUBLE, power_kw DOUBLE, grade DOUBLE",
+        "Report figure data: every clean sample of the trip plotted per vehicle type (its "
+        "longest validation trip).",
+        {"vehicle_type": "Vehicle type.", "bus_id": "Bus.", "trip_id": "Trip.",
+         "t_s": "Sample time, s since the epoch.", "speed_kmh": "Speed, km/h.",
+         "fuel_rate_lps": "Fuel rate as logged, L/s.",
+         "fuel_rate_aligned_lps": "Lag-aligned fuel rate, L/s.",
+         "predicted_lps": "Convex vehicle-type model estimate, L/s.",
+         "power_kw": "Engine power P, kW.", "grade": "Grade, rise/run."}),
+}
+
+
+def write_evaluation(con, evaluation: dict[str, list[dict]]) -> None:
+    """Store the evaluation pass: per-trip sums (build) and the report's figure data."""
+    import pandas as pd
+
+    cols = [c.split()[0] for c in TRIP_SUMS_DDL.split(", ")]
+    con.register("trip_sums_df", pd.DataFrame(evaluation["trip_sums"], columns=cols))
+    con.execute(f"CREATE OR REPLACE TABLE build.metric_trip_sums ({TRIP_SUMS_DDL})")
+    con.execute("INSERT INTO build.metric_trip_sums SELECT * FROM trip_sums_df")
+    con.unregister("trip_sums_df")
+    for table, (key, ddl, description, docs) in FIGURE_TABLES.items():
+        frame = pd.DataFrame(evaluation[key], columns=[c.split()[0] for c in ddl.split(", ")])
+        write_frame(con, table, frame, ddl, description, docs)

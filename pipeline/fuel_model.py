@@ -330,3 +330,37 @@ def opmode_macro_sql() -> str:
     return ("CREATE OR REPLACE MACRO moves_opmode(speed_kmh, accel_mps2, stp_kw_per_t) AS "
             f"CASE WHEN accel_mps2 <= {OPMODE_BRAKING_MPS2!r} THEN 0 "
             f"WHEN speed_kmh < {OPMODE_IDLE_KMH!r} THEN 1 " + " ".join(bands) + " END")
+
+
+def opmode_codes(speed_kmh, accel_mps2, stp_kw_per_t) -> np.ndarray:
+    """Operating-mode bin per sample from the same bin table as :func:`opmode_macro_sql`.
+
+    Parameters
+    ----------
+    speed_kmh : array, km/h.
+    accel_mps2 : array, m/s^2.
+    stp_kw_per_t : array, engine power per tonne of the bus's mass, kW/t.
+
+    Returns
+    -------
+    int16 array of MOVES-style operating modes (0 braking, 1 idle, 11-40 by speed band and
+    power bin).
+    """
+    v = np.asarray(speed_kmh, dtype=float)
+    a = np.asarray(accel_mps2, dtype=float)
+    stp = np.asarray(stp_kw_per_t, dtype=float)
+    out = np.zeros(v.shape, dtype=np.int16)
+    assigned = np.zeros(v.shape, dtype=bool)
+
+    def assign(mask, code):
+        new = mask & ~assigned
+        out[new] = code
+        assigned[:] |= new
+
+    assign(a <= OPMODE_BRAKING_MPS2, 0)
+    assign(v < OPMODE_IDLE_KMH, 1)
+    for upper_speed, bins in OPMODE_SPEED_BANDS:
+        band = np.ones(v.shape, dtype=bool) if upper_speed is None else v < upper_speed
+        for hi, code in bins:
+            assign(band & (np.ones(v.shape, dtype=bool) if hi is None else stp < hi), code)
+    return out

@@ -77,8 +77,10 @@ def file_sha256(path: Path) -> str:
     return digest.hexdigest()
 
 
-def cached_file_hashes(paths: list[Path], cache_path: Path | None) -> dict[str, str]:
-    """SHA-256 per file, reusing a cache keyed on (path, size, mtime_ns).
+def cached_file_facts(paths: list[Path], cache_path: Path | None
+                      ) -> tuple[dict[str, str], dict[str, LineStats]]:
+    """SHA-256 per file and, for CSV files, their :class:`LineStats`, reusing a cache keyed
+    on (path, size, mtime_ns); every file is read at most once.
 
     Parameters
     ----------
@@ -91,17 +93,27 @@ def cached_file_hashes(paths: list[Path], cache_path: Path | None) -> dict[str, 
             cache = json.loads(cache_path.read_text())
         except (OSError, ValueError):
             cache = {}
-    out, fresh = {}, {}
+    hashes, stats, fresh = {}, {}, {}
     for path in paths:
         st = path.stat()
         key = f"{path.resolve()}|{st.st_size}|{st.st_mtime_ns}"
-        digest = cache.get(key) or file_sha256(path)
-        fresh[key] = digest
-        out[str(path)] = digest
+        entry = cache.get(key)
+        if not isinstance(entry, dict):
+            digest, lines = digest_and_lines(path)
+            entry = {"sha256": digest, "data_lines": lines.data_lines,
+                     "blank": lines.has_blank_line}
+        fresh[key] = entry
+        hashes[str(path)] = entry["sha256"]
+        stats[str(path)] = LineStats(int(entry["data_lines"]), bool(entry["blank"]))
     if cache_path:
         cache_path.parent.mkdir(parents=True, exist_ok=True)
         cache_path.write_text(json.dumps(fresh, sort_keys=True))
-    return out
+    return hashes, stats
+
+
+def cached_file_hashes(paths: list[Path], cache_path: Path | None) -> dict[str, str]:
+    """SHA-256 per file (see :func:`cached_file_facts`)."""
+    return cached_file_facts(paths, cache_path)[0]
 
 
 def bus_files(raw_dir: Path) -> list[Path]:
@@ -137,14 +149,17 @@ def _csv_has_data(path: Path) -> bool:
         return any(line.strip() for line in fh)
 
 
-def _parquet_header(con, path: Path, display: str) -> tuple[str, ...]:
+def _parquet_header(path: Path, display: str) -> tuple[tuple[str, ...], int]:
+    """Column names and row count of a Parquet file, from its footer."""
+    import pyarrow.parquet as pq
+
     try:
-        rows = con.execute(f"DESCRIBE SELECT * FROM read_parquet({quote_literal(str(path))})"
-                           ).fetchall()
-    except Exception as exc:  # duckdb raises several types for unreadable files
+        meta = pq.ParquetFile(path).metadata
+        names = tuple(meta.schema.to_arrow_schema().names)
+    except Exception as exc:  # pyarrow raises several types for unreadable files
         first = str(exc).strip().splitlines()[0]
         raise InputError(f"{display}: unreadable Parquet file ({first})") from exc
-    return tuple(r[0] for r in rows)
+    return names, int(meta.num_rows)
 
 
 def _pick_one(names: dict[str, str], options: dict[str, str], display: str, what: str,
@@ -171,12 +186,14 @@ def map_bus_file(con, path: Path, display: str) -> BusFile:
     fmt = "parquet" if path.suffix.lower() == ".parquet" else "csv"
     if path.stat().st_size == 0:
         raise InputError(f"{display}: empty file")
-    header = _csv_header(path, display) if fmt == "csv" else _parquet_header(con, path, display)
-    if fmt == "csv" and not _csv_has_data(path):
-        raise InputError(f"{display}: no data rows (header only)")
-    if fmt == "parquet" and con.execute(
-            f"SELECT count(*) FROM read_parquet({quote_literal(str(path))})").fetchall()[0][0] == 0:
-        raise InputError(f"{display}: no data rows")
+    if fmt == "csv":
+        header = _csv_header(path, display)
+        if not _csv_has_data(path):
+            raise InputError(f"{display}: no data rows (header only)")
+    else:
+        header, n_rows = _parquet_header(path, display)
+        if n_rows == 0:
+            raise InputError(f"{display}: no data rows")
     lowered: dict[str, str] = {}
     for name in header:
         key = name.lower()
@@ -475,3 +492,244 @@ def _create_raw_vehicle_table(con, path: Path, cols: list[str]) -> None:
         "'vehicles.csv' AS source_file, " + ", ".join(cols) +
         f" FROM read_csv({quote_literal(str(path))}, all_varchar = true, header = true, "
         "delim = ',')")
+
+
+# ------------------------------------------------------------------- fast typed path --
+#
+# Most files are well formed: every line parses. Those are read by DuckDB's typed CSV
+# reader (or straight from Parquet), many files per scan, without going through text. A
+# file is trusted on the fast path only if the scan rejected none of its lines and gave
+# exactly as many rows as the file has data lines (and it has no blank line, which the
+# reader would skip); any other file is read again line by line (above), so its bad lines
+# are quarantined with their reasons and line numbers.
+
+NUMERIC_TIMESTAMP = r"[+-]?[0-9]+(\.[0-9]*)?"
+"""A timestamp written as seconds since the epoch (else it is parsed as ISO 8601)."""
+
+
+@dataclass(frozen=True)
+class LineStats:
+    """Bytes-level facts about a CSV file, gathered while hashing it."""
+
+    data_lines: int
+    """Lines after the header (a last line without a newline counts)."""
+    has_blank_line: bool
+
+
+def digest_and_lines(path: Path) -> tuple[str, LineStats]:
+    """SHA-256 of a file and its :class:`LineStats`, in one read."""
+    digest = hashlib.sha256()
+    newlines, blank, tail, last = 0, False, b"", b""
+    with open(path, "rb") as fh:
+        for chunk in iter(lambda: fh.read(1 << 23), b""):
+            digest.update(chunk)
+            newlines += chunk.count(b"\n")
+            joined = tail + chunk
+            blank = blank or b"\n\n" in joined or b"\n\r\n" in joined
+            tail, last = chunk[-2:], chunk[-1:]
+    lines = newlines + (1 if last not in (b"\n", b"") else 0)
+    return digest.hexdigest(), LineStats(data_lines=max(lines - 1, 0), has_blank_line=blank)
+
+
+def _first_data_value(bf: BusFile, column: str) -> str:
+    with open(bf.path, encoding="utf-8", errors="replace", newline="") as fh:
+        fh.readline()
+        for line in fh:
+            if line.strip():
+                fields = line.rstrip("\r\n").split(",")
+                i = bf.header.index(column)
+                return fields[i].strip().strip('"').strip() if i < len(fields) else ""
+    return ""
+
+
+def timestamp_kind(bf: BusFile, con=None) -> str:
+    """'epoch' when the first row's timestamp is a number of seconds, else 'iso'."""
+    import re
+
+    col = bf.mapping["timestamp"]
+    if bf.fmt == "csv":
+        value = _first_data_value(bf, col)
+    else:
+        row = con.execute(f"SELECT CAST(\"{col}\" AS VARCHAR) FROM read_parquet("
+                          f"{quote_literal(str(bf.path))}) LIMIT 1").fetchall()
+        value = (row[0][0] or "").strip() if row else ""
+    return "epoch" if re.fullmatch(NUMERIC_TIMESTAMP, value) else "iso"
+
+
+VALUE_COLUMNS = ("speed_value", "fuel_value", "altitude_value", "latitude", "longitude",
+                 "road_grade", "acceleration_mps2")
+
+
+def _fast_values(bf: BusFile, expr) -> dict[str, str]:
+    """canonical column -> SQL expression over the scan, for the fast path."""
+    out = {"bus_id": f"nullif(trim(CAST({expr('bus_id')} AS VARCHAR)), '')",
+           "trip_id": (f"coalesce(nullif(trim(CAST({expr('trip_id')} AS VARCHAR)), ''), "
+                       "trip_default)" if "trip_id" in bf.mapping else "trip_default")}
+    for name in VALUE_COLUMNS:
+        out[name] = (f"CAST({expr(name)} AS DOUBLE)" if name in bf.mapping
+                     else "CAST(NULL AS DOUBLE)")
+    return out
+
+
+def _fast_select(bf: BusFile, values: dict[str, str], t_expr: str, source: str,
+                 line_expr: str, ident: tuple[str, str]) -> str:
+    reason = ("nullif(concat_ws('; ', "
+              f"CASE WHEN {values['bus_id']} IS NULL THEN 'missing bus_id' END, "
+              f"CASE WHEN {t_expr} IS NULL THEN 'missing timestamp' END, "
+              f"CASE WHEN {values['speed_value']} IS NULL THEN 'missing speed' END, "
+              f"CASE WHEN {values['fuel_value']} IS NULL THEN 'missing fuel rate' END), '')")
+    cols = {
+        "cache_key": ident[0], "source_file": ident[1],
+        "source_line": f"CAST({line_expr} AS BIGINT)", "raw_values": "CAST(NULL AS VARCHAR)",
+        "bus_id": values["bus_id"], "trip_id": values["trip_id"], "t_s": t_expr,
+        "speed_value": values["speed_value"], "speed_unit": quote_literal(bf.speed_unit),
+        "fuel_value": values["fuel_value"], "fuel_unit": quote_literal(bf.fuel_unit),
+        "altitude_value": values["altitude_value"],
+        "altitude_unit": (quote_literal(bf.altitude_unit) if bf.altitude_unit
+                          else "CAST(NULL AS VARCHAR)"),
+        "latitude": values["latitude"], "longitude": values["longitude"],
+        "road_grade": values["road_grade"], "acceleration_mps2": values["acceleration_mps2"],
+        "parse_reason": reason,
+    }
+    return "SELECT " + ", ".join(f"{v} AS {k}" for k, v in cols.items()) + f" FROM {source}"
+
+
+PARQUET_NUMERIC = ("double", "float", "int8", "int16", "int32", "int64", "uint8", "uint16",
+                   "uint32", "uint64", "halffloat")
+
+
+def parquet_types(path: Path) -> dict[str, str]:
+    """Column name -> Arrow type name of a Parquet file (from its footer)."""
+    import pyarrow.parquet as pq
+
+    schema = pq.read_schema(path)
+    return {f.name: str(f.type) for f in schema}
+
+
+def fast_plan(bf: BusFile, con) -> tuple | None:
+    """What the fast typed path needs to know of a file (files sharing it are scanned
+    together), or None when the file must go the text way."""
+    kind = timestamp_kind(bf, con)
+    if bf.fmt == "csv":
+        return ("csv", bf.header, kind)
+    types = parquet_types(bf.path)
+    for canon in VALUE_COLUMNS:
+        if canon in bf.mapping:
+            typ = types[bf.mapping[canon]]
+            if not (typ in PARQUET_NUMERIC or typ.startswith("decimal")):
+                return None
+    ts = types[bf.mapping["timestamp"]]
+    if ts in PARQUET_NUMERIC or ts.startswith("decimal"):
+        ts_kind = "number"
+    elif ts.startswith("timestamp"):
+        ts_kind = "timestamp"
+    elif ts in ("string", "large_string"):
+        ts_kind = kind
+    else:
+        return None
+    return ("parquet", tuple(sorted(types.items())), ts_kind)
+
+
+def fast_group(con, group: list[tuple[BusFile, str]], plan: tuple,
+               stats: dict[str, LineStats]):
+    """Typed multi-file scan of files sharing a :func:`fast_plan`.
+
+    Returns
+    -------
+    (arrow table of the staged columns of the files read correctly (or None), list of the
+    (BusFile, key) pairs that must go the line-by-line way).
+    """
+    import numpy as np
+    import pyarrow as pa
+
+    fmt, _, kind = plan
+    bf0 = group[0][0]
+    index = dict(bf0.mapping)
+    paths = "[" + ", ".join(quote_literal(str(bf.path)) for bf, _ in group) + "]"
+
+    def expr(canon: str) -> str:
+        return f'src."{index[canon]}"'
+
+    ts = expr("timestamp")
+    if fmt == "csv":
+        types = {}
+        for name in bf0.header:
+            canon = next((c for c, o in index.items() if o == name), None)
+            if canon in VALUE_COLUMNS or (canon == "timestamp" and kind == "epoch"):
+                types[name] = "DOUBLE"
+            elif canon == "timestamp":
+                types[name] = "TIMESTAMPTZ"
+            else:
+                types[name] = "VARCHAR"
+        columns = "{" + ", ".join(f"{quote_literal(k)}: '{v}'" for k, v in types.items()) + "}"
+        con.execute("DROP TABLE IF EXISTS fast_rejects")
+        con.execute("DROP TABLE IF EXISTS fast_reject_scans")
+        source = (f"read_csv({paths}, columns = {columns}, header = true, auto_detect = false, "
+                  "delim = ',', quote = '\"', escape = '\"', store_rejects = true, "
+                  "rejects_table = 'fast_rejects', rejects_scan = 'fast_reject_scans', "
+                  "filename = true) AS src")
+        t_expr = ts if kind == "epoch" else f"epoch({ts})"
+        line_expr = "0"
+        bad_expr = f"NOT isfinite({t_expr})"
+    else:
+        source = f"read_parquet({paths}, filename = true, file_row_number = true) AS src"
+        t_expr = {"number": f"CAST({ts} AS DOUBLE)",
+                  "timestamp": f"epoch(CAST({ts} AS TIMESTAMPTZ))",
+                  "epoch": f"try_cast(trim({ts}) AS DOUBLE)",
+                  "iso": f"epoch(try_cast(trim({ts}) AS TIMESTAMPTZ))"}[kind]
+        line_expr = "src.file_row_number + 1"
+        bad_expr = f"{ts} IS NOT NULL AND NOT coalesce(isfinite({t_expr}), false)"
+    values = dict(_fast_values(bf0, expr))
+    values["trip_id"] = values["trip_id"].replace("trip_default",
+                                                  "parse_filename(src.filename, true)")
+    # a projection of the scan only: DuckDB keeps file and row order (insertion order)
+    sql = _fast_select(bf0, values, t_expr, source, line_expr, ("src.filename", "src.filename"))
+    sql = sql.replace(" FROM ", f", coalesce({bad_expr}, false) AS bad_time FROM ", 1)
+    try:
+        table = con.sql(sql).to_arrow_table()
+    except duckdb.Error:
+        return None, list(group)
+    bad_paths = set()
+    if fmt == "csv":
+        bad_paths = {r[0] for r in con.execute(
+            "SELECT DISTINCT s.file_path FROM fast_rejects AS e JOIN fast_reject_scans AS s "
+            "USING (scan_id, file_id)").fetchall()}
+    names = table.column("cache_key").to_numpy(zero_copy_only=False)
+    bad_time = table.column("bad_time").to_numpy(zero_copy_only=False)
+    n = len(names)
+    bounds = np.flatnonzero(np.append(True, names[1:] != names[:-1])) if n else np.array([], int)
+    ends = np.append(bounds[1:], n) if n else np.array([], int)
+    spans: dict[str, list[tuple[int, int]]] = {}
+    for s, e in zip(bounds, ends, strict=True):
+        spans.setdefault(names[s], []).append((int(s), int(e)))
+    keep = np.zeros(n, dtype=bool)
+    lines = (table.column("source_line").to_numpy(zero_copy_only=False).astype(np.int64)
+             if fmt == "parquet" else np.zeros(n, dtype=np.int64))
+    keys = np.empty(n, dtype=object)
+    displays = np.empty(n, dtype=object)
+    slow = []
+    for bf, key in group:
+        found = spans.get(str(bf.path), [])
+        ok = str(bf.path) not in bad_paths and len(found) == 1
+        if ok:
+            s, e = found[0]
+            ok = not bool(bad_time[s:e].any())
+            if fmt == "csv":
+                stat = stats[str(bf.path)]
+                ok = ok and not stat.has_blank_line and e - s == stat.data_lines
+        if not ok:
+            slow.append((bf, key))
+            continue
+        keep[s:e] = True
+        if fmt == "csv":
+            lines[s:e] = np.arange(2, 2 + e - s)
+        keys[s:e] = key
+        displays[s:e] = bf.display
+    table = table.drop_columns(["bad_time"])
+    for name, arr in (("source_line", pa.array(lines)),
+                      ("cache_key", pa.array(keys, type=pa.string())),
+                      ("source_file", pa.array(displays, type=pa.string()))):
+        table = table.set_column(table.schema.get_field_index(name), name, arr)
+    if slow:
+        table = table.filter(pa.array(keep))
+    return table, slow

@@ -1,6 +1,7 @@
 -- model: bus_log_clean
 -- schema: main
--- description: One row per clean 1 Hz bus-log sample, in km/h, m/s^2, m, L/s and kW, with the calibration/validation split of its trip.
+-- materialized: view
+-- description: One row per clean 1 Hz bus-log sample, in km/h, m/s^2, m, L/s and kW, with the calibration/validation split of its trip. A view over the clean rows stored as Parquet in data_clean/calibration_cache/ (cleaned per file by pipeline/clean.py); the lag-aligned fuel rate is computed on reading.
 -- column bus_id: Bus identifier (vehicle catalog key).
 -- column trip_id: Trip identifier (the trip_id column, else the file name stem).
 -- column segment: Segment number within the trip; a new segment starts after a gap of more than gap_s seconds.
@@ -17,44 +18,53 @@
 -- column split: calibration or validation (of the whole trip).
 -- column source_file: Raw file of the sample.
 -- column source_line: Line (CSV, header = 1) or row (Parquet, from 1) of the sample in its file.
--- check: not_null(bus_id, trip_id, segment, ts, speed_kmh, accel_mps2, grade, distance_m, fuel_rate_lps, power_kw, split, source_file, source_line)
--- check: unique(bus_id, trip_id, ts)
--- check: unique(source_file, source_line)
--- check: accepted_values(split: 'calibration', 'validation')
--- check: expression(speed_kmh >= 0 AND fuel_rate_lps >= 0)
-with powered as (
-    select * from build.int_bus_log_power
+with stored as (
+    __STORED_CLEAN_ROWS__
 ),
 
-lags as (
-    select bus_id, lag_s from main.fuel_lag_scan where chosen
+lagged as (
+    select
+        s.*,
+        l.lag_s,
+        case l.lag_s
+            when 0 then s.fuel_rate_lps
+            when 1 then case when lead(s.t_s, 1) over w - s.t_s = 1 then lead(s.fuel_rate_lps, 1) over w end
+            when 2 then case when lead(s.t_s, 2) over w - s.t_s = 2 then lead(s.fuel_rate_lps, 2) over w end
+            when 3 then case when lead(s.t_s, 3) over w - s.t_s = 3 then lead(s.fuel_rate_lps, 3) over w end
+            when 4 then case when lead(s.t_s, 4) over w - s.t_s = 4 then lead(s.fuel_rate_lps, 4) over w end
+            when 5 then case when lead(s.t_s, 5) over w - s.t_s = 5 then lead(s.fuel_rate_lps, 5) over w end
+            when 6 then case when lead(s.t_s, 6) over w - s.t_s = 6 then lead(s.fuel_rate_lps, 6) over w end
+            when 7 then case when lead(s.t_s, 7) over w - s.t_s = 7 then lead(s.fuel_rate_lps, 7) over w end
+            when 8 then case when lead(s.t_s, 8) over w - s.t_s = 8 then lead(s.fuel_rate_lps, 8) over w end
+            when 9 then case when lead(s.t_s, 9) over w - s.t_s = 9 then lead(s.fuel_rate_lps, 9) over w end
+            when 10 then case when lead(s.t_s, 10) over w - s.t_s = 10 then lead(s.fuel_rate_lps, 10) over w end
+        end as fuel_rate_aligned_lps
+    from stored as s
+    join main.fuel_lag_scan as l on l.bus_id = s.bus_id and l.chosen
+    window w as (partition by s.bus_id, s.trip_id, s.segment order by s.t_s)
 ),
 
 final as (
     select
-        p.bus_id,
-        p.trip_id,
-        p.segment,
-        make_timestamp(cast(round(p.t_s * 1000000) as bigint)) as ts,
-        p.speed_kmh,
-        p.accel_mps2,
-        p.grade,
-        p.distance_m,
-        p.fuel_rate_lps,
-        case l.lag_s
-            when 0 then p.f0 when 1 then p.f1 when 2 then p.f2 when 3 then p.f3
-            when 4 then p.f4 when 5 then p.f5 when 6 then p.f6 when 7 then p.f7
-            when 8 then p.f8 when 9 then p.f9 when 10 then p.f10
-        end as fuel_rate_aligned_lps,
-        p.power_kw,
-        p.opmode,
-        p.vehicle_type,
+        g.bus_id,
+        g.trip_id,
+        g.segment,
+        make_timestamp(cast(round(g.t_s * 1000000) as bigint)) as ts,
+        g.speed_kmh,
+        g.accel_mps2,
+        g.grade,
+        g.distance_m,
+        g.fuel_rate_lps,
+        g.fuel_rate_aligned_lps,
+        g.power_kw,
+        cast(g.opmode as integer) as opmode,
+        v.vehicle_type,
         s.split,
-        p.source_file,
-        p.source_line
-    from powered as p
-    join lags as l using (bus_id)
-    join main.trip_split as s using (bus_id, trip_id)
+        g.source_file,
+        g.source_line
+    from lagged as g
+    join main.vehicle as v on v.bus_id = g.bus_id
+    join main.trip_split as s on s.bus_id = g.bus_id and s.trip_id = g.trip_id
 )
 
-select * from final order by bus_id, trip_id, ts
+select * from final

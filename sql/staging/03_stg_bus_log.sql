@@ -1,6 +1,6 @@
 -- model: stg_bus_log
 -- schema: build
--- description: Every raw bus-log row (the union of the cached per-file stages), units converted to km/h, L/s and m, with the row-level reason it cannot be used (NULL when usable).
+-- description: Every raw bus-log row of a batch of files being cleaned, units converted to km/h, L/s and m, with the row-level reason it cannot be used (NULL when usable).
 -- check: not_null(source_file, source_line)
 -- check: unique(source_file, source_line)
 -- check: expression(reject_reason IS NOT NULL OR (bus_id IS NOT NULL AND t_s IS NOT NULL AND speed_kmh IS NOT NULL AND fuel_rate_lps IS NOT NULL))
@@ -43,6 +43,7 @@ reasons as (
 
 final as (
     select
+        cache_key,
         source_file,
         source_line,
         raw_values,

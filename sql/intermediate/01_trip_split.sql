@@ -10,9 +10,8 @@
 -- check: unique(bus_id, trip_id)
 -- check: accepted_values(split: 'calibration', 'validation')
 with trips as (
-    select bus_id, trip_id, count(*) as n_samples, min(t_s) as t0, max(t_s) as t1
-    from build.int_bus_log_derived
-    group by bus_id, trip_id
+    select bus_id, trip_id, n_samples, t0, t1
+    from build.trip_summary
 ),
 
 ordered as (

@@ -1,0 +1,162 @@
+"""The content-addressed store of cleaned components (``data_clean/calibration_cache/``).
+
+Each raw file is parsed and cleaned once per content: the result of a *component* (the
+files whose trips overlap, nearly always one file) is kept under a key made of its files'
+keys, which are made of their content hashes, their names, the code and the parameters.
+
+Layout:
+
+- ``clean-<hash>.parquet``: the clean rows of the components cleaned together in one
+  batch (column ``component`` says whose), ordered by component, bus, trip, time;
+- ``rejects-<hash>.parquet``: their quarantined rows;
+- ``<component key>.json``: the component's files (rows, trips), its trips' extents and
+  its lag-scan moments, and which batch files hold its rows.
+
+Readers take a component's rows by its key, so rows of a changed file are simply never
+read again; :func:`prune` removes entries and batch files no live component uses.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from pipeline import fuel_model as fm
+
+CACHE_DIRNAME = "calibration_cache"
+
+
+@dataclass(frozen=True)
+class ComponentEntry:
+    """What the store keeps of one cleaned component (all but the rows themselves)."""
+
+    key: str
+    files: tuple[dict, ...]
+    """Per raw file: ``key``, ``source_file``, ``raw_rows``, ``clean_rows``,
+    ``rejected_rows``, ``trip_keys`` ([bus_id, trip_id] of its usable rows)."""
+    clean_batch: str
+    rejects_batch: str
+    trips: tuple[tuple, ...]
+    """(bus_id, trip_id, n_samples, t0_s, t1_s) per trip."""
+    lag_moments: dict
+    """bus_id -> per lag 0..max_lag: [n, mean_p, mean_f, c_pp, c_pf, c_ff] or None."""
+
+
+def component_key(file_keys: list[str]) -> str:
+    """Key of a component from its files' keys (order-free)."""
+    return hashlib.sha256("|".join(sorted(file_keys)).encode()).hexdigest()[:40]
+
+
+def batch_name(prefix: str, component_keys: list[str]) -> str:
+    """File name of a batch holding these components."""
+    digest = hashlib.sha256("|".join(component_keys).encode()).hexdigest()[:24]
+    return f"{prefix}-{digest}.parquet"
+
+
+def moments_to_list(m: fm.Moments | None) -> list | None:
+    """JSON form of two-variable moments (floats round-trip exactly through JSON)."""
+    if m is None:
+        return None
+    return [int(m.n), float(m.mean[0]), float(m.mean[1]), float(m.comoment[0, 0]),
+            float(m.comoment[0, 1]), float(m.comoment[1, 1])]
+
+
+def moments_from_list(v: list | None) -> fm.Moments | None:
+    """Inverse of :func:`moments_to_list`."""
+    if v is None:
+        return None
+    n, m0, m1, c00, c01, c11 = v
+    return fm.Moments(n=int(n), mean=np.array([m0, m1]),
+                      comoment=np.array([[c00, c01], [c01, c11]]))
+
+
+def write_entry(cache_dir: Path, entry: ComponentEntry) -> None:
+    """Store an entry (written to a temporary name, then renamed)."""
+    payload = {"key": entry.key, "files": list(entry.files), "clean_batch": entry.clean_batch,
+               "rejects_batch": entry.rejects_batch, "trips": [list(t) for t in entry.trips],
+               "lag_moments": entry.lag_moments}
+    tmp = cache_dir / f".{entry.key}.json.tmp"
+    tmp.write_text(json.dumps(payload, sort_keys=True))
+    tmp.replace(cache_dir / f"{entry.key}.json")
+
+
+def load_entries(cache_dir: Path) -> dict[str, ComponentEntry]:
+    """Every readable entry whose batch files exist, by component key."""
+    out = {}
+    if not cache_dir.is_dir():
+        return out
+    for path in cache_dir.glob("*.json"):
+        try:
+            raw = json.loads(path.read_text())
+            entry = ComponentEntry(key=raw["key"], files=tuple(raw["files"]),
+                                   clean_batch=raw["clean_batch"],
+                                   rejects_batch=raw["rejects_batch"],
+                                   trips=tuple(tuple(t) for t in raw["trips"]),
+                                   lag_moments=raw["lag_moments"])
+        except (OSError, ValueError, KeyError, TypeError):
+            continue
+        if (cache_dir / entry.clean_batch).exists() and (cache_dir / entry.rejects_batch).exists():
+            out[entry.key] = entry
+    return out
+
+
+def prune(cache_dir: Path, keep: set[str], keep_batches: set[str] = frozenset()) -> int:
+    """Delete entries not in ``keep`` and batch files neither they nor ``keep_batches``
+    (the previous build's, which open read-only connections may still be reading) use.
+
+    Returns the number of batch files removed.
+    """
+    if not cache_dir.is_dir():
+        return 0
+    live = set(keep_batches)
+    for key, entry in load_entries(cache_dir).items():
+        if key in keep:
+            live.update((entry.clean_batch, entry.rejects_batch))
+    for meta in cache_dir.glob("*.json"):
+        if meta.stem not in keep:
+            meta.unlink(missing_ok=True)
+    removed = 0
+    for batch in list(cache_dir.glob("clean-*.parquet")) + list(cache_dir.glob("rejects-*.parquet")):
+        if batch.name not in live:
+            batch.unlink(missing_ok=True)
+            removed += 1
+    return removed
+
+
+def components_of(file_trips: dict[str, list]) -> list[list[str]]:
+    """Group files whose usable rows share a (bus_id, trip_id): connected components.
+
+    Parameters
+    ----------
+    file_trips : file key -> list of [bus_id, trip_id].
+
+    Returns
+    -------
+    Sorted lists of file keys, in a deterministic order.
+    """
+    parent = {k: k for k in file_trips}
+
+    def find(k: str) -> str:
+        while parent[k] != k:
+            parent[k] = parent[parent[k]]
+            k = parent[k]
+        return k
+
+    owner: dict[tuple, str] = {}
+    for key in sorted(file_trips):
+        for trip in file_trips[key]:
+            t = tuple(trip)
+            if t in owner:
+                a, b = find(owner[t]), find(key)
+                if a != b:
+                    parent[max(a, b)] = min(a, b)
+            else:
+                owner[t] = key
+    groups: dict[str, list[str]] = {}
+    for key in sorted(file_trips):
+        groups.setdefault(find(key), []).append(key)
+    return sorted(groups.values())

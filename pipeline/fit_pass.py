@@ -1,0 +1,282 @@
+"""Passes over the stored clean rows that need whole-fleet results (lags, splits, fits).
+
+Each pass streams the store's clean batch files one at a time (bounded memory) and
+returns small results: moments per group for the fits, sums per trip for the metrics, and
+the few thousand points the report's figures draw.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pyarrow.compute as pc
+import pyarrow.parquet as pq
+
+from pipeline import clean
+from pipeline import clean_store as store
+from pipeline import fuel_model as fm
+
+SPLITS = ("calibration", "validation")
+FIGURE_SAMPLE_POINTS = 20_000
+"""Target number of validation samples per vehicle type drawn in the scatter figures."""
+POWER_BIN_KW = 10.0
+
+
+@dataclass(frozen=True)
+class FleetContext:
+    """Fleet-wide results the passes need, as lookups."""
+
+    lag_s: dict[str, int]
+    """bus_id -> chosen fuel-sensor lag, s."""
+    split: dict[tuple[str, str], str]
+    """(bus_id, trip_id) -> calibration / validation."""
+    vehicle_type: dict[str, str]
+    """bus_id -> vehicle type."""
+
+
+@dataclass(frozen=True)
+class Batch:
+    """Clean rows of one stored batch (live components only), as arrays."""
+
+    bus: np.ndarray
+    bus_ids: list
+    trip: np.ndarray
+    """Code of (bus, trip) within the batch."""
+    trip_keys: list
+    """(bus_id, trip_id) per trip code."""
+    t_s: np.ndarray
+    fuel_lps: np.ndarray
+    aligned_lps: np.ndarray
+    """Fuel rate lag_s later (NaN where that sample is missing)."""
+    power_kw: np.ndarray
+    opmode: np.ndarray
+    speed_kmh: np.ndarray
+    grade: np.ndarray
+    source_line: np.ndarray
+    split_code: np.ndarray
+    """0 calibration, 1 validation, per row."""
+    trip_split: np.ndarray
+    """0 calibration, 1 validation, per trip code."""
+
+
+COLUMNS = ("component", "bus_id", "trip_id", "segment", "t_s", "fuel_rate_lps", "power_kw",
+           "opmode", "speed_kmh", "grade", "source_line")
+
+
+def _codes(column) -> tuple[np.ndarray, list]:
+    encoded = pc.dictionary_encode(column).combine_chunks()
+    return (encoded.indices.to_numpy(zero_copy_only=False).astype(np.int64),
+            encoded.dictionary.to_pylist())
+
+
+def batches(cache_dir: Path, entries: list[store.ComponentEntry], ctx: FleetContext
+            ) -> Iterator[Batch]:
+    """The live clean rows, one stored batch file at a time, with lag-aligned fuel."""
+    by_batch: dict[str, set[str]] = {}
+    for e in entries:
+        by_batch.setdefault(e.clean_batch, set()).add(e.key)
+    for name in sorted(by_batch):
+        table = pq.read_table(cache_dir / name, columns=list(COLUMNS))
+        comp_code, comp_keys = _codes(table.column("component"))
+        live = np.array([k in by_batch[name] for k in comp_keys], dtype=bool)
+        if not live.all():
+            table = table.filter(live[comp_code])
+            comp_code, comp_keys = _codes(table.column("component"))
+        bus, bus_ids = _codes(table.column("bus_id"))
+        trip_name, trip_ids = _codes(table.column("trip_id"))
+        pair = bus * (len(trip_ids) + 1) + trip_name
+        pairs, trip = np.unique(pair, return_inverse=True)
+        trip = trip.ravel()
+        trip_keys = [(bus_ids[p // (len(trip_ids) + 1)], trip_ids[p % (len(trip_ids) + 1)])
+                     for p in pairs]
+        segment = table.column("segment").to_numpy().astype(np.int64)
+        t_s = table.column("t_s").to_numpy()
+        fuel = table.column("fuel_rate_lps").to_numpy()
+        start = clean.run_starts(comp_code, trip, segment)
+        _, seg_last = clean.run_bounds(start)
+        lag = np.array([ctx.lag_s[b] for b in bus_ids], dtype=np.int64)[bus]
+        split_of_trip = np.array([SPLITS.index(ctx.split[k]) for k in trip_keys], dtype=np.int8)
+        yield Batch(bus=bus, bus_ids=bus_ids, trip=trip, trip_keys=trip_keys, t_s=t_s,
+                    fuel_lps=fuel, aligned_lps=clean.lead_values(fuel, t_s, seg_last, lag),
+                    power_kw=table.column("power_kw").to_numpy(),
+                    opmode=table.column("opmode").to_numpy().astype(np.int64),
+                    speed_kmh=table.column("speed_kmh").to_numpy(),
+                    grade=table.column("grade").to_numpy(),
+                    source_line=table.column("source_line").to_numpy(),
+                    split_code=split_of_trip[trip], trip_split=split_of_trip)
+
+
+def grouped_moments(group: np.ndarray, columns: list[np.ndarray]) -> dict[int, fm.Moments]:
+    """Count, means and centred co-moments of ``columns`` per value of ``group``
+    (two passes: means, then sums of centred products)."""
+    out = {}
+    if len(group) == 0:
+        return out
+    keys, inv = np.unique(group, return_inverse=True)
+    inv = inv.ravel()
+    n = np.bincount(inv)
+    means = [np.bincount(inv, weights=c) / n for c in columns]
+    centred = [c - m[inv] for c, m in zip(columns, means, strict=True)]
+    k = len(columns)
+    com = np.zeros((len(keys), k, k))
+    for a in range(k):
+        for b in range(a, k):
+            com[:, a, b] = com[:, b, a] = np.bincount(inv, weights=centred[a] * centred[b],
+                                                      minlength=len(keys))
+    mean = np.stack(means, axis=1)
+    for i, key in enumerate(keys):
+        out[int(key)] = fm.Moments(n=int(n[i]), mean=mean[i].copy(), comoment=com[i].copy())
+    return out
+
+
+def fit_moment_groups(cache_dir: Path, entries: list[store.ComponentEntry], ctx: FleetContext,
+                      power_scale_kw: float) -> list[dict]:
+    """Moments of (z, z^2, y) per bus, split and operating mode, pooled over the fleet.
+
+    z = max(P, 0) / power_scale_kw; y = lag-aligned fuel rate (L/s), rows where it exists.
+
+    Returns
+    -------
+    Records with bus_id, vehicle_type, split, opmode and ``moments``, sorted.
+    """
+    pooled: dict[tuple, list[fm.Moments]] = {}
+    for b in batches(cache_dir, entries, ctx):
+        ok = ~np.isnan(b.aligned_lps)
+        z = np.maximum(b.power_kw[ok], 0.0) / power_scale_kw
+        group = (b.bus[ok] * 2 + b.split_code[ok]) * 100 + b.opmode[ok]
+        for key, m in grouped_moments(group, [z, z * z, b.aligned_lps[ok]]).items():
+            bus_id = b.bus_ids[key // 200]
+            pooled.setdefault((bus_id, SPLITS[(key // 100) % 2], key % 100), []).append(m)
+    return [{"bus_id": bus, "vehicle_type": ctx.vehicle_type[bus], "split": split,
+             "opmode": mode, "moments": fm.combine_moments(parts)}
+            for (bus, split, mode), parts in sorted(pooled.items())]
+
+
+@dataclass(frozen=True)
+class Predictor:
+    """One fitted model of one scope, as the evaluation pass applies it."""
+
+    scope: str
+    scope_id: str
+    model: str
+    coefficients: tuple[float, float, float] | None
+    opmode_means: dict[int, float] | None
+    """Operating mode -> mean fuel rate (L/s), key -1 the fallback; None for polynomials."""
+
+    def predict(self, power_kw: np.ndarray, opmode: np.ndarray) -> np.ndarray:
+        """Predicted fuel rate, L/s."""
+        if self.coefficients is not None:
+            return fm.vt_cpfm_fuel_rate_lps(power_kw, *self.coefficients)
+        table = np.full(100, self.opmode_means[-1])
+        for mode, value in self.opmode_means.items():
+            if mode >= 0:
+                table[mode] = value
+        return table[opmode]
+
+
+def evaluate(cache_dir: Path, entries: list[store.ComponentEntry], ctx: FleetContext,
+             predictors: list[Predictor], example_trips: dict[str, tuple[str, str]],
+             sample_every: dict[str, int]) -> dict[str, list[dict]]:
+    """One pass: per-trip error sums of every predictor, and the report's figure data.
+
+    Parameters
+    ----------
+    predictors : every (scope, model) to evaluate.
+    example_trips : vehicle type -> (bus_id, trip_id) whose rows the report plots.
+    sample_every : vehicle type -> keep validation rows with source_line % k == 0 for the
+        scatter figures.
+
+    Returns
+    -------
+    ``trip_sums`` (per scope, model, split and trip: n and sums of y, yhat, y^2, yhat^2,
+    y yhat, squared and absolute errors), ``bins`` (per vehicle type, split and 10 kW
+    power bin: n, sum of y, sum of y - convex yhat), ``sample`` and ``example`` rows.
+    """
+    by_scope: dict[tuple[str, str], list[Predictor]] = {}
+    for p in predictors:
+        by_scope.setdefault((p.scope, p.scope_id), []).append(p)
+    convex_type = {p.scope_id: p for p in predictors
+                   if p.scope == "vehicle_type" and p.model == "convex"}
+    trip_sums, bins, sample, example = [], {}, [], []
+    for b in batches(cache_dir, entries, ctx):
+        ok = ~np.isnan(b.aligned_lps)
+        types = np.array([ctx.vehicle_type[x] for x in b.bus_ids], dtype=object)[b.bus]
+        for code, bus_id in enumerate(b.bus_ids):
+            rows_bus = np.flatnonzero(b.bus == code)
+            vt = ctx.vehicle_type[bus_id]
+            for scope, scope_id in (("bus", bus_id), ("vehicle_type", vt)):
+                for p in by_scope.get((scope, scope_id), []):
+                    r = rows_bus[ok[rows_bus]]
+                    trip_sums.extend(_trip_sums(b, r, p))
+        for vt, p in convex_type.items():
+            mine = np.flatnonzero(ok & (types == vt))
+            yhat = p.predict(b.power_kw[mine], b.opmode[mine])
+            pbin = np.floor(b.power_kw[mine] / POWER_BIN_KW) * POWER_BIN_KW + POWER_BIN_KW / 2
+            for split_code, split in enumerate(SPLITS):
+                sel = b.split_code[mine] == split_code
+                keys, inv = np.unique(pbin[sel], return_inverse=True)
+                inv = inv.ravel()
+                n = np.bincount(inv, minlength=len(keys))
+                sy = np.bincount(inv, weights=b.aligned_lps[mine][sel], minlength=len(keys))
+                sr = np.bincount(inv, weights=(b.aligned_lps[mine] - yhat)[sel],
+                                 minlength=len(keys))
+                for k, nn, a, r in zip(keys, n, sy, sr, strict=True):
+                    acc = bins.setdefault((vt, split, float(k)), [0, 0.0, 0.0])
+                    acc[0] += int(nn)
+                    acc[1] += float(a)
+                    acc[2] += float(r)
+            keep = mine[(b.split_code[mine] == 1)
+                        & (b.source_line[mine] % sample_every.get(vt, 5) == 0)]
+            yk = p.predict(b.power_kw[keep], b.opmode[keep])
+            for i, j in enumerate(keep):
+                sample.append({"vehicle_type": vt, "bus_id": b.bus_ids[b.bus[j]],
+                               "trip_id": b.trip_keys[b.trip[j]][1], "t_s": float(b.t_s[j]),
+                               "power_kw": float(b.power_kw[j]),
+                               "fuel_rate_aligned_lps": float(b.aligned_lps[j]),
+                               "predicted_lps": float(yk[i])})
+        for vt, key in example_trips.items():
+            if key not in b.trip_keys or vt not in convex_type:
+                continue
+            rows = np.flatnonzero(b.trip == b.trip_keys.index(key))
+            yhat = convex_type[vt].predict(b.power_kw[rows], b.opmode[rows])
+            for i, j in enumerate(rows):
+                y = b.aligned_lps[j]
+                example.append({"vehicle_type": vt, "bus_id": key[0], "trip_id": key[1],
+                                "t_s": float(b.t_s[j]), "speed_kmh": float(b.speed_kmh[j]),
+                                "fuel_rate_lps": float(b.fuel_lps[j]),
+                                "fuel_rate_aligned_lps": None if np.isnan(y) else float(y),
+                                "predicted_lps": float(yhat[i]),
+                                "power_kw": float(b.power_kw[j]), "grade": float(b.grade[j])})
+    bin_rows = [{"vehicle_type": vt, "split": split, "power_bin_kw": k, "n": v[0],
+                 "fuel_mean_lps": v[1] / v[0], "residual_mean_lps": v[2] / v[0]}
+                for (vt, split, k), v in sorted(bins.items())]
+    return {"trip_sums": trip_sums, "bins": bin_rows, "sample": sample, "example": example}
+
+
+def _trip_sums(b: Batch, rows: np.ndarray, p: Predictor) -> list[dict]:
+    """Per-trip sums of one predictor over ``rows`` (rows with aligned fuel)."""
+    if len(rows) == 0:
+        return []
+    y = b.aligned_lps[rows]
+    h = p.predict(b.power_kw[rows], b.opmode[rows])
+    keys, inv = np.unique(b.trip[rows], return_inverse=True)
+    inv = inv.ravel()
+
+    def s(w):
+        return np.bincount(inv, weights=w, minlength=len(keys))
+
+    n = np.bincount(inv, minlength=len(keys))
+    sums = {"sy": s(y), "sh": s(h), "syy": s(y * y), "shh": s(h * h), "syh": s(y * h),
+            "sse": s((y - h) ** 2), "sae": s(np.abs(y - h))}
+    out = []
+    for i, k in enumerate(keys):
+        bus_id, trip_id = b.trip_keys[k]
+        row = {"scope": p.scope, "scope_id": p.scope_id, "model": p.model,
+               "split": SPLITS[int(b.trip_split[k])], "bus_id": bus_id,
+               "trip_id": trip_id, "n": int(n[i])}
+        row.update({name: float(v[i]) for name, v in sums.items()})
+        out.append(row)
+    return out

@@ -1,0 +1,356 @@
+"""Ingest and clean raw bus files through the store, parsing and cleaning only what is new.
+
+For each batch of components to (re)build: the files are staged by DuckDB (the fast typed
+path, else line by line: :mod:`pipeline.ingest`), typed and converted by
+``sql/staging/03_stg_bus_log.sql``, cleaned per component by :mod:`pipeline.clean`, and
+written to the store (:mod:`pipeline.clean_store`) as one clean and one rejects Parquet file
+per batch plus one entry per component.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.compute as pc
+import pyarrow.parquet as pq
+
+from pipeline import clean, ingest
+from pipeline import clean_store as store
+from pipeline.config import SQL_DIR
+from pipeline.warehouse import PipelineError, parse_model, run_model
+
+STAGED_VALUES = ("speed_kmh", "fuel_rate_lps", "altitude_m", "latitude", "longitude",
+                 "road_grade", "acceleration_mps2")
+CLEAN_SCHEMA = pa.schema([
+    ("component", pa.string()), ("bus_id", pa.string()), ("trip_id", pa.string()),
+    ("segment", pa.int32()), ("t_s", pa.float64()), ("speed_kmh", pa.float64()),
+    ("accel_mps2", pa.float64()), ("grade", pa.float64()), ("distance_m", pa.float64()),
+    ("fuel_rate_lps", pa.float64()), ("power_kw", pa.float64()), ("opmode", pa.int16()),
+    ("source_file", pa.string()), ("source_line", pa.int64()),
+])
+"""Columns of the store's clean batch files (what the view ``bus_log_clean`` reads)."""
+BATCH_MAX_FILES = 64
+BATCH_MAX_BYTES = 96 << 20
+
+
+@dataclass(frozen=True)
+class CleanSettings:
+    """The calibration parameters the cleaning uses (see :func:`clean.clean_component`)."""
+
+    gap_s: float
+    gps_jump_m: float
+    altitude_median_window: int
+    grade_window_m: float
+    grade_min_span_m: float
+    max_abs_grade: float
+    max_lag_s: int
+
+
+def batches(components: list[list[tuple]], sizes: dict[str, int]) -> list[list[list[tuple]]]:
+    """Group components into batches of at most BATCH_MAX_FILES files / BATCH_MAX_BYTES."""
+    out, current, files, size = [], [], 0, 0
+    for comp in components:
+        comp_size = sum(sizes[str(bf.path)] for bf, _ in comp)
+        if current and (files + len(comp) > BATCH_MAX_FILES or size + comp_size > BATCH_MAX_BYTES):
+            out.append(current)
+            current, files, size = [], 0, 0
+        current.append(comp)
+        files += len(comp)
+        size += comp_size
+    if current:
+        out.append(current)
+    return out
+
+
+def stage_files(con, files: list[tuple], stats: dict[str, ingest.LineStats]) -> pa.Table:
+    """The staged rows (``stg_bus_file`` columns) of raw files: fast path where it holds,
+    line by line for the rest."""
+    plans: dict[tuple, list[tuple]] = {}
+    slow: list[tuple] = []
+    for bf, key in files:
+        plan = ingest.fast_plan(bf, con)
+        if plan is None:
+            slow.append((bf, key))
+        else:
+            plans.setdefault(plan, []).append((bf, key))
+    tables = []
+    for plan, group in plans.items():
+        table, fallback = ingest.fast_group(con, group, plan, stats)
+        if table is not None and table.num_rows:
+            tables.append(table)
+        slow.extend(fallback)
+    if slow:
+        stage = parse_model(SQL_DIR / "staging/02_stg_bus_file.sql")
+        con.execute(f"CREATE OR REPLACE VIEW build.raw_bus_file AS\n"
+                    f"{ingest.batch_select(con, slow)}")
+        run_model(con, stage)
+        tables.append(con.sql("SELECT * FROM build.stg_bus_file").to_arrow_table())
+        con.execute("DROP TABLE build.stg_bus_file")
+        con.execute("DROP VIEW build.raw_bus_file")
+        for (table,) in con.execute("SELECT table_name FROM duckdb_tables() WHERE schema_name = "
+                                    "'build' AND table_name LIKE 'raw_lines_%'").fetchall():
+            con.execute(f"DROP TABLE build.{table}")
+    schema = tables[0].schema
+    return pa.concat_tables([t.cast(schema) for t in tables])
+
+
+def typed_rows(con, staged: pa.Table) -> pa.Table:
+    """Units converted and row-level reasons added (``sql/staging/03_stg_bus_log.sql``)."""
+    con.register("staged_batch", staged)
+    try:
+        con.execute("CREATE OR REPLACE VIEW build.bus_file_cache AS SELECT * FROM staged_batch")
+        run_model(con, parse_model(SQL_DIR / "staging/03_stg_bus_log.sql"))
+        bad = con.execute("SELECT source_file, source_line, bus_id FROM build.stg_bus_log "
+                          "WHERE bus_id IS NOT NULL AND NOT in_catalog "
+                          "ORDER BY source_file, source_line LIMIT 1").fetchall()
+        if bad:
+            f, line, bus = bad[0]
+            raise ingest.InputError(f"{f}: bus_id '{bus}' (line {line}) is not in vehicles.csv")
+        return con.sql("SELECT * FROM build.stg_bus_log").to_arrow_table()
+    finally:
+        con.execute("DROP VIEW IF EXISTS build.bus_file_cache")
+        con.execute("DROP TABLE IF EXISTS build.stg_bus_log")
+        con.unregister("staged_batch")
+
+
+def _codes(column: pa.ChunkedArray) -> tuple[np.ndarray, list]:
+    encoded = pc.dictionary_encode(column).combine_chunks()
+    return (encoded.indices.to_numpy(zero_copy_only=False).astype(np.int64),
+            encoded.dictionary.to_pylist())
+
+
+def _floats(table: pa.Table, name: str) -> np.ndarray:
+    return table.column(name).to_numpy(zero_copy_only=False).astype(float)
+
+
+def vehicle_arrays(con, bus_ids: list) -> dict[str, np.ndarray]:
+    """Catalog columns as arrays indexed like ``bus_ids`` (NaN for a bus not in it)."""
+    rows = {r[0]: r[1:] for r in con.execute(
+        f"SELECT bus_id, {', '.join(clean.VEHICLE_FIELDS)} FROM main.vehicle").fetchall()}
+    out = {}
+    for j, name in enumerate(clean.VEHICLE_FIELDS):
+        out[name] = np.array([float(rows[b][j]) if b in rows else np.nan for b in bus_ids])
+    return out
+
+
+def clean_batch(con, batch: list[list[tuple]], stats: dict[str, ingest.LineStats],
+                settings: CleanSettings, cache_dir: Path) -> list[store.ComponentEntry]:
+    """Stage, clean and store one batch of components; return their entries."""
+    files = [f for comp in batch for f in comp]
+    typed = typed_rows(con, stage_files(con, files, stats))
+    file_code, file_keys = _codes(typed.column("cache_key"))
+    bus_code, bus_ids = _codes(typed.column("bus_id").fill_null(""))
+    trip_code, trip_ids = _codes(typed.column("trip_id").fill_null(""))
+    usable = typed.column("reject_reason").is_null().to_numpy(zero_copy_only=False)
+    lines = typed.column("source_line").to_numpy(zero_copy_only=False).astype(np.int64)
+    t_s = _floats(typed, "t_s")
+    values = {name: _floats(typed, name) for name in STAGED_VALUES}
+    vehicles = vehicle_arrays(con, bus_ids)
+    key_index = {k: i for i, k in enumerate(file_keys)}
+    n_trip_ids = len(trip_ids) + 1
+    bus_names = np.array(bus_ids, dtype=object)
+    trip_names = np.array(trip_ids, dtype=object)
+
+    clean_parts, reject_parts, entries = [], [], []
+    for comp in batch:
+        ckey = store.component_key([key for _, key in comp])
+        by_display = sorted(comp, key=lambda f: f[0].display)
+        # batch file code -> position in the component's name-sorted file list
+        local = np.full(len(file_keys), -1, dtype=np.int64)
+        for i, (_, key) in enumerate(by_display):
+            if key in key_index:
+                local[key_index[key]] = i
+        file_local = local[file_code]
+        idx_all = np.flatnonzero(file_local >= 0)
+        idx = idx_all[usable[idx_all]]
+        pairs, trip_local = np.unique(bus_code[idx] * n_trip_ids + trip_code[idx],
+                                      return_inverse=True)
+        rows = clean.StagedRows(file=file_local[idx], line=lines[idx], bus=bus_code[idx],
+                                trip=trip_local.astype(np.int64).ravel(), t_s=t_s[idx],
+                                **{name: values[name][idx] for name in STAGED_VALUES})
+        result = clean.clean_component(rows, vehicles, **vars(settings))
+        c = result.rows
+        displays = np.array([bf.display for bf, _ in by_display], dtype=object)
+        trip_of_clean = trip_names[pairs[c.trip] % n_trip_ids]
+        clean_parts.append(pa.table({
+            "component": pa.array(np.full(len(c), ckey, dtype=object), pa.string()),
+            "bus_id": pa.array(bus_names[c.bus], pa.string()),
+            "trip_id": pa.array(trip_of_clean, pa.string()),
+            "segment": pa.array(result.segment, pa.int32()),
+            "t_s": c.t_s, "speed_kmh": c.speed_kmh, "accel_mps2": result.accel_mps2,
+            "grade": result.grade, "distance_m": result.distance_m,
+            "fuel_rate_lps": c.fuel_rate_lps, "power_kw": result.power_kw,
+            "opmode": pa.array(result.opmode, pa.int16()),
+            "source_file": pa.array(displays[c.file], pa.string()),
+            "source_line": c.line}, schema=CLEAN_SCHEMA))
+        staged_rejects = idx_all[~usable[idx_all]]
+        reject_parts.append((ckey, np.concatenate([staged_rejects, idx[result.rejected]]),
+                             [None] * len(staged_rejects) + result.reasons))
+        rejected_local = np.concatenate([file_local[staged_rejects], rows.file[result.rejected]])
+        file_rows = []
+        for i, (bf, key) in enumerate(by_display):
+            mine = idx[rows.file == i]
+            trips = sorted({(bus_ids[b], trip_ids[t])
+                            for b, t in zip(bus_code[mine], trip_code[mine], strict=True)})
+            file_rows.append({"key": key, "source_file": bf.display,
+                              "raw_rows": int(np.sum(file_local[idx_all] == i)),
+                              "clean_rows": int(np.sum(c.file == i)),
+                              "rejected_rows": int(np.sum(rejected_local == i)),
+                              "trip_keys": [list(t) for t in trips]})
+        starts = np.flatnonzero(clean.run_starts(c.bus, c.trip))
+        ends = np.append(starts[1:], len(c)).astype(np.int64)
+        trips = tuple((str(bus_names[c.bus[s]]), str(trip_of_clean[s]), int(e - s),
+                       float(c.t_s[s]), float(c.t_s[e - 1])) for s, e in zip(starts, ends,
+                                                                           strict=True))
+        lag = {str(bus_names[b]): [store.moments_to_list(m) for m in per_lag]
+               for b, per_lag in result.lag_moments.items()}
+        entries.append(store.ComponentEntry(key=ckey, files=tuple(file_rows), clean_batch="",
+                                            rejects_batch="", trips=trips, lag_moments=lag))
+    names = [e.key for e in entries]
+    clean_name = store.batch_name("clean", names)
+    rejects_name = store.batch_name("rejects", names)
+    _write_parquet(pa.concat_tables(clean_parts), cache_dir / clean_name)
+    _write_parquet(_rejects_table(con, typed, reject_parts), cache_dir / rejects_name)
+    out = []
+    for e in entries:
+        entry = store.ComponentEntry(key=e.key, files=e.files, clean_batch=clean_name,
+                                     rejects_batch=rejects_name, trips=e.trips,
+                                     lag_moments=e.lag_moments)
+        store.write_entry(cache_dir, entry)
+        out.append(entry)
+    return out
+
+
+def _rejects_table(con, typed: pa.Table, parts: list[tuple]) -> pa.Table:
+    """Quarantined rows with their reasons and raw (or parsed) values.
+
+    ``parts``: (component key, batch row indices, kernel reason or None per row).
+    """
+    comp = [k for k, rows, _ in parts for _ in range(len(rows))]
+    rows = np.concatenate([r for _, r, _ in parts]).astype(np.int64)
+    reasons = [x for _, _, part in parts for x in part]
+    picked = typed.take(pa.array(rows, pa.int64()))
+    picked = picked.append_column("component", pa.array(comp, pa.string()))
+    picked = picked.append_column("kernel_reason", pa.array(reasons, pa.string()))
+    con.register("reject_batch", picked)
+    try:
+        return con.sql("""
+            SELECT component, source_file, source_line,
+                   coalesce(reject_reason, kernel_reason) AS reason,
+                   coalesce(raw_values, parsed_values(bus_id, trip_id, t_s, speed_kmh,
+                            fuel_rate_lps, latitude, longitude, altitude_m)) AS raw_values
+            FROM reject_batch ORDER BY source_file, source_line""").to_arrow_table()
+    finally:
+        con.unregister("reject_batch")
+
+
+def _write_parquet(table: pa.Table, path: Path) -> None:
+    tmp = path.with_name(f".{path.name}.tmp")
+    pq.write_table(table, tmp, compression="lz4", row_group_size=1 << 20)
+    tmp.replace(path)
+
+
+def check_counts(entries: list[store.ComponentEntry]) -> None:
+    """Every raw row of every file is clean or rejected.
+
+    Raises
+    ------
+    PipelineError
+        The counts of a file do not add up (internal error).
+    """
+    for e in entries:
+        for f in e.files:
+            if f["raw_rows"] != f["clean_rows"] + f["rejected_rows"]:
+                raise PipelineError(
+                    f"{f['source_file']}: {f['raw_rows']} raw rows but {f['clean_rows']} clean "
+                    f"+ {f['rejected_rows']} rejected (rows lost: internal error)")
+
+
+
+def file_key(content_sha256: str, display: str, digest: str) -> str:
+    """Store key of a raw file: its content, its name (lineage) and the code + parameters +
+    catalog ``digest`` that decide how it is cleaned."""
+    import hashlib
+
+    return hashlib.sha256(f"{content_sha256}|{display}|{digest}".encode()).hexdigest()[:40]
+
+
+@dataclass(frozen=True)
+class IngestOutcome:
+    """The live components and how many files had to be parsed."""
+
+    entries: list[store.ComponentEntry]
+    files_parsed: int
+    files_from_cache: int
+
+
+def ingest_and_clean(con, files: list[tuple[Path, str, str]],
+                     stats: dict[str, ingest.LineStats], cache_dir: Path,
+                     settings: CleanSettings, progress=None) -> IngestOutcome:
+    """Bring the store up to date with the raw files and return the live components.
+
+    Parameters
+    ----------
+    files : (path, display name, file key) of every raw bus file.
+    stats : line statistics of the CSV files (by str(path)).
+    cache_dir : the store.
+    progress : optional :class:`pipeline.progress.Progress` (advanced per file).
+
+    Raises
+    ------
+    ingest.InputError
+        A new file cannot be used (unreadable, missing columns, unknown bus, ...).
+    """
+    cache_dir.mkdir(parents=True, exist_ok=True)
+    entries = store.load_entries(cache_dir)
+    known: dict[str, list] = {}
+    for e in entries.values():
+        for f in e.files:
+            known.setdefault(f["key"], f["trip_keys"])
+    by_key = {key: (path, display) for path, display, key in files}
+    sizes = {str(path): path.stat().st_size for path, _, _ in files}
+    mapped: dict[str, ingest.BusFile] = {}
+
+    def bus_file(key: str) -> ingest.BusFile:
+        if key not in mapped:
+            path, display = by_key[key]
+            mapped[key] = ingest.map_bus_file(con, path, display)
+        return mapped[key]
+
+    parsed: set[str] = set()
+
+    def run(components: list[list[str]]) -> list[store.ComponentEntry]:
+        out = []
+        comps = [[(bus_file(k), k) for k in comp] for comp in components]
+        for batch in batches(comps, sizes):
+            made = clean_batch(con, batch, stats, settings, cache_dir)
+            for comp in batch:
+                for _, key in comp:
+                    parsed.add(key)
+                    if progress:
+                        progress.advance(0)
+            out.extend(made)
+        return out
+
+    unknown = [key for _, _, key in files if key not in known]
+    for e in run([[k] for k in unknown]):
+        entries[e.key] = e
+        for f in e.files:
+            known[f["key"]] = f["trip_keys"]
+    live, todo = [], []
+    for comp in store.components_of({key: known[key] for _, _, key in files}):
+        ckey = store.component_key(comp)
+        if ckey in entries:
+            live.append(entries[ckey])
+        else:
+            todo.append(comp)
+    live.extend(run(todo))
+    if progress:
+        for _ in range(len(files) - len(parsed)):
+            progress.advance(0)
+    live.sort(key=lambda e: e.key)
+    return IngestOutcome(entries=live, files_parsed=len(parsed),
+                         files_from_cache=len(files) - len(parsed))
