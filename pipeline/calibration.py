@@ -130,13 +130,13 @@ CLEAN_PARAMS = ("max_speed_kmh", "max_fuel_rate_lps", "gap_s", "gps_jump_m",
                 "max_lag_s", "default_fuel_density_kg_per_l")
 
 
-def clean_digest(params: CalibrationParams, vehicles_sha256: str) -> str:
-    """What, besides a file's own content and name, decides its clean rows: the cleaning
-    code, the cleaning parameters and the vehicle catalog."""
+def clean_digest(params: CalibrationParams) -> str:
+    """What, besides a file's own content and name and its buses' catalog rows, decides its
+    clean rows: the cleaning code and the cleaning parameters."""
     import hashlib
     import json
 
-    text = json.dumps({"code": provenance.code_hash(CLEAN_CODE), "catalog": vehicles_sha256,
+    text = json.dumps({"code": provenance.code_hash(CLEAN_CODE),
                        "params": {k: getattr(params, k) for k in CLEAN_PARAMS}}, sort_keys=True)
     return hashlib.sha256(text.encode()).hexdigest()
 
@@ -419,7 +419,7 @@ def run_calibrate(raw_dir: Path | None, db_path: Path, reports_dir: Path,
         except PipelineError as exc:
             raise ingest.InputError(f"vehicles.csv: {exc}") from exc
         cache_dir = Path(db_path).parent / clean_store.CACHE_DIRNAME
-        digest = clean_digest(params, hashes.get(str(vehicles_path), ""))
+        digest = clean_digest(params)
         files = [(p, _display(p, source.raw_dir),
                   ingest_clean.file_key(hashes[str(p)], _display(p, source.raw_dir), digest))
                  for p in paths]
@@ -546,7 +546,7 @@ def previous_batches(out_dir: Path, entries: list[clean_store.ComponentEntry]) -
     it), and record this build's for the next."""
     import json
 
-    record = out_dir / clean_store.CACHE_DIRNAME / "previous_build.json"
+    record = out_dir / clean_store.CACHE_DIRNAME / "previous_build.list"
     try:
         before = set(json.loads(record.read_text()))
     except (OSError, ValueError):

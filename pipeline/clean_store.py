@@ -44,6 +44,9 @@ class ComponentEntry:
     """(bus_id, trip_id, n_samples, t0_s, t1_s) per trip."""
     lag_moments: dict
     """bus_id -> per lag 0..max_lag: [n, mean_p, mean_f, c_pp, c_pf, c_ff] or None."""
+    catalog: dict
+    """bus_id -> digest of the catalog row the cleaning used (the entry is stale when the
+    catalog row of one of its buses changes)."""
 
 
 def component_key(file_keys: list[str]) -> str:
@@ -78,14 +81,16 @@ def write_entry(cache_dir: Path, entry: ComponentEntry) -> None:
     """Store an entry (written to a temporary name, then renamed)."""
     payload = {"key": entry.key, "files": list(entry.files), "clean_batch": entry.clean_batch,
                "rejects_batch": entry.rejects_batch, "trips": [list(t) for t in entry.trips],
-               "lag_moments": entry.lag_moments}
+               "lag_moments": entry.lag_moments, "catalog": entry.catalog}
     tmp = cache_dir / f".{entry.key}.json.tmp"
     tmp.write_text(json.dumps(payload, sort_keys=True))
     tmp.replace(cache_dir / f"{entry.key}.json")
 
 
-def load_entries(cache_dir: Path) -> dict[str, ComponentEntry]:
-    """Every readable entry whose batch files exist, by component key."""
+def load_entries(cache_dir: Path, catalog: dict[str, str] | None = None
+                 ) -> dict[str, ComponentEntry]:
+    """Every readable entry whose batch files exist (and, given ``catalog`` (bus_id ->
+    row digest), whose buses' catalog rows are unchanged), by component key."""
     out = {}
     if not cache_dir.is_dir():
         return out
@@ -96,8 +101,10 @@ def load_entries(cache_dir: Path) -> dict[str, ComponentEntry]:
                                    clean_batch=raw["clean_batch"],
                                    rejects_batch=raw["rejects_batch"],
                                    trips=tuple(tuple(t) for t in raw["trips"]),
-                                   lag_moments=raw["lag_moments"])
+                                   lag_moments=raw["lag_moments"], catalog=raw["catalog"])
         except (OSError, ValueError, KeyError, TypeError):
+            continue
+        if catalog is not None and any(catalog.get(b) != d for b, d in entry.catalog.items()):
             continue
         if (cache_dir / entry.clean_batch).exists() and (cache_dir / entry.rejects_batch).exists():
             out[entry.key] = entry

@@ -136,8 +136,18 @@ def vehicle_arrays(con, bus_ids: list) -> dict[str, np.ndarray]:
     return out
 
 
+def catalog_digests(con) -> dict[str, str]:
+    """bus_id -> digest of what the cleaning uses of its catalog row."""
+    import hashlib
+
+    cols = ", ".join(clean.VEHICLE_FIELDS + ("fuel_density_kg_per_l",))
+    return {r[0]: hashlib.sha256(repr(r[1:]).encode()).hexdigest()[:16]
+            for r in con.execute(f"SELECT bus_id, {cols} FROM main.vehicle").fetchall()}
+
+
 def clean_batch(con, batch: list[list[tuple]], stats: dict[str, ingest.LineStats],
-                settings: CleanSettings, cache_dir: Path) -> list[store.ComponentEntry]:
+                settings: CleanSettings, cache_dir: Path, catalog: dict[str, str]
+                ) -> list[store.ComponentEntry]:
     """Stage, clean and store one batch of components; return their entries."""
     files = [f for comp in batch for f in comp]
     typed = typed_rows(con, stage_files(con, files, stats))
@@ -207,8 +217,10 @@ def clean_batch(con, batch: list[list[tuple]], stats: dict[str, ingest.LineStats
                                                                            strict=True))
         lag = {str(bus_names[b]): [store.moments_to_list(m) for m in per_lag]
                for b, per_lag in result.lag_moments.items()}
+        buses = sorted({bus_ids[b] for b in np.unique(bus_code[idx_all])} - {""})
         entries.append(store.ComponentEntry(key=ckey, files=tuple(file_rows), clean_batch="",
-                                            rejects_batch="", trips=trips, lag_moments=lag))
+                                            rejects_batch="", trips=trips, lag_moments=lag,
+                                            catalog={b: catalog.get(b) for b in buses}))
     names = [e.key for e in entries]
     clean_name = store.batch_name("clean", names)
     rejects_name = store.batch_name("rejects", names)
@@ -218,7 +230,7 @@ def clean_batch(con, batch: list[list[tuple]], stats: dict[str, ingest.LineStats
     for e in entries:
         entry = store.ComponentEntry(key=e.key, files=e.files, clean_batch=clean_name,
                                      rejects_batch=rejects_name, trips=e.trips,
-                                     lag_moments=e.lag_moments)
+                                     lag_moments=e.lag_moments, catalog=e.catalog)
         store.write_entry(cache_dir, entry)
         out.append(entry)
     return out
@@ -271,8 +283,9 @@ def check_counts(entries: list[store.ComponentEntry]) -> None:
 
 
 def file_key(content_sha256: str, display: str, digest: str) -> str:
-    """Store key of a raw file: its content, its name (lineage) and the code + parameters +
-    catalog ``digest`` that decide how it is cleaned."""
+    """Store key of a raw file: its content, its name (lineage) and the code + parameters
+    ``digest`` that decide how it is cleaned (the catalog rows of its buses are checked
+    per entry, so adding a bus to the catalog re-cleans nothing)."""
     import hashlib
 
     return hashlib.sha256(f"{content_sha256}|{display}|{digest}".encode()).hexdigest()[:40]
@@ -305,7 +318,8 @@ def ingest_and_clean(con, files: list[tuple[Path, str, str]],
         A new file cannot be used (unreadable, missing columns, unknown bus, ...).
     """
     cache_dir.mkdir(parents=True, exist_ok=True)
-    entries = store.load_entries(cache_dir)
+    catalog = catalog_digests(con)
+    entries = store.load_entries(cache_dir, catalog)
     known: dict[str, list] = {}
     for e in entries.values():
         for f in e.files:
@@ -326,7 +340,7 @@ def ingest_and_clean(con, files: list[tuple[Path, str, str]],
         out = []
         comps = [[(bus_file(k), k) for k in comp] for comp in components]
         for batch in batches(comps, sizes):
-            made = clean_batch(con, batch, stats, settings, cache_dir)
+            made = clean_batch(con, batch, stats, settings, cache_dir, catalog)
             for comp in batch:
                 for _, key in comp:
                     parsed.add(key)

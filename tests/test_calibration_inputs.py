@@ -232,16 +232,22 @@ def test_rerun_is_byte_identical_and_unchanged_rerun_does_nothing(tmp_path):
         con = duckdb.connect(str(db), read_only=True)
         tables = {}
         for (t,) in con.execute("SELECT table_name FROM duckdb_tables() WHERE schema_name = "
-                                "'main' ORDER BY 1").fetchall():
+                                "'main' UNION ALL SELECT view_name FROM duckdb_views() WHERE "
+                                "schema_name = 'main' AND NOT internal ORDER BY 1").fetchall():
             csv = con.execute(f"SELECT * FROM {t} ORDER BY ALL").df().to_csv(index=False)
             tables[t] = hashlib.sha256(csv.encode()).hexdigest()
         con.close()
-        parquet = _sha(db.parent / "bus_log_clean.parquet")
+        store = db.parent / "calibration_cache"
+        parquet = {p.name: _sha(p) for p in sorted(store.glob("*.parquet"))}
+        parquet["bus_log_rejects.parquet"] = _sha(db.parent / "bus_log_rejects.parquet")
         return files, tables, parquet
 
     run_calibrate(raw, db, rep)
     first = snapshot()
+    assert "bus_log_clean" in first[1]
+    # rebuilt from nothing but the raw files: the same bytes
     shutil.rmtree(rep)
+    shutil.rmtree(db.parent / "calibration_cache")
     run_calibrate(raw, db, rep, force=True)
     second = snapshot()
     assert first == second
@@ -279,7 +285,11 @@ def test_only_new_or_changed_files_are_parsed(tmp_path):
     assert (t["files_parsed"], t["files_from_cache"]) == (1, 1)
     counts = _query(db, "SELECT source_file, raw_rows FROM calibration_file_counts ORDER BY 1")
     assert list(counts.raw_rows) == [3 * 200 - 50, 2 * 200]
-    # the cache holds exactly the files in use
-    cache = tmp_path / "ingest_cache"
-    assert len(list(cache.glob("*.json"))) == 2
-    assert len(list(cache.glob("batch-*.parquet"))) == 2  # the first B1 batch was pruned
+    # the store holds the components in use, and the previous build's batch files (a
+    # reader may still be on it) until the next build
+    store = tmp_path / "calibration_cache"
+    assert len(list(store.glob("*.json"))) == 2
+    assert len(list(store.glob("clean-*.parquet"))) == 3
+    run_calibrate(raw, db, rep, force=True)
+    assert len(list(store.glob("clean-*.parquet"))) == 2  # the first B1 batch is gone
+    assert len(list(store.glob("rejects-*.parquet"))) == 2

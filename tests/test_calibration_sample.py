@@ -28,7 +28,9 @@ def test_every_contract_table_and_column_is_documented(sample_run):
     con = duckdb.connect(str(db), read_only=True)
     for table in CONTRACT_TABLES:
         comment = con.execute("SELECT comment FROM duckdb_tables() WHERE schema_name = 'main' "
-                              "AND table_name = ?", [table]).fetchall()
+                              "AND table_name = ? UNION ALL SELECT comment FROM duckdb_views() "
+                              "WHERE schema_name = 'main' AND view_name = ?",
+                              [table, table]).fetchall()
         assert comment and comment[0][0], table
         undocumented = con.execute(
             "SELECT column_name FROM duckdb_columns() WHERE schema_name = 'main' AND "

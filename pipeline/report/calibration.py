@@ -30,27 +30,19 @@ def _records(con, sql: str, params=None) -> list[dict]:
 
 
 def _example_trips(con) -> list[dict]:
-    """The longest validation trip of each vehicle type (a calibration trip if none)."""
+    """The trip plotted per vehicle type (chosen by the calibrate job)."""
     return _records(con, """
-        SELECT vehicle_type, bus_id, trip_id, split FROM (
-            SELECT v.vehicle_type, s.bus_id, s.trip_id, s.split,
-                   row_number() OVER (PARTITION BY v.vehicle_type
-                                      ORDER BY s.split = 'validation' DESC, s.n_samples DESC,
-                                               s.bus_id, s.trip_id) AS r
-            FROM trip_split AS s JOIN vehicle AS v USING (bus_id))
-        WHERE r = 1 ORDER BY vehicle_type""")
+        SELECT DISTINCT e.vehicle_type, e.bus_id, e.trip_id, s.split
+        FROM calibration_example_trip AS e JOIN trip_split AS s USING (bus_id, trip_id)
+        ORDER BY e.vehicle_type""")
 
 
-def _trip_series(con, bus_id: str, trip_id: str, model: str = "convex"):
+def _trip_series(con, bus_id: str, trip_id: str):
     return con.execute("""
-        SELECT epoch(c.ts) - min(epoch(c.ts)) OVER () AS t, c.speed_kmh, c.fuel_rate_lps,
-               c.fuel_rate_aligned_lps AS y,
-               vt_cpfm_fuel_rate_lps(c.power_kw, m.a0, m.a1, m.a2) AS yhat,
-               c.power_kw, c.grade
-        FROM bus_log_clean AS c
-        JOIN fuel_model AS m ON m.scope = 'vehicle_type' AND m.scope_id = c.vehicle_type
-                            AND m.model = ?
-        WHERE c.bus_id = ? AND c.trip_id = ? ORDER BY c.ts""", [model, bus_id, trip_id]).df()
+        SELECT t_s - min(t_s) OVER () AS t, speed_kmh, fuel_rate_lps,
+               fuel_rate_aligned_lps AS y, predicted_lps AS yhat, power_kw, grade
+        FROM calibration_example_trip
+        WHERE bus_id = ? AND trip_id = ? ORDER BY t_s""", [bus_id, trip_id]).df()
 
 
 def figure_time_series(con, trips, fig_dir: Path) -> Path:
@@ -88,18 +80,12 @@ def figure_validation_trip(con, trips, fig_dir: Path) -> Path:
     return save_figure(fig, fig_dir / "validation_trip.png")
 
 
-def _validation_sample(con, vehicle_type: str, model: str = "convex"):
-    # every 5th validation sample keeps the scatter readable and deterministic
+def _validation_sample(con, vehicle_type: str):
+    # a deterministic thinning of the validation samples, chosen by the calibrate job
     return con.execute("""
-        SELECT c.power_kw, c.fuel_rate_aligned_lps AS y,
-               vt_cpfm_fuel_rate_lps(c.power_kw, m.a0, m.a1, m.a2) AS yhat
-        FROM bus_log_clean AS c
-        JOIN fuel_model AS m ON m.scope = 'vehicle_type' AND m.scope_id = c.vehicle_type
-                            AND m.model = ?
-        WHERE c.vehicle_type = ? AND c.split = (
-              SELECT max(split) FROM bus_log_clean WHERE vehicle_type = ?)
-          AND c.fuel_rate_aligned_lps IS NOT NULL AND c.source_line % 5 = 0
-        ORDER BY c.bus_id, c.trip_id, c.ts""", [model, vehicle_type, vehicle_type]).df()
+        SELECT power_kw, fuel_rate_aligned_lps AS y, predicted_lps AS yhat
+        FROM calibration_figure_sample WHERE vehicle_type = ?
+        ORDER BY bus_id, trip_id, t_s""", [vehicle_type]).df()
 
 
 def figure_scatter(con, types, fig_dir: Path) -> Path:
@@ -123,11 +109,9 @@ def figure_fuel_vs_power(con, types, fig_dir: Path) -> Path:
         con, "SELECT * FROM fuel_model WHERE scope = 'vehicle_type'")}
     for ax, vt in zip(axes[0], types, strict=True):
         bins = con.execute("""
-            SELECT floor(power_kw / 10) * 10 + 5 AS p, avg(fuel_rate_aligned_lps) AS y,
-                   count(*) AS n
-            FROM bus_log_clean WHERE vehicle_type = ? AND split = 'calibration'
-              AND fuel_rate_aligned_lps IS NOT NULL
-            GROUP BY 1 HAVING count(*) >= 20 ORDER BY 1""", [vt]).df()
+            SELECT power_bin_kw AS p, fuel_mean_lps AS y, n FROM calibration_figure_bins
+            WHERE vehicle_type = ? AND split = 'calibration' AND n >= 20
+            ORDER BY 1""", [vt]).df()
         d = _validation_sample(con, vt)
         ax.scatter(d.power_kw, d.y * 1000, s=2, alpha=0.15, color="grey", label="validation samples")
         ax.plot(bins.p, bins.y * 1000, "o", ms=3, color="k", label="calibration bin means")
@@ -180,14 +164,9 @@ def figure_residuals(con, types, fig_dir: Path) -> Path:
         d = _validation_sample(con, vt)
         ax.scatter(d.power_kw, (d.y - d.yhat) * 1000, s=2, alpha=0.2, color=COLORS.get(vt, "C0"))
         binned = con.execute("""
-            SELECT floor(c.power_kw / 10) * 10 + 5 AS p,
-                   avg(c.fuel_rate_aligned_lps
-                       - vt_cpfm_fuel_rate_lps(c.power_kw, m.a0, m.a1, m.a2)) AS r
-            FROM bus_log_clean AS c JOIN fuel_model AS m
-              ON m.scope = 'vehicle_type' AND m.scope_id = c.vehicle_type AND m.model = 'convex'
-            WHERE c.vehicle_type = ? AND c.split = 'validation'
-              AND c.fuel_rate_aligned_lps IS NOT NULL
-            GROUP BY 1 HAVING count(*) >= 20 ORDER BY 1""", [vt]).df()
+            SELECT power_bin_kw AS p, residual_mean_lps AS r FROM calibration_figure_bins
+            WHERE vehicle_type = ? AND split = 'validation' AND n >= 20
+            ORDER BY 1""", [vt]).df()
         ax.plot(binned.p, binned.r * 1000, "k-o", ms=3, label="bin mean")
         ax.axhline(0, color="k", lw=0.8)
         ax.set_xlabel("engine power P (kW)")
