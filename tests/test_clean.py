@@ -1,0 +1,222 @@
+"""The cleaning kernel (pipeline/clean.py) against brute-force definitions, and the
+fleet-scale store against the exact fit on the same rows."""
+
+from __future__ import annotations
+
+import shutil
+
+import duckdb
+import numpy as np
+import pandas as pd
+import pytest
+
+from pipeline import clean
+from pipeline import fuel_model as fm
+from pipeline.calibration import register_macros, run_calibrate
+from pipeline.fit_pass import grouped_moments
+from tests.conftest import VEHICLE_HEADER, vehicle_row, write_vtcpfm_logs
+
+RNG = np.random.default_rng(11)
+
+
+def _segments(n_rows: int, n_segments: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    cuts = np.sort(RNG.choice(np.arange(1, n_rows), n_segments - 1, replace=False))
+    start = np.zeros(n_rows, dtype=bool)
+    start[0] = True
+    start[cuts] = True
+    first, last = clean.run_bounds(start)
+    return start, first, last
+
+
+def test_run_bounds_and_segmented_cumsum():
+    start = np.array([True, False, False, True, True, False])
+    first, last = clean.run_bounds(start)
+    assert first.tolist() == [0, 0, 0, 3, 4, 4]
+    assert last.tolist() == [2, 2, 2, 3, 5, 5]
+    out = clean.segmented_cumsum(np.array([1.0, 2, 3, 4, 5, 6]), start)
+    assert out.tolist() == [1, 3, 6, 4, 5, 11]
+
+
+def test_running_median_matches_brute_force():
+    # definition: median of the finite values of rows i-w..i+w inside the run (DuckDB's
+    # median = quantile_cont(0.5): the mean of the two middle values for an even count)
+    n, w = 400, 3
+    x = RNG.normal(600, 5, n)
+    x[RNG.choice(n, 40, replace=False)] = np.nan
+    _, first, last = _segments(n, 7)
+    got = clean.running_median(x, first, last, w)
+    for i in range(n):
+        window = x[max(first[i], i - w):min(last[i], i + w) + 1]
+        window = window[~np.isnan(window)]
+        expect = np.median(window) if len(window) else np.nan
+        np.testing.assert_equal(got[i], expect)
+
+
+def test_windowed_slope_matches_least_squares_per_window():
+    # definition: OLS slope of y on x over rows j of the segment with |x_j - x_i| <= h
+    n, h = 300, 25.0
+    step = RNG.uniform(0, 8, n)
+    step[RNG.choice(n, 30, replace=False)] = 0.0  # stops: repeated x (ties)
+    start, first, last = _segments(n, 4)
+    x = clean.segmented_cumsum(step, start)
+    y = 600 + 0.03 * x + RNG.normal(0, 0.2, n)
+    y[RNG.choice(n, 20, replace=False)] = np.nan
+    slope, span = clean.windowed_slope(x, y, first, last, h)
+    for i in range(n):
+        seg = np.arange(first[i], last[i] + 1)
+        win = seg[np.abs(x[seg] - x[i]) <= h]
+        assert span[i] == pytest.approx(x[win].max() - x[win].min(), abs=1e-12)
+        ok = win[~np.isnan(y[win])]
+        if len(ok) < 2 or np.ptp(x[ok]) == 0:
+            assert np.isnan(slope[i])
+            continue
+        expect = np.polyfit(x[ok], y[ok], 1)[0]
+        assert slope[i] == pytest.approx(expect, rel=1e-9, abs=1e-12)
+
+
+def test_fill_within_runs_carries_forward_then_backward_then_default():
+    start = np.array([True, False, False, True, False, True])
+    first, last = clean.run_bounds(start)
+    v = np.array([np.nan, 1.0, np.nan, np.nan, np.nan, np.nan])
+    assert clean.fill_within_runs(v, first, last, 0.0).tolist() == [1, 1, 1, 0, 0, 0]
+
+
+def test_lead_values_needs_same_segment_and_exact_spacing():
+    t = np.array([0.0, 1, 2, 4, 5, 6])
+    last = np.array([2, 2, 2, 5, 5, 5])
+    f = np.array([10.0, 11, 12, 14, 15, 16])
+    got = clean.lead_values(f, t, last, 1)
+    np.testing.assert_equal(got, [11, 12, np.nan, 15, 16, np.nan])
+    got = clean.lead_values(f, t, last, np.array([2, 2, 2, 0, 0, 0]))
+    np.testing.assert_equal(got, [12, np.nan, np.nan, 14, 15, 16])
+
+
+def test_opmode_codes_match_the_sql_macro():
+    # one bin table (fuel_model.OPMODE_SPEED_BANDS), two renderings: NumPy and SQL
+    v = np.repeat(np.array([0.5, 5, 30, 39.9, 45, 70, 79, 81, 100]), 12)
+    stp = np.tile(np.array([-5, 0, 1, 3, 5, 6, 8, 9, 11, 12, 20, 31.0]), 9)
+    a = np.where(np.arange(len(v)) % 7 == 0, -1.0, 0.2)
+    con = duckdb.connect()
+    register_macros(con)
+    frame = pd.DataFrame({"v": v, "a": a, "stp": stp})
+    con.register("f", frame)
+    sql = con.execute("SELECT moves_opmode(v, a, stp) FROM f").fetchnumpy()
+    np.testing.assert_array_equal(fm.opmode_codes(v, a, stp), list(sql.values())[0])
+
+
+def test_grouped_moments_match_direct_computation():
+    g = RNG.integers(0, 5, 1000)
+    cols = [RNG.normal(2, 1, 1000), RNG.normal(-1, 3, 1000)]
+    got = grouped_moments(g, cols)
+    for key, m in got.items():
+        data = np.vstack([c[g == key] for c in cols])
+        assert m.n == data.shape[1]
+        np.testing.assert_allclose(m.mean, data.mean(axis=1), rtol=1e-14)
+        centred = data - data.mean(axis=1, keepdims=True)
+        np.testing.assert_allclose(m.comoment, centred @ centred.T, rtol=1e-12)
+
+
+def _query(db, sql):
+    con = duckdb.connect(str(db), read_only=True)
+    try:
+        return con.execute(sql).df()
+    finally:
+        con.close()
+
+
+def test_fits_equal_the_exact_fit_on_the_same_rows(tmp_path):
+    # Known answer: numpy least squares (lstsq, QR-based) on exactly the rows the view
+    # bus_log_clean exposes; the pipeline's fits come from per-group moments pooled over
+    # components. Equal to 1e-9 relative (the issue's accuracy requirement).
+    raw = tmp_path / "raw"
+    write_vtcpfm_logs(raw, n_trips=6, n_per_trip=900)
+    db = tmp_path / "wh.duckdb"
+    run_calibrate(raw, db, tmp_path / "rep")
+    rows = _query(db, "SELECT power_kw, fuel_rate_aligned_lps AS y FROM bus_log_clean "
+                      "WHERE split = 'calibration' AND fuel_rate_aligned_lps IS NOT NULL")
+    p = np.maximum(rows.power_kw.to_numpy(), 0.0)
+    y = rows.y.to_numpy()
+    design = np.column_stack([np.ones_like(p), p, p * p])
+    exact = np.linalg.lstsq(design, y, rcond=None)[0]
+    models = _query(db, "SELECT model, a0, a1, a2 FROM fuel_model WHERE scope = 'bus'")
+    got = models.set_index("model").loc["unconstrained", ["a0", "a1", "a2"]].to_numpy(float)
+    np.testing.assert_allclose(got, exact, rtol=1e-9)
+    # convex: a2 fixed by the sweep, (a0, a1) the least squares of y - a2 P^2 on (1, P)
+    a2 = float(models.set_index("model").loc["convex", "a2"])
+    exact_convex = np.linalg.lstsq(design[:, :2], y - a2 * p * p, rcond=None)[0]
+    got = models.set_index("model").loc["convex", ["a0", "a1"]].to_numpy(float)
+    np.testing.assert_allclose(got, exact_convex, rtol=1e-9)
+    # the metrics' n and SSE are those of the same rows
+    metrics = _query(db, "SELECT n, rmse_mls FROM fuel_model_metrics WHERE scope = 'bus' AND "
+                         "model = 'unconstrained' AND split = 'calibration'")
+    assert int(metrics.n.iloc[0]) == len(y)
+    rmse = np.sqrt(np.mean((y - design @ exact) ** 2)) * 1000
+    assert float(metrics.rmse_mls.iloc[0]) == pytest.approx(rmse, rel=1e-9)
+
+
+def test_trip_spanning_two_files_is_cleaned_as_one(tmp_path):
+    # one trip split over two files, the second repeating the first's last 3 samples: the
+    # two files form one component, the repeats are duplicates of the first file's rows,
+    # and the result equals that of the single file
+    whole = tmp_path / "whole"
+    path = write_vtcpfm_logs(whole, n_trips=1, n_per_trip=600)
+    lines = path.read_text().splitlines()
+    split = tmp_path / "split"
+    (split / "bus").mkdir(parents=True)
+    shutil.copy(whole / "vehicles.csv", split / "vehicles.csv")
+    (split / "bus" / "a.csv").write_text("\n".join(lines[:301]) + "\n")
+    (split / "bus" / "b.csv").write_text("\n".join([lines[0]] + lines[298:]) + "\n")
+    dbs = {}
+    for name, raw in (("whole", whole), ("split", split)):
+        dbs[name] = tmp_path / f"{name}.duckdb"
+        run_calibrate(raw, dbs[name], tmp_path / f"rep-{name}")
+    cols = "epoch(ts) AS t, segment, accel_mps2, grade, distance_m, power_kw, fuel_rate_aligned_lps"
+    a = _query(dbs["whole"], f"SELECT {cols} FROM bus_log_clean ORDER BY t")
+    b = _query(dbs["split"], f"SELECT {cols} FROM bus_log_clean ORDER BY t")
+    pd.testing.assert_frame_equal(a, b)
+    rejects = _query(dbs["split"], "SELECT source_file, source_line, reason FROM bus_log_rejects")
+    assert list(rejects.source_file) == ["bus/b.csv"] * 3
+    assert set(rejects.reason) == {"duplicate timestamp"}
+    comps = _query(dbs["split"], "SELECT n_files FROM calibration_component")
+    assert comps.n_files.tolist() == [2]
+
+
+def test_fast_and_line_by_line_reads_agree(tmp_path):
+    # the same rows through the typed fast path and through the line-by-line path (a
+    # blank line sends a file there): identical clean rows, lineage shifted by the blank
+    fast = tmp_path / "fast"
+    path = write_vtcpfm_logs(fast, n_trips=2, n_per_trip=300)
+    lines = path.read_text().splitlines()
+    slow = tmp_path / "slow"
+    (slow / "bus").mkdir(parents=True)
+    shutil.copy(fast / "vehicles.csv", slow / "vehicles.csv")
+    (slow / "bus" / "B1.csv").write_text("\n".join(lines[:11] + [""] + lines[11:]) + "\n")
+    out = {}
+    for name, raw in (("fast", fast), ("slow", slow)):
+        db = tmp_path / f"{name}.duckdb"
+        run_calibrate(raw, db, tmp_path / f"rep-{name}")
+        out[name] = _query(db, "SELECT * EXCLUDE (source_line), source_line FROM bus_log_clean "
+                               "ORDER BY ts")
+    lines_fast = out["fast"].pop("source_line").to_numpy()
+    lines_slow = out["slow"].pop("source_line").to_numpy()
+    pd.testing.assert_frame_equal(out["fast"], out["slow"])
+    np.testing.assert_array_equal(lines_slow, np.where(lines_fast >= 12, lines_fast + 1,
+                                                       lines_fast))
+
+
+def test_catalog_change_recleans_only_that_bus(tmp_path):
+    import json
+
+    raw = tmp_path / "raw"
+    write_vtcpfm_logs(raw, n_trips=2, n_per_trip=200, bus_id="B1")
+    write_vtcpfm_logs(tmp_path / "o", n_trips=2, n_per_trip=200, bus_id="B2", seed=3)
+    shutil.copy(tmp_path / "o" / "bus" / "B2.csv", raw / "bus" / "B2.csv")
+    (raw / "vehicles.csv").write_text(VEHICLE_HEADER + vehicle_row("B1") + vehicle_row("B2"))
+    db = tmp_path / "wh.duckdb"
+    run_calibrate(raw, db, tmp_path / "rep")
+    text = (raw / "vehicles.csv").read_text().splitlines()
+    text[2] = text[2].replace("12840.0", "13500.0")  # B2 heavier
+    (raw / "vehicles.csv").write_text("\n".join(text) + "\n")
+    run_calibrate(raw, db, tmp_path / "rep")
+    t = json.loads((tmp_path / "calibrate_timings.json").read_text())
+    assert (t["files_parsed"], t["files_from_cache"]) == (1, 1)
