@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import sys
 import time
+from contextlib import contextmanager
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -114,6 +115,83 @@ def register_macros(con) -> None:
                 f"{physics.tractive_power_sql(vehicle_prefix='')}")
     con.execute(fm.opmode_macro_sql())
     con.execute(fm.vt_cpfm_macro_sql())
+
+
+def prepare_connection(con, params: CalibrationParams, vehicles_path: Path) -> None:
+    """Macros, parameters and the vehicle catalog on a connection (the build's, or a
+    cleaning worker's).
+
+    Raises
+    ------
+    ingest.InputError
+        The vehicle catalog is missing or invalid.
+    """
+    register_macros(con)
+    set_variables(con, sql_variables(params))
+    ingest.create_raw_vehicle_view(con, vehicles_path, "vehicles.csv")
+    try:
+        _run(con, "staging/01_stg_vehicle.sql")
+    except PipelineError as exc:
+        raise ingest.InputError(f"vehicles.csv: {exc}") from exc
+
+
+_WORKER: dict = {}
+"""Per worker process: its DuckDB connection (set by :func:`start_worker`)."""
+
+
+def start_worker(params: CalibrationParams, vehicles_path: Path, temp_dir: str) -> None:
+    """Initialise a cleaning worker process: one single-threaded in-memory DuckDB with its
+    share of the memory limit."""
+    from pipeline.config import DuckDBSettings
+    from pipeline.warehouse import connect
+
+    workers = max(1, int(params.duckdb.threads))
+    limit = params.duckdb.memory_limit
+    share = DuckDBSettings(memory_limit=_share_of(limit, workers), threads=1,
+                           temp_directory=temp_dir)
+    con = connect(":memory:", share)
+    prepare_connection(con, params, vehicles_path)
+    _WORKER["con"] = con
+
+
+@contextmanager
+def worker_pool(params: CalibrationParams, vehicles_path: Path, temp_dir: str, n_files: int):
+    """A pool of ``duckdb.threads`` worker processes (spawned: no DuckDB state is forked),
+    or None when one process is enough (one thread, or files for a single batch)."""
+    from pipeline.ingest_clean import BATCH_MAX_FILES
+
+    workers = max(1, int(params.duckdb.threads))
+    if workers == 1 or n_files <= BATCH_MAX_FILES:
+        yield None
+        return
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor
+
+    pool = ProcessPoolExecutor(max_workers=workers,
+                               mp_context=multiprocessing.get_context("spawn"),
+                               initializer=start_worker,
+                               initargs=(params, vehicles_path, temp_dir))
+    try:
+        yield pool
+    finally:
+        pool.shutdown(cancel_futures=True)
+
+
+def worker_connection():
+    """The worker's connection (see :func:`start_worker`)."""
+    return _WORKER["con"]
+
+
+def _share_of(limit: str, parts: int) -> str:
+    """A DuckDB memory limit ('3GB', '512MB') divided by ``parts``, in MB."""
+    import re
+
+    m = re.fullmatch(r"\s*([0-9.]+)\s*([KMGT]?i?B)\s*", limit, re.IGNORECASE)
+    if not m:
+        return limit
+    scale = {"K": 1e-3, "M": 1.0, "G": 1e3, "T": 1e6}[m.group(2)[0].upper()] \
+        if m.group(2)[0].upper() in "KMGT" else 1e-6
+    return f"{max(64, int(float(m.group(1)) * scale / parts))}MB"
 
 
 def _run(con, relative: str) -> int:
@@ -383,9 +461,25 @@ def run_calibrate(raw_dir: Path | None, db_path: Path, reports_dir: Path,
     source = resolve_bus_source(raw_dir)
     paths = ingest.bus_files(source.raw_dir)
     vehicles_path = source.raw_dir / "vehicles.csv"
+    temp_dir = params.duckdb.temp_directory or str(Path(db_path).parent / "duckdb_tmp")
+    # workers start on first use: a run that turns out to be up to date spawns none
+    with worker_pool(params, vehicles_path, temp_dir, len(paths)) as pool:
+        return _calibrate(source, paths, vehicles_path, params, config_path, Path(db_path),
+                          Path(reports_dir), force, pool, started)
+
+
+def _calibrate(source: RawSource, paths: list[Path], vehicles_path: Path,
+               params: CalibrationParams, config_path: Path | None, db_path: Path,
+               reports_dir: Path, force: bool, pool, started: float) -> dict:
+    """:func:`run_calibrate` once the inputs are resolved (``pool``: worker processes or
+    None)."""
+    from functools import partial
+
+    map_fn = partial(pool.map, chunksize=8) if pool is not None else map
     hash_paths = paths + ([vehicles_path] if vehicles_path.exists() else [])
     hashes, line_stats = ingest.cached_file_facts(hash_paths,
-                                                  Path(db_path).parent / ".hash_cache.json")
+                                                  Path(db_path).parent / ".hash_cache.json",
+                                                  map_fn)
     input_hashes = {_display(Path(p), source.raw_dir): h for p, h in hashes.items()}
     params_dict = params_as_dict(params)
     key = provenance.build_key(JOB, input_hashes, params_dict,
@@ -411,13 +505,7 @@ def run_calibrate(raw_dir: Path | None, db_path: Path, reports_dir: Path,
     with atomic_build(Path(db_path), params.duckdb) as build:
         con = build.con
         t = time.perf_counter()
-        register_macros(con)
-        set_variables(con, sql_variables(params))
-        ingest.create_raw_vehicle_view(con, vehicles_path, "vehicles.csv")
-        try:
-            _run(con, "staging/01_stg_vehicle.sql")
-        except PipelineError as exc:
-            raise ingest.InputError(f"vehicles.csv: {exc}") from exc
+        prepare_connection(con, params, vehicles_path)
         cache_dir = Path(db_path).parent / clean_store.CACHE_DIRNAME
         digest = clean_digest(params)
         files = [(p, _display(p, source.raw_dir),
@@ -425,7 +513,7 @@ def run_calibrate(raw_dir: Path | None, db_path: Path, reports_dir: Path,
                  for p in paths]
         progress = Progress("ingest + clean", len(files))
         outcome = ingest_clean.ingest_and_clean(con, files, line_stats, cache_dir,
-                                                clean_settings(params), progress)
+                                                clean_settings(params), progress, pool)
         progress.close()
         entries = outcome.entries
         # run state, not output: kept out of the (byte-reproducible) manifest
@@ -465,12 +553,13 @@ def run_calibrate(raw_dir: Path | None, db_path: Path, reports_dir: Path,
             "__STORED_CLEAN_ROWS__", stored_rows_sql(con, cache_dir, entries, "clean"))))
         ctx = fleet_context(con, lags)
         t = lap("lags_split", t)
-        groups = fit_pass.fit_moment_groups(cache_dir, entries, ctx, params.power_scale_kw)
+        groups = fit_pass.fit_moment_groups(cache_dir, entries, ctx, params.power_scale_kw,
+                                            map_fn)
         models, sweep, opmodes = fit_scopes(groups, lags, params)
         write_fit_tables(con, models, sweep, opmodes)
         t = lap("fit", t)
         evaluation = fit_pass.evaluate(cache_dir, entries, ctx, predictors(models, opmodes),
-                                       example_trips(con), sample_every(con))
+                                       example_trips(con), sample_every(con), map_fn)
         write_evaluation(con, evaluation)
         _run(con, "marts/02_fuel_model_metrics.sql")
         t = lap("metrics", t)

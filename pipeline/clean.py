@@ -130,7 +130,15 @@ def round_half_away(x: np.ndarray) -> np.ndarray:
 
 
 def sort_order(rows: StagedRows) -> np.ndarray:
-    """Indices ordering rows by bus, trip, time, file, line."""
+    """Indices ordering rows by bus, trip, time, file, line (no sort when they already
+    are: one file of one bus in time order, the usual case)."""
+    b, tr, t = rows.bus, rows.trip, rows.t_s
+    if len(t) < 2 or (np.all(b[1:] >= b[:-1]) and np.all(
+            (b[1:] > b[:-1]) | (tr[1:] > tr[:-1])
+            | ((tr[1:] == tr[:-1]) & ((t[1:] > t[:-1]) | ((t[1:] == t[:-1]) & (
+                (rows.file[1:] > rows.file[:-1])
+                | ((rows.file[1:] == rows.file[:-1]) & (rows.line[1:] > rows.line[:-1])))))))):
+        return np.arange(len(t))
     return np.lexsort((rows.line, rows.file, rows.t_s, rows.trip, rows.bus))
 
 
@@ -170,15 +178,18 @@ def gps_jump_excess_m(rows: StagedRows, start: np.ndarray) -> np.ndarray:
     """Per row, the smaller distance (m) its fix moved beyond what speed explains to either
     neighbour in the trip; NaN where a neighbour or coordinate is missing."""
     lat, lon, t, v = rows.latitude, rows.longitude, rows.t_s, rows.speed_kmh
-    lat_p, lon_p = neighbour(lat, start, -1), neighbour(lon, start, -1)
-    lat_n, lon_n = neighbour(lat, start, +1), neighbour(lon, start, +1)
+    n = len(t)
+    if n == 0 or np.isnan(lat).all():
+        return np.full(n, np.nan)
+    # one distance per consecutive pair; NaN across a trip boundary
+    step = np.full(n + 1, np.nan)
+    step[1:n] = haversine_m(lat[:-1], lon[:-1], lat[1:], lon[1:])
+    step[1:n][start[1:]] = np.nan
     t_p, t_n = neighbour(t, start, -1), neighbour(t, start, +1)
     v_p, v_n = neighbour(v, start, -1), neighbour(v, start, +1)
     with np.errstate(invalid="ignore"):
-        excess_prev = (haversine_m(lat_p, lon_p, lat, lon)
-                       - np.fmax(v_p, v) / physics.KMH_PER_MPS * (t - t_p))
-        excess_next = (haversine_m(lat, lon, lat_n, lon_n)
-                       - np.fmax(v_n, v) / physics.KMH_PER_MPS * (t_n - t))
+        excess_prev = step[:n] - np.fmax(v_p, v) / physics.KMH_PER_MPS * (t - t_p)
+        excess_next = step[1:] - np.fmax(v_n, v) / physics.KMH_PER_MPS * (t_n - t)
     return np.minimum(excess_prev, excess_next)
 
 
@@ -187,19 +198,33 @@ def running_median(values: np.ndarray, first: np.ndarray, last: np.ndarray, half
     """Median of ``values`` over rows i-w..i+w clipped to the run [first, last], NaN ignored
     (the mean of the two middle values for an even count; NaN when none is finite)."""
     n = len(values)
-    if n == 0:
-        return values.copy()
-    offsets = np.arange(-half_width, half_width + 1)
-    idx = np.arange(n)[:, None] + offsets[None, :]
-    inside = (idx >= first[:, None]) & (idx <= last[:, None])
-    window = np.where(inside, values[np.clip(idx, 0, n - 1)], np.nan)
-    count = np.sum(~np.isnan(window), axis=1)
-    ordered = np.sort(window, axis=1)  # NaN sort last
-    lo = np.clip((count - 1) // 2, 0, None)
-    hi = np.clip(count // 2, 0, window.shape[1] - 1)
-    median = (np.take_along_axis(ordered, lo[:, None], 1)[:, 0]
-              + np.take_along_axis(ordered, hi[:, None], 1)[:, 0]) / 2.0
-    return np.where(count > 0, median, np.nan)
+    nan = np.isnan(values)
+    if n == 0 or nan.all():
+        return np.full(n, np.nan)
+    width = 2 * half_width + 1
+    out = np.empty(n)
+    # rows whose whole window lies in their run and holds no NaN: one partition each
+    idx = np.arange(n)
+    nan_near = np.convolve(nan.astype(np.int64), np.ones(width, dtype=np.int64), "same") > 0
+    full = (idx - half_width >= first) & (idx + half_width <= last) & ~nan_near
+    rows = np.flatnonzero(full)
+    if len(rows):
+        window = values[rows[:, None] + np.arange(-half_width, half_width + 1)[None, :]]
+        out[rows] = np.partition(window, half_width, axis=1)[:, half_width]
+    rows = np.flatnonzero(~full)
+    if len(rows):
+        offsets = np.arange(-half_width, half_width + 1)
+        pos = rows[:, None] + offsets[None, :]
+        inside = (pos >= first[rows, None]) & (pos <= last[rows, None])
+        window = np.where(inside, values[np.clip(pos, 0, n - 1)], np.nan)
+        count = np.sum(~np.isnan(window), axis=1)
+        ordered = np.sort(window, axis=1)  # NaN sort last
+        lo = np.clip((count - 1) // 2, 0, None)
+        hi = np.clip(count // 2, 0, width - 1)
+        median = (np.take_along_axis(ordered, lo[:, None], 1)[:, 0]
+                  + np.take_along_axis(ordered, hi[:, None], 1)[:, 0]) / 2.0
+        out[rows] = np.where(count > 0, median, np.nan)
+    return out
 
 
 def windowed_slope(x: np.ndarray, y: np.ndarray, seg_first: np.ndarray, seg_last: np.ndarray,

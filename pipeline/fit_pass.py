@@ -7,7 +7,6 @@ the few thousand points the report's figures draw.
 
 from __future__ import annotations
 
-from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -67,46 +66,61 @@ COLUMNS = ("component", "bus_id", "trip_id", "segment", "t_s", "fuel_rate_lps", 
 
 
 def _codes(column) -> tuple[np.ndarray, list]:
-    encoded = pc.dictionary_encode(column).combine_chunks()
-    return (encoded.indices.to_numpy(zero_copy_only=False).astype(np.int64),
-            encoded.dictionary.to_pylist())
+    """Dense codes of a (dictionary-encoded or plain) string column and the values they
+    stand for (only values that occur)."""
+    import pyarrow as pa
+
+    if not pa.types.is_dictionary(column.type):
+        column = pc.dictionary_encode(column)
+    arr = (column.unify_dictionaries().combine_chunks() if isinstance(column, pa.ChunkedArray)
+           else column)
+    idx = arr.indices.to_numpy(zero_copy_only=False).astype(np.int64)
+    names = arr.dictionary.to_pylist()
+    used, inv = np.unique(idx, return_inverse=True)
+    return inv.ravel(), [names[i] for i in used]
 
 
-def batches(cache_dir: Path, entries: list[store.ComponentEntry], ctx: FleetContext
-            ) -> Iterator[Batch]:
-    """The live clean rows, one stored batch file at a time, with lag-aligned fuel."""
+def live_batches(cache_dir: Path, entries: list[store.ComponentEntry]
+                 ) -> list[tuple[Path, frozenset]]:
+    """The store's clean batch files the live components are in, with their keys, sorted."""
     by_batch: dict[str, set[str]] = {}
     for e in entries:
         by_batch.setdefault(e.clean_batch, set()).add(e.key)
-    for name in sorted(by_batch):
-        table = pq.read_table(cache_dir / name, columns=list(COLUMNS))
+    return [(cache_dir / name, frozenset(keys)) for name, keys in sorted(by_batch.items())]
+
+
+def read_batch(path: Path, live: frozenset, ctx: FleetContext) -> Batch:
+    """The live clean rows of one stored batch file, with lag-aligned fuel."""
+    table = pq.read_table(path, columns=list(COLUMNS))
+    comp_code, comp_keys = _codes(table.column("component"))
+    keep = np.array([k in live for k in comp_keys], dtype=bool)
+    if not keep.all():
+        import pyarrow as pa
+
+        table = table.filter(pa.array(keep[comp_code]))
         comp_code, comp_keys = _codes(table.column("component"))
-        live = np.array([k in by_batch[name] for k in comp_keys], dtype=bool)
-        if not live.all():
-            table = table.filter(live[comp_code])
-            comp_code, comp_keys = _codes(table.column("component"))
-        bus, bus_ids = _codes(table.column("bus_id"))
-        trip_name, trip_ids = _codes(table.column("trip_id"))
-        pair = bus * (len(trip_ids) + 1) + trip_name
-        pairs, trip = np.unique(pair, return_inverse=True)
-        trip = trip.ravel()
-        trip_keys = [(bus_ids[p // (len(trip_ids) + 1)], trip_ids[p % (len(trip_ids) + 1)])
-                     for p in pairs]
-        segment = table.column("segment").to_numpy().astype(np.int64)
-        t_s = table.column("t_s").to_numpy()
-        fuel = table.column("fuel_rate_lps").to_numpy()
-        start = clean.run_starts(comp_code, trip, segment)
-        _, seg_last = clean.run_bounds(start)
-        lag = np.array([ctx.lag_s[b] for b in bus_ids], dtype=np.int64)[bus]
-        split_of_trip = np.array([SPLITS.index(ctx.split[k]) for k in trip_keys], dtype=np.int8)
-        yield Batch(bus=bus, bus_ids=bus_ids, trip=trip, trip_keys=trip_keys, t_s=t_s,
-                    fuel_lps=fuel, aligned_lps=clean.lead_values(fuel, t_s, seg_last, lag),
-                    power_kw=table.column("power_kw").to_numpy(),
-                    opmode=table.column("opmode").to_numpy().astype(np.int64),
-                    speed_kmh=table.column("speed_kmh").to_numpy(),
-                    grade=table.column("grade").to_numpy(),
-                    source_line=table.column("source_line").to_numpy(),
-                    split_code=split_of_trip[trip], trip_split=split_of_trip)
+    bus, bus_ids = _codes(table.column("bus_id"))
+    trip_name, trip_ids = _codes(table.column("trip_id"))
+    pair = bus * (len(trip_ids) + 1) + trip_name
+    pairs, trip = np.unique(pair, return_inverse=True)
+    trip = trip.ravel()
+    trip_keys = [(bus_ids[p // (len(trip_ids) + 1)], trip_ids[p % (len(trip_ids) + 1)])
+                 for p in pairs]
+    segment = table.column("segment").to_numpy().astype(np.int64)
+    t_s = table.column("t_s").to_numpy()
+    fuel = table.column("fuel_rate_lps").to_numpy()
+    start = clean.run_starts(comp_code, trip, segment)
+    _, seg_last = clean.run_bounds(start)
+    lag = np.array([ctx.lag_s[b] for b in bus_ids], dtype=np.int64)[bus]
+    split_of_trip = np.array([SPLITS.index(ctx.split[k]) for k in trip_keys], dtype=np.int8)
+    return Batch(bus=bus, bus_ids=bus_ids, trip=trip, trip_keys=trip_keys, t_s=t_s,
+                 fuel_lps=fuel, aligned_lps=clean.lead_values(fuel, t_s, seg_last, lag),
+                 power_kw=table.column("power_kw").to_numpy(),
+                 opmode=table.column("opmode").to_numpy().astype(np.int64),
+                 speed_kmh=table.column("speed_kmh").to_numpy(),
+                 grade=table.column("grade").to_numpy(),
+                 source_line=table.column("source_line").to_numpy(),
+                 split_code=split_of_trip[trip], trip_split=split_of_trip)
 
 
 def grouped_moments(group: np.ndarray, columns: list[np.ndarray]) -> dict[int, fm.Moments]:
@@ -132,24 +146,35 @@ def grouped_moments(group: np.ndarray, columns: list[np.ndarray]) -> dict[int, f
     return out
 
 
+def batch_fit_moments(path: Path, live: frozenset, ctx: FleetContext, power_scale_kw: float
+                      ) -> dict[tuple, fm.Moments]:
+    """Moments of (z, z^2, y) per (bus, split, opmode) in one stored batch file."""
+    b = read_batch(path, live, ctx)
+    ok = ~np.isnan(b.aligned_lps)
+    z = np.maximum(b.power_kw[ok], 0.0) / power_scale_kw
+    group = (b.bus[ok] * 2 + b.split_code[ok]) * 100 + b.opmode[ok]
+    return {(b.bus_ids[key // 200], SPLITS[(key // 100) % 2], key % 100): m
+            for key, m in grouped_moments(group, [z, z * z, b.aligned_lps[ok]]).items()}
+
+
 def fit_moment_groups(cache_dir: Path, entries: list[store.ComponentEntry], ctx: FleetContext,
-                      power_scale_kw: float) -> list[dict]:
+                      power_scale_kw: float, map_fn=map) -> list[dict]:
     """Moments of (z, z^2, y) per bus, split and operating mode, pooled over the fleet.
 
     z = max(P, 0) / power_scale_kw; y = lag-aligned fuel rate (L/s), rows where it exists.
+    ``map_fn`` maps over the batch files (a process pool's ``map`` runs them in parallel;
+    results are pooled in batch order whatever order they finish in).
 
     Returns
     -------
     Records with bus_id, vehicle_type, split, opmode and ``moments``, sorted.
     """
+    jobs = live_batches(cache_dir, entries)
     pooled: dict[tuple, list[fm.Moments]] = {}
-    for b in batches(cache_dir, entries, ctx):
-        ok = ~np.isnan(b.aligned_lps)
-        z = np.maximum(b.power_kw[ok], 0.0) / power_scale_kw
-        group = (b.bus[ok] * 2 + b.split_code[ok]) * 100 + b.opmode[ok]
-        for key, m in grouped_moments(group, [z, z * z, b.aligned_lps[ok]]).items():
-            bus_id = b.bus_ids[key // 200]
-            pooled.setdefault((bus_id, SPLITS[(key // 100) % 2], key % 100), []).append(m)
+    for part in map_fn(batch_fit_moments, [p for p, _ in jobs], [k for _, k in jobs],
+                       [ctx] * len(jobs), [power_scale_kw] * len(jobs)):
+        for key, m in part.items():
+            pooled.setdefault(key, []).append(m)
     return [{"bus_id": bus, "vehicle_type": ctx.vehicle_type[bus], "split": split,
              "opmode": mode, "moments": fm.combine_moments(parts)}
             for (bus, split, mode), parts in sorted(pooled.items())]
@@ -179,7 +204,7 @@ class Predictor:
 
 def evaluate(cache_dir: Path, entries: list[store.ComponentEntry], ctx: FleetContext,
              predictors: list[Predictor], example_trips: dict[str, tuple[str, str]],
-             sample_every: dict[str, int]) -> dict[str, list[dict]]:
+             sample_every: dict[str, int], map_fn=map) -> dict[str, list[dict]]:
     """One pass: per-trip error sums of every predictor, and the report's figure data.
 
     Parameters
@@ -188,6 +213,7 @@ def evaluate(cache_dir: Path, entries: list[store.ComponentEntry], ctx: FleetCon
     example_trips : vehicle type -> (bus_id, trip_id) whose rows the report plots.
     sample_every : vehicle type -> keep validation rows with source_line % k == 0 for the
         scatter figures.
+    map_fn : maps over the batch files (see :func:`fit_moment_groups`).
 
     Returns
     -------
@@ -195,88 +221,130 @@ def evaluate(cache_dir: Path, entries: list[store.ComponentEntry], ctx: FleetCon
     y yhat, squared and absolute errors), ``bins`` (per vehicle type, split and 10 kW
     power bin: n, sum of y, sum of y - convex yhat), ``sample`` and ``example`` rows.
     """
-    by_scope: dict[tuple[str, str], list[Predictor]] = {}
-    for p in predictors:
-        by_scope.setdefault((p.scope, p.scope_id), []).append(p)
-    convex_type = {p.scope_id: p for p in predictors
-                   if p.scope == "vehicle_type" and p.model == "convex"}
+    jobs = live_batches(cache_dir, entries)
+    n = len(jobs)
     trip_sums, bins, sample, example = [], {}, [], []
-    for b in batches(cache_dir, entries, ctx):
-        ok = ~np.isnan(b.aligned_lps)
-        types = np.array([ctx.vehicle_type[x] for x in b.bus_ids], dtype=object)[b.bus]
-        for code, bus_id in enumerate(b.bus_ids):
-            rows_bus = np.flatnonzero(b.bus == code)
-            vt = ctx.vehicle_type[bus_id]
-            for scope, scope_id in (("bus", bus_id), ("vehicle_type", vt)):
-                for p in by_scope.get((scope, scope_id), []):
-                    r = rows_bus[ok[rows_bus]]
-                    trip_sums.extend(_trip_sums(b, r, p))
-        for vt, p in convex_type.items():
-            mine = np.flatnonzero(ok & (types == vt))
-            yhat = p.predict(b.power_kw[mine], b.opmode[mine])
-            pbin = np.floor(b.power_kw[mine] / POWER_BIN_KW) * POWER_BIN_KW + POWER_BIN_KW / 2
-            for split_code, split in enumerate(SPLITS):
-                sel = b.split_code[mine] == split_code
-                keys, inv = np.unique(pbin[sel], return_inverse=True)
-                inv = inv.ravel()
-                n = np.bincount(inv, minlength=len(keys))
-                sy = np.bincount(inv, weights=b.aligned_lps[mine][sel], minlength=len(keys))
-                sr = np.bincount(inv, weights=(b.aligned_lps[mine] - yhat)[sel],
-                                 minlength=len(keys))
-                for k, nn, a, r in zip(keys, n, sy, sr, strict=True):
-                    acc = bins.setdefault((vt, split, float(k)), [0, 0.0, 0.0])
-                    acc[0] += int(nn)
-                    acc[1] += float(a)
-                    acc[2] += float(r)
-            keep = mine[(b.split_code[mine] == 1)
-                        & (b.source_line[mine] % sample_every.get(vt, 5) == 0)]
-            yk = p.predict(b.power_kw[keep], b.opmode[keep])
-            for i, j in enumerate(keep):
-                sample.append({"vehicle_type": vt, "bus_id": b.bus_ids[b.bus[j]],
-                               "trip_id": b.trip_keys[b.trip[j]][1], "t_s": float(b.t_s[j]),
-                               "power_kw": float(b.power_kw[j]),
-                               "fuel_rate_aligned_lps": float(b.aligned_lps[j]),
-                               "predicted_lps": float(yk[i])})
-        for vt, key in example_trips.items():
-            if key not in b.trip_keys or vt not in convex_type:
-                continue
-            rows = np.flatnonzero(b.trip == b.trip_keys.index(key))
-            yhat = convex_type[vt].predict(b.power_kw[rows], b.opmode[rows])
-            for i, j in enumerate(rows):
-                y = b.aligned_lps[j]
-                example.append({"vehicle_type": vt, "bus_id": key[0], "trip_id": key[1],
-                                "t_s": float(b.t_s[j]), "speed_kmh": float(b.speed_kmh[j]),
-                                "fuel_rate_lps": float(b.fuel_lps[j]),
-                                "fuel_rate_aligned_lps": None if np.isnan(y) else float(y),
-                                "predicted_lps": float(yhat[i]),
-                                "power_kw": float(b.power_kw[j]), "grade": float(b.grade[j])})
+    for part in map_fn(batch_evaluation, [p for p, _ in jobs], [k for _, k in jobs],
+                       [ctx] * n, [predictors] * n, [example_trips] * n, [sample_every] * n):
+        trip_sums.extend(part["trip_sums"])
+        sample.extend(part["sample"])
+        example.extend(part["example"])
+        for key, (nn, sy, sr) in part["bins"].items():
+            acc = bins.setdefault(key, [0, 0.0, 0.0])
+            acc[0] += nn
+            acc[1] += sy
+            acc[2] += sr
     bin_rows = [{"vehicle_type": vt, "split": split, "power_bin_kw": k, "n": v[0],
                  "fuel_mean_lps": v[1] / v[0], "residual_mean_lps": v[2] / v[0]}
                 for (vt, split, k), v in sorted(bins.items())]
     return {"trip_sums": trip_sums, "bins": bin_rows, "sample": sample, "example": example}
 
 
-def _trip_sums(b: Batch, rows: np.ndarray, p: Predictor) -> list[dict]:
-    """Per-trip sums of one predictor over ``rows`` (rows with aligned fuel)."""
-    if len(rows) == 0:
-        return []
-    y = b.aligned_lps[rows]
-    h = p.predict(b.power_kw[rows], b.opmode[rows])
-    keys, inv = np.unique(b.trip[rows], return_inverse=True)
-    inv = inv.ravel()
+def batch_evaluation(path: Path, live: frozenset, ctx: FleetContext,
+                     predictors: list[Predictor], example_trips: dict[str, tuple[str, str]],
+                     sample_every: dict[str, int]) -> dict:
+    """:func:`evaluate`'s work on one stored batch file (``bins`` as partial sums)."""
+    by_scope: dict[tuple[str, str], list[Predictor]] = {}
+    for p in predictors:
+        by_scope.setdefault((p.scope, p.scope_id), []).append(p)
+    convex_type = {p.scope_id: p for p in predictors
+                   if p.scope == "vehicle_type" and p.model == "convex"}
+    trip_sums, bins, sample, example = [], {}, [], []
+    b = read_batch(path, live, ctx)
+    ok = ~np.isnan(b.aligned_lps)
+    types = np.array([ctx.vehicle_type[x] for x in b.bus_ids], dtype=object)[b.bus]
+    order = np.argsort(b.bus, kind="stable")
+    bounds = np.searchsorted(b.bus[order], np.arange(len(b.bus_ids) + 1))
+    for code, bus_id in enumerate(b.bus_ids):
+        rows = order[bounds[code]:bounds[code + 1]]
+        rows = rows[ok[rows]]
+        vt = ctx.vehicle_type[bus_id]
+        group = TripGroups.of(b, rows)
+        for scope, scope_id in (("bus", bus_id), ("vehicle_type", vt)):
+            for p in by_scope.get((scope, scope_id), []):
+                trip_sums.extend(group.sums(b, rows, p))
+    for vt, p in convex_type.items():
+        mine = np.flatnonzero(ok & (types == vt))
+        yhat = p.predict(b.power_kw[mine], b.opmode[mine])
+        pbin = np.floor(b.power_kw[mine] / POWER_BIN_KW) * POWER_BIN_KW + POWER_BIN_KW / 2
+        for split_code, split in enumerate(SPLITS):
+            sel = b.split_code[mine] == split_code
+            keys, inv = np.unique(pbin[sel], return_inverse=True)
+            inv = inv.ravel()
+            n = np.bincount(inv, minlength=len(keys))
+            sy = np.bincount(inv, weights=b.aligned_lps[mine][sel], minlength=len(keys))
+            sr = np.bincount(inv, weights=(b.aligned_lps[mine] - yhat)[sel],
+                             minlength=len(keys))
+            for k, nn, a, r in zip(keys, n, sy, sr, strict=True):
+                acc = bins.setdefault((vt, split, float(k)), [0, 0.0, 0.0])
+                acc[0] += int(nn)
+                acc[1] += float(a)
+                acc[2] += float(r)
+        keep = mine[(b.split_code[mine] == 1)
+                    & (b.source_line[mine] % sample_every.get(vt, 5) == 0)]
+        yk = p.predict(b.power_kw[keep], b.opmode[keep])
+        for i, j in enumerate(keep):
+            sample.append({"vehicle_type": vt, "bus_id": b.bus_ids[b.bus[j]],
+                           "trip_id": b.trip_keys[b.trip[j]][1], "t_s": float(b.t_s[j]),
+                           "power_kw": float(b.power_kw[j]),
+                           "fuel_rate_aligned_lps": float(b.aligned_lps[j]),
+                           "predicted_lps": float(yk[i])})
+    for vt, key in example_trips.items():
+        if key not in b.trip_keys or vt not in convex_type:
+            continue
+        rows = np.flatnonzero(b.trip == b.trip_keys.index(key))
+        yhat = convex_type[vt].predict(b.power_kw[rows], b.opmode[rows])
+        for i, j in enumerate(rows):
+            y = b.aligned_lps[j]
+            example.append({"vehicle_type": vt, "bus_id": key[0], "trip_id": key[1],
+                            "t_s": float(b.t_s[j]), "speed_kmh": float(b.speed_kmh[j]),
+                            "fuel_rate_lps": float(b.fuel_lps[j]),
+                            "fuel_rate_aligned_lps": None if np.isnan(y) else float(y),
+                            "predicted_lps": float(yhat[i]),
+                            "power_kw": float(b.power_kw[j]), "grade": float(b.grade[j])})
+    return {"trip_sums": trip_sums, "bins": bins, "sample": sample, "example": example}
 
-    def s(w):
-        return np.bincount(inv, weights=w, minlength=len(keys))
 
-    n = np.bincount(inv, minlength=len(keys))
-    sums = {"sy": s(y), "sh": s(h), "syy": s(y * y), "shh": s(h * h), "syh": s(y * h),
-            "sse": s((y - h) ** 2), "sae": s(np.abs(y - h))}
-    out = []
-    for i, k in enumerate(keys):
-        bus_id, trip_id = b.trip_keys[k]
-        row = {"scope": p.scope, "scope_id": p.scope_id, "model": p.model,
-               "split": SPLITS[int(b.trip_split[k])], "bus_id": bus_id,
-               "trip_id": trip_id, "n": int(n[i])}
-        row.update({name: float(v[i]) for name, v in sums.items()})
-        out.append(row)
-    return out
+@dataclass(frozen=True)
+class TripGroups:
+    """The trips of some rows, and the sums every predictor shares."""
+
+    keys: np.ndarray
+    inv: np.ndarray
+    n: np.ndarray
+    sy: np.ndarray
+    syy: np.ndarray
+
+    @classmethod
+    def of(cls, b: Batch, rows: np.ndarray) -> TripGroups:
+        keys, inv = np.unique(b.trip[rows], return_inverse=True)
+        inv = inv.ravel()
+        y = b.aligned_lps[rows]
+        m = len(keys)
+        return cls(keys=keys, inv=inv, n=np.bincount(inv, minlength=m),
+                   sy=np.bincount(inv, weights=y, minlength=m),
+                   syy=np.bincount(inv, weights=y * y, minlength=m))
+
+    def sums(self, b: Batch, rows: np.ndarray, p: Predictor) -> list[dict]:
+        """Per-trip sums of one predictor over ``rows`` (rows with aligned fuel)."""
+        if len(rows) == 0:
+            return []
+        y = b.aligned_lps[rows]
+        h = p.predict(b.power_kw[rows], b.opmode[rows])
+        m = len(self.keys)
+
+        def s(w):
+            return np.bincount(self.inv, weights=w, minlength=m)
+
+        e = y - h
+        sums = {"sy": self.sy, "sh": s(h), "syy": self.syy, "shh": s(h * h), "syh": s(y * h),
+                "sse": s(e * e), "sae": s(np.abs(e))}
+        out = []
+        for i, k in enumerate(self.keys):
+            bus_id, trip_id = b.trip_keys[k]
+            row = {"scope": p.scope, "scope_id": p.scope_id, "model": p.model,
+                   "split": SPLITS[int(b.trip_split[k])], "bus_id": bus_id,
+                   "trip_id": trip_id, "n": int(self.n[i])}
+            row.update({name: float(v[i]) for name, v in sums.items()})
+            out.append(row)
+        return out

@@ -77,7 +77,7 @@ def file_sha256(path: Path) -> str:
     return digest.hexdigest()
 
 
-def cached_file_facts(paths: list[Path], cache_path: Path | None
+def cached_file_facts(paths: list[Path], cache_path: Path | None, map_fn=map
                       ) -> tuple[dict[str, str], dict[str, LineStats]]:
     """SHA-256 per file and, for CSV files, their :class:`LineStats`, reusing a cache keyed
     on (path, size, mtime_ns); every file is read at most once.
@@ -86,6 +86,8 @@ def cached_file_facts(paths: list[Path], cache_path: Path | None
     ----------
     paths : files to hash.
     cache_path : JSON cache file (created or refreshed); ``None`` disables caching.
+    map_fn : maps :func:`digest_and_lines` over the files not in the cache (a process
+        pool's ``map`` hashes them in parallel).
     """
     cache = {}
     if cache_path and cache_path.exists():
@@ -94,14 +96,17 @@ def cached_file_facts(paths: list[Path], cache_path: Path | None
         except (OSError, ValueError):
             cache = {}
     hashes, stats, fresh = {}, {}, {}
+    keys = {}
     for path in paths:
         st = path.stat()
-        key = f"{path.resolve()}|{st.st_size}|{st.st_mtime_ns}"
-        entry = cache.get(key)
-        if not isinstance(entry, dict):
-            digest, lines = digest_and_lines(path)
-            entry = {"sha256": digest, "data_lines": lines.data_lines,
-                     "blank": lines.has_blank_line}
+        keys[path] = f"{path.resolve()}|{st.st_size}|{st.st_mtime_ns}"
+    missing = [p for p in paths if not isinstance(cache.get(keys[p]), dict)]
+    for path, (digest, lines) in zip(missing, map_fn(digest_and_lines, missing), strict=True):
+        cache[keys[path]] = {"sha256": digest, "data_lines": lines.data_lines,
+                             "blank": lines.has_blank_line}
+    for path in paths:
+        key = keys[path]
+        entry = cache[key]
         fresh[key] = entry
         hashes[str(path)] = entry["sha256"]
         stats[str(path)] = LineStats(int(entry["data_lines"]), bool(entry["blank"]))
@@ -571,26 +576,21 @@ def _fast_values(bf: BusFile, expr) -> dict[str, str]:
     return out
 
 
-def _fast_select(bf: BusFile, values: dict[str, str], t_expr: str, source: str,
-                 line_expr: str, ident: tuple[str, str]) -> str:
-    reason = ("nullif(concat_ws('; ', "
+def _fast_select(values: dict[str, str], t_expr: str, source: str, line_expr: str,
+                 bad_expr: str) -> str:
+    """The fast path's SELECT: numbers typed by the reader, no per-row text but the ids."""
+    complete = (f"{values['bus_id']} IS NOT NULL AND {t_expr} IS NOT NULL AND "
+                f"{values['speed_value']} IS NOT NULL AND {values['fuel_value']} IS NOT NULL")
+    reason = (f"CASE WHEN {complete} THEN NULL ELSE nullif(concat_ws('; ', "
               f"CASE WHEN {values['bus_id']} IS NULL THEN 'missing bus_id' END, "
               f"CASE WHEN {t_expr} IS NULL THEN 'missing timestamp' END, "
               f"CASE WHEN {values['speed_value']} IS NULL THEN 'missing speed' END, "
-              f"CASE WHEN {values['fuel_value']} IS NULL THEN 'missing fuel rate' END), '')")
-    cols = {
-        "cache_key": ident[0], "source_file": ident[1],
-        "source_line": f"CAST({line_expr} AS BIGINT)", "raw_values": "CAST(NULL AS VARCHAR)",
-        "bus_id": values["bus_id"], "trip_id": values["trip_id"], "t_s": t_expr,
-        "speed_value": values["speed_value"], "speed_unit": quote_literal(bf.speed_unit),
-        "fuel_value": values["fuel_value"], "fuel_unit": quote_literal(bf.fuel_unit),
-        "altitude_value": values["altitude_value"],
-        "altitude_unit": (quote_literal(bf.altitude_unit) if bf.altitude_unit
-                          else "CAST(NULL AS VARCHAR)"),
-        "latitude": values["latitude"], "longitude": values["longitude"],
-        "road_grade": values["road_grade"], "acceleration_mps2": values["acceleration_mps2"],
-        "parse_reason": reason,
-    }
+              f"CASE WHEN {values['fuel_value']} IS NULL THEN 'missing fuel rate' END), '') END")
+    cols = {"file_hash": "hash(src.filename)", "source_line": f"CAST({line_expr} AS BIGINT)",
+            "bus_id": values["bus_id"], "trip_id": values["trip_id"], "t_s": t_expr}
+    cols.update({name: values[name] for name in VALUE_COLUMNS})
+    cols["parse_reason"] = reason
+    cols["bad_time"] = f"coalesce({bad_expr}, false)"
     return "SELECT " + ", ".join(f"{v} AS {k}" for k, v in cols.items()) + f" FROM {source}"
 
 
@@ -631,13 +631,14 @@ def fast_plan(bf: BusFile, con) -> tuple | None:
 
 
 def fast_group(con, group: list[tuple[BusFile, str]], plan: tuple,
-               stats: dict[str, LineStats]):
+               stats: dict[str, LineStats], index_of: dict[str, int]):
     """Typed multi-file scan of files sharing a :func:`fast_plan`.
 
     Returns
     -------
     (arrow table of the staged columns of the files read correctly (or None), list of the
-    (BusFile, key) pairs that must go the line-by-line way).
+    (BusFile, key) pairs that must go the line-by-line way). ``index_of`` maps a file's key
+    to its ``file_index`` in the batch.
     """
     import numpy as np
     import pyarrow as pa
@@ -683,10 +684,12 @@ def fast_group(con, group: list[tuple[BusFile, str]], plan: tuple,
     values["trip_id"] = values["trip_id"].replace("trip_default",
                                                   "parse_filename(src.filename, true)")
     # a projection of the scan only: DuckDB keeps file and row order (insertion order)
-    sql = _fast_select(bf0, values, t_expr, source, line_expr, ("src.filename", "src.filename"))
-    sql = sql.replace(" FROM ", f", coalesce({bad_expr}, false) AS bad_time FROM ", 1)
+    sql = _fast_select(values, t_expr, source, line_expr, bad_expr)
     try:
         table = con.sql(sql).to_arrow_table()
+        hashes = dict(con.execute("SELECT h, p FROM (SELECT hash(p) AS h, p FROM (VALUES "
+                                  + ", ".join(f"({quote_literal(str(bf.path))})" for bf, _ in group)
+                                  + ") AS t(p))").fetchall())
     except duckdb.Error:
         return None, list(group)
     bad_paths = set()
@@ -694,19 +697,19 @@ def fast_group(con, group: list[tuple[BusFile, str]], plan: tuple,
         bad_paths = {r[0] for r in con.execute(
             "SELECT DISTINCT s.file_path FROM fast_rejects AS e JOIN fast_reject_scans AS s "
             "USING (scan_id, file_id)").fetchall()}
-    names = table.column("cache_key").to_numpy(zero_copy_only=False)
+    file_hash = table.column("file_hash").to_numpy()
     bad_time = table.column("bad_time").to_numpy(zero_copy_only=False)
-    n = len(names)
-    bounds = np.flatnonzero(np.append(True, names[1:] != names[:-1])) if n else np.array([], int)
+    n = len(file_hash)
+    bounds = np.flatnonzero(np.append(True, file_hash[1:] != file_hash[:-1])) if n else \
+        np.array([], int)
     ends = np.append(bounds[1:], n) if n else np.array([], int)
     spans: dict[str, list[tuple[int, int]]] = {}
     for s, e in zip(bounds, ends, strict=True):
-        spans.setdefault(names[s], []).append((int(s), int(e)))
+        spans.setdefault(hashes.get(int(file_hash[s]), ""), []).append((int(s), int(e)))
     keep = np.zeros(n, dtype=bool)
-    lines = (table.column("source_line").to_numpy(zero_copy_only=False).astype(np.int64)
+    lines = (table.column("source_line").to_numpy().astype(np.int64)
              if fmt == "parquet" else np.zeros(n, dtype=np.int64))
-    keys = np.empty(n, dtype=object)
-    displays = np.empty(n, dtype=object)
+    file_index = np.full(n, -1, dtype=np.int32)
     slow = []
     for bf, key in group:
         found = spans.get(str(bf.path), [])
@@ -723,13 +726,26 @@ def fast_group(con, group: list[tuple[BusFile, str]], plan: tuple,
         keep[s:e] = True
         if fmt == "csv":
             lines[s:e] = np.arange(2, 2 + e - s)
-        keys[s:e] = key
-        displays[s:e] = bf.display
-    table = table.drop_columns(["bad_time"])
-    for name, arr in (("source_line", pa.array(lines)),
-                      ("cache_key", pa.array(keys, type=pa.string())),
-                      ("source_file", pa.array(displays, type=pa.string()))):
-        table = table.set_column(table.schema.get_field_index(name), name, arr)
-    if slow:
-        table = table.filter(pa.array(keep))
-    return table, slow
+        file_index[s:e] = index_of[key]
+    n_keep = int(keep.sum())
+
+    def const(value: str | None) -> pa.Array:
+        if value is None:
+            return pa.nulls(n_keep, pa.string())
+        return pa.DictionaryArray.from_arrays(pa.array(np.zeros(n_keep, np.int32)),
+                                              pa.array([value]))
+
+    mask = pa.array(keep)
+    out = {"file_index": pa.array(file_index[keep]), "source_line": pa.array(lines[keep]),
+           "raw_values": pa.nulls(n_keep, pa.string())}
+    for name in ("bus_id", "trip_id", "t_s"):
+        out[name] = table.column(name).filter(mask)
+    out["speed_value"] = table.column("speed_value").filter(mask)
+    out["speed_unit"] = const(bf0.speed_unit)
+    out["fuel_value"] = table.column("fuel_value").filter(mask)
+    out["fuel_unit"] = const(bf0.fuel_unit)
+    out["altitude_value"] = table.column("altitude_value").filter(mask)
+    out["altitude_unit"] = const(bf0.altitude_unit)
+    for name in ("latitude", "longitude", "road_grade", "acceleration_mps2", "parse_reason"):
+        out[name] = table.column(name).filter(mask)
+    return pa.table(out), slow

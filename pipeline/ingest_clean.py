@@ -24,12 +24,13 @@ from pipeline.warehouse import PipelineError, parse_model, run_model
 
 STAGED_VALUES = ("speed_kmh", "fuel_rate_lps", "altitude_m", "latitude", "longitude",
                  "road_grade", "acceleration_mps2")
+NAME = pa.dictionary(pa.int32(), pa.string())
 CLEAN_SCHEMA = pa.schema([
-    ("component", pa.string()), ("bus_id", pa.string()), ("trip_id", pa.string()),
+    ("component", NAME), ("bus_id", NAME), ("trip_id", NAME),
     ("segment", pa.int32()), ("t_s", pa.float64()), ("speed_kmh", pa.float64()),
     ("accel_mps2", pa.float64()), ("grade", pa.float64()), ("distance_m", pa.float64()),
     ("fuel_rate_lps", pa.float64()), ("power_kw", pa.float64()), ("opmode", pa.int16()),
-    ("source_file", pa.string()), ("source_line", pa.int64()),
+    ("source_file", NAME), ("source_line", pa.int64()),
 ])
 """Columns of the store's clean batch files (what the view ``bus_log_clean`` reads)."""
 BATCH_MAX_FILES = 64
@@ -65,9 +66,12 @@ def batches(components: list[list[tuple]], sizes: dict[str, int]) -> list[list[l
     return out
 
 
-def stage_files(con, files: list[tuple], stats: dict[str, ingest.LineStats]) -> pa.Table:
-    """The staged rows (``stg_bus_file`` columns) of raw files: fast path where it holds,
-    line by line for the rest."""
+def stage_files(con, files: list[tuple], stats: dict[str, ingest.LineStats]
+                ) -> list[pa.Table]:
+    """The staged rows (``stg_bus_file`` columns, with ``file_index`` = position in
+    ``files`` instead of the names) of raw files: fast path where it holds, line by line
+    for the rest. One table per scan."""
+    index_of = {key: i for i, (_, key) in enumerate(files)}
     plans: dict[tuple, list[tuple]] = {}
     slow: list[tuple] = []
     for bf, key in files:
@@ -78,7 +82,7 @@ def stage_files(con, files: list[tuple], stats: dict[str, ingest.LineStats]) -> 
             plans.setdefault(plan, []).append((bf, key))
     tables = []
     for plan, group in plans.items():
-        table, fallback = ingest.fast_group(con, group, plan, stats)
+        table, fallback = ingest.fast_group(con, group, plan, stats, index_of)
         if table is not None and table.num_rows:
             tables.append(table)
         slow.extend(fallback)
@@ -87,33 +91,65 @@ def stage_files(con, files: list[tuple], stats: dict[str, ingest.LineStats]) -> 
         con.execute(f"CREATE OR REPLACE VIEW build.raw_bus_file AS\n"
                     f"{ingest.batch_select(con, slow)}")
         run_model(con, stage)
-        tables.append(con.sql("SELECT * FROM build.stg_bus_file").to_arrow_table())
+        keys = ", ".join(f"({ingest.quote_literal(k)}, {index_of[k]})" for _, k in slow)
+        tables.append(con.sql(
+            "SELECT CAST(m.file_index AS INTEGER) AS file_index, s.* EXCLUDE (cache_key, "
+            f"source_file) FROM build.stg_bus_file AS s JOIN (VALUES {keys}) AS m(cache_key, "
+            "file_index) USING (cache_key)").to_arrow_table())
         con.execute("DROP TABLE build.stg_bus_file")
         con.execute("DROP VIEW build.raw_bus_file")
         for (table,) in con.execute("SELECT table_name FROM duckdb_tables() WHERE schema_name = "
                                     "'build' AND table_name LIKE 'raw_lines_%'").fetchall():
             con.execute(f"DROP TABLE build.{table}")
-    schema = tables[0].schema
-    return pa.concat_tables([t.cast(schema) for t in tables])
+    return tables
 
 
-def typed_rows(con, staged: pa.Table) -> pa.Table:
-    """Units converted and row-level reasons added (``sql/staging/03_stg_bus_log.sql``)."""
-    con.register("staged_batch", staged)
+def typed_rows(con, staged: list[pa.Table], files: list[tuple]) -> pa.Table:
+    """Units converted and row-level reasons added (``sql/staging/03_stg_bus_log.sql``,
+    streamed straight to Arrow: the batch is never stored as a DuckDB table).
+
+    Raises
+    ------
+    ingest.InputError
+        A row names a bus that is not in the vehicle catalog.
+    PipelineError
+        A usable row lacks a required value (the model's declared check).
+    """
+    model = parse_model(SQL_DIR / "staging/03_stg_bus_log.sql")
+    names = [f"staged_part_{i}" for i in range(len(staged))]
+    for name, table in zip(names, staged, strict=True):
+        con.register(name, table)
     try:
-        con.execute("CREATE OR REPLACE VIEW build.bus_file_cache AS SELECT * FROM staged_batch")
-        run_model(con, parse_model(SQL_DIR / "staging/03_stg_bus_log.sql"))
-        bad = con.execute("SELECT source_file, source_line, bus_id FROM build.stg_bus_log "
-                          "WHERE bus_id IS NOT NULL AND NOT in_catalog "
-                          "ORDER BY source_file, source_line LIMIT 1").fetchall()
-        if bad:
-            f, line, bus = bad[0]
-            raise ingest.InputError(f"{f}: bus_id '{bus}' (line {line}) is not in vehicles.csv")
-        return con.sql("SELECT * FROM build.stg_bus_log").to_arrow_table()
+        con.execute("CREATE OR REPLACE VIEW build.bus_file_cache AS "
+                    + " UNION ALL BY NAME ".join(f"SELECT * FROM {n}" for n in names))
+        typed = con.sql(model.body).to_arrow_table()
     finally:
         con.execute("DROP VIEW IF EXISTS build.bus_file_cache")
-        con.execute("DROP TABLE IF EXISTS build.stg_bus_log")
-        con.unregister("staged_batch")
+        for name in names:
+            con.unregister(name)
+    unknown = pc.and_(pc.is_valid(typed.column("bus_id")), pc.invert(typed.column("in_catalog")))
+    if pc.any(unknown).as_py():
+        bad = typed.filter(unknown)
+        where = sorted((files[i][0].display, line, bus) for i, line, bus in zip(
+            bad.column("file_index").to_pylist(), bad.column("source_line").to_pylist(),
+            bad.column("bus_id").to_pylist(), strict=True))[0]
+        raise ingest.InputError(f"{where[0]}: bus_id '{where[2]}' (line {where[1]}) is not in "
+                                "vehicles.csv")
+    usable = pc.is_null(typed.column("reject_reason"))
+    required = pc.and_(pc.and_(pc.is_valid(typed.column("bus_id")),
+                               pc.is_valid(typed.column("t_s"))),
+                       pc.and_(pc.is_valid(typed.column("speed_kmh")),
+                               pc.is_valid(typed.column("fuel_rate_lps"))))
+    if pc.any(pc.and_(usable, pc.invert(required))).as_py():
+        raise PipelineError(f"check failed on {model.relation} ({model.path.name}): a usable "
+                            "row lacks bus_id, t_s, speed or fuel rate (internal error)")
+    return typed
+
+
+def _dict_array(codes: np.ndarray, names: list) -> pa.DictionaryArray:
+    """A dictionary-encoded string column (cheap to build, small in Parquet)."""
+    return pa.DictionaryArray.from_arrays(pa.array(codes.astype(np.int32)),
+                                          pa.array(names, pa.string()))
 
 
 def _codes(column: pa.ChunkedArray) -> tuple[np.ndarray, list]:
@@ -150,8 +186,9 @@ def clean_batch(con, batch: list[list[tuple]], stats: dict[str, ingest.LineStats
                 ) -> list[store.ComponentEntry]:
     """Stage, clean and store one batch of components; return their entries."""
     files = [f for comp in batch for f in comp]
-    typed = typed_rows(con, stage_files(con, files, stats))
-    file_code, file_keys = _codes(typed.column("cache_key"))
+    typed = typed_rows(con, stage_files(con, files, stats), files)
+    file_code = typed.column("file_index").to_numpy().astype(np.int64)
+    file_keys = [key for _, key in files]
     bus_code, bus_ids = _codes(typed.column("bus_id").fill_null(""))
     trip_code, trip_ids = _codes(typed.column("trip_id").fill_null(""))
     usable = typed.column("reject_reason").is_null().to_numpy(zero_copy_only=False)
@@ -160,6 +197,8 @@ def clean_batch(con, batch: list[list[tuple]], stats: dict[str, ingest.LineStats
     values = {name: _floats(typed, name) for name in STAGED_VALUES}
     vehicles = vehicle_arrays(con, bus_ids)
     key_index = {k: i for i, k in enumerate(file_keys)}
+    by_file_order = np.argsort(file_code, kind="stable")
+    by_file_bounds = np.searchsorted(file_code[by_file_order], np.arange(len(file_keys) + 1))
     n_trip_ids = len(trip_ids) + 1
     bus_names = np.array(bus_ids, dtype=object)
     trip_names = np.array(trip_ids, dtype=object)
@@ -173,46 +212,50 @@ def clean_batch(con, batch: list[list[tuple]], stats: dict[str, ingest.LineStats
         for i, (_, key) in enumerate(by_display):
             if key in key_index:
                 local[key_index[key]] = i
-        file_local = local[file_code]
-        idx_all = np.flatnonzero(file_local >= 0)
-        idx = idx_all[usable[idx_all]]
+        idx_all = np.concatenate([by_file_order[by_file_bounds[key_index[key]]:
+                                                by_file_bounds[key_index[key] + 1]]
+                                  for _, key in comp])
+        idx_all.sort()
+        file_all = local[file_code[idx_all]]
+        ok_all = usable[idx_all]
+        idx = idx_all[ok_all]
         pairs, trip_local = np.unique(bus_code[idx] * n_trip_ids + trip_code[idx],
                                       return_inverse=True)
-        rows = clean.StagedRows(file=file_local[idx], line=lines[idx], bus=bus_code[idx],
+        rows = clean.StagedRows(file=file_all[ok_all], line=lines[idx], bus=bus_code[idx],
                                 trip=trip_local.astype(np.int64).ravel(), t_s=t_s[idx],
                                 **{name: values[name][idx] for name in STAGED_VALUES})
         result = clean.clean_component(rows, vehicles, **vars(settings))
         c = result.rows
-        displays = np.array([bf.display for bf, _ in by_display], dtype=object)
-        trip_of_clean = trip_names[pairs[c.trip] % n_trip_ids]
+        displays = [bf.display for bf, _ in by_display]
+        trip_code_clean = pairs[c.trip] % n_trip_ids
         clean_parts.append(pa.table({
-            "component": pa.array(np.full(len(c), ckey, dtype=object), pa.string()),
-            "bus_id": pa.array(bus_names[c.bus], pa.string()),
-            "trip_id": pa.array(trip_of_clean, pa.string()),
+            "component": _dict_array(np.zeros(len(c), np.int32), [ckey]),
+            "bus_id": _dict_array(c.bus, bus_ids),
+            "trip_id": _dict_array(trip_code_clean, trip_ids),
             "segment": pa.array(result.segment, pa.int32()),
             "t_s": c.t_s, "speed_kmh": c.speed_kmh, "accel_mps2": result.accel_mps2,
             "grade": result.grade, "distance_m": result.distance_m,
             "fuel_rate_lps": c.fuel_rate_lps, "power_kw": result.power_kw,
             "opmode": pa.array(result.opmode, pa.int16()),
-            "source_file": pa.array(displays[c.file], pa.string()),
+            "source_file": _dict_array(c.file, displays),
             "source_line": c.line}, schema=CLEAN_SCHEMA))
-        staged_rejects = idx_all[~usable[idx_all]]
+        staged_rejects = idx_all[~ok_all]
         reject_parts.append((ckey, np.concatenate([staged_rejects, idx[result.rejected]]),
                              [None] * len(staged_rejects) + result.reasons))
-        rejected_local = np.concatenate([file_local[staged_rejects], rows.file[result.rejected]])
+        rejected_local = np.concatenate([file_all[~ok_all], rows.file[result.rejected]])
+        raw_per_file = np.bincount(file_all, minlength=len(by_display))
         file_rows = []
         for i, (bf, key) in enumerate(by_display):
-            mine = idx[rows.file == i]
-            trips = sorted({(bus_ids[b], trip_ids[t])
-                            for b, t in zip(bus_code[mine], trip_code[mine], strict=True)})
+            mine = np.unique(pairs[trip_local[rows.file == i]]) if len(idx) else pairs[:0]
+            trips = sorted((bus_ids[p // n_trip_ids], trip_ids[p % n_trip_ids]) for p in mine)
             file_rows.append({"key": key, "source_file": bf.display,
-                              "raw_rows": int(np.sum(file_local[idx_all] == i)),
+                              "raw_rows": int(raw_per_file[i]),
                               "clean_rows": int(np.sum(c.file == i)),
                               "rejected_rows": int(np.sum(rejected_local == i)),
                               "trip_keys": [list(t) for t in trips]})
         starts = np.flatnonzero(clean.run_starts(c.bus, c.trip))
         ends = np.append(starts[1:], len(c)).astype(np.int64)
-        trips = tuple((str(bus_names[c.bus[s]]), str(trip_of_clean[s]), int(e - s),
+        trips = tuple((str(bus_names[c.bus[s]]), str(trip_names[trip_code_clean[s]]), int(e - s),
                        float(c.t_s[s]), float(c.t_s[e - 1])) for s, e in zip(starts, ends,
                                                                            strict=True))
         lag = {str(bus_names[b]): [store.moments_to_list(m) for m in per_lag]
@@ -225,7 +268,8 @@ def clean_batch(con, batch: list[list[tuple]], stats: dict[str, ingest.LineStats
     clean_name = store.batch_name("clean", names)
     rejects_name = store.batch_name("rejects", names)
     _write_parquet(pa.concat_tables(clean_parts), cache_dir / clean_name)
-    _write_parquet(_rejects_table(con, typed, reject_parts), cache_dir / rejects_name)
+    _write_parquet(_rejects_table(con, typed, reject_parts, [bf.display for bf, _ in files]),
+                   cache_dir / rejects_name)
     out = []
     for e in entries:
         entry = store.ComponentEntry(key=e.key, files=e.files, clean_batch=clean_name,
@@ -236,10 +280,12 @@ def clean_batch(con, batch: list[list[tuple]], stats: dict[str, ingest.LineStats
     return out
 
 
-def _rejects_table(con, typed: pa.Table, parts: list[tuple]) -> pa.Table:
+def _rejects_table(con, typed: pa.Table, parts: list[tuple], displays: list[str]
+                   ) -> pa.Table:
     """Quarantined rows with their reasons and raw (or parsed) values.
 
-    ``parts``: (component key, batch row indices, kernel reason or None per row).
+    ``parts``: (component key, batch row indices, kernel reason or None per row);
+    ``displays``: the name of each ``file_index``.
     """
     comp = [k for k, rows, _ in parts for _ in range(len(rows))]
     rows = np.concatenate([r for _, r, _ in parts]).astype(np.int64)
@@ -247,6 +293,8 @@ def _rejects_table(con, typed: pa.Table, parts: list[tuple]) -> pa.Table:
     picked = typed.take(pa.array(rows, pa.int64()))
     picked = picked.append_column("component", pa.array(comp, pa.string()))
     picked = picked.append_column("kernel_reason", pa.array(reasons, pa.string()))
+    picked = picked.append_column("source_file", pa.array(
+        [displays[i] for i in picked.column("file_index").to_pylist()], pa.string()))
     con.register("reject_batch", picked)
     try:
         return con.sql("""
@@ -261,7 +309,10 @@ def _rejects_table(con, typed: pa.Table, parts: list[tuple]) -> pa.Table:
 
 def _write_parquet(table: pa.Table, path: Path) -> None:
     tmp = path.with_name(f".{path.name}.tmp")
-    pq.write_table(table, tmp, compression="lz4", row_group_size=1 << 20)
+    names = [f.name for f in table.schema if pa.types.is_dictionary(f.type)
+             or pa.types.is_string(f.type)]
+    pq.write_table(table, tmp, compression="lz4", row_group_size=1 << 20,
+                   use_dictionary=names)
     tmp.replace(path)
 
 
@@ -302,7 +353,7 @@ class IngestOutcome:
 
 def ingest_and_clean(con, files: list[tuple[Path, str, str]],
                      stats: dict[str, ingest.LineStats], cache_dir: Path,
-                     settings: CleanSettings, progress=None) -> IngestOutcome:
+                     settings: CleanSettings, progress=None, pool=None) -> IngestOutcome:
     """Bring the store up to date with the raw files and return the live components.
 
     Parameters
@@ -311,6 +362,9 @@ def ingest_and_clean(con, files: list[tuple[Path, str, str]],
     stats : line statistics of the CSV files (by str(path)).
     cache_dir : the store.
     progress : optional :class:`pipeline.progress.Progress` (advanced per file).
+    pool : optional process pool whose workers have a connection
+        (``pipeline.calibration.start_worker``): batches are then cleaned in parallel;
+        without one, or for a single batch, they are cleaned here on ``con``.
 
     Raises
     ------
@@ -339,13 +393,22 @@ def ingest_and_clean(con, files: list[tuple[Path, str, str]],
     def run(components: list[list[str]]) -> list[store.ComponentEntry]:
         out = []
         comps = [[(bus_file(k), k) for k in comp] for comp in components]
-        for batch in batches(comps, sizes):
-            made = clean_batch(con, batch, stats, settings, cache_dir, catalog)
+        jobs = batches(comps, sizes)
+        if pool is not None and len(jobs) > 1:
+            args = [(batch, {str(bf.path): stats[str(bf.path)] for c in batch for bf, _ in c
+                             if str(bf.path) in stats}, settings, cache_dir, catalog)
+                    for batch in jobs]
+            results = pool.map(_clean_batch_in_worker, args)
+        else:
+            results = (clean_batch(con, batch, stats, settings, cache_dir, catalog)
+                       for batch in jobs)
+        for batch, made in zip(jobs, results, strict=True):
             for comp in batch:
-                for _, key in comp:
+                for bf, key in comp:
                     parsed.add(key)
                     if progress:
-                        progress.advance(0)
+                        progress.advance(stats[str(bf.path)].data_lines
+                                         if str(bf.path) in stats else 0)
             out.extend(made)
         return out
 
@@ -368,3 +431,10 @@ def ingest_and_clean(con, files: list[tuple[Path, str, str]],
     live.sort(key=lambda e: e.key)
     return IngestOutcome(entries=live, files_parsed=len(parsed),
                          files_from_cache=len(files) - len(parsed))
+
+
+def _clean_batch_in_worker(args: tuple) -> list[store.ComponentEntry]:
+    """:func:`clean_batch` in a worker process, on the worker's own connection."""
+    from pipeline.calibration import worker_connection
+
+    return clean_batch(worker_connection(), *args)

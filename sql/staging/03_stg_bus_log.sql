@@ -1,8 +1,7 @@
 -- model: stg_bus_log
 -- schema: build
--- description: Every raw bus-log row of a batch of files being cleaned, units converted to km/h, L/s and m, with the row-level reason it cannot be used (NULL when usable).
--- check: not_null(source_file, source_line)
--- check: unique(source_file, source_line)
+-- description: Every raw bus-log row of a batch of files being cleaned, units converted to km/h, L/s and m, with the row-level reason it cannot be used (NULL when usable). Streamed to the cleaning kernel, never stored; file_index names the row's file within the batch. (source_line is unique per file by construction: it is the row's position in its file.)
+-- check: not_null(file_index, source_line)
 -- check: expression(reject_reason IS NOT NULL OR (bus_id IS NOT NULL AND t_s IS NOT NULL AND speed_kmh IS NOT NULL AND fuel_rate_lps IS NOT NULL))
 with source as (
     select * from build.bus_file_cache
@@ -29,6 +28,12 @@ converted as (
 reasons as (
     select
         c.*,
+        -- the common case first: a fine row needs no text built
+        case when c.parse_reason is null
+                  and c.speed_kmh >= 0 and c.speed_kmh <= getvariable('max_speed_kmh')
+                  and c.fuel_rate_lps >= 0 and c.fuel_rate_lps <= getvariable('max_fuel_rate_lps')
+                  and coalesce(abs(c.latitude) <= 90, true) and coalesce(abs(c.longitude) <= 180, true)
+            then null else
         nullif(concat_ws('; ',
             c.parse_reason,
             case when not isfinite(c.speed_kmh) or not isfinite(c.fuel_rate_lps) then 'non-finite value' end,
@@ -37,14 +42,13 @@ reasons as (
             case when c.fuel_rate_lps < 0 then 'negative fuel rate' end,
             case when c.fuel_rate_lps > getvariable('max_fuel_rate_lps') then 'impossible fuel rate (> ' || getvariable('max_fuel_rate_lps') || ' L/s)' end,
             case when abs(c.latitude) > 90 or abs(c.longitude) > 180 then 'impossible GPS position' end
-        ), '') as reject_reason
+        ), '') end as reject_reason
     from converted as c
 ),
 
 final as (
     select
-        cache_key,
-        source_file,
+        file_index,
         source_line,
         raw_values,
         bus_id,
