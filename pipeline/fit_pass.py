@@ -101,11 +101,11 @@ def read_batch(path: Path, live: frozenset, ctx: FleetContext) -> Batch:
         comp_code, comp_keys = _codes(table.column("component"))
     bus, bus_ids = _codes(table.column("bus_id"))
     trip_name, trip_ids = _codes(table.column("trip_id"))
-    pair = bus * (len(trip_ids) + 1) + trip_name
-    pairs, trip = np.unique(pair, return_inverse=True)
-    trip = trip.ravel()
-    trip_keys = [(bus_ids[p // (len(trip_ids) + 1)], trip_ids[p % (len(trip_ids) + 1)])
-                 for p in pairs]
+    # rows are stored by component, bus, trip and time: a trip is one run of rows
+    trip_start = clean.run_starts(comp_code, bus, trip_name)
+    trip = np.cumsum(trip_start) - 1
+    firsts = np.flatnonzero(trip_start)
+    trip_keys = [(bus_ids[bus[i]], trip_ids[trip_name[i]]) for i in firsts]
     segment = table.column("segment").to_numpy().astype(np.int64)
     t_s = table.column("t_s").to_numpy()
     fuel = table.column("fuel_rate_lps").to_numpy()
@@ -124,14 +124,17 @@ def read_batch(path: Path, live: frozenset, ctx: FleetContext) -> Batch:
 
 
 def grouped_moments(group: np.ndarray, columns: list[np.ndarray]) -> dict[int, fm.Moments]:
-    """Count, means and centred co-moments of ``columns`` per value of ``group``
-    (two passes: means, then sums of centred products)."""
+    """Count, means and centred co-moments of ``columns`` per value of ``group`` (small
+    non-negative integers; two passes: means, then sums of centred products)."""
     out = {}
     if len(group) == 0:
         return out
-    keys, inv = np.unique(group, return_inverse=True)
-    inv = inv.ravel()
-    n = np.bincount(inv)
+    count = np.bincount(group)
+    keys = np.flatnonzero(count)
+    dense = np.full(len(count), -1, dtype=np.int64)
+    dense[keys] = np.arange(len(keys))
+    inv = dense[group]
+    n = count[keys]
     means = [np.bincount(inv, weights=c) / n for c in columns]
     centred = [c - m[inv] for c, m in zip(columns, means, strict=True)]
     k = len(columns)
@@ -253,7 +256,7 @@ def batch_evaluation(path: Path, live: frozenset, ctx: FleetContext,
     b = read_batch(path, live, ctx)
     ok = ~np.isnan(b.aligned_lps)
     types = np.array([ctx.vehicle_type[x] for x in b.bus_ids], dtype=object)[b.bus]
-    order = np.argsort(b.bus, kind="stable")
+    order = np.argsort(b.bus.astype(np.int16), kind="stable")  # radix sort
     bounds = np.searchsorted(b.bus[order], np.arange(len(b.bus_ids) + 1))
     for code, bus_id in enumerate(b.bus_ids):
         rows = order[bounds[code]:bounds[code + 1]]
@@ -283,12 +286,14 @@ def batch_evaluation(path: Path, live: frozenset, ctx: FleetContext,
         keep = mine[(b.split_code[mine] == 1)
                     & (b.source_line[mine] % sample_every.get(vt, 5) == 0)]
         yk = p.predict(b.power_kw[keep], b.opmode[keep])
-        for i, j in enumerate(keep):
-            sample.append({"vehicle_type": vt, "bus_id": b.bus_ids[b.bus[j]],
-                           "trip_id": b.trip_keys[b.trip[j]][1], "t_s": float(b.t_s[j]),
-                           "power_kw": float(b.power_kw[j]),
-                           "fuel_rate_aligned_lps": float(b.aligned_lps[j]),
-                           "predicted_lps": float(yk[i])})
+        bus_names = np.array(b.bus_ids, dtype=object)
+        trip_names = np.array([k[1] for k in b.trip_keys], dtype=object)
+        sample.extend({"vehicle_type": vt, "bus_id": bus, "trip_id": trip, "t_s": t,
+                       "power_kw": pw, "fuel_rate_aligned_lps": y, "predicted_lps": h}
+                      for bus, trip, t, pw, y, h in zip(
+                          bus_names[b.bus[keep]], trip_names[b.trip[keep]],
+                          b.t_s[keep].tolist(), b.power_kw[keep].tolist(),
+                          b.aligned_lps[keep].tolist(), yk.tolist(), strict=True))
     for vt, key in example_trips.items():
         if key not in b.trip_keys or vt not in convex_type:
             continue

@@ -529,8 +529,9 @@ def digest_and_lines(path: Path) -> tuple[str, LineStats]:
         for chunk in iter(lambda: fh.read(1 << 23), b""):
             digest.update(chunk)
             newlines += chunk.count(b"\n")
-            joined = tail + chunk
-            blank = blank or b"\n\n" in joined or b"\n\r\n" in joined
+            edge = tail + chunk[:2]
+            blank = (blank or b"\n\n" in chunk or b"\n\r\n" in chunk or b"\n\n" in edge
+                     or b"\n\r\n" in edge)
             tail, last = chunk[-2:], chunk[-1:]
     lines = newlines + (1 if last not in (b"\n", b"") else 0)
     return digest.hexdigest(), LineStats(data_lines=max(lines - 1, 0), has_blank_line=blank)

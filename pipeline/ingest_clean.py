@@ -146,6 +146,18 @@ def typed_rows(con, staged: list[pa.Table], files: list[tuple]) -> pa.Table:
     return typed
 
 
+def dense_codes(values: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(sorted distinct values, code of each value) for small non-negative integers: the
+    result of ``np.unique(values, return_inverse=True)`` without sorting."""
+    if len(values) == 0:
+        return values[:0], values[:0]
+    seen = np.zeros(int(values.max()) + 1, dtype=bool)
+    seen[values] = True
+    distinct = np.flatnonzero(seen)
+    code = np.cumsum(seen) - 1
+    return distinct, code[values]
+
+
 def _dict_array(codes: np.ndarray, names: list) -> pa.DictionaryArray:
     """A dictionary-encoded string column (cheap to build, small in Parquet)."""
     return pa.DictionaryArray.from_arrays(pa.array(codes.astype(np.int32)),
@@ -219,8 +231,7 @@ def clean_batch(con, batch: list[list[tuple]], stats: dict[str, ingest.LineStats
         file_all = local[file_code[idx_all]]
         ok_all = usable[idx_all]
         idx = idx_all[ok_all]
-        pairs, trip_local = np.unique(bus_code[idx] * n_trip_ids + trip_code[idx],
-                                      return_inverse=True)
+        pairs, trip_local = dense_codes(bus_code[idx] * n_trip_ids + trip_code[idx])
         rows = clean.StagedRows(file=file_all[ok_all], line=lines[idx], bus=bus_code[idx],
                                 trip=trip_local.astype(np.int64).ravel(), t_s=t_s[idx],
                                 **{name: values[name][idx] for name in STAGED_VALUES})
@@ -309,10 +320,15 @@ def _rejects_table(con, typed: pa.Table, parts: list[tuple], displays: list[str]
 
 def _write_parquet(table: pa.Table, path: Path) -> None:
     tmp = path.with_name(f".{path.name}.tmp")
+    # uncompressed, dictionary-encoded names, statistics on the keys (row-group pruning for
+    # analysts' filters): about 3x faster to write than lz4 with full statistics, for about
+    # 2.4x the bytes (~70 B per clean row)
     names = [f.name for f in table.schema if pa.types.is_dictionary(f.type)
              or pa.types.is_string(f.type)]
-    pq.write_table(table, tmp, compression="lz4", row_group_size=1 << 20,
-                   use_dictionary=names)
+    keys = [n for n in ("component", "bus_id", "trip_id", "t_s", "source_file", "source_line")
+            if n in table.schema.names]
+    pq.write_table(table, tmp, compression="none", row_group_size=1 << 20,
+                   use_dictionary=names, write_statistics=keys)
     tmp.replace(path)
 
 
