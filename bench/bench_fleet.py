@@ -593,9 +593,50 @@ def worker_generate_study(spec: dict) -> dict:
                           spec["seed"])
 
 
+def worker_accuracy(spec: dict) -> dict:
+    """The fleet fit against an exact fit on the same rows: for the bus with the fewest
+    calibration samples, numpy least squares (QR) on its rows of the view bus_log_clean
+    vs the warehouse's per-bus coefficients; and the fuel_model tables of other
+    warehouses (the same fleet in another format) compared with this one."""
+    import duckdb
+    import numpy as np
+
+    con = duckdb.connect(spec["db"], read_only=True)
+    bus = con.execute("SELECT bus_id FROM trip_split WHERE split = 'calibration' GROUP BY 1 "
+                      "ORDER BY sum(n_samples), bus_id LIMIT 1").fetchall()[0][0]
+    rows = con.execute("SELECT power_kw, fuel_rate_aligned_lps FROM bus_log_clean WHERE "
+                       "bus_id = ? AND split = 'calibration' AND fuel_rate_aligned_lps IS NOT "
+                       "NULL", [bus]).fetchnumpy()
+    p = np.maximum(rows["power_kw"], 0.0)
+    y = rows["fuel_rate_aligned_lps"]
+    design = np.column_stack([np.ones_like(p), p, p * p])
+    exact = np.linalg.lstsq(design, y, rcond=None)[0]
+    models = {m: np.array(c, dtype=float) for m, *c in con.execute(
+        "SELECT model, a0, a1, a2 FROM fuel_model WHERE scope = 'bus' AND scope_id = ? AND "
+        "model IN ('unconstrained', 'convex')", [bus]).fetchall()}
+    a2 = models["convex"][2]
+    exact_convex = np.linalg.lstsq(design[:, :2], y - a2 * p * p, rcond=None)[0]
+    rel_unc = float(np.max(np.abs(models["unconstrained"] - exact) / np.abs(exact)))
+    rel_cvx = float(np.max(np.abs(models["convex"][:2] - exact_convex) / np.abs(exact_convex)))
+    sql = ("SELECT scope, scope_id, model, a0, a1, a2 FROM fuel_model WHERE model <> 'opmode' "
+           "ORDER BY scope, scope_id, model")
+    table = [list(r) for r in con.execute(sql).fetchall()]
+    con.close()
+    Path(spec["snapshot_out"]).write_text(json.dumps(table))
+    compare = None
+    if spec.get("compare_to") and Path(spec["compare_to"]).exists():
+        other = json.loads(Path(spec["compare_to"]).read_text())
+        if [r[:3] for r in other] == [r[:3] for r in table]:
+            rel = [abs(x - y) / abs(y) for r, q in zip(table, other, strict=True)
+                   for x, y in zip(r[3:], q[3:], strict=True) if y]
+            compare = max(rel) if rel else 0.0
+    return {"rows": int(len(y)), "bus": bus, "rel_unconstrained": rel_unc,
+            "rel_convex": rel_cvx, "vs_other_format": compare}
+
+
 WORKERS = {"floor-bus": worker_floor_bus, "floor-study": worker_floor_study,
            "pandas": worker_pandas, "generate-fleet": worker_generate_fleet,
-           "generate-study": worker_generate_study}
+           "generate-study": worker_generate_study, "accuracy": worker_accuracy}
 
 
 # ---------------------------------------------------------------------------- stages --
@@ -641,18 +682,56 @@ def _last_error(text: str) -> str:
     return (errors or lines or ["(no output)"])[-1][:300]
 
 
+def _tree_rss_bytes(root: int) -> int:
+    """Resident memory of a process and all its descendants now (/proc), bytes."""
+    children: dict[int, list[int]] = {}
+    rss: dict[int, int] = {}
+    page = os.sysconf("SC_PAGE_SIZE")
+    for entry in os.listdir("/proc"):
+        if not entry.isdigit():
+            continue
+        try:
+            stat = Path(f"/proc/{entry}/stat").read_text()
+            ppid = int(stat.rsplit(")", 1)[1].split()[1])
+            rss[int(entry)] = int(Path(f"/proc/{entry}/statm").read_text().split()[1]) * page
+        except (OSError, ValueError, IndexError):
+            continue
+        children.setdefault(ppid, []).append(int(entry))
+    total, todo = 0, [root]
+    while todo:
+        pid = todo.pop()
+        total += rss.get(pid, 0)
+        todo.extend(children.get(pid, []))
+    return total
+
+
 def run_proc(cmd: list[str], log_dir: Path, name: str) -> tuple[int, float, float, str, str]:
     """Run ``cmd`` from the project root; (exit code, wall s, peak RSS MiB, stdout, stderr).
 
-    The peak RSS is the child's own (``os.wait4``: ru_maxrss of that process and the
-    children it waited for), so every stage's figure is its own.
+    The peak RSS is that of the child's whole process tree (the job and the worker
+    processes it starts), summed over the processes and sampled every 0.1 s; it is never
+    less than the largest single process's ``ru_maxrss`` (``os.wait4``), which is also
+    taken.
     """
+    import threading
+
     out_path, err_path = log_dir / f"{name}.out", log_dir / f"{name}.err"
     with open(out_path, "wb") as out, open(err_path, "wb") as err:
         busy0 = _busy_ticks()
         t0 = time.perf_counter()
         proc = subprocess.Popen(cmd, cwd=ROOT, stdout=out, stderr=err)
+        peak = [0]
+        done = threading.Event()
+
+        def sample() -> None:
+            while not done.wait(0.1):
+                peak[0] = max(peak[0], _tree_rss_bytes(proc.pid))
+
+        sampler = threading.Thread(target=sample, daemon=True)
+        sampler.start()
         _, status, usage = os.wait4(proc.pid, 0)
+        done.set()
+        sampler.join()
         wall = time.perf_counter() - t0
         busy1 = _busy_ticks()
     proc.returncode = os.waitstatus_to_exitcode(status)
@@ -662,7 +741,8 @@ def run_proc(cmd: list[str], log_dir: Path, name: str) -> tuple[int, float, floa
     if busy0 is not None and busy1 is not None and wall > 0:
         machine = (busy1 - busy0) / os.sysconf("SC_CLK_TCK")
         _LAST_CPU["other"] = max(machine - own, 0.0) / wall
-    return (proc.returncode, wall, usage.ru_maxrss / 1024.0,
+    rss_mib = max(usage.ru_maxrss / 1024.0, peak[0] / 2 ** 20)
+    return (proc.returncode, wall, rss_mib,
             out_path.read_text(errors="replace"), err_path.read_text(errors="replace"))
 
 
@@ -735,6 +815,28 @@ def stage_calibrate(results: list[Result], name: str, tree: Path, db_dir: Path, 
     return res
 
 
+def stage_accuracy(results: list[Result], run: Path, fmt: str, other_fmt: str | None,
+                   log_dir: Path) -> None:
+    """The fleet fit vs an exact fit on the same rows (and vs the other format's full run,
+    same rows in another file format)."""
+    spec = {"db": str(run / f"calib-{fmt}" / "warehouse.duckdb"),
+            "snapshot_out": str(run / f"fuel_model-{fmt}.json"),
+            "compare_to": str(run / f"fuel_model-{other_fmt}.json") if other_fmt else None}
+    rc, wall, rss, info, err = run_worker("accuracy", spec, log_dir, f"accuracy-{fmt}")
+    if rc == 0:
+        note = (f"bus {info['bus']}: max rel. diff. unconstrained "
+                f"{info['rel_unconstrained']:.1e}, convex {info['rel_convex']:.1e} "
+                "(target <= 1e-9)")
+        if info.get("vs_other_format") is not None:
+            note += (f"; every fuel_model coefficient vs the {other_fmt} run: max rel. diff. "
+                     f"{info['vs_other_format']:.1e}")
+    else:
+        note = f"FAILED: {err}"
+    results.append(Result(f"accuracy ({fmt}): fleet fit vs exact lstsq on the same rows",
+                          info.get("rows", 0) if rc == 0 else 0, wall, rss, None, note, rc == 0))
+    log(f"  accuracy {fmt}: {note}")
+
+
 # ------------------------------------------------------------------------------ table --
 
 def _fmt(x, spec: str, dash: str = "–") -> str:
@@ -772,7 +874,7 @@ def render_timings(results: list[Result]) -> str:
         for k, v in r.timings.items():
             if k not in keys and k != "total" and not _is_count(k, v):
                 keys.append(k)
-    known = ["ingest", "clean", "power_split", "fit", "metrics", "warehouse_swap", "sql",
+    known = ["ingest_clean", "lags_split", "fit", "metrics", "warehouse_swap", "sql",
              "analyses", "report"]
     keys = [k for k in known if k in keys] + sorted(k for k in keys if k not in known)
     lines = ["| run | " + " | ".join(keys) + " | total | counts |",
@@ -812,7 +914,8 @@ def write_report(path: Path, machine: dict, params: dict, fleet: dict | None,
                   f"9 scenarios at {study['hz']:g} Hz, {study['files']} files, "
                   f"{study['bytes']:,} bytes"]
     lines += ["", "## Results", "", "Each stage ran in its own subprocess; wall time includes "
-              "interpreter start-up; peak RSS is that process's. × floor = wall / wall of the "
+              "interpreter start-up; peak RSS is that of the stage's process tree (the job and its "
+              "worker processes, summed, sampled every 0.1 s). × floor = wall / wall of the "
               "raw DuckDB scan of the same files. cores used = the stage's CPU time / wall; "
               "others' cores = CPU time used by everything else on the machine meanwhile / "
               "wall (other jobs competing for the "
@@ -940,6 +1043,8 @@ def main(argv: list[str] | None = None) -> int:
     # b. the full run on the first format
     cold = stage_calibrate(results, f"calibrate --force, {inc_fmt}", trees[inc_fmt],
                            run / f"calib-{inc_fmt}", rows, inc_fmt, log_dir, force=True)
+    if cold.ok:
+        stage_accuracy(results, run, inc_fmt, None, log_dir)
 
     # d. incremental reruns on the same warehouse (the new file first, the edit later)
     inc_db = run / f"calib-{inc_fmt}"
@@ -951,7 +1056,7 @@ def main(argv: list[str] | None = None) -> int:
     elif not args.skip_incremental:
         stage_calibrate(results, f"calibrate rerun, unchanged ({inc_fmt})", trees[inc_fmt],
                         inc_db, rows, inc_fmt, log_dir, force=False)
-        ingest_s = (cold.timings or {}).get("ingest")
+        ingest_s = (cold.timings or {}).get("ingest_clean")
         parsed = (cold.timings or {}).get("files_parsed") or fleet["files"]
         estimate = (cold.wall_s - ingest_s * (1 - 1 / parsed)) if ingest_s else cold.wall_s
         name = f"calibrate rerun, +1 new file ({inc_fmt})"
@@ -1022,8 +1127,10 @@ def main(argv: list[str] | None = None) -> int:
         name = f"calibrate --force, {fmt}"
         basis = f"the {inc_fmt} run"
         if not over_budget(name, rows, cold.wall_s if cold.ok else None, basis):
-            stage_calibrate(results, name, trees[fmt], run / f"calib-{fmt}", rows, fmt, log_dir,
-                            force=True)
+            r = stage_calibrate(results, name, trees[fmt], run / f"calib-{fmt}", rows, fmt,
+                                log_dir, force=True)
+            if r.ok:
+                stage_accuracy(results, run, fmt, inc_fmt if cold.ok else None, log_dir)
 
     # d. an existing file modified
     if not args.skip_incremental and cold.ok:

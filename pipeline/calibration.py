@@ -740,7 +740,7 @@ def write_evaluation(con, evaluation: dict[str, list[dict]]) -> None:
     import pandas as pd
 
     cols = [c.split()[0] for c in TRIP_SUMS_DDL.split(", ")]
-    con.register("trip_sums_df", pd.DataFrame(evaluation["trip_sums"], columns=cols))
+    con.register("trip_sums_df", pd.DataFrame({c: evaluation["trip_sums"][c] for c in cols}))
     con.execute(f"CREATE OR REPLACE TABLE build.metric_trip_sums ({TRIP_SUMS_DDL})")
     con.execute("INSERT INTO build.metric_trip_sums SELECT * FROM trip_sums_df")
     con.unregister("trip_sums_df")

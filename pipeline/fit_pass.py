@@ -19,6 +19,8 @@ from pipeline import clean_store as store
 from pipeline import fuel_model as fm
 
 SPLITS = ("calibration", "validation")
+TRIP_SUM_COLUMNS = ("scope", "scope_id", "model", "split", "bus_id", "trip_id", "n", "sy", "sh",
+                    "syy", "shh", "syh", "sse", "sae")
 FIGURE_SAMPLE_POINTS = 20_000
 """Target number of validation samples per vehicle type drawn in the scatter figures."""
 POWER_BIN_KW = 10.0
@@ -220,16 +222,17 @@ def evaluate(cache_dir: Path, entries: list[store.ComponentEntry], ctx: FleetCon
 
     Returns
     -------
-    ``trip_sums`` (per scope, model, split and trip: n and sums of y, yhat, y^2, yhat^2,
-    y yhat, squared and absolute errors), ``bins`` (per vehicle type, split and 10 kW
+    ``trip_sums`` (columns: per scope, model, split and trip, n and sums of y, yhat, y^2,
+    yhat^2, y yhat, squared and absolute errors), ``bins`` (per vehicle type, split and 10 kW
     power bin: n, sum of y, sum of y - convex yhat), ``sample`` and ``example`` rows.
     """
     jobs = live_batches(cache_dir, entries)
     n = len(jobs)
-    trip_sums, bins, sample, example = [], {}, [], []
+    trip_sums: list[dict] = []
+    bins, sample, example = {}, [], []
     for part in map_fn(batch_evaluation, [p for p, _ in jobs], [k for _, k in jobs],
                        [ctx] * n, [predictors] * n, [example_trips] * n, [sample_every] * n):
-        trip_sums.extend(part["trip_sums"])
+        trip_sums.append(part["trip_sums"])
         sample.extend(part["sample"])
         example.extend(part["example"])
         for key, (nn, sy, sr) in part["bins"].items():
@@ -240,7 +243,9 @@ def evaluate(cache_dir: Path, entries: list[store.ComponentEntry], ctx: FleetCon
     bin_rows = [{"vehicle_type": vt, "split": split, "power_bin_kw": k, "n": v[0],
                  "fuel_mean_lps": v[1] / v[0], "residual_mean_lps": v[2] / v[0]}
                 for (vt, split, k), v in sorted(bins.items())]
-    return {"trip_sums": trip_sums, "bins": bin_rows, "sample": sample, "example": example}
+    sums = {k: np.concatenate([t[k] for t in trip_sums]) if trip_sums else np.array([])
+            for k in TRIP_SUM_COLUMNS}
+    return {"trip_sums": sums, "bins": bin_rows, "sample": sample, "example": example}
 
 
 def batch_evaluation(path: Path, live: frozenset, ctx: FleetContext,
@@ -265,7 +270,9 @@ def batch_evaluation(path: Path, live: frozenset, ctx: FleetContext,
         group = TripGroups.of(b, rows)
         for scope, scope_id in (("bus", bus_id), ("vehicle_type", vt)):
             for p in by_scope.get((scope, scope_id), []):
-                trip_sums.extend(group.sums(b, rows, p))
+                part = group.sums(b, rows, p)
+                if part is not None:
+                    trip_sums.append(part)
     for vt, p in convex_type.items():
         mine = np.flatnonzero(ok & (types == vt))
         yhat = p.predict(b.power_kw[mine], b.opmode[mine])
@@ -307,7 +314,9 @@ def batch_evaluation(path: Path, live: frozenset, ctx: FleetContext,
                             "fuel_rate_aligned_lps": None if np.isnan(y) else float(y),
                             "predicted_lps": float(yhat[i]),
                             "power_kw": float(b.power_kw[j]), "grade": float(b.grade[j])})
-    return {"trip_sums": trip_sums, "bins": bins, "sample": sample, "example": example}
+    columns = {k: np.concatenate([t[k] for t in trip_sums]) for k in TRIP_SUM_COLUMNS} \
+        if trip_sums else {k: np.array([]) for k in TRIP_SUM_COLUMNS}
+    return {"trip_sums": columns, "bins": bins, "sample": sample, "example": example}
 
 
 @dataclass(frozen=True)
@@ -330,10 +339,11 @@ class TripGroups:
                    sy=np.bincount(inv, weights=y, minlength=m),
                    syy=np.bincount(inv, weights=y * y, minlength=m))
 
-    def sums(self, b: Batch, rows: np.ndarray, p: Predictor) -> list[dict]:
-        """Per-trip sums of one predictor over ``rows`` (rows with aligned fuel)."""
+    def sums(self, b: Batch, rows: np.ndarray, p: Predictor) -> dict[str, np.ndarray] | None:
+        """Per-trip sums of one predictor over ``rows`` (rows with aligned fuel), as
+        columns (None when there are no rows)."""
         if len(rows) == 0:
-            return []
+            return None
         y = b.aligned_lps[rows]
         h = p.predict(b.power_kw[rows], b.opmode[rows])
         m = len(self.keys)
@@ -342,14 +352,12 @@ class TripGroups:
             return np.bincount(self.inv, weights=w, minlength=m)
 
         e = y - h
-        sums = {"sy": self.sy, "sh": s(h), "syy": self.syy, "shh": s(h * h), "syh": s(y * h),
-                "sse": s(e * e), "sae": s(np.abs(e))}
-        out = []
-        for i, k in enumerate(self.keys):
-            bus_id, trip_id = b.trip_keys[k]
-            row = {"scope": p.scope, "scope_id": p.scope_id, "model": p.model,
-                   "split": SPLITS[int(b.trip_split[k])], "bus_id": bus_id,
-                   "trip_id": trip_id, "n": int(self.n[i])}
-            row.update({name: float(v[i]) for name, v in sums.items()})
-            out.append(row)
-        return out
+        bus = np.array([b.trip_keys[k][0] for k in self.keys], dtype=object)
+        trip = np.array([b.trip_keys[k][1] for k in self.keys], dtype=object)
+        return {"scope": np.full(m, p.scope, dtype=object),
+                "scope_id": np.full(m, p.scope_id, dtype=object),
+                "model": np.full(m, p.model, dtype=object),
+                "split": np.array(SPLITS, dtype=object)[b.trip_split[self.keys].astype(int)],
+                "bus_id": bus, "trip_id": trip, "n": self.n, "sy": self.sy, "sh": s(h),
+                "syy": self.syy, "shh": s(h * h), "syh": s(y * h), "sse": s(e * e),
+                "sae": s(np.abs(e))}
