@@ -155,13 +155,15 @@ def start_worker(params: CalibrationParams, vehicles_path: Path, temp_dir: str) 
 
 
 @contextmanager
-def worker_pool(params: CalibrationParams, vehicles_path: Path, temp_dir: str, n_files: int):
-    """A pool of ``duckdb.threads`` worker processes (spawned: no DuckDB state is forked),
-    or None when one process is enough (one thread, or files for a single batch)."""
-    from pipeline.ingest_clean import BATCH_MAX_FILES
+def worker_pool(params: CalibrationParams, vehicles_path: Path, temp_dir: str,
+                raw_bytes: int):
+    """A pool of ``duckdb.threads`` worker processes (spawned: no DuckDB state is forked;
+    started on first use), or None when one process is enough (one thread, or less than
+    ``PARALLEL_MIN_BYTES`` of raw files)."""
+    from pipeline.ingest_clean import PARALLEL_MIN_BYTES
 
     workers = max(1, int(params.duckdb.threads))
-    if workers == 1 or n_files <= BATCH_MAX_FILES:
+    if workers == 1 or raw_bytes < PARALLEL_MIN_BYTES:
         yield None
         return
     import multiprocessing
@@ -463,7 +465,8 @@ def run_calibrate(raw_dir: Path | None, db_path: Path, reports_dir: Path,
     vehicles_path = source.raw_dir / "vehicles.csv"
     temp_dir = params.duckdb.temp_directory or str(Path(db_path).parent / "duckdb_tmp")
     # workers start on first use: a run that turns out to be up to date spawns none
-    with worker_pool(params, vehicles_path, temp_dir, len(paths)) as pool:
+    raw_bytes = sum(p.stat().st_size for p in paths)
+    with worker_pool(params, vehicles_path, temp_dir, raw_bytes) as pool:
         return _calibrate(source, paths, vehicles_path, params, config_path, Path(db_path),
                           Path(reports_dir), force, pool, started)
 
@@ -513,7 +516,8 @@ def _calibrate(source: RawSource, paths: list[Path], vehicles_path: Path,
                  for p in paths]
         progress = Progress("ingest + clean", len(files))
         outcome = ingest_clean.ingest_and_clean(con, files, line_stats, cache_dir,
-                                                clean_settings(params), progress, pool)
+                                                clean_settings(params), progress, pool,
+                                                max(1, int(params.duckdb.threads)))
         progress.close()
         entries = outcome.entries
         # run state, not output: kept out of the (byte-reproducible) manifest

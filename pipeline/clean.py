@@ -142,6 +142,18 @@ def sort_order(rows: StagedRows) -> np.ndarray:
     return np.lexsort((rows.line, rows.file, rows.t_s, rows.trip, rows.bus))
 
 
+def dense_codes(values: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(sorted distinct values, code of each value) for small non-negative integers: the
+    result of ``np.unique(values, return_inverse=True)`` without sorting."""
+    if len(values) == 0:
+        return values[:0], values[:0]
+    seen = np.zeros(int(values.max()) + 1, dtype=bool)
+    seen[values] = True
+    distinct = np.flatnonzero(seen)
+    code = np.cumsum(seen) - 1
+    return distinct, code[values]
+
+
 def run_starts(*keys: np.ndarray) -> np.ndarray:
     """Boolean array: True where a row starts a new run of equal ``keys`` (sorted rows)."""
     n = len(keys[0])

@@ -331,8 +331,7 @@ class TripGroups:
 
     @classmethod
     def of(cls, b: Batch, rows: np.ndarray) -> TripGroups:
-        keys, inv = np.unique(b.trip[rows], return_inverse=True)
-        inv = inv.ravel()
+        keys, inv = clean.dense_codes(b.trip[rows])
         y = b.aligned_lps[rows]
         m = len(keys)
         return cls(keys=keys, inv=inv, n=np.bincount(inv, minlength=m),

@@ -34,6 +34,9 @@ CLEAN_SCHEMA = pa.schema([
 ])
 """Columns of the store's clean batch files (what the view ``bus_log_clean`` reads)."""
 BATCH_MAX_FILES = 64
+BATCH_MIN_FILES = 8
+PARALLEL_MIN_BYTES = 64 << 20
+"""Below this much raw data one process cleans faster than starting workers."""
 BATCH_MAX_BYTES = 96 << 20
 
 
@@ -50,12 +53,16 @@ class CleanSettings:
     max_lag_s: int
 
 
-def batches(components: list[list[tuple]], sizes: dict[str, int]) -> list[list[list[tuple]]]:
-    """Group components into batches of at most BATCH_MAX_FILES files / BATCH_MAX_BYTES."""
+def batches(components: list[list[tuple]], sizes: dict[str, int], workers: int = 1
+            ) -> list[list[list[tuple]]]:
+    """Group components into batches of at most BATCH_MAX_FILES files / BATCH_MAX_BYTES,
+    and small enough that ``workers`` processes get about four batches each."""
+    n_files = sum(len(c) for c in components)
+    max_files = max(BATCH_MIN_FILES, min(BATCH_MAX_FILES, -(-n_files // (4 * workers))))
     out, current, files, size = [], [], 0, 0
     for comp in components:
         comp_size = sum(sizes[str(bf.path)] for bf, _ in comp)
-        if current and (files + len(comp) > BATCH_MAX_FILES or size + comp_size > BATCH_MAX_BYTES):
+        if current and (files + len(comp) > max_files or size + comp_size > BATCH_MAX_BYTES):
             out.append(current)
             current, files, size = [], 0, 0
         current.append(comp)
@@ -146,18 +153,6 @@ def typed_rows(con, staged: list[pa.Table], files: list[tuple]) -> pa.Table:
     return typed
 
 
-def dense_codes(values: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(sorted distinct values, code of each value) for small non-negative integers: the
-    result of ``np.unique(values, return_inverse=True)`` without sorting."""
-    if len(values) == 0:
-        return values[:0], values[:0]
-    seen = np.zeros(int(values.max()) + 1, dtype=bool)
-    seen[values] = True
-    distinct = np.flatnonzero(seen)
-    code = np.cumsum(seen) - 1
-    return distinct, code[values]
-
-
 def _dict_array(codes: np.ndarray, names: list) -> pa.DictionaryArray:
     """A dictionary-encoded string column (cheap to build, small in Parquet)."""
     return pa.DictionaryArray.from_arrays(pa.array(codes.astype(np.int32)),
@@ -231,7 +226,7 @@ def clean_batch(con, batch: list[list[tuple]], stats: dict[str, ingest.LineStats
         file_all = local[file_code[idx_all]]
         ok_all = usable[idx_all]
         idx = idx_all[ok_all]
-        pairs, trip_local = dense_codes(bus_code[idx] * n_trip_ids + trip_code[idx])
+        pairs, trip_local = clean.dense_codes(bus_code[idx] * n_trip_ids + trip_code[idx])
         rows = clean.StagedRows(file=file_all[ok_all], line=lines[idx], bus=bus_code[idx],
                                 trip=trip_local.astype(np.int64).ravel(), t_s=t_s[idx],
                                 **{name: values[name][idx] for name in STAGED_VALUES})
@@ -369,7 +364,8 @@ class IngestOutcome:
 
 def ingest_and_clean(con, files: list[tuple[Path, str, str]],
                      stats: dict[str, ingest.LineStats], cache_dir: Path,
-                     settings: CleanSettings, progress=None, pool=None) -> IngestOutcome:
+                     settings: CleanSettings, progress=None, pool=None, workers: int = 1
+                     ) -> IngestOutcome:
     """Bring the store up to date with the raw files and return the live components.
 
     Parameters
@@ -381,6 +377,7 @@ def ingest_and_clean(con, files: list[tuple[Path, str, str]],
     pool : optional process pool whose workers have a connection
         (``pipeline.calibration.start_worker``): batches are then cleaned in parallel;
         without one, or for a single batch, they are cleaned here on ``con``.
+    workers : the pool's number of processes (sizes the batches).
 
     Raises
     ------
@@ -409,7 +406,7 @@ def ingest_and_clean(con, files: list[tuple[Path, str, str]],
     def run(components: list[list[str]]) -> list[store.ComponentEntry]:
         out = []
         comps = [[(bus_file(k), k) for k in comp] for comp in components]
-        jobs = batches(comps, sizes)
+        jobs = batches(comps, sizes, workers if pool is not None else 1)
         if pool is not None and len(jobs) > 1:
             args = [(batch, {str(bf.path): stats[str(bf.path)] for c in batch for bf, _ in c
                              if str(bf.path) in stats}, settings, cache_dir, catalog)
