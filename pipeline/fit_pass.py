@@ -78,8 +78,12 @@ def _codes(column) -> tuple[np.ndarray, list]:
            else column)
     idx = arr.indices.to_numpy(zero_copy_only=False).astype(np.int64)
     names = arr.dictionary.to_pylist()
-    used, inv = np.unique(idx, return_inverse=True)
-    return inv.ravel(), [names[i] for i in used]
+    used, inv = clean.dense_codes(idx)
+    # codes in the order of the names (dictionary order is write order, not sorted)
+    order = sorted(range(len(used)), key=lambda i: names[used[i]])
+    rank = np.empty(len(used), dtype=np.int64)
+    rank[order] = np.arange(len(used))
+    return rank[inv], [names[used[i]] for i in order]
 
 
 def live_batches(cache_dir: Path, entries: list[store.ComponentEntry]
@@ -200,11 +204,16 @@ class Predictor:
         """Predicted fuel rate, L/s."""
         if self.coefficients is not None:
             return fm.vt_cpfm_fuel_rate_lps(power_kw, *self.coefficients)
+        return self.opmode_table()[opmode]
+
+    def opmode_table(self) -> np.ndarray:
+        """Mean fuel rate (L/s) indexed by operating mode 0..99 (the fallback where the
+        mode had no calibration sample)."""
         table = np.full(100, self.opmode_means[-1])
         for mode, value in self.opmode_means.items():
             if mode >= 0:
                 table[mode] = value
-        return table[opmode]
+        return table
 
 
 def evaluate(cache_dir: Path, entries: list[store.ComponentEntry], ctx: FleetContext,
@@ -257,22 +266,11 @@ def batch_evaluation(path: Path, live: frozenset, ctx: FleetContext,
         by_scope.setdefault((p.scope, p.scope_id), []).append(p)
     convex_type = {p.scope_id: p for p in predictors
                    if p.scope == "vehicle_type" and p.model == "convex"}
-    trip_sums, bins, sample, example = [], {}, [], []
+    bins, sample, example = {}, [], []
     b = read_batch(path, live, ctx)
     ok = ~np.isnan(b.aligned_lps)
     types = np.array([ctx.vehicle_type[x] for x in b.bus_ids], dtype=object)[b.bus]
-    order = np.argsort(b.bus.astype(np.int16), kind="stable")  # radix sort
-    bounds = np.searchsorted(b.bus[order], np.arange(len(b.bus_ids) + 1))
-    for code, bus_id in enumerate(b.bus_ids):
-        rows = order[bounds[code]:bounds[code + 1]]
-        rows = rows[ok[rows]]
-        vt = ctx.vehicle_type[bus_id]
-        group = TripGroups.of(b, rows)
-        for scope, scope_id in (("bus", bus_id), ("vehicle_type", vt)):
-            for p in by_scope.get((scope, scope_id), []):
-                part = group.sums(b, rows, p)
-                if part is not None:
-                    trip_sums.append(part)
+    trip_sums = trip_error_sums(b, ok, by_scope, ctx)
     for vt, p in convex_type.items():
         mine = np.flatnonzero(ok & (types == vt))
         yhat = p.predict(b.power_kw[mine], b.opmode[mine])
@@ -314,49 +312,60 @@ def batch_evaluation(path: Path, live: frozenset, ctx: FleetContext,
                             "fuel_rate_aligned_lps": None if np.isnan(y) else float(y),
                             "predicted_lps": float(yhat[i]),
                             "power_kw": float(b.power_kw[j]), "grade": float(b.grade[j])})
-    columns = {k: np.concatenate([t[k] for t in trip_sums]) for k in TRIP_SUM_COLUMNS} \
-        if trip_sums else {k: np.array([]) for k in TRIP_SUM_COLUMNS}
-    return {"trip_sums": columns, "bins": bins, "sample": sample, "example": example}
+    return {"trip_sums": trip_sums, "bins": bins, "sample": sample, "example": example}
 
 
-@dataclass(frozen=True)
-class TripGroups:
-    """The trips of some rows, and the sums every predictor shares."""
+def trip_error_sums(b: Batch, ok: np.ndarray, by_scope: dict, ctx: FleetContext
+                    ) -> dict[str, np.ndarray]:
+    """Per trip and model (every scope), n and the sums of y, yhat, y^2, yhat^2, y yhat,
+    squared and absolute errors over rows with aligned fuel; as columns.
 
-    keys: np.ndarray
-    inv: np.ndarray
-    n: np.ndarray
-    sy: np.ndarray
-    syy: np.ndarray
+    Each model is applied to every row at once: its coefficients (or operating-mode means)
+    are looked up per row from the row's bus (or the bus's vehicle type).
+    """
+    rows = np.flatnonzero(ok)
+    y = b.aligned_lps[rows]
+    trip = b.trip[rows]
+    m = len(b.trip_keys)
+    n = np.bincount(trip, minlength=m)
+    has = np.flatnonzero(n)
+    sy = np.bincount(trip, weights=y, minlength=m)
+    syy = np.bincount(trip, weights=y * y, minlength=m)
+    bus_of_trip = np.array([k[0] for k in b.trip_keys], dtype=object)
+    trip_of_trip = np.array([k[1] for k in b.trip_keys], dtype=object)
+    split_of_trip = np.array(SPLITS, dtype=object)[b.trip_split.astype(int)]
+    type_of_bus = [ctx.vehicle_type[x] for x in b.bus_ids]
+    p_pos = np.maximum(b.power_kw[rows], 0.0)
+    mode = b.opmode[rows]
+    bus = b.bus[rows]
+    out: dict[str, list] = {k: [] for k in TRIP_SUM_COLUMNS}
+    for scope in ("bus", "vehicle_type"):
+        owner = list(b.bus_ids) if scope == "bus" else type_of_bus
+        for model in ("convex", "unconstrained", "linear", "opmode"):
+            preds = [next((p for p in by_scope.get((scope, o), []) if p.model == model), None)
+                     for o in owner]
+            if any(p is None for p in preds):
+                continue
+            if model == "opmode":
+                table = np.vstack([p.opmode_table() for p in preds])
+                h = table[bus, mode]
+            else:
+                coef = np.array([p.coefficients for p in preds])
+                h = coef[bus, 0] + coef[bus, 1] * p_pos + coef[bus, 2] * p_pos * p_pos
+            e = y - h
 
-    @classmethod
-    def of(cls, b: Batch, rows: np.ndarray) -> TripGroups:
-        keys, inv = clean.dense_codes(b.trip[rows])
-        y = b.aligned_lps[rows]
-        m = len(keys)
-        return cls(keys=keys, inv=inv, n=np.bincount(inv, minlength=m),
-                   sy=np.bincount(inv, weights=y, minlength=m),
-                   syy=np.bincount(inv, weights=y * y, minlength=m))
+            def s(w):
+                return np.bincount(trip, weights=w, minlength=m)[has]
 
-    def sums(self, b: Batch, rows: np.ndarray, p: Predictor) -> dict[str, np.ndarray] | None:
-        """Per-trip sums of one predictor over ``rows`` (rows with aligned fuel), as
-        columns (None when there are no rows)."""
-        if len(rows) == 0:
-            return None
-        y = b.aligned_lps[rows]
-        h = p.predict(b.power_kw[rows], b.opmode[rows])
-        m = len(self.keys)
-
-        def s(w):
-            return np.bincount(self.inv, weights=w, minlength=m)
-
-        e = y - h
-        bus = np.array([b.trip_keys[k][0] for k in self.keys], dtype=object)
-        trip = np.array([b.trip_keys[k][1] for k in self.keys], dtype=object)
-        return {"scope": np.full(m, p.scope, dtype=object),
-                "scope_id": np.full(m, p.scope_id, dtype=object),
-                "model": np.full(m, p.model, dtype=object),
-                "split": np.array(SPLITS, dtype=object)[b.trip_split[self.keys].astype(int)],
-                "bus_id": bus, "trip_id": trip, "n": self.n, "sy": self.sy, "sh": s(h),
-                "syy": self.syy, "shh": s(h * h), "syh": s(y * h), "sse": s(e * e),
-                "sae": s(np.abs(e))}
+            scope_id = np.array(owner, dtype=object)[
+                np.array([b.bus_ids.index(x) for x in bus_of_trip[has]], dtype=np.int64)]
+            k = len(has)
+            for name, value in (
+                    ("scope", np.full(k, scope, dtype=object)), ("scope_id", scope_id),
+                    ("model", np.full(k, model, dtype=object)), ("split", split_of_trip[has]),
+                    ("bus_id", bus_of_trip[has]), ("trip_id", trip_of_trip[has]),
+                    ("n", n[has]), ("sy", sy[has]), ("sh", s(h)), ("syy", syy[has]),
+                    ("shh", s(h * h)), ("syh", s(y * h)), ("sse", s(e * e)),
+                    ("sae", s(np.abs(e)))):
+                out[name].append(value)
+    return {k: (np.concatenate(v) if v else np.array([])) for k, v in out.items()}
