@@ -147,8 +147,11 @@ def start_worker(params: CalibrationParams, vehicles_path: Path, temp_dir: str) 
 
     workers = max(1, int(params.duckdb.threads))
     limit = params.duckdb.memory_limit
+    import os
+
+    # a spill directory per worker: DuckDB instances must not share temporary files
     share = DuckDBSettings(memory_limit=_share_of(limit, workers), threads=1,
-                           temp_directory=temp_dir)
+                           temp_directory=str(Path(temp_dir) / f"worker-{os.getpid()}"))
     con = connect(":memory:", share)
     prepare_connection(con, params, vehicles_path)
     _WORKER["con"] = con
