@@ -153,6 +153,7 @@ def connect(db_path: Path | str, settings: DuckDBSettings, read_only: bool = Fal
         con.execute(f"SET temp_directory = '{temp_dir}'")
     con.execute("SET TimeZone = 'UTC'")
     con.execute("SET preserve_insertion_order = true")
+    con.execute("SET enable_progress_bar = false")  # the jobs show their own progress
     return con
 
 

@@ -154,6 +154,25 @@ def test_fits_equal_the_exact_fit_on_the_same_rows(tmp_path):
     assert float(metrics.rmse_mls.iloc[0]) == pytest.approx(rmse, rel=1e-9)
 
 
+def _variant(tmp_path, name: str, base, files: dict[str, list[str]]):
+    """A raw tree ``name`` with ``base``'s catalog and the given bus files (lines)."""
+    raw = tmp_path / name
+    (raw / "bus").mkdir(parents=True)
+    shutil.copy(base / "vehicles.csv", raw / "vehicles.csv")
+    for file, lines in files.items():
+        (raw / "bus" / file).write_text("\n".join(lines) + "\n")
+    return raw
+
+
+def _calibrated(tmp_path, raws: dict) -> dict:
+    """Calibrate each raw tree into its own warehouse; name -> warehouse path."""
+    dbs = {}
+    for name, raw in raws.items():
+        dbs[name] = tmp_path / f"{name}.duckdb"
+        run_calibrate(raw, dbs[name], tmp_path / f"rep-{name}")
+    return dbs
+
+
 def test_trip_spanning_two_files_is_cleaned_as_one(tmp_path):
     # one trip split over two files, the second repeating the first's last 3 samples: the
     # two files form one component, the repeats are duplicates of the first file's rows,
@@ -161,15 +180,9 @@ def test_trip_spanning_two_files_is_cleaned_as_one(tmp_path):
     whole = tmp_path / "whole"
     path = write_vtcpfm_logs(whole, n_trips=1, n_per_trip=600)
     lines = path.read_text().splitlines()
-    split = tmp_path / "split"
-    (split / "bus").mkdir(parents=True)
-    shutil.copy(whole / "vehicles.csv", split / "vehicles.csv")
-    (split / "bus" / "a.csv").write_text("\n".join(lines[:301]) + "\n")
-    (split / "bus" / "b.csv").write_text("\n".join([lines[0]] + lines[298:]) + "\n")
-    dbs = {}
-    for name, raw in (("whole", whole), ("split", split)):
-        dbs[name] = tmp_path / f"{name}.duckdb"
-        run_calibrate(raw, dbs[name], tmp_path / f"rep-{name}")
+    split = _variant(tmp_path, "split", whole, {"a.csv": lines[:301],
+                                                "b.csv": [lines[0]] + lines[298:]})
+    dbs = _calibrated(tmp_path, {"whole": whole, "split": split})
     cols = "epoch(ts) AS t, segment, accel_mps2, grade, distance_m, power_kw, fuel_rate_aligned_lps"
     a = _query(dbs["whole"], f"SELECT {cols} FROM bus_log_clean ORDER BY t")
     b = _query(dbs["split"], f"SELECT {cols} FROM bus_log_clean ORDER BY t")
@@ -187,14 +200,9 @@ def test_fast_and_line_by_line_reads_agree(tmp_path):
     fast = tmp_path / "fast"
     path = write_vtcpfm_logs(fast, n_trips=2, n_per_trip=300)
     lines = path.read_text().splitlines()
-    slow = tmp_path / "slow"
-    (slow / "bus").mkdir(parents=True)
-    shutil.copy(fast / "vehicles.csv", slow / "vehicles.csv")
-    (slow / "bus" / "B1.csv").write_text("\n".join(lines[:11] + [""] + lines[11:]) + "\n")
+    slow = _variant(tmp_path, "slow", fast, {"B1.csv": lines[:11] + [""] + lines[11:]})
     out = {}
-    for name, raw in (("fast", fast), ("slow", slow)):
-        db = tmp_path / f"{name}.duckdb"
-        run_calibrate(raw, db, tmp_path / f"rep-{name}")
+    for name, db in _calibrated(tmp_path, {"fast": fast, "slow": slow}).items():
         out[name] = _query(db, "SELECT * EXCLUDE (source_line), source_line FROM bus_log_clean "
                                "ORDER BY ts")
     lines_fast = out["fast"].pop("source_line").to_numpy()
