@@ -315,14 +315,16 @@ def _rejects_table(con, typed: pa.Table, parts: list[tuple], displays: list[str]
 
 def _write_parquet(table: pa.Table, path: Path) -> None:
     tmp = path.with_name(f".{path.name}.tmp")
-    # uncompressed, dictionary-encoded names, statistics on the keys (row-group pruning for
-    # analysts' filters): about 3x faster to write than lz4 with full statistics, for about
-    # 2.4x the bytes (~70 B per clean row)
+    # one dictionary per name column (chunks with different dictionaries make the writer
+    # fall back to plain strings: 40+ bytes a row), lz4, statistics only on the keys
+    # (row-group pruning for analysts' filters): ~30 B per clean row, so a 100M-row store
+    # (3 GB) stays in the page cache for the passes that read it
+    table = table.unify_dictionaries()
     names = [f.name for f in table.schema if pa.types.is_dictionary(f.type)
              or pa.types.is_string(f.type)]
     keys = [n for n in ("component", "bus_id", "trip_id", "t_s", "source_file", "source_line")
             if n in table.schema.names]
-    pq.write_table(table, tmp, compression="none", row_group_size=1 << 20,
+    pq.write_table(table, tmp, compression="lz4", row_group_size=1 << 20,
                    use_dictionary=names, write_statistics=keys)
     tmp.replace(path)
 
