@@ -74,7 +74,12 @@ class StagedRows:
     acceleration_mps2: np.ndarray
 
     def take(self, index: np.ndarray) -> StagedRows:
-        """The rows at ``index`` (a new object)."""
+        """The rows at ``index`` (this object itself when ``index`` is all rows in order:
+        the arrays are never modified, so sharing them is safe)."""
+        if len(index) == len(self) and (len(index) == 0 or (
+                index[0] == 0 and index[-1] == len(self) - 1
+                and bool(np.all(np.diff(index) == 1)))):
+            return self
         return StagedRows(**{k: getattr(self, k)[index] for k in self.__dataclass_fields__})
 
     def __len__(self) -> int:
