@@ -464,32 +464,36 @@ def _lines_select(inputs: list[CsvInput], canon: list[str]) -> str:
             f"{files})))")
 
 
-def create_line_tables(con, inputs: list[CsvInput]) -> None:
-    """``build.raw_lines``: every line of every input with its file and line number.
+def create_line_tables(con, inputs: list[CsvInput], table: str = "raw_lines") -> None:
+    """``build.<table>``: every line of every input with its file and line number.
 
     Lines are numbered in file order (header = 1) by reading each file whole with
     ``ingest.CSV_LINE_OPTIONS``; the first line of each file is checked against the header
-    Python read, which guards the numbering.
+    Python read, which guards the numbering. An empty ``inputs`` gives an empty table.
     """
     con.execute("CREATE SCHEMA IF NOT EXISTS build")
+    if not inputs:
+        con.execute(f"CREATE OR REPLACE TABLE build.{table} (path VARCHAR, source_file VARCHAR, "
+                    "source_line BIGINT, raw_line VARCHAR)")
+        return
     files = pd.DataFrame({"path": [str(i.path) for i in inputs],
                           "source_file": [i.display for i in inputs],
                           "header_line": [i.header_line for i in inputs]})
     con.register("study_input_df", files)
-    con.execute("CREATE OR REPLACE TABLE build.input_file AS SELECT * FROM study_input_df")
+    con.execute(f"CREATE OR REPLACE TABLE build.{table}_file AS SELECT * FROM study_input_df")
     con.unregister("study_input_df")
     listing = "[" + ", ".join(quote_literal(str(i.path)) for i in inputs) + "]"
     con.execute(f"""
-        CREATE OR REPLACE TABLE build.raw_lines AS
+        CREATE OR REPLACE TABLE build.{table} AS
         SELECT m.path, m.source_file,
                CAST(r.rn - min(r.rn) OVER (PARTITION BY r.filename) + 1 AS BIGINT) AS source_line,
                rtrim(r.line, chr(13)) AS raw_line
         FROM (SELECT filename, line, row_number() OVER () AS rn
               FROM read_csv({listing}, {ingest.CSV_LINE_OPTIONS}, filename = true)) AS r
-        JOIN build.input_file AS m ON m.path = r.filename""")
-    bad = first_row(con.execute("""
-        SELECT m.source_file FROM build.input_file AS m
-        LEFT JOIN build.raw_lines AS l ON l.path = m.path AND l.source_line = 1
+        JOIN build.{table}_file AS m ON m.path = r.filename""")
+    bad = first_row(con.execute(f"""
+        SELECT m.source_file FROM build.{table}_file AS m
+        LEFT JOIN build.{table} AS l ON l.path = m.path AND l.source_line = 1
         WHERE l.raw_line IS NULL
            OR ltrim(l.raw_line, chr(65279)) <> m.header_line
         ORDER BY 1 LIMIT 1"""))
@@ -497,14 +501,159 @@ def create_line_tables(con, inputs: list[CsvInput]) -> None:
         raise PipelineError(f"{bad[0]}: lines could not be numbered reliably (internal error)")
 
 
+# Types of the typed read of a simulator file (the fast path). Integers are read as text
+# and must be written canonically ('5', not '5.0' or ' 5'): the line-by-line path decides
+# every other spelling. signal_phase stays text, as in the line-by-line path.
+FAST_SIM_TYPES = {"participant_id": "VARCHAR", "scenario": "VARCHAR", "time_s": "DOUBLE",
+                  "intersection": "VARCHAR", "distance_to_stopbar_m": "DOUBLE",
+                  "speed_mph": "DOUBLE", "signal_color": "VARCHAR", "signal_phase": "VARCHAR",
+                  "throttle": "DOUBLE", "acceleration_mps2": "DOUBLE",
+                  "recommended_speed_mph": "DOUBLE", "advice": "VARCHAR"}
+FAST_SIM_OPTIONS = ("header = true, delim = ',', quote = '', escape = '', auto_detect = false, "
+                    "strict_mode = true, null_padding = false, store_rejects = true")
+"""``read_csv`` options of the fast path: no quoting (fields split on every comma, as the
+line-by-line path does) and every unreadable line recorded instead of raising."""
+
+
+def count_data_lines(path: Path) -> int:
+    """Lines after the header, counted as the line-by-line read counts them."""
+    n, last = 0, b"\n"
+    with open(path, "rb") as fh:
+        for chunk in iter(lambda: fh.read(1 << 22), b""):
+            n += chunk.count(b"\n")
+            last = chunk[-1:]
+    return n + (last != b"\n") - 1
+
+
+def _text_field(name: str) -> str:
+    """A text field as the line-by-line path reads it: trimmed of blanks and quotes."""
+    return f"nullif(trim(\"{name}\", ' \"'), '')"
+
+
+def _fast_group_select(group: list[CsvInput], ids: list[int], scan: str) -> str:
+    """Typed SELECT of the data rows of simulator files with one layout (fast path);
+    ``ids[k]`` is the ``file_id`` of ``group[k]``."""
+    by_index = {idx: name for name, idx in group[0].columns.items()}
+    columns = {by_index.get(i, f"extra_{i}"): FAST_SIM_TYPES.get(by_index.get(i), "VARCHAR")
+               for i in range(1, group[0].n_fields + 1)}
+    spec = "{" + ", ".join(f"'{c}': '{t}'" for c, t in columns.items()) + "}"
+    listing = "[" + ", ".join(quote_literal(str(i.path)) for i in group) + "]"
+    exprs = []
+    for c, t in FAST_SIM_TYPES.items():
+        if c not in columns:
+            exprs.append(f"CAST(NULL AS {'INTEGER' if c in ('scenario', 'intersection') else t})"
+                         f" AS {c}")
+        elif c in ("scenario", "intersection"):
+            exprs.append(f"TRY_CAST({c} AS INTEGER) AS {c}")
+        elif t == "VARCHAR":
+            exprs.append(f"{_text_field(c)} AS {c}")
+        else:
+            exprs.append(c)
+    odd = " OR ".join(f"({c} IS DISTINCT FROM CAST(TRY_CAST({c} AS INTEGER) AS VARCHAR))"
+                      for c in ("scenario", "intersection") if c in columns) or "false"
+    if ids == list(range(ids[0], ids[0] + len(ids))):
+        file_id = f"CAST(file_index AS INTEGER) + {ids[0]}"
+    else:
+        file_id = f"CAST(list_extract({ids!r}, file_index + 1) AS INTEGER)"
+    return (f"SELECT {file_id} AS file_id, "
+            f"row_number() OVER () AS rn, {', '.join(exprs)}, "
+            f"({odd}) AS odd_integer\n"
+            f"FROM read_csv({listing}, columns = {spec}, {FAST_SIM_OPTIONS}, "
+            f"rejects_scan = '{scan}_scan', rejects_table = '{scan}_errors')")
+
+
+def create_fast_sim_table(con, sims: list[CsvInput]) -> list[CsvInput]:
+    """Read the simulator files typed (``build.sim_fast``); return the files that need the
+    line-by-line path.
+
+    A file stays on the fast path when the typed read rejected none of its lines, it gave
+    one row per data line (no blank line skipped) and its integers are written
+    canonically; its line numbers are then its row numbers + 1. ``build.sim_fast_file``
+    holds every simulator file with its data lines and whether it is fast.
+    """
+    con.execute("CREATE SCHEMA IF NOT EXISTS build")
+    files = pd.DataFrame({"file_id": range(len(sims)),
+                          "path": [str(i.path) for i in sims],
+                          "source_file": [i.display for i in sims],
+                          "data_lines": [count_data_lines(i.path) for i in sims]})
+    con.register("study_sim_file_df", files)
+    con.execute("CREATE OR REPLACE TABLE build.sim_file AS SELECT * FROM study_sim_file_df")
+    con.unregister("study_sim_file_df")
+    groups: dict[tuple, list[tuple[int, CsvInput]]] = {}
+    for k, i in enumerate(sims):
+        groups.setdefault((i.n_fields, tuple(sorted(i.columns.items()))), []).append((k, i))
+    rejected = []
+    for g, members in enumerate(groups.values()):
+        scan = f"study_rejects_{g}"
+        select = _fast_group_select([i for _, i in members], [k for k, _ in members], scan)
+        verb = "CREATE OR REPLACE TABLE build.sim_fast AS" if g == 0 else \
+            "INSERT INTO build.sim_fast"
+        con.execute(f"{verb} {select}")
+        rejected += [r[0] for r in con.execute(
+            f"SELECT DISTINCT s.file_path FROM {scan}_errors AS e "
+            f"JOIN {scan}_scan AS s USING (scan_id, file_id)").fetchall()]
+        con.execute(f"DROP TABLE IF EXISTS {scan}_errors")
+        con.execute(f"DROP TABLE IF EXISTS {scan}_scan")
+    con.register("study_rejected_df", pd.DataFrame({"path": pd.Series(rejected, dtype=object)}))
+    con.execute("""
+        CREATE OR REPLACE TABLE build.sim_fast_file AS
+        SELECT f.*, coalesce(a.n, 0) AS n_rows, a.first_rn,
+               coalesce(a.n, 0) = f.data_lines AND a.last_rn - a.first_rn + 1 = a.n
+               AND NOT a.odd AND f.path NOT IN (SELECT path FROM study_rejected_df) AS fast
+        FROM build.sim_file AS f
+        LEFT JOIN (SELECT file_id, count(*) AS n, min(rn) AS first_rn, max(rn) AS last_rn,
+                          bool_or(odd_integer) AS odd
+                   FROM build.sim_fast GROUP BY file_id) AS a USING (file_id)""")
+    con.unregister("study_rejected_df")
+    slow = {r[0] for r in con.execute(
+        "SELECT file_id FROM build.sim_fast_file WHERE NOT coalesce(fast, false)").fetchall()}
+    con.execute("""
+        CREATE OR REPLACE VIEW build.fast_sim_log AS
+        SELECT m.source_file, CAST(r.rn - m.first_rn + 2 AS BIGINT) AS source_line,
+               r.* EXCLUDE (file_id, rn, odd_integer)
+        FROM build.sim_fast AS r JOIN build.sim_fast_file AS m USING (file_id)
+        WHERE m.fast""")
+    return [i for k, i in enumerate(sims) if k in slow]
+
+
 def create_raw_table(con, name: str, inputs: list[CsvInput], canon: list[str]) -> None:
     """``build.<name>``: the data lines of ``inputs`` as canonical VARCHAR columns."""
+    if not inputs:
+        cols = ", ".join(f'"{c}" VARCHAR' for c in canon)
+        con.execute(f"CREATE OR REPLACE TABLE build.{name} (source_file VARCHAR, source_line "
+                    f"BIGINT, raw_line VARCHAR, field_error VARCHAR, {cols})")
+        return
     groups: dict[tuple, list[CsvInput]] = {}
     for i in inputs:
         key = (i.n_fields, tuple(i.columns.get(c) for c in canon))
         groups.setdefault(key, []).append(i)
     union = "\nUNION ALL\n".join(_lines_select(g, canon) for g in groups.values())
     con.execute(f"CREATE OR REPLACE TABLE build.{name} AS {union}")
+
+
+def create_file_rows(con) -> None:
+    """``build.file_rows``: data lines and blank lines of every input file (the line-read
+    files from ``build.raw_lines``, the fast simulator files from their line count)."""
+    con.execute("""
+        CREATE OR REPLACE TABLE build.file_rows AS
+        SELECT source_file, count(*) FILTER (WHERE source_line > 1) AS raw_rows,
+               count(*) FILTER (WHERE source_line > 1 AND (raw_line IS NULL
+                                OR trim(raw_line) = '')) AS blank_rows
+        FROM build.raw_lines GROUP BY source_file
+        UNION ALL
+        SELECT source_file, data_lines, 0 FROM build.sim_fast_file WHERE fast""")
+
+
+def create_reject_lines(con, sims: list[CsvInput]) -> None:
+    """``build.reject_lines``: the lines of the fast-path simulator files that have a
+    quarantined row (the fast path keeps values, not lines; the rejects show the line)."""
+    rows = con.execute("""
+        SELECT source_file FROM build.sim_fast_file WHERE fast AND source_file IN (
+            SELECT source_file FROM build.stg_sim_log WHERE reject_reason IS NOT NULL
+            UNION ALL
+            SELECT source_file FROM build.int_sim_log_ordered WHERE is_duplicate)""").fetchall()
+    wanted = {r[0] for r in rows}
+    create_line_tables(con, [i for i in sims if i.display in wanted], "reject_lines")
 
 
 # ------------------------------------------------------------------------ SQL stages --
@@ -565,7 +714,9 @@ def stage_and_clean(con, source: StudySource, params: StudyParams,
     post = (map_csv(post_path, "surveys/post_survey.csv", "post_survey", ("participant_id",),
                     None) if post_path.exists() else None)
     inputs = [scen, pre] + ([post] if post else []) + sims
-    create_line_tables(con, inputs)
+    slow_sims = create_fast_sim_table(con, sims)
+    create_line_tables(con, [scen, pre] + ([post] if post else []) + slow_sims)
+    create_file_rows(con)
     create_raw_table(con, "raw_scenario", [scen], [*SCENARIO_REQUIRED, *SCENARIO_OPTIONAL])
     create_raw_table(con, "raw_pre_survey", [pre], list(pre.columns))
     if post:
@@ -574,7 +725,7 @@ def stage_and_clean(con, source: StudySource, params: StudyParams,
         con.execute("CREATE OR REPLACE TABLE build.raw_post_survey (source_file VARCHAR, "
                     "source_line BIGINT, raw_line VARCHAR, field_error VARCHAR, "
                     "participant_id VARCHAR)")
-    create_raw_table(con, "raw_sim_log", sims, [*SIM_REQUIRED, *SIM_OPTIONAL])
+    create_raw_table(con, "raw_sim_log", slow_sims, [*SIM_REQUIRED, *SIM_OPTIONAL])
     rows: dict[str, int] = {}
     rows["scenarios"] = _run(con, "staging/01_stg_scenario.sql")
     _raise_first(con, "build.stg_scenario", "problem")
@@ -588,6 +739,7 @@ def stage_and_clean(con, source: StudySource, params: StudyParams,
     _check_duplicated_runs(con)
     rows["ordered"] = _run(con, "intermediate/01_int_sim_log_ordered.sql")
     _raise_first(con, "build.int_sim_log_ordered", "time_problem")
+    create_reject_lines(con, sims)
     rows["sim_log_rejects"] = _run(con, "intermediate/02_sim_log_rejects.sql")
     rows["kinematics"] = _run(con, "intermediate/03_int_sim_log_kinematics.sql")
     if rows["kinematics"] == 0:
@@ -613,11 +765,7 @@ def _comment_survey_columns(con, table: str, survey: CsvInput | None) -> None:
 def file_counts(con) -> pd.DataFrame:
     """Rows per input file; for simulator files raw = clean + rejected is checked."""
     counts = con.execute("""
-        WITH raw AS (
-            SELECT source_file, count(*) FILTER (WHERE source_line > 1) AS raw_rows,
-                   count(*) FILTER (WHERE source_line > 1 AND (raw_line IS NULL
-                                    OR trim(raw_line) = '')) AS blank_rows
-            FROM build.raw_lines GROUP BY source_file),
+        WITH raw AS (SELECT source_file, raw_rows, blank_rows FROM build.file_rows),
         clean AS (SELECT source_file, count(*) AS n FROM main.sim_log_clean GROUP BY ALL),
         rejects AS (SELECT source_file, count(*) AS n FROM main.sim_log_rejects GROUP BY ALL)
         SELECT r.source_file,
@@ -1493,7 +1641,7 @@ def summary_rows(con) -> list[dict]:
          "Participants surveyed but without logs (named in the report)."),
         ("post_survey_respondents", "SELECT count(*) FROM main.post_survey",
          "Participants in the post-survey."),
-        ("simulator_files", "SELECT count(DISTINCT source_file) FROM build.raw_lines "
+        ("simulator_files", "SELECT count(DISTINCT source_file) FROM build.file_rows "
                             "WHERE source_file LIKE 'simulator/%'", "Simulator log files."),
         ("runs", "SELECT count(*) FROM (SELECT DISTINCT participant_id, scenario "
                  "FROM main.sim_log_clean)", "Runs (participant x scenario) with clean samples."),
@@ -1511,11 +1659,11 @@ def summary_rows(con) -> list[dict]:
          "main.sim_log_clean WHERE in_zone AND information <> 'none') AS c ANTI JOIN "
          "main.follow_pct AS f USING (participant_id, scenario, intersection)",
          "Voice cells with samples in the area but no eligible sample (no follow percentage)."),
-        ("simulator_raw_lines", "SELECT count(*) FROM build.raw_lines WHERE source_line > 1 "
-                                "AND source_file LIKE 'simulator/%'",
+        ("simulator_raw_lines", "SELECT coalesce(sum(raw_rows), 0) FROM build.file_rows "
+                                "WHERE source_file LIKE 'simulator/%'",
          "Data lines of the simulator files (= clean_samples + rejected_lines)."),
         ("simulator_files_all_clean",
-         "SELECT count(DISTINCT source_file) FROM build.raw_lines WHERE source_file LIKE "
+         "SELECT count(DISTINCT source_file) FROM build.file_rows WHERE source_file LIKE "
          "'simulator/%' AND source_file NOT IN (SELECT source_file FROM main.sim_log_rejects)",
          "Simulator files without a quarantined line."),
         ("passes", "SELECT count(*) FROM main.pass_energy", "Intersection passes."),

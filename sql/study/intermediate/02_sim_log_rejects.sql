@@ -20,10 +20,17 @@ duplicates as (
     where is_duplicate
 ),
 
-final as (
+unioned as (
     select * from staged
     union all
     select * from duplicates
+),
+
+final as (
+    -- rows of files read typed carry no line: it comes from build.reject_lines
+    select u.source_file, u.source_line, u.reason, coalesce(u.raw_line, l.raw_line) as raw_line
+    from unioned as u
+    left join build.reject_lines as l using (source_file, source_line)
 )
 
 select * from final order by source_file, source_line
