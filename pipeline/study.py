@@ -554,7 +554,7 @@ def _fast_group_select(group: list[CsvInput], ids: list[int], scan: str) -> str:
     if ids == list(range(ids[0], ids[0] + len(ids))):
         file_id = f"CAST(file_index AS INTEGER) + {ids[0]}"
     else:
-        file_id = f"CAST(list_extract({ids!r}, file_index + 1) AS INTEGER)"
+        file_id = f"CAST(list_extract({ids!r}, CAST(file_index AS BIGINT) + 1) AS INTEGER)"
     return (f"SELECT {file_id} AS file_id, "
             f"row_number() OVER () AS rn, {', '.join(exprs)}, "
             f"({odd}) AS odd_integer\n"
