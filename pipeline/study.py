@@ -582,29 +582,33 @@ def create_fast_sim_table(con, sims: list[CsvInput]) -> list[CsvInput]:
     groups: dict[tuple, list[tuple[int, CsvInput]]] = {}
     for k, i in enumerate(sims):
         groups.setdefault((i.n_fields, tuple(sorted(i.columns.items()))), []).append((k, i))
+    selects = [_fast_group_select([i for _, i in members], [k for k, _ in members],
+                                  f"study_rejects_{g}")
+               for g, members in enumerate(groups.values())]
+    # a view: the typed read is cheaper to repeat than to store (read here for the file
+    # checks, then once more by the staging model)
+    con.execute("CREATE OR REPLACE VIEW build.sim_fast AS\n" + "\nUNION ALL\n".join(selects))
+    stats = con.execute("""
+        SELECT file_id, count(*) AS n, min(rn) AS first_rn, max(rn) AS last_rn,
+               bool_or(odd_integer) AS odd
+        FROM build.sim_fast GROUP BY file_id""").df()
     rejected = []
-    for g, members in enumerate(groups.values()):
+    for g in range(len(selects)):
         scan = f"study_rejects_{g}"
-        select = _fast_group_select([i for _, i in members], [k for k, _ in members], scan)
-        verb = "CREATE OR REPLACE TABLE build.sim_fast AS" if g == 0 else \
-            "INSERT INTO build.sim_fast"
-        con.execute(f"{verb} {select}")
         rejected += [r[0] for r in con.execute(
             f"SELECT DISTINCT s.file_path FROM {scan}_errors AS e "
             f"JOIN {scan}_scan AS s USING (scan_id, file_id)").fetchall()]
-        con.execute(f"DROP TABLE IF EXISTS {scan}_errors")
-        con.execute(f"DROP TABLE IF EXISTS {scan}_scan")
     con.register("study_rejected_df", pd.DataFrame({"path": pd.Series(rejected, dtype=object)}))
+    con.register("study_stats_df", stats)
     con.execute("""
         CREATE OR REPLACE TABLE build.sim_fast_file AS
         SELECT f.*, coalesce(a.n, 0) AS n_rows, a.first_rn,
                coalesce(a.n, 0) = f.data_lines AND a.last_rn - a.first_rn + 1 = a.n
                AND NOT a.odd AND f.path NOT IN (SELECT path FROM study_rejected_df) AS fast
         FROM build.sim_file AS f
-        LEFT JOIN (SELECT file_id, count(*) AS n, min(rn) AS first_rn, max(rn) AS last_rn,
-                          bool_or(odd_integer) AS odd
-                   FROM build.sim_fast GROUP BY file_id) AS a USING (file_id)""")
+        LEFT JOIN study_stats_df AS a USING (file_id)""")
     con.unregister("study_rejected_df")
+    con.unregister("study_stats_df")
     slow = {r[0] for r in con.execute(
         "SELECT file_id FROM build.sim_fast_file WHERE NOT coalesce(fast, false)").fetchall()}
     con.execute("""
