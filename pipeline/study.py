@@ -741,17 +741,22 @@ def stage_and_clean(con, source: StudySource, params: StudyParams,
     rows["staged"] = _run(con, "staging/05_stg_sim_log.sql")
     _raise_first(con, "build.stg_sim_log", "file_problem")
     _check_duplicated_runs(con)
-    rows["ordered"] = _run(con, "intermediate/01_int_sim_log_ordered.sql")
+    _run(con, "intermediate/01_int_sim_log_ordered.sql")  # only the rows out of time order
+    rows["ordered"] = int(con.execute(
+        "SELECT count(*) FROM build.stg_sim_log WHERE reject_reason IS NULL "
+        "AND file_problem IS NULL").fetchall()[0][0])
     _raise_first(con, "build.int_sim_log_ordered", "time_problem")
     create_reject_lines(con, sims)
     rows["sim_log_rejects"] = _run(con, "intermediate/02_sim_log_rejects.sql")
-    rows["kinematics"] = _run(con, "intermediate/03_int_sim_log_kinematics.sql")
-    if rows["kinematics"] == 0:
+    _run(con, "intermediate/03_int_sim_log_kinematics.sql")  # a view
+    clean = _run(con, "marts/03_sim_log_clean.sql")
+    rows["kinematics"] = clean  # every kinematics row has a scenario in main.scenario
+    if clean == 0:
         raise ingest.InputError("simulator: no usable samples (every line was quarantined; "
                                 "see sim_log_rejects)")
     for name in ("01_participant", "02_post_survey", "03_sim_log_clean", "04_follow_pct",
                  "05_descriptives", "06_speed_profile", "07_pass_energy"):
-        rows[name[3:]] = _run(con, f"marts/{name}.sql")
+        rows[name[3:]] = clean if name == "03_sim_log_clean" else _run(con, f"marts/{name}.sql")
     _comment_survey_columns(con, "participant", pre)
     _comment_survey_columns(con, "post_survey", post)
     return inputs, rows
@@ -1847,10 +1852,11 @@ def _combined_digest(hashes: dict[str, str], prefix: str) -> dict:
 def _export_parquet(con, out_dir: Path) -> None:
     """Write the clean and rejected simulator rows as Parquet beside the warehouse."""
     out_dir.mkdir(parents=True, exist_ok=True)
-    for table, order in (("sim_log_clean", "participant_id, scenario, time_s"),
-                         ("sim_log_rejects", "source_file, source_line")):
+    # both tables are stored in this order (their models end in ORDER BY and the connection
+    # preserves insertion order): the copy scans them without sorting again
+    for table in ("sim_log_clean", "sim_log_rejects"):
         target = out_dir / f"{table}.parquet"
         tmp = out_dir / f".{table}.parquet.tmp"
-        con.execute(f"COPY (SELECT * FROM main.{table} ORDER BY {order}) TO '{tmp}' "
+        con.execute(f"COPY (SELECT * FROM main.{table}) TO '{tmp}' "
                     "(FORMAT parquet, COMPRESSION zstd)")
         tmp.replace(target)

@@ -1,9 +1,12 @@
 -- model: int_sim_log_ordered
 -- schema: build
--- description: Usable staged simulator rows in file order per run (participant x scenario within a file), with time running backwards flagged (time_problem: stops the run) and repeated time stamps flagged as duplicates (the first line is kept).
+-- description: The usable staged simulator rows whose time stamp does not increase within their run (participant x scenario within a file) in file order: time running backwards (time_problem: stops the run) or a repeated time stamp (is_duplicate: the first line is kept, later ones are quarantined). Every usable row not listed here comes later in time than all earlier lines of its run.
 -- check: not_null(participant_id, scenario, time_s, source_file, source_line)
 with usable as (
-    select * from build.stg_sim_log where reject_reason is null and file_problem is null
+    -- windows run over narrow rows: the payload of a sort is what it costs
+    select source_file, source_line, participant_id, scenario, time_s, raw_line
+    from build.stg_sim_log
+    where reject_reason is null and file_problem is null
 ),
 
 ordered as (
@@ -23,8 +26,9 @@ final as (
             then 'time_s ' || time_s || ' is earlier than a previous line of run '
                  || participant_id || ' scenario ' || scenario || ' (' || time_max_before
                  || ' s): time must increase within a run' end as time_problem,
-        coalesce(time_s = time_max_before, false) as is_duplicate
+        time_s = time_max_before as is_duplicate
     from ordered
+    where time_s <= time_max_before
 )
 
 select * from final

@@ -1,14 +1,18 @@
 -- model: int_sim_log_kinematics
 -- schema: build
 -- description: Clean simulator samples per run (participant x scenario) in time order with the sample's duration dt_s (time to the next sample; the last sample of a run gets the run's median dt), acceleration (logged, else central differences of speed) and the speed speed_change_window_s earlier, linearly interpolated in time between the two samples around that instant (ASOF join).
--- check: not_null(participant_id, scenario, time_s, dt_s, accel_mps2)
+-- materialized: view
 with clean as (
+    -- a view, read once by sim_log_clean (whose checks cover these columns): storing every
+    -- sample once more would cost more than the windows
     select
         participant_id, scenario, intersection, time_s, distance_to_stopbar_m, speed_mph,
         signal_color, signal_phase, throttle, acceleration_mps2, recommended_speed_mph, advice,
         source_file, source_line
-    from build.int_sim_log_ordered
-    where not is_duplicate
+    from build.stg_sim_log
+    anti join (select source_file, source_line from build.int_sim_log_ordered
+               where is_duplicate) as d using (source_file, source_line)
+    where reject_reason is null and file_problem is null
 ),
 
 runs as (

@@ -13,7 +13,7 @@ with roster as (
 
 logs as (
     select participant_id, count(distinct scenario) as n_runs, count(*) as n_samples
-    from build.int_sim_log_kinematics
+    from main.sim_log_clean
     group by participant_id
 ),
 
