@@ -748,15 +748,16 @@ def stage_and_clean(con, source: StudySource, params: StudyParams,
     _raise_first(con, "build.int_sim_log_ordered", "time_problem")
     create_reject_lines(con, sims)
     rows["sim_log_rejects"] = _run(con, "intermediate/02_sim_log_rejects.sql")
-    _run(con, "intermediate/03_int_sim_log_kinematics.sql")  # a view
-    clean = _run(con, "marts/03_sim_log_clean.sql")
-    rows["kinematics"] = clean  # every kinematics row has a scenario in main.scenario
-    if clean == 0:
+    rows["kinematics"] = _run(con, "intermediate/03_int_sim_log_kinematics.sql")
+    if rows["kinematics"] == 0:
         raise ingest.InputError("simulator: no usable samples (every line was quarantined; "
                                 "see sim_log_rejects)")
-    for name in ("01_participant", "02_post_survey", "03_sim_log_clean", "04_follow_pct",
-                 "05_descriptives", "06_speed_profile", "07_pass_energy"):
-        rows[name[3:]] = clean if name == "03_sim_log_clean" else _run(con, f"marts/{name}.sql")
+    marts = ("01_participant", "02_post_survey", "03_sim_log_clean", "04_follow_pct",
+             "05_descriptives", "06_speed_profile", "07_pass_energy")
+    # sim_log_clean first: the participant roster counts its samples
+    built = {name: _run(con, f"marts/{name}.sql")
+             for name in ("03_sim_log_clean", *(m for m in marts if m != "03_sim_log_clean"))}
+    rows.update({name[3:]: built[name] for name in marts})
     _comment_survey_columns(con, "participant", pre)
     _comment_survey_columns(con, "post_survey", post)
     return inputs, rows

@@ -188,6 +188,9 @@ def run_model(con, model: SqlModel) -> int:
         first = str(exc).strip().splitlines()[0]
         raise PipelineError(f"{_model_file(model)}: {first}") from exc
     for check in model.checks:
+        if (check.kind == "unique" and model.materialized == "table"
+                and _unique_in_scan_order(con, model.relation, check.args)):
+            continue
         sql = check.failing_rows_sql(model.relation)
         bad = con.execute(f"SELECT * FROM ({sql}) LIMIT 3").fetchall()
         if bad:
@@ -197,6 +200,19 @@ def run_model(con, model: SqlModel) -> int:
     if model.materialized == "view":
         return -1
     return con.execute(f"SELECT count(*) FROM {model.relation}").fetchall()[0][0]
+
+
+def _unique_in_scan_order(con, relation: str, args: str) -> bool:
+    """True when the rows of ``relation`` strictly increase in the ``unique`` check's columns
+    in the order a scan returns them: then no two rows share them (a streaming pass; a
+    model ending in ORDER BY of its key passes this way without grouping every row).
+
+    False says nothing: the check then runs as declared.
+    """
+    key = f"row({', '.join(_split_cols(args))})"
+    cur = con.execute(f"SELECT count(*) FROM (SELECT {key} AS k, lag({key}) OVER () AS p "
+                      f"FROM {relation}) WHERE p IS NOT NULL AND NOT coalesce(k > p, false)")
+    return cur.fetchall()[0][0] == 0
 
 
 def _model_file(model: SqlModel) -> str:

@@ -1,14 +1,10 @@
 -- model: int_sim_log_kinematics
 -- schema: build
--- description: Clean simulator samples per run (participant x scenario) in time order with the sample's duration dt_s (time to the next sample; the last sample of a run gets the run's median dt), acceleration (logged, else central differences of speed) and the speed speed_change_window_s earlier, linearly interpolated in time between the two samples around that instant (ASOF join).
--- materialized: view
+-- description: Per clean simulator sample (source_file, source_line; narrow: sim_log_clean joins it to the staged values), its duration dt_s (time to the next sample; the last sample of a run gets the run's median dt), acceleration (logged, else central differences of speed) and the speed speed_change_window_s earlier, linearly interpolated in time between the two samples around that instant (ASOF join).
+-- check: not_null(source_file, source_line, dt_s, accel_mps2)
 with clean as (
-    -- a view, read once by sim_log_clean (whose checks cover these columns): storing every
-    -- sample once more would cost more than the windows
-    select
-        participant_id, scenario, intersection, time_s, distance_to_stopbar_m, speed_mph,
-        signal_color, signal_phase, throttle, acceleration_mps2, recommended_speed_mph, advice,
-        source_file, source_line
+    select participant_id, scenario, time_s, speed_mph, acceleration_mps2, source_file,
+           source_line
     from build.stg_sim_log
     anti join (select source_file, source_line from build.int_sim_log_ordered
                where is_duplicate) as d using (source_file, source_line)
@@ -84,13 +80,8 @@ interpolated as (
 ),
 
 final as (
-    select
-        c.participant_id, c.scenario, c.intersection, c.time_s, i.dt_s,
-        c.distance_to_stopbar_m, c.speed_mph, c.signal_color, c.signal_phase, c.throttle,
-        c.acceleration_mps2, i.accel_mps2, c.recommended_speed_mph, c.advice,
-        i.speed_before_mph, c.source_file, c.source_line
-    from clean as c
-    join interpolated as i using (source_file, source_line)
+    select source_file, source_line, dt_s, accel_mps2, speed_before_mph
+    from interpolated
 )
 
 select * from final

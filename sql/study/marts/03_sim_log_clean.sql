@@ -30,9 +30,23 @@
 -- check: expression((follows IS NOT NULL) = eligible)
 -- check: accepted_values(signal_color: 'green', 'yellow', 'red')
 -- check: accepted_values(advice: 'increase', 'decrease', 'no change')
-with samples as (
-    select k.*, s.information
-    from build.int_sim_log_kinematics as k
+with clean as (
+    -- usable staged rows less the later lines of a repeated time stamp
+    select *
+    from build.stg_sim_log
+    anti join (select source_file, source_line from build.int_sim_log_ordered
+               where is_duplicate) as d using (source_file, source_line)
+    where reject_reason is null and file_problem is null
+),
+
+samples as (
+    select
+        c.participant_id, c.scenario, c.intersection, c.time_s, k.dt_s,
+        c.distance_to_stopbar_m, c.speed_mph, c.signal_color, c.signal_phase, c.throttle,
+        c.acceleration_mps2, k.accel_mps2, c.recommended_speed_mph, c.advice,
+        k.speed_before_mph, c.source_file, c.source_line, s.information
+    from clean as c
+    join build.int_sim_log_kinematics as k using (source_file, source_line)
     join main.scenario as s using (scenario)
 ),
 
