@@ -37,12 +37,16 @@ neighbours as (
     window w as (partition by run_id order by time_s)
 ),
 
+run_spacing as (
+    select run_id, median(t_next - time_s) as dt_median from neighbours group by run_id
+),
+
 spacing as (
     select
-        *,
+        n.*,
         coalesce(
             t_next - time_s,
-            median(t_next - time_s) over (partition by run_id),
+            r.dt_median,
             0.0
         ) as dt_s,
         coalesce(
@@ -51,32 +55,35 @@ spacing as (
                 / nullif(coalesce(t_next, time_s) - coalesce(t_prev, time_s), 0),
             0.0
         ) as accel_mps2
-    from neighbours
+    from neighbours as n
+    join run_spacing as r using (run_id)
 ),
 
 earlier as (
-    -- the latest sample at or before time_s - window (1e-9 s absorbs decimal-to-binary error)
-    select a.source_file, a.source_line, a.time_s, a.t_first, a.dt_s, a.accel_mps2,
-           b.time_s as t0, b.speed_mph as v0, b.t_next as t1, b.v_next as v1
-    from spacing as a
-    asof left join neighbours as b
+    -- the latest sample at or before time_s - window (1e-9 s absorbs decimal-to-binary
+    -- error); both sides narrow, keyed by (run_id, time_s), unique after the duplicates
+    select a.run_id, a.time_s, b.time_s as t0, b.speed_mph as v0, b.t_next as t1,
+           b.v_next as v1
+    from (select run_id, time_s from neighbours) as a
+    asof left join (select run_id, time_s, speed_mph, t_next, v_next from neighbours) as b
         on a.run_id = b.run_id
         and a.time_s - getvariable('speed_change_window_s') + 1e-9 >= b.time_s
 ),
 
 interpolated as (
     select
-        source_file,
-        source_line,
-        dt_s,
-        accel_mps2,
+        s.source_file,
+        s.source_line,
+        s.dt_s,
+        s.accel_mps2,
         case
-            when time_s - getvariable('speed_change_window_s') < t_first - 1e-9 then null
-            when t1 is null or t1 <= t0 then v0
-            else v0 + (v1 - v0) * greatest(0.0, least(1.0,
-                (time_s - getvariable('speed_change_window_s') - t0) / (t1 - t0)))
+            when s.time_s - getvariable('speed_change_window_s') < s.t_first - 1e-9 then null
+            when e.t1 is null or e.t1 <= e.t0 then e.v0
+            else e.v0 + (e.v1 - e.v0) * greatest(0.0, least(1.0,
+                (s.time_s - getvariable('speed_change_window_s') - e.t0) / (e.t1 - e.t0)))
         end as speed_before_mph
-    from earlier
+    from spacing as s
+    join earlier as e using (run_id, time_s)
 ),
 
 final as (
