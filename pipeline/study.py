@@ -650,7 +650,7 @@ def create_file_rows(con) -> None:
 
 def create_reject_lines(con, sims: list[CsvInput]) -> None:
     """``build.reject_lines``: the lines of the fast-path simulator files that have a
-    quarantined row (the fast path keeps values, not lines; the rejects show the line)."""
+    quarantined row (the typed read keeps values, not lines; the rejects show the line)."""
     rows = con.execute("""
         SELECT source_file FROM build.sim_fast_file WHERE fast AND source_file IN (
             SELECT source_file FROM build.stg_sim_log WHERE reject_reason IS NOT NULL

@@ -4,7 +4,7 @@
 -- check: not_null(participant_id, scenario, time_s, source_file, source_line)
 with usable as (
     -- windows run over narrow rows: the payload of a sort is what it costs
-    select source_file, source_line, participant_id, scenario, time_s, raw_line
+    select source_file, source_line, participant_id, scenario, time_s
     from build.stg_sim_log
     where reject_reason is null and file_problem is null
 ),

@@ -8,14 +8,13 @@
 -- check: not_null(source_file, source_line, reason)
 -- check: unique(source_file, source_line)
 with staged as (
-    select source_file, source_line, reject_reason as reason, raw_line
+    select source_file, source_line, reject_reason as reason
     from build.stg_sim_log
     where reject_reason is not null
 ),
 
 duplicates as (
-    select source_file, source_line, 'duplicate time_s in the run (first line kept)' as reason,
-           raw_line
+    select source_file, source_line, 'duplicate time_s in the run (first line kept)' as reason
     from build.int_sim_log_ordered
     where is_duplicate
 ),
@@ -26,11 +25,17 @@ unioned as (
     select * from duplicates
 ),
 
+lines as (
+    -- the lines of the files read line by line, and of the typed-read files with a reject
+    select source_file, source_line, raw_line from build.raw_lines
+    union all
+    select source_file, source_line, raw_line from build.reject_lines
+),
+
 final as (
-    -- rows of files read typed carry no line: it comes from build.reject_lines
-    select u.source_file, u.source_line, u.reason, coalesce(u.raw_line, l.raw_line) as raw_line
+    select u.source_file, u.source_line, u.reason, l.raw_line
     from unioned as u
-    left join build.reject_lines as l using (source_file, source_line)
+    left join lines as l using (source_file, source_line)
 )
 
 select * from final order by source_file, source_line

@@ -1,6 +1,6 @@
 -- model: stg_sim_log
 -- schema: build
--- description: One row per raw simulator-log line (header excluded), typed by explicit casts (files with an odd line are read line by line and cast here; the others are read with a typed read_csv, see study.create_fast_sim_table), with the row-level reason it is quarantined (reject_reason) and the problem that stops the run (file_problem: a value that signals a wrong export or catalog, not a garbled row). NULL when fine.
+-- description: One row per raw simulator-log line (header excluded; the line itself stays in build.raw_lines), typed by explicit casts (files with an odd line are read line by line and cast here; the others are read with a typed read_csv, see study.create_fast_sim_table), with the row-level reason it is quarantined (reject_reason) and the problem that stops the run (file_problem: a value that signals a wrong export or catalog, not a garbled row). NULL when fine.
 -- check: not_null(source_file, source_line)
 -- check: unique(source_file, source_line)
 -- check: expression(reject_reason IS NOT NULL OR (participant_id IS NOT NULL AND scenario IS NOT NULL AND time_s IS NOT NULL AND intersection IS NOT NULL AND distance_to_stopbar_m IS NOT NULL AND speed_mph IS NOT NULL AND signal_color IS NOT NULL))
@@ -14,7 +14,6 @@ typed as (
         s.source_file,
         s.source_line,
         s.field_error,
-        s.raw_line,
         s.participant_id,
         case when regexp_full_match(s.scenario, '[+-]?[0-9]+(\.0*)?')
             then cast(cast(s.scenario as double) as integer) end as scenario,
@@ -47,7 +46,6 @@ fast as (
         source_file,
         source_line,
         cast(null as varchar) as field_error,
-        cast(null as varchar) as raw_line,
         participant_id,
         scenario,
         scenario is null as scenario_missing,
@@ -143,7 +141,6 @@ final as (
     select
         source_file,
         source_line,
-        raw_line,
         participant_id,
         scenario,
         time_s,
