@@ -9,6 +9,27 @@ with usable as (
     where reject_reason is null and file_problem is null
 ),
 
+scan as (
+    -- each row beside the one before it in a streaming scan (no sort)
+    select
+        *,
+        coalesce(lag(source_file) over () = source_file
+                 and lag(participant_id) over () = participant_id
+                 and lag(scenario) over () = scenario
+                 and lag(source_line) over () < source_line
+                 and lag(time_s) over () < time_s, false) as after_its_predecessor
+    from usable
+),
+
+in_order as (
+    -- when every run has one row only that does not follow a row of its own run with an
+    -- earlier line and an earlier time, each run is one block of the scan in line order
+    -- with time strictly increasing: no row is out of time order, the window can be skipped
+    select count(*) = count(distinct (source_file, participant_id, scenario)) as proven
+    from scan
+    where not after_its_predecessor
+),
+
 ordered as (
     select
         *,
@@ -17,6 +38,7 @@ ordered as (
             rows between unbounded preceding and 1 preceding
         ) as time_max_before
     from usable
+    where not (select proven from in_order)
 ),
 
 final as (
