@@ -1,10 +1,9 @@
 -- model: int_sim_log_kinematics
 -- schema: build
--- description: Per clean simulator sample (source_file, source_line; narrow: sim_log_clean joins it to the staged values), its duration dt_s (time to the next sample; the last sample of a run gets the run's median dt), acceleration (logged, else central differences of speed) and the speed speed_change_window_s earlier, linearly interpolated in time between the two samples around that instant (ASOF join).
--- check: not_null(source_file, source_line, dt_s, accel_mps2)
+-- description: Per clean simulator sample (row_id of build.stg_sim_log; narrow: sim_log_clean joins it to the staged values), its duration dt_s (time to the next sample; the last sample of a run gets the run's median dt), acceleration (logged, else central differences of speed) and the speed speed_change_window_s earlier, linearly interpolated in time between the two samples around that instant (ASOF join).
+-- check: not_null(row_id, dt_s, accel_mps2)
 with clean as (
-    select participant_id, scenario, time_s, speed_mph, acceleration_mps2, source_file,
-           source_line
+    select participant_id, scenario, time_s, speed_mph, acceleration_mps2, row_id
     from build.stg_sim_log
     anti join (select source_file, source_line from build.int_sim_log_ordered
                where is_duplicate) as d using (source_file, source_line)
@@ -21,13 +20,13 @@ runs as (
 ),
 
 narrow as (
-    select r.run_id, c.time_s, c.speed_mph, c.acceleration_mps2, c.source_file, c.source_line
+    select r.run_id, c.time_s, c.speed_mph, c.acceleration_mps2, c.row_id
     from clean as c join runs as r using (participant_id, scenario)
 ),
 
 neighbours as (
     select
-        run_id, time_s, speed_mph, acceleration_mps2, source_file, source_line,
+        run_id, time_s, speed_mph, acceleration_mps2, row_id,
         lag(time_s) over w as t_prev,
         lead(time_s) over w as t_next,
         lag(speed_mph) over w as v_prev,
@@ -72,8 +71,7 @@ earlier as (
 
 interpolated as (
     select
-        s.source_file,
-        s.source_line,
+        s.row_id,
         s.dt_s,
         s.accel_mps2,
         case
@@ -87,7 +85,7 @@ interpolated as (
 ),
 
 final as (
-    select source_file, source_line, dt_s, accel_mps2, speed_before_mph
+    select row_id, dt_s, accel_mps2, speed_before_mph
     from interpolated
 )
 

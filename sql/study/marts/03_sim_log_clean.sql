@@ -46,7 +46,7 @@ samples as (
         c.acceleration_mps2, k.accel_mps2, c.recommended_speed_mph, c.advice,
         k.speed_before_mph, c.source_file, c.source_line, s.information
     from clean as c
-    join build.int_sim_log_kinematics as k using (source_file, source_line)
+    join build.int_sim_log_kinematics as k using (row_id)
     join main.scenario as s using (scenario)
 ),
 

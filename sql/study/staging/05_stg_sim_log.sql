@@ -139,6 +139,8 @@ problems as (
 
 final as (
     select
+        -- a key for the joins of the build (cheaper than file and line)
+        row_number() over () as row_id,
         source_file,
         source_line,
         participant_id,
