@@ -4,11 +4,14 @@ Stages (study.md section 5):
 
 1. **Ingest** (``sql/study/staging``): every CSV is read line by line (``ingest``'s
    line read), each line keeps its file and line number; values are cast explicitly.
+   Simulator files with plain lines only take a typed ``read_csv`` instead (same line
+   numbers and values, see :func:`create_fast_sim_table`).
    Whole-file or wrong-export problems stop the run with one line naming the file, line
    and problem; a garbled row is quarantined with a reason (``sim_log_rejects``).
 2. **Clean and derive** (``sql/study/intermediate``): runs (participant x scenario) in
    time order, duplicate time stamps dropped (first kept), dt per sample, acceleration,
-   the speed 1 s earlier by linear interpolation (ASOF join).
+   the speed 1 s earlier by linear interpolation (ASOF join). Only sim_log_clean stores
+   every sample with all its columns; the build tables before it are narrow.
 3. **Marts** (``sql/study/marts``): ``sim_log_clean`` with the follow rules,
    ``follow_pct`` per participant x scenario x intersection, descriptives, speed
    profiles and per-pass bus energy.
@@ -562,9 +565,20 @@ def _fast_group_select(group: list[CsvInput], ids: list[int], scan: str) -> str:
             f"rejects_scan = '{scan}_scan', rejects_table = '{scan}_errors')")
 
 
+def _rejected_paths(con, scans: list[str]) -> list[str]:
+    """Files with a line the typed reads ``scans`` (their ``store_rejects`` tables) rejected."""
+    paths: list[str] = []
+    for scan in scans:
+        paths += [r[0] for r in con.execute(
+            f"SELECT DISTINCT s.file_path FROM {scan}_errors AS e "
+            f"JOIN {scan}_scan AS s USING (scan_id, file_id)").fetchall()]
+    return paths
+
+
 def create_fast_sim_table(con, sims: list[CsvInput]) -> list[CsvInput]:
-    """Read the simulator files typed (``build.sim_fast``); return the files that need the
-    line-by-line path.
+    """Expose the simulator files read typed (view ``build.fast_sim_log``, the files that
+    stay on this path, with file and line); return the files that need the line-by-line
+    path.
 
     A file stays on the fast path when the typed read rejected none of its lines, it gave
     one row per data line (no blank line skipped) and its integers are written
@@ -592,12 +606,7 @@ def create_fast_sim_table(con, sims: list[CsvInput]) -> list[CsvInput]:
         SELECT file_id, count(*) AS n, min(rn) AS first_rn, max(rn) AS last_rn,
                bool_or(odd_integer) AS odd
         FROM build.sim_fast GROUP BY file_id""").df()
-    rejected = []
-    for g in range(len(selects)):
-        scan = f"study_rejects_{g}"
-        rejected += [r[0] for r in con.execute(
-            f"SELECT DISTINCT s.file_path FROM {scan}_errors AS e "
-            f"JOIN {scan}_scan AS s USING (scan_id, file_id)").fetchall()]
+    rejected = _rejected_paths(con, [f"study_rejects_{g}" for g in range(len(selects))])
     con.register("study_rejected_df", pd.DataFrame({"path": pd.Series(rejected, dtype=object)}))
     con.register("study_stats_df", stats)
     con.execute("""
