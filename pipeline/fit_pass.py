@@ -274,11 +274,12 @@ def batch_evaluation(path: Path, live: frozenset, ctx: FleetContext,
     for vt, p in convex_type.items():
         mine = np.flatnonzero(ok & (types == vt))
         yhat = p.predict(b.power_kw[mine], b.opmode[mine])
-        pbin = np.floor(b.power_kw[mine] / POWER_BIN_KW) * POWER_BIN_KW + POWER_BIN_KW / 2
+        ibin = np.floor(b.power_kw[mine] / POWER_BIN_KW).astype(np.int64)
+        low = int(ibin.min()) if len(ibin) else 0
         for split_code, split in enumerate(SPLITS):
             sel = b.split_code[mine] == split_code
-            keys, inv = np.unique(pbin[sel], return_inverse=True)
-            inv = inv.ravel()
+            used, inv = clean.dense_codes(ibin[sel] - low)
+            keys = (used + low) * POWER_BIN_KW + POWER_BIN_KW / 2
             n = np.bincount(inv, minlength=len(keys))
             sy = np.bincount(inv, weights=b.aligned_lps[mine][sel], minlength=len(keys))
             sr = np.bincount(inv, weights=(b.aligned_lps[mine] - yhat)[sel],
@@ -326,19 +327,22 @@ def trip_error_sums(b: Batch, ok: np.ndarray, by_scope: dict, ctx: FleetContext
     rows = np.flatnonzero(ok)
     y = b.aligned_lps[rows]
     trip = b.trip[rows]
-    m = len(b.trip_keys)
-    n = np.bincount(trip, minlength=m)
-    has = np.flatnonzero(n)
-    sy = np.bincount(trip, weights=y, minlength=m)
-    syy = np.bincount(trip, weights=y * y, minlength=m)
-    bus_of_trip = np.array([k[0] for k in b.trip_keys], dtype=object)
-    trip_of_trip = np.array([k[1] for k in b.trip_keys], dtype=object)
-    split_of_trip = np.array(SPLITS, dtype=object)[b.trip_split.astype(int)]
+    if len(rows) == 0:
+        return {k: np.array([]) for k in TRIP_SUM_COLUMNS}
+    # rows are stored trip by trip: per-trip sums are sums over contiguous runs
+    starts = np.flatnonzero(np.append(True, trip[1:] != trip[:-1]))
+    has = trip[starts]
+    n = np.diff(np.append(starts, len(rows)))
+    sy, syy = np.add.reduceat(y, starts), np.add.reduceat(y * y, starts)
+    bus_of_trip = np.array([k[0] for k in b.trip_keys], dtype=object)[has]
+    trip_of_trip = np.array([k[1] for k in b.trip_keys], dtype=object)[has]
+    split_of_trip = np.array(SPLITS, dtype=object)[b.trip_split[has].astype(int)]
+    bus_code_of_trip = b.bus[rows[starts]]
     type_of_bus = [ctx.vehicle_type[x] for x in b.bus_ids]
     p_pos = np.maximum(b.power_kw[rows], 0.0)
     mode = b.opmode[rows]
-    bus = b.bus[rows]
-    out: dict[str, list] = {k: [] for k in TRIP_SUM_COLUMNS}
+    k = len(has)
+    out: dict[str, list] = {name: [] for name in TRIP_SUM_COLUMNS}
     for scope in ("bus", "vehicle_type"):
         owner = list(b.bus_ids) if scope == "bus" else type_of_bus
         for model in ("convex", "unconstrained", "linear", "opmode"):
@@ -346,26 +350,23 @@ def trip_error_sums(b: Batch, ok: np.ndarray, by_scope: dict, ctx: FleetContext
                      for o in owner]
             if any(p is None for p in preds):
                 continue
+            # a trip has one bus: per-row parameters by repeating per-trip ones (cheaper
+            # than gathering per row)
             if model == "opmode":
                 table = np.vstack([p.opmode_table() for p in preds])
-                h = table[bus, mode]
+                h = table.ravel()[np.repeat(bus_code_of_trip * table.shape[1], n) + mode]
             else:
-                coef = np.array([p.coefficients for p in preds])
-                h = coef[bus, 0] + coef[bus, 1] * p_pos + coef[bus, 2] * p_pos * p_pos
+                coef = np.array([p.coefficients for p in preds])[bus_code_of_trip]
+                c0, c1, c2 = (np.repeat(coef[:, j], n) for j in range(3))
+                h = c0 + (c1 + c2 * p_pos) * p_pos
             e = y - h
-
-            def s(w):
-                return np.bincount(trip, weights=w, minlength=m)[has]
-
-            scope_id = np.array(owner, dtype=object)[
-                np.array([b.bus_ids.index(x) for x in bus_of_trip[has]], dtype=np.int64)]
-            k = len(has)
+            sums = [np.add.reduceat(v, starts) for v in (h, h * h, y * h, e * e, np.abs(e))]
             for name, value in (
-                    ("scope", np.full(k, scope, dtype=object)), ("scope_id", scope_id),
-                    ("model", np.full(k, model, dtype=object)), ("split", split_of_trip[has]),
-                    ("bus_id", bus_of_trip[has]), ("trip_id", trip_of_trip[has]),
-                    ("n", n[has]), ("sy", sy[has]), ("sh", s(h)), ("syy", syy[has]),
-                    ("shh", s(h * h)), ("syh", s(y * h)), ("sse", s(e * e)),
-                    ("sae", s(np.abs(e)))):
+                    ("scope", np.full(k, scope, dtype=object)),
+                    ("scope_id", np.array(owner, dtype=object)[bus_code_of_trip]),
+                    ("model", np.full(k, model, dtype=object)), ("split", split_of_trip),
+                    ("bus_id", bus_of_trip), ("trip_id", trip_of_trip), ("n", n),
+                    ("sy", sy), ("sh", sums[0]), ("syy", syy), ("shh", sums[1]),
+                    ("syh", sums[2]), ("sse", sums[3]), ("sae", sums[4])):
                 out[name].append(value)
     return {k: (np.concatenate(v) if v else np.array([])) for k, v in out.items()}
