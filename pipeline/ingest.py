@@ -1,9 +1,10 @@
 """Ingest: find raw files, map their columns onto the raw contract, expose them to SQL.
 
-Every raw file becomes rows of the same VARCHAR columns (``build.raw_bus_file``), with
-lineage (``source_file``, ``source_line``), its cache key and the unit each value was
-logged in; new files are staged in batches into the content-addressed ingest cache.
-Typing and unit conversion happen in ``sql/staging`` — nothing here trusts a sniffed type.
+Two ways in. The fast typed path (end of this module) reads well-formed files many at a
+time with explicit column types. The line-by-line path turns every raw file into rows of
+the same VARCHAR columns (``build.raw_bus_file``), with lineage (``source_file``,
+``source_line``), its key and the unit each value was logged in, typed by
+``sql/staging/02_stg_bus_file.sql`` — nothing here trusts a sniffed type.
 
 CSV files are read line by line (every line numbered as in the file; the header is line
 1) and split on the delimiter, so a garbled line is kept and quarantined with its line
@@ -66,15 +67,6 @@ class BusFile:
     altitude_unit: str | None
     header_line: str = ""
     """The CSV header exactly as in the file (guards the line numbering); '' for Parquet."""
-
-
-def file_sha256(path: Path) -> str:
-    """SHA-256 of a file's bytes (hex)."""
-    digest = hashlib.sha256()
-    with open(path, "rb") as fh:
-        for chunk in iter(lambda: fh.read(1 << 20), b""):
-            digest.update(chunk)
-    return digest.hexdigest()
 
 
 def cached_file_facts(paths: list[Path], cache_path: Path | None, map_fn=map
@@ -326,94 +318,6 @@ def _select_list(bf: BusFile, ident: dict[str, str], cols: dict[str, str], raw_e
     return f"SELECT\n  {select}\nFROM {source}"
 
 
-@dataclass(frozen=True)
-class IngestedFile:
-    """A raw file's typed rows, stored once per content in the ingest cache."""
-
-    bus_file: BusFile
-    parquet: Path
-    """The cache batch file holding this file's rows (among other files')."""
-    raw_rows: int
-    """Data lines (CSV, after the header) or rows (Parquet) read from the raw file."""
-    from_cache: bool
-    key: str
-
-
-def ingest_cache_key(bf: BusFile, content_sha256: str, code_sha256: str) -> str:
-    """Cache key of a file: its content, its display name (lineage) and the ingest code."""
-    text = f"{content_sha256}|{bf.display}|{code_sha256}"
-    return hashlib.sha256(text.encode()).hexdigest()[:40]
-
-
-def _cached(bf: BusFile, key: str, cache_dir: Path) -> IngestedFile | None:
-    meta = cache_dir / f"{key}.json"
-    try:
-        info = json.loads(meta.read_text())
-        batch = cache_dir / info["batch"]
-        if batch.exists():
-            return IngestedFile(bf, batch, int(info["raw_rows"]), True, key)
-    except (OSError, ValueError, KeyError):
-        return None
-    return None
-
-
-def ingest_files(con, files: list[tuple[BusFile, str]], cache_dir: Path, stage,
-                 batch_files: int = 256, on_file=None) -> list[IngestedFile]:
-    """Parse and type raw files into the ingest cache, skipping files already there.
-
-    New files are staged in batches: one statement per batch (DuckDB reads the files of a
-    batch in parallel) writes one Parquet file ``batch-<hash>.parquet`` holding every
-    file's rows with its ``cache_key``; ``<key>.json`` records, per raw file, its batch and
-    row count. Readers select a file's rows by its key, so a changed file's old rows are
-    simply never read again (and go when :func:`prune_ingest_cache` finds their batch dead).
-
-    Parameters
-    ----------
-    con : DuckDB connection of the build.
-    files : (mapped raw file, :func:`ingest_cache_key`) pairs.
-    cache_dir : folder of the ingest cache.
-    stage : callable building ``build.stg_bus_file`` from ``build.raw_bus_file`` and
-        returning its row count (the staging model runner, with its checks).
-    batch_files : files per batch.
-    on_file : optional callback(IngestedFile) for progress.
-    """
-    cache_dir.mkdir(parents=True, exist_ok=True)
-    done: dict[str, IngestedFile] = {}
-    todo = []
-    for bf, key in files:
-        hit = _cached(bf, key, cache_dir)
-        if hit:
-            done[key] = hit
-            if on_file:
-                on_file(hit)
-        else:
-            todo.append((bf, key))
-    for start in range(0, len(todo), batch_files):
-        batch = todo[start:start + batch_files]
-        name = "batch-" + hashlib.sha256("|".join(k for _, k in batch).encode()).hexdigest()[:24]
-        con.execute(f"CREATE OR REPLACE VIEW build.raw_bus_file AS\n{batch_select(con, batch)}")
-        stage()
-        counts = dict(con.execute("SELECT cache_key, count(*) FROM build.stg_bus_file "
-                                  "GROUP BY 1").fetchall())
-        target = cache_dir / f"{name}.parquet"
-        tmp = cache_dir / f".{name}.parquet.tmp"
-        con.execute(f"COPY build.stg_bus_file TO {quote_literal(str(tmp))} "
-                    "(FORMAT parquet, COMPRESSION zstd)")
-        con.execute("DROP TABLE build.stg_bus_file")
-        con.execute("DROP VIEW build.raw_bus_file")
-        for (table,) in con.execute("SELECT table_name FROM duckdb_tables() WHERE schema_name = "
-                                    "'build' AND table_name LIKE 'raw_lines_%'").fetchall():
-            con.execute(f"DROP TABLE build.{table}")
-        tmp.replace(target)
-        for bf, key in batch:
-            (cache_dir / f"{key}.json").write_text(json.dumps(
-                {"raw_rows": int(counts[key]), "source_file": bf.display, "batch": target.name}))
-            done[key] = IngestedFile(bf, target, int(counts[key]), False, key)
-            if on_file:
-                on_file(done[key])
-    return [done[key] for _, key in files]
-
-
 def batch_select(con, batch: list[tuple[BusFile, str]]) -> str:
     """One SELECT over a batch of raw files: one multi-file scan per CSV header, plus one
     SELECT per Parquet file (which numbers its own rows)."""
@@ -427,42 +331,6 @@ def batch_select(con, batch: list[tuple[BusFile, str]]) -> str:
     for i, group in enumerate(groups.values()):
         parts.append(csv_group_select(con, group, f"build.raw_lines_{i}"))
     return "\nUNION ALL\n".join(parts)
-
-
-def prune_ingest_cache(cache_dir: Path, keep: set[str]) -> int:
-    """Delete the entries of keys not in ``keep`` and batches no kept key uses.
-
-    Returns the number of batch files removed.
-    """
-    if not cache_dir.is_dir():
-        return 0
-    live_batches = set()
-    for meta in cache_dir.glob("*.json"):
-        if meta.stem not in keep:
-            meta.unlink(missing_ok=True)
-            continue
-        try:
-            live_batches.add(json.loads(meta.read_text())["batch"])
-        except (OSError, ValueError, KeyError):
-            meta.unlink(missing_ok=True)
-    removed = 0
-    for batch in cache_dir.glob("batch-*.parquet"):
-        if batch.name not in live_batches:
-            batch.unlink(missing_ok=True)
-            removed += 1
-    return removed
-
-
-def create_cached_bus_view(con, ingested: list[IngestedFile]) -> None:
-    """Create ``build.bus_file_cache``: the cached typed rows of exactly these files."""
-    batches = sorted({str(f.parquet) for f in ingested})
-    paths = ", ".join(quote_literal(p) for p in batches)
-    keys = ", ".join(f"({quote_literal(f.key)})" for f in ingested)
-    con.execute(f"CREATE OR REPLACE TABLE build.live_cache_key AS SELECT * FROM (VALUES {keys}) "
-                "AS t(cache_key)")
-    con.execute(f"CREATE OR REPLACE VIEW build.bus_file_cache AS "
-                f"SELECT c.* FROM read_parquet([{paths}]) AS c "
-                "SEMI JOIN build.live_cache_key AS k USING (cache_key)")
 
 
 def create_raw_vehicle_view(con, path: Path, display: str) -> None:
