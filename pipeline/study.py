@@ -1205,7 +1205,13 @@ def _residual_checks(a: Analysis, data: pd.DataFrame, levene: st.LeveneResult,
              "df1": levene.df1, "df2": levene.df2, "n": len(data), "p": levene.p,
              "holds": _finite(levene.p) is not None and levene.p >= params.alpha}]
     if resid.size >= 3 and np.ptp(resid) > 0:
-        w, p = sps.shapiro(resid)
+        import warnings
+
+        with warnings.catch_warnings():
+            # SciPy warns that p is approximate for N > 5000; the report says so instead
+            warnings.filterwarnings("ignore", message=".*computed p-value may not be accurate",
+                                    category=UserWarning)
+            w, p = sps.shapiro(resid)
         rows.append({"analysis": a.name, "check_name": "shapiro_residuals", "statistic": w,
                      "n": int(resid.size), "p": p, "holds": bool(p >= params.alpha)})
     return rows

@@ -454,6 +454,8 @@ def _checks_text(con, analysis: str, alpha: float) -> str:
     if sw:
         parts.append(f"Shapiro-Wilk on the residuals: W = {_m(sw['statistic'], 3)}, "
                      f"{_apa_p(sw['p'])}, n = {sw['n']}"
+                     + (" (SciPy's p-value is an approximation above n = 5,000)"
+                        if sw["n"] > 5000 else "")
                      + (" — normality holds." if sw["holds"] else
                         " — **normality fails**; with groups this large the t and F tests are "
                         "robust to it (central limit theorem), and the mixed model and paired "
