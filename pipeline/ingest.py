@@ -446,7 +446,7 @@ def _fast_values(bf: BusFile, expr) -> dict[str, str]:
 
 
 def _fast_select(values: dict[str, str], t_expr: str, source: str, line_expr: str,
-                 bad_expr: str) -> str:
+                 ts_expr: str) -> str:
     """The fast path's SELECT: numbers typed by the reader, no per-row text but the ids."""
     complete = (f"{values['bus_id']} IS NOT NULL AND {t_expr} IS NOT NULL AND "
                 f"{values['speed_value']} IS NOT NULL AND {values['fuel_value']} IS NOT NULL")
@@ -459,7 +459,9 @@ def _fast_select(values: dict[str, str], t_expr: str, source: str, line_expr: st
             "bus_id": values["bus_id"], "trip_id": values["trip_id"], "t_s": t_expr}
     cols.update({name: values[name] for name in VALUE_COLUMNS})
     cols["parse_reason"] = reason
-    cols["bad_time"] = f"coalesce({bad_expr}, false)"
+    # whether the raw timestamp was there: a present one that gave no finite t_s is a
+    # conversion failure (checked in NumPy, so the conversion is not evaluated twice)
+    cols["ts_missing"] = f"{ts_expr} IS NULL"
     return "SELECT " + ", ".join(f"{v} AS {k}" for k, v in cols.items()) + f" FROM {source}"
 
 
@@ -540,7 +542,6 @@ def fast_group(con, group: list[tuple[BusFile, str]], plan: tuple,
                   "filename = true) AS src")
         t_expr = ts if kind == "epoch" else f"epoch({ts})"
         line_expr = "0"
-        bad_expr = f"NOT isfinite({t_expr})"
     else:
         source = f"read_parquet({paths}, filename = true, file_row_number = true) AS src"
         t_expr = {"number": f"CAST({ts} AS DOUBLE)",
@@ -548,12 +549,11 @@ def fast_group(con, group: list[tuple[BusFile, str]], plan: tuple,
                   "epoch": f"try_cast(trim({ts}) AS DOUBLE)",
                   "iso": f"epoch(try_cast(trim({ts}) AS TIMESTAMPTZ))"}[kind]
         line_expr = "src.file_row_number + 1"
-        bad_expr = f"{ts} IS NOT NULL AND NOT coalesce(isfinite({t_expr}), false)"
     values = dict(_fast_values(bf0, expr))
     values["trip_id"] = values["trip_id"].replace("trip_default",
                                                   "parse_filename(src.filename, true)")
     # a projection of the scan only: DuckDB keeps file and row order (insertion order)
-    sql = _fast_select(values, t_expr, source, line_expr, bad_expr)
+    sql = _fast_select(values, t_expr, source, line_expr, ts)
     try:
         table = con.sql(sql).to_arrow_table()
         hashes = dict(con.execute("SELECT h, p FROM (SELECT hash(p) AS h, p FROM (VALUES "
@@ -567,7 +567,9 @@ def fast_group(con, group: list[tuple[BusFile, str]], plan: tuple,
             "SELECT DISTINCT s.file_path FROM fast_rejects AS e JOIN fast_reject_scans AS s "
             "USING (scan_id, file_id)").fetchall()}
     file_hash = table.column("file_hash").to_numpy()
-    bad_time = table.column("bad_time").to_numpy(zero_copy_only=False)
+    t_values = table.column("t_s").to_numpy(zero_copy_only=False).astype(float)
+    bad_time = ~table.column("ts_missing").to_numpy(zero_copy_only=False) & ~np.isfinite(
+        t_values)
     n = len(file_hash)
     bounds = np.flatnonzero(np.append(True, file_hash[1:] != file_hash[:-1])) if n else \
         np.array([], int)
