@@ -167,3 +167,25 @@ def components_of(file_trips: dict[str, list]) -> list[list[str]]:
     for key in sorted(file_trips):
         groups.setdefault(find(key), []).append(key)
     return sorted(groups.values())
+
+
+def name_codes(column) -> tuple[np.ndarray, list]:
+    """Dense codes of a (dictionary-encoded or plain) string column and the values they
+    stand for (only values that occur)."""
+    import pyarrow as pa
+    import pyarrow.compute as pc
+
+    from pipeline import clean
+
+    if not pa.types.is_dictionary(column.type):
+        column = pc.dictionary_encode(column)
+    arr = (column.unify_dictionaries().combine_chunks() if isinstance(column, pa.ChunkedArray)
+           else column)
+    idx = arr.indices.to_numpy(zero_copy_only=False).astype(np.int64)
+    names = arr.dictionary.to_pylist()
+    used, inv = clean.dense_codes(idx)
+    # codes in the order of the names (dictionary order is write order, not sorted)
+    order = sorted(range(len(used)), key=lambda i: names[used[i]])
+    rank = np.empty(len(used), dtype=np.int64)
+    rank[order] = np.arange(len(used))
+    return rank[inv], [names[used[i]] for i in order]

@@ -11,7 +11,6 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
 from pipeline import clean
@@ -67,25 +66,6 @@ COLUMNS = ("component", "bus_id", "trip_id", "segment", "t_s", "fuel_rate_lps", 
            "opmode", "speed_kmh", "grade", "source_line")
 
 
-def _codes(column) -> tuple[np.ndarray, list]:
-    """Dense codes of a (dictionary-encoded or plain) string column and the values they
-    stand for (only values that occur)."""
-    import pyarrow as pa
-
-    if not pa.types.is_dictionary(column.type):
-        column = pc.dictionary_encode(column)
-    arr = (column.unify_dictionaries().combine_chunks() if isinstance(column, pa.ChunkedArray)
-           else column)
-    idx = arr.indices.to_numpy(zero_copy_only=False).astype(np.int64)
-    names = arr.dictionary.to_pylist()
-    used, inv = clean.dense_codes(idx)
-    # codes in the order of the names (dictionary order is write order, not sorted)
-    order = sorted(range(len(used)), key=lambda i: names[used[i]])
-    rank = np.empty(len(used), dtype=np.int64)
-    rank[order] = np.arange(len(used))
-    return rank[inv], [names[used[i]] for i in order]
-
-
 def live_batches(cache_dir: Path, entries: list[store.ComponentEntry]
                  ) -> list[tuple[Path, frozenset]]:
     """The store's clean batch files the live components are in, with their keys, sorted."""
@@ -98,15 +78,15 @@ def live_batches(cache_dir: Path, entries: list[store.ComponentEntry]
 def read_batch(path: Path, live: frozenset, ctx: FleetContext) -> Batch:
     """The live clean rows of one stored batch file, with lag-aligned fuel."""
     table = pq.read_table(path, columns=list(COLUMNS))
-    comp_code, comp_keys = _codes(table.column("component"))
+    comp_code, comp_keys = store.name_codes(table.column("component"))
     keep = np.array([k in live for k in comp_keys], dtype=bool)
     if not keep.all():
         import pyarrow as pa
 
         table = table.filter(pa.array(keep[comp_code]))
-        comp_code, comp_keys = _codes(table.column("component"))
-    bus, bus_ids = _codes(table.column("bus_id"))
-    trip_name, trip_ids = _codes(table.column("trip_id"))
+        comp_code, comp_keys = store.name_codes(table.column("component"))
+    bus, bus_ids = store.name_codes(table.column("bus_id"))
+    trip_name, trip_ids = store.name_codes(table.column("trip_id"))
     # rows are stored by component, bus, trip and time: a trip is one run of rows
     trip_start = clean.run_starts(comp_code, bus, trip_name)
     trip = np.cumsum(trip_start) - 1

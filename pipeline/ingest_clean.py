@@ -159,12 +159,6 @@ def _dict_array(codes: np.ndarray, names: list) -> pa.DictionaryArray:
                                           pa.array(names, pa.string()))
 
 
-def _codes(column: pa.ChunkedArray) -> tuple[np.ndarray, list]:
-    encoded = pc.dictionary_encode(column).combine_chunks()
-    return (encoded.indices.to_numpy(zero_copy_only=False).astype(np.int64),
-            encoded.dictionary.to_pylist())
-
-
 def _floats(table: pa.Table, name: str) -> np.ndarray:
     return table.column(name).to_numpy(zero_copy_only=False).astype(float)
 
@@ -196,8 +190,8 @@ def clean_batch(con, batch: list[list[tuple]], stats: dict[str, ingest.LineStats
     typed = typed_rows(con, stage_files(con, files, stats), files)
     file_code = typed.column("file_index").to_numpy().astype(np.int64)
     file_keys = [key for _, key in files]
-    bus_code, bus_ids = _codes(typed.column("bus_id").fill_null(""))
-    trip_code, trip_ids = _codes(typed.column("trip_id").fill_null(""))
+    bus_code, bus_ids = store.name_codes(typed.column("bus_id").fill_null(""))
+    trip_code, trip_ids = store.name_codes(typed.column("trip_id").fill_null(""))
     usable = typed.column("reject_reason").is_null().to_numpy(zero_copy_only=False)
     lines = typed.column("source_line").to_numpy(zero_copy_only=False).astype(np.int64)
     t_s = _floats(typed, "t_s")

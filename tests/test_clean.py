@@ -228,3 +228,28 @@ def test_catalog_change_recleans_only_that_bus(tmp_path):
     run_calibrate(raw, db, tmp_path / "rep")
     t = json.loads((tmp_path / "calibrate_timings.json").read_text())
     assert (t["files_parsed"], t["files_from_cache"]) == (1, 1)
+
+
+def test_worker_memory_share_divides_the_limit():
+    # each of n workers gets 1/n of duckdb.memory_limit (in MB, at least 64 MB)
+    from pipeline.calibration import _share_of
+
+    assert _share_of("3GB", 2) == "1500MB"
+    assert _share_of("512MB", 4) == "128MB"
+    assert _share_of("100MB", 4) == "64MB"
+    assert _share_of("4 GiB", 1) == "4000MB"
+
+
+def test_name_codes_are_dense_sorted_and_skip_unused_dictionary_entries():
+    import pyarrow as pa
+
+    from pipeline.clean_store import name_codes
+
+    col = pa.chunked_array([
+        pa.DictionaryArray.from_arrays(pa.array([1, 1], pa.int32()), pa.array(["z", "b", "u"])),
+        pa.DictionaryArray.from_arrays(pa.array([0], pa.int32()), pa.array(["a", "b"]))])
+    codes, names = name_codes(col)
+    assert names == ["a", "b"]
+    assert codes.tolist() == [1, 1, 0]
+    codes, names = name_codes(pa.chunked_array([pa.array(["q", "p", "q"])]))
+    assert (codes.tolist(), names) == ([1, 0, 1], ["p", "q"])
