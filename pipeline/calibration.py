@@ -18,6 +18,7 @@ from pipeline.config import (
     SAMPLE_MARKER,
     SQL_DIR,
     CalibrationParams,
+    DuckDBSettings,
     load_params,
     params_as_dict,
 )
@@ -139,33 +140,33 @@ _WORKER: dict = {}
 """Per worker process: its DuckDB connection (set by :func:`start_worker`)."""
 
 
-def start_worker(params: CalibrationParams, vehicles_path: Path, temp_dir: str) -> None:
-    """Initialise a cleaning worker process: one single-threaded in-memory DuckDB with its
-    share of the memory limit."""
-    from pipeline.config import DuckDBSettings
-    from pipeline.warehouse import connect
-
-    workers = max(1, int(params.duckdb.threads))
-    limit = params.duckdb.memory_limit
+def start_worker(duckdb: DuckDBSettings, temp_dir: str, prepare=None,
+                 prepare_args: tuple = ()) -> None:
+    """Initialise a worker process: one single-threaded in-memory DuckDB with its share of
+    the memory limit, prepared by ``prepare(con, *prepare_args)``."""
     import os
 
+    from pipeline.warehouse import connect
+
+    workers = max(1, int(duckdb.threads))
     # a spill directory per worker: DuckDB instances must not share temporary files
-    share = DuckDBSettings(memory_limit=_share_of(limit, workers), threads=1,
+    share = DuckDBSettings(memory_limit=_share_of(duckdb.memory_limit, workers), threads=1,
                            temp_directory=str(Path(temp_dir) / f"worker-{os.getpid()}"))
     con = connect(":memory:", share)
-    prepare_connection(con, params, vehicles_path)
+    if prepare is not None:
+        prepare(con, *prepare_args)
     _WORKER["con"] = con
 
 
 @contextmanager
-def worker_pool(params: CalibrationParams, vehicles_path: Path, temp_dir: str,
-                raw_bytes: int):
+def worker_pool(duckdb: DuckDBSettings, temp_dir: str, raw_bytes: int, prepare=None,
+                prepare_args: tuple = ()):
     """A pool of ``duckdb.threads`` worker processes (spawned: no DuckDB state is forked;
-    started on first use), or None when one process is enough (one thread, or less than
-    ``PARALLEL_MIN_BYTES`` of raw files)."""
+    started on first use; each runs :func:`start_worker`), or None when one process is
+    enough (one thread, or less than ``PARALLEL_MIN_BYTES`` of raw files)."""
     from pipeline.ingest_clean import PARALLEL_MIN_BYTES
 
-    workers = max(1, int(params.duckdb.threads))
+    workers = max(1, int(duckdb.threads))
     if workers == 1 or raw_bytes < PARALLEL_MIN_BYTES:
         yield None
         return
@@ -175,7 +176,7 @@ def worker_pool(params: CalibrationParams, vehicles_path: Path, temp_dir: str,
     pool = ProcessPoolExecutor(max_workers=workers,
                                mp_context=multiprocessing.get_context("spawn"),
                                initializer=start_worker,
-                               initargs=(params, vehicles_path, temp_dir))
+                               initargs=(duckdb, temp_dir, prepare, prepare_args))
     try:
         yield pool
     finally:
@@ -469,7 +470,8 @@ def run_calibrate(raw_dir: Path | None, db_path: Path, reports_dir: Path,
     temp_dir = params.duckdb.temp_directory or str(Path(db_path).parent / "duckdb_tmp")
     # workers start on first use: a run that turns out to be up to date spawns none
     raw_bytes = sum(p.stat().st_size for p in paths)
-    with worker_pool(params, vehicles_path, temp_dir, raw_bytes) as pool:
+    with worker_pool(params.duckdb, temp_dir, raw_bytes, prepare_connection,
+                     (params, vehicles_path)) as pool:
         return _calibrate(source, paths, vehicles_path, params, config_path, Path(db_path),
                           Path(reports_dir), force, pool, started)
 

@@ -35,8 +35,9 @@ import numpy as np
 import pandas as pd
 from scipy import stats as sps
 
-from pipeline import ingest, provenance, published
+from pipeline import ingest, provenance, published, study_ingest
 from pipeline import stats as st
+from pipeline import study_clean as sc
 from pipeline.calibration import register_macros
 from pipeline.config import (
     CONFIG_DIR,
@@ -51,6 +52,7 @@ from pipeline.fuel_model import PUBLISHED_COEFFICIENTS
 from pipeline.warehouse import (
     PipelineError,
     atomic_build,
+    comment_model,
     comment_table,
     connect,
     first_row,
@@ -575,60 +577,6 @@ def _rejected_paths(con, scans: list[str]) -> list[str]:
     return paths
 
 
-def create_fast_sim_table(con, sims: list[CsvInput]) -> list[CsvInput]:
-    """Expose the simulator files read typed (view ``build.fast_sim_log``, the files that
-    stay on this path, with file and line); return the files that need the line-by-line
-    path.
-
-    A file stays on the fast path when the typed read rejected none of its lines, it gave
-    one row per data line (no blank line skipped) and its integers are written
-    canonically; its line numbers are then its row numbers + 1. ``build.sim_fast_file``
-    holds every simulator file with its data lines and whether it is fast.
-    """
-    con.execute("CREATE SCHEMA IF NOT EXISTS build")
-    files = pd.DataFrame({"file_id": range(len(sims)),
-                          "path": [str(i.path) for i in sims],
-                          "source_file": [i.display for i in sims],
-                          "data_lines": [count_data_lines(i.path) for i in sims]})
-    con.register("study_sim_file_df", files)
-    con.execute("CREATE OR REPLACE TABLE build.sim_file AS SELECT * FROM study_sim_file_df")
-    con.unregister("study_sim_file_df")
-    groups: dict[tuple, list[tuple[int, CsvInput]]] = {}
-    for k, i in enumerate(sims):
-        groups.setdefault((i.n_fields, tuple(sorted(i.columns.items()))), []).append((k, i))
-    selects = [_fast_group_select([i for _, i in members], [k for k, _ in members],
-                                  f"study_rejects_{g}")
-               for g, members in enumerate(groups.values())]
-    # a view: the typed read is cheaper to repeat than to store (read here for the file
-    # checks, then once more by the staging model)
-    con.execute("CREATE OR REPLACE VIEW build.sim_fast AS\n" + "\nUNION ALL\n".join(selects))
-    stats = con.execute("""
-        SELECT file_id, count(*) AS n, min(rn) AS first_rn, max(rn) AS last_rn,
-               bool_or(odd_integer) AS odd
-        FROM build.sim_fast GROUP BY file_id""").df()
-    rejected = _rejected_paths(con, [f"study_rejects_{g}" for g in range(len(selects))])
-    con.register("study_rejected_df", pd.DataFrame({"path": pd.Series(rejected, dtype=object)}))
-    con.register("study_stats_df", stats)
-    con.execute("""
-        CREATE OR REPLACE TABLE build.sim_fast_file AS
-        SELECT f.*, coalesce(a.n, 0) AS n_rows, a.first_rn,
-               coalesce(a.n, 0) = f.data_lines AND a.last_rn - a.first_rn + 1 = a.n
-               AND NOT a.odd AND f.path NOT IN (SELECT path FROM study_rejected_df) AS fast
-        FROM build.sim_file AS f
-        LEFT JOIN study_stats_df AS a USING (file_id)""")
-    con.unregister("study_rejected_df")
-    con.unregister("study_stats_df")
-    slow = {r[0] for r in con.execute(
-        "SELECT file_id FROM build.sim_fast_file WHERE NOT coalesce(fast, false)").fetchall()}
-    con.execute("""
-        CREATE OR REPLACE VIEW build.fast_sim_log AS
-        SELECT m.source_file, CAST(r.rn - m.first_rn + 2 AS BIGINT) AS source_line,
-               r.* EXCLUDE (file_id, rn, odd_integer)
-        FROM build.sim_fast AS r JOIN build.sim_fast_file AS m USING (file_id)
-        WHERE m.fast""")
-    return [i for k, i in enumerate(sims) if k in slow]
-
-
 def create_raw_table(con, name: str, inputs: list[CsvInput], canon: list[str]) -> None:
     """``build.<name>``: the data lines of ``inputs`` as canonical VARCHAR columns."""
     if not inputs:
@@ -642,31 +590,6 @@ def create_raw_table(con, name: str, inputs: list[CsvInput], canon: list[str]) -
         groups.setdefault(key, []).append(i)
     union = "\nUNION ALL\n".join(_lines_select(g, canon) for g in groups.values())
     con.execute(f"CREATE OR REPLACE TABLE build.{name} AS {union}")
-
-
-def create_file_rows(con) -> None:
-    """``build.file_rows``: data lines and blank lines of every input file (the line-read
-    files from ``build.raw_lines``, the fast simulator files from their line count)."""
-    con.execute("""
-        CREATE OR REPLACE TABLE build.file_rows AS
-        SELECT source_file, count(*) FILTER (WHERE source_line > 1) AS raw_rows,
-               count(*) FILTER (WHERE source_line > 1 AND (raw_line IS NULL
-                                OR trim(raw_line) = '')) AS blank_rows
-        FROM build.raw_lines GROUP BY source_file
-        UNION ALL
-        SELECT source_file, data_lines, 0 FROM build.sim_fast_file WHERE fast""")
-
-
-def create_reject_lines(con, sims: list[CsvInput]) -> None:
-    """``build.reject_lines``: the lines of the fast-path simulator files that have a
-    quarantined row (the typed read keeps values, not lines; the rejects show the line)."""
-    rows = con.execute("""
-        SELECT source_file FROM build.sim_fast_file WHERE fast AND source_file IN (
-            SELECT source_file FROM build.stg_sim_log WHERE reject_reason IS NOT NULL
-            UNION ALL
-            SELECT source_file FROM build.int_sim_log_ordered WHERE is_duplicate)""").fetchall()
-    wanted = {r[0] for r in rows}
-    create_line_tables(con, [i for i in sims if i.display in wanted], "reject_lines")
 
 
 # ------------------------------------------------------------------------ SQL stages --
@@ -684,37 +607,183 @@ def _raise_first(con, relation: str, column: str) -> None:
         raise ingest.InputError(f"{row[0]}: line {row[1]}: {row[2]}{more}")
 
 
-def _check_duplicated_runs(con) -> None:
-    row = first_row(con.execute("""
-        SELECT participant_id, scenario, list(DISTINCT source_file ORDER BY source_file)
-        FROM build.stg_sim_log
-        WHERE participant_id IS NOT NULL AND scenario IS NOT NULL
-        GROUP BY participant_id, scenario HAVING count(DISTINCT source_file) > 1
-        ORDER BY 1, 2 LIMIT 1"""))
-    if row:
-        raise ingest.InputError(f"{row[2][0]}: duplicated run: participant '{row[0]}' scenario "
-                                f"{row[1]} is also in {row[2][1]}")
+def _raise_problems(problems: list, entries: list[dict]) -> None:
+    """Stop on the first problem of the batches, in the order the staging checks them:
+    a wrong export or catalog value, then a run in two files, then time running backwards.
+
+    Raises
+    ------
+    ingest.InputError
+        One line naming file, line and problem.
+    """
+    def raise_first(kind: str) -> None:
+        found = sorted((p for p in problems if p.kind == kind),
+                       key=lambda p: (p.source_file, p.source_line))
+        if found:
+            first, total = found[0], sum(p.count for p in found)
+            more = (f" (and {total - 1} more line{'s' if total > 2 else ''})"
+                    if total > 1 else "")
+            raise ingest.InputError(f"{first.source_file}: line {first.source_line}: "
+                                    f"{first.message}{more}")
+
+    raise_first("file")
+    files: dict[tuple, set[str]] = {}
+    for e in entries:
+        for pid, scenario, _ in e["runs"]:
+            files.setdefault((pid, scenario), set()).add(e["source_file"])
+    for (pid, scenario), names in sorted(files.items()):
+        if len(names) > 1:
+            first, second = sorted(names)[:2]
+            raise ingest.InputError(f"{first}: duplicated run: participant '{pid}' scenario "
+                                    f"{scenario} is also in {second}")
+    raise_first("time")
+
+
+def study_context(con, params: StudyParams, energy: EnergyModel) -> study_ingest.StudyContext:
+    """What the cleaning of a batch needs: the scenario catalog, the roster, the
+    parameters and the energy model (after the catalogs are staged on ``con``)."""
+    scenarios = tuple(con.execute("SELECT * FROM main.scenario ORDER BY scenario").df()
+                      .to_dict("records"))
+    scenarios = tuple({k: (v.item() if hasattr(v, "item") else v) for k, v in r.items()}
+                      for r in scenarios)
+    roster = tuple(r[0] for r in con.execute(
+        "SELECT participant_id FROM build.stg_pre_survey WHERE problem IS NULL "
+        "ORDER BY 1").fetchall())
+    rules = sc.FollowRules(**{f.name: float(getattr(params, f.name))
+                              for f in fields(sc.FollowRules)})
+    veh = energy.vehicle
+    bus = sc.BusModel(**{k: float(veh[k]) for k in (
+        "mass_kg", "drag_coefficient", "frontal_area_m2", "cr0", "cr1", "cr2",
+        "driveline_efficiency", "altitude_factor", "rotational_mass_factor")},
+        a0=energy.a0, a1=energy.a1, a2=energy.a2)
+    variables = {**sql_variables(params), **energy_variables(energy)}
+    return study_ingest.StudyContext(scenarios=scenarios, roster=roster, variables=variables,
+                                     rules=rules, bus=bus, max_speed_mph=params.max_speed_mph,
+                                     n_intersections=int(params.n_intersections))
+
+
+CLEAN_CODE = ("pipeline/study.py", "pipeline/study_ingest.py", "pipeline/study_clean.py",
+              "pipeline/clean_store.py", "pipeline/physics.py", "pipeline/fuel_model.py",
+              "pipeline/warehouse.py", "sql/macros.sql", "sql/study/staging",
+              "sql/study/intermediate")
+"""The code that decides a simulator file's stored rows (part of its store key)."""
+
+
+def clean_digest(ctx) -> str:
+    """Digest of the cleaning code and of everything a batch reads besides its files."""
+    import hashlib
+    import json
+
+    payload = json.dumps(asdict(ctx), sort_keys=True, default=str)
+    return hashlib.sha256(f"{provenance.code_hash(CLEAN_CODE)}|{payload}".encode()).hexdigest()
+
+
+def clean_simulator_files(con, sims: list[CsvInput], ctx, store_dir: Path,
+                          facts: tuple[dict, dict] | None = None, pool=None, workers: int = 1,
+                          progress=None, memory_limit: str = "1GB") -> tuple[list[dict], int]:
+    """Bring the store up to date with the simulator files; return the live entries (in
+    file order) and how many files were cleaned now.
+
+    Raises
+    ------
+    ingest.InputError
+        A value stops the run (see :func:`_raise_problems`).
+    """
+    hashes, stats = facts or ingest.cached_file_facts([i.path for i in sims], None)
+    digest = clean_digest(ctx)
+    known = study_ingest.load_entries(store_dir)
+    files = [study_ingest.SimFile(i, study_ingest.file_key(hashes[str(i.path)], i.display,
+                                                             digest),
+                                  stats[str(i.path)].data_lines,
+                                  stats[str(i.path)].has_blank_line) for i in sims]
+    todo = [f for f in files if f.key not in known]
+    jobs = study_ingest.batches(todo, workers if pool is not None else 1)
+    if pool is not None and len(jobs) > 1:
+        results = pool.map(study_ingest.clean_batch_in_worker,
+                           [(batch, ctx, store_dir) for batch in jobs])
+    else:
+        # a connection of its own, as a worker has (the batch's tables stay off the build)
+        scratch = connect(":memory:", DuckDBSettings(threads=1, memory_limit=memory_limit))
+        register_macros(scratch)
+        results = [study_ingest.clean_batch(scratch, batch, ctx, store_dir) for batch in jobs]
+        scratch.close()
+    problems = []
+    for batch, result in zip(jobs, results, strict=True):
+        problems.extend(result.problems)
+        for e in result.entries:
+            known[e["key"]] = e
+        if progress:
+            for f in batch:
+                progress.advance(f.data_lines)
+    entries = [known[f.key] for f in files if f.key in known]
+    _raise_problems(problems, entries)
+    return entries, len(todo)
+
+
+def create_store_tables(con, store_dir: Path, entries: list[dict], persistent: bool) -> None:
+    """The build tables and views over the store: ``build.sim_file_rows`` (per file),
+    ``build.sim_run``, ``build.sim_pass``, ``build.sim_pass_bin``, ``main.sim_log_rejects``
+    and ``main.sim_log_clean`` (a view over the store when ``persistent``, else a table)."""
+    rows = pd.DataFrame([{k: e[k] for k in ("source_file", "raw_rows", "clean_rows",
+                                            "rejected_rows")} for e in entries])
+    con.register("study_entries_df", rows)
+    con.execute("CREATE OR REPLACE TABLE build.sim_file_rows AS SELECT source_file, "
+                "CAST(raw_rows AS BIGINT) AS raw_rows, CAST(clean_rows AS BIGINT) AS clean_rows, "
+                "CAST(rejected_rows AS BIGINT) AS rejected_rows FROM study_entries_df")
+    con.unregister("study_entries_df")
+    runs = pd.DataFrame([{"participant_id": p, "scenario": s, "n_samples": n,
+                          "source_file": e["source_file"]}
+                         for e in entries for p, s, n in e["runs"]],
+                        columns=["participant_id", "scenario", "n_samples", "source_file"])
+    con.register("study_runs_df", runs)
+    con.execute("CREATE OR REPLACE TABLE build.sim_run AS SELECT CAST(participant_id AS VARCHAR) "
+                "AS participant_id, CAST(scenario AS INTEGER) AS scenario, CAST(n_samples AS "
+                "BIGINT) AS n_samples, CAST(source_file AS VARCHAR) AS source_file "
+                "FROM study_runs_df ORDER BY participant_id, scenario")
+    con.unregister("study_runs_df")
+    for table, kind in (("sim_pass", "pass"), ("sim_pass_bin", "bin")):
+        con.execute(f"CREATE OR REPLACE TABLE build.{table} AS SELECT * EXCLUDE (source_file) "
+                    f"FROM ({study_ingest.stored_sql(store_dir, entries, kind)})")
+    rejects = parse_model(SQL_DIR / "study" / "intermediate" / "02_sim_log_rejects.sql")
+    con.execute("CREATE OR REPLACE TABLE main.sim_log_rejects AS SELECT * FROM ("
+                f"{study_ingest.stored_sql(store_dir, entries, 'rejects')}) "
+                "ORDER BY source_file, source_line")
+    comment_model(con, rejects)
+    view = parse_model(SQL_DIR / "study" / "marts" / "03_sim_log_clean.sql")
+    view = replace(view, body=view.body.replace(
+        "__STORED_CLEAN_ROWS__", study_ingest.stored_sql(store_dir, entries, "clean")))
+    if not persistent:
+        view = replace(view, materialized="table")
+    run_model(con, view)
 
 
 def stage_and_clean(con, source: StudySource, params: StudyParams,
-                    energy: EnergyModel | None = None) -> tuple[list[CsvInput], dict]:
+                    energy: EnergyModel | None = None, store_dir: Path | None = None,
+                    facts: tuple[dict, dict] | None = None, pool=None, workers: int = 1,
+                    progress=None) -> tuple[list[CsvInput], dict, list[dict]]:
     """Ingest every raw file and build the SQL tables up to the marts.
 
     The connection must have the macros (``calibration.register_macros``). ``energy``
-    defaults to :func:`resolve_energy_model` on the connection.
+    defaults to :func:`resolve_energy_model` on the connection. ``store_dir`` is the
+    study store (``None``: a temporary one, and ``sim_log_clean`` becomes a table);
+    ``facts`` the files' (hashes, line stats) when already known; ``pool`` a process
+    pool of ``workers`` prepared by ``calibration.start_worker``.
 
     Returns
     -------
-    (inputs, stage row counts)
+    (inputs, stage row counts, the store entries of the simulator files)
 
     Raises
     ------
     ingest.InputError
         A whole-file or wrong-export problem (one line naming file, line and problem).
     """
+    import tempfile
+
     raw = source.raw_dir
+    energy = energy or resolve_energy_model(con, params)
     set_variables(con, sql_variables(params))
-    set_variables(con, energy_variables(energy or resolve_energy_model(con, params)))
+    set_variables(con, energy_variables(energy))
     sims = [map_csv(p, str(p.relative_to(raw)), "simulator", SIM_REQUIRED, SIM_OPTIONAL)
             for p in simulator_files(raw)]
     if not sims:
@@ -726,10 +795,9 @@ def stage_and_clean(con, source: StudySource, params: StudyParams,
     post_path = raw / "surveys" / "post_survey.csv"
     post = (map_csv(post_path, "surveys/post_survey.csv", "post_survey", ("participant_id",),
                     None) if post_path.exists() else None)
-    inputs = [scen, pre] + ([post] if post else []) + sims
-    slow_sims = create_fast_sim_table(con, sims)
-    create_line_tables(con, [scen, pre] + ([post] if post else []) + slow_sims)
-    create_file_rows(con)
+    catalogs = [scen, pre] + ([post] if post else [])
+    inputs = catalogs + sims
+    create_line_tables(con, catalogs)
     create_raw_table(con, "raw_scenario", [scen], [*SCENARIO_REQUIRED, *SCENARIO_OPTIONAL])
     create_raw_table(con, "raw_pre_survey", [pre], list(pre.columns))
     if post:
@@ -738,7 +806,6 @@ def stage_and_clean(con, source: StudySource, params: StudyParams,
         con.execute("CREATE OR REPLACE TABLE build.raw_post_survey (source_file VARCHAR, "
                     "source_line BIGINT, raw_line VARCHAR, field_error VARCHAR, "
                     "participant_id VARCHAR)")
-    create_raw_table(con, "raw_sim_log", slow_sims, [*SIM_REQUIRED, *SIM_OPTIONAL])
     rows: dict[str, int] = {}
     rows["scenarios"] = _run(con, "staging/01_stg_scenario.sql")
     _raise_first(con, "build.stg_scenario", "problem")
@@ -747,29 +814,40 @@ def stage_and_clean(con, source: StudySource, params: StudyParams,
     _raise_first(con, "build.stg_pre_survey", "problem")
     rows["post_survey"] = _run(con, "staging/04_stg_post_survey.sql")
     _raise_first(con, "build.stg_post_survey", "problem")
-    rows["staged"] = _run(con, "staging/05_stg_sim_log.sql")
-    _raise_first(con, "build.stg_sim_log", "file_problem")
-    _check_duplicated_runs(con)
-    _run(con, "intermediate/01_int_sim_log_ordered.sql")  # only the rows out of time order
-    rows["ordered"] = int(con.execute(
-        "SELECT count(*) FROM build.stg_sim_log WHERE reject_reason IS NULL "
-        "AND file_problem IS NULL").fetchall()[0][0])
-    _raise_first(con, "build.int_sim_log_ordered", "time_problem")
-    create_reject_lines(con, sims)
-    rows["sim_log_rejects"] = _run(con, "intermediate/02_sim_log_rejects.sql")
-    rows["kinematics"] = _run(con, "intermediate/03_int_sim_log_kinematics.sql")
-    if rows["kinematics"] == 0:
-        raise ingest.InputError("simulator: no usable samples (every line was quarantined; "
-                                "see sim_log_rejects)")
-    marts = ("01_participant", "02_post_survey", "03_sim_log_clean", "04_follow_pct",
-             "05_descriptives", "06_speed_profile", "07_pass_energy")
-    # sim_log_clean first: the participant roster counts its samples
-    built = {name: _run(con, f"marts/{name}.sql")
-             for name in ("03_sim_log_clean", *(m for m in marts if m != "03_sim_log_clean"))}
-    rows.update({name[3:]: built[name] for name in marts})
+    ctx = study_context(con, params, energy)
+    with tempfile.TemporaryDirectory(prefix="study-store-") as tmp:
+        store = Path(store_dir) if store_dir is not None else Path(tmp)
+        entries, _ = clean_simulator_files(con, sims, ctx, store, facts, pool, workers,
+                                           progress, params.duckdb.memory_limit)
+        rows["staged"] = sum(e["raw_rows"] for e in entries)
+        rows["kinematics"] = sum(e["clean_rows"] for e in entries)
+        if rows["kinematics"] == 0:
+            raise ingest.InputError("simulator: no usable samples (every line was quarantined; "
+                                    "see sim_log_rejects)")
+        create_store_tables(con, store, entries, persistent=store_dir is not None)
+    create_file_rows(con)
+    rows["sim_log_rejects"] = int(con.execute(
+        "SELECT count(*) FROM main.sim_log_rejects").fetchall()[0][0])
+    rows["sim_log_clean"] = rows["kinematics"]
+    for name in ("01_participant", "02_post_survey", "04_follow_pct", "05_descriptives",
+                 "06_speed_profile", "07_pass_energy"):
+        rows[name[3:]] = _run(con, f"marts/{name}.sql")
     _comment_survey_columns(con, "participant", pre)
     _comment_survey_columns(con, "post_survey", post)
-    return inputs, rows
+    return inputs, rows, entries
+
+
+def create_file_rows(con) -> None:
+    """``build.file_rows``: data lines and blank lines of every input file (the catalogs
+    from ``build.raw_lines``, the simulator files from the store's entries)."""
+    con.execute("""
+        CREATE OR REPLACE TABLE build.file_rows AS
+        SELECT source_file, count(*) FILTER (WHERE source_line > 1) AS raw_rows,
+               count(*) FILTER (WHERE source_line > 1 AND (raw_line IS NULL
+                                OR trim(raw_line) = '')) AS blank_rows
+        FROM build.raw_lines GROUP BY source_file
+        UNION ALL
+        SELECT source_file, raw_rows, 0 FROM build.sim_file_rows""")
 
 
 def _comment_survey_columns(con, table: str, survey: CsvInput | None) -> None:
@@ -1779,7 +1857,28 @@ def run_study(raw_dir: Path | None, db_path: Path, reports_dir: Path,
                                                 raw / "surveys" / "pre_survey.csv",
                                                 raw / "surveys" / "post_survey.csv")
                                     if p.exists()]
-    hashes = ingest.cached_file_hashes(paths, db_path.parent / ".hash_cache_study.json")
+    from pipeline.calibration import worker_pool
+
+    temp_dir = params.duckdb.temp_directory or str(db_path.parent / "duckdb_tmp")
+    raw_bytes = sum(p.stat().st_size for p in paths)
+    # workers start on first use: a run that turns out to be up to date spawns none
+    with worker_pool(params.duckdb, temp_dir, raw_bytes, register_macros) as pool:
+        return _run_study(source, paths, params, config_path, db_path, reports_dir, force,
+                          pool, started)
+
+
+def _run_study(source: StudySource, paths: list[Path], params: StudyParams,
+               config_path: Path | None, db_path: Path, reports_dir: Path, force: bool, pool,
+               started: float) -> dict:
+    """:func:`run_study` once the inputs are resolved (``pool``: worker processes or None)."""
+    from functools import partial
+
+    from pipeline.progress import Progress
+
+    raw = source.raw_dir
+    map_fn = partial(pool.map, chunksize=16) if pool is not None else map
+    hashes, line_stats = ingest.cached_file_facts(
+        paths, db_path.parent / ".hash_cache_study.json", map_fn)
     input_hashes = {str(Path(p).relative_to(raw)): h for p, h in hashes.items()}
     params_dict = study_params_dict(params)
     key = provenance.build_key(JOB, input_hashes, params_dict,
@@ -1804,7 +1903,14 @@ def run_study(raw_dir: Path | None, db_path: Path, reports_dir: Path,
         t = time.perf_counter()
         register_macros(con)
         energy = resolve_energy_model(con, params)
-        _, stage_rows = stage_and_clean(con, source, params, energy)
+        store_dir = db_path.parent / study_ingest.CACHE_DIRNAME
+        sims = simulator_files(raw)
+        progress = Progress("ingest + clean", len(sims))
+        _, stage_rows, entries = stage_and_clean(
+            con, source, params, energy, store_dir,
+            ({str(p): hashes[str(p)] for p in sims}, {str(p): line_stats[str(p)] for p in sims}),
+            pool, max(1, int(params.duckdb.threads)), progress)
+        progress.close()
         t = lap("sql", t)
         counts = file_counts(con)
         write_table(con, TABLES["study_file_counts"], counts.to_dict("records"))
@@ -1846,8 +1952,9 @@ def run_study(raw_dir: Path | None, db_path: Path, reports_dir: Path,
             "python": sys.version.split()[0],
             "tables": list(CONTRACT_TABLES),
         }
-        _export_parquet(con, db_path.parent)
+        _export_rejects(con, db_path.parent)
     t = lap("warehouse_swap", t)
+    study_ingest.prune(store_dir, {e["key"] for e in entries}, previous_batches(store_dir, entries))
     from pipeline.report.study import write_study_report
     write_study_report(db_path, reports_dir, section)
     lap("report", t)
@@ -1865,14 +1972,28 @@ def _combined_digest(hashes: dict[str, str], prefix: str) -> dict:
             "sha256": hashlib.sha256("\n".join(lines).encode()).hexdigest()}
 
 
-def _export_parquet(con, out_dir: Path) -> None:
-    """Write the clean and rejected simulator rows as Parquet beside the warehouse."""
+def _export_rejects(con, out_dir: Path) -> None:
+    """Write the quarantined simulator lines as Parquet beside the warehouse (the clean
+    rows are already Parquet: the store's files the view sim_log_clean reads)."""
     out_dir.mkdir(parents=True, exist_ok=True)
-    # both tables are stored in this order (their models end in ORDER BY and the connection
-    # preserves insertion order): the copy scans them without sorting again
-    for table in ("sim_log_clean", "sim_log_rejects"):
-        target = out_dir / f"{table}.parquet"
-        tmp = out_dir / f".{table}.parquet.tmp"
-        con.execute(f"COPY (SELECT * FROM main.{table}) TO '{tmp}' "
-                    "(FORMAT parquet, COMPRESSION zstd)")
-        tmp.replace(target)
+    target = out_dir / "sim_log_rejects.parquet"
+    tmp = out_dir / ".sim_log_rejects.parquet.tmp"
+    con.execute(f"COPY (SELECT * FROM main.sim_log_rejects) TO '{tmp}' "
+                "(FORMAT parquet, COMPRESSION zstd)")
+    tmp.replace(target)
+
+
+def previous_batches(store_dir: Path, entries: list[dict]) -> set[str]:
+    """The batches the previous build read (kept one more build, for readers still on
+    it), and record this build's for the next."""
+    import json
+
+    record = store_dir / "previous_build.list"
+    try:
+        before = set(json.loads(record.read_text()))
+    except (OSError, ValueError):
+        before = set()
+    now = sorted({e["batch"] for e in entries})
+    store_dir.mkdir(parents=True, exist_ok=True)
+    record.write_text(json.dumps(now))
+    return before | set(now)

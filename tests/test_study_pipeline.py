@@ -82,8 +82,12 @@ def built(tmp_path_factory):
 def test_tables_exist_with_comments(built):
     con = duckdb.connect(str(built["db"]), read_only=True)
     try:
+        # sim_log_clean is a view over the study store
         comments = dict(con.execute("SELECT table_name, comment FROM duckdb_tables() WHERE "
-                                    "schema_name = 'main'").fetchall())
+                                    "schema_name = 'main' UNION ALL SELECT view_name, comment "
+                                    "FROM duckdb_views() WHERE schema_name = 'main'").fetchall())
+        assert con.execute("SELECT count(*) FROM duckdb_views() WHERE view_name = "
+                           "'sim_log_clean'").fetchall()[0][0] == 1
         for table in study.CONTRACT_TABLES:
             assert comments.get(table), f"{table} has no COMMENT"
             cols = con.execute("SELECT column_name, comment FROM duckdb_columns() WHERE "

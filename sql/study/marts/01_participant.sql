@@ -12,8 +12,9 @@ with roster as (
 ),
 
 logs as (
-    select participant_id, count(distinct scenario) as n_runs, count(*) as n_samples
-    from main.sim_log_clean
+    -- one row per run with clean samples (from the store's file entries)
+    select participant_id, count(distinct scenario) as n_runs, cast(sum(n_samples) as bigint) as n_samples
+    from build.sim_run
     group by participant_id
 ),
 

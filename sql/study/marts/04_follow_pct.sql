@@ -11,21 +11,11 @@
 -- check: not_null(participant_id, scenario, intersection, follow_pct, eligible_s, n_samples)
 -- check: expression(follow_pct >= 0 AND follow_pct <= 1 AND eligible_s > 0)
 with eligible as (
-    select participant_id, scenario, intersection, dt_s, follows
-    from main.sim_log_clean
-    where eligible
-),
-
-cells as (
-    select
-        participant_id,
-        scenario,
-        intersection,
-        sum(case when follows then dt_s else 0.0 end) as following_s,
-        sum(dt_s) as eligible_s,
-        count(*) as n_samples
-    from eligible
-    group by participant_id, scenario, intersection
+    -- per intersection pass: the sums of dt_s over its eligible and following samples
+    -- (build.sim_pass, summed in pipeline.study_clean.pass_stats)
+    select participant_id, scenario, intersection, following_s, eligible_s, n_eligible
+    from build.sim_pass
+    where n_eligible > 0
 ),
 
 final as (
@@ -35,8 +25,8 @@ final as (
         intersection,
         round_sig(following_s / eligible_s, 12) as follow_pct,
         round_sig(eligible_s, 12) as eligible_s,
-        n_samples
-    from cells
+        n_eligible as n_samples
+    from eligible
     where eligible_s > 0
 )
 

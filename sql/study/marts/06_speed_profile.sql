@@ -10,24 +10,13 @@
 -- column mean_recommended_speed_mph: Mean over passes of the recommended speed in the bin, mph (NULL when no recommended speed was given).
 -- check: unique(scenario, distance_bin_m)
 -- check: not_null(scenario, distance_bin_m, n_passes, mean_speed_mph)
-with zone as (
-    select
-        participant_id, scenario, information, intersection, speed_mph, recommended_speed_mph,
-        dt_s,
-        (floor(distance_to_stopbar_m / getvariable('speed_profile_bin_m')) + 0.5)
-            * getvariable('speed_profile_bin_m') as distance_bin_m
-    from main.sim_log_clean
-    where in_zone
-),
-
-per_pass as (
-    select
-        participant_id, scenario, information, intersection, distance_bin_m,
-        case when sum(dt_s) > 0 then sum(speed_mph * dt_s) / sum(dt_s) else avg(speed_mph) end
-            as speed_mph,
-        avg(recommended_speed_mph) as recommended_speed_mph
-    from zone
-    group by participant_id, scenario, information, intersection, distance_bin_m
+with per_pass as (
+    -- per pass and bin: the time-weighted mean speed (build.sim_pass_bin, from
+    -- pipeline.study_clean.bin_stats)
+    select b.participant_id, b.scenario, s.information, b.intersection, b.distance_bin_m,
+           b.speed_mph, b.recommended_speed_mph
+    from build.sim_pass_bin as b
+    join main.scenario as s using (scenario)
 ),
 
 final as (

@@ -22,59 +22,13 @@
 -- check: unique(participant_id, scenario, intersection)
 -- check: not_null(participant_id, scenario, information, intersection, n_samples, duration_s, min_speed_mph, stops, fuel_ml, complete)
 -- check: expression(fuel_ml >= 0 AND stops >= 0)
-with zone as (
-    select c.*, s.traffic, s.road, s.grade
-    from main.sim_log_clean as c
+with passes as (
+    -- per pass: sums over its samples in time order (build.sim_pass, from
+    -- pipeline.study_clean.pass_stats: power from equation (9) with the scenario grade,
+    -- fuel from equation (8), the same Python the SQL macros are generated from)
+    select p.*, s.information, s.traffic, s.road, s.grade
+    from build.sim_pass as p
     join main.scenario as s using (scenario)
-    where c.in_zone
-),
-
-powered as (
-    select
-        *,
-        tractive_power_kw(speed_mph * 1.609344, accel_mps2, grade,
-                          getvariable('bus_mass_kg'), getvariable('bus_drag_coefficient'),
-                          getvariable('bus_frontal_area_m2'), getvariable('bus_cr0'),
-                          getvariable('bus_cr1'), getvariable('bus_cr2'),
-                          getvariable('bus_driveline_efficiency'),
-                          getvariable('bus_altitude_factor'),
-                          getvariable('bus_rotational_mass_factor')) as power_kw,
-        speed_mph < getvariable('stop_speed_mph') as stopped,
-        lag(speed_mph < getvariable('stop_speed_mph')) over (
-            partition by participant_id, scenario, intersection order by time_s
-        ) as stopped_before
-    from zone
-),
-
-fuelled as (
-    select
-        *,
-        -- equation (8), as in sql/marts/02_fuel_model_metrics.sql
-        vt_cpfm_fuel_rate_lps(power_kw, getvariable('fuel_a0'), getvariable('fuel_a1'),
-                              getvariable('fuel_a2'))
-            as fuel_rate_lps
-    from powered
-),
-
-passes as (
-    select
-        participant_id, scenario, information, traffic, road, grade, intersection,
-        count(*) as n_samples,
-        sum(dt_s) as duration_s,
-        max(distance_to_stopbar_m) - min(distance_to_stopbar_m) as distance_covered_m,
-        max(distance_to_stopbar_m) >= getvariable('zone_upstream_m')
-            - getvariable('pass_complete_tolerance_m')
-        and min(distance_to_stopbar_m) <= -getvariable('zone_downstream_m')
-            + getvariable('pass_complete_tolerance_m') as complete,
-        min(speed_mph) as min_speed_mph,
-        case when sum(dt_s) > 0 then sum(speed_mph * dt_s) / sum(dt_s) else avg(speed_mph) end
-            as mean_speed_mph,
-        count(*) filter (where stopped and not coalesce(stopped_before, false)) as stops,
-        coalesce(sum(dt_s) filter (where stopped), 0.0) as stopped_s,
-        sum(fuel_rate_lps * dt_s) * 1000.0 as fuel_ml,
-        sum(greatest(power_kw, 0.0) * dt_s) / 3600.0 as positive_energy_kwh
-    from fuelled
-    group by participant_id, scenario, information, traffic, road, grade, intersection
 ),
 
 final as (
@@ -82,8 +36,10 @@ final as (
         p.participant_id, p.scenario, p.information, p.traffic, p.road, p.grade,
         p.intersection, p.n_samples,
         round_sig(p.duration_s, 12) as duration_s,
-        round_sig(p.distance_covered_m, 12) as distance_covered_m,
-        p.complete,
+        round_sig(p.d_max_m - p.d_min_m, 12) as distance_covered_m,
+        p.d_max_m >= getvariable('zone_upstream_m') - getvariable('pass_complete_tolerance_m')
+            and p.d_min_m <= -getvariable('zone_downstream_m')
+                + getvariable('pass_complete_tolerance_m') as complete,
         p.min_speed_mph,
         round_sig(p.mean_speed_mph, 12) as mean_speed_mph,
         p.stops,

@@ -1,0 +1,343 @@
+"""The per-sample work of the study in NumPy: runs in time order, sample weights,
+acceleration, the speed one window earlier, the follow rules and the per-pass aggregates.
+
+Every function here is pure: arrays in, arrays out. The rows given to
+:func:`clean_samples` are the usable staged rows of a batch of simulator files (no
+quarantined line, no repeated time stamp), and each run (participant x scenario) is in one
+file with its time strictly increasing in line order (the staging guarantees both). The
+SQL this replaces (``int_sim_log_kinematics``, ``sim_log_clean`` and the row-level parts
+of ``follow_pct``, ``speed_profile`` and ``pass_energy``) did the same arithmetic in the
+same order, so the results are the same doubles.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from pipeline.fuel_model import vt_cpfm_fuel_rate_lps
+from pipeline.physics import tractive_power_kw
+
+MPH_TO_MPS = 0.44704
+MPH_TO_KMH = 1.609344
+TIME_EPS_S = 1e-9
+"""Absorbs decimal-to-binary error of time stamps (the ASOF bound)."""
+SPEED_EPS_MPH = 1e-9
+"""Absorbs decimal-to-binary error at the follow thresholds."""
+
+INFORMATION = ("none", "recommended_speed_voice", "speed_change_voice")
+ADVICE = ("increase", "decrease", "no change")
+
+
+@dataclass(frozen=True)
+class FollowRules:
+    """The study parameters the per-sample rules use (see ``study.StudyParams``)."""
+
+    zone_upstream_m: float
+    zone_downstream_m: float
+    recommended_speed_tolerance_mph: float
+    speed_change_window_s: float
+    speed_change_threshold_mph: float
+    stop_speed_mph: float
+    pass_complete_tolerance_m: float
+    speed_profile_bin_m: float
+
+
+@dataclass(frozen=True)
+class BusModel:
+    """Vehicle (equation 9) and fuel model (equation 8) applied to the speed traces."""
+
+    mass_kg: float
+    drag_coefficient: float
+    frontal_area_m2: float
+    cr0: float
+    cr1: float
+    cr2: float
+    driveline_efficiency: float
+    altitude_factor: float
+    rotational_mass_factor: float
+    a0: float
+    a1: float
+    a2: float
+
+
+def run_starts(participant: np.ndarray, scenario: np.ndarray) -> np.ndarray:
+    """Start index of each run in rows sorted by run (participant code, scenario)."""
+    n = len(participant)
+    if n == 0:
+        return np.zeros(0, dtype=np.int64)
+    change = np.r_[True, (participant[1:] != participant[:-1]) | (scenario[1:] != scenario[:-1])]
+    return np.flatnonzero(change)
+
+
+def run_order(participant: np.ndarray, scenario: np.ndarray, time_s: np.ndarray
+              ) -> np.ndarray | None:
+    """Permutation sorting rows by (participant code, scenario, time), or None when they
+    already are."""
+    if len(time_s) < 2:
+        return None
+    p0, p1 = participant[:-1], participant[1:]
+    s0, s1 = scenario[:-1], scenario[1:]
+    ok = (p1 > p0) | ((p1 == p0) & ((s1 > s0) | ((s1 == s0) & (time_s[1:] > time_s[:-1]))))
+    if ok.all():
+        return None
+    return np.lexsort((time_s, scenario, participant))
+
+
+def neighbours(values: np.ndarray, starts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(previous, next) value within the run of each row, NaN at the run's ends."""
+    n = len(values)
+    prev = np.empty(n)
+    nxt = np.empty(n)
+    if n == 0:
+        return prev, nxt
+    prev[1:] = values[:-1]
+    nxt[:-1] = values[1:]
+    first = starts
+    last = np.r_[starts[1:] - 1, n - 1]
+    prev[first] = np.nan
+    nxt[last] = np.nan
+    return prev, nxt
+
+
+def run_median_step(step: np.ndarray, starts: np.ndarray) -> np.ndarray:
+    """Median per run of the finite ``step`` values (NaN for a run without one); even
+    counts give the mean of the two middle values, as DuckDB's ``median``."""
+    n_runs = len(starts)
+    run = np.repeat(np.arange(n_runs), np.diff(np.r_[starts, len(step)]))
+    ok = np.isfinite(step)
+    r, s = run[ok], step[ok]
+    order = np.lexsort((s, r))
+    r, s = r[order], s[order]
+    counts = np.bincount(r, minlength=n_runs)
+    begin = np.r_[0, np.cumsum(counts)[:-1]]
+    out = np.full(n_runs, np.nan)
+    has = counts > 0
+    lo = begin[has] + (counts[has] - 1) // 2
+    hi = begin[has] + counts[has] // 2
+    out[has] = s[lo] + (s[hi] - s[lo]) * 0.5
+    return out
+
+
+def sample_weights_s(time_s: np.ndarray, t_next: np.ndarray, starts: np.ndarray) -> np.ndarray:
+    """dt_s: time to the next sample of the run; the last sample gets the run's median
+    step (0 for a one-sample run), s."""
+    step = t_next - time_s
+    median = run_median_step(step, starts)
+    last = np.r_[starts[1:] - 1, len(time_s) - 1]
+    out = step.copy()
+    out[last] = np.where(np.isfinite(median), median, 0.0)
+    return out
+
+
+def accel_mps2(logged: np.ndarray, speed_mph: np.ndarray, t_prev: np.ndarray,
+               t_next: np.ndarray, v_prev: np.ndarray, v_next: np.ndarray,
+               time_s: np.ndarray) -> np.ndarray:
+    """Acceleration used for power: the logged value, else central differences of speed
+    within the run (one-sided at its ends, 0 for a lone sample), m/s^2."""
+    vn = np.where(np.isnan(v_next), speed_mph, v_next)
+    vp = np.where(np.isnan(v_prev), speed_mph, v_prev)
+    tn = np.where(np.isnan(t_next), time_s, t_next)
+    tp = np.where(np.isnan(t_prev), time_s, t_prev)
+    span = tn - tp
+    with np.errstate(divide="ignore", invalid="ignore"):
+        diff = (vn - vp) * MPH_TO_MPS / np.where(span == 0, np.nan, span)
+    central = np.where(np.isnan(diff), 0.0, diff)
+    return np.where(np.isnan(logged), central, logged)
+
+
+def speed_before_mph(time_s: np.ndarray, speed_mph: np.ndarray, t_next: np.ndarray,
+                     v_next: np.ndarray, starts: np.ndarray, window_s: float) -> np.ndarray:
+    """Speed ``window_s`` earlier, linearly interpolated between the samples around that
+    instant (the latest sample at or before it and the one after); NaN when the run has no
+    sample that early, mph."""
+    n = len(time_s)
+    out = np.full(n, np.nan)
+    ends = np.r_[starts[1:], n]
+    for a, b in zip(starts, ends, strict=True):
+        t = time_s[a:b]
+        target = t - window_s
+        j = np.searchsorted(t, target + TIME_EPS_S, side="right") - 1
+        ok = (j >= 0) & ~(target < t[0] - TIME_EPS_S)
+        jj = np.where(ok, j, 0) + a
+        t0, v0, t1, v1 = time_s[jj], speed_mph[jj], t_next[jj], v_next[jj]
+        flat = np.isnan(t1) | (t1 <= t0)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            frac = np.maximum(0.0, np.minimum(1.0, (target - t0) / (t1 - t0)))
+        value = np.where(flat, v0, v0 + (v1 - v0) * frac)
+        out[a:b] = np.where(ok, value, np.nan)
+    return out
+
+
+def follow_flags(information: np.ndarray, in_zone: np.ndarray, speed_mph: np.ndarray,
+                 recommended_mph: np.ndarray, advice: np.ndarray, speed_before: np.ndarray,
+                 rules: FollowRules) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(dv_mph, eligible, follows) per sample; ``information`` and ``advice`` are codes
+    into :data:`INFORMATION` and :data:`ADVICE` (-1: no advice); ``follows`` is False where
+    not eligible (stored as NULL)."""
+    dv = speed_mph - speed_before
+    rec_voice = information == 1
+    sc_voice = information == 2
+    eligible = in_zone & ((rec_voice & ~np.isnan(recommended_mph))
+                          | (sc_voice & (advice >= 0) & ~np.isnan(speed_before)))
+    thr = rules.speed_change_threshold_mph
+    with np.errstate(invalid="ignore"):
+        rec_ok = np.abs(speed_mph - recommended_mph) <= rules.recommended_speed_tolerance_mph \
+            + SPEED_EPS_MPH
+        sc_ok = (((advice == 0) & (dv >= thr - SPEED_EPS_MPH))
+                 | ((advice == 1) & (dv <= -thr + SPEED_EPS_MPH))
+                 | ((advice == 2) & (np.abs(dv) < thr - SPEED_EPS_MPH)))
+    follows = eligible & np.where(rec_voice, rec_ok, sc_ok)
+    return dv, eligible, follows
+
+
+@dataclass(frozen=True)
+class Samples:
+    """Derived columns of the clean samples, in run and time order (``order`` maps them
+    to the input rows)."""
+
+    order: np.ndarray | None
+    starts: np.ndarray
+    dt_s: np.ndarray
+    accel_mps2: np.ndarray
+    speed_before_mph: np.ndarray
+    dv_mph: np.ndarray
+    in_zone: np.ndarray
+    eligible: np.ndarray
+    follows: np.ndarray
+
+
+def clean_samples(participant: np.ndarray, scenario: np.ndarray, time_s: np.ndarray,
+                  distance_m: np.ndarray, speed_mph: np.ndarray, logged_accel: np.ndarray,
+                  recommended_mph: np.ndarray, advice: np.ndarray, information: np.ndarray,
+                  rules: FollowRules) -> Samples:
+    """The derived columns of ``sim_log_clean`` for the usable rows of a batch.
+
+    Parameters
+    ----------
+    participant : participant codes (ordered as the names).
+    scenario, time_s (s), distance_m (to the stop bar, m), speed_mph, logged_accel
+        (m/s^2, NaN when not logged), recommended_mph (NaN when none) : per row.
+    advice : codes into :data:`ADVICE`, -1 when none.
+    information : codes into :data:`INFORMATION` per row (of the row's scenario).
+    rules : the parameters.
+
+    The other arrays of :class:`Samples` are in the order ``order`` gives (None: the
+    input order).
+    """
+    order = run_order(participant, scenario, time_s)
+
+    def arranged(a: np.ndarray) -> np.ndarray:
+        return a if order is None else a[order]
+
+    p, s, t = arranged(participant), arranged(scenario), arranged(time_s)
+    v, d = arranged(speed_mph), arranged(distance_m)
+    starts = run_starts(p, s)
+    t_prev, t_next = neighbours(t, starts)
+    v_prev, v_next = neighbours(v, starts)
+    dt = sample_weights_s(t, t_next, starts)
+    acc = accel_mps2(arranged(logged_accel), v, t_prev, t_next, v_prev, v_next, t)
+    before = speed_before_mph(t, v, t_next, v_next, starts, rules.speed_change_window_s)
+    in_zone = (d >= -rules.zone_downstream_m) & (d <= rules.zone_upstream_m)
+    dv, eligible, follows = follow_flags(arranged(information), in_zone, v,
+                                         arranged(recommended_mph), arranged(advice), before,
+                                         rules)
+    return Samples(order, starts, dt, acc, before, dv, in_zone, eligible, follows)
+
+
+def group_index(*keys: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(group of each row, first row of each group) for rows grouped by equal keys, the
+    groups numbered in the order of the keys (lexicographic)."""
+    n = len(keys[0])
+    if n == 0:
+        return np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64)
+    order = np.lexsort(keys[::-1])
+    sk = [k[order] for k in keys]
+    change = np.zeros(n, dtype=bool)
+    change[0] = True
+    for k in sk:
+        change[1:] |= k[1:] != k[:-1]
+    gid_sorted = np.cumsum(change) - 1
+    gid = np.empty(n, dtype=np.int64)
+    gid[order] = gid_sorted
+    return gid, order[change]
+
+
+def pass_stats(group: np.ndarray, n_groups: int, dt_s: np.ndarray, distance_m: np.ndarray,
+               speed_mph: np.ndarray, accel: np.ndarray, grade: np.ndarray,
+               eligible: np.ndarray, follows: np.ndarray, rules: FollowRules,
+               bus: BusModel) -> dict[str, np.ndarray]:
+    """Per intersection pass (the in-area samples of a participant x scenario x
+    intersection, rows in time order within each pass): the follow-percentage sums and the
+    travel and energy figures of ``pass_energy`` (unrounded).
+
+    Returns
+    -------
+    Columns: n_samples, duration_s, d_max_m, d_min_m, min_speed_mph, speed_dt_sum,
+    mean_speed_mph, stops, stopped_s, fuel_ml, positive_energy_kwh, n_eligible,
+    eligible_s, following_s.
+    """
+    def total(w: np.ndarray) -> np.ndarray:
+        return np.bincount(group, weights=w, minlength=n_groups)
+
+    n = np.bincount(group, minlength=n_groups)
+    duration = total(dt_s)
+    d_max = np.full(n_groups, -np.inf)
+    np.maximum.at(d_max, group, distance_m)
+    d_min = np.full(n_groups, np.inf)
+    np.minimum.at(d_min, group, distance_m)
+    v_min = np.full(n_groups, np.inf)
+    np.minimum.at(v_min, group, speed_mph)
+    speed_dt = total(speed_mph * dt_s)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        mean_speed = np.where(duration > 0, speed_dt / duration, total(speed_mph) / n)
+    stopped = speed_mph < rules.stop_speed_mph
+    # a stop starts at a stopped sample whose predecessor in the pass is not stopped
+    order = np.argsort(group, kind="stable")
+    g, st = group[order], stopped[order]
+    before = np.r_[False, st[:-1]] & np.r_[False, g[1:] == g[:-1]]
+    starts_stop = np.zeros(len(group), dtype=bool)
+    starts_stop[order] = st & ~before
+    power = tractive_power_kw(speed_mph * MPH_TO_KMH, accel, grade, bus.mass_kg,
+                              bus.drag_coefficient, bus.frontal_area_m2, bus.cr0, bus.cr1,
+                              bus.cr2, bus.driveline_efficiency, bus.altitude_factor,
+                              bus.rotational_mass_factor)
+    fuel = vt_cpfm_fuel_rate_lps(power, bus.a0, bus.a1, bus.a2)
+    return {
+        "n_samples": n.astype(np.int64),
+        "duration_s": duration,
+        "d_max_m": d_max,
+        "d_min_m": d_min,
+        "min_speed_mph": v_min,
+        "mean_speed_mph": mean_speed,
+        "stops": np.bincount(group, weights=starts_stop, minlength=n_groups).astype(np.int64),
+        "stopped_s": total(np.where(stopped, dt_s, 0.0)),
+        "fuel_ml": total(fuel * dt_s) * 1000.0,
+        "positive_energy_kwh": total(np.maximum(power, 0.0) * dt_s) / 3600.0,
+        "n_eligible": np.bincount(group, weights=eligible, minlength=n_groups).astype(np.int64),
+        "eligible_s": total(np.where(eligible, dt_s, 0.0)),
+        "following_s": total(np.where(follows, dt_s, 0.0)),
+    }
+
+
+def bin_centre_m(distance_m: np.ndarray, bin_m: float) -> np.ndarray:
+    """Centre of the speed-profile distance bin of each sample, m."""
+    return (np.floor(distance_m / bin_m) + 0.5) * bin_m
+
+
+def bin_stats(group: np.ndarray, n_groups: int, dt_s: np.ndarray, speed_mph: np.ndarray,
+              recommended_mph: np.ndarray) -> dict[str, np.ndarray]:
+    """Per pass and distance bin: the time-weighted mean speed (the plain mean when the
+    weights sum to 0) and the mean recommended speed (NaN when none), mph."""
+    n = np.bincount(group, minlength=n_groups)
+    w = np.bincount(group, weights=dt_s, minlength=n_groups)
+    vw = np.bincount(group, weights=speed_mph * dt_s, minlength=n_groups)
+    v = np.bincount(group, weights=speed_mph, minlength=n_groups)
+    has_rec = ~np.isnan(recommended_mph)
+    n_rec = np.bincount(group, weights=has_rec, minlength=n_groups)
+    rec = np.bincount(group, weights=np.where(has_rec, recommended_mph, 0.0), minlength=n_groups)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        speed = np.where(w > 0, vw / w, v / n)
+        mean_rec = np.where(n_rec > 0, rec / n_rec, np.nan)
+    return {"speed_mph": speed, "recommended_speed_mph": mean_rec}

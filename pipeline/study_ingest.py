@@ -1,0 +1,568 @@
+"""Simulator logs, batch by batch, into the study store (``data_clean/study_cache/``).
+
+A run (participant x scenario) lives in one file, so files are independent: each batch of
+files is read, staged, checked and cleaned on its own (in a worker process when the job
+has several), and its results are kept once per content:
+
+- ``clean-<batch>.parquet``: the ``sim_log_clean`` rows of the batch's files;
+- ``rejects-<batch>.parquet``: their quarantined lines (``sim_log_rejects`` rows);
+- ``pass-<batch>.parquet``: per intersection pass, the follow-percentage sums and the
+  travel and energy figures (``follow_pct`` and ``pass_energy`` aggregate these);
+- ``bin-<batch>.parquet``: per pass and distance bin, the mean speeds (``speed_profile``);
+- ``<file key>.json``: per raw file, its rows, runs and batch.
+
+Reading: a typed ``read_csv`` of the batch (every column converted, each unreadable line
+recorded by ``store_rejects``). A file stays on this fast path only when that read kept
+one row per data line, its integers are written plainly, and no row would be quarantined
+or stop the run (checked in NumPy: values missing, non-finite or out of range, unknown
+scenario or participant, other spellings of colour and advice, time not increasing).
+Every other file is staged line by line by the SQL models (``05_stg_sim_log``,
+``01_int_sim_log_ordered``, ``02_sim_log_rejects``), which give the reasons and the
+problems; their usable rows join the same NumPy kernel (:mod:`pipeline.study_clean`).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.compute as pc
+import pyarrow.parquet as pq
+
+from pipeline import study_clean as sc
+from pipeline.clean_store import name_codes
+from pipeline.config import SQL_DIR
+from pipeline.warehouse import PipelineError, parse_model, run_model, set_variables
+
+CACHE_DIRNAME = "study_cache"
+KINDS = ("clean", "rejects", "pass", "bin")
+BATCH_MAX_FILES = 64
+COLORS = ("green", "yellow", "red")
+
+CLEAN_COLUMNS = (
+    ("participant_id", pa.string()), ("scenario", pa.int32()), ("information", pa.string()),
+    ("intersection", pa.int32()), ("time_s", pa.float64()), ("dt_s", pa.float64()),
+    ("distance_to_stopbar_m", pa.float64()), ("in_zone", pa.bool_()),
+    ("speed_mph", pa.float64()), ("signal_color", pa.string()),
+    ("signal_phase", pa.string()), ("throttle", pa.float64()),
+    ("acceleration_mps2", pa.float64()), ("accel_mps2", pa.float64()),
+    ("recommended_speed_mph", pa.float64()), ("advice", pa.string()),
+    ("speed_before_mph", pa.float64()), ("dv_mph", pa.float64()), ("eligible", pa.bool_()),
+    ("follows", pa.bool_()), ("source_file", pa.string()), ("source_line", pa.int64()))
+"""Columns of ``sim_log_clean`` (the store's clean files), in order."""
+
+STAGED_COLUMNS = ("source_file", "source_line", "participant_id", "scenario", "time_s",
+                  "intersection", "distance_to_stopbar_m", "speed_mph", "signal_color",
+                  "signal_phase", "throttle", "acceleration_mps2", "recommended_speed_mph",
+                  "advice")
+REJECT_SCHEMA = pa.schema([("source_file", pa.string()), ("source_line", pa.int64()),
+                           ("reason", pa.string()), ("raw_line", pa.string())])
+
+
+@dataclass(frozen=True)
+class SimFile:
+    """A simulator file of a batch: its header mapping, store key and line facts."""
+
+    csv: object
+    """``study.CsvInput``."""
+    key: str
+    data_lines: int
+    has_blank_line: bool
+
+
+@dataclass(frozen=True)
+class StudyContext:
+    """What cleaning a batch needs besides its files (picklable, sent to the workers)."""
+
+    scenarios: tuple[dict, ...]
+    """Rows of ``main.scenario`` (scenario, information, grade, ...)."""
+    roster: tuple[str, ...]
+    """Participants of the pre-survey without a problem."""
+    variables: dict
+    """SQL variables of the staging models (parameters and energy model)."""
+    rules: sc.FollowRules
+    bus: sc.BusModel
+    max_speed_mph: float
+    n_intersections: int
+
+
+@dataclass(frozen=True)
+class Problem:
+    """A value that stops the run: the first such line of a batch and how many."""
+
+    kind: str
+    """``file`` (a wrong export or catalog) or ``time`` (time running backwards)."""
+    source_file: str
+    source_line: int
+    message: str
+    count: int
+
+
+@dataclass
+class BatchResult:
+    """What cleaning a batch gives back: the per-file entries, or the problems."""
+
+    entries: list[dict] = field(default_factory=list)
+    problems: list[Problem] = field(default_factory=list)
+
+
+# ---------------------------------------------------------------------------- reading --
+
+def typed_read(con, files: list[SimFile]) -> tuple[pa.Table, set[str]]:
+    """Every row of ``files`` read typed (columns of ``study.FAST_SIM_TYPES``, plus
+    ``file_id`` (position in ``files``), ``rn`` (row number of the scan) and
+    ``odd_integer``) and the paths with a line the read rejected."""
+    from pipeline import study
+
+    groups: dict[tuple, list[int]] = {}
+    for k, f in enumerate(files):
+        groups.setdefault((f.csv.n_fields, tuple(sorted(f.csv.columns.items()))), []).append(k)
+    tables, scans = [], []
+    for g, members in enumerate(groups.values()):
+        scan = f"study_batch_{g}"
+        scans.append(scan)
+        sql = study._fast_group_select([files[k].csv for k in members], members, scan)
+        tables.append(con.sql(sql).to_arrow_table())
+    rejected = set(study._rejected_paths(con, scans))
+    table = pa.concat_tables(tables) if len(tables) > 1 else tables[0]
+    return table, rejected
+
+
+def _valid(column: pa.ChunkedArray) -> np.ndarray:
+    return pc.is_valid(column).to_numpy(zero_copy_only=False)
+
+
+def _floats(column: pa.ChunkedArray) -> np.ndarray:
+    """A numeric column as float64, NaN for NULL."""
+    return pc.cast(column, pa.float64()).to_numpy(zero_copy_only=False)
+
+
+def _in_set(column: pa.ChunkedArray, values: list) -> np.ndarray:
+    return pc.fill_null(pc.is_in(column, value_set=pa.array(values)), False).to_numpy(
+        zero_copy_only=False)
+
+
+def suspicious_rows(table: pa.Table, ctx: StudyContext) -> np.ndarray:
+    """Rows of a typed read that the staging would quarantine or stop on (or that might
+    be spelled otherwise than the fast path assumes): their files go line by line."""
+    bad = ~_in_set(table.column("participant_id"), list(ctx.roster))
+    bad |= ~_in_set(table.column("scenario"), [s["scenario"] for s in ctx.scenarios])
+    bad |= ~_in_set(table.column("intersection"), list(range(1, ctx.n_intersections + 1)))
+    bad |= ~_in_set(table.column("signal_color"), list(COLORS))
+    advice = table.column("advice")
+    bad |= _valid(advice) & ~_in_set(advice, list(sc.ADVICE))
+    for name in ("time_s", "distance_to_stopbar_m", "speed_mph"):
+        bad |= ~np.isfinite(_floats(table.column(name)))
+    t = _floats(table.column("time_s"))
+    v = _floats(table.column("speed_mph"))
+    with np.errstate(invalid="ignore"):
+        bad |= (t < 0) | (v < 0) | (v > ctx.max_speed_mph)
+    for name in ("throttle", "acceleration_mps2", "recommended_speed_mph"):
+        col = table.column(name)
+        bad |= _valid(col) & ~np.isfinite(_floats(col))
+    rec = _floats(table.column("recommended_speed_mph"))
+    with np.errstate(invalid="ignore"):
+        bad |= (rec < 0) | (rec > ctx.max_speed_mph)
+    return bad
+
+
+def out_of_order_files(file_id: np.ndarray, participant: np.ndarray, scenario: np.ndarray,
+                       time_s: np.ndarray) -> set[int]:
+    """Files (ids) where a run's time does not strictly increase in line order (rows in
+    line order per file), or whose runs are interleaved (checked line by line then)."""
+    n = len(file_id)
+    if n < 2:
+        return set()
+    same = ((file_id[1:] == file_id[:-1]) & (participant[1:] == participant[:-1])
+            & (scenario[1:] == scenario[:-1]))
+    bad = set(np.unique(file_id[1:][same & ~(time_s[1:] > time_s[:-1])]).tolist())
+    starts = np.flatnonzero(np.r_[True, ~same])
+    blocks = np.stack([file_id[starts], participant[starts], scenario[starts]], axis=1)
+    _, first, counts = np.unique(blocks, axis=0, return_index=True, return_counts=True)
+    bad |= set(blocks[first[counts > 1], 0].tolist())
+    return bad
+
+
+# ------------------------------------------------------------------- line-by-line path --
+
+def _scenario_table(con, ctx: StudyContext) -> None:
+    import pandas as pd
+
+    con.execute("CREATE SCHEMA IF NOT EXISTS build")
+    frame = pd.DataFrame(list(ctx.scenarios))
+    con.register("study_scenario_df", frame)
+    con.execute("CREATE OR REPLACE TABLE main.scenario AS SELECT * REPLACE "
+                "(CAST(scenario AS INTEGER) AS scenario) FROM study_scenario_df")
+    con.unregister("study_scenario_df")
+    roster = pd.DataFrame({"participant_id": pd.Series(list(ctx.roster), dtype=object)})
+    con.register("study_roster_df", roster)
+    con.execute("CREATE OR REPLACE TABLE build.stg_pre_survey AS SELECT participant_id, "
+                "CAST(NULL AS VARCHAR) AS problem FROM study_roster_df")
+    con.unregister("study_roster_df")
+
+
+def _first_problem(con, relation: str, column: str, kind: str) -> list[Problem]:
+    row = con.execute(
+        f"SELECT source_file, source_line, {column}, count(*) OVER () FROM {relation} "
+        f"WHERE {column} IS NOT NULL ORDER BY source_file, source_line LIMIT 1").fetchone()
+    return [Problem(kind, row[0], int(row[1]), row[2], int(row[3]))] if row else []
+
+
+def stage_line_by_line(con, files: list[SimFile], ctx: StudyContext
+                       ) -> tuple[pa.Table | None, pa.Table | None, list[Problem]]:
+    """The staging SQL on ``files`` read line by line: (usable rows as
+    :data:`STAGED_COLUMNS`, quarantined lines, problems); rows are None on a problem."""
+    from pipeline import study
+
+    csvs = [f.csv for f in files]
+    study.create_line_tables(con, csvs)
+    study.create_raw_table(con, "raw_sim_log", csvs, [*study.SIM_REQUIRED, *study.SIM_OPTIONAL])
+    con.execute("CREATE OR REPLACE TABLE build.fast_sim_log (source_file VARCHAR, "
+                "source_line BIGINT, participant_id VARCHAR, scenario INTEGER, time_s DOUBLE, "
+                "intersection INTEGER, distance_to_stopbar_m DOUBLE, speed_mph DOUBLE, "
+                "signal_color VARCHAR, signal_phase VARCHAR, throttle DOUBLE, "
+                "acceleration_mps2 DOUBLE, recommended_speed_mph DOUBLE, advice VARCHAR)")
+    con.execute("CREATE OR REPLACE TABLE build.reject_lines AS SELECT source_file, "
+                "source_line, raw_line FROM build.raw_lines WHERE false")
+    run_model(con, parse_model(SQL_DIR / "study/staging/05_stg_sim_log.sql"))
+    problems = _first_problem(con, "build.stg_sim_log", "file_problem", "file")
+    if problems:
+        return None, None, problems
+    run_model(con, parse_model(SQL_DIR / "study/intermediate/01_int_sim_log_ordered.sql"))
+    problems = _first_problem(con, "build.int_sim_log_ordered", "time_problem", "time")
+    if problems:
+        return None, None, problems
+    run_model(con, parse_model(SQL_DIR / "study/intermediate/02_sim_log_rejects.sql"))
+    reject_rows = con.sql("SELECT * FROM main.sim_log_rejects").to_arrow_table()
+    cols = ", ".join(STAGED_COLUMNS)
+    usable = con.sql(f"""
+        SELECT {cols} FROM build.stg_sim_log
+        ANTI JOIN (SELECT source_file, source_line FROM build.int_sim_log_ordered
+                   WHERE is_duplicate) USING (source_file, source_line)
+        WHERE reject_reason IS NULL AND file_problem IS NULL
+        ORDER BY source_file, source_line""").to_arrow_table()
+    return usable, reject_rows, []
+
+
+# ------------------------------------------------------------------------ the batch --
+
+def _fast_rows(table: pa.Table, files: list[SimFile], keep: np.ndarray, first_rn: np.ndarray
+               ) -> pa.Table:
+    """The typed rows of the fast files as :data:`STAGED_COLUMNS`."""
+    fid = table.column("file_id").to_numpy()
+    sel = np.flatnonzero(keep[fid])
+    part = table.take(pa.array(sel))
+    fid = fid[sel]
+    rn = part.column("rn").to_numpy()
+    names = pa.array([f.csv.display for f in files])
+    cols = {"source_file": names.take(pa.array(fid)),
+            "source_line": pa.array(rn - first_rn[fid] + 2, pa.int64())}
+    for c in STAGED_COLUMNS[2:]:
+        cols[c] = part.column(c)
+    return pa.table(cols)
+
+
+def _staged_schema() -> pa.Schema:
+    types = {"source_file": pa.string(), "source_line": pa.int64(), "participant_id":
+             pa.string(), "scenario": pa.int32(), "intersection": pa.int32(),
+             "signal_color": pa.string(), "signal_phase": pa.string(), "advice": pa.string()}
+    return pa.schema([(c, types.get(c, pa.float64())) for c in STAGED_COLUMNS])
+
+
+def _codes(column: pa.ChunkedArray, values: tuple) -> np.ndarray:
+    """Codes of a text column into ``values`` (-1 for NULL or another value)."""
+    idx = pc.index_in(column, value_set=pa.array(list(values)))
+    return pc.fill_null(idx, -1).to_numpy(zero_copy_only=False).astype(np.int64)
+
+
+def clean_table(staged: pa.Table, ctx: StudyContext) -> tuple[pa.Table, pa.Table, pa.Table]:
+    """(clean rows, passes, bins) of usable staged rows (runs in time order per file)."""
+    scen = {int(s["scenario"]): s for s in ctx.scenarios}
+    p_codes, p_names = name_codes(staged.column("participant_id"))
+    scenario = staged.column("scenario").to_numpy(zero_copy_only=False).astype(np.int64)
+    info_of = np.full(max(scen) + 1 if scen else 1, -1, dtype=np.int64)
+    grade_of = np.zeros(len(info_of))
+    for k, s in scen.items():
+        info_of[k] = sc.INFORMATION.index(s["information"])
+        grade_of[k] = float(s["grade"])
+    information = info_of[scenario]
+    t = _floats(staged.column("time_s"))
+    d = _floats(staged.column("distance_to_stopbar_m"))
+    v = _floats(staged.column("speed_mph"))
+    rec = _floats(staged.column("recommended_speed_mph"))
+    advice = _codes(staged.column("advice"), sc.ADVICE)
+    s = sc.clean_samples(p_codes, scenario, t, d, v, _floats(staged.column("acceleration_mps2")),
+                         rec, advice, information, ctx.rules)
+    rows = staged if s.order is None else staged.take(pa.array(s.order))
+
+    def arranged(a: np.ndarray) -> np.ndarray:
+        return a if s.order is None else a[s.order]
+
+    p, scen_a, t, d, v, rec = (arranged(a) for a in (p_codes, scenario, t, d, v, rec))
+    info_a = arranged(information)
+    inter = rows.column("intersection").to_numpy(zero_copy_only=False).astype(np.int64)
+    info_names = pa.array(list(sc.INFORMATION)).take(pa.array(info_a))
+
+    def nullable(a: np.ndarray) -> pa.Array:
+        return pa.array(a, mask=np.isnan(a))
+
+    clean = pa.table({
+        "participant_id": rows.column("participant_id"), "scenario": rows.column("scenario"),
+        "information": info_names, "intersection": rows.column("intersection"),
+        "time_s": rows.column("time_s"), "dt_s": pa.array(s.dt_s),
+        "distance_to_stopbar_m": rows.column("distance_to_stopbar_m"),
+        "in_zone": pa.array(s.in_zone), "speed_mph": rows.column("speed_mph"),
+        "signal_color": rows.column("signal_color"), "signal_phase": rows.column("signal_phase"),
+        "throttle": rows.column("throttle"), "acceleration_mps2": rows.column("acceleration_mps2"),
+        "accel_mps2": pa.array(s.accel_mps2),
+        "recommended_speed_mph": rows.column("recommended_speed_mph"),
+        "advice": rows.column("advice"), "speed_before_mph": nullable(s.speed_before_mph),
+        "dv_mph": nullable(s.dv_mph), "eligible": pa.array(s.eligible),
+        "follows": pa.array(s.follows, mask=~s.eligible),
+        "source_file": rows.column("source_file"), "source_line": rows.column("source_line"),
+    }).cast(pa.schema(list(CLEAN_COLUMNS)))
+    check_clean(clean, s)
+    zone = np.flatnonzero(s.in_zone)
+    names = np.array(p_names, dtype=object)
+    files = rows.column("source_file").take(pa.array(zone))
+    gid, first = sc.group_index(p[zone], scen_a[zone], inter[zone])
+    stats = sc.pass_stats(gid, len(first), s.dt_s[zone], d[zone], v[zone], s.accel_mps2[zone],
+                          grade_of[scen_a[zone]], s.eligible[zone], s.follows[zone], ctx.rules,
+                          ctx.bus)
+    passes = pa.table({"participant_id": pa.array(names[p[zone][first]].tolist(), pa.string()),
+                       "scenario": pa.array(scen_a[zone][first], pa.int32()),
+                       "intersection": pa.array(inter[zone][first], pa.int32()),
+                       **{k: pa.array(val) for k, val in stats.items()},
+                       "source_file": files.take(pa.array(first))})
+    centre = sc.bin_centre_m(d[zone], ctx.rules.speed_profile_bin_m)
+    bgid, bfirst = sc.group_index(p[zone], scen_a[zone], inter[zone], centre)
+    bins = sc.bin_stats(bgid, len(bfirst), s.dt_s[zone], v[zone], rec[zone])
+    bins_t = pa.table({"participant_id": pa.array(names[p[zone][bfirst]].tolist(), pa.string()),
+                       "scenario": pa.array(scen_a[zone][bfirst], pa.int32()),
+                       "intersection": pa.array(inter[zone][bfirst], pa.int32()),
+                       "distance_bin_m": pa.array(centre[bfirst]),
+                       "speed_mph": pa.array(bins["speed_mph"]),
+                       "recommended_speed_mph": nullable(bins["recommended_speed_mph"]),
+                       "source_file": files.take(pa.array(bfirst))})
+    return clean, passes, bins_t
+
+
+def check_clean(clean: pa.Table, s: sc.Samples) -> None:
+    """The invariants of ``sim_log_clean`` (the checks its SQL model declared).
+
+    Raises
+    ------
+    PipelineError
+        A row breaks one (an internal error: staging guarantees them).
+    """
+    problems = []
+    if not (np.all(s.dt_s >= 0) and np.all(np.isfinite(s.dt_s))):
+        problems.append("dt_s >= 0")
+    if not np.all(np.isfinite(s.accel_mps2)):
+        problems.append("accel_mps2 not null")
+    if clean.column("speed_mph").null_count or pc.min(clean.column("speed_mph")).as_py() < 0:
+        problems.append("speed_mph >= 0")
+    if problems:
+        raise PipelineError(f"sim_log_clean: check {', '.join(problems)} failed (internal error)")
+
+
+def file_key(content_sha256: str, display: str, digest: str) -> str:
+    """Store key of a simulator file: its content, name and the cleaning's code and
+    parameters (``digest``)."""
+    return hashlib.sha256(f"{content_sha256}|{display}|{digest}".encode()).hexdigest()[:40]
+
+
+def batch_name(keys: list[str]) -> str:
+    return hashlib.sha256("|".join(keys).encode()).hexdigest()[:24]
+
+
+def _write_parquet(table: pa.Table, path: Path) -> None:
+    tmp = path.with_name(f".{path.name}.tmp")
+    keys = [n for n in ("participant_id", "scenario", "source_file", "source_line")
+            if n in table.schema.names]
+    pq.write_table(table, tmp, compression="lz4", row_group_size=1 << 20,
+                   write_statistics=keys)
+    tmp.replace(path)
+
+
+def clean_batch(con, files: list[SimFile], ctx: StudyContext, store_dir: Path) -> BatchResult:
+    """Read, stage and clean one batch of simulator files into the store.
+
+    Returns the files' entries (also written to the store), or the problems that stop
+    the run (nothing is stored then).
+    """
+    set_variables(con, ctx.variables)
+    _scenario_table(con, ctx)
+    table, rejected = typed_read(con, files)
+    fid = table.column("file_id").to_numpy().astype(np.int64)
+    rn = table.column("rn").to_numpy().astype(np.int64)
+    n_files = len(files)
+    count = np.bincount(fid, minlength=n_files)
+    first_rn = np.full(n_files, np.iinfo(np.int64).max)
+    np.minimum.at(first_rn, fid, rn)
+    last_rn = np.full(n_files, -1)
+    np.maximum.at(last_rn, fid, rn)
+    odd = np.bincount(fid, weights=table.column("odd_integer").to_numpy(zero_copy_only=False),
+                      minlength=n_files) > 0
+    bad = np.bincount(fid, weights=suspicious_rows(table, ctx), minlength=n_files) > 0
+    p_codes, _ = name_codes(table.column("participant_id").fill_null(""))
+    scen = pc.fill_null(table.column("scenario"), -1).to_numpy(zero_copy_only=False)
+    late = out_of_order_files(fid, p_codes, scen, _floats(table.column("time_s")))
+    fast = np.array([count[k] == f.data_lines and count[k] > 0
+                     and last_rn[k] - first_rn[k] + 1 == count[k] and not odd[k] and not bad[k]
+                     and not f.has_blank_line and k not in late
+                     and str(f.csv.path) not in rejected for k, f in enumerate(files)])
+    parts = [_fast_rows(table, files, fast, first_rn)] if fast.any() else []
+    del table
+    rejects = REJECT_SCHEMA.empty_table()
+    slow = [f for k, f in enumerate(files) if not fast[k]]
+    if slow:
+        usable, rejects, problems = stage_line_by_line(con, slow, ctx)
+        if problems:
+            return BatchResult(problems=problems)
+        parts.append(usable)
+        rejects = rejects.cast(REJECT_SCHEMA)
+    staged = pa.concat_tables([t.select(list(STAGED_COLUMNS)).cast(_staged_schema())
+                               for t in parts]) if parts else _staged_schema().empty_table()
+    clean, passes, bins = clean_table(staged, ctx)
+    name = batch_name([f.key for f in files])
+    store_dir.mkdir(parents=True, exist_ok=True)
+    for kind, t in zip(KINDS, (clean, rejects, passes, bins), strict=True):
+        _write_parquet(t, store_dir / f"{kind}-{name}.parquet")
+    entries = file_entries(files, clean, rejects, name)
+    for e in entries:
+        write_entry(store_dir, e)
+    return BatchResult(entries=entries)
+
+
+def file_entries(files: list[SimFile], clean: pa.Table, rejects: pa.Table, batch: str
+                 ) -> list[dict]:
+    """Per file: rows (raw = clean + rejected is checked), runs and batch.
+
+    Raises
+    ------
+    PipelineError
+        A file's rows do not add up (internal error).
+    """
+    clean_n = _counts(clean.column("source_file"))
+    reject_n = _counts(rejects.column("source_file"))
+    runs: dict[str, list] = {}
+    if clean.num_rows:
+        grouped = clean.group_by(["source_file", "participant_id", "scenario"],
+                                 use_threads=False).aggregate([("time_s", "count")])
+        for f, p, s, n in zip(*(grouped.column(c).to_pylist() for c in (
+                "source_file", "participant_id", "scenario", "time_s_count")), strict=True):
+            runs.setdefault(f, []).append([p, int(s), int(n)])
+    out = []
+    for f in files:
+        name = f.csv.display
+        entry = {"key": f.key, "source_file": name, "raw_rows": int(f.data_lines),
+                 "clean_rows": clean_n.get(name, 0), "rejected_rows": reject_n.get(name, 0),
+                 "runs": sorted(runs.get(name, [])), "batch": batch}
+        if entry["raw_rows"] != entry["clean_rows"] + entry["rejected_rows"]:
+            raise PipelineError(f"{name}: {entry['raw_rows']} raw rows but {entry['clean_rows']}"
+                                f" clean + {entry['rejected_rows']} rejected (rows lost: "
+                                "internal error)")
+        out.append(entry)
+    return out
+
+
+def _counts(column: pa.ChunkedArray) -> dict[str, int]:
+    if len(column) == 0:
+        return {}
+    vc = pc.value_counts(column)
+    return {v.as_py(): c.as_py() for v, c in zip(vc.field("values"), vc.field("counts"),
+                                                 strict=True)}
+
+
+# ---------------------------------------------------------------------------- the store --
+
+def write_entry(store_dir: Path, entry: dict) -> None:
+    tmp = store_dir / f".{entry['key']}.json.tmp"
+    tmp.write_text(json.dumps(entry, sort_keys=True))
+    tmp.replace(store_dir / f"{entry['key']}.json")
+
+
+def load_entries(store_dir: Path) -> dict[str, dict]:
+    """Every readable entry whose batch files exist, by file key."""
+    out = {}
+    if not store_dir.is_dir():
+        return out
+    for path in store_dir.glob("*.json"):
+        try:
+            entry = json.loads(path.read_text())
+            batch = entry["batch"]
+            _ = (entry["key"], entry["source_file"], entry["runs"], entry["raw_rows"])
+        except (OSError, ValueError, KeyError, TypeError):
+            continue
+        if all((store_dir / f"{k}-{batch}.parquet").exists() for k in KINDS):
+            out[entry["key"]] = entry
+    return out
+
+
+def prune(store_dir: Path, keep: set[str], keep_batches: set[str] = frozenset()) -> int:
+    """Delete entries not in ``keep`` and batch files neither they nor ``keep_batches``
+    (the previous build's, which read-only connections may still be reading) use."""
+    if not store_dir.is_dir():
+        return 0
+    live = set(keep_batches)
+    for key, entry in load_entries(store_dir).items():
+        if key in keep:
+            live.add(entry["batch"])
+    for meta in store_dir.glob("*.json"):
+        if meta.stem not in keep:
+            meta.unlink(missing_ok=True)
+    removed = 0
+    for kind in KINDS:
+        for path in store_dir.glob(f"{kind}-*.parquet"):
+            if path.stem.split("-", 1)[1] not in live:
+                path.unlink(missing_ok=True)
+                removed += 1
+    return removed
+
+
+def batches(files: list[SimFile], workers: int) -> list[list[SimFile]]:
+    """Consecutive files in batches of at most ``BATCH_MAX_FILES``, at least two per
+    worker when there are enough files (so the workers share the work)."""
+    if not files:
+        return []
+    n_batches = max(-(-len(files) // BATCH_MAX_FILES), min(len(files), 2 * workers)
+                    if workers > 1 else 1)
+    size = -(-len(files) // n_batches)
+    return [files[i:i + size] for i in range(0, len(files), size)]
+
+
+def clean_batch_in_worker(args: tuple) -> BatchResult:
+    """:func:`clean_batch` on the worker's connection."""
+    from pipeline.calibration import worker_connection
+
+    return clean_batch(worker_connection(), *args)
+
+
+def stored_sql(store_dir: Path, entries: list[dict], kind: str) -> str:
+    """SELECT of the live rows of one kind: batch files whose every file is live are read
+    whole, the others filtered on their live files."""
+    from pipeline.warehouse import quote_literal
+
+    live: dict[str, set[str]] = {}
+    for e in entries:
+        live.setdefault(e["batch"], set()).add(e["source_file"])
+    whole, parts = [], []
+    for batch, names in sorted(live.items()):
+        path = (store_dir / f"{kind}-{batch}.parquet").resolve()
+        stored = set(pq.read_table(path, columns=["source_file"]).column(
+            "source_file").unique().to_pylist())
+        if stored <= names:
+            whole.append(path)
+        else:
+            wanted = ", ".join(quote_literal(n) for n in sorted(names))
+            parts.append(f"SELECT * FROM read_parquet({quote_literal(str(path))}) "
+                         f"WHERE source_file IN ({wanted})")
+    if whole:
+        listing = "[" + ", ".join(quote_literal(str(p)) for p in whole) + "]"
+        parts.insert(0, f"SELECT * FROM read_parquet({listing})")
+    return "\n    UNION ALL\n    ".join(parts)
