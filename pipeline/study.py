@@ -757,10 +757,19 @@ def create_store_tables(con, store_dir: Path, entries: list[dict], persistent: b
     run_model(con, view)
 
 
+@dataclass(frozen=True)
+class StoreOutcome:
+    """The simulator files' store entries this build reads, and how many were cleaned now
+    (the others came from the store)."""
+
+    entries: list[dict]
+    files_cleaned: int
+
+
 def stage_and_clean(con, source: StudySource, params: StudyParams,
                     energy: EnergyModel | None = None, store_dir: Path | None = None,
                     facts: tuple[dict, dict] | None = None, pool=None, workers: int = 1,
-                    progress=None) -> tuple[list[CsvInput], dict, list[dict]]:
+                    progress=None) -> tuple[list[CsvInput], dict, StoreOutcome]:
     """Ingest every raw file and build the SQL tables up to the marts.
 
     The connection must have the macros (``calibration.register_macros``). ``energy``
@@ -771,7 +780,7 @@ def stage_and_clean(con, source: StudySource, params: StudyParams,
 
     Returns
     -------
-    (inputs, stage row counts, the store entries of the simulator files)
+    (inputs, stage row counts, the store's entries of the simulator files)
 
     Raises
     ------
@@ -817,7 +826,7 @@ def stage_and_clean(con, source: StudySource, params: StudyParams,
     ctx = study_context(con, params, energy)
     with tempfile.TemporaryDirectory(prefix="study-store-") as tmp:
         store = Path(store_dir) if store_dir is not None else Path(tmp)
-        entries, _ = clean_simulator_files(con, sims, ctx, store, facts, pool, workers,
+        entries, cleaned = clean_simulator_files(con, sims, ctx, store, facts, pool, workers,
                                            progress, params.duckdb.memory_limit)
         rows["staged"] = sum(e["raw_rows"] for e in entries)
         rows["kinematics"] = sum(e["clean_rows"] for e in entries)
@@ -834,7 +843,7 @@ def stage_and_clean(con, source: StudySource, params: StudyParams,
         rows[name[3:]] = _run(con, f"marts/{name}.sql")
     _comment_survey_columns(con, "participant", pre)
     _comment_survey_columns(con, "post_survey", post)
-    return inputs, rows, entries
+    return inputs, rows, StoreOutcome(entries, cleaned)
 
 
 def create_file_rows(con) -> None:
@@ -1906,11 +1915,15 @@ def _run_study(source: StudySource, paths: list[Path], params: StudyParams,
         store_dir = db_path.parent / study_ingest.CACHE_DIRNAME
         sims = simulator_files(raw)
         progress = Progress("ingest + clean", len(sims))
-        _, stage_rows, entries = stage_and_clean(
+        _, stage_rows, outcome = stage_and_clean(
             con, source, params, energy, store_dir,
             ({str(p): hashes[str(p)] for p in sims}, {str(p): line_stats[str(p)] for p in sims}),
             pool, max(1, int(params.duckdb.threads)), progress)
         progress.close()
+        entries = outcome.entries
+        # run state, not output: kept out of the (byte-reproducible) manifest
+        timings["files_cleaned"] = outcome.files_cleaned
+        timings["files_from_store"] = len(entries) - outcome.files_cleaned
         t = lap("sql", t)
         counts = file_counts(con)
         write_table(con, TABLES["study_file_counts"], counts.to_dict("records"))

@@ -1,0 +1,219 @@
+"""The study's NumPy kernel and store: against brute-force definitions, the line-by-line
+(SQL) staging, and rebuilt-from-scratch outputs."""
+
+from __future__ import annotations
+
+import json
+import shutil
+
+import numpy as np
+import pytest
+
+from pipeline import study, study_ingest
+from pipeline import study_clean as sc
+from tests.test_study_follow import stage, write_catalogs, write_run
+from tests.test_study_pipeline import _snapshot, write_tiny_study
+
+RULES = sc.FollowRules(zone_upstream_m=200.0, zone_downstream_m=200.0,
+                       recommended_speed_tolerance_mph=3.0, speed_change_window_s=1.0,
+                       speed_change_threshold_mph=0.5, stop_speed_mph=2.0,
+                       pass_complete_tolerance_m=10.0, speed_profile_bin_m=10.0)
+
+
+def _runs(seed: int = 1):
+    """Three runs of irregular time stamps (one a single sample), concatenated."""
+    rng = np.random.default_rng(seed)
+    times, speeds, starts = [], [], []
+    for n in (40, 1, 25):
+        starts.append(sum(len(t) for t in times))
+        t = np.cumsum(rng.choice([0.1, 0.25, 0.5, 1.0, 1.7], size=n))
+        times.append(t)
+        speeds.append(rng.uniform(0, 40, size=n))
+    return np.concatenate(times), np.concatenate(speeds), np.array(starts)
+
+
+def test_run_median_and_weights_match_numpy_median_per_run():
+    # definition: dt = t[i+1] - t[i]; the last sample of a run gets np.median of its dts
+    t, _, starts = _runs()
+    _, t_next = sc.neighbours(t, starts)
+    dt = sc.sample_weights_s(t, t_next, starts)
+    ends = np.r_[starts[1:], len(t)]
+    for a, b in zip(starts, ends, strict=True):
+        steps = np.diff(t[a:b])
+        assert np.array_equal(dt[a:b - 1], steps)
+        assert dt[b - 1] == (np.median(steps) if len(steps) else 0.0)
+
+
+def test_speed_before_matches_a_brute_force_interpolation():
+    t, v, starts = _runs(2)
+    t_prev, t_next = sc.neighbours(t, starts)
+    _, v_next = sc.neighbours(v, starts)
+    got = sc.speed_before_mph(t, v, t_next, v_next, starts, 1.0)
+    ends = np.r_[starts[1:], len(t)]
+    for a, b in zip(starts, ends, strict=True):
+        for i in range(a, b):
+            target = t[i] - 1.0
+            earlier = [j for j in range(a, b) if t[j] <= target + 1e-9]
+            if target < t[a] - 1e-9 or not earlier:
+                assert np.isnan(got[i])
+                continue
+            j = earlier[-1]
+            if j + 1 >= b:
+                want = v[j]
+            else:
+                frac = min(1.0, max(0.0, (target - t[j]) / (t[j + 1] - t[j])))
+                want = v[j] + (v[j + 1] - v[j]) * frac
+            assert got[i] == pytest.approx(want, rel=1e-15, abs=1e-12)
+
+
+def test_acceleration_is_central_one_sided_at_ends_and_zero_alone():
+    t = np.array([0.0, 1.0, 3.0, 10.0])
+    v = np.array([10.0, 12.0, 16.0, 5.0])
+    starts = np.array([0, 3])
+    t_prev, t_next = sc.neighbours(t, starts)
+    v_prev, v_next = sc.neighbours(v, starts)
+    logged = np.array([np.nan, np.nan, np.nan, np.nan])
+    acc = sc.accel_mps2(logged, v, t_prev, t_next, v_prev, v_next, t)
+    # hand: (12-10)/1, (16-10)/3, (16-12)/2 in mph/s x 0.44704; a lone sample: 0
+    assert acc == pytest.approx([2 * 0.44704, 2 * 0.44704, 2 * 0.44704, 0.0], rel=1e-15)
+    logged[1] = -1.5
+    assert sc.accel_mps2(logged, v, t_prev, t_next, v_prev, v_next, t)[1] == -1.5
+
+
+def test_stops_count_runs_of_slow_samples_per_pass():
+    # one pass: speeds 5 1 1 5 0 -> two stops; a second pass starting stopped: one stop
+    group = np.array([0, 0, 0, 0, 0, 1, 1])
+    v = np.array([5.0, 1.0, 1.0, 5.0, 0.0, 1.0, 3.0])
+    ones = np.ones(len(v))
+    bus = sc.BusModel(12840.0, 0.78, 7.4, 1.25, 0.0328, 4.575, 0.94, 1.0, 0.1, 1e-3, 1e-4,
+                      1e-8)
+    out = sc.pass_stats(group, 2, ones, np.arange(7.0), v, np.zeros(7), np.zeros(7),
+                        np.zeros(7, bool), np.zeros(7, bool), RULES, bus)
+    assert out["stops"].tolist() == [2, 1]
+    assert out["stopped_s"].tolist() == [3.0, 1.0]
+    assert out["n_samples"].tolist() == [5, 2]
+
+
+def test_group_index_numbers_groups_in_key_order():
+    a = np.array([2, 1, 2, 1, 3])
+    b = np.array([0, 5, 0, 4, 1])
+    gid, first = sc.group_index(a, b)
+    assert gid.tolist() == [2, 1, 2, 0, 3]
+    assert [(a[i], b[i]) for i in first] == [(1, 4), (1, 5), (2, 0), (3, 1)]
+
+
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory):
+    raw = tmp_path_factory.mktemp("tinyclean") / "raw"
+    write_tiny_study(raw, n_participants=3, seed=5)
+    return raw
+
+
+def _tables(con) -> dict:
+    out = {}
+    for t in ("sim_log_clean", "sim_log_rejects", "follow_pct", "pass_energy",
+              "speed_profile", "participant"):
+        out[t] = con.execute(f"SELECT * FROM {t} ORDER BY ALL").fetchall()
+    return out
+
+
+def test_fast_and_line_by_line_staging_give_the_same_rows(tiny, monkeypatch):
+    fast = stage(tiny)
+    want = _tables(fast)
+    fast.close()
+    # every file through the SQL staging instead (as if each had an odd line)
+    monkeypatch.setattr(study_ingest, "suspicious_rows",
+                        lambda table, ctx: np.ones(table.num_rows, dtype=bool))
+    slow = stage(tiny)
+    got = _tables(slow)
+    slow.close()
+    assert got == want
+    assert len(want["sim_log_clean"]) > 1000 and len(want["follow_pct"]) > 0
+
+
+def test_a_lone_unparseable_value_is_quarantined_not_lost(tmp_path):
+    # regression: the typed read of a file whose only fault is one unparseable speed
+    # counted the line (a count converts no column) and then lost it
+    raw = tmp_path / "raw"
+    write_catalogs(raw, ["P1"])
+    rows = [("P1", 9, f"{0.5 * i:.1f}", 1, 150 - 5 * i, "25", "green", None, "increase")
+            for i in range(6)]
+    rows[3] = ("P1", 9, "1.5", 1, 135, "ERR", "green", None, "increase")
+    write_run(raw, "P1_S9.csv", rows)
+    con = stage(raw)
+    rejects = con.execute("SELECT source_line, reason FROM sim_log_rejects").fetchall()
+    counts = study.file_counts(con)
+    n_clean = con.execute("SELECT count(*) FROM sim_log_clean").fetchall()[0][0]
+    con.close()
+    assert rejects == [(5, "unparseable speed")]
+    sim = counts[counts.kind == "simulator"].iloc[0]
+    assert (sim.raw_rows, sim.clean_rows, sim.rejected_rows, n_clean) == (6, 5, 1, 5)
+
+
+def _timings(db):
+    return json.loads((db.parent / "study-report_timings.json").read_text())
+
+
+def _snapshot_with_view(db, rep):
+    import duckdb
+
+    files, tables = _snapshot(db, rep)
+    con = duckdb.connect(str(db), read_only=True)
+    tables["sim_log_clean"] = con.execute(
+        "SELECT * FROM sim_log_clean ORDER BY ALL").df().to_csv(index=False)
+    con.close()
+    return files, tables
+
+
+def test_store_reuse_adding_and_changing_files(tmp_path, tiny):
+    raw = tmp_path / "raw"
+    shutil.copytree(tiny, raw)
+    extra = raw / "simulator" / "P03_S9.csv"
+    held = tmp_path / "held.csv"
+    shutil.move(extra, held)
+    db, rep = tmp_path / "wh.duckdb", tmp_path / "rep"
+    study.run_study(raw, db, rep)
+    n_files = len(study.simulator_files(raw))
+    assert _timings(db)["files_cleaned"] == n_files
+    # one more file: only it is cleaned
+    shutil.move(held, extra)
+    study.run_study(raw, db, rep)
+    assert (_timings(db)["files_cleaned"], _timings(db)["files_from_store"]) == (1, n_files)
+    # one file changed: only it is cleaned again
+    path = raw / "simulator" / "P01_S5.csv"
+    lines = path.read_text().splitlines()
+    path.write_text("\n".join(lines[:-3]) + "\n")
+    study.run_study(raw, db, rep)
+    assert _timings(db)["files_cleaned"] == 1
+    warm = _snapshot_with_view(db, rep)
+    # the same outputs from scratch (no store, no hash cache)
+    shutil.rmtree(db.parent / study_ingest.CACHE_DIRNAME)
+    study.run_study(raw, db, rep, force=True)
+    assert _timings(db)["files_cleaned"] == n_files + 1
+    assert _snapshot_with_view(db, rep) == warm
+
+
+def test_store_keeps_the_previous_builds_batches_one_build(tmp_path, tiny):
+    raw = tmp_path / "raw"
+    shutil.copytree(tiny, raw)
+    db, rep = tmp_path / "wh.duckdb", tmp_path / "rep"
+    store = db.parent / study_ingest.CACHE_DIRNAME
+    path = raw / "simulator" / "P02_S1.csv"
+
+    def edit(old: str, new: str) -> None:
+        path.write_text(path.read_text().replace(old, new, 1))
+
+    def batches() -> set:
+        return {p.name for p in store.glob("clean-*.parquet")}
+
+    study.run_study(raw, db, rep)
+    edit("P02,1,0.000,", "P02,1,0.001,")
+    study.run_study(raw, db, rep)  # the file alone in a new batch
+    alone = batches()
+    edit("P02,1,0.001,", "P02,1,0.002,")
+    study.run_study(raw, db, rep)  # again: its previous batch is dead but still kept
+    kept = batches()
+    assert alone < kept and len(kept) == 3
+    study.run_study(raw, db, rep, force=True)  # one build later it is gone
+    now = batches()
+    assert len(now) == 2 and now < kept and not alone <= now
