@@ -1096,6 +1096,34 @@ def holm_adjust(pvalues) -> np.ndarray:
 # Linear mixed model
 # ---------------------------------------------------------------------------
 
+def _moment_start(y: np.ndarray, exog: np.ndarray, groups: np.ndarray):
+    """Start values of a random-intercept fit: the OLS fixed effects and the moment
+    (one-way ANOVA, unbalanced n0) estimate of the ratio random-intercept variance /
+    residual variance of the OLS residuals, floored at 1e-4 (the optimizer may still
+    go to the boundary; it starts inside).
+
+    Returns
+    -------
+    statsmodels ``MixedLMParams``.
+    """
+    from statsmodels.regression.mixed_linear_model import MixedLMParams
+
+    beta = np.linalg.lstsq(exog, y, rcond=None)[0]
+    resid = y - exog @ beta
+    n_i = np.bincount(groups).astype(np.float64)
+    n, g = float(resid.size), n_i.size
+    mean_i = np.bincount(groups, weights=resid) / n_i
+    ss_between = float(np.sum(n_i * (mean_i - resid.mean()) ** 2))
+    ss_within = float(np.sum((resid - mean_i[groups]) ** 2))
+    df_within = n - g - exog.shape[1] + 1
+    ratio = 1.0
+    if g > 1 and df_within > 0 and ss_within > 0:
+        ms_within = ss_within / df_within
+        n0 = (n - float(np.sum(n_i ** 2)) / n) / (g - 1)
+        ratio = max((ss_between / (g - 1) - ms_within) / n0 / ms_within, 1e-4)
+    return MixedLMParams.from_components(fe_params=beta, cov_re=np.array([[ratio]]))
+
+
 _BOUNDARY_MESSAGE = "on the boundary"
 _RETRY_MESSAGE = "Retrying MixedLM"
 
@@ -1108,7 +1136,10 @@ def mixed_model_random_intercept(frame: pd.DataFrame, outcome: str, factor: str,
 
     The design is built explicitly (intercept plus treatment dummies against the first
     sorted level), which is the model of the formula ``outcome ~ C(factor)``. The fit
-    is deterministic (fixed start values); each optimizer in ``methods`` is tried in
+    is deterministic: it starts from the OLS fixed effects and the one-way ANOVA (moment)
+    estimate of the variance ratio (:func:`_moment_start`; statsmodels' default start,
+    a ratio of 1, sends L-BFGS to the singular boundary when the ICC is small and left
+    the slow Powell fallback to do the work); each optimizer in ``methods`` is tried in
     turn until one converges with a positive-definite Hessian. Warnings are captured,
     never raised; the "MLE may be on the boundary" warning (statsmodels emits it for
     any variance below 0.01) is reported but does not by itself mean non-convergence.
@@ -1167,13 +1198,14 @@ def mixed_model_random_intercept(frame: pd.DataFrame, outcome: str, factor: str,
         exog[codes == j, j] = 1.0
     terms = ["Intercept"] + [f"{factor}[T.{lev}]" for lev in levels[1:]]
 
+    start = _moment_start(y, exog, subj_codes)
     fits = []
     for method in methods:
         with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("always")
             try:
                 model = MixedLM(y, exog, groups=subj_codes, exog_re=np.ones((y.size, 1)))
-                res = model.fit(reml=reml, method=method)
+                res = model.fit(start_params=start, reml=reml, method=method)
             except (np.linalg.LinAlgError, ValueError, FloatingPointError) as exc:
                 fits.append((method, None, (f"{type(exc).__name__}: {exc}",), False))
                 continue

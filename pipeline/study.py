@@ -506,77 +506,6 @@ def create_line_tables(con, inputs: list[CsvInput], table: str = "raw_lines") ->
         raise PipelineError(f"{bad[0]}: lines could not be numbered reliably (internal error)")
 
 
-# Types of the typed read of a simulator file (the fast path). Integers are read as text
-# and must be written canonically ('5', not '5.0' or ' 5'): the line-by-line path decides
-# every other spelling. signal_phase stays text, as in the line-by-line path.
-FAST_SIM_TYPES = {"participant_id": "VARCHAR", "scenario": "VARCHAR", "time_s": "DOUBLE",
-                  "intersection": "VARCHAR", "distance_to_stopbar_m": "DOUBLE",
-                  "speed_mph": "DOUBLE", "signal_color": "VARCHAR", "signal_phase": "VARCHAR",
-                  "throttle": "DOUBLE", "acceleration_mps2": "DOUBLE",
-                  "recommended_speed_mph": "DOUBLE", "advice": "VARCHAR"}
-FAST_SIM_OPTIONS = ("header = true, delim = ',', quote = '', escape = '', auto_detect = false, "
-                    "strict_mode = true, null_padding = false, store_rejects = true")
-"""``read_csv`` options of the fast path: no quoting (fields split on every comma, as the
-line-by-line path does) and every unreadable line recorded instead of raising."""
-
-
-def count_data_lines(path: Path) -> int:
-    """Lines after the header, counted as the line-by-line read counts them."""
-    n, last = 0, b"\n"
-    with open(path, "rb") as fh:
-        for chunk in iter(lambda: fh.read(1 << 22), b""):
-            n += chunk.count(b"\n")
-            last = chunk[-1:]
-    return n + (last != b"\n") - 1
-
-
-def _text_field(name: str) -> str:
-    """A text field as the line-by-line path reads it: trimmed of blanks and quotes."""
-    return f"nullif(trim(\"{name}\", ' \"'), '')"
-
-
-def _fast_group_select(group: list[CsvInput], ids: list[int], scan: str) -> str:
-    """Typed SELECT of the data rows of simulator files with one layout (fast path);
-    ``ids[k]`` is the ``file_id`` of ``group[k]``."""
-    by_index = {idx: name for name, idx in group[0].columns.items()}
-    columns = {by_index.get(i, f"extra_{i}"): FAST_SIM_TYPES.get(by_index.get(i), "VARCHAR")
-               for i in range(1, group[0].n_fields + 1)}
-    spec = "{" + ", ".join(f"'{c}': '{t}'" for c, t in columns.items()) + "}"
-    listing = "[" + ", ".join(quote_literal(str(i.path)) for i in group) + "]"
-    exprs = []
-    for c, t in FAST_SIM_TYPES.items():
-        if c not in columns:
-            exprs.append(f"CAST(NULL AS {'INTEGER' if c in ('scenario', 'intersection') else t})"
-                         f" AS {c}")
-        elif c in ("scenario", "intersection"):
-            exprs.append(f"TRY_CAST({c} AS INTEGER) AS {c}")
-        elif t == "VARCHAR":
-            exprs.append(f"{_text_field(c)} AS {c}")
-        else:
-            exprs.append(c)
-    odd = " OR ".join(f"({c} IS DISTINCT FROM CAST(TRY_CAST({c} AS INTEGER) AS VARCHAR))"
-                      for c in ("scenario", "intersection") if c in columns) or "false"
-    if ids == list(range(ids[0], ids[0] + len(ids))):
-        file_id = f"CAST(file_index AS INTEGER) + {ids[0]}"
-    else:
-        file_id = f"CAST(list_extract({ids!r}, CAST(file_index AS BIGINT) + 1) AS INTEGER)"
-    return (f"SELECT {file_id} AS file_id, "
-            f"row_number() OVER () AS rn, {', '.join(exprs)}, "
-            f"({odd}) AS odd_integer\n"
-            f"FROM read_csv({listing}, columns = {spec}, {FAST_SIM_OPTIONS}, "
-            f"rejects_scan = '{scan}_scan', rejects_table = '{scan}_errors')")
-
-
-def _rejected_paths(con, scans: list[str]) -> list[str]:
-    """Files with a line the typed reads ``scans`` (their ``store_rejects`` tables) rejected."""
-    paths: list[str] = []
-    for scan in scans:
-        paths += [r[0] for r in con.execute(
-            f"SELECT DISTINCT s.file_path FROM {scan}_errors AS e "
-            f"JOIN {scan}_scan AS s USING (scan_id, file_id)").fetchall()]
-    return paths
-
-
 def create_raw_table(con, name: str, inputs: list[CsvInput], canon: list[str]) -> None:
     """``build.<name>``: the data lines of ``inputs`` as canonical VARCHAR columns."""
     if not inputs:
@@ -769,14 +698,16 @@ class StoreOutcome:
 def stage_and_clean(con, source: StudySource, params: StudyParams,
                     energy: EnergyModel | None = None, store_dir: Path | None = None,
                     facts: tuple[dict, dict] | None = None, pool=None, workers: int = 1,
-                    progress=None) -> tuple[list[CsvInput], dict, StoreOutcome]:
+                    progress=None, timings: dict | None = None
+                    ) -> tuple[list[CsvInput], dict, StoreOutcome]:
     """Ingest every raw file and build the SQL tables up to the marts.
 
     The connection must have the macros (``calibration.register_macros``). ``energy``
     defaults to :func:`resolve_energy_model` on the connection. ``store_dir`` is the
     study store (``None``: a temporary one, and ``sim_log_clean`` becomes a table);
     ``facts`` the files' (hashes, line stats) when already known; ``pool`` a process
-    pool of ``workers`` prepared by ``calibration.start_worker``.
+    pool of ``workers`` prepared by ``calibration.start_worker``; ``timings`` gets the
+    seconds of its stages.
 
     Returns
     -------
@@ -824,6 +755,8 @@ def stage_and_clean(con, source: StudySource, params: StudyParams,
     rows["post_survey"] = _run(con, "staging/04_stg_post_survey.sql")
     _raise_first(con, "build.stg_post_survey", "problem")
     ctx = study_context(con, params, energy)
+    timings = {} if timings is None else timings
+    t0 = time.perf_counter()
     with tempfile.TemporaryDirectory(prefix="study-store-") as tmp:
         store = Path(store_dir) if store_dir is not None else Path(tmp)
         entries, cleaned = clean_simulator_files(con, sims, ctx, store, facts, pool, workers,
@@ -833,7 +766,11 @@ def stage_and_clean(con, source: StudySource, params: StudyParams,
         if rows["kinematics"] == 0:
             raise ingest.InputError("simulator: no usable samples (every line was quarantined; "
                                     "see sim_log_rejects)")
+        timings["ingest_clean"] = round(time.perf_counter() - t0, 3)
+        t0 = time.perf_counter()
         create_store_tables(con, store, entries, persistent=store_dir is not None)
+        timings["store_tables"] = round(time.perf_counter() - t0, 3)
+        t0 = time.perf_counter()
     create_file_rows(con)
     rows["sim_log_rejects"] = int(con.execute(
         "SELECT count(*) FROM main.sim_log_rejects").fetchall()[0][0])
@@ -843,6 +780,7 @@ def stage_and_clean(con, source: StudySource, params: StudyParams,
         rows[name[3:]] = _run(con, f"marts/{name}.sql")
     _comment_survey_columns(con, "participant", pre)
     _comment_survey_columns(con, "post_survey", post)
+    timings["marts"] = round(time.perf_counter() - t0, 3)
     return inputs, rows, StoreOutcome(entries, cleaned)
 
 
@@ -1888,6 +1826,7 @@ def _run_study(source: StudySource, paths: list[Path], params: StudyParams,
     map_fn = partial(pool.map, chunksize=16) if pool is not None else map
     hashes, line_stats = ingest.cached_file_facts(
         paths, db_path.parent / ".hash_cache_study.json", map_fn)
+    hashed = time.perf_counter()
     input_hashes = {str(Path(p).relative_to(raw)): h for p, h in hashes.items()}
     params_dict = study_params_dict(params)
     key = provenance.build_key(JOB, input_hashes, params_dict,
@@ -1900,7 +1839,7 @@ def _run_study(source: StudySource, paths: list[Path], params: StudyParams,
         print("study-report: up to date (inputs, parameters and code unchanged)", file=sys.stderr)
         return stamp
 
-    timings: dict[str, float] = {}
+    timings: dict[str, float] = {"hash": round(hashed - started, 3)}
 
     def lap(name: str, t0: float) -> float:
         now = time.perf_counter()
@@ -1918,7 +1857,7 @@ def _run_study(source: StudySource, paths: list[Path], params: StudyParams,
         _, stage_rows, outcome = stage_and_clean(
             con, source, params, energy, store_dir,
             ({str(p): hashes[str(p)] for p in sims}, {str(p): line_stats[str(p)] for p in sims}),
-            pool, max(1, int(params.duckdb.threads)), progress)
+            pool, max(1, int(params.duckdb.threads)), progress, timings)
         progress.close()
         entries = outcome.entries
         # run state, not output: kept out of the (byte-reproducible) manifest

@@ -112,12 +112,88 @@ class BatchResult:
 
 # ---------------------------------------------------------------------------- reading --
 
-def typed_read(con, files: list[SimFile]) -> tuple[pa.Table, set[str]]:
-    """Every row of ``files`` read typed (columns of ``study.FAST_SIM_TYPES``, plus
-    ``file_id`` (position in ``files``), ``rn`` (row number of the scan) and
-    ``odd_integer``) and the paths with a line the read rejected."""
-    from pipeline import study
+FAST_SIM_TYPES = {"participant_id": "VARCHAR", "scenario": "VARCHAR", "time_s": "DOUBLE",
+                  "intersection": "VARCHAR", "distance_to_stopbar_m": "DOUBLE",
+                  "speed_mph": "DOUBLE", "signal_color": "VARCHAR", "signal_phase": "VARCHAR",
+                  "throttle": "DOUBLE", "acceleration_mps2": "DOUBLE",
+                  "recommended_speed_mph": "DOUBLE", "advice": "VARCHAR"}
+"""Types of the typed read (the fast path). Integers are read as text and must be written
+canonically ('5', not '5.0' or ' 5'), text values without surrounding blanks or quotes:
+the line-by-line path decides every other spelling. signal_phase stays text, as there."""
+FAST_SIM_OPTIONS = ("header = true, delim = ',', quote = '', escape = '', auto_detect = false, "
+                    "strict_mode = true, null_padding = false, store_rejects = true")
+"""``read_csv`` options of the fast path: no quoting (fields split on every comma, as the
+line-by-line path does) and every unreadable line recorded instead of raising."""
+TEXT_COLUMNS = ("participant_id", "signal_color", "signal_phase", "advice")
+INTEGER_COLUMNS = ("scenario", "intersection")
 
+
+def group_select(group: list, ids: list[int], scan: str) -> str:
+    """Typed SELECT of the data rows of simulator files with one layout (``study.CsvInput``);
+    ``ids[k]`` is the ``file_id`` of ``group[k]``. Every typed column is selected, so
+    every value is converted (an unconvertible line lands in the scan's rejects)."""
+    from pipeline.warehouse import quote_literal
+
+    by_index = {idx: name for name, idx in group[0].columns.items()}
+    columns = {by_index.get(i, f"extra_{i}"): FAST_SIM_TYPES.get(by_index.get(i), "VARCHAR")
+               for i in range(1, group[0].n_fields + 1)}
+    spec = "{" + ", ".join(f"'{c}': '{t}'" for c, t in columns.items()) + "}"
+    listing = "[" + ", ".join(quote_literal(str(i.path)) for i in group) + "]"
+    exprs = [c if c in columns else f"CAST(NULL AS {t}) AS {c}"
+             for c, t in FAST_SIM_TYPES.items()]
+    if ids == list(range(ids[0], ids[0] + len(ids))):
+        file_id = f"CAST(file_index AS INTEGER) + {ids[0]}"
+    else:
+        file_id = f"CAST(list_extract({ids!r}, CAST(file_index AS BIGINT) + 1) AS INTEGER)"
+    return (f"SELECT {file_id} AS file_id, row_number() OVER () AS rn, {', '.join(exprs)}\n"
+            f"FROM read_csv({listing}, columns = {spec}, {FAST_SIM_OPTIONS}, "
+            f"rejects_scan = '{scan}_scan', rejects_table = '{scan}_errors')")
+
+
+def _rejected_paths(con, scans: list[str]) -> set[str]:
+    """Files with a line the typed reads ``scans`` (their ``store_rejects`` tables) rejected."""
+    paths: set[str] = set()
+    for scan in scans:
+        paths.update(r[0] for r in con.execute(
+            f"SELECT DISTINCT s.file_path FROM {scan}_errors AS e "
+            f"JOIN {scan}_scan AS s USING (scan_id, file_id)").fetchall())
+    return paths
+
+
+def _canonical_integers(column: pa.ChunkedArray) -> tuple[pa.Array, np.ndarray]:
+    """A text column of integers as int32 and the rows not written canonically (NULL
+    stays NULL and is not odd)."""
+    enc = pc.dictionary_encode(column).combine_chunks()
+    values = enc.dictionary.to_pylist()
+    ints, odd = [], []
+    for v in values:
+        try:
+            k = int(v)
+            ok = str(k) == v and -2**31 <= k < 2**31
+        except ValueError:
+            k, ok = None, False
+        ints.append(k if ok else None)
+        odd.append(not ok)
+    idx = enc.indices
+    out = pa.array(ints, pa.int32()).take(idx)
+    odd_rows = pc.fill_null(pa.array(odd, pa.bool_()).take(idx), False)
+    return out, odd_rows.to_numpy(zero_copy_only=False)
+
+
+def _untrimmed(column: pa.ChunkedArray) -> np.ndarray:
+    """Rows whose text the line-by-line path would change (surrounding blanks or quotes)."""
+    out = np.zeros(len(column), dtype=bool)
+    for c in (" ", '"'):
+        for f in (pc.starts_with, pc.ends_with):
+            out |= pc.fill_null(f(column, c), False).to_numpy(zero_copy_only=False)
+    return out
+
+
+def typed_read(con, files: list[SimFile]) -> tuple[pa.Table, np.ndarray, set[str]]:
+    """Every row of ``files`` read typed: (table of :data:`FAST_SIM_TYPES` columns with the
+    integers as int32, plus ``file_id`` (position in ``files``) and ``rn`` (row number of
+    the scan); the rows spelled so that only the line-by-line path can decide them; the
+    paths with a line the read rejected)."""
     groups: dict[tuple, list[int]] = {}
     for k, f in enumerate(files):
         groups.setdefault((f.csv.n_fields, tuple(sorted(f.csv.columns.items()))), []).append(k)
@@ -125,11 +201,18 @@ def typed_read(con, files: list[SimFile]) -> tuple[pa.Table, set[str]]:
     for g, members in enumerate(groups.values()):
         scan = f"study_batch_{g}"
         scans.append(scan)
-        sql = study._fast_group_select([files[k].csv for k in members], members, scan)
-        tables.append(con.sql(sql).to_arrow_table())
-    rejected = set(study._rejected_paths(con, scans))
+        tables.append(con.sql(group_select([files[k].csv for k in members], members, scan))
+                      .to_arrow_table())
+    rejected = _rejected_paths(con, scans)
     table = pa.concat_tables(tables) if len(tables) > 1 else tables[0]
-    return table, rejected
+    odd = np.zeros(table.num_rows, dtype=bool)
+    for name in INTEGER_COLUMNS:
+        ints, odd_rows = _canonical_integers(table.column(name))
+        odd |= odd_rows
+        table = table.set_column(table.schema.get_field_index(name), name, ints)
+    for name in TEXT_COLUMNS:
+        odd |= _untrimmed(table.column(name))
+    return table, odd, rejected
 
 
 def _valid(column: pa.ChunkedArray) -> np.ndarray:
@@ -254,9 +337,12 @@ def _fast_rows(table: pa.Table, files: list[SimFile], keep: np.ndarray, first_rn
                ) -> pa.Table:
     """The typed rows of the fast files as :data:`STAGED_COLUMNS`."""
     fid = table.column("file_id").to_numpy()
-    sel = np.flatnonzero(keep[fid])
-    part = table.take(pa.array(sel))
-    fid = fid[sel]
+    if keep.all():
+        part = table
+    else:
+        sel = np.flatnonzero(keep[fid])
+        part = table.take(pa.array(sel))
+        fid = fid[sel]
     rn = part.column("rn").to_numpy()
     names = pa.array([f.csv.display for f in files])
     cols = {"source_file": names.take(pa.array(fid)),
@@ -384,8 +470,12 @@ def _write_parquet(table: pa.Table, path: Path) -> None:
     tmp = path.with_name(f".{path.name}.tmp")
     keys = [n for n in ("participant_id", "scenario", "source_file", "source_line")
             if n in table.schema.names]
+    # dictionaries for the few-valued text columns only (signal_phase and the numbers
+    # would make them large and the write slow)
+    names = [n for n in ("participant_id", "information", "signal_color", "advice",
+                         "source_file", "reason") if n in table.schema.names]
     pq.write_table(table, tmp, compression="lz4", row_group_size=1 << 20,
-                   write_statistics=keys)
+                   use_dictionary=names, write_statistics=keys)
     tmp.replace(path)
 
 
@@ -397,7 +487,7 @@ def clean_batch(con, files: list[SimFile], ctx: StudyContext, store_dir: Path) -
     """
     set_variables(con, ctx.variables)
     _scenario_table(con, ctx)
-    table, rejected = typed_read(con, files)
+    table, odd_rows, rejected = typed_read(con, files)
     fid = table.column("file_id").to_numpy().astype(np.int64)
     rn = table.column("rn").to_numpy().astype(np.int64)
     n_files = len(files)
@@ -406,8 +496,7 @@ def clean_batch(con, files: list[SimFile], ctx: StudyContext, store_dir: Path) -
     np.minimum.at(first_rn, fid, rn)
     last_rn = np.full(n_files, -1)
     np.maximum.at(last_rn, fid, rn)
-    odd = np.bincount(fid, weights=table.column("odd_integer").to_numpy(zero_copy_only=False),
-                      minlength=n_files) > 0
+    odd = np.bincount(fid, weights=odd_rows, minlength=n_files) > 0
     bad = np.bincount(fid, weights=suspicious_rows(table, ctx), minlength=n_files) > 0
     p_codes, _ = name_codes(table.column("participant_id").fill_null(""))
     scen = pc.fill_null(table.column("scenario"), -1).to_numpy(zero_copy_only=False)

@@ -782,3 +782,28 @@ def test_results_frame():
     frame = st.results_frame(st.tukey_hsd(values, groups))
     assert len(frame) == 6
     assert {"group_i", "group_j", "mean_diff", "std_error", "p_adj"} <= set(frame.columns)
+
+
+def test_mixed_model_small_icc_converges_first_try_at_the_powell_optimum():
+    # Small between-subject variance (truth ICC 0.04) and many subjects, as in the fleet
+    # benchmark's study: from statsmodels' default start (ratio 1) L-BFGS ends on the
+    # singular boundary and only the Powell fallback converged. From the moment start
+    # L-BFGS converges first, to the same REML optimum as Powell from its default start
+    # (log-likelihood equal to 1e-9 relative, variances to Powell's own tolerance).
+    from statsmodels.regression.mixed_linear_model import MixedLM
+
+    frame = _simulated_repeated_measures(effects=(0.0, 0.05, 0.08), sd_subject=0.06,
+                                         sd_resid=0.29, n_subjects=300, reps=1, seed=5)
+    res = st.mixed_model_random_intercept(frame, "follow", "intersection", "participant")
+    assert res.converged and res.method == "lbfgs"
+    codes, _ = pd.factorize(frame["intersection"], sort=True)
+    groups, _ = pd.factorize(frame["participant"], sort=True)
+    exog = np.column_stack([np.ones(len(frame)), codes == 1, codes == 2]).astype(float)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        ref = MixedLM(frame["follow"].to_numpy(), exog, groups=groups,
+                      exog_re=np.ones((len(frame), 1))).fit(reml=True, method="powell")
+    assert res.log_likelihood == pytest.approx(float(ref.llf), rel=1e-9)
+    assert res.log_likelihood >= float(ref.llf) - 1e-9
+    assert res.random_intercept_variance == pytest.approx(float(ref.cov_re[0, 0]), rel=1e-3)
+    assert res.residual_variance == pytest.approx(float(ref.scale), rel=1e-6)
