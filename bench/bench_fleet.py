@@ -772,6 +772,22 @@ def run_job(args: list[str], timings_path: Path, log_dir: Path, tag: str):
     return rc, wall, rss, timings, _last_error(err)
 
 
+def stage_study(results: list, name: str, tree: Path, db_dir: Path, rows: int, log_dir: Path,
+                force: bool = False) -> Result:
+    """``study-report`` on ``tree`` into ``db_dir`` (the store persists there between
+    runs), timed; ``rows`` are the rows the run has to clean."""
+    log(f"  {name} ...")
+    rc, wall, rss, timings, err = run_job(
+        ["study-report", "--raw-dir", str(tree), "--db", str(db_dir / "warehouse.duckdb"),
+         "--reports-dir", str(db_dir / "reports")] + (["--force"] if force else []),
+        db_dir / "study-report_timings.json", log_dir, name.split(",")[0].replace(" ", "-"))
+    res = Result(name, rows, wall, rss, "study", timings=timings, ok=rc == 0,
+                 note="" if rc == 0 else f"FAILED (exit {rc}): {err}")
+    results.append(res)
+    log(f"    {wall:.1f} s, {rss:.0f} MiB{'; ' + res.note if res.note else ''}")
+    return res
+
+
 def link_tree(src: Path, dst: Path) -> None:
     """A copy of a raw tree made of hard links (fast); modified files are replaced, never
     written in place, so the cached originals stay intact."""
@@ -1112,15 +1128,34 @@ def main(argv: list[str] | None = None) -> int:
         name = "study-report --force"
         if not over_budget(name, srows, srows * STUDY_PRIOR_S_PER_ROW, "a built-in prior rate"):
             db_dir = run / "study"
-            log(f"  {name} ...")
-            rc, wall, rss, timings, err = run_job(
-                ["study-report", "--raw-dir", str(study_dir), "--db",
-                 str(db_dir / "warehouse.duckdb"), "--reports-dir", str(db_dir / "reports"),
-                 "--force"], db_dir / "study-report_timings.json", log_dir, "study-report")
-            res = Result(name, srows, wall, rss, "study", timings=timings, ok=rc == 0,
-                         note="" if rc == 0 else f"FAILED (exit {rc}): {err}")
-            results.append(res)
-            log(f"    {wall:.1f} s, {rss:.0f} MiB{'; ' + res.note if res.note else ''}")
+            # a linked copy without its last participant's files (added back below)
+            tree = run / "study-tree"
+            link_tree(study_dir, tree)
+            sims = sorted((tree / "simulator").iterdir())
+            last = sims[-1].name.split("_")[0]
+            held = [p for p in sims if p.name.startswith(last + "_")]
+            (run / "study-held").mkdir()
+            for p in held:
+                p.rename(run / "study-held" / p.name)
+            held_rows = sum(sum(1 for _ in open(run / "study-held" / p.name, "rb")) - 1
+                            for p in held)
+            res = stage_study(results, name, tree, db_dir, srows - held_rows, log_dir,
+                              force=True)
+            if res.ok:
+                res.note = (f"all but participant {last} ({len(held)} files, added next); "
+                            "store empty").rstrip("; ")
+            if not args.skip_incremental and res.ok:
+                for p in held:
+                    (run / "study-held" / p.name).rename(tree / "simulator" / p.name)
+                stage_study(results, f"study-report rerun, +1 participant ({len(held)} files, "
+                            f"{held_rows:,} rows)", tree, db_dir, held_rows, log_dir)
+                target = sorted((tree / "simulator").iterdir())[len(sims) // 2]
+                lines = target.read_bytes().splitlines(keepends=True)
+                tmp = target.with_name(f".{target.name}.tmp")
+                tmp.write_bytes(b"".join(lines[:-1]))  # its last sample dropped
+                os.replace(tmp, target)  # a new inode: the cached original stays intact
+                stage_study(results, f"study-report rerun, 1 file modified ({target.name})",
+                            tree, db_dir, len(lines) - 2, log_dir)
 
     # b. the full run on the other format(s)
     for fmt in formats[1:]:
