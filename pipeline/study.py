@@ -609,7 +609,8 @@ def clean_digest(ctx) -> str:
 
 def clean_simulator_files(con, sims: list[CsvInput], ctx, store_dir: Path,
                           facts: tuple[dict, dict] | None = None, pool=None, workers: int = 1,
-                          progress=None, memory_limit: str = "1GB") -> tuple[list[dict], int]:
+                          progress=None, memory_limit: str = "1GB", timings: dict | None = None
+                          ) -> tuple[list[dict], int]:
     """Bring the store up to date with the simulator files; return the live entries (in
     file order) and how many files were cleaned now.
 
@@ -637,8 +638,11 @@ def clean_simulator_files(con, sims: list[CsvInput], ctx, store_dir: Path,
         results = [study_ingest.clean_batch(scratch, batch, ctx, store_dir) for batch in jobs]
         scratch.close()
     problems = []
+    spent: dict[str, float] = {}
     for batch, result in zip(jobs, results, strict=True):
         problems.extend(result.problems)
+        for k, v in result.seconds.items():
+            spent[k] = spent.get(k, 0.0) + v
         for e in result.entries:
             known[e["key"]] = e
         if progress:
@@ -646,6 +650,8 @@ def clean_simulator_files(con, sims: list[CsvInput], ctx, store_dir: Path,
                 progress.advance(f.data_lines)
     entries = [known[f.key] for f in files if f.key in known]
     _raise_problems(problems, entries)
+    if timings is not None:
+        timings.update({f"batches_{k}_s": round(v, 3) for k, v in spent.items()})
     return entries, len(todo)
 
 
@@ -760,7 +766,7 @@ def stage_and_clean(con, source: StudySource, params: StudyParams,
     with tempfile.TemporaryDirectory(prefix="study-store-") as tmp:
         store = Path(store_dir) if store_dir is not None else Path(tmp)
         entries, cleaned = clean_simulator_files(con, sims, ctx, store, facts, pool, workers,
-                                           progress, params.duckdb.memory_limit)
+                                           progress, params.duckdb.memory_limit, timings)
         rows["staged"] = sum(e["raw_rows"] for e in entries)
         rows["kinematics"] = sum(e["clean_rows"] for e in entries)
         if rows["kinematics"] == 0:

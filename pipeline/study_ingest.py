@@ -108,6 +108,8 @@ class BatchResult:
 
     entries: list[dict] = field(default_factory=list)
     problems: list[Problem] = field(default_factory=list)
+    seconds: dict = field(default_factory=dict)
+    """Where the batch's time went (read, stage, clean, write), s."""
 
 
 # ---------------------------------------------------------------------------- reading --
@@ -485,9 +487,14 @@ def clean_batch(con, files: list[SimFile], ctx: StudyContext, store_dir: Path) -
     Returns the files' entries (also written to the store), or the problems that stop
     the run (nothing is stored then).
     """
+    import time
+
+    t0 = time.perf_counter()
+    seconds = {}
     set_variables(con, ctx.variables)
     _scenario_table(con, ctx)
     table, odd_rows, rejected = typed_read(con, files)
+    seconds["read"] = time.perf_counter() - t0
     fid = table.column("file_id").to_numpy().astype(np.int64)
     rn = table.column("rn").to_numpy().astype(np.int64)
     n_files = len(files)
@@ -517,7 +524,9 @@ def clean_batch(con, files: list[SimFile], ctx: StudyContext, store_dir: Path) -
         rejects = rejects.cast(REJECT_SCHEMA)
     staged = pa.concat_tables([t.select(list(STAGED_COLUMNS)).cast(_staged_schema())
                                for t in parts]) if parts else _staged_schema().empty_table()
+    seconds["stage"] = time.perf_counter() - t0 - seconds["read"]
     clean, passes, bins = clean_table(staged, ctx)
+    seconds["clean"] = time.perf_counter() - t0 - seconds["read"] - seconds["stage"]
     name = batch_name([f.key for f in files])
     store_dir.mkdir(parents=True, exist_ok=True)
     for kind, t in zip(KINDS, (clean, rejects, passes, bins), strict=True):
@@ -525,7 +534,9 @@ def clean_batch(con, files: list[SimFile], ctx: StudyContext, store_dir: Path) -
     entries = file_entries(files, clean, rejects, name)
     for e in entries:
         write_entry(store_dir, e)
-    return BatchResult(entries=entries)
+    seconds["write"] = (time.perf_counter() - t0 - seconds["read"] - seconds["stage"]
+                        - seconds["clean"])
+    return BatchResult(entries=entries, seconds=seconds)
 
 
 def file_entries(files: list[SimFile], clean: pa.Table, rejects: pa.Table, batch: str
@@ -551,7 +562,8 @@ def file_entries(files: list[SimFile], clean: pa.Table, rejects: pa.Table, batch
         name = f.csv.display
         entry = {"key": f.key, "source_file": name, "raw_rows": int(f.data_lines),
                  "clean_rows": clean_n.get(name, 0), "rejected_rows": reject_n.get(name, 0),
-                 "runs": sorted(runs.get(name, [])), "batch": batch}
+                 "runs": sorted(runs.get(name, [])), "batch": batch,
+                 "batch_files": len(files)}
         if entry["raw_rows"] != entry["clean_rows"] + entry["rejected_rows"]:
             raise PipelineError(f"{name}: {entry['raw_rows']} raw rows but {entry['clean_rows']}"
                                 f" clean + {entry['rejected_rows']} rejected (rows lost: "
@@ -585,7 +597,8 @@ def load_entries(store_dir: Path) -> dict[str, dict]:
         try:
             entry = json.loads(path.read_text())
             batch = entry["batch"]
-            _ = (entry["key"], entry["source_file"], entry["runs"], entry["raw_rows"])
+            _ = (entry["key"], entry["source_file"], entry["runs"], entry["raw_rows"],
+                 entry["batch_files"])
         except (OSError, ValueError, KeyError, TypeError):
             continue
         if all((store_dir / f"{k}-{batch}.parquet").exists() for k in KINDS):
@@ -638,14 +651,14 @@ def stored_sql(store_dir: Path, entries: list[dict], kind: str) -> str:
     from pipeline.warehouse import quote_literal
 
     live: dict[str, set[str]] = {}
+    size: dict[str, int] = {}
     for e in entries:
         live.setdefault(e["batch"], set()).add(e["source_file"])
+        size[e["batch"]] = e["batch_files"]
     whole, parts = [], []
     for batch, names in sorted(live.items()):
         path = (store_dir / f"{kind}-{batch}.parquet").resolve()
-        stored = set(pq.read_table(path, columns=["source_file"]).column(
-            "source_file").unique().to_pylist())
-        if stored <= names:
+        if len(names) == size[batch]:  # every file of the batch is live
             whole.append(path)
         else:
             wanted = ", ".join(quote_literal(n) for n in sorted(names))

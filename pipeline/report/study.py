@@ -12,6 +12,7 @@ from pathlib import Path
 
 import matplotlib.pyplot as plt
 import numpy as np
+from matplotlib.collections import LineCollection
 
 from pipeline import stats as st
 from pipeline.config import DuckDBSettings
@@ -195,10 +196,16 @@ def figure_spaghetti(con, section, fig_dir: Path) -> Path | None:
                              "ORDER BY participant_id, grp", [a["name"]])
         by_pid: dict[str, list] = {}
         for r in rows:
-            by_pid.setdefault(r["participant_id"], []).append(r)
-        for series in by_pid.values():
-            ax.plot([int(r["grp"]) for r in series], [r["follow_pct_mean"] for r in series],
-                    color="grey", lw=0.6, alpha=0.45, marker="o", ms=2)
+            by_pid.setdefault(r["participant_id"], []).append((int(r["grp"]),
+                                                                r["follow_pct_mean"]))
+        # one artist for all participants' lines and one for their points (thousands of
+        # participants: one plot call each made this figure the slowest part of the job)
+        ax.add_collection(LineCollection(list(by_pid.values()), colors="grey",
+                                         linewidths=0.6, alpha=0.45))
+        points = [xy for series in by_pid.values() for xy in series]
+        if points:
+            ax.plot([x for x, _ in points], [y for _, y in points], linestyle="none",
+                    color="grey", alpha=0.45, marker="o", ms=2)
         groups = _records(con, "SELECT grp, mean, se FROM anova_group WHERE analysis = ? "
                                "ORDER BY grp", [a["name"]])
         ax.errorbar([int(g["grp"]) for g in groups], [g["mean"] for g in groups],
