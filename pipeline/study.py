@@ -49,6 +49,7 @@ from pipeline.config import (
     DuckDBSettings,
 )
 from pipeline.fuel_model import PUBLISHED_COEFFICIENTS
+from pipeline.physics import Vehicle
 from pipeline.warehouse import (
     PipelineError,
     atomic_build,
@@ -580,11 +581,8 @@ def study_context(con, params: StudyParams, energy: EnergyModel) -> study_ingest
         "ORDER BY 1").fetchall())
     rules = sc.FollowRules(**{f.name: float(getattr(params, f.name))
                               for f in fields(sc.FollowRules)})
-    veh = energy.vehicle
-    bus = sc.BusModel(**{k: float(veh[k]) for k in (
-        "mass_kg", "drag_coefficient", "frontal_area_m2", "cr0", "cr1", "cr2",
-        "driveline_efficiency", "altitude_factor", "rotational_mass_factor")},
-        a0=energy.a0, a1=energy.a1, a2=energy.a2)
+    vehicle = Vehicle(**{k: float(v) for k, v in energy.vehicle.items()})
+    bus = sc.BusModel(vehicle, a0=energy.a0, a1=energy.a1, a2=energy.a2)
     variables = {**sql_variables(params), **energy_variables(energy)}
     return study_ingest.StudyContext(scenarios=scenarios, roster=roster, variables=variables,
                                      rules=rules, bus=bus, max_speed_mph=params.max_speed_mph,

@@ -17,7 +17,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from pipeline.fuel_model import vt_cpfm_fuel_rate_lps
-from pipeline.physics import tractive_power_kw
+from pipeline.physics import Vehicle, vehicle_power_kw
 
 MPH_TO_MPS = 0.44704
 MPH_TO_KMH = 1.609344
@@ -48,18 +48,13 @@ class FollowRules:
 class BusModel:
     """Vehicle (equation 9) and fuel model (equation 8) applied to the speed traces."""
 
-    mass_kg: float
-    drag_coefficient: float
-    frontal_area_m2: float
-    cr0: float
-    cr1: float
-    cr2: float
-    driveline_efficiency: float
-    altitude_factor: float
-    rotational_mass_factor: float
+    vehicle: Vehicle
     a0: float
+    """L/s."""
     a1: float
+    """L/(s kW)."""
     a2: float
+    """L/(s kW^2)."""
 
 
 def run_starts(participant: np.ndarray, scenario: np.ndarray) -> np.ndarray:
@@ -299,10 +294,7 @@ def pass_stats(group: np.ndarray, n_groups: int, dt_s: np.ndarray, distance_m: n
     before = np.r_[False, st[:-1]] & np.r_[False, g[1:] == g[:-1]]
     starts_stop = np.zeros(len(group), dtype=bool)
     starts_stop[order] = st & ~before
-    power = tractive_power_kw(speed_mph * MPH_TO_KMH, accel, grade, bus.mass_kg,
-                              bus.drag_coefficient, bus.frontal_area_m2, bus.cr0, bus.cr1,
-                              bus.cr2, bus.driveline_efficiency, bus.altitude_factor,
-                              bus.rotational_mass_factor)
+    power = vehicle_power_kw(bus.vehicle, speed_mph * MPH_TO_KMH, accel, grade)
     fuel = vt_cpfm_fuel_rate_lps(power, bus.a0, bus.a1, bus.a2)
     return {
         "n_samples": n.astype(np.int64),

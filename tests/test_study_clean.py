@@ -11,7 +11,8 @@ import pytest
 
 from pipeline import study, study_ingest
 from pipeline import study_clean as sc
-from tests.test_study_follow import stage, write_catalogs, write_run
+from pipeline.physics import Vehicle
+from tests.test_study_follow import stage
 from tests.test_study_pipeline import _snapshot, write_tiny_study
 
 RULES = sc.FollowRules(zone_upstream_m=200.0, zone_downstream_m=200.0,
@@ -85,7 +86,7 @@ def test_stops_count_runs_of_slow_samples_per_pass():
     group = np.array([0, 0, 0, 0, 0, 1, 1])
     v = np.array([5.0, 1.0, 1.0, 5.0, 0.0, 1.0, 3.0])
     ones = np.ones(len(v))
-    bus = sc.BusModel(12840.0, 0.78, 7.4, 1.25, 0.0328, 4.575, 0.94, 1.0, 0.1, 1e-3, 1e-4,
+    bus = sc.BusModel(Vehicle(12840.0, 0.78, 7.4, 1.25, 0.0328, 4.575, 0.94), 1e-3, 1e-4,
                       1e-8)
     out = sc.pass_stats(group, 2, ones, np.arange(7.0), v, np.zeros(7), np.zeros(7),
                         np.zeros(7, bool), np.zeros(7, bool), RULES, bus)
@@ -129,25 +130,6 @@ def test_fast_and_line_by_line_staging_give_the_same_rows(tiny, monkeypatch):
     slow.close()
     assert got == want
     assert len(want["sim_log_clean"]) > 1000 and len(want["follow_pct"]) > 0
-
-
-def test_a_lone_unparseable_value_is_quarantined_not_lost(tmp_path):
-    # regression: the typed read of a file whose only fault is one unparseable speed
-    # counted the line (a count converts no column) and then lost it
-    raw = tmp_path / "raw"
-    write_catalogs(raw, ["P1"])
-    rows = [("P1", 9, f"{0.5 * i:.1f}", 1, 150 - 5 * i, "25", "green", None, "increase")
-            for i in range(6)]
-    rows[3] = ("P1", 9, "1.5", 1, 135, "ERR", "green", None, "increase")
-    write_run(raw, "P1_S9.csv", rows)
-    con = stage(raw)
-    rejects = con.execute("SELECT source_line, reason FROM sim_log_rejects").fetchall()
-    counts = study.file_counts(con)
-    n_clean = con.execute("SELECT count(*) FROM sim_log_clean").fetchall()[0][0]
-    con.close()
-    assert rejects == [(5, "unparseable speed")]
-    sim = counts[counts.kind == "simulator"].iloc[0]
-    assert (sim.raw_rows, sim.clean_rows, sim.rejected_rows, n_clean) == (6, 5, 1, 5)
 
 
 def _timings(db):

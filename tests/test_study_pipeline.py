@@ -188,7 +188,11 @@ def test_pass_energy_matches_the_python_equations(tmp_path):
     assert got[0][4] == pytest.approx(float(dt.sum()), rel=1e-12)
 
 
-def test_unparseable_speed_is_quarantined_and_counted(tmp_path):
+@pytest.mark.parametrize("odd_lines", [True, False])
+def test_unparseable_speed_is_quarantined_and_counted(tmp_path, odd_lines):
+    # without the short and blank lines the file is read typed (the fast path): the bad
+    # values must be found there too (regression: a typed count that converted no column
+    # kept the file on the fast path, and the row with 'ERR' was then lost)
     raw = tmp_path / "raw"
     write_catalogs(raw, ["P1"])
     rows = [("P1", 9, f"{0.5 * i:.1f}", 1, 150 - 5 * i, "25", "green", None, "increase")
@@ -196,15 +200,19 @@ def test_unparseable_speed_is_quarantined_and_counted(tmp_path):
     rows[2] = ("P1", 9, "1.0", 1, 140, "ERR", "green", None, "increase")
     rows[3] = ("P1", 9, "1.5", 1, 135, "NaN", "green", None, "increase")
     path = write_run(raw, "P1_S9.csv", rows)
-    path.write_text(path.read_text() + "P1,9,9.9\n\n")  # a short line and a blank line
+    if odd_lines:
+        path.write_text(path.read_text() + "P1,9,9.9\n\n")  # a short line and a blank line
     con = stage(raw)
     rejects = con.execute("SELECT source_line, reason FROM sim_log_rejects ORDER BY 1").fetchall()
     counts = study.file_counts(con)
+    n_clean = con.execute("SELECT count(*) FROM sim_log_clean").fetchall()[0][0]
     con.close()
-    assert rejects == [(4, "unparseable speed"), (5, "non-finite speed"),
-                       (8, "malformed line: expected 9 fields, found 3"), (9, "blank line")]
+    odd = [(8, "malformed line: expected 9 fields, found 3"), (9, "blank line")]
+    assert rejects == [(4, "unparseable speed"), (5, "non-finite speed")] + (
+        odd if odd_lines else [])
     sim = counts[counts.kind == "simulator"].iloc[0]
-    assert (sim.raw_rows, sim.clean_rows, sim.rejected_rows) == (8, 4, 4)
+    assert (sim.raw_rows, sim.clean_rows, sim.rejected_rows, n_clean) == (
+        (8, 4, 4, 4) if odd_lines else (6, 4, 2, 4))
 
 
 # ------------------------------------------------------------------------ bad input --
