@@ -389,18 +389,28 @@ class LineStats:
     has_blank_line: bool
 
 
-def digest_and_lines(path: Path) -> tuple[str, LineStats]:
-    """SHA-256 of a file and its :class:`LineStats`, in one read."""
+def digest_and_lines(path: Path, chunk_bytes: int = 1 << 23) -> tuple[str, LineStats]:
+    """SHA-256 of a file and its :class:`LineStats`, in one read.
+
+    Newlines are counted and blank lines (``\\n\\n`` or ``\\n\\r\\n``) found with NumPy on
+    each chunk and the two bytes before it (bytes.count and ``in`` ran at 0.4 GB/s
+    together, slower than the hash).
+    """
+    import numpy as np
+
     digest = hashlib.sha256()
     newlines, blank, tail, last = 0, False, b"", b""
     with open(path, "rb") as fh:
-        for chunk in iter(lambda: fh.read(1 << 23), b""):
+        for chunk in iter(lambda: fh.read(chunk_bytes), b""):
             digest.update(chunk)
-            newlines += chunk.count(b"\n")
-            edge = tail + chunk[:2]
-            blank = (blank or b"\n\n" in chunk or b"\n\r\n" in chunk or b"\n\n" in edge
-                     or b"\n\r\n" in edge)
-            tail, last = chunk[-2:], chunk[-1:]
+            both = np.frombuffer(tail + chunk, dtype=np.uint8)
+            pos = np.flatnonzero(both == 10)
+            newlines += len(pos) - tail.count(b"\n")
+            if not blank and len(pos) > 1:
+                gap = np.diff(pos)
+                blank = bool(np.any(gap == 1)) or bool(np.any(
+                    (gap == 2) & (both[pos[:-1] + 1] == 13)))
+            tail, last = (tail + chunk)[-2:], chunk[-1:]
     lines = newlines + (1 if last not in (b"\n", b"") else 0)
     return digest.hexdigest(), LineStats(data_lines=max(lines - 1, 0), has_blank_line=blank)
 

@@ -9,7 +9,7 @@ has several), and its results are kept once per content:
 - ``pass-<batch>.parquet``: per intersection pass, the follow-percentage sums and the
   travel and energy figures (``follow_pct`` and ``pass_energy`` aggregate these);
 - ``bin-<batch>.parquet``: per pass and distance bin, the mean speeds (``speed_profile``);
-- ``<file key>.json``: per raw file, its rows, runs and batch.
+- ``entries-<batch>.json``: per raw file of the batch, its key, rows and runs.
 
 Reading: a typed ``read_csv`` of the batch (every column converted, each unreadable line
 recorded by ``store_rejects``). A file stays on this fast path only when that read kept
@@ -532,8 +532,7 @@ def clean_batch(con, files: list[SimFile], ctx: StudyContext, store_dir: Path) -
     for kind, t in zip(KINDS, (clean, rejects, passes, bins), strict=True):
         _write_parquet(t, store_dir / f"{kind}-{name}.parquet")
     entries = file_entries(files, clean, rejects, name)
-    for e in entries:
-        write_entry(store_dir, e)
+    write_entries(store_dir, name, entries)
     seconds["write"] = (time.perf_counter() - t0 - seconds["read"] - seconds["stage"]
                         - seconds["clean"])
     return BatchResult(entries=entries, seconds=seconds)
@@ -582,49 +581,49 @@ def _counts(column: pa.ChunkedArray) -> dict[str, int]:
 
 # ---------------------------------------------------------------------------- the store --
 
-def write_entry(store_dir: Path, entry: dict) -> None:
-    tmp = store_dir / f".{entry['key']}.json.tmp"
-    tmp.write_text(json.dumps(entry, sort_keys=True))
-    tmp.replace(store_dir / f"{entry['key']}.json")
+def write_entries(store_dir: Path, batch: str, entries: list[dict]) -> None:
+    """Store a batch's file entries (one JSON file, written to a temporary name, then
+    renamed: written last, after the batch's Parquet files)."""
+    tmp = store_dir / f".entries-{batch}.json.tmp"
+    tmp.write_text(json.dumps(entries, sort_keys=True))
+    tmp.replace(store_dir / f"entries-{batch}.json")
 
 
 def load_entries(store_dir: Path) -> dict[str, dict]:
-    """Every readable entry whose batch files exist, by file key."""
+    """Every readable file entry whose batch files exist, by file key."""
     out = {}
     if not store_dir.is_dir():
         return out
-    for path in store_dir.glob("*.json"):
+    for path in sorted(store_dir.glob("entries-*.json")):
+        batch = path.stem.split("-", 1)[1]
+        if not all((store_dir / f"{k}-{batch}.parquet").exists() for k in KINDS):
+            continue
         try:
-            entry = json.loads(path.read_text())
-            batch = entry["batch"]
-            _ = (entry["key"], entry["source_file"], entry["runs"], entry["raw_rows"],
-                 entry["batch_files"])
+            entries = json.loads(path.read_text())
+            for entry in entries:
+                _ = (entry["key"], entry["source_file"], entry["runs"], entry["raw_rows"],
+                     entry["batch_files"])
         except (OSError, ValueError, KeyError, TypeError):
             continue
-        if all((store_dir / f"{k}-{batch}.parquet").exists() for k in KINDS):
-            out[entry["key"]] = entry
+        out.update({e["key"]: e for e in entries if e.get("batch") == batch})
     return out
 
 
 def prune(store_dir: Path, keep: set[str], keep_batches: set[str] = frozenset()) -> int:
-    """Delete entries not in ``keep`` and batch files neither they nor ``keep_batches``
-    (the previous build's, which read-only connections may still be reading) use."""
+    """Delete the batches none of the entries ``keep`` nor ``keep_batches`` (the previous
+    build's, which read-only connections may still be reading) use; return how many."""
     if not store_dir.is_dir():
         return 0
     live = set(keep_batches)
-    for key, entry in load_entries(store_dir).items():
-        if key in keep:
-            live.add(entry["batch"])
-    for meta in store_dir.glob("*.json"):
-        if meta.stem not in keep:
-            meta.unlink(missing_ok=True)
-    removed = 0
-    for kind in KINDS:
-        for path in store_dir.glob(f"{kind}-*.parquet"):
-            if path.stem.split("-", 1)[1] not in live:
+    live.update(e["batch"] for key, e in load_entries(store_dir).items() if key in keep)
+    dead = set()
+    for kind, suffix in [(k, "parquet") for k in KINDS] + [("entries", "json")]:
+        for path in store_dir.glob(f"{kind}-*.{suffix}"):
+            batch = path.stem.split("-", 1)[1]
+            if batch not in live:  # also a crashed build's batch without its entries
                 path.unlink(missing_ok=True)
-                removed += 1
-    return removed
+                dead.add(batch)
+    return len(dead)
 
 
 def batches(files: list[SimFile], workers: int) -> list[list[SimFile]]:

@@ -293,3 +293,23 @@ def test_only_new_or_changed_files_are_parsed(tmp_path):
     run_calibrate(raw, db, rep, force=True)
     assert len(list(store.glob("clean-*.parquet"))) == 2  # the first B1 batch is gone
     assert len(list(store.glob("rejects-*.parquet"))) == 2
+
+
+@pytest.mark.parametrize("chunk", [1, 2, 3, 5, 1 << 23])
+def test_digest_and_lines_match_their_definition_across_chunk_edges(tmp_path, chunk):
+    # definition: sha256 of the bytes; data lines = newlines + (last line without one)
+    # - header; blank = the bytes contain "\n\n" or "\n\r\n" (a chunk edge anywhere)
+    from pipeline.ingest import digest_and_lines
+
+    rng = np.random.default_rng(chunk)
+    cases = [b"", b"h\n", b"h\na", b"h\n\n", b"h\r\n\r\n", b"h\na\r\n\r\nb", b"h\n\r"]
+    for _ in range(40):
+        cases.append(bytes(rng.choice(list(b"ab,\n\r"), size=int(rng.integers(1, 40)))))
+    for k, data in enumerate(cases):
+        path = tmp_path / f"f{k}.csv"
+        path.write_bytes(data)
+        digest, stats = digest_and_lines(path, chunk_bytes=chunk)
+        lines = data.count(b"\n") + (1 if data and not data.endswith(b"\n") else 0)
+        assert digest == hashlib.sha256(data).hexdigest()
+        assert stats.data_lines == max(lines - 1, 0), data
+        assert stats.has_blank_line == (b"\n\n" in data or b"\n\r\n" in data), data
