@@ -98,20 +98,19 @@ def neighbours(values: np.ndarray, starts: np.ndarray) -> tuple[np.ndarray, np.n
 
 def run_median_step(step: np.ndarray, starts: np.ndarray) -> np.ndarray:
     """Median per run of the finite ``step`` values (NaN for a run without one); even
-    counts give the mean of the two middle values, as DuckDB's ``median``."""
+    counts give lo + (hi - lo) / 2 of the two middle values, as DuckDB's ``median``."""
     n_runs = len(starts)
-    run = np.repeat(np.arange(n_runs), np.diff(np.r_[starts, len(step)]))
-    ok = np.isfinite(step)
-    r, s = run[ok], step[ok]
-    order = np.lexsort((s, r))
-    r, s = r[order], s[order]
-    counts = np.bincount(r, minlength=n_runs)
-    begin = np.r_[0, np.cumsum(counts)[:-1]]
+    ends = np.r_[starts[1:], len(step)]
     out = np.full(n_runs, np.nan)
-    has = counts > 0
-    lo = begin[has] + (counts[has] - 1) // 2
-    hi = begin[has] + counts[has] // 2
-    out[has] = s[lo] + (s[hi] - s[lo]) * 0.5
+    for r, (a, b) in enumerate(zip(starts, ends, strict=True)):
+        s = step[a:b]
+        s = s[np.isfinite(s)]
+        m = len(s)
+        if m:
+            lo_i, hi_i = (m - 1) // 2, m // 2
+            part = np.partition(s, [lo_i, hi_i])
+            lo, hi = part[lo_i], part[hi_i]
+            out[r] = lo + (hi - lo) * 0.5
     return out
 
 
@@ -221,6 +220,10 @@ def clean_samples(participant: np.ndarray, scenario: np.ndarray, time_s: np.ndar
     The other arrays of :class:`Samples` are in the order ``order`` gives (None: the
     input order).
     """
+    if len(time_s) == 0:
+        empty, none = np.zeros(0), np.zeros(0, dtype=bool)
+        return Samples(None, np.zeros(0, dtype=np.int64), empty, empty, empty, empty, none,
+                       none, none)
     order = run_order(participant, scenario, time_s)
 
     def arranged(a: np.ndarray) -> np.ndarray:
@@ -243,10 +246,29 @@ def clean_samples(participant: np.ndarray, scenario: np.ndarray, time_s: np.ndar
 
 def group_index(*keys: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(group of each row, first row of each group) for rows grouped by equal keys, the
-    groups numbered in the order of the keys (lexicographic)."""
+    groups numbered in the order of the keys (lexicographic).
+
+    Rows whose groups are contiguous blocks (passes and bins in time order) are grouped
+    by sorting the blocks only; others by sorting every row.
+    """
     n = len(keys[0])
     if n == 0:
         return np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64)
+    change = np.zeros(n, dtype=bool)
+    change[0] = True
+    for k in keys:
+        change[1:] |= k[1:] != k[:-1]
+    starts = np.flatnonzero(change)
+    block_keys = [k[starts] for k in keys]
+    border = np.lexsort(block_keys[::-1])
+    same = np.ones(len(starts) - 1, dtype=bool)
+    for bk in block_keys:
+        sk = bk[border]
+        same &= sk[1:] == sk[:-1]
+    if not same.any():  # every group is one block
+        rank = np.empty(len(starts), dtype=np.int64)
+        rank[border] = np.arange(len(starts))
+        return rank[np.cumsum(change) - 1], starts[border]
     order = np.lexsort(keys[::-1])
     sk = [k[order] for k in keys]
     change = np.zeros(n, dtype=bool)

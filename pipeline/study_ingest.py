@@ -126,7 +126,6 @@ FAST_SIM_OPTIONS = ("header = true, delim = ',', quote = '', escape = '', auto_d
                     "strict_mode = true, null_padding = false, store_rejects = true")
 """``read_csv`` options of the fast path: no quoting (fields split on every comma, as the
 line-by-line path does) and every unreadable line recorded instead of raising."""
-TEXT_COLUMNS = ("participant_id", "signal_color", "signal_phase", "advice")
 INTEGER_COLUMNS = ("scenario", "intersection")
 
 
@@ -194,8 +193,8 @@ def _untrimmed(column: pa.ChunkedArray) -> np.ndarray:
 def typed_read(con, files: list[SimFile]) -> tuple[pa.Table, np.ndarray, set[str]]:
     """Every row of ``files`` read typed: (table of :data:`FAST_SIM_TYPES` columns with the
     integers as int32, plus ``file_id`` (position in ``files``) and ``rn`` (row number of
-    the scan); the rows spelled so that only the line-by-line path can decide them; the
-    paths with a line the read rejected)."""
+    the scan); the rows whose integers are not written plainly (only the line-by-line
+    path decides those); the paths with a line the read rejected)."""
     groups: dict[tuple, list[int]] = {}
     for k, f in enumerate(files):
         groups.setdefault((f.csv.n_fields, tuple(sorted(f.csv.columns.items()))), []).append(k)
@@ -212,8 +211,6 @@ def typed_read(con, files: list[SimFile]) -> tuple[pa.Table, np.ndarray, set[str
         ints, odd_rows = _canonical_integers(table.column(name))
         odd |= odd_rows
         table = table.set_column(table.schema.get_field_index(name), name, ints)
-    for name in TEXT_COLUMNS:
-        odd |= _untrimmed(table.column(name))
     return table, odd, rejected
 
 
@@ -231,15 +228,27 @@ def _in_set(column: pa.ChunkedArray, values: list) -> np.ndarray:
         zero_copy_only=False)
 
 
+def _bad_text(column: pa.ChunkedArray, allowed: list | None, null_ok: bool) -> np.ndarray:
+    """Rows of a few-valued text column that are NULL (unless ``null_ok``), not in
+    ``allowed`` (when given) or with surrounding blanks or quotes: judged once per
+    distinct value."""
+    enc = pc.dictionary_encode(column).combine_chunks()
+    values = enc.dictionary.to_pylist()
+    bad_value = [v != v.strip(' "') or (allowed is not None and v not in allowed)
+                 for v in values]
+    rows = pa.array(bad_value, pa.bool_()).take(enc.indices)
+    return pc.fill_null(rows, not null_ok).to_numpy(zero_copy_only=False)
+
+
 def suspicious_rows(table: pa.Table, ctx: StudyContext) -> np.ndarray:
     """Rows of a typed read that the staging would quarantine or stop on (or that might
     be spelled otherwise than the fast path assumes): their files go line by line."""
-    bad = ~_in_set(table.column("participant_id"), list(ctx.roster))
+    bad = _bad_text(table.column("participant_id"), set(ctx.roster), null_ok=False)
+    bad |= _bad_text(table.column("signal_color"), set(COLORS), null_ok=False)
+    bad |= _bad_text(table.column("advice"), set(sc.ADVICE), null_ok=True)
+    bad |= _untrimmed(table.column("signal_phase"))
     bad |= ~_in_set(table.column("scenario"), [s["scenario"] for s in ctx.scenarios])
     bad |= ~_in_set(table.column("intersection"), list(range(1, ctx.n_intersections + 1)))
-    bad |= ~_in_set(table.column("signal_color"), list(COLORS))
-    advice = table.column("advice")
-    bad |= _valid(advice) & ~_in_set(advice, list(sc.ADVICE))
     for name in ("time_s", "distance_to_stopbar_m", "speed_mph"):
         bad |= ~np.isfinite(_floats(table.column(name)))
     t = _floats(table.column("time_s"))

@@ -199,3 +199,23 @@ def test_store_keeps_the_previous_builds_batches_one_build(tmp_path, tiny):
     study.run_study(raw, db, rep, force=True)  # one build later it is gone
     now = batches()
     assert len(now) == 2 and now < kept and not alone <= now
+
+
+def test_group_index_blocks_and_scattered_rows_agree():
+    # the block path (groups contiguous) and the sorting path number groups alike
+    rng = np.random.default_rng(4)
+    a = np.repeat(rng.permutation(30), rng.integers(1, 6, size=30))
+    b = (a * 7) % 5
+    gid, first = sc.group_index(a, b)
+    perm = rng.permutation(len(a))
+    gid_p, first_p = sc.group_index(a[perm], b[perm])
+    assert np.array_equal(gid_p, gid[perm])
+    assert [(a[i], b[i]) for i in first] == [(a[perm][i], b[perm][i]) for i in first_p]
+    assert np.all(np.diff([a[i] * 10 + b[i] for i in first]) > 0)
+
+
+def test_a_batch_without_usable_rows_gives_empty_tables():
+    e = np.zeros(0)
+    s = sc.clean_samples(np.zeros(0, np.int64), np.zeros(0, np.int64), e, e, e, e, e,
+                         np.zeros(0, np.int64), np.zeros(0, np.int64), RULES)
+    assert len(s.dt_s) == 0 and len(s.starts) == 0
