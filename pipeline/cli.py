@@ -13,7 +13,7 @@ import traceback
 from pathlib import Path
 
 from pipeline.config import DEFAULT_DB, DEFAULT_REPORTS_DIR, ConfigError
-from pipeline.warehouse import PipelineError
+from pipeline.warehouse import PipelineError, ResourceError, out_of_resources
 
 
 def _common(parser: argparse.ArgumentParser, raw: bool = True) -> None:
@@ -63,6 +63,9 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         _dispatch(args)
+    except ResourceError as exc:
+        print(f"error: out of resources: {exc}", file=sys.stderr)
+        return 3
     except (PipelineError, ConfigError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
@@ -73,6 +76,9 @@ def main(argv: list[str] | None = None) -> int:
         if os.environ.get("PIPELINE_DEBUG"):
             traceback.print_exc()
         first = (str(exc).strip().splitlines() or [""])[0]
+        if out_of_resources(exc):  # e.g. a worker process's spill files filled the disk
+            print(f"error: out of resources: {first}", file=sys.stderr)
+            return 3
         print(f"error: internal error ({type(exc).__name__}: {first}); "
               "rerun with PIPELINE_DEBUG=1 for details", file=sys.stderr)
         return 3

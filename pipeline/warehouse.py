@@ -42,6 +42,11 @@ class CheckFailed(PipelineError):
     """A declared data check of a SQL model failed."""
 
 
+class ResourceError(PipelineError):
+    """The machine ran out of something (disk space, memory): not the input's fault
+    (the CLI exits 3, as for an internal error)."""
+
+
 @dataclass(frozen=True)
 class Check:
     """One declared check of a model."""
@@ -187,7 +192,8 @@ def run_model(con, model: SqlModel) -> int:
         con.execute(f"CREATE OR REPLACE {kind} {model.relation} AS\n{model.body}")
     except duckdb.Error as exc:
         first = str(exc).strip().splitlines()[0]
-        raise PipelineError(f"{_model_file(model)}: {first}") from exc
+        kind = ResourceError if out_of_resources(exc) else PipelineError
+        raise kind(f"{_model_file(model)}: {first}") from exc
     for check in model.checks:
         if (check.kind == "unique" and model.materialized == "table"
                 and _unique_in_scan_order(con, model.relation, check.args)):
@@ -201,6 +207,14 @@ def run_model(con, model: SqlModel) -> int:
     if model.materialized == "view":
         return -1
     return con.execute(f"SELECT count(*) FROM {model.relation}").fetchall()[0][0]
+
+
+def out_of_resources(exc: BaseException) -> bool:
+    """Whether a DuckDB error says the machine ran out of memory or disk space."""
+    text = str(exc)
+    return isinstance(exc, duckdb.OutOfMemoryException) or (
+        isinstance(exc, duckdb.IOException)
+        and any(s in text for s in ("No space left on device", "Disk quota exceeded")))
 
 
 def _unique_in_scan_order(con, relation: str, args: str) -> bool:

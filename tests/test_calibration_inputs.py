@@ -313,3 +313,22 @@ def test_digest_and_lines_match_their_definition_across_chunk_edges(tmp_path, ch
         assert digest == hashlib.sha256(data).hexdigest()
         assert stats.data_lines == max(lines - 1, 0), data
         assert stats.has_blank_line == (b"\n\n" in data or b"\n\r\n" in data), data
+
+
+def test_out_of_disk_space_is_exit_3_not_bad_input(monkeypatch, capsys):
+    # DuckDB's "No space left on device" (its spill files filled the disk) is the
+    # machine's problem, not the input's: exit 3 with one line, in the job's process or
+    # coming back from a worker process
+    from pipeline import cli, warehouse
+
+    full = duckdb.IOException('IO Error: Could not write file "x.tmp": No space left on device')
+    assert warehouse.out_of_resources(full)
+    assert not warehouse.out_of_resources(duckdb.IOException("IO Error: No files found"))
+    assert warehouse.out_of_resources(duckdb.OutOfMemoryException("Out of Memory Error"))
+    for exc in (full, warehouse.ResourceError("sql/marts/x.sql: " + str(full))):
+        def boom(args, exc=exc):
+            raise exc
+        monkeypatch.setattr(cli, "_dispatch", boom)
+        assert cli.main(["calibrate"]) == 3
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and err[0].startswith("error: out of resources:")
