@@ -42,17 +42,19 @@ CACHE_DIRNAME = "study_cache"
 KINDS = ("clean", "rejects", "pass", "bin")
 BATCH_MAX_FILES = 64
 COLORS = ("green", "yellow", "red")
+TEXT = pa.dictionary(pa.int32(), pa.string())
+"""Few-valued text columns are kept dictionary-encoded from the read to the store."""
 
 CLEAN_COLUMNS = (
-    ("participant_id", pa.string()), ("scenario", pa.int32()), ("information", pa.string()),
+    ("participant_id", TEXT), ("scenario", pa.int32()), ("information", TEXT),
     ("intersection", pa.int32()), ("time_s", pa.float64()), ("dt_s", pa.float64()),
     ("distance_to_stopbar_m", pa.float64()), ("in_zone", pa.bool_()),
-    ("speed_mph", pa.float64()), ("signal_color", pa.string()),
+    ("speed_mph", pa.float64()), ("signal_color", TEXT),
     ("signal_phase", pa.string()), ("throttle", pa.float64()),
     ("acceleration_mps2", pa.float64()), ("accel_mps2", pa.float64()),
-    ("recommended_speed_mph", pa.float64()), ("advice", pa.string()),
+    ("recommended_speed_mph", pa.float64()), ("advice", TEXT),
     ("speed_before_mph", pa.float64()), ("dv_mph", pa.float64()), ("eligible", pa.bool_()),
-    ("follows", pa.bool_()), ("source_file", pa.string()), ("source_line", pa.int64()))
+    ("follows", pa.bool_()), ("source_file", TEXT), ("source_line", pa.int64()))
 """Columns of ``sim_log_clean`` (the store's clean files), in order."""
 
 STAGED_COLUMNS = ("source_file", "source_line", "participant_id", "scenario", "time_s",
@@ -119,9 +121,9 @@ FAST_SIM_TYPES = {"participant_id": "VARCHAR", "scenario": "VARCHAR", "time_s": 
                   "speed_mph": "DOUBLE", "signal_color": "VARCHAR", "signal_phase": "VARCHAR",
                   "throttle": "DOUBLE", "acceleration_mps2": "DOUBLE",
                   "recommended_speed_mph": "DOUBLE", "advice": "VARCHAR"}
-"""Types of the typed read (the fast path). Integers are read as text and must be written
-canonically ('5', not '5.0' or ' 5'), text values without surrounding blanks or quotes:
-the line-by-line path decides every other spelling. signal_phase stays text, as there."""
+"""Types of the typed read (the fast path); the few-valued columns are read as ENUMs of
+their accepted spellings instead (:func:`enum_types`). signal_phase stays text, as in the
+line-by-line path."""
 FAST_SIM_OPTIONS = ("header = true, delim = ',', quote = '', escape = '', auto_detect = false, "
                     "strict_mode = true, null_padding = false, store_rejects = true")
 """``read_csv`` options of the fast path: no quoting (fields split on every comma, as the
@@ -129,19 +131,48 @@ line-by-line path does) and every unreadable line recorded instead of raising.""
 INTEGER_COLUMNS = ("scenario", "intersection")
 
 
-def group_select(group: list, ids: list[int], scan: str) -> str:
-    """Typed SELECT of the data rows of simulator files with one layout (``study.CsvInput``);
-    ``ids[k]`` is the ``file_id`` of ``group[k]``. Every typed column is selected, so
-    every value is converted (an unconvertible line lands in the scan's rejects)."""
+def enum_values(ctx: StudyContext) -> dict[str, list[str]]:
+    """Per few-valued column, the spellings the fast path accepts: the roster, the colours
+    and advice in lower case, the scenarios and intersections written plainly ('5', not
+    '5.0' or ' 5'). Any other value fails the read's conversion, so its line is recorded
+    as rejected and its file goes line by line, where the SQL decides it."""
+    return {"participant_id": sorted(ctx.roster) or ["\x00"],
+            "signal_color": list(COLORS), "advice": list(sc.ADVICE),
+            "scenario": [str(int(r["scenario"])) for r in ctx.scenarios] or ["\x00"],
+            "intersection": [str(i) for i in range(1, ctx.n_intersections + 1)] or ["\x00"]}
+
+
+def enum_types(con, ctx: StudyContext) -> dict[str, str]:
+    """The ENUM types of :func:`enum_values` on ``con`` (created once, named by content)."""
     from pipeline.warehouse import quote_literal
 
+    out = {}
+    for column, values in enum_values(ctx).items():
+        name = "study_" + hashlib.sha256("\x1f".join(values).encode()).hexdigest()[:16]
+        exists = con.execute("SELECT count(*) FROM duckdb_types() WHERE type_name = ?",
+                             [name]).fetchall()[0][0]
+        if not exists:
+            con.execute(f"CREATE TYPE {name} AS ENUM ("
+                        + ", ".join(quote_literal(v) for v in values) + ")")
+        out[column] = name
+    return out
+
+
+def group_select(group: list, ids: list[int], scan: str, types: dict[str, str]) -> str:
+    """Typed SELECT of the data rows of simulator files with one layout (``study.CsvInput``);
+    ``ids[k]`` is the ``file_id`` of ``group[k]``; ``types`` overrides
+    :data:`FAST_SIM_TYPES`. Every typed column is selected, so every value is converted
+    (an unconvertible line lands in the scan's rejects)."""
+    from pipeline.warehouse import quote_literal
+
+    read_types = {**FAST_SIM_TYPES, **types}
     by_index = {idx: name for name, idx in group[0].columns.items()}
-    columns = {by_index.get(i, f"extra_{i}"): FAST_SIM_TYPES.get(by_index.get(i), "VARCHAR")
+    columns = {by_index.get(i, f"extra_{i}"): read_types.get(by_index.get(i), "VARCHAR")
                for i in range(1, group[0].n_fields + 1)}
     spec = "{" + ", ".join(f"'{c}': '{t}'" for c, t in columns.items()) + "}"
     listing = "[" + ", ".join(quote_literal(str(i.path)) for i in group) + "]"
     exprs = [c if c in columns else f"CAST(NULL AS {t}) AS {c}"
-             for c, t in FAST_SIM_TYPES.items()]
+             for c, t in read_types.items()]
     if ids == list(range(ids[0], ids[0] + len(ids))):
         file_id = f"CAST(file_index AS INTEGER) + {ids[0]}"
     else:
@@ -161,24 +192,13 @@ def _rejected_paths(con, scans: list[str]) -> set[str]:
     return paths
 
 
-def _canonical_integers(column: pa.ChunkedArray) -> tuple[pa.Array, np.ndarray]:
-    """A text column of integers as int32 and the rows not written canonically (NULL
-    stays NULL and is not odd)."""
-    enc = pc.dictionary_encode(column).combine_chunks()
-    values = enc.dictionary.to_pylist()
-    ints, odd = [], []
-    for v in values:
-        try:
-            k = int(v)
-            ok = str(k) == v and -2**31 <= k < 2**31
-        except ValueError:
-            k, ok = None, False
-        ints.append(k if ok else None)
-        odd.append(not ok)
-    idx = enc.indices
-    out = pa.array(ints, pa.int32()).take(idx)
-    odd_rows = pc.fill_null(pa.array(odd, pa.bool_()).take(idx), False)
-    return out, odd_rows.to_numpy(zero_copy_only=False)
+def _enum_integers(column: pa.ChunkedArray) -> pa.Array:
+    """An ENUM column of plainly written integers as int32 (NULL stays NULL)."""
+    arr = column.combine_chunks()
+    if not pa.types.is_dictionary(arr.type):  # an all-NULL column of a file without it
+        return pa.nulls(len(arr), pa.int32())
+    ints = pa.array([int(v) for v in arr.dictionary.to_pylist()], pa.int32())
+    return ints.take(arr.indices)
 
 
 def _untrimmed(column: pa.ChunkedArray) -> np.ndarray:
@@ -190,11 +210,12 @@ def _untrimmed(column: pa.ChunkedArray) -> np.ndarray:
     return out
 
 
-def typed_read(con, files: list[SimFile]) -> tuple[pa.Table, np.ndarray, set[str]]:
-    """Every row of ``files`` read typed: (table of :data:`FAST_SIM_TYPES` columns with the
-    integers as int32, plus ``file_id`` (position in ``files``) and ``rn`` (row number of
-    the scan); the rows whose integers are not written plainly (only the line-by-line
-    path decides those); the paths with a line the read rejected)."""
+def typed_read(con, files: list[SimFile], ctx: StudyContext) -> tuple[pa.Table, set[str]]:
+    """Every row of ``files`` read typed: (table of :data:`FAST_SIM_TYPES` columns, the
+    integers as int32 and the other few-valued columns dictionary-encoded, plus
+    ``file_id`` (position in ``files``) and ``rn`` (row number of the scan); the paths
+    with a line the read rejected)."""
+    types = enum_types(con, ctx)
     groups: dict[tuple, list[int]] = {}
     for k, f in enumerate(files):
         groups.setdefault((f.csv.n_fields, tuple(sorted(f.csv.columns.items()))), []).append(k)
@@ -202,16 +223,18 @@ def typed_read(con, files: list[SimFile]) -> tuple[pa.Table, np.ndarray, set[str
     for g, members in enumerate(groups.values()):
         scan = f"study_batch_{g}"
         scans.append(scan)
-        tables.append(con.sql(group_select([files[k].csv for k in members], members, scan))
-                      .to_arrow_table())
+        tables.append(con.sql(group_select([files[k].csv for k in members], members, scan,
+                                           types)).to_arrow_table())
     rejected = _rejected_paths(con, scans)
+    for i, t in enumerate(tables):
+        for name in INTEGER_COLUMNS:
+            t = t.set_column(t.schema.get_field_index(name), name,
+                             _enum_integers(t.column(name)))
+        for name in ("participant_id", "signal_color", "advice"):
+            t = t.set_column(t.schema.get_field_index(name), name, t.column(name).cast(TEXT))
+        tables[i] = t
     table = pa.concat_tables(tables) if len(tables) > 1 else tables[0]
-    odd = np.zeros(table.num_rows, dtype=bool)
-    for name in INTEGER_COLUMNS:
-        ints, odd_rows = _canonical_integers(table.column(name))
-        odd |= odd_rows
-        table = table.set_column(table.schema.get_field_index(name), name, ints)
-    return table, odd, rejected
+    return table, rejected
 
 
 def _valid(column: pa.ChunkedArray) -> np.ndarray:
@@ -223,32 +246,14 @@ def _floats(column: pa.ChunkedArray) -> np.ndarray:
     return pc.cast(column, pa.float64()).to_numpy(zero_copy_only=False)
 
 
-def _in_set(column: pa.ChunkedArray, values: list) -> np.ndarray:
-    return pc.fill_null(pc.is_in(column, value_set=pa.array(values)), False).to_numpy(
-        zero_copy_only=False)
-
-
-def _bad_text(column: pa.ChunkedArray, allowed: list | None, null_ok: bool) -> np.ndarray:
-    """Rows of a few-valued text column that are NULL (unless ``null_ok``), not in
-    ``allowed`` (when given) or with surrounding blanks or quotes: judged once per
-    distinct value."""
-    enc = pc.dictionary_encode(column).combine_chunks()
-    values = enc.dictionary.to_pylist()
-    bad_value = [v != v.strip(' "') or (allowed is not None and v not in allowed)
-                 for v in values]
-    rows = pa.array(bad_value, pa.bool_()).take(enc.indices)
-    return pc.fill_null(rows, not null_ok).to_numpy(zero_copy_only=False)
-
-
 def suspicious_rows(table: pa.Table, ctx: StudyContext) -> np.ndarray:
     """Rows of a typed read that the staging would quarantine or stop on (or that might
-    be spelled otherwise than the fast path assumes): their files go line by line."""
-    bad = _bad_text(table.column("participant_id"), set(ctx.roster), null_ok=False)
-    bad |= _bad_text(table.column("signal_color"), set(COLORS), null_ok=False)
-    bad |= _bad_text(table.column("advice"), set(sc.ADVICE), null_ok=True)
+    be spelled otherwise than the fast path assumes): their files go line by line. (A
+    few-valued column holds accepted spellings only: others failed the read.)"""
+    bad = np.zeros(table.num_rows, dtype=bool)
+    for name in ("participant_id", "signal_color", "scenario", "intersection"):
+        bad |= ~_valid(table.column(name))
     bad |= _untrimmed(table.column("signal_phase"))
-    bad |= ~_in_set(table.column("scenario"), [s["scenario"] for s in ctx.scenarios])
-    bad |= ~_in_set(table.column("intersection"), list(range(1, ctx.n_intersections + 1)))
     for name in ("time_s", "distance_to_stopbar_m", "speed_mph"):
         bad |= ~np.isfinite(_floats(table.column(name)))
     t = _floats(table.column("time_s"))
@@ -356,7 +361,7 @@ def _fast_rows(table: pa.Table, files: list[SimFile], keep: np.ndarray, first_rn
         fid = fid[sel]
     rn = part.column("rn").to_numpy()
     names = pa.array([f.csv.display for f in files])
-    cols = {"source_file": names.take(pa.array(fid)),
+    cols = {"source_file": pa.DictionaryArray.from_arrays(pa.array(fid, pa.int32()), names),
             "source_line": pa.array(rn - first_rn[fid] + 2, pa.int64())}
     for c in STAGED_COLUMNS[2:]:
         cols[c] = part.column(c)
@@ -364,9 +369,9 @@ def _fast_rows(table: pa.Table, files: list[SimFile], keep: np.ndarray, first_rn
 
 
 def _staged_schema() -> pa.Schema:
-    types = {"source_file": pa.string(), "source_line": pa.int64(), "participant_id":
-             pa.string(), "scenario": pa.int32(), "intersection": pa.int32(),
-             "signal_color": pa.string(), "signal_phase": pa.string(), "advice": pa.string()}
+    types = {"source_file": TEXT, "source_line": pa.int64(), "participant_id": TEXT,
+             "scenario": pa.int32(), "intersection": pa.int32(), "signal_color": TEXT,
+             "signal_phase": pa.string(), "advice": TEXT}
     return pa.schema([(c, types.get(c, pa.float64())) for c in STAGED_COLUMNS])
 
 
@@ -402,7 +407,8 @@ def clean_table(staged: pa.Table, ctx: StudyContext) -> tuple[pa.Table, pa.Table
     p, scen_a, t, d, v, rec = (arranged(a) for a in (p_codes, scenario, t, d, v, rec))
     info_a = arranged(information)
     inter = rows.column("intersection").to_numpy(zero_copy_only=False).astype(np.int64)
-    info_names = pa.array(list(sc.INFORMATION)).take(pa.array(info_a))
+    info_names = pa.DictionaryArray.from_arrays(pa.array(info_a, pa.int32()),
+                                                pa.array(list(sc.INFORMATION)))
 
     def nullable(a: np.ndarray) -> pa.Array:
         return pa.array(a, mask=np.isnan(a))
@@ -479,6 +485,7 @@ def batch_name(keys: list[str]) -> str:
 
 def _write_parquet(table: pa.Table, path: Path) -> None:
     tmp = path.with_name(f".{path.name}.tmp")
+    table = table.unify_dictionaries()  # one dictionary per column: written encoded
     keys = [n for n in ("participant_id", "scenario", "source_file", "source_line")
             if n in table.schema.names]
     # dictionaries for the few-valued text columns only (signal_phase and the numbers
@@ -502,7 +509,7 @@ def clean_batch(con, files: list[SimFile], ctx: StudyContext, store_dir: Path) -
     seconds = {}
     set_variables(con, ctx.variables)
     _scenario_table(con, ctx)
-    table, odd_rows, rejected = typed_read(con, files)
+    table, rejected = typed_read(con, files, ctx)
     seconds["read"] = time.perf_counter() - t0
     fid = table.column("file_id").to_numpy().astype(np.int64)
     rn = table.column("rn").to_numpy().astype(np.int64)
@@ -512,13 +519,12 @@ def clean_batch(con, files: list[SimFile], ctx: StudyContext, store_dir: Path) -
     np.minimum.at(first_rn, fid, rn)
     last_rn = np.full(n_files, -1)
     np.maximum.at(last_rn, fid, rn)
-    odd = np.bincount(fid, weights=odd_rows, minlength=n_files) > 0
     bad = np.bincount(fid, weights=suspicious_rows(table, ctx), minlength=n_files) > 0
     p_codes, _ = name_codes(table.column("participant_id").fill_null(""))
     scen = pc.fill_null(table.column("scenario"), -1).to_numpy(zero_copy_only=False)
     late = out_of_order_files(fid, p_codes, scen, _floats(table.column("time_s")))
     fast = np.array([count[k] == f.data_lines and count[k] > 0
-                     and last_rn[k] - first_rn[k] + 1 == count[k] and not odd[k] and not bad[k]
+                     and last_rn[k] - first_rn[k] + 1 == count[k] and not bad[k]
                      and not f.has_blank_line and k not in late
                      and str(f.csv.path) not in rejected for k, f in enumerate(files)])
     parts = [_fast_rows(table, files, fast, first_rn)] if fast.any() else []
