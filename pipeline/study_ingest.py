@@ -428,6 +428,9 @@ def clean_table(staged: pa.Table, ctx: StudyContext) -> tuple[pa.Table, pa.Table
         "follows": pa.array(s.follows, mask=~s.eligible),
         "source_file": rows.column("source_file"), "source_line": rows.column("source_line"),
     }).cast(pa.schema(list(CLEAN_COLUMNS)))
+    # one dictionary per text column (the fast and line-by-line parts came with their own):
+    # Arrow's group-by and the Parquet writer want them unified
+    clean = clean.unify_dictionaries()
     check_clean(clean, s)
     zone = np.flatnonzero(s.in_zone)
     names = np.array(p_names, dtype=object)

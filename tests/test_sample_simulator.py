@@ -352,3 +352,29 @@ def test_eco_advice_speed_rule():
     got = eco_advice_speed_mph(np.array([-1.0, 150.0]), np.array([3.0, 15.0]),
                                speed_limit_mph=25.0)
     assert got.tolist() == pytest.approx([25.0, 10.0 / mph])
+
+
+def test_study_report_runs_on_the_sample_and_quarantines_its_faults(sample, tmp_path):
+    # the main job on the bundled sample (the sample's fault files go line by line, the
+    # others typed, in the same batches): every raw line is clean or quarantined, and the
+    # sample's faults are the quarantined lines
+    import duckdb
+
+    from pipeline.study import run_study
+
+    db = tmp_path / "warehouse.duckdb"
+    run_study(sample.out, db, tmp_path / "reports")
+    con = duckdb.connect(str(db), read_only=True)
+    counts = con.execute("SELECT sum(raw_rows), sum(clean_rows), sum(rejected_rows) FROM "
+                         "study_file_counts WHERE kind = 'simulator'").fetchall()[0]
+    reasons = dict(con.execute("SELECT reason, count(*) FROM sim_log_rejects "
+                               "GROUP BY 1").fetchall())
+    n_clean = con.execute("SELECT count(*) FROM sim_log_clean").fetchall()[0][0]
+    con.close()
+    faults = sample.summary["faults"]
+    assert counts[0] == sample.summary["rows"] == counts[1] + counts[2]
+    assert n_clean == counts[1]
+    assert reasons == {"unparseable speed": 1, "non-finite speed": 1,
+                       "duplicate time_s in the run (first line kept)":
+                       faults["duplicated_rows"]}
+    assert (tmp_path / "reports" / "study.md").read_text().count("synthetic") >= 1

@@ -219,3 +219,22 @@ def test_a_batch_without_usable_rows_gives_empty_tables():
     s = sc.clean_samples(np.zeros(0, np.int64), np.zeros(0, np.int64), e, e, e, e, e,
                          np.zeros(0, np.int64), np.zeros(0, np.int64), RULES)
     assert len(s.dt_s) == 0 and len(s.starts) == 0
+
+
+def test_a_batch_mixing_fast_and_line_by_line_files(tmp_path, tiny):
+    # one file with an odd line goes line by line, the others typed, in one batch: their
+    # rows meet in one table (text columns with different dictionaries must combine; the
+    # last file, so that the rows are already in run order and stay in two chunks)
+    raw = tmp_path / "raw"
+    shutil.copytree(tiny, raw)
+    path = raw / "simulator" / "P03_S9.csv"
+    path.write_text(path.read_text() + "P03,9,999.0\n")
+    con = stage(raw)
+    counts = study.file_counts(con)
+    rejects = con.execute("SELECT source_file, reason FROM sim_log_rejects").fetchall()
+    n_clean = con.execute("SELECT count(*) FROM sim_log_clean").fetchall()[0][0]
+    con.close()
+    assert rejects == [("simulator/P03_S9.csv", "malformed line: expected 9 fields, found 3")]
+    sim = counts[counts.kind == "simulator"]
+    assert (sim.raw_rows == sim.clean_rows + sim.rejected_rows).all()
+    assert n_clean == sim.clean_rows.sum() > 0
