@@ -2,19 +2,19 @@
 
 Stages (study.md section 5):
 
-1. **Ingest** (``sql/study/staging``): every CSV is read line by line (``ingest``'s
-   line read), each line keeps its file and line number; values are cast explicitly.
-   Simulator files with plain lines only take a typed ``read_csv`` instead (same line
-   numbers and values, see :func:`create_fast_sim_table`).
-   Whole-file or wrong-export problems stop the run with one line naming the file, line
-   and problem; a garbled row is quarantined with a reason (``sim_log_rejects``).
-2. **Clean and derive** (``sql/study/intermediate``): runs (participant x scenario) in
+1. **Ingest** the catalogs (``sql/study/staging``: scenarios, surveys) line by line, each
+   line keeping its file and line number; values are cast explicitly. Whole-file or
+   wrong-export problems stop the run with one line naming the file, line and problem.
+2. **Clean and derive** the simulator logs batch by batch (:mod:`pipeline.study_ingest`,
+   in worker processes on large inputs): a typed read where it is safe, the SQL staging
+   line by line otherwise (a garbled row is quarantined with a reason,
+   ``sim_log_rejects``), then the NumPy kernel (:mod:`pipeline.study_clean`): runs in
    time order, duplicate time stamps dropped (first kept), dt per sample, acceleration,
-   the speed 1 s earlier by linear interpolation (ASOF join). Only sim_log_clean stores
-   every sample with all its columns; the build tables before it are narrow.
-3. **Marts** (``sql/study/marts``): ``sim_log_clean`` with the follow rules,
+   the speed 1 s earlier by linear interpolation, the follow rules and per-pass sums.
+   The results are kept per content in the study store (``data_clean/study_cache/``).
+3. **Marts** (``sql/study/marts``): ``sim_log_clean`` (a view over the store),
    ``follow_pct`` per participant x scenario x intersection, descriptives, speed
-   profiles and per-pass bus energy.
+   profiles and per-pass bus energy, from the per-pass tables.
 4. **Analyses** (Python on the per-cell aggregates only): the analyses declared in
    ``config/study.toml`` with :mod:`pipeline.stats`, the within-subject re-analysis,
    the guidance effect and the reproduction of the published tables.
