@@ -537,9 +537,11 @@ def _raise_first(con, relation: str, column: str) -> None:
         raise ingest.InputError(f"{row[0]}: line {row[1]}: {row[2]}{more}")
 
 
-def _raise_problems(problems: list, entries: list[dict]) -> None:
+def _raise_problems(problems: list, staged_runs: dict[str, list]) -> None:
     """Stop on the first problem of the batches, in the order the staging checks them:
-    a wrong export or catalog value, then a run in two files, then time running backwards.
+    a wrong export or catalog value, then a run in two files (``staged_runs``: per file,
+    the [participant, scenario] pairs of its staged rows, quarantined ones included),
+    then time running backwards.
 
     Raises
     ------
@@ -558,9 +560,9 @@ def _raise_problems(problems: list, entries: list[dict]) -> None:
 
     raise_first("file")
     files: dict[tuple, set[str]] = {}
-    for e in entries:
-        for pid, scenario, _ in e["runs"]:
-            files.setdefault((pid, scenario), set()).add(e["source_file"])
+    for source_file, runs in staged_runs.items():
+        for pid, scenario in runs:
+            files.setdefault((pid, scenario), set()).add(source_file)
     for (pid, scenario), names in sorted(files.items()):
         if len(names) > 1:
             first, second = sorted(names)[:2]
@@ -637,8 +639,11 @@ def clean_simulator_files(con, sims: list[CsvInput], ctx, store_dir: Path,
         scratch.close()
     problems = []
     spent: dict[str, float] = {}
+    staged_runs = {e["source_file"]: e["staged_runs"] for e in known.values()
+                   if e["key"] in {f.key for f in files}}
     for batch, result in zip(jobs, results, strict=True):
         problems.extend(result.problems)
+        staged_runs.update(result.staged_runs)
         for k, v in result.seconds.items():
             spent[k] = spent.get(k, 0.0) + v
         for e in result.entries:
@@ -647,7 +652,7 @@ def clean_simulator_files(con, sims: list[CsvInput], ctx, store_dir: Path,
             for f in batch:
                 progress.advance(f.data_lines)
     entries = [known[f.key] for f in files if f.key in known]
-    _raise_problems(problems, entries)
+    _raise_problems(problems, staged_runs)
     if timings is not None:
         timings.update({f"batches_{k}_s": round(v, 3) for k, v in spent.items()})
     return entries, len(todo)
@@ -1839,7 +1844,9 @@ def _run_study(source: StudySource, paths: list[Path], params: StudyParams,
                                 "synthetic": source.synthetic})
     stamp_path = db_path.with_name(db_path.name + f".{JOB}.stamp")
     stamp = provenance.up_to_date_stamp(stamp_path, key, [db_path, reports_dir / "study.md"])
-    if not force and stamp:
+    # the warehouse's sim_log_clean reads the store: a store gone or pruned is a rebuild
+    store_ok = study_ingest.last_build_present(db_path.parent / study_ingest.CACHE_DIRNAME)
+    if not force and stamp and store_ok:
         print("study-report: up to date (inputs, parameters and code unchanged)", file=sys.stderr)
         return stamp
 

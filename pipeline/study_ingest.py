@@ -110,6 +110,10 @@ class BatchResult:
 
     entries: list[dict] = field(default_factory=list)
     problems: list[Problem] = field(default_factory=list)
+    staged_runs: dict = field(default_factory=dict)
+    """source_file -> sorted [participant_id, scenario] pairs of every staged row with both
+    (quarantined rows included), also when the batch stopped on a problem: the check for
+    a run split across files uses these."""
     seconds: dict = field(default_factory=dict)
     """Where the batch's time went (read, stage, clean, write), s."""
 
@@ -312,9 +316,10 @@ def _first_problem(con, relation: str, column: str, kind: str) -> list[Problem]:
 
 
 def stage_line_by_line(con, files: list[SimFile], ctx: StudyContext
-                       ) -> tuple[pa.Table | None, pa.Table | None, list[Problem]]:
+                       ) -> tuple[pa.Table | None, pa.Table | None, list[Problem], dict]:
     """The staging SQL on ``files`` read line by line: (usable rows as
-    :data:`STAGED_COLUMNS`, quarantined lines, problems); rows are None on a problem."""
+    :data:`STAGED_COLUMNS`, quarantined lines, problems, the staged runs per file (see
+    :attr:`BatchResult.staged_runs`)); rows are None on a problem."""
     from pipeline import study
 
     csvs = [f.csv for f in files]
@@ -328,13 +333,19 @@ def stage_line_by_line(con, files: list[SimFile], ctx: StudyContext
     con.execute("CREATE OR REPLACE TABLE build.reject_lines AS SELECT source_file, "
                 "source_line, raw_line FROM build.raw_lines WHERE false")
     run_model(con, parse_model(SQL_DIR / "study/staging/05_stg_sim_log.sql"))
+    runs: dict[str, list] = {}
+    for f, pid, scenario in con.execute(
+            "SELECT DISTINCT source_file, participant_id, scenario FROM build.stg_sim_log "
+            "WHERE participant_id IS NOT NULL AND scenario IS NOT NULL ORDER BY ALL"
+            ).fetchall():
+        runs.setdefault(f, []).append([pid, int(scenario)])
     problems = _first_problem(con, "build.stg_sim_log", "file_problem", "file")
     if problems:
-        return None, None, problems
+        return None, None, problems, runs
     run_model(con, parse_model(SQL_DIR / "study/intermediate/01_int_sim_log_ordered.sql"))
     problems = _first_problem(con, "build.int_sim_log_ordered", "time_problem", "time")
     if problems:
-        return None, None, problems
+        return None, None, problems, runs
     run_model(con, parse_model(SQL_DIR / "study/intermediate/02_sim_log_rejects.sql"))
     reject_rows = con.sql("SELECT * FROM main.sim_log_rejects").to_arrow_table()
     cols = ", ".join(STAGED_COLUMNS)
@@ -344,7 +355,7 @@ def stage_line_by_line(con, files: list[SimFile], ctx: StudyContext
                    WHERE is_duplicate) USING (source_file, source_line)
         WHERE reject_reason IS NULL AND file_problem IS NULL
         ORDER BY source_file, source_line""").to_arrow_table()
-    return usable, reject_rows, []
+    return usable, reject_rows, [], runs
 
 
 # ------------------------------------------------------------------------ the batch --
@@ -386,12 +397,15 @@ def clean_table(staged: pa.Table, ctx: StudyContext) -> tuple[pa.Table, pa.Table
     scen = {int(s["scenario"]): s for s in ctx.scenarios}
     p_codes, p_names = name_codes(staged.column("participant_id"))
     scenario = staged.column("scenario").to_numpy(zero_copy_only=False).astype(np.int64)
-    info_of = np.full(max(scen) + 1 if scen else 1, -1, dtype=np.int64)
-    grade_of = np.zeros(len(info_of))
-    for k, s in scen.items():
-        info_of[k] = sc.INFORMATION.index(s["information"])
-        grade_of[k] = float(s["grade"])
-    information = info_of[scenario]
+    # scenario numbers are any integers (negative, sparse): looked up by position among
+    # the sorted numbers (every staged row's scenario is in the catalog)
+    numbers = np.array(sorted(scen), dtype=np.int64)
+    info_by = np.array([sc.INFORMATION.index(scen[k]["information"]) for k in numbers],
+                       dtype=np.int64)
+    grade_by = np.array([float(scen[k]["grade"]) for k in numbers])
+    at = np.searchsorted(numbers, scenario) if len(numbers) else np.zeros(0, np.int64)
+    information = info_by[at] if len(scenario) else np.zeros(0, np.int64)
+    grade_at = grade_by[at] if len(scenario) else np.zeros(0)
     t = _floats(staged.column("time_s"))
     d = _floats(staged.column("distance_to_stopbar_m"))
     v = _floats(staged.column("speed_mph"))
@@ -405,7 +419,7 @@ def clean_table(staged: pa.Table, ctx: StudyContext) -> tuple[pa.Table, pa.Table
         return a if s.order is None else a[s.order]
 
     p, scen_a, t, d, v, rec = (arranged(a) for a in (p_codes, scenario, t, d, v, rec))
-    info_a = arranged(information)
+    info_a, grade_a = arranged(information), arranged(grade_at)
     inter = rows.column("intersection").to_numpy(zero_copy_only=False).astype(np.int64)
     info_names = pa.DictionaryArray.from_arrays(pa.array(info_a, pa.int32()),
                                                 pa.array(list(sc.INFORMATION)))
@@ -437,7 +451,7 @@ def clean_table(staged: pa.Table, ctx: StudyContext) -> tuple[pa.Table, pa.Table
     files = rows.column("source_file").take(pa.array(zone))
     gid, first = sc.group_index(p[zone], scen_a[zone], inter[zone])
     stats = sc.pass_stats(gid, len(first), s.dt_s[zone], d[zone], v[zone], s.accel_mps2[zone],
-                          grade_of[scen_a[zone]], s.eligible[zone], s.follows[zone], ctx.rules,
+                          grade_a[zone], s.eligible[zone], s.follows[zone], ctx.rules,
                           ctx.bus)
     passes = pa.table({"participant_id": pa.array(names[p[zone][first]].tolist(), pa.string()),
                        "scenario": pa.array(scen_a[zone][first], pa.int32()),
@@ -523,21 +537,23 @@ def clean_batch(con, files: list[SimFile], ctx: StudyContext, store_dir: Path) -
     last_rn = np.full(n_files, -1)
     np.maximum.at(last_rn, fid, rn)
     bad = np.bincount(fid, weights=suspicious_rows(table, ctx), minlength=n_files) > 0
-    p_codes, _ = name_codes(table.column("participant_id").fill_null(""))
+    p_codes, p_names = name_codes(table.column("participant_id").fill_null(""))
     scen = pc.fill_null(table.column("scenario"), -1).to_numpy(zero_copy_only=False)
     late = out_of_order_files(fid, p_codes, scen, _floats(table.column("time_s")))
     fast = np.array([count[k] == f.data_lines and count[k] > 0
                      and last_rn[k] - first_rn[k] + 1 == count[k] and not bad[k]
                      and not f.has_blank_line and k not in late
                      and str(f.csv.path) not in rejected for k, f in enumerate(files)])
+    staged_runs = fast_runs(fid, p_codes, p_names, scen.astype(np.int64), files, fast)
     parts = [_fast_rows(table, files, fast, first_rn)] if fast.any() else []
     del table
     rejects = REJECT_SCHEMA.empty_table()
     slow = [f for k, f in enumerate(files) if not fast[k]]
     if slow:
-        usable, rejects, problems = stage_line_by_line(con, slow, ctx)
+        usable, rejects, problems, slow_runs = stage_line_by_line(con, slow, ctx)
+        staged_runs.update(slow_runs)
         if problems:
-            return BatchResult(problems=problems)
+            return BatchResult(problems=problems, staged_runs=staged_runs)
         parts.append(usable)
         rejects = rejects.cast(REJECT_SCHEMA)
     staged = pa.concat_tables([t.select(list(STAGED_COLUMNS)).cast(_staged_schema())
@@ -549,15 +565,32 @@ def clean_batch(con, files: list[SimFile], ctx: StudyContext, store_dir: Path) -
     store_dir.mkdir(parents=True, exist_ok=True)
     for kind, t in zip(KINDS, (clean, rejects, passes, bins), strict=True):
         _write_parquet(t, store_dir / f"{kind}-{name}.parquet")
-    entries = file_entries(files, clean, rejects, name)
+    entries = file_entries(files, clean, rejects, name, staged_runs)
     write_entries(store_dir, name, entries)
     seconds["write"] = (time.perf_counter() - t0 - seconds["read"] - seconds["stage"]
                         - seconds["clean"])
-    return BatchResult(entries=entries, seconds=seconds)
+    return BatchResult(entries=entries, seconds=seconds, staged_runs=staged_runs)
 
 
-def file_entries(files: list[SimFile], clean: pa.Table, rejects: pa.Table, batch: str
-                 ) -> list[dict]:
+def fast_runs(fid: np.ndarray, participant: np.ndarray, names: list, scenario: np.ndarray,
+              files: list[SimFile], fast: np.ndarray) -> dict[str, list]:
+    """The [participant_id, scenario] pairs of the typed rows of the fast files
+    (``participant``: codes into ``names``)."""
+    keep = fast[fid]
+    if not keep.any():
+        return {}
+    f, pa_, sc_ = fid[keep], participant[keep], scenario[keep]
+    # one row per block of equal (file, participant, scenario), then distinct blocks
+    edge = np.r_[True, (f[1:] != f[:-1]) | (pa_[1:] != pa_[:-1]) | (sc_[1:] != sc_[:-1])]
+    triples = np.unique(np.stack([f[edge], pa_[edge], sc_[edge]], axis=1), axis=0)
+    out: dict[str, list] = {}
+    for f, pid, scen in triples.tolist():
+        out.setdefault(files[f].csv.display, []).append([names[pid], int(scen)])
+    return {k: sorted(v) for k, v in out.items()}
+
+
+def file_entries(files: list[SimFile], clean: pa.Table, rejects: pa.Table, batch: str,
+                 staged_runs: dict[str, list]) -> list[dict]:
     """Per file: rows (raw = clean + rejected is checked), runs and batch.
 
     Raises
@@ -580,7 +613,7 @@ def file_entries(files: list[SimFile], clean: pa.Table, rejects: pa.Table, batch
         entry = {"key": f.key, "source_file": name, "raw_rows": int(f.data_lines),
                  "clean_rows": clean_n.get(name, 0), "rejected_rows": reject_n.get(name, 0),
                  "runs": sorted(runs.get(name, [])), "batch": batch,
-                 "batch_files": len(files)}
+                 "batch_files": len(files), "staged_runs": staged_runs.get(name, [])}
         if entry["raw_rows"] != entry["clean_rows"] + entry["rejected_rows"]:
             raise PipelineError(f"{name}: {entry['raw_rows']} raw rows but {entry['clean_rows']}"
                                 f" clean + {entry['rejected_rows']} rejected (rows lost: "
@@ -642,6 +675,15 @@ def prune(store_dir: Path, keep: set[str], keep_batches: set[str] = frozenset())
                 path.unlink(missing_ok=True)
                 dead.add(batch)
     return len(dead)
+
+
+def last_build_present(store_dir: Path) -> bool:
+    """Whether every batch file the last build's view reads is still in the store."""
+    try:
+        names = json.loads((store_dir / "previous_build.list").read_text())
+    except (OSError, ValueError):
+        return False
+    return all((store_dir / f"{k}-{b}.parquet").exists() for b in names for k in KINDS)
 
 
 def batches(files: list[SimFile], workers: int) -> list[list[SimFile]]:

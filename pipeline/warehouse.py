@@ -210,9 +210,13 @@ def run_model(con, model: SqlModel) -> int:
 
 
 def out_of_resources(exc: BaseException) -> bool:
-    """Whether a DuckDB error says the machine ran out of memory or disk space."""
+    """Whether an error (DuckDB's, or an OS write's) says the machine ran out of memory
+    or disk space."""
+    import errno
+
     text = str(exc)
-    return isinstance(exc, duckdb.OutOfMemoryException) or (
+    return isinstance(exc, (duckdb.OutOfMemoryException, MemoryError)) or (
+        isinstance(exc, OSError) and exc.errno in (errno.ENOSPC, errno.EDQUOT)) or (
         isinstance(exc, duckdb.IOException)
         and any(s in text for s in ("No space left on device", "Disk quota exceeded")))
 

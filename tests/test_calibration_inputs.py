@@ -325,6 +325,9 @@ def test_out_of_disk_space_is_exit_3_not_bad_input(monkeypatch, capsys):
     assert warehouse.out_of_resources(full)
     assert not warehouse.out_of_resources(duckdb.IOException("IO Error: No files found"))
     assert warehouse.out_of_resources(duckdb.OutOfMemoryException("Out of Memory Error"))
+    import errno
+    assert warehouse.out_of_resources(OSError(errno.ENOSPC, "No space left on device"))
+    assert not warehouse.out_of_resources(OSError(errno.ENOENT, "No such file"))
     for exc in (full, warehouse.ResourceError("sql/marts/x.sql: " + str(full))):
         def boom(args, exc=exc):
             raise exc

@@ -238,3 +238,62 @@ def test_a_batch_mixing_fast_and_line_by_line_files(tmp_path, tiny):
     sim = counts[counts.kind == "simulator"]
     assert (sim.raw_rows == sim.clean_rows + sim.rejected_rows).all()
     assert n_clean == sim.clean_rows.sum() > 0
+
+
+def _catalog_with(raw, extra_scenario: str | None = None) -> None:
+    if extra_scenario:
+        path = raw / "scenarios.csv"
+        path.write_text(path.read_text() + extra_scenario + "\n")
+
+
+@pytest.mark.parametrize("second", ["rejected_only", "time_backwards"])
+def test_a_run_in_two_files_stops_even_when_one_copy_is_quarantined(tmp_path, tiny, second):
+    # as the staging did before the store: the split run is judged on every staged row
+    # (quarantined ones included) and before time order (review of the store change)
+    raw = tmp_path / "raw"
+    shutil.copytree(tiny, raw)
+    lines = {"rejected_only": "P01,5,9.0,1,100,-3,green,28,\n",
+             "time_backwards": "P01,5,9.0,1,100,20,green,28,\nP01,5,8.0,1,99,20,green,28,\n"}
+    header = (raw / "simulator" / "P01_S5.csv").read_text().splitlines()[0]
+    (raw / "simulator" / "X.csv").write_text(header + "\n" + lines[second])
+    with pytest.raises(study.ingest.InputError, match="duplicated run: participant 'P01' "
+                                                      "scenario 5 is also in simulator/X.csv"):
+        stage(raw)
+
+
+def test_negative_and_sparse_scenario_numbers_keep_their_catalog_row(tmp_path, tiny):
+    # scenario -1 (allowed by the catalog's staging) is its own scenario: its information
+    # and grade, not those of the scenario at index -1 of an array (review finding)
+    raw = tmp_path / "raw"
+    shutil.copytree(tiny, raw)
+    _catalog_with(raw, "-1,recommended_speed_voice,none,uphill,1,0.10")
+    src = (raw / "simulator" / "P01_S5.csv").read_text().replace("P01,5,", "P01,-1,")
+    (raw / "simulator" / "P01_Sm1.csv").write_text(src)
+    con = stage(raw)
+    got = con.execute("SELECT DISTINCT information, grade FROM pass_energy "
+                      "WHERE scenario = -1").fetchall()
+    fuel = con.execute("SELECT sum(fuel_ml) FROM pass_energy WHERE scenario = ? AND "
+                       "participant_id = 'P01'", [-1]).fetchall()[0][0]
+    fuel5 = con.execute("SELECT sum(fuel_ml) FROM pass_energy WHERE scenario = 5 AND "
+                        "participant_id = 'P01'").fetchall()[0][0]
+    n_follow = con.execute("SELECT count(*) FROM follow_pct WHERE scenario = -1").fetchall()
+    con.close()
+    assert got == [("recommended_speed_voice", 0.1)]
+    assert fuel > fuel5  # the same drive on a steeper grade (0.10 vs 0.03) burns more
+    assert n_follow[0][0] > 0
+
+
+def test_a_deleted_store_is_rebuilt_not_up_to_date(tmp_path, tiny):
+    # sim_log_clean reads the store: without it the warehouse is not up to date
+    raw = tmp_path / "raw"
+    shutil.copytree(tiny, raw)
+    db, rep = tmp_path / "wh.duckdb", tmp_path / "rep"
+    study.run_study(raw, db, rep)
+    shutil.rmtree(db.parent / study_ingest.CACHE_DIRNAME)
+    study.run_study(raw, db, rep)
+    assert _timings(db)["files_cleaned"] == len(study.simulator_files(raw))
+    import duckdb
+
+    con = duckdb.connect(str(db), read_only=True)
+    assert con.execute("SELECT count(*) FROM sim_log_clean").fetchall()[0][0] > 0
+    con.close()
