@@ -640,18 +640,11 @@ def _export_rejects(con, out_dir: Path) -> None:
 
 
 def previous_batches(out_dir: Path, entries: list[clean_store.ComponentEntry]) -> set[str]:
-    """The batch files the previous build read (kept one more build, for readers still on
-    it), and record this build's for the next."""
-    import json
-
-    record = out_dir / clean_store.CACHE_DIRNAME / "previous_build.list"
-    try:
-        before = set(json.loads(record.read_text()))
-    except (OSError, ValueError):
-        before = set()
-    now = sorted({b for e in entries for b in (e.clean_batch, e.rejects_batch)})
-    record.write_text(json.dumps(now))
-    return before | set(now)
+    """The batch files the previous build read and this build's (see
+    :func:`clean_store.keep_previous_build`)."""
+    return clean_store.keep_previous_build(
+        out_dir / clean_store.CACHE_DIRNAME / "previous_build.list",
+        {b for e in entries for b in (e.clean_batch, e.rejects_batch)})
 
 
 def fleet_context(con, lags: dict[str, int]) -> fit_pass.FleetContext:

@@ -111,6 +111,19 @@ def load_entries(cache_dir: Path, catalog: dict[str, str] | None = None
     return out
 
 
+def keep_previous_build(record: Path, batches: set[str]) -> set[str]:
+    """The batches the previous build read (recorded in ``record``; kept one more build,
+    for read-only readers still on its warehouse) plus ``batches``, this build's, which
+    are recorded for the next build."""
+    try:
+        before = set(json.loads(record.read_text()))
+    except (OSError, ValueError):
+        before = set()
+    record.parent.mkdir(parents=True, exist_ok=True)
+    record.write_text(json.dumps(sorted(batches)))
+    return before | set(batches)
+
+
 def prune(cache_dir: Path, keep: set[str], keep_batches: set[str] = frozenset()) -> int:
     """Delete entries not in ``keep`` and batch files neither they nor ``keep_batches``
     (the previous build's, which open read-only connections may still be reading) use.

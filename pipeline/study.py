@@ -39,6 +39,7 @@ from pipeline import ingest, provenance, published, study_ingest
 from pipeline import stats as st
 from pipeline import study_clean as sc
 from pipeline.calibration import register_macros
+from pipeline.clean_store import keep_previous_build
 from pipeline.config import (
     CONFIG_DIR,
     DEFAULT_RAW_DIR,
@@ -1917,7 +1918,9 @@ def _run_study(source: StudySource, paths: list[Path], params: StudyParams,
         }
         _export_rejects(con, db_path.parent)
     t = lap("warehouse_swap", t)
-    study_ingest.prune(store_dir, {e["key"] for e in entries}, previous_batches(store_dir, entries))
+    # the previous build's batches stay one more build (readers of its warehouse)
+    kept = keep_previous_build(store_dir / "previous_build.list", {e["batch"] for e in entries})
+    study_ingest.prune(store_dir, {e["key"] for e in entries}, kept)
     from pipeline.report.study import write_study_report
     write_study_report(db_path, reports_dir, section)
     lap("report", t)
@@ -1944,19 +1947,3 @@ def _export_rejects(con, out_dir: Path) -> None:
     con.execute(f"COPY (SELECT * FROM main.sim_log_rejects) TO '{tmp}' "
                 "(FORMAT parquet, COMPRESSION zstd)")
     tmp.replace(target)
-
-
-def previous_batches(store_dir: Path, entries: list[dict]) -> set[str]:
-    """The batches the previous build read (kept one more build, for readers still on
-    it), and record this build's for the next."""
-    import json
-
-    record = store_dir / "previous_build.list"
-    try:
-        before = set(json.loads(record.read_text()))
-    except (OSError, ValueError):
-        before = set()
-    now = sorted({e["batch"] for e in entries})
-    store_dir.mkdir(parents=True, exist_ok=True)
-    record.write_text(json.dumps(now))
-    return before | set(now)

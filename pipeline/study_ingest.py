@@ -258,18 +258,18 @@ def suspicious_rows(table: pa.Table, ctx: StudyContext) -> np.ndarray:
     for name in ("participant_id", "signal_color", "scenario", "intersection"):
         bad |= ~_valid(table.column(name))
     bad |= _untrimmed(table.column("signal_phase"))
-    for name in ("time_s", "distance_to_stopbar_m", "speed_mph"):
-        bad |= ~np.isfinite(_floats(table.column(name)))
-    t = _floats(table.column("time_s"))
-    v = _floats(table.column("speed_mph"))
+    t, d, v = (_floats(table.column(n)) for n in ("time_s", "distance_to_stopbar_m",
+                                                   "speed_mph"))
+    bad |= ~np.isfinite(t) | ~np.isfinite(d) | ~np.isfinite(v)
     with np.errstate(invalid="ignore"):
         bad |= (t < 0) | (v < 0) | (v > ctx.max_speed_mph)
     for name in ("throttle", "acceleration_mps2", "recommended_speed_mph"):
         col = table.column(name)
-        bad |= _valid(col) & ~np.isfinite(_floats(col))
-    rec = _floats(table.column("recommended_speed_mph"))
-    with np.errstate(invalid="ignore"):
-        bad |= (rec < 0) | (rec > ctx.max_speed_mph)
+        values = _floats(col)
+        bad |= _valid(col) & ~np.isfinite(values)
+        if name == "recommended_speed_mph":
+            with np.errstate(invalid="ignore"):
+                bad |= (values < 0) | (values > ctx.max_speed_mph)
     return bad
 
 
