@@ -53,9 +53,8 @@ class Batch:
     """Fuel rate lag_s later (NaN where that sample is missing)."""
     power_kw: np.ndarray
     opmode: np.ndarray
-    speed_kmh: np.ndarray
-    grade: np.ndarray
-    source_line: np.ndarray
+    source_line: np.ndarray | None
+    """None unless read (see :func:`read_batch`)."""
     split_code: np.ndarray
     """0 calibration, 1 validation, per row."""
     trip_split: np.ndarray
@@ -63,7 +62,8 @@ class Batch:
 
 
 COLUMNS = ("component", "bus_id", "trip_id", "segment", "t_s", "fuel_rate_lps", "power_kw",
-           "opmode", "speed_kmh", "grade", "source_line")
+           "opmode")
+"""What every pass reads of the stored clean rows."""
 
 
 def live_batches(cache_dir: Path, entries: list[store.ComponentEntry]
@@ -75,16 +75,26 @@ def live_batches(cache_dir: Path, entries: list[store.ComponentEntry]
     return [(cache_dir / name, frozenset(keys)) for name, keys in sorted(by_batch.items())]
 
 
-def read_batch(path: Path, live: frozenset, ctx: FleetContext) -> Batch:
-    """The live clean rows of one stored batch file, with lag-aligned fuel."""
-    table = pq.read_table(path, columns=list(COLUMNS))
+def live_rows(path: Path, live: frozenset, columns: list[str]):
+    """``columns`` (and ``component``) of the rows of live components in a stored batch
+    file, as an Arrow table, with the components' dense codes."""
+    import pyarrow as pa
+
+    table = pq.read_table(path, columns=list(dict.fromkeys(["component", *columns])))
     comp_code, comp_keys = store.name_codes(table.column("component"))
     keep = np.array([k in live for k in comp_keys], dtype=bool)
     if not keep.all():
-        import pyarrow as pa
-
         table = table.filter(pa.array(keep[comp_code]))
-        comp_code, comp_keys = store.name_codes(table.column("component"))
+        comp_code, _ = store.name_codes(table.column("component"))
+    return table, comp_code
+
+
+def read_batch(path: Path, live: frozenset, ctx: FleetContext, with_lines: bool = False
+               ) -> Batch:
+    """The live clean rows of one stored batch file, with lag-aligned fuel
+    (``source_line`` too when ``with_lines``)."""
+    table, comp_code = live_rows(path, live,
+                                 list(COLUMNS) + (["source_line"] if with_lines else []))
     bus, bus_ids = store.name_codes(table.column("bus_id"))
     trip_name, trip_ids = store.name_codes(table.column("trip_id"))
     # rows are stored by component, bus, trip and time: a trip is one run of rows
@@ -92,20 +102,21 @@ def read_batch(path: Path, live: frozenset, ctx: FleetContext) -> Batch:
     trip = np.cumsum(trip_start) - 1
     firsts = np.flatnonzero(trip_start)
     trip_keys = [(bus_ids[bus[i]], trip_ids[trip_name[i]]) for i in firsts]
-    segment = table.column("segment").to_numpy().astype(np.int64)
+    segment = table.column("segment").to_numpy()
     t_s = table.column("t_s").to_numpy()
     fuel = table.column("fuel_rate_lps").to_numpy()
-    start = clean.run_starts(comp_code, trip, segment)
-    _, seg_last = clean.run_bounds(start)
+    start = trip_start.copy()
+    start[1:] |= segment[1:] != segment[:-1]
+    starts = np.flatnonzero(start)
+    seg_last = np.repeat(np.append(starts[1:], len(start)) - 1, np.diff(np.append(
+        starts, len(start))))
     lag = np.array([ctx.lag_s[b] for b in bus_ids], dtype=np.int64)[bus]
     split_of_trip = np.array([SPLITS.index(ctx.split[k]) for k in trip_keys], dtype=np.int8)
     return Batch(bus=bus, bus_ids=bus_ids, trip=trip, trip_keys=trip_keys, t_s=t_s,
                  fuel_lps=fuel, aligned_lps=clean.lead_values(fuel, t_s, seg_last, lag),
                  power_kw=table.column("power_kw").to_numpy(),
                  opmode=table.column("opmode").to_numpy().astype(np.int64),
-                 speed_kmh=table.column("speed_kmh").to_numpy(),
-                 grade=table.column("grade").to_numpy(),
-                 source_line=table.column("source_line").to_numpy(),
+                 source_line=(table.column("source_line").to_numpy() if with_lines else None),
                  split_code=split_of_trip[trip], trip_split=split_of_trip)
 
 
@@ -247,12 +258,19 @@ def batch_evaluation(path: Path, live: frozenset, ctx: FleetContext,
     convex_type = {p.scope_id: p for p in predictors
                    if p.scope == "vehicle_type" and p.model == "convex"}
     bins, sample, example = {}, [], []
-    b = read_batch(path, live, ctx)
+    b = read_batch(path, live, ctx, with_lines=True)
     ok = ~np.isnan(b.aligned_lps)
-    types = np.array([ctx.vehicle_type[x] for x in b.bus_ids], dtype=object)[b.bus]
-    trip_sums = trip_error_sums(b, ok, by_scope, ctx)
+    type_of_bus = [ctx.vehicle_type[x] for x in b.bus_ids]
+    trip_sums = trip_error_sums(b, ok, by_scope, type_of_bus)
+    types = sorted(set(type_of_bus))
+    row_type = np.array([types.index(t) for t in type_of_bus], dtype=np.int64)[b.bus] \
+        if types else b.bus
+    bus_names = np.array(b.bus_ids, dtype=object)
+    trip_names = np.array([k[1] for k in b.trip_keys], dtype=object)
     for vt, p in convex_type.items():
-        mine = np.flatnonzero(ok & (types == vt))
+        if vt not in types:
+            continue
+        mine = np.flatnonzero(ok & (row_type == types.index(vt)))
         yhat = p.predict(b.power_kw[mine], b.opmode[mine])
         ibin = np.floor(b.power_kw[mine] / POWER_BIN_KW).astype(np.int64)
         low = int(ibin.min()) if len(ibin) else 0
@@ -272,56 +290,72 @@ def batch_evaluation(path: Path, live: frozenset, ctx: FleetContext,
         keep = mine[(b.split_code[mine] == 1)
                     & (b.source_line[mine] % sample_every.get(vt, 5) == 0)]
         yk = p.predict(b.power_kw[keep], b.opmode[keep])
-        bus_names = np.array(b.bus_ids, dtype=object)
-        trip_names = np.array([k[1] for k in b.trip_keys], dtype=object)
         sample.extend({"vehicle_type": vt, "bus_id": bus, "trip_id": trip, "t_s": t,
                        "power_kw": pw, "fuel_rate_aligned_lps": y, "predicted_lps": h}
                       for bus, trip, t, pw, y, h in zip(
                           bus_names[b.bus[keep]], trip_names[b.trip[keep]],
                           b.t_s[keep].tolist(), b.power_kw[keep].tolist(),
                           b.aligned_lps[keep].tolist(), yk.tolist(), strict=True))
-    for vt, key in example_trips.items():
-        if key not in b.trip_keys or vt not in convex_type:
-            continue
+    wanted = {vt: key for vt, key in example_trips.items()
+              if key in b.trip_keys and vt in convex_type}
+    if wanted:
+        # the example trips' own columns, read only for the batch holding them
+        extra, _ = live_rows(path, live, ["speed_kmh", "grade"])
+        speed = extra.column("speed_kmh").to_numpy()
+        grade = extra.column("grade").to_numpy()
+    for vt, key in wanted.items():
         rows = np.flatnonzero(b.trip == b.trip_keys.index(key))
         yhat = convex_type[vt].predict(b.power_kw[rows], b.opmode[rows])
         for i, j in enumerate(rows):
             y = b.aligned_lps[j]
             example.append({"vehicle_type": vt, "bus_id": key[0], "trip_id": key[1],
-                            "t_s": float(b.t_s[j]), "speed_kmh": float(b.speed_kmh[j]),
+                            "t_s": float(b.t_s[j]), "speed_kmh": float(speed[j]),
                             "fuel_rate_lps": float(b.fuel_lps[j]),
                             "fuel_rate_aligned_lps": None if np.isnan(y) else float(y),
                             "predicted_lps": float(yhat[i]),
-                            "power_kw": float(b.power_kw[j]), "grade": float(b.grade[j])})
+                            "power_kw": float(b.power_kw[j]), "grade": float(grade[j])})
     return {"trip_sums": trip_sums, "bins": bins, "sample": sample, "example": example}
 
 
-def trip_error_sums(b: Batch, ok: np.ndarray, by_scope: dict, ctx: FleetContext
+def trip_error_sums(b: Batch, ok: np.ndarray, by_scope: dict, type_of_bus: list[str]
                     ) -> dict[str, np.ndarray]:
     """Per trip and model (every scope), n and the sums of y, yhat, y^2, yhat^2, y yhat,
     squared and absolute errors over rows with aligned fuel; as columns.
 
-    Each model is applied to every row at once: its coefficients (or operating-mode means)
-    are looked up per row from the row's bus (or the bus's vehicle type).
+    ``type_of_bus``: the vehicle type of each bus code. For the polynomials, the sums of
+    yhat, yhat^2 and y yhat follow exactly from per-trip sums of powers of P+ = max(P, 0)
+    (shared by every polynomial model); the errors are summed per row, each model applied
+    with its own scalar coefficients to each run of rows of one bus. Operating-mode models
+    look their means up per row.
     """
     rows = np.flatnonzero(ok)
-    y = b.aligned_lps[rows]
-    trip = b.trip[rows]
     if len(rows) == 0:
         return {k: np.array([]) for k in TRIP_SUM_COLUMNS}
+    y = b.aligned_lps[rows]
+    trip = b.trip[rows]
+    bus_row = b.bus[rows]
     # rows are stored trip by trip: per-trip sums are sums over contiguous runs
     starts = np.flatnonzero(np.append(True, trip[1:] != trip[:-1]))
     has = trip[starts]
     n = np.diff(np.append(starts, len(rows)))
+    p = np.maximum(b.power_kw[rows], 0.0)
+    p2 = p * p
+    yp = y * p
+    s1, s2 = np.add.reduceat(p, starts), np.add.reduceat(p2, starts)
+    s3, s4 = np.add.reduceat(p2 * p, starts), np.add.reduceat(p2 * p2, starts)
     sy, syy = np.add.reduceat(y, starts), np.add.reduceat(y * y, starts)
+    t1, t2 = np.add.reduceat(yp, starts), np.add.reduceat(yp * p, starts)
+    del yp
+    bus_runs = np.flatnonzero(np.append(True, bus_row[1:] != bus_row[:-1]))
+    run_ends = np.append(bus_runs[1:], len(rows))
     bus_of_trip = np.array([k[0] for k in b.trip_keys], dtype=object)[has]
     trip_of_trip = np.array([k[1] for k in b.trip_keys], dtype=object)[has]
     split_of_trip = np.array(SPLITS, dtype=object)[b.trip_split[has].astype(int)]
     bus_code_of_trip = b.bus[rows[starts]]
-    type_of_bus = [ctx.vehicle_type[x] for x in b.bus_ids]
-    p_pos = np.maximum(b.power_kw[rows], 0.0)
     mode = b.opmode[rows]
     k = len(has)
+    h = np.empty_like(y)
+    e = np.empty_like(y)
     out: dict[str, list] = {name: [] for name in TRIP_SUM_COLUMNS}
     for scope in ("bus", "vehicle_type"):
         owner = list(b.bus_ids) if scope == "bus" else type_of_bus
@@ -330,23 +364,37 @@ def trip_error_sums(b: Batch, ok: np.ndarray, by_scope: dict, ctx: FleetContext
                      for o in owner]
             if any(p is None for p in preds):
                 continue
-            # a trip has one bus: per-row parameters by repeating per-trip ones (cheaper
-            # than gathering per row)
             if model == "opmode":
                 table = np.vstack([p.opmode_table() for p in preds])
-                h = table.ravel()[np.repeat(bus_code_of_trip * table.shape[1], n) + mode]
+                np.take(table.ravel(), bus_row * table.shape[1] + mode, out=h)
+                np.subtract(y, h, out=e)
+                sh = np.add.reduceat(h, starts)
+                shh = np.add.reduceat(h * h, starts)
+                syh = np.add.reduceat(y * h, starts)
             else:
-                coef = np.array([p.coefficients for p in preds])[bus_code_of_trip]
-                c0, c1, c2 = (np.repeat(coef[:, j], n) for j in range(3))
-                h = c0 + (c1 + c2 * p_pos) * p_pos
-            e = y - h
-            sums = [np.add.reduceat(v, starts) for v in (h, h * h, y * h, e * e, np.abs(e))]
+                coef = np.array([p.coefficients for p in preds], dtype=float)
+                for s, t in zip(bus_runs, run_ends, strict=True):
+                    c0, c1, c2 = coef[bus_row[s]]
+                    np.multiply(p2[s:t], c2, out=h[s:t])
+                    h[s:t] += c0
+                    np.subtract(y[s:t], h[s:t], out=e[s:t])
+                    np.multiply(p[s:t], c1, out=h[s:t])
+                    e[s:t] -= h[s:t]
+                c0, c1, c2 = (coef[bus_code_of_trip, j] for j in range(3))
+                sh = c0 * n + c1 * s1 + c2 * s2
+                shh = (c0 * c0 * n + 2 * c0 * c1 * s1 + (c1 * c1 + 2 * c0 * c2) * s2
+                       + 2 * c1 * c2 * s3 + c2 * c2 * s4)
+                syh = c0 * sy + c1 * t1 + c2 * t2
+            np.multiply(e, e, out=h)
+            sse = np.add.reduceat(h, starts)
+            np.abs(e, out=h)
+            sae = np.add.reduceat(h, starts)
             for name, value in (
                     ("scope", np.full(k, scope, dtype=object)),
                     ("scope_id", np.array(owner, dtype=object)[bus_code_of_trip]),
                     ("model", np.full(k, model, dtype=object)), ("split", split_of_trip),
                     ("bus_id", bus_of_trip), ("trip_id", trip_of_trip), ("n", n),
-                    ("sy", sy), ("sh", sums[0]), ("syy", syy), ("shh", sums[1]),
-                    ("syh", sums[2]), ("sse", sums[3]), ("sae", sums[4])):
+                    ("sy", sy), ("sh", sh), ("syy", syy), ("shh", shh),
+                    ("syh", syh), ("sse", sse), ("sae", sae)):
                 out[name].append(value)
     return {k: (np.concatenate(v) if v else np.array([])) for k, v in out.items()}

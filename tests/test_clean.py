@@ -13,6 +13,7 @@ import pytest
 from pipeline import clean
 from pipeline import fuel_model as fm
 from pipeline.calibration import register_macros, run_calibrate
+from pipeline import fit_pass
 from pipeline.fit_pass import grouped_moments
 from tests.conftest import VEHICLE_HEADER, vehicle_row, write_vtcpfm_logs
 
@@ -122,6 +123,60 @@ def _query(db, sql):
         return con.execute(sql).df()
     finally:
         con.close()
+
+
+def test_trip_error_sums_match_per_row_definitions():
+    # Brute force: per trip and model, the sums over rows with aligned fuel of y, yhat,
+    # y^2, yhat^2, y yhat, (y - yhat)^2 and |y - yhat|, with yhat from equation (8)
+    # (fuel_model.vt_cpfm_fuel_rate_lps) or the operating-mode table, row by row.
+    n_rows = 3000
+    bus = np.repeat([0, 1, 0, 2], [700, 800, 600, 900])  # runs of one bus, as stored
+    trip = np.cumsum(np.append(True, np.diff(bus) != 0) | (RNG.random(n_rows) < 0.01)) - 1
+    bus_ids = ["B1", "B2", "B3"]
+    trip_keys = [(bus_ids[bus[np.flatnonzero(trip == k)[0]]], f"T{k}")
+                 for k in range(trip.max() + 1)]
+    trip_split = (np.arange(len(trip_keys)) % 2).astype(np.int8)
+    aligned = RNG.normal(0.004, 0.002, n_rows)
+    aligned[RNG.random(n_rows) < 0.05] = np.nan
+    power = RNG.normal(40, 60, n_rows)
+    opmode = RNG.choice([0, 1, 11, 21, 35], n_rows)
+    batch = fit_pass.Batch(bus=bus, bus_ids=bus_ids, trip=trip, trip_keys=trip_keys,
+                           t_s=np.arange(n_rows, dtype=float), fuel_lps=aligned,
+                           aligned_lps=aligned, power_kw=power, opmode=opmode,
+                           source_line=None, split_code=trip_split[trip],
+                           trip_split=trip_split)
+    type_of_bus = ["diesel", "hybrid", "diesel"]
+    predictors = []
+    for scope, owners in (("bus", bus_ids), ("vehicle_type", ["diesel", "hybrid"])):
+        for i, owner in enumerate(owners):
+            coef = (1e-3 * (i + 1), 8e-5 / (i + 1), 1e-8 * (-1) ** i)
+            for model in ("convex", "unconstrained", "linear"):
+                predictors.append(fit_pass.Predictor(scope, owner, model, coef, None))
+            predictors.append(fit_pass.Predictor(scope, owner, "opmode", None,
+                                                 {-1: 0.002, 1: 0.001 * (i + 1), 35: 0.01}))
+    by_scope = {}
+    for p in predictors:
+        by_scope.setdefault((p.scope, p.scope_id), []).append(p)
+    ok = ~np.isnan(aligned)
+    got = pd.DataFrame(fit_pass.trip_error_sums(batch, ok, by_scope, type_of_bus))
+    assert len(got) == 2 * 4 * len(trip_keys)
+    for row in got.itertuples():
+        k = trip_keys.index((row.bus_id, row.trip_id))
+        sel = ok & (trip == k)
+        pred = next(p for p in by_scope[(row.scope, row.scope_id)] if p.model == row.model)
+        y = aligned[sel]
+        if pred.coefficients is None:
+            h = np.array([pred.opmode_means.get(int(m), pred.opmode_means[-1])
+                          for m in opmode[sel]])
+        else:
+            h = fm.vt_cpfm_fuel_rate_lps(power[sel], *pred.coefficients)
+        assert row.split == fit_pass.SPLITS[trip_split[k]]
+        assert row.n == len(y)
+        expected = {"sy": y.sum(), "sh": h.sum(), "syy": (y * y).sum(), "shh": (h * h).sum(),
+                    "syh": (y * h).sum(), "sse": ((y - h) ** 2).sum(),
+                    "sae": np.abs(y - h).sum()}
+        for name, value in expected.items():
+            assert getattr(row, name) == pytest.approx(value, rel=1e-12), (row, name)
 
 
 def test_fits_equal_the_exact_fit_on_the_same_rows(tmp_path):
