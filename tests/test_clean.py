@@ -10,10 +10,9 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from pipeline import clean
+from pipeline import clean, fit_pass
 from pipeline import fuel_model as fm
 from pipeline.calibration import register_macros, run_calibrate
-from pipeline import fit_pass
 from pipeline.fit_pass import grouped_moments
 from tests.conftest import VEHICLE_HEADER, vehicle_row, write_vtcpfm_logs
 
