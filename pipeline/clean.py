@@ -129,6 +129,16 @@ def haversine_m(lat1, lon1, lat2, lon2):
     return 2.0 * EARTH_RADIUS_M * np.arcsin(np.sqrt(h))
 
 
+def consecutive_haversine_m(lat: np.ndarray, lon: np.ndarray) -> np.ndarray:
+    """:func:`haversine_m` from each fix to the next (length n - 1), m: the same arithmetic,
+    with each row's latitude converted and its cosine taken once instead of twice."""
+    rad = np.radians(lat)
+    cos_lat = np.cos(rad)
+    h = (np.sin(np.diff(rad) / 2.0) ** 2
+         + cos_lat[:-1] * cos_lat[1:] * np.sin(np.radians(np.diff(lon)) / 2.0) ** 2)
+    return 2.0 * EARTH_RADIUS_M * np.arcsin(np.sqrt(h))
+
+
 def round_half_away(x: np.ndarray) -> np.ndarray:
     """Round to integers, halves away from zero (SQL ``round``; NumPy rounds to even)."""
     return np.sign(x) * np.floor(np.abs(x) + 0.5)
@@ -200,7 +210,7 @@ def gps_jump_excess_m(rows: StagedRows, start: np.ndarray) -> np.ndarray:
         return np.full(n, np.nan)
     # one distance per consecutive pair; NaN across a trip boundary
     step = np.full(n + 1, np.nan)
-    step[1:n] = haversine_m(lat[:-1], lon[:-1], lat[1:], lon[1:])
+    step[1:n] = consecutive_haversine_m(lat, lon)
     step[1:n][start[1:]] = np.nan
     t_p, t_n = neighbour(t, start, -1), neighbour(t, start, +1)
     v_p, v_n = neighbour(v, start, -1), neighbour(v, start, +1)
@@ -226,8 +236,14 @@ def running_median(values: np.ndarray, first: np.ndarray, last: np.ndarray, half
     full = (idx - half_width >= first) & (idx + half_width <= last) & ~nan_near
     rows = np.flatnonzero(full)
     if len(rows):
-        window = values[rows[:, None] + np.arange(-half_width, half_width + 1)[None, :]]
-        out[rows] = np.partition(window, half_width, axis=1)[:, half_width]
+        from scipy import ndimage
+
+        # SciPy's running median (a selection per window, exact) over the whole array;
+        # kept only where the window is that row's own and finite. NaN become 0 first so
+        # that no comparison with NaN enters the filter's running order.
+        filtered = ndimage.median_filter(np.where(nan, 0.0, values), size=width,
+                                         mode="nearest")
+        out[rows] = filtered[rows]
     rows = np.flatnonzero(~full)
     if len(rows):
         offsets = np.arange(-half_width, half_width + 1)
@@ -257,7 +273,7 @@ def windowed_slope(x: np.ndarray, y: np.ndarray, seg_first: np.ndarray, seg_last
     n = len(x)
     slope = np.full(n, np.nan)
     span = np.zeros(n)
-    for s in np.unique(seg_first):
+    for s in np.flatnonzero(np.append(True, seg_first[1:] != seg_first[:-1])):
         e = int(seg_last[s]) + 1
         xs, ys = x[s:e], y[s:e]
         lo = np.searchsorted(xs, xs - half_width, side="left")
@@ -267,16 +283,14 @@ def windowed_slope(x: np.ndarray, y: np.ndarray, seg_first: np.ndarray, seg_last
         # sums about the segment's own origin keep the prefix differences well conditioned
         xc = np.where(ok, xs - xs.mean(), 0.0)
         yc = np.where(ok, ys - (ys[ok].mean() if ok.any() else 0.0), 0.0)
-
-        def window_sum(v: np.ndarray, lo=lo, hi=hi) -> np.ndarray:
-            c = np.concatenate([[0.0], np.cumsum(v)])
-            return c[hi] - c[lo]
-
-        m = window_sum(ok.astype(float))
-        sx, sy = window_sum(xc), window_sum(yc)
+        # prefix sums of (count, x, y, xx, xy), one row each, differenced at the window ends
+        prefix = np.zeros((5, e - s + 1))
+        np.cumsum(np.stack([ok.astype(float), xc, yc, xc * xc, xc * yc]), axis=1,
+                  out=prefix[:, 1:])
+        m, sx, sy, sxx, sxy = prefix[:, hi] - prefix[:, lo]
         with np.errstate(invalid="ignore", divide="ignore"):
-            sxx = window_sum(xc * xc) - sx * sx / m
-            sxy = window_sum(xc * yc) - sx * sy / m
+            sxx = sxx - sx * sx / m
+            sxy = sxy - sx * sy / m
             slope[s:e] = np.where((m > 1) & (sxx > 0), sxy / sxx, np.nan)
     return slope, span
 
@@ -416,11 +430,14 @@ def lag_scan_moments(bus: np.ndarray, power_pos_kw: np.ndarray, fuel_lps: np.nda
         rows = np.flatnonzero(bus == code)
         lo, hi = rows[0], rows[-1] + 1  # a bus's rows are contiguous (sorted by bus first)
         p, f, t, last = power_pos_kw[lo:hi], fuel_lps[lo:hi], t_s[lo:hi], seg_last[lo:hi] - lo
+        n = hi - lo
         per_lag = []
         for lag in range(max_lag_s + 1):
-            later = lead_values(f, t, last, lag)
-            ok = ~np.isnan(later)
-            per_lag.append(moments_of([p[ok], later[ok]]))
+            # the pairs lead_values(f, t, last, lag) finds, as slices: row i and row i + lag
+            # in the same segment, exactly lag s apart
+            m = max(n - lag, 0)
+            hit = (np.arange(lag, lag + m) <= last[:m]) & (t[lag:lag + m] - t[:m] == lag)
+            per_lag.append(moments_of([p[:m][hit], f[lag:lag + m][hit]]))
         out[int(code)] = per_lag
     return out
 

@@ -246,7 +246,9 @@ def clean_batch(con, batch: list[list[tuple]], stats: dict[str, ingest.LineStats
         raw_per_file = np.bincount(file_all, minlength=len(by_display))
         file_rows = []
         for i, (bf, key) in enumerate(by_display):
-            mine = np.unique(pairs[trip_local[rows.file == i]]) if len(idx) else pairs[:0]
+            mine = (pairs[np.flatnonzero(np.bincount(trip_local[rows.file == i],
+                                                     minlength=len(pairs)))]
+                    if len(idx) else pairs[:0])
             trips = sorted((bus_ids[p // n_trip_ids], trip_ids[p % n_trip_ids]) for p in mine)
             file_rows.append({"key": key, "source_file": bf.display,
                               "raw_rows": int(raw_per_file[i]),
@@ -260,7 +262,8 @@ def clean_batch(con, batch: list[list[tuple]], stats: dict[str, ingest.LineStats
                                                                            strict=True))
         lag = {str(bus_names[b]): [store.moments_to_list(m) for m in per_lag]
                for b, per_lag in result.lag_moments.items()}
-        buses = sorted({bus_ids[b] for b in np.unique(bus_code[idx_all])} - {""})
+        buses = sorted({bus_ids[b] for b in np.flatnonzero(np.bincount(
+            bus_code[idx_all], minlength=len(bus_ids)))} - {""})
         entries.append(store.ComponentEntry(key=ckey, files=tuple(file_rows), clean_batch="",
                                             rejects_batch="", trips=trips, lag_moments=lag,
                                             catalog={b: catalog.get(b) for b in buses}))

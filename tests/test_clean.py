@@ -37,13 +37,13 @@ def test_run_bounds_and_segmented_cumsum():
     assert out.tolist() == [1, 3, 6, 4, 5, 11]
 
 
-def test_running_median_matches_brute_force():
+@pytest.mark.parametrize(("n", "w", "n_nan", "n_runs"), [(400, 3, 40, 7), (3000, 5, 12, 4)])
+def test_running_median_matches_brute_force(n, w, n_nan, n_runs):
     # definition: median of the finite values of rows i-w..i+w inside the run (DuckDB's
     # median = quantile_cont(0.5): the mean of the two middle values for an even count)
-    n, w = 400, 3
     x = RNG.normal(600, 5, n)
-    x[RNG.choice(n, 40, replace=False)] = np.nan
-    _, first, last = _segments(n, 7)
+    x[RNG.choice(n, n_nan, replace=False)] = np.nan
+    _, first, last = _segments(n, n_runs)
     got = clean.running_median(x, first, last, w)
     for i in range(n):
         window = x[max(first[i], i - w):min(last[i], i + w) + 1]
@@ -89,6 +89,41 @@ def test_lead_values_needs_same_segment_and_exact_spacing():
     np.testing.assert_equal(got, [11, 12, np.nan, 15, 16, np.nan])
     got = clean.lead_values(f, t, last, np.array([2, 2, 2, 0, 0, 0]))
     np.testing.assert_equal(got, [12, np.nan, np.nan, 14, 15, 16])
+
+
+def test_lag_scan_moments_pair_each_row_with_the_sample_lag_seconds_later():
+    # definition: for each lag L, the moments of (P+, fuel) over pairs (i, j) with j the
+    # row lead_values finds (same segment, t_j - t_i == L exactly), per bus
+    n = 500
+    bus = np.repeat([0, 1, 2], [240, 250, 10])
+    t = np.cumsum(RNG.choice([1.0, 1.0, 1.0, 2.0, 7.0], n))
+    start = np.append(True, (bus[1:] != bus[:-1]) | (np.diff(t) > 5))
+    _, last = clean.run_bounds(start)
+    power = np.maximum(RNG.normal(30, 40, n), 0.0)
+    fuel = RNG.normal(0.004, 0.001, n)
+    got = clean.lag_scan_moments(bus, power, fuel, t, last, 12)
+    for code in range(3):
+        rows = np.flatnonzero(bus == code)
+        for lag in range(13):
+            pairs = [(i, j) for i in rows for j in rows
+                     if j - i == lag and j <= last[i] and t[j] - t[i] == lag]
+            m = got[code][lag]
+            if not pairs:
+                assert m is None
+                continue
+            i, j = np.array(pairs).T
+            assert m.n == len(pairs)
+            expect = clean.moments_of([power[i], fuel[j]])
+            np.testing.assert_allclose(m.mean, expect.mean, rtol=1e-15)
+            np.testing.assert_allclose(m.comoment, expect.comoment, rtol=1e-13)
+
+
+def test_consecutive_haversine_is_the_pairwise_formula_bit_for_bit():
+    lat = RNG.uniform(-80, 80, 300)
+    lon = RNG.uniform(-180, 180, 300)
+    lat[7] = np.nan
+    expect = clean.haversine_m(lat[:-1], lon[:-1], lat[1:], lon[1:])
+    np.testing.assert_array_equal(clean.consecutive_haversine_m(lat, lon), expect)
 
 
 def test_opmode_codes_match_the_sql_macro():
