@@ -497,7 +497,8 @@ def _calibrate(source: RawSource, paths: list[Path], vehicles_path: Path,
     stamp_path = Path(db_path).with_name(Path(db_path).name + f".{JOB}.stamp")
     stamp = provenance.up_to_date_stamp(stamp_path, key,
                                         [Path(db_path), Path(reports_dir) / "calibration.md"])
-    if not force and stamp:
+    # the warehouse's bus_log_clean reads the store: a store gone or pruned is a rebuild
+    if not force and stamp and store_present(db_path):
         print("calibrate: up to date (inputs, parameters and code unchanged)", file=sys.stderr)
         return stamp
 
@@ -610,8 +611,7 @@ def _calibrate(source: RawSource, paths: list[Path], vehicles_path: Path,
                       "raw_rows": "Raw bus-log rows read."})
         _export_rejects(con, Path(db_path).parent)
     t = lap("warehouse_swap", t)
-    clean_store.prune(cache_dir, {e.key for e in entries},
-                      previous_batches(Path(db_path).parent, entries))
+    clean_store.prune(cache_dir, {e.key for e in entries}, previous_batches(db_path, entries))
     from pipeline.report.calibration import write_calibration_report
     write_calibration_report(Path(db_path), Path(reports_dir), section)
     lap("report", t)
@@ -639,12 +639,20 @@ def _export_rejects(con, out_dir: Path) -> None:
     tmp.replace(target)
 
 
-def previous_batches(out_dir: Path, entries: list[clean_store.ComponentEntry]) -> set[str]:
-    """The batch files the previous build read and this build's (see
+def previous_batches(db_path: Path, entries: list[clean_store.ComponentEntry]) -> set[str]:
+    """The batch files the store keeps after this build of ``db_path`` (see
     :func:`clean_store.keep_previous_build`)."""
     return clean_store.keep_previous_build(
-        out_dir / clean_store.CACHE_DIRNAME / "previous_build.list",
+        Path(db_path).parent / clean_store.CACHE_DIRNAME, db_path,
         {b for e in entries for b in (e.clean_batch, e.rejects_batch)})
+
+
+def store_present(db_path: Path) -> bool:
+    """Whether every batch file the last build of ``db_path`` reads (its view
+    ``bus_log_clean``) is still in the store."""
+    store_dir = Path(db_path).parent / clean_store.CACHE_DIRNAME
+    names = clean_store.last_build_batches(store_dir, db_path)
+    return names is not None and all((store_dir / n).exists() for n in names)
 
 
 def fleet_context(con, lags: dict[str, int]) -> fit_pass.FleetContext:

@@ -12,8 +12,12 @@ Layout:
 - ``<component key>.json``: the component's files (rows, trips), its trips' extents and
   its lag-scan moments, and which batch files hold its rows.
 
+- ``build-<hash of a warehouse's path>.json``: the batches the last two builds of that
+  warehouse read (:func:`keep_previous_build`; the study store has the same records).
+
 Readers take a component's rows by its key, so rows of a changed file are simply never
-read again; :func:`prune` removes entries and batch files no live component uses.
+read again; :func:`prune` removes the batch files (and their entries) that no build a
+warehouse may still be reading uses.
 """
 
 from __future__ import annotations
@@ -95,6 +99,8 @@ def load_entries(cache_dir: Path, catalog: dict[str, str] | None = None
     if not cache_dir.is_dir():
         return out
     for path in cache_dir.glob("*.json"):
+        if path.name.startswith("build-"):
+            continue
         try:
             raw = json.loads(path.read_text())
             entry = ComponentEntry(key=raw["key"], files=tuple(raw["files"]),
@@ -111,33 +117,87 @@ def load_entries(cache_dir: Path, catalog: dict[str, str] | None = None
     return out
 
 
-def keep_previous_build(record: Path, batches: set[str]) -> set[str]:
-    """The batches the previous build read (recorded in ``record``; kept one more build,
-    for read-only readers still on its warehouse) plus ``batches``, this build's, which
-    are recorded for the next build."""
+LEGACY_RECORD = "previous_build.list"
+"""The single record of earlier versions (one per store, shared by every warehouse)."""
+
+
+def build_record(store_dir: Path, db_path: Path) -> Path:
+    """Where the warehouse ``db_path`` records the batches its builds read: one record per
+    warehouse, so that warehouses sharing a store (one directory) never prune each other's
+    batches."""
+    digest = hashlib.sha256(str(Path(db_path).resolve()).encode()).hexdigest()[:16]
+    return store_dir / f"build-{digest}.json"
+
+
+def _read_record(path: Path) -> dict:
     try:
-        before = set(json.loads(record.read_text()))
+        data = json.loads(path.read_text())
     except (OSError, ValueError):
-        before = set()
-    record.parent.mkdir(parents=True, exist_ok=True)
-    record.write_text(json.dumps(sorted(batches)))
-    return before | set(batches)
+        return {}
+    return data if isinstance(data, dict) else {}
+
+
+def last_build_batches(store_dir: Path, db_path: Path) -> list[str] | None:
+    """The batches the last build of ``db_path`` read (None when it recorded none)."""
+    batches = _read_record(build_record(store_dir, db_path)).get("batches")
+    return list(batches) if isinstance(batches, list) else None
+
+
+def keep_previous_build(store_dir: Path, db_path: Path, batches: set[str]) -> set[str]:
+    """Record ``batches``, the build of ``db_path`` just made, and return every batch the
+    store must keep.
+
+    That is this build's batches, the warehouse's previous build's (read-only readers may
+    still be on the previous warehouse: kept one more build), and the last two builds' of
+    every other warehouse recorded in the store whose file still exists. Records of
+    warehouses that are gone are dropped, so their batches go at this prune.
+    """
+    record = build_record(store_dir, db_path)
+    mine = _read_record(record)
+    keep = set(batches) | set(mine.get("batches", []))
+    legacy = store_dir / LEGACY_RECORD
+    if legacy.exists():  # an earlier version's shared record: honoured once, then dropped
+        try:
+            keep |= set(json.loads(legacy.read_text()))
+        except (OSError, ValueError):
+            pass
+        legacy.unlink(missing_ok=True)
+    for other in sorted(store_dir.glob("build-*.json")):
+        if other == record:
+            continue
+        data = _read_record(other)
+        if not data or not Path(str(data.get("warehouse", ""))).exists():
+            other.unlink(missing_ok=True)
+            continue
+        keep |= set(data.get("batches", [])) | set(data.get("previous", []))
+    store_dir.mkdir(parents=True, exist_ok=True)
+    tmp = record.with_name(f".{record.name}.tmp")
+    tmp.write_text(json.dumps({"warehouse": str(Path(db_path).resolve()),
+                               "batches": sorted(batches),
+                               "previous": sorted(mine.get("batches", []))}))
+    tmp.replace(record)
+    return keep
 
 
 def prune(cache_dir: Path, keep: set[str], keep_batches: set[str] = frozenset()) -> int:
-    """Delete entries not in ``keep`` and batch files neither they nor ``keep_batches``
-    (the previous build's, which open read-only connections may still be reading) use.
+    """Delete the batch files neither the entries ``keep`` nor ``keep_batches`` (see
+    :func:`keep_previous_build`) use, and the entries whose batch files go.
 
     Returns the number of batch files removed.
     """
     if not cache_dir.is_dir():
         return 0
     live = set(keep_batches)
-    for key, entry in load_entries(cache_dir).items():
+    entries = load_entries(cache_dir)
+    for key, entry in entries.items():
         if key in keep:
             live.update((entry.clean_batch, entry.rejects_batch))
     for meta in cache_dir.glob("*.json"):
-        if meta.stem not in keep:
+        if meta.name.startswith("build-"):
+            continue
+        entry = entries.get(meta.stem)
+        if meta.stem not in keep and (entry is None or entry.clean_batch not in live
+                                      or entry.rejects_batch not in live):
             meta.unlink(missing_ok=True)
     removed = 0
     for batch in list(cache_dir.glob("clean-*.parquet")) + list(cache_dir.glob("rejects-*.parquet")):

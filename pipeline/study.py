@@ -1846,7 +1846,8 @@ def _run_study(source: StudySource, paths: list[Path], params: StudyParams,
     stamp_path = db_path.with_name(db_path.name + f".{JOB}.stamp")
     stamp = provenance.up_to_date_stamp(stamp_path, key, [db_path, reports_dir / "study.md"])
     # the warehouse's sim_log_clean reads the store: a store gone or pruned is a rebuild
-    store_ok = study_ingest.last_build_present(db_path.parent / study_ingest.CACHE_DIRNAME)
+    store_ok = study_ingest.last_build_present(db_path.parent / study_ingest.CACHE_DIRNAME,
+                                               db_path)
     if not force and stamp and store_ok:
         print("study-report: up to date (inputs, parameters and code unchanged)", file=sys.stderr)
         return stamp
@@ -1919,7 +1920,7 @@ def _run_study(source: StudySource, paths: list[Path], params: StudyParams,
         _export_rejects(con, db_path.parent)
     t = lap("warehouse_swap", t)
     # the previous build's batches stay one more build (readers of its warehouse)
-    kept = keep_previous_build(store_dir / "previous_build.list", {e["batch"] for e in entries})
+    kept = keep_previous_build(store_dir, db_path, {e["batch"] for e in entries})
     study_ingest.prune(store_dir, {e["key"] for e in entries}, kept)
     from pipeline.report.study import write_study_report
     write_study_report(db_path, reports_dir, section)

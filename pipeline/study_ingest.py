@@ -677,13 +677,14 @@ def prune(store_dir: Path, keep: set[str], keep_batches: set[str] = frozenset())
     return len(dead)
 
 
-def last_build_present(store_dir: Path) -> bool:
-    """Whether every batch file the last build's view reads is still in the store."""
-    try:
-        names = json.loads((store_dir / "previous_build.list").read_text())
-    except (OSError, ValueError):
-        return False
-    return all((store_dir / f"{k}-{b}.parquet").exists() for b in names for k in KINDS)
+def last_build_present(store_dir: Path, db_path: Path) -> bool:
+    """Whether every batch file the last build of ``db_path`` reads (its view
+    ``sim_log_clean``) is still in the store."""
+    from pipeline.clean_store import last_build_batches
+
+    names = last_build_batches(store_dir, db_path)
+    return names is not None and all((store_dir / f"{k}-{b}.parquet").exists()
+                                     for b in names for k in KINDS)
 
 
 def batches(files: list[SimFile], workers: int) -> list[list[SimFile]]:

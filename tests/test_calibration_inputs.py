@@ -286,13 +286,48 @@ def test_only_new_or_changed_files_are_parsed(tmp_path):
     counts = _query(db, "SELECT source_file, raw_rows FROM calibration_file_counts ORDER BY 1")
     assert list(counts.raw_rows) == [3 * 200 - 50, 2 * 200]
     # the store holds the components in use, and the previous build's batch files (a
-    # reader may still be on it) until the next build
+    # reader may still be on it) with their entries until the next build
     store = tmp_path / "calibration_cache"
-    assert len(list(store.glob("*.json"))) == 2
+
+    def entries() -> list:
+        return [p for p in store.glob("*.json") if not p.name.startswith("build-")]
+
+    assert len(entries()) == 3
     assert len(list(store.glob("clean-*.parquet"))) == 3
     run_calibrate(raw, db, rep, force=True)
     assert len(list(store.glob("clean-*.parquet"))) == 2  # the first B1 batch is gone
     assert len(list(store.glob("rejects-*.parquet"))) == 2
+    assert len(entries()) == 2
+
+
+def test_two_warehouses_in_one_directory_keep_each_others_batches(tmp_path):
+    # Regression: warehouses side by side share the store; one's build used to prune the
+    # batch files the other's view bus_log_clean reads.
+    import json
+
+    raw_a, raw_b = tmp_path / "raw_a", tmp_path / "raw_b"
+    write_vtcpfm_logs(raw_a, n_trips=2, n_per_trip=200, bus_id="A1")
+    write_vtcpfm_logs(raw_b, n_trips=2, n_per_trip=200, bus_id="B1", seed=9)
+    db_a, db_b = tmp_path / "a.duckdb", tmp_path / "b.duckdb"
+    run_calibrate(raw_a, db_a, tmp_path / "rep_a")
+    n_a = int(_query(db_a, "SELECT count(*) AS n FROM bus_log_clean").n.iloc[0])
+    for _ in range(2):  # two builds of b: a's batches outlive b's "previous build" too
+        run_calibrate(raw_b, db_b, tmp_path / "rep_b", force=True)
+    assert int(_query(db_a, "SELECT count(*) AS n FROM bus_log_clean").n.iloc[0]) == n_a
+    # a is still up to date, and a forced rebuild of a cleans nothing again
+    proc = run_cli("calibrate", "--raw-dir", str(raw_a), "--db", str(db_a), "--reports-dir",
+                   str(tmp_path / "rep_a"))
+    assert proc.returncode == 0 and "up to date" in proc.stderr
+    run_calibrate(raw_a, db_a, tmp_path / "rep_a", force=True)
+    timings = json.loads((tmp_path / "calibrate_timings.json").read_text())
+    assert timings["files_parsed"] == 0
+    # once a warehouse is deleted, the next build prunes what only it read
+    store = tmp_path / "calibration_cache"
+    before = {p.name for p in store.glob("clean-*.parquet")}
+    db_a.unlink()
+    run_calibrate(raw_b, db_b, tmp_path / "rep_b", force=True)
+    after = {p.name for p in store.glob("clean-*.parquet")}
+    assert after < before and len(after) == 1
 
 
 @pytest.mark.parametrize("chunk", [1, 2, 3, 5, 1 << 23])

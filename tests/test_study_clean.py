@@ -201,6 +201,33 @@ def test_store_keeps_the_previous_builds_batches_one_build(tmp_path, tiny):
     assert len(now) == 2 and now < kept and not alone <= now
 
 
+def test_two_warehouses_in_one_directory_keep_each_others_batches(tmp_path, tiny):
+    # Regression: warehouses side by side share study_cache/; one's build used to prune
+    # the batches the other's view sim_log_clean reads.
+    import duckdb
+
+    raw_a, raw_b = tmp_path / "raw_a", tmp_path / "raw_b"
+    shutil.copytree(tiny, raw_a)
+    write_tiny_study(raw_b, n_participants=3, seed=8)
+    db_a, db_b = tmp_path / "a.duckdb", tmp_path / "b.duckdb"
+    study.run_study(raw_a, db_a, tmp_path / "rep_a")
+
+    def view_rows(db) -> int:
+        con = duckdb.connect(str(db), read_only=True)
+        try:
+            return con.execute("SELECT count(*) FROM sim_log_clean").fetchone()[0]
+        finally:
+            con.close()
+
+    n_a = view_rows(db_a)
+    for _ in range(2):
+        study.run_study(raw_b, db_b, tmp_path / "rep_b", force=True)
+    assert view_rows(db_a) == n_a
+    assert study_ingest.last_build_present(db_a.parent / study_ingest.CACHE_DIRNAME, db_a)
+    study.run_study(raw_a, db_a, tmp_path / "rep_a", force=True)
+    assert _timings(db_a)["files_cleaned"] == 0
+
+
 def test_group_index_blocks_and_scattered_rows_agree():
     # the block path (groups contiguous) and the sorting path number groups alike
     rng = np.random.default_rng(4)
