@@ -457,22 +457,29 @@ def _fast_values(bf: BusFile, expr) -> dict[str, str]:
 
 def _fast_select(values: dict[str, str], t_expr: str, source: str, line_expr: str,
                  ts_expr: str) -> str:
-    """The fast path's SELECT: numbers typed by the reader, no per-row text but the ids."""
-    complete = (f"{values['bus_id']} IS NOT NULL AND {t_expr} IS NOT NULL AND "
-                f"{values['speed_value']} IS NOT NULL AND {values['fuel_value']} IS NOT NULL")
-    reason = (f"CASE WHEN {complete} THEN NULL ELSE nullif(concat_ws('; ', "
-              f"CASE WHEN {values['bus_id']} IS NULL THEN 'missing bus_id' END, "
-              f"CASE WHEN {t_expr} IS NULL THEN 'missing timestamp' END, "
-              f"CASE WHEN {values['speed_value']} IS NULL THEN 'missing speed' END, "
-              f"CASE WHEN {values['fuel_value']} IS NULL THEN 'missing fuel rate' END), '') END")
-    cols = {"file_hash": "hash(src.filename)", "source_line": f"CAST({line_expr} AS BIGINT)",
-            "bus_id": values["bus_id"], "trip_id": values["trip_id"], "t_s": t_expr}
-    cols.update({name: values[name] for name in VALUE_COLUMNS})
-    cols["parse_reason"] = reason
+    """The fast path's SELECT: numbers typed by the reader, no per-row text but the ids.
+
+    The inner select converts each value once (ids trimmed, time to epoch seconds); the
+    outer one builds the reason from those. ``file_no`` is the reader's ``file_index``: the
+    file's position in the scan's list.
+    """
+    inner = {"file_no": "src.file_index", "source_line": f"CAST({line_expr} AS BIGINT)",
+             "bus_id": values["bus_id"], "trip_id": values["trip_id"], "t_s": t_expr}
+    inner.update({name: values[name] for name in VALUE_COLUMNS})
     # whether the raw timestamp was there: a present one that gave no finite t_s is a
     # conversion failure (checked in NumPy, so the conversion is not evaluated twice)
-    cols["ts_missing"] = f"{ts_expr} IS NULL"
-    return "SELECT " + ", ".join(f"{v} AS {k}" for k, v in cols.items()) + f" FROM {source}"
+    inner["ts_missing"] = f"{ts_expr} IS NULL"
+    complete = ("bus_id IS NOT NULL AND t_s IS NOT NULL AND speed_value IS NOT NULL AND "
+                "fuel_value IS NOT NULL")
+    reason = (f"CASE WHEN {complete} THEN NULL ELSE nullif(concat_ws('; ', "
+              "CASE WHEN bus_id IS NULL THEN 'missing bus_id' END, "
+              "CASE WHEN t_s IS NULL THEN 'missing timestamp' END, "
+              "CASE WHEN speed_value IS NULL THEN 'missing speed' END, "
+              "CASE WHEN fuel_value IS NULL THEN 'missing fuel rate' END), '') END")
+    outer = ["file_no", "source_line", "bus_id", "trip_id", "t_s", *VALUE_COLUMNS,
+             f"{reason} AS parse_reason", "ts_missing"]
+    return (f"SELECT {', '.join(outer)} FROM (SELECT "
+            + ", ".join(f"{v} AS {k}" for k, v in inner.items()) + f" FROM {source})")
 
 
 PARQUET_NUMERIC = ("double", "float", "int8", "int16", "int32", "int64", "uint8", "uint16",
@@ -566,9 +573,6 @@ def fast_group(con, group: list[tuple[BusFile, str]], plan: tuple,
     sql = _fast_select(values, t_expr, source, line_expr, ts)
     try:
         table = con.sql(sql).to_arrow_table()
-        hashes = dict(con.execute("SELECT h, p FROM (SELECT hash(p) AS h, p FROM (VALUES "
-                                  + ", ".join(f"({quote_literal(str(bf.path))})" for bf, _ in group)
-                                  + ") AS t(p))").fetchall())
     except duckdb.Error:
         return None, list(group)
     bad_paths = set()
@@ -576,17 +580,17 @@ def fast_group(con, group: list[tuple[BusFile, str]], plan: tuple,
         bad_paths = {r[0] for r in con.execute(
             "SELECT DISTINCT s.file_path FROM fast_rejects AS e JOIN fast_reject_scans AS s "
             "USING (scan_id, file_id)").fetchall()}
-    file_hash = table.column("file_hash").to_numpy()
+    file_no = table.column("file_no").to_numpy()
     t_values = table.column("t_s").to_numpy(zero_copy_only=False).astype(float)
     bad_time = ~table.column("ts_missing").to_numpy(zero_copy_only=False) & ~np.isfinite(
         t_values)
-    n = len(file_hash)
-    bounds = np.flatnonzero(np.append(True, file_hash[1:] != file_hash[:-1])) if n else \
+    n = len(file_no)
+    bounds = np.flatnonzero(np.append(True, file_no[1:] != file_no[:-1])) if n else \
         np.array([], int)
     ends = np.append(bounds[1:], n) if n else np.array([], int)
     spans: dict[str, list[tuple[int, int]]] = {}
     for s, e in zip(bounds, ends, strict=True):
-        spans.setdefault(hashes.get(int(file_hash[s]), ""), []).append((int(s), int(e)))
+        spans.setdefault(str(group[int(file_no[s])][0].path), []).append((int(s), int(e)))
     keep = np.zeros(n, dtype=bool)
     lines = (table.column("source_line").to_numpy().astype(np.int64)
              if fmt == "parquet" else np.zeros(n, dtype=np.int64))

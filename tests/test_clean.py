@@ -301,6 +301,41 @@ def test_fast_and_line_by_line_reads_agree(tmp_path):
                                                        lines_fast))
 
 
+@pytest.mark.parametrize("fmt", ["csv", "parquet"])
+def test_multi_file_scan_keeps_each_rows_file_and_line(tmp_path, fmt):
+    # One typed scan reads the files of a batch together; each row's file comes from the
+    # reader's file_index. Known answer: every row of bus Bk is in file Bk, with the line
+    # (CSV: header = 1; Parquet: row number + 1) of its raw row. A bad line in the middle
+    # file sends that file alone line by line; the files after it keep their lineage.
+    raw = tmp_path / "raw"
+    catalog = VEHICLE_HEADER
+    for k, bus in enumerate(["B1", "B2", "B3"]):
+        path = write_vtcpfm_logs(tmp_path / f"src{k}", n_trips=2, n_per_trip=150,
+                                 bus_id=bus, seed=k)
+        (raw / "bus").mkdir(parents=True, exist_ok=True)
+        lines = path.read_text().splitlines()
+        if bus == "B2" and fmt == "csv":
+            lines[40] = "B2,T0,not-a-time,1,2,3,4"
+        if fmt == "csv":
+            (raw / "bus" / f"{bus}.csv").write_text("\n".join(lines) + "\n")
+        else:
+            frame = pd.read_csv(path)
+            frame.to_parquet(raw / "bus" / f"{bus}.parquet", index=False)
+        catalog += vehicle_row(bus)
+    (raw / "vehicles.csv").write_text(catalog)
+    db = tmp_path / "wh.duckdb"
+    run_calibrate(raw, db, tmp_path / "rep")
+    rows = _query(db, "SELECT bus_id, source_file, source_line, ts FROM bus_log_clean")
+    for bus, part in rows.groupby("bus_id"):
+        assert set(part.source_file) == {f"bus/{bus}.{fmt}"}
+        expect = np.arange(2, 2 + 300) if fmt == "csv" else np.arange(1, 1 + 300)
+        if bus == "B2" and fmt == "csv":
+            expect = expect[expect != 41]
+        np.testing.assert_array_equal(np.sort(part.source_line.to_numpy()), expect)
+    rejects = _query(db, "SELECT source_file, source_line FROM bus_log_rejects")
+    assert rejects.values.tolist() == ([["bus/B2.csv", 41]] if fmt == "csv" else [])
+
+
 def test_catalog_change_recleans_only_that_bus(tmp_path):
     import json
 
