@@ -640,8 +640,9 @@ def clean_simulator_files(con, sims: list[CsvInput], ctx, store_dir: Path,
         scratch.close()
     problems = []
     spent: dict[str, float] = {}
+    live_keys = {f.key for f in files}
     staged_runs = {e["source_file"]: e["staged_runs"] for e in known.values()
-                   if e["key"] in {f.key for f in files}}
+                   if e["key"] in live_keys}
     for batch, result in zip(jobs, results, strict=True):
         problems.extend(result.problems)
         staged_runs.update(result.staged_runs)
