@@ -650,9 +650,8 @@ def previous_batches(db_path: Path, entries: list[clean_store.ComponentEntry]) -
 def store_present(db_path: Path) -> bool:
     """Whether every batch file the last build of ``db_path`` reads (its view
     ``bus_log_clean``) is still in the store."""
-    store_dir = Path(db_path).parent / clean_store.CACHE_DIRNAME
-    names = clean_store.last_build_batches(store_dir, db_path)
-    return names is not None and all((store_dir / n).exists() for n in names)
+    return clean_store.last_build_present(Path(db_path).parent / clean_store.CACHE_DIRNAME,
+                                          db_path)
 
 
 def fleet_context(con, lags: dict[str, int]) -> fit_pass.FleetContext:

@@ -143,6 +143,15 @@ def last_build_batches(store_dir: Path, db_path: Path) -> list[str] | None:
     return list(batches) if isinstance(batches, list) else None
 
 
+def last_build_present(store_dir: Path, db_path: Path, files_of=lambda batch: (batch,)
+                       ) -> bool:
+    """Whether every file of every batch the last build of ``db_path`` read (its view over
+    the store) is still in the store; ``files_of`` names a batch's files."""
+    names = last_build_batches(store_dir, db_path)
+    return names is not None and all((store_dir / f).exists() for b in names
+                                     for f in files_of(b))
+
+
 def keep_previous_build(store_dir: Path, db_path: Path, batches: set[str]) -> set[str]:
     """Record ``batches``, the build of ``db_path`` just made, and return every batch the
     store must keep.

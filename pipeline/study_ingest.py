@@ -680,11 +680,10 @@ def prune(store_dir: Path, keep: set[str], keep_batches: set[str] = frozenset())
 def last_build_present(store_dir: Path, db_path: Path) -> bool:
     """Whether every batch file the last build of ``db_path`` reads (its view
     ``sim_log_clean``) is still in the store."""
-    from pipeline.clean_store import last_build_batches
+    from pipeline import clean_store
 
-    names = last_build_batches(store_dir, db_path)
-    return names is not None and all((store_dir / f"{k}-{b}.parquet").exists()
-                                     for b in names for k in KINDS)
+    return clean_store.last_build_present(
+        store_dir, db_path, lambda batch: [f"{k}-{batch}.parquet" for k in KINDS])
 
 
 def batches(files: list[SimFile], workers: int) -> list[list[SimFile]]:
