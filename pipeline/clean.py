@@ -192,6 +192,8 @@ def run_bounds(start: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 def neighbour(values: np.ndarray, start: np.ndarray, step: int) -> np.ndarray:
     """values[i + step] within the same run, NaN outside it (step = -1 or +1)."""
     out = np.full(len(values), np.nan)
+    if len(values) == 0:
+        return out
     if step == -1:
         out[1:] = values[:-1]
         out[start] = np.nan
@@ -232,7 +234,10 @@ def running_median(values: np.ndarray, first: np.ndarray, last: np.ndarray, half
     out = np.empty(n)
     # rows whose whole window lies in their run and holds no NaN: one partition each
     idx = np.arange(n)
-    nan_near = np.convolve(nan.astype(np.int64), np.ones(width, dtype=np.int64), "same") > 0
+    # a NaN within i-w..i+w (prefix counts: any n, also shorter than the window)
+    nan_count = np.concatenate([[0], np.cumsum(nan)])
+    nan_near = (nan_count[np.minimum(idx + half_width + 1, n)]
+                - nan_count[np.maximum(idx - half_width, 0)]) > 0
     full = (idx - half_width >= first) & (idx + half_width <= last) & ~nan_near
     rows = np.flatnonzero(full)
     if len(rows):
@@ -273,7 +278,7 @@ def windowed_slope(x: np.ndarray, y: np.ndarray, seg_first: np.ndarray, seg_last
     n = len(x)
     slope = np.full(n, np.nan)
     span = np.zeros(n)
-    for s in np.flatnonzero(np.append(True, seg_first[1:] != seg_first[:-1])):
+    for s in np.flatnonzero(np.append(True, seg_first[1:] != seg_first[:-1]))[:n]:
         e = int(seg_last[s]) + 1
         xs, ys = x[s:e], y[s:e]
         lo = np.searchsorted(xs, xs - half_width, side="left")

@@ -108,8 +108,8 @@ def read_batch(path: Path, live: frozenset, ctx: FleetContext, with_lines: bool 
     start = trip_start.copy()
     start[1:] |= segment[1:] != segment[:-1]
     starts = np.flatnonzero(start)
-    seg_last = np.repeat(np.append(starts[1:], len(start)) - 1, np.diff(np.append(
-        starts, len(start))))
+    ends = np.append(starts[1:], len(start))[:len(starts)]
+    seg_last = np.repeat(ends - 1, ends - starts)
     lag = np.array([ctx.lag_s[b] for b in bus_ids], dtype=np.int64)[bus]
     split_of_trip = np.array([SPLITS.index(ctx.split[k]) for k in trip_keys], dtype=np.int8)
     return Batch(bus=bus, bus_ids=bus_ids, trip=trip, trip_keys=trip_keys, t_s=t_s,

@@ -455,15 +455,19 @@ def _fast_values(bf: BusFile, expr) -> dict[str, str]:
     return out
 
 
+GLOB_CHARACTERS = "*?[{"
+"""Characters that make DuckDB's readers expand a listed path as a pattern."""
+
+
 def _fast_select(values: dict[str, str], t_expr: str, source: str, line_expr: str,
-                 ts_expr: str) -> str:
+                 ts_expr: str, file_expr: str = "src.file_index") -> str:
     """The fast path's SELECT: numbers typed by the reader, no per-row text but the ids.
 
     The inner select converts each value once (ids trimmed, time to epoch seconds); the
-    outer one builds the reason from those. ``file_no`` is the reader's ``file_index``: the
-    file's position in the scan's list.
+    outer one builds the reason from those. ``file_no`` is ``file_expr``: the reader's
+    ``file_index`` (the file's position in the scan's list) or a hash of the file's name.
     """
-    inner = {"file_no": "src.file_index", "source_line": f"CAST({line_expr} AS BIGINT)",
+    inner = {"file_no": file_expr, "source_line": f"CAST({line_expr} AS BIGINT)",
              "bus_id": values["bus_id"], "trip_id": values["trip_id"], "t_s": t_expr}
     inner.update({name: values[name] for name in VALUE_COLUMNS})
     # whether the raw timestamp was there: a present one that gave no finite t_s is a
@@ -569,10 +573,19 @@ def fast_group(con, group: list[tuple[BusFile, str]], plan: tuple,
     values = dict(_fast_values(bf0, expr))
     values["trip_id"] = values["trip_id"].replace("trip_default",
                                                   "parse_filename(src.filename, true)")
-    # a projection of the scan only: DuckDB keeps file and row order (insertion order)
-    sql = _fast_select(values, t_expr, source, line_expr, ts)
+    # a projection of the scan only: DuckDB keeps file and row order (insertion order).
+    # The reader's file_index is the position in the listing, unless DuckDB expanded a
+    # path as a glob pattern (a file name holding * ? [ {): then each row's file is told
+    # by its name instead, and a file read twice or not at all goes line by line.
+    globbed = any(c in str(bf.path) for bf, _ in group for c in GLOB_CHARACTERS)
+    sql = _fast_select(values, t_expr, source, line_expr, ts,
+                       "hash(src.filename)" if globbed else "src.file_index")
     try:
         table = con.sql(sql).to_arrow_table()
+        name_of = (dict(con.execute(
+            "SELECT hash(p), p FROM (VALUES " + ", ".join(
+                f"({quote_literal(str(bf.path))})" for bf, _ in group) + ") AS t(p)").fetchall())
+            if globbed else dict(enumerate(str(bf.path) for bf, _ in group)))
     except duckdb.Error:
         return None, list(group)
     bad_paths = set()
@@ -590,7 +603,7 @@ def fast_group(con, group: list[tuple[BusFile, str]], plan: tuple,
     ends = np.append(bounds[1:], n) if n else np.array([], int)
     spans: dict[str, list[tuple[int, int]]] = {}
     for s, e in zip(bounds, ends, strict=True):
-        spans.setdefault(str(group[int(file_no[s])][0].path), []).append((int(s), int(e)))
+        spans.setdefault(name_of.get(int(file_no[s]), ""), []).append((int(s), int(e)))
     keep = np.zeros(n, dtype=bool)
     lines = (table.column("source_line").to_numpy().astype(np.int64)
              if fmt == "parquet" else np.zeros(n, dtype=np.int64))

@@ -256,7 +256,7 @@ def clean_batch(con, batch: list[list[tuple]], stats: dict[str, ingest.LineStats
                               "rejected_rows": int(np.sum(rejected_local == i)),
                               "trip_keys": [list(t) for t in trips]})
         starts = np.flatnonzero(clean.run_starts(c.bus, c.trip))
-        ends = np.append(starts[1:], len(c)).astype(np.int64)
+        ends = np.append(starts[1:], len(c)).astype(np.int64)[:len(starts)]
         trips = tuple((str(bus_names[c.bus[s]]), str(trip_names[trip_code_clean[s]]), int(e - s),
                        float(c.t_s[s]), float(c.t_s[e - 1])) for s, e in zip(starts, ends,
                                                                            strict=True))

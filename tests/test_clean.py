@@ -336,6 +336,47 @@ def test_multi_file_scan_keeps_each_rows_file_and_line(tmp_path, fmt):
     assert rejects.values.tolist() == ([["bus/B2.csv", 41]] if fmt == "csv" else [])
 
 
+def test_a_file_shorter_than_the_median_window_and_one_wholly_rejected_are_cleaned(tmp_path):
+    # Regressions: a component with fewer rows than the altitude median window (2 * 5 + 1)
+    # crashed the running median; one whose every row is quarantined crashed the kernel.
+    raw = tmp_path / "raw"
+    path = write_vtcpfm_logs(raw, n_trips=2, n_per_trip=200)
+    lines = path.read_text().splitlines()
+    short = [",".join(ln.split(",")[:1] + ["SHORT"] + ln.split(",")[2:]) for ln in lines[1:4]]
+    (raw / "bus" / "SHORT.csv").write_text("\n".join([lines[0], *short]) + "\n")
+    negative = [",".join(ln.split(",")[:3] + ["-5"] + ln.split(",")[4:]) for ln in lines[1:50]]
+    (raw / "bus" / "BAD.csv").write_text("\n".join([lines[0], *negative]) + "\n")
+    db = tmp_path / "wh.duckdb"
+    run_calibrate(raw, db, tmp_path / "rep")
+    counts = _query(db, "SELECT source_file, raw_rows, clean_rows, rejected_rows "
+                        "FROM calibration_file_counts ORDER BY 1").values.tolist()
+    assert counts == [["bus/B1.csv", 400, 400, 0], ["bus/BAD.csv", 49, 0, 49],
+                      ["bus/SHORT.csv", 3, 3, 0]]
+    short_rows = _query(db, "SELECT count(*) AS n FROM bus_log_clean WHERE trip_id = 'SHORT'")
+    assert int(short_rows.n.iloc[0]) == 3
+    reasons = _query(db, "SELECT DISTINCT reason FROM bus_log_rejects "
+                         "WHERE source_file = 'bus/BAD.csv'").reason.tolist()
+    assert reasons == ["negative speed"]
+
+
+@pytest.mark.parametrize("name", ["B*.csv", "B?.csv", "B{1}.csv"])
+def test_a_file_name_that_is_a_glob_pattern_keeps_its_own_rows(tmp_path, name):
+    # Regression: DuckDB expands a listed path holding * ? { as a pattern (here matching
+    # B1.csv too), so the reader's file_index no longer numbers the listing; every row must
+    # still be credited to the file it is in (bus B1 in B1.csv, bus B2 in the pattern file).
+    raw = tmp_path / "raw"
+    write_vtcpfm_logs(raw, n_trips=2, n_per_trip=150, bus_id="B1")
+    other = write_vtcpfm_logs(tmp_path / "other", n_trips=2, n_per_trip=100, bus_id="B2",
+                              seed=3)
+    shutil.copy(other, raw / "bus" / name)
+    (raw / "vehicles.csv").write_text(VEHICLE_HEADER + vehicle_row("B1") + vehicle_row("B2"))
+    db = tmp_path / "wh.duckdb"
+    run_calibrate(raw, db, tmp_path / "rep")
+    got = _query(db, "SELECT bus_id, source_file, count(*) AS n FROM bus_log_clean "
+                     "GROUP BY ALL ORDER BY ALL").values.tolist()
+    assert got == [["B1", "bus/B1.csv", 300], ["B2", f"bus/{name}", 200]]
+
+
 def test_catalog_change_recleans_only_that_bus(tmp_path):
     import json
 
