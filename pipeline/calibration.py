@@ -501,6 +501,9 @@ def _calibrate(source: RawSource, paths: list[Path], vehicles_path: Path,
     if not force and stamp and store_present(db_path):
         print("calibrate: up to date (inputs, parameters and code unchanged)", file=sys.stderr)
         return stamp
+    # no stamp while rebuilding: a run that fails after the swap (pruning, the report) must
+    # not leave a stamp that calls the new warehouse the old inputs' build
+    stamp_path.unlink(missing_ok=True)
 
     from pipeline import fit_pass, ingest_clean
 

@@ -58,9 +58,10 @@ def component_key(file_keys: list[str]) -> str:
     return hashlib.sha256("|".join(sorted(file_keys)).encode()).hexdigest()[:40]
 
 
-def batch_name(prefix: str, component_keys: list[str]) -> str:
-    """File name of a batch holding these components."""
-    digest = hashlib.sha256("|".join(component_keys).encode()).hexdigest()[:24]
+def batch_name(prefix: str, parts: list[str]) -> str:
+    """File name of a batch: a digest of what decides its content (its components' keys and
+    the catalog rows they were cleaned with)."""
+    digest = hashlib.sha256("|".join(parts).encode()).hexdigest()[:24]
     return f"{prefix}-{digest}.parquet"
 
 

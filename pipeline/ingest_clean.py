@@ -267,7 +267,10 @@ def clean_batch(con, batch: list[list[tuple]], stats: dict[str, ingest.LineStats
         entries.append(store.ComponentEntry(key=ckey, files=tuple(file_rows), clean_batch="",
                                             rejects_batch="", trips=trips, lag_moments=lag,
                                             catalog={b: catalog.get(b) for b in buses}))
-    names = [e.key for e in entries]
+    # the name covers the catalog rows the batch was cleaned with too (a file's key does
+    # not): warehouses sharing the store with other catalogs never overwrite each other
+    names = [e.key for e in entries] + [f"{b}={d}" for e in entries
+                                        for b, d in sorted(e.catalog.items())]
     clean_name = store.batch_name("clean", names)
     rejects_name = store.batch_name("rejects", names)
     _write_parquet(pa.concat_tables(clean_parts), cache_dir / clean_name)

@@ -1852,6 +1852,8 @@ def _run_study(source: StudySource, paths: list[Path], params: StudyParams,
     if not force and stamp and store_ok:
         print("study-report: up to date (inputs, parameters and code unchanged)", file=sys.stderr)
         return stamp
+    # no stamp while rebuilding (see calibration): a failure after the swap means a rebuild
+    stamp_path.unlink(missing_ok=True)
 
     timings: dict[str, float] = {"hash": round(hashed - started, 3)}
 

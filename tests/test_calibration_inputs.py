@@ -330,6 +330,54 @@ def test_two_warehouses_in_one_directory_keep_each_others_batches(tmp_path):
     assert after < before and len(after) == 1
 
 
+def test_warehouses_with_other_catalogs_never_share_a_batch(tmp_path):
+    # Regression (review): a file's store key leaves the catalog out (checked per entry), so
+    # the same bus file cleaned for a second warehouse with another mass overwrote the
+    # first warehouse's batch file of the same name: its bus_log_clean showed the other's
+    # power, and a rerun said "up to date".
+    raw_a, raw_b = tmp_path / "raw_a", tmp_path / "raw_b"
+    write_vtcpfm_logs(raw_a, n_trips=2, n_per_trip=200)
+    write_vtcpfm_logs(raw_b, n_trips=2, n_per_trip=200)
+    catalog = (raw_b / "vehicles.csv").read_text().splitlines()
+    header, row = catalog[0].split(","), catalog[1].split(",")
+    row[header.index("mass_kg")] = "20000"
+    (raw_b / "vehicles.csv").write_text("\n".join([catalog[0], ",".join(row)]) + "\n")
+    db_a, db_b = tmp_path / "a.duckdb", tmp_path / "b.duckdb"
+    power = "SELECT sum(power_kw) AS p FROM bus_log_clean"
+    run_calibrate(raw_a, db_a, tmp_path / "rep_a")
+    before = float(_query(db_a, power).p.iloc[0])
+    run_calibrate(raw_b, db_b, tmp_path / "rep_b")
+    assert float(_query(db_b, power).p.iloc[0]) != pytest.approx(before)
+    assert float(_query(db_a, power).p.iloc[0]) == before
+
+
+def test_a_run_failing_after_the_swap_leaves_no_up_to_date_stamp(tmp_path, monkeypatch):
+    # Regression (review): the stamp of the previous inputs survived a run that swapped in a
+    # new warehouse and then failed (here: in the report), so going back to those inputs
+    # printed "up to date" over the other inputs' warehouse.
+    import pipeline.report.calibration as report
+
+    raw = tmp_path / "raw"
+    path = write_vtcpfm_logs(raw, n_trips=2, n_per_trip=200)
+    original = path.read_text()
+    db, rep = tmp_path / "wh.duckdb", tmp_path / "rep"
+    rows = "SELECT count(*) AS n FROM bus_log_clean"
+    run_calibrate(raw, db, rep)
+    path.write_text("\n".join(original.splitlines()[:-100]) + "\n")
+
+    def failing_report(*args, **kwargs):
+        raise RuntimeError("report failed")
+
+    monkeypatch.setattr(report, "write_calibration_report", failing_report)
+    with pytest.raises(RuntimeError):
+        run_calibrate(raw, db, rep)
+    monkeypatch.undo()
+    assert int(_query(db, rows).n.iloc[0]) == 300  # the new warehouse is in place
+    path.write_text(original)
+    run_calibrate(raw, db, rep)  # not "up to date": rebuilt from the original inputs
+    assert int(_query(db, rows).n.iloc[0]) == 400
+
+
 @pytest.mark.parametrize("chunk", [1, 2, 3, 5, 1 << 23])
 def test_digest_and_lines_match_their_definition_across_chunk_edges(tmp_path, chunk):
     # definition: sha256 of the bytes; data lines = newlines + (last line without one)

@@ -228,6 +228,28 @@ def test_two_warehouses_in_one_directory_keep_each_others_batches(tmp_path, tiny
     assert _timings(db_a)["files_cleaned"] == 0
 
 
+def test_a_study_run_failing_after_the_swap_leaves_no_up_to_date_stamp(tmp_path, tiny,
+                                                                      monkeypatch):
+    # Regression (review): as for calibrate, a run that swapped in its warehouse and then
+    # failed kept the previous inputs' stamp.
+    import pipeline.report.study as report
+
+    raw = tmp_path / "raw"
+    shutil.copytree(tiny, raw)
+    db, rep = tmp_path / "wh.duckdb", tmp_path / "rep"
+    study.run_study(raw, db, rep)
+    stamp = db.with_name(db.name + ".study-report.stamp")
+    assert stamp.exists()
+
+    def failing_report(*args, **kwargs):
+        raise RuntimeError("report failed")
+
+    monkeypatch.setattr(report, "write_study_report", failing_report)
+    with pytest.raises(RuntimeError):
+        study.run_study(raw, db, rep, force=True)
+    assert not stamp.exists()
+
+
 def test_group_index_blocks_and_scattered_rows_agree():
     # the block path (groups contiguous) and the sorting path number groups alike
     rng = np.random.default_rng(4)
