@@ -34,7 +34,7 @@ from pipeline.warehouse import (
     PipelineError,
     atomic_build,
     parse_model,
-    quote_literal,
+    path_literal,
     run_model,
     set_variables,
     write_frame,
@@ -295,7 +295,7 @@ def file_counts(entries: list[clean_store.ComponentEntry]) -> pd.DataFrame:
 
 
 def _parquet_list(paths: list[Path]) -> str:
-    return "[" + ", ".join(quote_literal(str(p)) for p in paths) + "]"
+    return "[" + ", ".join(path_literal(p) for p in paths) + "]"
 
 
 def stored_rows_sql(con, cache_dir: Path, entries: list[clean_store.ComponentEntry],

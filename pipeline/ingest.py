@@ -21,7 +21,7 @@ from pathlib import Path
 
 import duckdb
 
-from pipeline.warehouse import PipelineError, quote_literal
+from pipeline.warehouse import PipelineError, path_literal, quote_literal
 
 BUS_FILE_SUFFIXES = (".csv", ".parquet")
 
@@ -251,7 +251,7 @@ def csv_group_select(con, group: list[tuple[BusFile, str]], table: str) -> str:
     every file's line 1 is then checked against the header Python read, which guards the
     numbering (a mismatch is an internal error, never a silent shift of lineage).
     """
-    listing = "[" + ", ".join(quote_literal(str(bf.path)) for bf, _ in group) + "]"
+    listing = "[" + ", ".join(path_literal(bf.path) for bf, _ in group) + "]"
     con.execute(f"CREATE OR REPLACE TABLE {table} AS SELECT filename, line, "
                 "CAST(rn - min(rn) OVER (PARTITION BY filename) + 1 AS BIGINT) AS ln "
                 "FROM (SELECT filename, line, row_number() OVER () AS rn "
@@ -279,7 +279,7 @@ def _parquet_select(bf: BusFile, key: str) -> str:
             for canon, orig in bf.mapping.items()}
     raw = " || ',' || ".join(f"coalesce(CAST(\"{c}\" AS VARCHAR), '')" for c in bf.header)
     return _select_list(bf, _literal_ident(bf, key), cols, raw, "NULL",
-                        source=f"read_parquet({quote_literal(str(bf.path))}, "
+                        source=f"read_parquet({path_literal(bf.path)}, "
                                "file_row_number = true) AS src",
                         line_expr="file_row_number + 1")
 
@@ -363,7 +363,7 @@ def _create_raw_vehicle_table(con, path: Path, cols: list[str]) -> None:
     con.execute(
         "CREATE OR REPLACE TABLE build.raw_vehicle AS SELECT "
         "'vehicles.csv' AS source_file, " + ", ".join(cols) +
-        f" FROM read_csv({quote_literal(str(path))}, all_varchar = true, header = true, "
+        f" FROM read_csv({path_literal(path)}, all_varchar = true, header = true, "
         "delim = ',')")
 
 
@@ -435,7 +435,7 @@ def timestamp_kind(bf: BusFile, con=None) -> str:
         value = _first_data_value(bf, col)
     else:
         row = con.execute(f"SELECT CAST(\"{col}\" AS VARCHAR) FROM read_parquet("
-                          f"{quote_literal(str(bf.path))}) LIMIT 1").fetchall()
+                          f"{path_literal(bf.path)}) LIMIT 1").fetchall()
         value = (row[0][0] or "").strip() if row else ""
     return "epoch" if re.fullmatch(NUMERIC_TIMESTAMP, value) else "iso"
 
@@ -455,19 +455,15 @@ def _fast_values(bf: BusFile, expr) -> dict[str, str]:
     return out
 
 
-GLOB_CHARACTERS = "*?[{"
-"""Characters that make DuckDB's readers expand a listed path as a pattern."""
-
-
 def _fast_select(values: dict[str, str], t_expr: str, source: str, line_expr: str,
-                 ts_expr: str, file_expr: str = "src.file_index") -> str:
+                 ts_expr: str) -> str:
     """The fast path's SELECT: numbers typed by the reader, no per-row text but the ids.
 
     The inner select converts each value once (ids trimmed, time to epoch seconds); the
-    outer one builds the reason from those. ``file_no`` is ``file_expr``: the reader's
-    ``file_index`` (the file's position in the scan's list) or a hash of the file's name.
+    outer one builds the reason from those. ``file_no`` is the reader's ``file_index``: the
+    file's position in the scan's list.
     """
-    inner = {"file_no": file_expr, "source_line": f"CAST({line_expr} AS BIGINT)",
+    inner = {"file_no": "src.file_index", "source_line": f"CAST({line_expr} AS BIGINT)",
              "bus_id": values["bus_id"], "trip_id": values["trip_id"], "t_s": t_expr}
     inner.update({name: values[name] for name in VALUE_COLUMNS})
     # whether the raw timestamp was there: a present one that gave no finite t_s is a
@@ -538,7 +534,7 @@ def fast_group(con, group: list[tuple[BusFile, str]], plan: tuple,
     fmt, _, kind = plan
     bf0 = group[0][0]
     index = dict(bf0.mapping)
-    paths = "[" + ", ".join(quote_literal(str(bf.path)) for bf, _ in group) + "]"
+    paths = "[" + ", ".join(path_literal(bf.path) for bf, _ in group) + "]"
 
     def expr(canon: str) -> str:
         return f'src."{index[canon]}"'
@@ -573,19 +569,12 @@ def fast_group(con, group: list[tuple[BusFile, str]], plan: tuple,
     values = dict(_fast_values(bf0, expr))
     values["trip_id"] = values["trip_id"].replace("trip_default",
                                                   "parse_filename(src.filename, true)")
-    # a projection of the scan only: DuckDB keeps file and row order (insertion order).
-    # The reader's file_index is the position in the listing, unless DuckDB expanded a
-    # path as a glob pattern (a file name holding * ? [ {): then each row's file is told
-    # by its name instead, and a file read twice or not at all goes line by line.
-    globbed = any(c in str(bf.path) for bf, _ in group for c in GLOB_CHARACTERS)
-    sql = _fast_select(values, t_expr, source, line_expr, ts,
-                       "hash(src.filename)" if globbed else "src.file_index")
+    # a projection of the scan only: DuckDB keeps file and row order (insertion order);
+    # file_index is the position in the listing (each path escaped: one file per entry)
+    sql = _fast_select(values, t_expr, source, line_expr, ts)
+    name_of = dict(enumerate(str(bf.path) for bf, _ in group))
     try:
         table = con.sql(sql).to_arrow_table()
-        name_of = (dict(con.execute(
-            "SELECT hash(p), p FROM (VALUES " + ", ".join(
-                f"({quote_literal(str(bf.path))})" for bf, _ in group) + ") AS t(p)").fetchall())
-            if globbed else dict(enumerate(str(bf.path) for bf, _ in group)))
     except duckdb.Error:
         return None, list(group)
     bad_paths = set()

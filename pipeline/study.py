@@ -59,6 +59,7 @@ from pipeline.warehouse import (
     connect,
     first_row,
     parse_model,
+    path_literal,
     quote_literal,
     run_model,
     set_variables,
@@ -489,7 +490,7 @@ def create_line_tables(con, inputs: list[CsvInput], table: str = "raw_lines") ->
     con.register("study_input_df", files)
     con.execute(f"CREATE OR REPLACE TABLE build.{table}_file AS SELECT * FROM study_input_df")
     con.unregister("study_input_df")
-    listing = "[" + ", ".join(quote_literal(str(i.path)) for i in inputs) + "]"
+    listing = "[" + ", ".join(path_literal(i.path) for i in inputs) + "]"
     con.execute(f"""
         CREATE OR REPLACE TABLE build.{table} AS
         SELECT m.path, m.source_file,

@@ -167,14 +167,14 @@ def group_select(group: list, ids: list[int], scan: str, types: dict[str, str]) 
     ``ids[k]`` is the ``file_id`` of ``group[k]``; ``types`` overrides
     :data:`FAST_SIM_TYPES`. Every typed column is selected, so every value is converted
     (an unconvertible line lands in the scan's rejects)."""
-    from pipeline.warehouse import quote_literal
+    from pipeline.warehouse import path_literal
 
     read_types = {**FAST_SIM_TYPES, **types}
     by_index = {idx: name for name, idx in group[0].columns.items()}
     columns = {by_index.get(i, f"extra_{i}"): read_types.get(by_index.get(i), "VARCHAR")
                for i in range(1, group[0].n_fields + 1)}
     spec = "{" + ", ".join(f"'{c}': '{t}'" for c, t in columns.items()) + "}"
-    listing = "[" + ", ".join(quote_literal(str(i.path)) for i in group) + "]"
+    listing = "[" + ", ".join(path_literal(i.path) for i in group) + "]"
     exprs = [c if c in columns else f"CAST(NULL AS {t}) AS {c}"
              for c, t in read_types.items()]
     if ids == list(range(ids[0], ids[0] + len(ids))):
@@ -707,7 +707,7 @@ def clean_batch_in_worker(args: tuple) -> BatchResult:
 def stored_sql(store_dir: Path, entries: list[dict], kind: str) -> str:
     """SELECT of the live rows of one kind: batch files whose every file is live are read
     whole, the others filtered on their live files."""
-    from pipeline.warehouse import quote_literal
+    from pipeline.warehouse import path_literal, quote_literal
 
     live: dict[str, set[str]] = {}
     size: dict[str, int] = {}
@@ -721,9 +721,9 @@ def stored_sql(store_dir: Path, entries: list[dict], kind: str) -> str:
             whole.append(path)
         else:
             wanted = ", ".join(quote_literal(n) for n in sorted(names))
-            parts.append(f"SELECT * FROM read_parquet({quote_literal(str(path))}) "
+            parts.append(f"SELECT * FROM read_parquet({path_literal(path)}) "
                          f"WHERE source_file IN ({wanted})")
     if whole:
-        listing = "[" + ", ".join(quote_literal(str(p)) for p in whole) + "]"
+        listing = "[" + ", ".join(path_literal(p) for p in whole) + "]"
         parts.insert(0, f"SELECT * FROM read_parquet({listing})")
     return "\n    UNION ALL\n    ".join(parts)

@@ -176,6 +176,18 @@ def quote_literal(text: str) -> str:
     return "'" + str(text).replace("'", "''") + "'"
 
 
+GLOB_CHARACTERS = "[*?"
+"""Characters DuckDB's file readers take as a glob pattern in a path."""
+
+
+def path_literal(path) -> str:
+    """A file path as a SQL literal for DuckDB's readers (``read_csv``, ``read_parquet``):
+    glob characters escaped as one-character classes (``[`` -> ``[[]``), so the path names
+    exactly that file, however it is spelled (``filename`` still reports the real path)."""
+    text = "".join(f"[{c}]" if c in GLOB_CHARACTERS else c for c in str(path))
+    return quote_literal(text)
+
+
 def run_model(con, model: SqlModel) -> int:
     """Build one model, run its checks and attach its comments; return its row count.
 

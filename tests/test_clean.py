@@ -359,22 +359,30 @@ def test_a_file_shorter_than_the_median_window_and_one_wholly_rejected_are_clean
     assert reasons == ["negative speed"]
 
 
-@pytest.mark.parametrize("name", ["B*.csv", "B?.csv", "B{1}.csv"])
-def test_a_file_name_that_is_a_glob_pattern_keeps_its_own_rows(tmp_path, name):
-    # Regression: DuckDB expands a listed path holding * ? { as a pattern (here matching
-    # B1.csv too), so the reader's file_index no longer numbers the listing; every row must
-    # still be credited to the file it is in (bus B1 in B1.csv, bus B2 in the pattern file).
-    raw = tmp_path / "raw"
+@pytest.mark.parametrize("name", ["B*.csv", "B?.csv", "B{1}.csv", "B[1].csv"])
+@pytest.mark.parametrize("bad_line", [False, True])
+def test_file_names_that_look_like_glob_patterns_are_read_as_themselves(tmp_path, name,
+                                                                        bad_line):
+    # Regression: DuckDB's readers expand * ? [ in a listed path as a pattern (B*.csv,
+    # B?.csv and B[1].csv all match B1.csv), which shifted or crashed the lineage. Paths
+    # are escaped, so each file is read once, as itself, on the typed path and (a bad line
+    # sends the file there) line by line; the raw directory's own name holds brackets too.
+    raw = tmp_path / "raw[2026]"
     write_vtcpfm_logs(raw, n_trips=2, n_per_trip=150, bus_id="B1")
     other = write_vtcpfm_logs(tmp_path / "other", n_trips=2, n_per_trip=100, bus_id="B2",
                               seed=3)
-    shutil.copy(other, raw / "bus" / name)
+    lines = other.read_text().splitlines()
+    if bad_line:
+        lines[10] = "B2,T0,garbage"
+    (raw / "bus" / name).write_text("\n".join(lines) + "\n")
     (raw / "vehicles.csv").write_text(VEHICLE_HEADER + vehicle_row("B1") + vehicle_row("B2"))
     db = tmp_path / "wh.duckdb"
     run_calibrate(raw, db, tmp_path / "rep")
     got = _query(db, "SELECT bus_id, source_file, count(*) AS n FROM bus_log_clean "
                      "GROUP BY ALL ORDER BY ALL").values.tolist()
-    assert got == [["B1", "bus/B1.csv", 300], ["B2", f"bus/{name}", 200]]
+    assert got == [["B1", "bus/B1.csv", 300], ["B2", f"bus/{name}", 199 if bad_line else 200]]
+    rejects = _query(db, "SELECT source_file, source_line FROM bus_log_rejects")
+    assert rejects.values.tolist() == ([[f"bus/{name}", 11]] if bad_line else [])
 
 
 def test_catalog_change_recleans_only_that_bus(tmp_path):

@@ -250,6 +250,19 @@ def test_a_study_run_failing_after_the_swap_leaves_no_up_to_date_stamp(tmp_path,
     assert not stamp.exists()
 
 
+def test_a_raw_directory_named_like_a_glob_pattern_reads_the_same(tmp_path, tiny):
+    # Regression: DuckDB's readers took [ ] in a path as a glob class; paths are escaped
+    want = stage(tiny)
+    expected = _tables(want)
+    want.close()
+    odd = tmp_path / "raw[1]"
+    shutil.copytree(tiny, odd)
+    got = stage(odd)
+    tables = _tables(got)
+    got.close()
+    assert tables == expected
+
+
 def test_group_index_blocks_and_scattered_rows_agree():
     # the block path (groups contiguous) and the sorting path number groups alike
     rng = np.random.default_rng(4)
