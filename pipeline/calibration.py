@@ -518,7 +518,7 @@ def _calibrate(source: RawSource, paths: list[Path], vehicles_path: Path,
         con = build.con
         t = time.perf_counter()
         prepare_connection(con, params, vehicles_path)
-        cache_dir = Path(db_path).parent / clean_store.CACHE_DIRNAME
+        cache_dir = store_dir_of(db_path)
         digest = clean_digest(params)
         files = [(p, _display(p, source.raw_dir),
                   ingest_clean.file_key(hashes[str(p)], _display(p, source.raw_dir), digest))
@@ -642,19 +642,23 @@ def _export_rejects(con, out_dir: Path) -> None:
     tmp.replace(target)
 
 
+def store_dir_of(db_path: Path) -> Path:
+    """The clean store of the warehouse ``db_path`` (shared by warehouses in its folder)."""
+    return Path(db_path).parent / clean_store.CACHE_DIRNAME
+
+
 def previous_batches(db_path: Path, entries: list[clean_store.ComponentEntry]) -> set[str]:
     """The batch files the store keeps after this build of ``db_path`` (see
     :func:`clean_store.keep_previous_build`)."""
     return clean_store.keep_previous_build(
-        Path(db_path).parent / clean_store.CACHE_DIRNAME, db_path,
+        store_dir_of(db_path), db_path,
         {b for e in entries for b in (e.clean_batch, e.rejects_batch)})
 
 
 def store_present(db_path: Path) -> bool:
     """Whether every batch file the last build of ``db_path`` reads (its view
     ``bus_log_clean``) is still in the store."""
-    return clean_store.last_build_present(Path(db_path).parent / clean_store.CACHE_DIRNAME,
-                                          db_path)
+    return clean_store.last_build_present(store_dir_of(db_path), db_path)
 
 
 def fleet_context(con, lags: dict[str, int]) -> fit_pass.FleetContext:

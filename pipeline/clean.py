@@ -121,12 +121,18 @@ class CleanResult:
     lag_moments: dict
 
 
+def _haversine_from(dlat_rad, dlon_deg, cos_lat1, cos_lat2):
+    """The haversine formula from the latitude difference (rad), the longitude difference
+    (degrees) and the two latitudes' cosines, m."""
+    h = (np.sin(dlat_rad / 2.0) ** 2
+         + cos_lat1 * cos_lat2 * np.sin(np.radians(dlon_deg) / 2.0) ** 2)
+    return 2.0 * EARTH_RADIUS_M * np.arcsin(np.sqrt(h))
+
+
 def haversine_m(lat1, lon1, lat2, lon2):
     """Great-circle distance between WGS-84 points, m (NaN where a coordinate is)."""
     p1, p2 = np.radians(lat1), np.radians(lat2)
-    h = (np.sin((p2 - p1) / 2.0) ** 2
-         + np.cos(p1) * np.cos(p2) * np.sin(np.radians(lon2 - lon1) / 2.0) ** 2)
-    return 2.0 * EARTH_RADIUS_M * np.arcsin(np.sqrt(h))
+    return _haversine_from(p2 - p1, lon2 - lon1, np.cos(p1), np.cos(p2))
 
 
 def consecutive_haversine_m(lat: np.ndarray, lon: np.ndarray) -> np.ndarray:
@@ -134,9 +140,7 @@ def consecutive_haversine_m(lat: np.ndarray, lon: np.ndarray) -> np.ndarray:
     with each row's latitude converted and its cosine taken once instead of twice."""
     rad = np.radians(lat)
     cos_lat = np.cos(rad)
-    h = (np.sin(np.diff(rad) / 2.0) ** 2
-         + cos_lat[:-1] * cos_lat[1:] * np.sin(np.radians(np.diff(lon)) / 2.0) ** 2)
-    return 2.0 * EARTH_RADIUS_M * np.arcsin(np.sqrt(h))
+    return _haversine_from(np.diff(rad), np.diff(lon), cos_lat[:-1], cos_lat[1:])
 
 
 def round_half_away(x: np.ndarray) -> np.ndarray:
@@ -278,7 +282,7 @@ def windowed_slope(x: np.ndarray, y: np.ndarray, seg_first: np.ndarray, seg_last
     n = len(x)
     slope = np.full(n, np.nan)
     span = np.zeros(n)
-    for s in np.flatnonzero(np.append(True, seg_first[1:] != seg_first[:-1]))[:n]:
+    for s in np.flatnonzero(np.diff(seg_first, prepend=-1)):  # each segment's first row
         e = int(seg_last[s]) + 1
         xs, ys = x[s:e], y[s:e]
         lo = np.searchsorted(xs, xs - half_width, side="left")
