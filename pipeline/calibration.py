@@ -514,107 +514,108 @@ def _calibrate(source: RawSource, paths: list[Path], vehicles_path: Path,
         timings[name] = round(now - t0, 3)
         return now
 
-    with atomic_build(Path(db_path), params.duckdb) as build:
-        con = build.con
-        t = time.perf_counter()
-        prepare_connection(con, params, vehicles_path)
-        cache_dir = store_dir_of(db_path)
-        digest = clean_digest(params)
-        files = [(p, _display(p, source.raw_dir),
-                  ingest_clean.file_key(hashes[str(p)], _display(p, source.raw_dir), digest))
-                 for p in paths]
-        progress = Progress("ingest + clean", len(files))
-        outcome = ingest_clean.ingest_and_clean(con, files, line_stats, cache_dir,
-                                                clean_settings(params), progress, pool,
-                                                max(1, int(params.duckdb.threads)))
-        progress.close()
-        entries = outcome.entries
-        # run state, not output: kept out of the (byte-reproducible) manifest
-        timings["files_from_cache"] = outcome.files_from_cache
-        timings["files_parsed"] = outcome.files_parsed
-        t = lap("ingest_clean", t)
-        counts = file_counts(entries)
-        write_frame(con, "calibration_file_counts", counts,
-                    "source_file VARCHAR, raw_rows BIGINT, clean_rows BIGINT, "
-                    "rejected_rows BIGINT",
-                    "Rows per raw bus file: raw = clean + rejected.", COUNTS_DOC)
-        write_frame(con, "calibration_component",
-                    pd_frame({"component": [e.key for e in entries],
-                              "n_files": [len(e.files) for e in entries],
-                              "clean_batch": [e.clean_batch for e in entries]}),
-                    "component VARCHAR, n_files INTEGER, clean_batch VARCHAR",
-                    "The cleaned components (sets of raw files sharing trips) this build "
-                    "reads from the store.", COMPONENT_DOC)
-        scan = lag_scan(entries, params.max_lag_s)
-        write_frame(con, "fuel_lag_scan", scan,
-                    "bus_id VARCHAR, lag_s INTEGER, correlation DOUBLE, n BIGINT, "
-                    "chosen BOOLEAN",
-                    "Fuel-sensor lag scan per bus: correlation of the fuel rate lag_s seconds "
-                    "later with positive engine power; the lag with the highest correlation "
-                    "is chosen and used to align fuel with power.", LAG_SCAN_DOC)
-        lags = {r.bus_id: int(r.lag_s) for r in scan.itertuples() if r.chosen}
-        con.register("trip_summary_df", trip_summary(entries))
-        con.execute("CREATE OR REPLACE TABLE build.trip_summary AS SELECT bus_id, trip_id, "
-                    "CAST(n_samples AS BIGINT) AS n_samples, t0, t1 FROM trip_summary_df")
-        con.unregister("trip_summary_df")
-        stage_rows = {"trips": _run(con, "intermediate/01_trip_split.sql")}
-        con.execute("CREATE OR REPLACE VIEW build.stored_rejects AS "
-                    + stored_rows_sql(con, cache_dir, entries, "rejects"))
-        stage_rows["bus_log_rejects"] = _run(con, "marts/03_bus_log_rejects.sql")
-        view = parse_model(SQL_DIR / "marts/01_bus_log_clean.sql")
-        run_model(con, replace(view, body=view.body.replace(
-            "__STORED_CLEAN_ROWS__", stored_rows_sql(con, cache_dir, entries, "clean"))))
-        ctx = fleet_context(con, lags)
-        t = lap("lags_split", t)
-        groups = fit_pass.fit_moment_groups(cache_dir, entries, ctx, params.power_scale_kw,
-                                            map_fn)
-        models, sweep, opmodes = fit_scopes(groups, lags, params)
-        write_fit_tables(con, models, sweep, opmodes)
-        t = lap("fit", t)
-        evaluation = fit_pass.evaluate(cache_dir, entries, ctx, predictors(models, opmodes),
-                                       example_trips(con), sample_every(con), map_fn)
-        write_evaluation(con, evaluation)
-        _run(con, "marts/02_fuel_model_metrics.sql")
-        t = lap("metrics", t)
-        rejects_by_reason = con.execute(
-            "SELECT regexp_replace(reason, ' \\(.*\\)', '') AS reason, count(*) AS n "
-            "FROM main.bus_log_rejects GROUP BY 1 ORDER BY 1").fetchall()
-        section = {
-            "job": JOB,
-            "synthetic_sample": source.synthetic,
-            "raw_dir": str(source.raw_dir),
-            "inputs_sha256": input_hashes,
-            "parameters": params_dict,
-            "config_file": str(config_path) if config_path else None,
-            "rows": {
-                "per_file": counts.to_dict("records"),
-                "raw_total": int(counts.raw_rows.sum()),
-                "clean_total": int(counts.clean_rows.sum()),
-                "rejected_total": int(counts.rejected_rows.sum()),
-                "rejected_by_reason": {r: int(n) for r, n in rejects_by_reason},
-                "stages": {k: int(v) for k, v in stage_rows.items()},
-            },
-            "fuel_sensor_lag_s": {k: int(v) for k, v in sorted(lags.items())},
-            "code_version": provenance.git_commit(),
-            "code_sha256": provenance.code_hash(CODE_SOURCES),
-            "packages": provenance.package_versions(),
-            "python": sys.version.split()[0],
-            "tables": list(CONTRACT_TABLES),
-        }
-        run_info = pd_frame({"synthetic_sample": [source.synthetic],
-                             "raw_dir": [str(source.raw_dir)],
-                             "code_version": [section["code_version"]],
-                             "raw_rows": [section["rows"]["raw_total"]]})
-        write_frame(con, "calibration_run", run_info,
-                     "synthetic_sample BOOLEAN, raw_dir VARCHAR, code_version VARCHAR, "
-                     "raw_rows BIGINT",
-                     "The calibration run the fuel-model tables come from (one row).",
-                     {"synthetic_sample": "True when the inputs are the synthetic sample.",
-                      "raw_dir": "Raw directory read.", "code_version": "Git commit.",
-                      "raw_rows": "Raw bus-log rows read."})
-        _export_rejects(con, Path(db_path).parent)
-    t = lap("warehouse_swap", t)
-    clean_store.prune(cache_dir, {e.key for e in entries}, previous_batches(db_path, entries))
+    with clean_store.store_lock(store_dir_of(db_path)):  # taken before atomic_build's lock
+        with atomic_build(Path(db_path), params.duckdb) as build:
+            con = build.con
+            t = time.perf_counter()
+            prepare_connection(con, params, vehicles_path)
+            cache_dir = store_dir_of(db_path)
+            digest = clean_digest(params)
+            files = [(p, _display(p, source.raw_dir),
+                      ingest_clean.file_key(hashes[str(p)], _display(p, source.raw_dir), digest))
+                     for p in paths]
+            progress = Progress("ingest + clean", len(files))
+            outcome = ingest_clean.ingest_and_clean(con, files, line_stats, cache_dir,
+                                                    clean_settings(params), progress, pool,
+                                                    max(1, int(params.duckdb.threads)))
+            progress.close()
+            entries = outcome.entries
+            # run state, not output: kept out of the (byte-reproducible) manifest
+            timings["files_from_cache"] = outcome.files_from_cache
+            timings["files_parsed"] = outcome.files_parsed
+            t = lap("ingest_clean", t)
+            counts = file_counts(entries)
+            write_frame(con, "calibration_file_counts", counts,
+                        "source_file VARCHAR, raw_rows BIGINT, clean_rows BIGINT, "
+                        "rejected_rows BIGINT",
+                        "Rows per raw bus file: raw = clean + rejected.", COUNTS_DOC)
+            write_frame(con, "calibration_component",
+                        pd_frame({"component": [e.key for e in entries],
+                                  "n_files": [len(e.files) for e in entries],
+                                  "clean_batch": [e.clean_batch for e in entries]}),
+                        "component VARCHAR, n_files INTEGER, clean_batch VARCHAR",
+                        "The cleaned components (sets of raw files sharing trips) this build "
+                        "reads from the store.", COMPONENT_DOC)
+            scan = lag_scan(entries, params.max_lag_s)
+            write_frame(con, "fuel_lag_scan", scan,
+                        "bus_id VARCHAR, lag_s INTEGER, correlation DOUBLE, n BIGINT, "
+                        "chosen BOOLEAN",
+                        "Fuel-sensor lag scan per bus: correlation of the fuel rate lag_s seconds "
+                        "later with positive engine power; the lag with the highest correlation "
+                        "is chosen and used to align fuel with power.", LAG_SCAN_DOC)
+            lags = {r.bus_id: int(r.lag_s) for r in scan.itertuples() if r.chosen}
+            con.register("trip_summary_df", trip_summary(entries))
+            con.execute("CREATE OR REPLACE TABLE build.trip_summary AS SELECT bus_id, trip_id, "
+                        "CAST(n_samples AS BIGINT) AS n_samples, t0, t1 FROM trip_summary_df")
+            con.unregister("trip_summary_df")
+            stage_rows = {"trips": _run(con, "intermediate/01_trip_split.sql")}
+            con.execute("CREATE OR REPLACE VIEW build.stored_rejects AS "
+                        + stored_rows_sql(con, cache_dir, entries, "rejects"))
+            stage_rows["bus_log_rejects"] = _run(con, "marts/03_bus_log_rejects.sql")
+            view = parse_model(SQL_DIR / "marts/01_bus_log_clean.sql")
+            run_model(con, replace(view, body=view.body.replace(
+                "__STORED_CLEAN_ROWS__", stored_rows_sql(con, cache_dir, entries, "clean"))))
+            ctx = fleet_context(con, lags)
+            t = lap("lags_split", t)
+            groups = fit_pass.fit_moment_groups(cache_dir, entries, ctx, params.power_scale_kw,
+                                                map_fn)
+            models, sweep, opmodes = fit_scopes(groups, lags, params)
+            write_fit_tables(con, models, sweep, opmodes)
+            t = lap("fit", t)
+            evaluation = fit_pass.evaluate(cache_dir, entries, ctx, predictors(models, opmodes),
+                                           example_trips(con), sample_every(con), map_fn)
+            write_evaluation(con, evaluation)
+            _run(con, "marts/02_fuel_model_metrics.sql")
+            t = lap("metrics", t)
+            rejects_by_reason = con.execute(
+                "SELECT regexp_replace(reason, ' \\(.*\\)', '') AS reason, count(*) AS n "
+                "FROM main.bus_log_rejects GROUP BY 1 ORDER BY 1").fetchall()
+            section = {
+                "job": JOB,
+                "synthetic_sample": source.synthetic,
+                "raw_dir": str(source.raw_dir),
+                "inputs_sha256": input_hashes,
+                "parameters": params_dict,
+                "config_file": str(config_path) if config_path else None,
+                "rows": {
+                    "per_file": counts.to_dict("records"),
+                    "raw_total": int(counts.raw_rows.sum()),
+                    "clean_total": int(counts.clean_rows.sum()),
+                    "rejected_total": int(counts.rejected_rows.sum()),
+                    "rejected_by_reason": {r: int(n) for r, n in rejects_by_reason},
+                    "stages": {k: int(v) for k, v in stage_rows.items()},
+                },
+                "fuel_sensor_lag_s": {k: int(v) for k, v in sorted(lags.items())},
+                "code_version": provenance.git_commit(),
+                "code_sha256": provenance.code_hash(CODE_SOURCES),
+                "packages": provenance.package_versions(),
+                "python": sys.version.split()[0],
+                "tables": list(CONTRACT_TABLES),
+            }
+            run_info = pd_frame({"synthetic_sample": [source.synthetic],
+                                 "raw_dir": [str(source.raw_dir)],
+                                 "code_version": [section["code_version"]],
+                                 "raw_rows": [section["rows"]["raw_total"]]})
+            write_frame(con, "calibration_run", run_info,
+                         "synthetic_sample BOOLEAN, raw_dir VARCHAR, code_version VARCHAR, "
+                         "raw_rows BIGINT",
+                         "The calibration run the fuel-model tables come from (one row).",
+                         {"synthetic_sample": "True when the inputs are the synthetic sample.",
+                          "raw_dir": "Raw directory read.", "code_version": "Git commit.",
+                          "raw_rows": "Raw bus-log rows read."})
+            _export_rejects(con, Path(db_path).parent)
+        t = lap("warehouse_swap", t)
+        clean_store.prune(cache_dir, {e.key for e in entries}, previous_batches(db_path, entries))
     from pipeline.report.calibration import write_calibration_report
     write_calibration_report(Path(db_path), Path(reports_dir), section)
     lap("report", t)

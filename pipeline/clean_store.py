@@ -14,6 +14,7 @@ Layout:
 
 - ``build-<hash of a warehouse's path>.json``: the batches the last two builds of that
   warehouse read (:func:`keep_previous_build`; the study store has the same records).
+- ``.lock``: held by the job building from the store (:func:`store_lock`).
 
 Readers take a component's rows by its key, so rows of a changed file are simply never
 read again; :func:`prune` removes the batch files (and their entries) that no build a
@@ -22,8 +23,11 @@ warehouse may still be reading uses.
 
 from __future__ import annotations
 
+import fcntl
 import hashlib
 import json
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -187,6 +191,23 @@ def keep_previous_build(store_dir: Path, db_path: Path, batches: set[str]) -> se
                                "previous": sorted(mine.get("batches", []))}))
     tmp.replace(record)
     return keep
+
+
+@contextmanager
+def store_lock(store_dir: Path) -> Iterator[None]:
+    """Hold a store (calibration or study) exclusively, from a job's first batch written to
+    its prune; another job on the same store waits here.
+
+    Warehouses in one folder share the store: without the lock, one's prune could delete
+    batches another's running build had written but not yet recorded. Jobs take it
+    before their warehouse's own lock (:func:`pipeline.warehouse.atomic_build`) and each
+    takes one store only, so no two jobs wait on each other in a cycle.
+    """
+    store_dir = Path(store_dir)
+    store_dir.mkdir(parents=True, exist_ok=True)
+    with open(store_dir / ".lock", "w") as fh:
+        fcntl.flock(fh, fcntl.LOCK_EX)
+        yield
 
 
 def prune(cache_dir: Path, keep: set[str], keep_batches: set[str] = frozenset()) -> int:

@@ -39,7 +39,7 @@ from pipeline import ingest, provenance, published, study_ingest
 from pipeline import stats as st
 from pipeline import study_clean as sc
 from pipeline.calibration import register_macros
-from pipeline.clean_store import keep_previous_build
+from pipeline.clean_store import keep_previous_build, store_lock
 from pipeline.config import (
     CONFIG_DIR,
     DEFAULT_RAW_DIR,
@@ -1863,69 +1863,70 @@ def _run_study(source: StudySource, paths: list[Path], params: StudyParams,
         timings[name] = round(now - t0, 3)
         return now
 
-    with atomic_build(db_path, params.duckdb, keep_existing=True) as build:
-        con = build.con
-        t = time.perf_counter()
-        register_macros(con)
-        energy = resolve_energy_model(con, params)
-        store_dir = db_path.parent / study_ingest.CACHE_DIRNAME
-        sims = simulator_files(raw)
-        progress = Progress("ingest + clean", len(sims))
-        _, stage_rows, outcome = stage_and_clean(
-            con, source, params, energy, store_dir,
-            ({str(p): hashes[str(p)] for p in sims}, {str(p): line_stats[str(p)] for p in sims}),
-            pool, max(1, int(params.duckdb.threads)), progress, timings)
-        progress.close()
-        entries = outcome.entries
-        # run state, not output: kept out of the (byte-reproducible) manifest
-        timings["files_cleaned"] = outcome.files_cleaned
-        timings["files_from_store"] = len(entries) - outcome.files_cleaned
-        t = lap("sql", t)
-        counts = file_counts(con)
-        write_table(con, TABLES["study_file_counts"], counts.to_dict("records"))
-        write_table(con, TABLES["energy_model"], [{
-            "fuel_source": energy.fuel_source, "a0": energy.a0, "a1": energy.a1,
-            "a2": energy.a2, "vehicle_source": energy.vehicle_source, "bus_id": energy.bus_id,
-            **energy.vehicle}])
-        write_table(con, TABLES["study_parameter"], parameter_rows(params))
-        results = run_analyses(con, params)
-        for name, rows in results.items():
-            write_table(con, TABLES[name], rows)
-        t = lap("analyses", t)
-        summary = summary_rows(con)
-        write_table(con, TABLES["study_summary"], summary)
-        rejects_by_reason = con.execute(
-            "SELECT reason, count(*) FROM main.sim_log_rejects GROUP BY 1 ORDER BY 1").fetchall()
-        sim_counts = counts[counts.kind == "simulator"]
-        section = {
-            "job": JOB,
-            "synthetic_sample": source.synthetic,
-            "raw_dir": str(raw),
-            "inputs_sha256": input_hashes,
-            "simulator_inputs_sha256": _combined_digest(input_hashes, "simulator/"),
-            "parameters": params_dict,
-            "config_file": str(config_path) if config_path else None,
-            "energy_model": asdict(energy),
-            "rows": {
-                "per_file": counts.to_dict("records"),
-                "simulator_raw_total": int(sim_counts.raw_rows.sum()),
-                "simulator_clean_total": int(sim_counts.clean_rows.sum()),
-                "simulator_rejected_total": int(sim_counts.rejected_rows.sum()),
-                "rejected_by_reason": {r: int(n) for r, n in rejects_by_reason},
-                "stages": {k: int(v) for k, v in stage_rows.items()},
-                "summary": {r["item"]: r["value"] for r in summary},
-            },
-            "code_version": provenance.git_commit(),
-            "code_sha256": provenance.code_hash(),
-            "packages": provenance.package_versions(),
-            "python": sys.version.split()[0],
-            "tables": list(CONTRACT_TABLES),
-        }
-        _export_rejects(con, db_path.parent)
-    t = lap("warehouse_swap", t)
-    # the previous build's batches stay one more build (readers of its warehouse)
-    kept = keep_previous_build(store_dir, db_path, {e["batch"] for e in entries})
-    study_ingest.prune(store_dir, {e["key"] for e in entries}, kept)
+    with store_lock(db_path.parent / study_ingest.CACHE_DIRNAME):  # before atomic_build's lock
+        with atomic_build(db_path, params.duckdb, keep_existing=True) as build:
+            con = build.con
+            t = time.perf_counter()
+            register_macros(con)
+            energy = resolve_energy_model(con, params)
+            store_dir = db_path.parent / study_ingest.CACHE_DIRNAME
+            sims = simulator_files(raw)
+            progress = Progress("ingest + clean", len(sims))
+            _, stage_rows, outcome = stage_and_clean(
+                con, source, params, energy, store_dir,
+                ({str(p): hashes[str(p)] for p in sims}, {str(p): line_stats[str(p)] for p in sims}),
+                pool, max(1, int(params.duckdb.threads)), progress, timings)
+            progress.close()
+            entries = outcome.entries
+            # run state, not output: kept out of the (byte-reproducible) manifest
+            timings["files_cleaned"] = outcome.files_cleaned
+            timings["files_from_store"] = len(entries) - outcome.files_cleaned
+            t = lap("sql", t)
+            counts = file_counts(con)
+            write_table(con, TABLES["study_file_counts"], counts.to_dict("records"))
+            write_table(con, TABLES["energy_model"], [{
+                "fuel_source": energy.fuel_source, "a0": energy.a0, "a1": energy.a1,
+                "a2": energy.a2, "vehicle_source": energy.vehicle_source, "bus_id": energy.bus_id,
+                **energy.vehicle}])
+            write_table(con, TABLES["study_parameter"], parameter_rows(params))
+            results = run_analyses(con, params)
+            for name, rows in results.items():
+                write_table(con, TABLES[name], rows)
+            t = lap("analyses", t)
+            summary = summary_rows(con)
+            write_table(con, TABLES["study_summary"], summary)
+            rejects_by_reason = con.execute(
+                "SELECT reason, count(*) FROM main.sim_log_rejects GROUP BY 1 ORDER BY 1").fetchall()
+            sim_counts = counts[counts.kind == "simulator"]
+            section = {
+                "job": JOB,
+                "synthetic_sample": source.synthetic,
+                "raw_dir": str(raw),
+                "inputs_sha256": input_hashes,
+                "simulator_inputs_sha256": _combined_digest(input_hashes, "simulator/"),
+                "parameters": params_dict,
+                "config_file": str(config_path) if config_path else None,
+                "energy_model": asdict(energy),
+                "rows": {
+                    "per_file": counts.to_dict("records"),
+                    "simulator_raw_total": int(sim_counts.raw_rows.sum()),
+                    "simulator_clean_total": int(sim_counts.clean_rows.sum()),
+                    "simulator_rejected_total": int(sim_counts.rejected_rows.sum()),
+                    "rejected_by_reason": {r: int(n) for r, n in rejects_by_reason},
+                    "stages": {k: int(v) for k, v in stage_rows.items()},
+                    "summary": {r["item"]: r["value"] for r in summary},
+                },
+                "code_version": provenance.git_commit(),
+                "code_sha256": provenance.code_hash(),
+                "packages": provenance.package_versions(),
+                "python": sys.version.split()[0],
+                "tables": list(CONTRACT_TABLES),
+            }
+            _export_rejects(con, db_path.parent)
+        t = lap("warehouse_swap", t)
+        # the previous build's batches stay one more build (readers of its warehouse)
+        kept = keep_previous_build(store_dir, db_path, {e["batch"] for e in entries})
+        study_ingest.prune(store_dir, {e["key"] for e in entries}, kept)
     from pipeline.report.study import write_study_report
     write_study_report(db_path, reports_dir, section)
     lap("report", t)

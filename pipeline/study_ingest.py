@@ -51,11 +51,15 @@ CLEAN_COLUMNS = (
     ("distance_to_stopbar_m", pa.float64()), ("in_zone", pa.bool_()),
     ("speed_mph", pa.float64()), ("signal_color", TEXT),
     ("signal_phase", pa.string()), ("throttle", pa.float64()),
-    ("acceleration_mps2", pa.float64()), ("accel_mps2", pa.float64()),
+    ("acceleration_mps2", pa.float64()), ("accel_derived_mps2", pa.float64()),
     ("recommended_speed_mph", pa.float64()), ("advice", TEXT),
-    ("speed_before_mph", pa.float64()), ("dv_mph", pa.float64()), ("eligible", pa.bool_()),
+    ("speed_before_mph", pa.float64()), ("eligible", pa.bool_()),
     ("follows", pa.bool_()), ("source_file", TEXT), ("source_line", pa.int64()))
-"""Columns of ``sim_log_clean`` (the store's clean files), in order."""
+"""Columns of the store's clean files, in order. ``sim_log_clean`` (the view) derives two
+more from them: ``accel_mps2 = coalesce(accel_derived_mps2, acceleration_mps2)`` and
+``dv_mph = speed_mph - speed_before_mph``, so the store does not hold them twice (the
+acceleration used is the logged value wherever one was logged; ``accel_derived_mps2`` is
+NULL there, and the central difference elsewhere)."""
 
 STAGED_COLUMNS = ("source_file", "source_line", "participant_id", "scenario", "time_s",
                   "intersection", "distance_to_stopbar_m", "speed_mph", "signal_color",
@@ -411,14 +415,16 @@ def clean_table(staged: pa.Table, ctx: StudyContext) -> tuple[pa.Table, pa.Table
     v = _floats(staged.column("speed_mph"))
     rec = _floats(staged.column("recommended_speed_mph"))
     advice = _codes(staged.column("advice"), sc.ADVICE)
-    s = sc.clean_samples(p_codes, scenario, t, d, v, _floats(staged.column("acceleration_mps2")),
-                         rec, advice, information, ctx.rules)
+    logged_accel = _floats(staged.column("acceleration_mps2"))
+    s = sc.clean_samples(p_codes, scenario, t, d, v, logged_accel, rec, advice, information,
+                         ctx.rules)
     rows = staged if s.order is None else staged.take(pa.array(s.order))
 
     def arranged(a: np.ndarray) -> np.ndarray:
         return a if s.order is None else a[s.order]
 
-    p, scen_a, t, d, v, rec = (arranged(a) for a in (p_codes, scenario, t, d, v, rec))
+    p, scen_a, t, d, v, rec, logged_accel = (arranged(a) for a in (p_codes, scenario, t, d, v,
+                                                                     rec, logged_accel))
     info_a, grade_a = arranged(information), arranged(grade_at)
     inter = rows.column("intersection").to_numpy(zero_copy_only=False).astype(np.int64)
     info_names = pa.DictionaryArray.from_arrays(pa.array(info_a, pa.int32()),
@@ -435,10 +441,10 @@ def clean_table(staged: pa.Table, ctx: StudyContext) -> tuple[pa.Table, pa.Table
         "in_zone": pa.array(s.in_zone), "speed_mph": rows.column("speed_mph"),
         "signal_color": rows.column("signal_color"), "signal_phase": rows.column("signal_phase"),
         "throttle": rows.column("throttle"), "acceleration_mps2": rows.column("acceleration_mps2"),
-        "accel_mps2": pa.array(s.accel_mps2),
+        "accel_derived_mps2": pa.array(s.accel_mps2, mask=~np.isnan(logged_accel)),
         "recommended_speed_mph": rows.column("recommended_speed_mph"),
         "advice": rows.column("advice"), "speed_before_mph": nullable(s.speed_before_mph),
-        "dv_mph": nullable(s.dv_mph), "eligible": pa.array(s.eligible),
+        "eligible": pa.array(s.eligible),
         "follows": pa.array(s.follows, mask=~s.eligible),
         "source_file": rows.column("source_file"), "source_line": rows.column("source_line"),
     }).cast(pa.schema(list(CLEAN_COLUMNS)))

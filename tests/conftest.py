@@ -75,3 +75,17 @@ def assert_one_line_error(proc: subprocess.CompletedProcess, *fragments: str) ->
     assert "Traceback" not in proc.stderr
     for fragment in fragments:
         assert fragment in lines[0], lines[0]
+
+
+def store_lock_held(store_dir: Path) -> bool:
+    """Whether someone holds ``clean_store.store_lock`` on ``store_dir`` (a non-blocking
+    try on a new open file: flock locks belong to open files, so this works in-process)."""
+    import fcntl
+
+    with open(store_dir / ".lock", "a") as fh:
+        try:
+            fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            return True
+        fcntl.flock(fh, fcntl.LOCK_UN)
+        return False

@@ -16,6 +16,7 @@ from tests.conftest import (
     VEHICLE_HEADER,
     assert_one_line_error,
     run_cli,
+    store_lock_held,
     vehicle_row,
     write_vtcpfm_logs,
 )
@@ -328,6 +329,33 @@ def test_two_warehouses_in_one_directory_keep_each_others_batches(tmp_path):
     run_calibrate(raw_b, db_b, tmp_path / "rep_b", force=True)
     after = {p.name for p in store.glob("clean-*.parquet")}
     assert after < before and len(after) == 1
+
+
+def test_a_build_holds_the_store_lock_while_it_writes_and_prunes_batches(tmp_path, monkeypatch):
+    # Regression: builds of two warehouses in one folder running at once could prune each
+    # other's batches not yet recorded; a build now holds clean_store.store_lock from its
+    # first batch to its prune (reference: store_lock's contract)
+    from pipeline import clean_store, ingest_clean
+
+    raw = tmp_path / "raw"
+    write_vtcpfm_logs(raw, n_trips=2, n_per_trip=200)
+    store = tmp_path / "calibration_cache"
+    seen = []
+    ingest_and_clean, prune = ingest_clean.ingest_and_clean, clean_store.prune
+
+    def ingesting(*args, **kwargs):
+        seen.append(("ingest", store_lock_held(store)))
+        return ingest_and_clean(*args, **kwargs)
+
+    def pruning(*args, **kwargs):
+        seen.append(("prune", store_lock_held(store)))
+        return prune(*args, **kwargs)
+
+    monkeypatch.setattr(ingest_clean, "ingest_and_clean", ingesting)
+    monkeypatch.setattr(clean_store, "prune", pruning)
+    run_calibrate(raw, tmp_path / "wh.duckdb", tmp_path / "rep")
+    assert seen == [("ingest", True), ("prune", True)]
+    assert not store_lock_held(store)  # released when the job ends
 
 
 def test_warehouses_with_other_catalogs_never_share_a_batch(tmp_path):

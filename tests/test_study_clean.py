@@ -12,6 +12,7 @@ import pytest
 from pipeline import study, study_ingest
 from pipeline import study_clean as sc
 from pipeline.physics import Vehicle
+from tests.conftest import store_lock_held
 from tests.test_study_follow import stage
 from tests.test_study_pipeline import _snapshot, write_tiny_study
 
@@ -226,6 +227,31 @@ def test_two_warehouses_in_one_directory_keep_each_others_batches(tmp_path, tiny
     assert study_ingest.last_build_present(db_a.parent / study_ingest.CACHE_DIRNAME, db_a)
     study.run_study(raw_a, db_a, tmp_path / "rep_a", force=True)
     assert _timings(db_a)["files_cleaned"] == 0
+
+
+def test_a_study_build_holds_the_store_lock_while_it_writes_and_prunes(tmp_path, tiny,
+                                                                     monkeypatch):
+    # Regression: as for calibrate, concurrent builds sharing study_cache/ could prune each
+    # other's unrecorded batches (reference: clean_store.store_lock's contract)
+    raw = tmp_path / "raw"
+    shutil.copytree(tiny, raw)
+    store = tmp_path / study_ingest.CACHE_DIRNAME
+    seen = []
+    stage_and_clean, prune = study.stage_and_clean, study_ingest.prune
+
+    def staging(*args, **kwargs):
+        seen.append(("ingest", store_lock_held(store)))
+        return stage_and_clean(*args, **kwargs)
+
+    def pruning(*args, **kwargs):
+        seen.append(("prune", store_lock_held(store)))
+        return prune(*args, **kwargs)
+
+    monkeypatch.setattr(study, "stage_and_clean", staging)
+    monkeypatch.setattr(study_ingest, "prune", pruning)
+    study.run_study(raw, tmp_path / "wh.duckdb", tmp_path / "rep")
+    assert seen == [("ingest", True), ("prune", True)]
+    assert not store_lock_held(store)
 
 
 def test_a_study_run_failing_after_the_swap_leaves_no_up_to_date_stamp(tmp_path, tiny,

@@ -188,6 +188,44 @@ def test_pass_energy_matches_the_python_equations(tmp_path):
     assert got[0][4] == pytest.approx(float(dt.sum()), rel=1e-12)
 
 
+def test_view_derives_acceleration_and_speed_change_from_the_stored_columns(tmp_path):
+    # the store keeps a derived acceleration only where none was logged, and no dv_mph:
+    # sim_log_clean's accel_mps2 and dv_mph must still be the logged value / the central
+    # difference, and speed - speed 1 s earlier (NULL with it); reference: hand formulas
+    raw = tmp_path / "raw"
+    write_catalogs(raw, ["P1"])
+    t = np.array([0.0, 0.4, 1.1, 1.5, 2.6, 3.0, 3.7])
+    v = np.array([20.0, 21.0, 23.0, 22.5, 10.0, 1.5, 4.0])
+    logged = [None, 0.6, None, -0.4, None, -0.8, None]  # first, middle and last missing
+    rows = [("P1", 1, f"{ti:.1f}", 1, 180.0 - 4 * i, vi, "green", None, None)
+            for i, (ti, vi) in enumerate(zip(t, v, strict=True))]
+    path = write_run(raw, "P1_S1.csv", rows)
+    text = path.read_text().splitlines()
+    text[0] += ",acceleration_mps2"
+    text[1:] = [line + ("," if a is None else f",{a}") for line, a in zip(text[1:], logged,
+                                                                            strict=True)]
+    path.write_text("\n".join(text) + "\n")
+    con = stage(raw)
+    got = con.execute("SELECT acceleration_mps2, accel_mps2, speed_mph, speed_before_mph, "
+                      "dv_mph FROM sim_log_clean ORDER BY time_s").fetchall()
+    con.close()
+    mps = 0.44704
+    central = {0: (v[1] - v[0]) * mps / (t[1] - t[0]),
+               2: (v[3] - v[1]) * mps / (t[3] - t[1]),
+               4: (v[5] - v[3]) * mps / (t[5] - t[3]),
+               6: (v[6] - v[5]) * mps / (t[6] - t[5])}
+    for i, (a_logged, a_used, speed, before, dv) in enumerate(got):
+        if logged[i] is None:
+            assert a_logged is None
+            assert a_used == pytest.approx(central[i], rel=1e-12)
+        else:
+            assert a_logged == logged[i] and a_used == logged[i]  # exactly the logged value
+        assert (before is None) == (dv is None)
+        if before is not None:
+            assert dv == speed - before  # bit for bit: the same subtraction
+    assert got[0][3] is None and got[2][3] is not None  # no sample 1 s before t = 0
+
+
 @pytest.mark.parametrize("odd_lines", [True, False])
 def test_unparseable_speed_is_quarantined_and_counted(tmp_path, odd_lines):
     # without the short and blank lines the file is read typed (the fast path): the bad

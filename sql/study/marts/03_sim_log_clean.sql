@@ -33,8 +33,12 @@ final as (
     select
         participant_id, scenario, information, intersection, time_s, dt_s,
         distance_to_stopbar_m, in_zone, speed_mph, signal_color, signal_phase, throttle,
-        acceleration_mps2, accel_mps2, recommended_speed_mph, advice, speed_before_mph,
-        dv_mph, eligible, follows, source_file, source_line
+        acceleration_mps2,
+        -- the store holds the derived value only where none was logged
+        coalesce(accel_derived_mps2, acceleration_mps2) as accel_mps2,
+        recommended_speed_mph, advice, speed_before_mph,
+        speed_mph - speed_before_mph as dv_mph,
+        eligible, follows, source_file, source_line
     from stored
 )
 
