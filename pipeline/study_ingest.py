@@ -129,9 +129,9 @@ FAST_SIM_TYPES = {"participant_id": "VARCHAR", "scenario": "VARCHAR", "time_s": 
                   "speed_mph": "DOUBLE", "signal_color": "VARCHAR", "signal_phase": "VARCHAR",
                   "throttle": "DOUBLE", "acceleration_mps2": "DOUBLE",
                   "recommended_speed_mph": "DOUBLE", "advice": "VARCHAR"}
-"""Types of the typed read (the fast path); the few-valued columns are read as ENUMs of
-their accepted spellings instead (:func:`enum_types`). signal_phase stays text, as in the
-line-by-line path."""
+"""Types of the typed read (the fast path); the few-valued columns are read as text and
+coded against their accepted spellings (:func:`accepted_codes`). signal_phase stays text,
+as in the line-by-line path."""
 FAST_SIM_OPTIONS = ("header = true, delim = ',', quote = '', escape = '', auto_detect = false, "
                     "strict_mode = true, null_padding = false, store_rejects = true")
 """``read_csv`` options of the fast path: no quoting (fields split on every comma, as the
@@ -142,38 +142,21 @@ INTEGER_COLUMNS = ("scenario", "intersection")
 def enum_values(ctx: StudyContext) -> dict[str, list[str]]:
     """Per few-valued column, the spellings the fast path accepts: the roster, the colours
     and advice in lower case, the scenarios and intersections written plainly ('5', not
-    '5.0' or ' 5'). Any other value fails the read's conversion, so its line is recorded
-    as rejected and its file goes line by line, where the SQL decides it."""
+    '5.0' or ' 5'). A file with any other value goes line by line, where the SQL decides
+    it (:func:`typed_read`)."""
     return {"participant_id": sorted(ctx.roster) or ["\x00"],
             "signal_color": list(COLORS), "advice": list(sc.ADVICE),
             "scenario": [str(int(r["scenario"])) for r in ctx.scenarios] or ["\x00"],
             "intersection": [str(i) for i in range(1, ctx.n_intersections + 1)] or ["\x00"]}
 
 
-def enum_types(con, ctx: StudyContext) -> dict[str, str]:
-    """The ENUM types of :func:`enum_values` on ``con`` (created once, named by content)."""
-    from pipeline.warehouse import quote_literal
-
-    out = {}
-    for column, values in enum_values(ctx).items():
-        name = "study_" + hashlib.sha256("\x1f".join(values).encode()).hexdigest()[:16]
-        exists = con.execute("SELECT count(*) FROM duckdb_types() WHERE type_name = ?",
-                             [name]).fetchall()[0][0]
-        if not exists:
-            con.execute(f"CREATE TYPE {name} AS ENUM ("
-                        + ", ".join(quote_literal(v) for v in values) + ")")
-        out[column] = name
-    return out
-
-
-def group_select(group: list, ids: list[int], scan: str, types: dict[str, str]) -> str:
+def group_select(group: list, ids: list[int], scan: str) -> str:
     """Typed SELECT of the data rows of simulator files with one layout (``study.CsvInput``);
-    ``ids[k]`` is the ``file_id`` of ``group[k]``; ``types`` overrides
-    :data:`FAST_SIM_TYPES`. Every typed column is selected, so every value is converted
-    (an unconvertible line lands in the scan's rejects)."""
+    ``ids[k]`` is the ``file_id`` of ``group[k]``. Every typed column is selected, so every
+    value is converted (an unconvertible line lands in the scan's rejects)."""
     from pipeline.warehouse import path_literal
 
-    read_types = {**FAST_SIM_TYPES, **types}
+    read_types = FAST_SIM_TYPES
     by_index = {idx: name for name, idx in group[0].columns.items()}
     columns = {by_index.get(i, f"extra_{i}"): read_types.get(by_index.get(i), "VARCHAR")
                for i in range(1, group[0].n_fields + 1)}
@@ -200,13 +183,17 @@ def _rejected_paths(con, scans: list[str]) -> set[str]:
     return paths
 
 
-def _enum_integers(column: pa.ChunkedArray) -> pa.Array:
-    """An ENUM column of plainly written integers as int32 (NULL stays NULL)."""
-    arr = column.combine_chunks()
-    if not pa.types.is_dictionary(arr.type):  # an all-NULL column of a file without it
-        return pa.nulls(len(arr), pa.int32())
-    ints = pa.array([int(v) for v in arr.dictionary.to_pylist()], pa.int32())
-    return ints.take(arr.indices)
+def accepted_codes(column: pa.ChunkedArray, values: list[str]) -> tuple[pa.Array, np.ndarray]:
+    """Codes of a text column into ``values`` (int32; NULL for NULL) and the rows holding
+    a value not among them.
+
+    (Read as text and coded here: DuckDB's CSV reader converting to an ENUM was about 15%
+    slower over the whole typed read.)
+    """
+    codes = pc.index_in(column, value_set=pa.array(values, pa.string())).combine_chunks()
+    outside = (pc.is_valid(column).to_numpy(zero_copy_only=False)
+               & pc.is_null(codes).to_numpy(zero_copy_only=False))
+    return codes.cast(pa.int32()), outside
 
 
 def _untrimmed(column: pa.ChunkedArray) -> np.ndarray:
@@ -222,8 +209,9 @@ def typed_read(con, files: list[SimFile], ctx: StudyContext) -> tuple[pa.Table, 
     """Every row of ``files`` read typed: (table of :data:`FAST_SIM_TYPES` columns, the
     integers as int32 and the other few-valued columns dictionary-encoded, plus
     ``file_id`` (position in ``files``) and ``rn`` (row number of the scan); the paths
-    with a line the read rejected)."""
-    types = enum_types(con, ctx)
+    with a line the read rejected or a few-valued column's value outside
+    :func:`enum_values`)."""
+    accepted = enum_values(ctx)
     groups: dict[tuple, list[int]] = {}
     for k, f in enumerate(files):
         groups.setdefault((f.csv.n_fields, tuple(sorted(f.csv.columns.items()))), []).append(k)
@@ -231,15 +219,22 @@ def typed_read(con, files: list[SimFile], ctx: StudyContext) -> tuple[pa.Table, 
     for g, members in enumerate(groups.values()):
         scan = f"study_batch_{g}"
         scans.append(scan)
-        tables.append(con.sql(group_select([files[k].csv for k in members], members, scan,
-                                           types)).to_arrow_table())
+        tables.append(con.sql(group_select([files[k].csv for k in members], members,
+                                           scan)).to_arrow_table())
     rejected = _rejected_paths(con, scans)
     for i, t in enumerate(tables):
-        for name in INTEGER_COLUMNS:
-            t = t.set_column(t.schema.get_field_index(name), name,
-                             _enum_integers(t.column(name)))
-        for name in ("participant_id", "signal_color", "advice"):
-            t = t.set_column(t.schema.get_field_index(name), name, t.column(name).cast(TEXT))
+        outside = np.zeros(t.num_rows, dtype=bool)
+        for name, values in accepted.items():
+            codes, bad = accepted_codes(t.column(name), values)
+            outside |= bad
+            if name in INTEGER_COLUMNS:
+                column = pa.array([int(v) for v in values], pa.int32()).take(codes)
+            else:
+                column = pa.DictionaryArray.from_arrays(codes, pa.array(values, pa.string()))
+            t = t.set_column(t.schema.get_field_index(name), name, column)
+        if outside.any():
+            fid = t.column("file_id").to_numpy()
+            rejected.update(str(files[k].csv.path) for k in np.unique(fid[outside]).tolist())
         tables[i] = t
     table = pa.concat_tables(tables) if len(tables) > 1 else tables[0]
     return table, rejected

@@ -133,6 +133,42 @@ def test_fast_and_line_by_line_staging_give_the_same_rows(tiny, monkeypatch):
     assert len(want["sim_log_clean"]) > 1000 and len(want["follow_pct"]) > 0
 
 
+def _staged_or_error(raw) -> object:
+    try:
+        con = stage(raw)
+    except Exception as exc:  # the run stops: both paths must stop alike
+        return f"{type(exc).__name__}: {exc}"
+    try:
+        return _tables(con)
+    finally:
+        con.close()
+
+
+@pytest.mark.parametrize("name, column, value", [
+    ("P02_S5.csv", "signal_color", "Red"), ("P02_S5.csv", "signal_color", "green "),
+    ("P02_S5.csv", "scenario", "5.0"), ("P02_S5.csv", "scenario", "05"),
+    ("P02_S5.csv", "intersection", "1.0"), ("P02_S5.csv", "participant_id", "p02"),
+    ("P02_S9.csv", "advice", "Increase")])
+def test_a_few_valued_column_spelled_otherwise_goes_line_by_line(tmp_path, tiny, monkeypatch,
+                                                                 name, column, value):
+    # the typed read codes participant, scenario, intersection, colour and advice against
+    # their accepted spellings; a file with any other spelling must come out as the SQL
+    # staging decides it (reference: the line-by-line path on the same files)
+    from tests.test_study_pipeline import _edit
+
+    raw = tmp_path / "raw"
+    shutil.copytree(tiny, raw)
+    path = raw / "simulator" / name
+    lines = path.read_text().splitlines()
+    at = lines[0].split(",").index(column)
+    line_no = next(i for i, line in enumerate(lines[1:], start=2) if line.split(",")[at])
+    _edit(path, line_no, column, value)
+    fast = _staged_or_error(raw)
+    monkeypatch.setattr(study_ingest, "suspicious_rows",
+                        lambda table, ctx: np.ones(table.num_rows, dtype=bool))
+    assert fast == _staged_or_error(raw)
+
+
 def _timings(db):
     return json.loads((db.parent / "study-report_timings.json").read_text())
 
