@@ -139,15 +139,15 @@ line-by-line path does) and every unreadable line recorded instead of raising.""
 INTEGER_COLUMNS = ("scenario", "intersection")
 
 
-def enum_values(ctx: StudyContext) -> dict[str, list[str]]:
+def accepted_values(ctx: StudyContext) -> dict[str, list[str]]:
     """Per few-valued column, the spellings the fast path accepts: the roster, the colours
     and advice in lower case, the scenarios and intersections written plainly ('5', not
     '5.0' or ' 5'). A file with any other value goes line by line, where the SQL decides
     it (:func:`typed_read`)."""
-    return {"participant_id": sorted(ctx.roster) or ["\x00"],
+    return {"participant_id": sorted(ctx.roster),
             "signal_color": list(COLORS), "advice": list(sc.ADVICE),
-            "scenario": [str(int(r["scenario"])) for r in ctx.scenarios] or ["\x00"],
-            "intersection": [str(i) for i in range(1, ctx.n_intersections + 1)] or ["\x00"]}
+            "scenario": [str(int(r["scenario"])) for r in ctx.scenarios],
+            "intersection": [str(i) for i in range(1, ctx.n_intersections + 1)]}
 
 
 def group_select(group: list, ids: list[int], scan: str) -> str:
@@ -156,14 +156,13 @@ def group_select(group: list, ids: list[int], scan: str) -> str:
     value is converted (an unconvertible line lands in the scan's rejects)."""
     from pipeline.warehouse import path_literal
 
-    read_types = FAST_SIM_TYPES
     by_index = {idx: name for name, idx in group[0].columns.items()}
-    columns = {by_index.get(i, f"extra_{i}"): read_types.get(by_index.get(i), "VARCHAR")
+    columns = {by_index.get(i, f"extra_{i}"): FAST_SIM_TYPES.get(by_index.get(i), "VARCHAR")
                for i in range(1, group[0].n_fields + 1)}
     spec = "{" + ", ".join(f"'{c}': '{t}'" for c, t in columns.items()) + "}"
     listing = "[" + ", ".join(path_literal(i.path) for i in group) + "]"
     exprs = [c if c in columns else f"CAST(NULL AS {t}) AS {c}"
-             for c, t in read_types.items()]
+             for c, t in FAST_SIM_TYPES.items()]
     if ids == list(range(ids[0], ids[0] + len(ids))):
         file_id = f"CAST(file_index AS INTEGER) + {ids[0]}"
     else:
@@ -210,8 +209,8 @@ def typed_read(con, files: list[SimFile], ctx: StudyContext) -> tuple[pa.Table, 
     integers as int32 and the other few-valued columns dictionary-encoded, plus
     ``file_id`` (position in ``files``) and ``rn`` (row number of the scan); the paths
     with a line the read rejected or a few-valued column's value outside
-    :func:`enum_values`)."""
-    accepted = enum_values(ctx)
+    :func:`accepted_values`)."""
+    accepted = accepted_values(ctx)
     groups: dict[tuple, list[int]] = {}
     for k, f in enumerate(files):
         groups.setdefault((f.csv.n_fields, tuple(sorted(f.csv.columns.items()))), []).append(k)
