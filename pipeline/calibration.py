@@ -585,6 +585,7 @@ def _calibrate(source: RawSource, paths: list[Path], vehicles_path: Path,
                 "synthetic_sample": source.synthetic,
                 "raw_dir": str(source.raw_dir),
                 "inputs_sha256": input_hashes,
+                "bus_inputs_sha256": provenance.combined_digest(input_hashes, "bus/"),
                 "parameters": params_dict,
                 "config_file": str(config_path) if config_path else None,
                 "rows": {

@@ -60,6 +60,19 @@ def code_hash(sources: tuple[str, ...] = ("pipeline", "sql")) -> str:
     return digest.hexdigest()
 
 
+def combined_digest(hashes: dict[str, str], prefix: str) -> dict:
+    """One SHA-256 over the sorted 'name hash' lines of the files under ``prefix`` (how a
+    report states thousands of inputs; each file's hash stays in the manifest).
+
+    Returns
+    -------
+    ``{"files": count, "sha256": hex digest}``.
+    """
+    lines = sorted(f"{k} {v}" for k, v in hashes.items() if k.startswith(prefix))
+    return {"files": len(lines),
+            "sha256": hashlib.sha256("\n".join(lines).encode()).hexdigest()}
+
+
 def build_key(job: str, input_hashes: dict[str, str], params: dict, extra: dict | None = None,
               sources: tuple[str, ...] = ("pipeline", "sql")) -> str:
     """A key that changes whenever anything deciding the job's outputs changes."""

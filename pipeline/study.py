@@ -1903,7 +1903,8 @@ def _run_study(source: StudySource, paths: list[Path], params: StudyParams,
                 "synthetic_sample": source.synthetic,
                 "raw_dir": str(raw),
                 "inputs_sha256": input_hashes,
-                "simulator_inputs_sha256": _combined_digest(input_hashes, "simulator/"),
+                "simulator_inputs_sha256": provenance.combined_digest(input_hashes,
+                                                                      "simulator/"),
                 "parameters": params_dict,
                 "config_file": str(config_path) if config_path else None,
                 "energy_model": asdict(energy),
@@ -1934,14 +1935,6 @@ def _run_study(source: StudySource, paths: list[Path], params: StudyParams,
     provenance.write_json(stamp_path, {"build_key": key, "timings_s": timings})
     provenance.write_json(db_path.parent / f"{JOB}_timings.json", timings)
     return section
-
-
-def _combined_digest(hashes: dict[str, str], prefix: str) -> dict:
-    """One SHA-256 over the sorted 'name hash' lines of the files under ``prefix``."""
-    import hashlib
-    lines = sorted(f"{k} {v}" for k, v in hashes.items() if k.startswith(prefix))
-    return {"files": len(lines),
-            "sha256": hashlib.sha256("\n".join(lines).encode()).hexdigest()}
 
 
 def _export_rejects(con, out_dir: Path) -> None:

@@ -7,6 +7,7 @@ import json
 import duckdb
 import pytest
 
+from pipeline import provenance
 from pipeline.calibration import CONTRACT_TABLES, run_calibrate
 from pipeline.fuel_model import PUBLISHED_COEFFICIENTS
 from pipeline.sample_data.bus import write_bus_sample
@@ -82,3 +83,16 @@ def test_sample_report_and_manifest(sample_run):
     assert rows["raw_total"] == rows["clean_total"] + rows["rejected_total"]
     truth = json.loads((raw / "SAMPLE_DATA.json").read_text())
     assert rows["raw_total"] == truth["rows"]
+    # a fleet has thousands of files: the report folds the bus files' hashes into one
+    # digest (each file's stays in the manifest) and names the files with quarantined rows
+    combined = provenance.combined_digest(manifest["inputs_sha256"], "bus/")
+    assert manifest["bus_inputs_sha256"] == combined and combined["files"] > 1
+    data, prov = md.split("## Data:")[1].split("## Provenance")
+    assert f"`{combined['sha256']}`" in prov and "`vehicles.csv`" not in prov
+    assert "| vehicles.csv |" in prov
+    assert not any(f"| {name} |" in prov for name in manifest["inputs_sha256"]
+                   if name.startswith("bus/"))
+    for r in rows["per_file"]:
+        assert (f"| {r['source_file']} |" in data) == (r["rejected_rows"] > 0), r
+    assert any(r["rejected_rows"] > 0 for r in rows["per_file"])
+    assert any(r["rejected_rows"] == 0 for r in rows["per_file"])

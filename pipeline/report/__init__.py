@@ -100,6 +100,21 @@ def write_report(md_text: str, reports_dir: Path, stem: str, title: str) -> tupl
     return md_path, html_path
 
 
+def folded_inputs(section: dict, prefix: str, combined_key: str, pattern: str) -> dict:
+    """``section`` with the input hashes of the files under ``prefix`` folded into the one
+    combined digest ``section[combined_key]`` (see ``provenance.combined_digest``; every
+    file's hash stays in manifest.json), listed as ``pattern``."""
+    view = dict(section)
+    hashes = section.get("inputs_sha256", {})
+    view["inputs_sha256"] = {k: v for k, v in hashes.items() if not k.startswith(prefix)}
+    combined = section.get(combined_key)
+    if combined:
+        view["inputs_sha256"][f"{pattern} ({combined['files']} files; sha256 of the sorted "
+                              "'name hash' lines, each file in manifest.json)"] = \
+            combined["sha256"]
+    return view
+
+
 def provenance_section(section: dict) -> str:
     """Markdown listing inputs (hashes), parameters, code and package versions."""
     lines = ["## Provenance", "",

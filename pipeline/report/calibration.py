@@ -13,6 +13,7 @@ from pipeline.provenance import update_manifest
 from pipeline.report import (
     SYNTHETIC_BANNER,
     fmt_num,
+    folded_inputs,
     md_table,
     provenance_section,
     save_figure,
@@ -264,9 +265,16 @@ def build_markdown(con, section: dict, figures: dict[str, str]) -> str:
     out += ["## Data: rows, quarantine and sensor lag", "",
             f"Raw rows {counts['raw_total']:,} = clean {counts['clean_total']:,} + quarantined "
             f"{counts['rejected_total']:,}.", ""]
-    out += [md_table(counts["per_file"], [("source_file", "file"), ("raw_rows", "raw"),
-                                         ("clean_rows", "clean"), ("rejected_rows", "rejected")],
-                     {"source_file": str}), ""]
+    # a fleet has thousands of files: the report names those with quarantined rows
+    with_rejects = [r for r in counts["per_file"] if r["rejected_rows"] > 0]
+    n_files = len(counts["per_file"])
+    out += [f"Bus log files: {n_files:,}; entirely clean: {n_files - len(with_rejects):,} "
+            "(every file's counts are in `calibration_file_counts`)"
+            + (". Files with quarantined rows:" if with_rejects else "."), ""]
+    if with_rejects:
+        out += [md_table(with_rejects, [("source_file", "file"), ("raw_rows", "raw"),
+                                        ("clean_rows", "clean"), ("rejected_rows", "rejected")],
+                         {"source_file": str}), ""]
     reasons = [{"reason": k, "n": v} for k, v in counts["rejected_by_reason"].items()]
     out += [md_table(reasons, [("reason", "quarantine reason"), ("n", "rows")], {"reason": str}),
             ""]
@@ -275,7 +283,7 @@ def build_markdown(con, section: dict, figures: dict[str, str]) -> str:
     out += [md_table(lags, [("bus_id", "bus"), ("lag_s", "lag (s)"),
                             ("correlation", "correlation"), ("n", "pairs")],
                      {"bus_id": str, "correlation": lambda v: fmt_num(v, 4, "f")}), ""]
-    out += [provenance_section(section)]
+    out += [provenance_section(folded_inputs(section, "bus/", "bus_inputs_sha256", "bus/*"))]
     out += ["Tables in the warehouse: " + ", ".join(f"`{t}`" for t in section["tables"]) + ".",
             ""]
     del types

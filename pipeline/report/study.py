@@ -20,6 +20,7 @@ from pipeline.provenance import update_manifest
 from pipeline.report import (
     SYNTHETIC_BANNER,
     fmt_num,
+    folded_inputs,
     md_table,
     provenance_section,
     save_figure,
@@ -782,16 +783,9 @@ def section_checks(con) -> list[str]:
 
 
 def _provenance_view(section: dict) -> dict:
-    """The section with the simulator files' hashes folded into one combined digest (all
-    of them are in manifest.json)."""
-    view = dict(section)
-    hashes = section.get("inputs_sha256", {})
-    view["inputs_sha256"] = {k: v for k, v in hashes.items() if not k.startswith("simulator/")}
-    combined = section.get("simulator_inputs_sha256")
-    if combined:
-        view["inputs_sha256"][f"simulator/*.csv ({combined['files']} files; sha256 of the "
-                              "sorted 'name hash' lines, each file in manifest.json)"] = \
-            combined["sha256"]
+    """The section with the simulator files' hashes folded into one combined digest, and
+    the analyses (listed in their own section) left out of the parameters."""
+    view = folded_inputs(section, "simulator/", "simulator_inputs_sha256", "simulator/*.csv")
     view["parameters"] = {k: v for k, v in section.get("parameters", {}).items()
                           if k != "analyses"}
     return view
