@@ -89,3 +89,18 @@ def store_lock_held(store_dir: Path) -> bool:
             return True
         fcntl.flock(fh, fcntl.LOCK_UN)
         return False
+
+
+def record_store_lock(monkeypatch, store_dir: Path, calls: dict[str, tuple]) -> list:
+    """Patch each ``label: (module, name)`` of ``calls`` so that every call first records
+    (label, whether the store lock on ``store_dir`` is held); returns the record."""
+    seen: list[tuple[str, bool]] = []
+    for label, (module, name) in calls.items():
+        original = getattr(module, name)
+
+        def recorded(*args, _label=label, _original=original, **kwargs):
+            seen.append((_label, store_lock_held(store_dir)))
+            return _original(*args, **kwargs)
+
+        monkeypatch.setattr(module, name, recorded)
+    return seen

@@ -15,6 +15,7 @@ from pipeline.calibration import run_calibrate
 from tests.conftest import (
     VEHICLE_HEADER,
     assert_one_line_error,
+    record_store_lock,
     run_cli,
     store_lock_held,
     vehicle_row,
@@ -340,19 +341,8 @@ def test_a_build_holds_the_store_lock_while_it_writes_and_prunes_batches(tmp_pat
     raw = tmp_path / "raw"
     write_vtcpfm_logs(raw, n_trips=2, n_per_trip=200)
     store = tmp_path / "calibration_cache"
-    seen = []
-    ingest_and_clean, prune = ingest_clean.ingest_and_clean, clean_store.prune
-
-    def ingesting(*args, **kwargs):
-        seen.append(("ingest", store_lock_held(store)))
-        return ingest_and_clean(*args, **kwargs)
-
-    def pruning(*args, **kwargs):
-        seen.append(("prune", store_lock_held(store)))
-        return prune(*args, **kwargs)
-
-    monkeypatch.setattr(ingest_clean, "ingest_and_clean", ingesting)
-    monkeypatch.setattr(clean_store, "prune", pruning)
+    seen = record_store_lock(monkeypatch, store, {
+        "ingest": (ingest_clean, "ingest_and_clean"), "prune": (clean_store, "prune")})
     run_calibrate(raw, tmp_path / "wh.duckdb", tmp_path / "rep")
     assert seen == [("ingest", True), ("prune", True)]
     assert not store_lock_held(store)  # released when the job ends

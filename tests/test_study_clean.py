@@ -12,7 +12,7 @@ import pytest
 from pipeline import study, study_ingest
 from pipeline import study_clean as sc
 from pipeline.physics import Vehicle
-from tests.conftest import store_lock_held
+from tests.conftest import record_store_lock, store_lock_held
 from tests.test_study_follow import stage
 from tests.test_study_pipeline import _snapshot, write_tiny_study
 
@@ -272,19 +272,8 @@ def test_a_study_build_holds_the_store_lock_while_it_writes_and_prunes(tmp_path,
     raw = tmp_path / "raw"
     shutil.copytree(tiny, raw)
     store = tmp_path / study_ingest.CACHE_DIRNAME
-    seen = []
-    stage_and_clean, prune = study.stage_and_clean, study_ingest.prune
-
-    def staging(*args, **kwargs):
-        seen.append(("ingest", store_lock_held(store)))
-        return stage_and_clean(*args, **kwargs)
-
-    def pruning(*args, **kwargs):
-        seen.append(("prune", store_lock_held(store)))
-        return prune(*args, **kwargs)
-
-    monkeypatch.setattr(study, "stage_and_clean", staging)
-    monkeypatch.setattr(study_ingest, "prune", pruning)
+    seen = record_store_lock(monkeypatch, store, {
+        "ingest": (study, "stage_and_clean"), "prune": (study_ingest, "prune")})
     study.run_study(raw, tmp_path / "wh.duckdb", tmp_path / "rep")
     assert seen == [("ingest", True), ("prune", True)]
     assert not store_lock_held(store)
