@@ -14,7 +14,6 @@ Layout:
 
 - ``build-<hash of a warehouse's path>.json``: the batches the last two builds of that
   warehouse read (:func:`keep_previous_build`; the study store has the same records).
-- ``.lock``: held by the job building from the store (:func:`store_lock`).
 
 Readers take a component's rows by its key, so rows of a changed file are simply never
 read again; :func:`prune` removes the batch files (and their entries) that no build a
@@ -193,6 +192,12 @@ def keep_previous_build(store_dir: Path, db_path: Path, batches: set[str]) -> se
     return keep
 
 
+def store_lock_path(store_dir: Path) -> Path:
+    """The file :func:`store_lock` locks: ``.<store name>.lock`` beside the store."""
+    store_dir = Path(store_dir)
+    return store_dir.with_name(f".{store_dir.name}.lock")
+
+
 @contextmanager
 def store_lock(store_dir: Path) -> Iterator[None]:
     """Hold a store (calibration or study) exclusively, from a job's first batch written to
@@ -201,11 +206,13 @@ def store_lock(store_dir: Path) -> Iterator[None]:
     Warehouses in one folder share the store: without the lock, one's prune could delete
     batches another's running build had written but not yet recorded. Jobs take it
     before their warehouse's own lock (:func:`pipeline.warehouse.atomic_build`) and each
-    takes one store only, so no two jobs wait on each other in a cycle.
+    takes one store only, so no two jobs wait on each other in a cycle. The lock file,
+    ``.<store>.lock``, lies beside the store, not in it: deleting the store during a run
+    must not hand a second job a fresh, unheld lock.
     """
-    store_dir = Path(store_dir)
-    store_dir.mkdir(parents=True, exist_ok=True)
-    with open(store_dir / ".lock", "w") as fh:
+    path = store_lock_path(store_dir)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path, "w") as fh:
         fcntl.flock(fh, fcntl.LOCK_EX)
         yield
 

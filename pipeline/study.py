@@ -1874,7 +1874,8 @@ def _run_study(source: StudySource, paths: list[Path], params: StudyParams,
             progress = Progress("ingest + clean", len(sims))
             _, stage_rows, outcome = stage_and_clean(
                 con, source, params, energy, store_dir,
-                ({str(p): hashes[str(p)] for p in sims}, {str(p): line_stats[str(p)] for p in sims}),
+                ({str(p): hashes[str(p)] for p in sims},
+                 {str(p): line_stats[str(p)] for p in sims}),
                 pool, max(1, int(params.duckdb.threads)), progress, timings)
             progress.close()
             entries = outcome.entries
@@ -1896,7 +1897,8 @@ def _run_study(source: StudySource, paths: list[Path], params: StudyParams,
             summary = summary_rows(con)
             write_table(con, TABLES["study_summary"], summary)
             rejects_by_reason = con.execute(
-                "SELECT reason, count(*) FROM main.sim_log_rejects GROUP BY 1 ORDER BY 1").fetchall()
+                "SELECT reason, count(*) FROM main.sim_log_rejects GROUP BY 1 ORDER BY 1"
+            ).fetchall()
             sim_counts = counts[counts.kind == "simulator"]
             section = {
                 "job": JOB,

@@ -251,7 +251,8 @@ def _floats(column: pa.ChunkedArray) -> np.ndarray:
 def suspicious_rows(table: pa.Table, ctx: StudyContext) -> np.ndarray:
     """Rows of a typed read that the staging would quarantine or stop on (or that might
     be spelled otherwise than the fast path assumes): their files go line by line. (A
-    few-valued column holds accepted spellings only: others failed the read.)"""
+    few-valued column's other spellings are already caught by :func:`typed_read`, which
+    codes them NULL and counts their files as rejected.)"""
     bad = np.zeros(table.num_rows, dtype=bool)
     for name in ("participant_id", "signal_color", "scenario", "intersection"):
         bad |= ~_valid(table.column(name))

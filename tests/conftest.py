@@ -82,7 +82,9 @@ def store_lock_held(store_dir: Path) -> bool:
     try on a new open file: flock locks belong to open files, so this works in-process)."""
     import fcntl
 
-    with open(store_dir / ".lock", "a") as fh:
+    from pipeline.clean_store import store_lock_path
+
+    with open(store_lock_path(store_dir), "a") as fh:
         try:
             fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:

@@ -348,6 +348,19 @@ def test_a_build_holds_the_store_lock_while_it_writes_and_prunes_batches(tmp_pat
     assert not store_lock_held(store)  # released when the job ends
 
 
+def test_the_store_lock_outlives_a_deleted_store(tmp_path):
+    # Review: the lock file lay inside the store, so deleting the store during a run gave
+    # the next job a fresh, unheld lock; it lies beside the store now
+    from pipeline import clean_store
+
+    store = tmp_path / "calibration_cache"
+    store.mkdir()
+    with clean_store.store_lock(store):
+        shutil.rmtree(store)
+        assert store_lock_held(store)
+    assert not store_lock_held(store)
+
+
 def test_warehouses_with_other_catalogs_never_share_a_batch(tmp_path):
     # Regression (review): a file's store key leaves the catalog out (checked per entry), so
     # the same bus file cleaned for a second warehouse with another mass overwrote the
