@@ -1694,6 +1694,10 @@ PARAM_TEXT = {
 
 def summary_rows(con) -> list[dict]:
     """Counts cited by the report, from the warehouse."""
+    # one scan of the (view over the) clean rows for every per-cell count below
+    con.execute("CREATE OR REPLACE TEMP TABLE summary_cells AS SELECT participant_id, "
+                "scenario, intersection, bool_or(in_zone AND information <> 'none') AS voice "
+                "FROM main.sim_log_clean GROUP BY ALL")
     queries = (
         ("participants_surveyed", "SELECT count(*) FROM main.participant",
          "Participants in the pre-survey (the roster)."),
@@ -1706,19 +1710,18 @@ def summary_rows(con) -> list[dict]:
         ("simulator_files", "SELECT count(DISTINCT source_file) FROM build.file_rows "
                             "WHERE source_file LIKE 'simulator/%'", "Simulator log files."),
         ("runs", "SELECT count(*) FROM (SELECT DISTINCT participant_id, scenario "
-                 "FROM main.sim_log_clean)", "Runs (participant x scenario) with clean samples."),
+                 "FROM summary_cells)", "Runs (participant x scenario) with clean samples."),
         ("clean_samples", "SELECT count(*) FROM main.sim_log_clean", "Clean samples."),
         ("rejected_lines", "SELECT count(*) FROM main.sim_log_rejects", "Quarantined lines."),
         ("voice_cells_in_zone",
-         "SELECT count(*) FROM (SELECT DISTINCT participant_id, scenario, intersection FROM "
-         "main.sim_log_clean WHERE in_zone AND information <> 'none')",
+         "SELECT count(*) FROM summary_cells WHERE voice",
          "Participant x scenario x intersection cells of voice scenarios with samples in the "
          "area."),
         ("follow_cells", "SELECT count(*) FROM main.follow_pct",
          "Cells with a follow percentage."),
         ("voice_cells_without_eligible",
-         "SELECT count(*) FROM (SELECT DISTINCT participant_id, scenario, intersection FROM "
-         "main.sim_log_clean WHERE in_zone AND information <> 'none') AS c ANTI JOIN "
+         "SELECT count(*) FROM (SELECT participant_id, scenario, intersection FROM "
+         "summary_cells WHERE voice) AS c ANTI JOIN "
          "main.follow_pct AS f USING (participant_id, scenario, intersection)",
          "Voice cells with samples in the area but no eligible sample (no follow percentage)."),
         ("simulator_raw_lines", "SELECT coalesce(sum(raw_rows), 0) FROM build.file_rows "
@@ -1738,6 +1741,7 @@ def summary_rows(con) -> list[dict]:
               "description": "Quarantined simulator lines with this reason."}
              for reason, n in con.execute("SELECT reason, count(*) FROM main.sim_log_rejects "
                                           "GROUP BY reason ORDER BY reason").fetchall()]
+    con.execute("DROP TABLE summary_cells")
     return rows
 
 

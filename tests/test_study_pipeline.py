@@ -226,6 +226,38 @@ def test_view_derives_acceleration_and_speed_change_from_the_stored_columns(tmp_
     assert got[0][3] is None and got[2][3] is not None  # no sample 1 s before t = 0
 
 
+def test_summary_cell_counts_match_their_definitions(tmp_path):
+    # the summary counts its cells from one grouped scan; reference: each count's
+    # definition as its own query on sim_log_clean. One voice run loses its recommended
+    # speeds, so its three cells have samples in the area but no eligible one.
+    raw = tmp_path / "raw"
+    write_tiny_study(raw, n_participants=3, seed=4)
+    path = raw / "simulator" / "P01_S5.csv"
+    lines = path.read_text().splitlines()
+    at = lines[0].split(",").index("recommended_speed_mph")
+    lines[1:] = [",".join("" if i == at else f for i, f in enumerate(line.split(",")))
+                 for line in lines[1:]]
+    path.write_text("\n".join(lines) + "\n")
+    db = tmp_path / "wh.duckdb"
+    study.run_study(raw, db, tmp_path / "rep")
+    con = duckdb.connect(str(db), read_only=True)
+    summary = dict(con.execute("SELECT item, value FROM study_summary").fetchall())
+    cells = ("SELECT DISTINCT participant_id, scenario, intersection FROM sim_log_clean "
+             "WHERE in_zone AND information <> 'none'")
+    want = {
+        "runs": "SELECT count(*) FROM (SELECT DISTINCT participant_id, scenario "
+                "FROM sim_log_clean)",
+        "voice_cells_in_zone": f"SELECT count(*) FROM ({cells})",
+        "voice_cells_without_eligible": f"SELECT count(*) FROM ({cells}) AS c ANTI JOIN "
+                                        "follow_pct USING (participant_id, scenario, "
+                                        "intersection)"}
+    got = {k: summary[k] for k in want}
+    want = {k: con.execute(q).fetchall()[0][0] for k, q in want.items()}
+    con.close()
+    assert got == want
+    assert want["runs"] == 27 and want["voice_cells_without_eligible"] == 3
+
+
 @pytest.mark.parametrize("odd_lines", [True, False])
 def test_unparseable_speed_is_quarantined_and_counted(tmp_path, odd_lines):
     # without the short and blank lines the file is read typed (the fast path): the bad
