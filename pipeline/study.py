@@ -1696,8 +1696,8 @@ def summary_rows(con) -> list[dict]:
     """Counts cited by the report, from the warehouse."""
     # one scan of the (view over the) clean rows for every per-cell count below
     con.execute("CREATE OR REPLACE TEMP TABLE summary_cells AS SELECT participant_id, "
-                "scenario, intersection, bool_or(in_zone AND information <> 'none') AS voice "
-                "FROM main.sim_log_clean GROUP BY ALL")
+                "scenario, intersection, bool_or(in_zone AND information <> 'none') AS voice, "
+                "count(*) AS n FROM main.sim_log_clean GROUP BY ALL")
     queries = (
         ("participants_surveyed", "SELECT count(*) FROM main.participant",
          "Participants in the pre-survey (the roster)."),
@@ -1711,7 +1711,7 @@ def summary_rows(con) -> list[dict]:
                             "WHERE source_file LIKE 'simulator/%'", "Simulator log files."),
         ("runs", "SELECT count(*) FROM (SELECT DISTINCT participant_id, scenario "
                  "FROM summary_cells)", "Runs (participant x scenario) with clean samples."),
-        ("clean_samples", "SELECT count(*) FROM main.sim_log_clean", "Clean samples."),
+        ("clean_samples", "SELECT coalesce(sum(n), 0) FROM summary_cells", "Clean samples."),
         ("rejected_lines", "SELECT count(*) FROM main.sim_log_rejects", "Quarantined lines."),
         ("voice_cells_in_zone",
          "SELECT count(*) FROM summary_cells WHERE voice",

@@ -186,8 +186,8 @@ def accepted_codes(column: pa.ChunkedArray, values: list[str]) -> tuple[pa.Array
     """Codes of a text column into ``values`` (int32; NULL for NULL) and the rows holding
     a value not among them.
 
-    (Read as text and coded here: DuckDB's CSV reader converting to an ENUM was about 15%
-    slower over the whole typed read.)
+    (Read as text and coded here: with DuckDB's CSV reader converting to ENUMs, the typed
+    read of a 64-file batch took 0.41-0.46 s against 0.32-0.37 s, interleaved runs.)
     """
     codes = pc.index_in(column, value_set=pa.array(values, pa.string())).combine_chunks()
     outside = (pc.is_valid(column).to_numpy(zero_copy_only=False)

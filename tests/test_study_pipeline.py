@@ -245,6 +245,7 @@ def test_summary_cell_counts_match_their_definitions(tmp_path):
     cells = ("SELECT DISTINCT participant_id, scenario, intersection FROM sim_log_clean "
              "WHERE in_zone AND information <> 'none'")
     want = {
+        "clean_samples": "SELECT count(*) FROM sim_log_clean",
         "runs": "SELECT count(*) FROM (SELECT DISTINCT participant_id, scenario "
                 "FROM sim_log_clean)",
         "voice_cells_in_zone": f"SELECT count(*) FROM ({cells})",
