@@ -46,9 +46,10 @@ test: $(VENV_STAMP) ## Run the test suite
 lint: $(VENV_STAMP) ## Lint with ruff
 	$(VENV)/bin/ruff check .
 
-bench: $(VENV_STAMP) ## Benchmarks (not tests): eco-cacc throughput; ROWS=10M for the fleet bench
+bench: $(VENV_STAMP) ## Benchmarks (not tests): eco-cacc throughput; the fleet bench and one batch's step costs at ROWS=10M
 	$(PY) bench/bench_eco_cacc.py
 	@if [ -f bench/bench_fleet.py ]; then $(PY) bench/bench_fleet.py --rows $(ROWS); fi
+	$(PY) bench/batch_costs.py --rows $(ROWS)
 
 clean: ## Remove generated data, warehouse and reports (never data_raw/)
 	rm -rf data_sample data_clean/* reports/* .pytest_cache

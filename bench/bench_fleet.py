@@ -491,39 +491,47 @@ def _duck(spec: dict):
                                               "memory_limit": str(spec["memory_limit"])})
 
 
+SIM_COLUMNS = {"participant_id": "VARCHAR", "scenario": "BIGINT", "time_s": "DOUBLE",
+               "intersection": "BIGINT", "distance_to_stopbar_m": "DOUBLE",
+               "speed_mph": "DOUBLE", "signal_color": "VARCHAR", "signal_phase": "DOUBLE",
+               "throttle": "DOUBLE", "acceleration_mps2": "DOUBLE",
+               "recommended_speed_mph": "BIGINT", "advice": "VARCHAR"}
+"""The simulator logs' layout, as the study floor reads it."""
+
+
+def csv_source(listing: str, types: dict[str, str]) -> str:
+    """``read_csv`` of ``listing`` (a DuckDB file pattern or list literal) with the columns
+    and types given, no sniffing."""
+    cols = "{" + ", ".join(f"'{k}': '{v}'" for k, v in types.items()) + "}"
+    return (f"read_csv({listing}, header = true, delim = ',', columns = {cols}, "
+            "auto_detect = false)")
+
+
+def count_scan_sql(source: str, types: dict[str, str]) -> str:
+    """The floor's query over ``source``: count, the sum of each numeric column and the
+    max of each text column of ``types``."""
+    sums = ", ".join(f"sum({c})" for c, t in types.items() if t != "VARCHAR")
+    maxes = ", ".join(f"max({c})" for c, t in types.items() if t == "VARCHAR")
+    return f"SELECT count(*), {sums}, {maxes} FROM {source}"
+
+
 def worker_floor_bus(spec: dict) -> dict:
     from pipeline.warehouse import quote_literal
     pattern = quote_literal(str(Path(spec["tree"]) / "bus" / f"*.{spec['fmt']}"))
-    if spec["fmt"] == "csv":
-        cols = "{" + ", ".join(f"'{k}': '{v}'" for k, v in BUS_COLUMNS.items()) + "}"
-        source = (f"read_csv({pattern}, header = true, delim = ',', columns = {cols}, "
-                  "auto_detect = false)")
-    else:
-        source = f"read_parquet({pattern})"
-    sums = ", ".join(f"sum({c})" for c, t in BUS_COLUMNS.items() if t == "DOUBLE")
-    maxes = ", ".join(f"max({c})" for c, t in BUS_COLUMNS.items() if t == "VARCHAR")
+    source = (csv_source(pattern, BUS_COLUMNS) if spec["fmt"] == "csv"
+              else f"read_parquet({pattern})")
     con = _duck(spec)
     t0 = time.perf_counter()
-    row = con.execute(f"SELECT count(*), {sums}, {maxes} FROM {source}").fetchone()
+    row = con.execute(count_scan_sql(source, BUS_COLUMNS)).fetchone()
     return {"rows": int(row[0]), "query_s": round(time.perf_counter() - t0, 3)}
 
 
 def worker_floor_study(spec: dict) -> dict:
     from pipeline.warehouse import quote_literal
     pattern = quote_literal(str(Path(spec["tree"]) / "simulator" / "*.csv"))
-    types = {"participant_id": "VARCHAR", "scenario": "BIGINT", "time_s": "DOUBLE",
-             "intersection": "BIGINT", "distance_to_stopbar_m": "DOUBLE", "speed_mph": "DOUBLE",
-             "signal_color": "VARCHAR", "signal_phase": "DOUBLE", "throttle": "DOUBLE",
-             "acceleration_mps2": "DOUBLE", "recommended_speed_mph": "BIGINT",
-             "advice": "VARCHAR"}
-    cols = "{" + ", ".join(f"'{k}': '{v}'" for k, v in types.items()) + "}"
-    sums = ", ".join(f"sum({c})" for c, t in types.items() if t != "VARCHAR")
-    maxes = ", ".join(f"max({c})" for c, t in types.items() if t == "VARCHAR")
     con = _duck(spec)
     t0 = time.perf_counter()
-    row = con.execute(f"SELECT count(*), {sums}, {maxes} FROM read_csv({pattern}, "
-                      f"header = true, delim = ',', columns = {cols}, auto_detect = false)"
-                      ).fetchone()
+    row = con.execute(count_scan_sql(csv_source(pattern, SIM_COLUMNS), SIM_COLUMNS)).fetchone()
     return {"rows": int(row[0]), "query_s": round(time.perf_counter() - t0, 3)}
 
 

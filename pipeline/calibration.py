@@ -534,6 +534,7 @@ def _calibrate(source: RawSource, paths: list[Path], vehicles_path: Path,
             timings["files_from_cache"] = outcome.files_from_cache
             timings["files_parsed"] = outcome.files_parsed
             t = lap("ingest_clean", t)
+            timings.update({f"batches_{k}_s": round(v, 3) for k, v in outcome.seconds.items()})
             counts = file_counts(entries)
             write_frame(con, "calibration_file_counts", counts,
                         "source_file VARCHAR, raw_rows BIGINT, clean_rows BIGINT, "

@@ -9,7 +9,8 @@ per batch plus one entry per component.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import time
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -182,12 +183,29 @@ def catalog_digests(con) -> dict[str, str]:
             for r in con.execute(f"SELECT bus_id, {cols} FROM main.vehicle").fetchall()}
 
 
+@dataclass(frozen=True)
+class BatchOutcome:
+    """What cleaning one batch gives back."""
+
+    entries: list[store.ComponentEntry]
+    seconds: dict[str, float]
+    """Where the batch's time went, s: ``read`` (the typed scan and the line-by-line
+    fallback, :func:`stage_files`), ``stage`` (units and row-level reasons,
+    :func:`typed_rows`), ``clean`` (the per-component kernel and the arrays around it),
+    ``write`` (the batch's Parquet files and entries)."""
+
+
 def clean_batch(con, batch: list[list[tuple]], stats: dict[str, ingest.LineStats],
                 settings: CleanSettings, cache_dir: Path, catalog: dict[str, str]
-                ) -> list[store.ComponentEntry]:
+                ) -> BatchOutcome:
     """Stage, clean and store one batch of components; return their entries."""
+    started = time.perf_counter()
     files = [f for comp in batch for f in comp]
-    typed = typed_rows(con, stage_files(con, files, stats), files)
+    staged = stage_files(con, files, stats)
+    read = time.perf_counter()
+    typed = typed_rows(con, staged, files)
+    del staged
+    typed_at = time.perf_counter()
     file_code = typed.column("file_index").to_numpy().astype(np.int64)
     file_keys = [key for _, key in files]
     bus_code, bus_ids = store.name_codes(typed.column("bus_id").fill_null(""))
@@ -273,6 +291,7 @@ def clean_batch(con, batch: list[list[tuple]], stats: dict[str, ingest.LineStats
                                         for b, d in sorted(e.catalog.items())]
     clean_name = store.batch_name("clean", names)
     rejects_name = store.batch_name("rejects", names)
+    cleaned = time.perf_counter()
     _write_parquet(pa.concat_tables(clean_parts), cache_dir / clean_name)
     _write_parquet(_rejects_table(con, typed, reject_parts, [bf.display for bf, _ in files]),
                    cache_dir / rejects_name)
@@ -283,7 +302,10 @@ def clean_batch(con, batch: list[list[tuple]], stats: dict[str, ingest.LineStats
                                      lag_moments=e.lag_moments, catalog=e.catalog)
         store.write_entry(cache_dir, entry)
         out.append(entry)
-    return out
+    done = time.perf_counter()
+    return BatchOutcome(entries=out, seconds={"read": read - started, "stage": typed_at - read,
+                                              "clean": cleaned - typed_at,
+                                              "write": done - cleaned})
 
 
 def _rejects_table(con, typed: pa.Table, parts: list[tuple], displays: list[str]
@@ -362,6 +384,9 @@ class IngestOutcome:
     entries: list[store.ComponentEntry]
     files_parsed: int
     files_from_cache: int
+    seconds: dict[str, float] = field(default_factory=dict)
+    """The batches' :attr:`BatchOutcome.seconds`, summed over the batches (and so over
+    the workers: their total over the stage's wall time is how many cores it kept busy)."""
 
 
 def ingest_and_clean(con, files: list[tuple[Path, str, str]],
@@ -404,6 +429,7 @@ def ingest_and_clean(con, files: list[tuple[Path, str, str]],
         return mapped[key]
 
     parsed: set[str] = set()
+    spent: dict[str, float] = {}
 
     def run(components: list[list[str]]) -> list[store.ComponentEntry]:
         out = []
@@ -418,13 +444,15 @@ def ingest_and_clean(con, files: list[tuple[Path, str, str]],
             results = (clean_batch(con, batch, stats, settings, cache_dir, catalog)
                        for batch in jobs)
         for batch, made in zip(jobs, results, strict=True):
+            for k, v in made.seconds.items():
+                spent[k] = spent.get(k, 0.0) + v
             for comp in batch:
                 for bf, key in comp:
                     parsed.add(key)
                     if progress:
                         progress.advance(stats[str(bf.path)].data_lines
                                          if str(bf.path) in stats else 0)
-            out.extend(made)
+            out.extend(made.entries)
         return out
 
     unknown = [key for _, _, key in files if key not in known]
@@ -445,10 +473,10 @@ def ingest_and_clean(con, files: list[tuple[Path, str, str]],
             progress.advance(0)
     live.sort(key=lambda e: e.key)
     return IngestOutcome(entries=live, files_parsed=len(parsed),
-                         files_from_cache=len(files) - len(parsed))
+                         files_from_cache=len(files) - len(parsed), seconds=spent)
 
 
-def _clean_batch_in_worker(args: tuple) -> list[store.ComponentEntry]:
+def _clean_batch_in_worker(args: tuple) -> BatchOutcome:
     """:func:`clean_batch` in a worker process, on the worker's own connection."""
     from pipeline.calibration import worker_connection
 

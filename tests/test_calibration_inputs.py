@@ -270,7 +270,12 @@ def test_only_new_or_changed_files_are_parsed(tmp_path):
     db, rep = tmp_path / "wh.duckdb", tmp_path / "rep"
     timings = tmp_path / "calibrate_timings.json"
     run_calibrate(raw, db, rep)
-    assert json.loads(timings.read_text())["files_parsed"] == 1
+    t = json.loads(timings.read_text())
+    assert t["files_parsed"] == 1
+    # where the batches' time went, summed over them (as the study job records it)
+    steps = {k: v for k, v in t.items() if k.startswith("batches_")}
+    assert set(steps) == {f"batches_{s}_s" for s in ("read", "stage", "clean", "write")}
+    assert all(v > 0 for v in steps.values()) and sum(steps.values()) <= t["ingest_clean"]
     # a new day of logs: only the new file is parsed
     shutil.copy(tmp_path / "other" / "bus" / "B2.csv", raw / "bus" / "B2.csv")
     (raw / "vehicles.csv").write_text((raw / "vehicles.csv").read_text()

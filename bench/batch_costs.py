@@ -1,0 +1,246 @@
+"""Benchmark (not a test): one cleaning batch of each job, step by step, against a count
+scan of the same files.
+
+Usage::
+
+    .venv/bin/python bench/batch_costs.py [--rows 100M] [--work-dir .bench]
+        [--fleet TREE] [--study TREE] [--files 64] [--start 0] [--rounds 5]
+        [--report reports/batch_costs.md]
+
+Whole-job timings on this shared 2-CPU machine move by 20% and more between identical
+runs (four runs of the same 100M-row calibration took 92.5 to 111.3 s on 2026-12-13), so a
+change worth a few percent cannot be seen in them. This script times one batch the way a
+cleaning worker runs it (one process, one DuckDB thread, the job's own batch functions and
+their per-step seconds), round by round, interleaved with the same files' count scan: the
+floor's query (``bench_fleet.count_scan_sql``) over the batch's files only, on one thread.
+The count scan is the minimum over the rounds; the steps are those of the round
+whose whole batch was fastest. The ratios say how far above reading the bytes
+each step of the batch is, which is what a job's ratio to its floor is made of (plus the
+job's fixed stages: see bench/README.md, "Where the time goes").
+
+The data is the fleet and study that ``bench_fleet.py`` generates and caches (``--rows``
+picks the size; run ``bench_fleet.py --rows N --generate-only`` first), or any raw trees
+given with ``--fleet`` (a calibration raw dir: ``bus/``, ``vehicles.csv``) and ``--study``
+(a study raw dir: ``simulator/``, ``scenarios.csv``, ``surveys/``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "bench"))
+
+import bench_fleet as bf  # noqa: E402  (the floor's query and the cached data's names)
+
+CAL_STEPS = ("read", "stage", "clean", "write")
+STUDY_STEPS = ("read", "stage", "clean", "write")
+
+
+def cached_tree(work: Path, kind: str, rows: int) -> Path | None:
+    """The generated tree of ``kind`` ('fleet' or 'study') and size ``rows`` in ``work``
+    (the first complete one by name), or None."""
+    label = bf.human_rows(rows)
+    pattern = f"fleet-{label}-*" if kind == "fleet" else f"study-{label}-*"
+    for d in sorted(work.glob(pattern)):
+        if (d / "DONE.json").exists():
+            tree = d / "csv" if kind == "fleet" else d
+            marker = tree / "bus" if kind == "fleet" else tree / "simulator"
+            if marker.is_dir():
+                return tree
+    return None
+
+
+def fastest(samples: list[dict]) -> dict:
+    """The steps of the round whose whole batch was fastest (one round's steps, so they
+    add up to its batch)."""
+    return min(samples, key=lambda s: s["batch"])
+
+
+# ------------------------------------------------------------------------ calibration --
+
+def calibration_batch(tree: Path, start: int, n_files: int):
+    """(a function cleaning the batch into a fresh store and returning its seconds, the
+    count-scan SQL of its files, its number of raw rows)."""
+    from pipeline import calibration as cal
+    from pipeline import ingest, ingest_clean
+    from pipeline.config import CalibrationParams, DuckDBSettings, load_params
+    from pipeline.warehouse import connect, path_literal
+
+    params = load_params(CalibrationParams, None)
+    paths = ingest.bus_files(tree)[start:start + n_files]
+    if not paths:
+        raise SystemExit(f"{tree}/bus: no bus files from index {start}")
+    con = connect(":memory:", DuckDBSettings(threads=1, memory_limit="1GB"))
+    cal.prepare_connection(con, params, tree / "vehicles.csv")
+    hashes, stats = ingest.cached_file_facts(paths, None)
+    digest = cal.clean_digest(params)
+    files = []
+    for p in paths:
+        display = str(p.relative_to(tree))
+        files.append((ingest.map_bus_file(con, p, display),
+                      ingest_clean.file_key(hashes[str(p)], display, digest)))
+    # a new file is cleaned as a component of its own first (ingest_clean.ingest_and_clean)
+    batch = [[f] for f in files]
+    settings = cal.clean_settings(params)
+    catalog = ingest_clean.catalog_digests(con)
+    rows = sum(stats[str(p)].data_lines for p in paths)
+    listing = "[" + ", ".join(path_literal(p) for p in paths) + "]"
+    scan = bf.count_scan_sql(bf.csv_source(listing, bf.BUS_COLUMNS), bf.BUS_COLUMNS)
+
+    def run() -> dict:
+        with tempfile.TemporaryDirectory(prefix="batch-costs-") as store:
+            t0 = time.perf_counter()
+            out = ingest_clean.clean_batch(con, batch, stats, settings, Path(store), catalog)
+            whole = time.perf_counter() - t0
+        return {**out.seconds, "batch": whole}
+
+    return run, scan, rows
+
+
+# ------------------------------------------------------------------------------ study --
+
+def _study_subset(tree: Path, dest: Path, start: int, n_files: int) -> list[Path]:
+    """Hard links of the study's catalogs and of ``n_files`` simulator files in ``dest``."""
+    from pipeline import study
+
+    sims = study.simulator_files(tree)[start:start + n_files]
+    if not sims:
+        raise SystemExit(f"{tree}/simulator: no simulator files from index {start}")
+    for rel in ["scenarios.csv", *(str(p.relative_to(tree)) for p in
+                                   sorted((tree / "surveys").glob("*.csv")))]:
+        (dest / rel).parent.mkdir(parents=True, exist_ok=True)
+        os.link(tree / rel, dest / rel)
+    (dest / "simulator").mkdir()
+    for p in sims:
+        os.link(p, dest / "simulator" / p.name)
+    return sims
+
+
+def study_batch(tree: Path, start: int, n_files: int, scratch: Path):
+    """As :func:`calibration_batch`, for ``n_files`` simulator files (one batch of the
+    study job: ``study_ingest.BATCH_MAX_FILES`` files at most)."""
+    from pipeline import ingest, study, study_ingest
+    from pipeline.calibration import register_macros
+    from pipeline.config import DuckDBSettings
+    from pipeline.warehouse import connect, path_literal
+
+    if n_files > study_ingest.BATCH_MAX_FILES:
+        raise SystemExit(f"--files {n_files}: a study batch has at most "
+                         f"{study_ingest.BATCH_MAX_FILES} files")
+    subset = scratch / "study"
+    sims = _study_subset(tree, subset, start, n_files)
+    params = study.load_study_params(None)
+    rows = sum(ingest.cached_file_facts(sims, None)[1][str(p)].data_lines for p in sims)
+    listing = "[" + ", ".join(path_literal(p) for p in sims) + "]"
+    scan = bf.count_scan_sql(bf.csv_source(listing, bf.SIM_COLUMNS), bf.SIM_COLUMNS)
+
+    def run() -> dict:
+        # the job's own staging of the catalogs and one batch (no pool: cleaned in this
+        # process, on a one-thread connection of its own, as in a worker)
+        con = connect(":memory:", DuckDBSettings(threads=1, memory_limit="1GB"))
+        register_macros(con)
+        timings: dict = {}
+        with tempfile.TemporaryDirectory(prefix="batch-costs-") as store:
+            study.stage_and_clean(con, study.StudySource(subset, False), params,
+                                  store_dir=Path(store), timings=timings)
+        con.close()
+        steps = {s: timings[f"batches_{s}_s"] for s in STUDY_STEPS}
+        return {**steps, "batch": sum(steps.values())}
+
+    return run, scan, rows
+
+
+# ----------------------------------------------------------------------------- report --
+
+def scan_seconds(sql: str) -> float:
+    import duckdb
+
+    con = duckdb.connect(":memory:", config={"threads": 1, "memory_limit": "1GB"})
+    t0 = time.perf_counter()
+    con.execute(sql).fetchall()
+    out = time.perf_counter() - t0
+    con.close()
+    return out
+
+
+def render(job: str, files: int, rows: int, scan: float, steps: dict, order: tuple) -> list[str]:
+    lines = []
+    for step in ("count scan", *order, "batch"):
+        s = scan if step == "count scan" else steps[step]
+        lines.append(f"| {job} | {step} | {s:.3f} | {s / scan:.2f} | {rows / s / 1e6:.2f} |")
+    rest = steps["batch"] - sum(steps[k] for k in order)
+    if rest > 0.0005:
+        lines.insert(-1, f"| {job} | (between the steps) | {rest:.3f} | {rest / scan:.2f} | – |")
+    return lines
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--rows", type=bf.parse_rows, default=bf.parse_rows("100M"),
+                    help="size of the cached bench data to use (default 100M)")
+    ap.add_argument("--work-dir", type=Path, default=ROOT / ".bench")
+    ap.add_argument("--fleet", type=Path, help="calibration raw dir (instead of the cache)")
+    ap.add_argument("--study", type=Path, help="study raw dir (instead of the cache)")
+    ap.add_argument("--files", type=int, default=64, help="files per batch (default 64)")
+    ap.add_argument("--start", type=int, default=0, help="index of the batch's first file")
+    ap.add_argument("--rounds", type=int, default=5)
+    ap.add_argument("--report", type=Path, default=ROOT / "reports" / "batch_costs.md")
+    args = ap.parse_args(argv)
+    fleet = args.fleet or cached_tree(args.work_dir, "fleet", args.rows)
+    study_tree = args.study or cached_tree(args.work_dir, "study", args.rows)
+    if fleet is None and study_tree is None:
+        print(f"batch_costs: no generated data of {bf.human_rows(args.rows)} rows in "
+              f"{args.work_dir} (run bench/bench_fleet.py --rows {bf.human_rows(args.rows)} "
+              "--generate-only, or give --fleet / --study)", file=sys.stderr)
+        return 2
+    with tempfile.TemporaryDirectory(prefix="batch-costs-") as tmp:
+        jobs = []
+        if fleet is not None:
+            jobs.append(("calibration", *calibration_batch(fleet, args.start, args.files),
+                         CAL_STEPS))
+        if study_tree is not None:
+            jobs.append(("study", *study_batch(study_tree, args.start, args.files, Path(tmp)),
+                         STUDY_STEPS))
+        samples = {name: {"scan": [], "steps": []} for name, *_ in jobs}
+        for r in range(args.rounds):
+            for name, run, scan, _, _ in jobs:
+                samples[name]["scan"].append(scan_seconds(scan))
+                samples[name]["steps"].append(run())
+            bf.log(f"  round {r + 1}/{args.rounds} done")
+    lines = ["| job | step | s | × count scan | M rows/s |", "|---|---|---:|---:|---:|"]
+    for name, _, _, rows, order in jobs:
+        lines += render(name, args.files, rows, min(samples[name]["scan"]),
+                        fastest(samples[name]["steps"]), order)
+    table = "\n".join(lines)
+    machine = bf.machine_info()
+    sources = "; ".join(f"{name}: {args.files} files from index {args.start} of "
+                        f"{fleet if name == 'calibration' else study_tree} ({rows:,} rows)"
+                        for name, _, _, rows, _ in jobs)
+    text = (f"# Batch costs (bench/batch_costs.py)\n\nSynthetic bench data. {sources}. "
+            f"{args.rounds} interleaved rounds, one process, one DuckDB thread: the count scan's "
+            "minimum, and the steps of the fastest batch. "
+            "Steps: read = the typed scan of the files (and any line-by-line fallback), "
+            "stage = units and row-level reasons, clean = the cleaning kernel and the arrays "
+            "around it, write = the batch's Parquet files and store entries; batch = the "
+            "whole batch function (for the study, the sum of its steps).\n\n"
+            f"{table}\n\nMachine: {machine['cpu']}, {machine['nproc']} CPUs, "
+            f"{machine['mem_total_gib']} GiB, load average {machine['load_avg_1_5_15']}; "
+            f"Python {machine['python']}, DuckDB {machine['duckdb']}, pyarrow "
+            f"{machine['pyarrow']}, NumPy {machine['numpy']}; git {machine['git_commit']}; "
+            f"{machine['date']}.\n")
+    print(table)
+    args.report.parent.mkdir(parents=True, exist_ok=True)
+    args.report.write_text(text)
+    bf.log(f"written {args.report}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
