@@ -5,7 +5,7 @@ Usage::
 
     .venv/bin/python bench/batch_costs.py [--rows 100M] [--work-dir .bench]
         [--fleet TREE] [--study TREE] [--files 64] [--start 0] [--rounds 5]
-        [--report reports/batch_costs.md]
+        [--against CHECKOUT] [--report reports/batch_costs.md]
 
 Whole-job timings on this shared 2-CPU machine move by 20% and more between identical
 runs (four runs of the same 100M-row calibration took 92.5 to 111.3 s on 2026-12-13), so a
@@ -17,6 +17,11 @@ The count scan is the minimum over the rounds; the steps are those of the round
 whose whole batch was fastest. The ratios say how far above reading the bytes
 each step of the batch is, which is what a job's ratio to its floor is made of (plus the
 job's fixed stages: see bench/README.md, "Where the time goes").
+
+With ``--against CHECKOUT`` (another working tree of the project, e.g. ``git worktree add
+/tmp/base main``) it compares the two code versions side by side: each round runs one batch
+of each version, each in a fresh process (the order alternating from round to round), and
+the table gives both versions' steps and their ratio. Both run in this environment.
 
 The data is the fleet and study that ``bench_fleet.py`` generates and caches (``--rows``
 picks the size; run ``bench_fleet.py --rows N --generate-only`` first), or any raw trees
@@ -34,10 +39,14 @@ import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "bench"))
 
 import bench_fleet as bf  # noqa: E402  (the floor's query and the cached data's names)
+
+# the pipeline under test: this checkout's, or (a comparison's worker) ``--code DIR``'s;
+# bench_fleet put ROOT first and imports no pipeline module at import time
+if "--code" in sys.argv[1:-1]:
+    sys.path.insert(0, str(Path(sys.argv[sys.argv.index("--code") + 1]).resolve()))
 
 CAL_STEPS = ("read", "stage", "clean", "write")
 STUDY_STEPS = ("read", "stage", "clean", "write")
@@ -99,7 +108,8 @@ def calibration_batch(tree: Path, start: int, n_files: int):
             t0 = time.perf_counter()
             out = ingest_clean.clean_batch(con, batch, stats, settings, Path(store), catalog)
             whole = time.perf_counter() - t0
-        return {**out.seconds, "batch": whole}
+        # (a version before the batches recorded their steps gives the whole batch only)
+        return {**getattr(out, "seconds", {}), "batch": whole}
 
     return run, scan, rows
 
@@ -151,8 +161,9 @@ def study_batch(tree: Path, start: int, n_files: int, scratch: Path):
             study.stage_and_clean(con, study.StudySource(subset, False), params,
                                   store_dir=Path(store), timings=timings)
         con.close()
-        steps = {s: timings[f"batches_{s}_s"] for s in STUDY_STEPS}
-        return {**steps, "batch": sum(steps.values())}
+        steps = {s: timings[f"batches_{s}_s"] for s in STUDY_STEPS
+                 if f"batches_{s}_s" in timings}
+        return {**steps, "batch": sum(steps.values()) if steps else timings["ingest_clean"]}
 
     return run, scan, rows
 
@@ -170,15 +181,89 @@ def scan_seconds(sql: str) -> float:
     return out
 
 
-def render(job: str, files: int, rows: int, scan: float, steps: dict, order: tuple) -> list[str]:
+def render(job: str, rows: int, scan: float, steps: dict, order: tuple) -> list[str]:
     lines = []
-    for step in ("count scan", *order, "batch"):
+    for step in ("count scan", *(k for k in order if k in steps), "batch"):
         s = scan if step == "count scan" else steps[step]
         lines.append(f"| {job} | {step} | {s:.3f} | {s / scan:.2f} | {rows / s / 1e6:.2f} |")
-    rest = steps["batch"] - sum(steps[k] for k in order)
+    rest = steps["batch"] - sum(steps[k] for k in order if k in steps)
     if rest > 0.0005:
         lines.insert(-1, f"| {job} | (between the steps) | {rest:.3f} | {rest / scan:.2f} | – |")
     return lines
+
+
+def render_pair(job: str, scan: float, this: dict, other: dict, order: tuple) -> list[str]:
+    """Rows of the comparison table: each step of both versions, other / this."""
+    lines = []
+    for step in ("count scan", *order, "batch"):
+        a = scan if step == "count scan" else this.get(step)
+        b = scan if step == "count scan" else other.get(step)
+        cell = lambda x: "–" if x is None else f"{x:.3f}"  # noqa: E731
+        ratio = "–" if a is None or b is None else f"{b / a:.3f}"
+        lines.append(f"| {job} | {step} | {cell(a)} | {cell(b)} | {ratio} |")
+    return lines
+
+
+def measure(fleet: Path | None, study_tree: Path | None, files: int, start: int,
+            rounds: int) -> dict:
+    """Per job: its rows, the count scan's seconds and the steps' seconds per round (after
+    one untimed warm-up round: the first batch of a process also pays for first use)."""
+    with tempfile.TemporaryDirectory(prefix="batch-costs-") as tmp:
+        jobs = []
+        if fleet is not None:
+            jobs.append(("calibration", *calibration_batch(fleet, start, files)))
+        if study_tree is not None:
+            jobs.append(("study", *study_batch(study_tree, start, files, Path(tmp))))
+        out = {name: {"rows": rows, "scan": [], "steps": []} for name, _, _, rows in jobs}
+        for r in range(rounds + 1):
+            for name, run, scan, _ in jobs:
+                seconds, steps = scan_seconds(scan), run()
+                if r:
+                    out[name]["scan"].append(seconds)
+                    out[name]["steps"].append(steps)
+    return out
+
+
+def compare(args, fleet: Path | None, study_tree: Path | None) -> tuple[dict, dict]:
+    """Both versions measured round by round, each batch in a fresh process of its own
+    version, the order alternating: (this checkout's, the other's)."""
+    import json
+    import subprocess
+
+    versions = {"this": ROOT, "other": args.against.resolve()}
+    got = {v: {} for v in versions}
+    with tempfile.TemporaryDirectory(prefix="batch-costs-") as tmp:
+        for r in range(args.rounds):
+            for v in (("this", "other") if r % 2 == 0 else ("other", "this")):
+                out = Path(tmp) / f"{v}-{r}.json"
+                cmd = [sys.executable, str(Path(__file__).resolve()), "--code",
+                       str(versions[v]), "--rounds", "1", "--files", str(args.files),
+                       "--start", str(args.start), "--json", str(out)]
+                cmd += ["--fleet", str(fleet)] if fleet else ["--no-fleet"]
+                cmd += ["--study", str(study_tree)] if study_tree else ["--no-study"]
+                proc = subprocess.run(cmd, capture_output=True, text=True)
+                if proc.returncode != 0:
+                    tail = (proc.stderr.strip().splitlines() or ["(no output)"])[-1]
+                    raise SystemExit(f"batch_costs: the {v} version ({versions[v]}) failed: "
+                                     f"{tail}")
+                for job, res in json.loads(out.read_text()).items():
+                    acc = got[v].setdefault(job, {"rows": res["rows"], "scan": [],
+                                                  "steps": []})
+                    acc["scan"] += res["scan"]
+                    acc["steps"] += res["steps"]
+            bf.log(f"  round {r + 1}/{args.rounds} done")
+    return got["this"], got["other"]
+
+
+def git_version(root: Path) -> str:
+    import subprocess
+
+    def git(*a):
+        return subprocess.run(["git", "-C", str(root), *a], capture_output=True,
+                              text=True).stdout.strip()
+
+    commit = git("rev-parse", "--short", "HEAD") or "unknown"
+    return commit + ("-dirty" if git("status", "--porcelain", "--untracked-files=no") else "")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -188,52 +273,73 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--work-dir", type=Path, default=ROOT / ".bench")
     ap.add_argument("--fleet", type=Path, help="calibration raw dir (instead of the cache)")
     ap.add_argument("--study", type=Path, help="study raw dir (instead of the cache)")
+    ap.add_argument("--no-fleet", action="store_true", help="leave the calibration out")
+    ap.add_argument("--no-study", action="store_true", help="leave the study out")
     ap.add_argument("--files", type=int, default=64, help="files per batch (default 64)")
     ap.add_argument("--start", type=int, default=0, help="index of the batch's first file")
     ap.add_argument("--rounds", type=int, default=5)
+    ap.add_argument("--against", type=Path, help="another checkout to compare with")
     ap.add_argument("--report", type=Path, default=ROOT / "reports" / "batch_costs.md")
+    ap.add_argument("--code", type=Path, help=argparse.SUPPRESS)  # set before any import
+    ap.add_argument("--json", type=Path, help=argparse.SUPPRESS)  # a comparison's worker
     args = ap.parse_args(argv)
-    fleet = args.fleet or cached_tree(args.work_dir, "fleet", args.rows)
-    study_tree = args.study or cached_tree(args.work_dir, "study", args.rows)
+    fleet = None if args.no_fleet else (args.fleet or cached_tree(args.work_dir, "fleet",
+                                                                  args.rows))
+    study_tree = None if args.no_study else (args.study or cached_tree(args.work_dir, "study",
+                                                                       args.rows))
     if fleet is None and study_tree is None:
         print(f"batch_costs: no generated data of {bf.human_rows(args.rows)} rows in "
               f"{args.work_dir} (run bench/bench_fleet.py --rows {bf.human_rows(args.rows)} "
               "--generate-only, or give --fleet / --study)", file=sys.stderr)
         return 2
-    with tempfile.TemporaryDirectory(prefix="batch-costs-") as tmp:
-        jobs = []
-        if fleet is not None:
-            jobs.append(("calibration", *calibration_batch(fleet, args.start, args.files),
-                         CAL_STEPS))
-        if study_tree is not None:
-            jobs.append(("study", *study_batch(study_tree, args.start, args.files, Path(tmp)),
-                         STUDY_STEPS))
-        samples = {name: {"scan": [], "steps": []} for name, *_ in jobs}
-        for r in range(args.rounds):
-            for name, run, scan, _, _ in jobs:
-                samples[name]["scan"].append(scan_seconds(scan))
-                samples[name]["steps"].append(run())
-            bf.log(f"  round {r + 1}/{args.rounds} done")
-    lines = ["| job | step | s | × count scan | M rows/s |", "|---|---|---:|---:|---:|"]
-    for name, _, _, rows, order in jobs:
-        lines += render(name, args.files, rows, min(samples[name]["scan"]),
-                        fastest(samples[name]["steps"]), order)
+    if args.json:
+        import json
+
+        args.json.write_text(json.dumps(measure(fleet, study_tree, args.files, args.start,
+                                                args.rounds)))
+        return 0
+    if args.against is not None and not (args.against / "pipeline").is_dir():
+        print(f"batch_costs: --against {args.against}: not a checkout of this project "
+              "(no pipeline/)", file=sys.stderr)
+        return 2
+    this = other = None
+    if args.against is None:
+        this = measure(fleet, study_tree, args.files, args.start, args.rounds)
+    else:
+        this, other = compare(args, fleet, study_tree)
+    order = {"calibration": CAL_STEPS, "study": STUDY_STEPS}
+    if other is None:
+        lines = ["| job | step | s | × count scan | M rows/s |", "|---|---|---:|---:|---:|"]
+        for name, res in this.items():
+            lines += render(name, res["rows"], min(res["scan"]), fastest(res["steps"]),
+                            order[name])
+        how = (f"{args.rounds} interleaved rounds after a warm-up, one process, one DuckDB "
+               "thread: the count scan's minimum, and the steps of the fastest batch")
+    else:
+        lines = [f"| job | step | this s ({git_version(ROOT)}) | other s "
+                 f"({git_version(args.against)}) | other / this |", "|---|---|---:|---:|---:|"]
+        for name, res in this.items():
+            scan = min(res["scan"] + other[name]["scan"])
+            lines += render_pair(name, scan, fastest(res["steps"]),
+                                 fastest(other[name]["steps"]), order[name])
+        how = (f"{args.rounds} rounds, each a batch of each version in a fresh process of its "
+               f"own (order alternating) after a warm-up batch; this = {ROOT}, other = "
+               f"{args.against.resolve()}; per version the steps of its fastest batch, the "
+               "count scan's minimum over both")
     table = "\n".join(lines)
     machine = bf.machine_info()
     sources = "; ".join(f"{name}: {args.files} files from index {args.start} of "
-                        f"{fleet if name == 'calibration' else study_tree} ({rows:,} rows)"
-                        for name, _, _, rows, _ in jobs)
+                        f"{fleet if name == 'calibration' else study_tree} "
+                        f"({res['rows']:,} rows)" for name, res in this.items())
     text = (f"# Batch costs (bench/batch_costs.py)\n\nSynthetic bench data. {sources}. "
-            f"{args.rounds} interleaved rounds, one process, one DuckDB thread: the count scan's "
-            "minimum, and the steps of the fastest batch. "
-            "Steps: read = the typed scan of the files (and any line-by-line fallback), "
-            "stage = units and row-level reasons, clean = the cleaning kernel and the arrays "
-            "around it, write = the batch's Parquet files and store entries; batch = the "
-            "whole batch function (for the study, the sum of its steps).\n\n"
+            f"{how}. Steps: read = the typed scan of the files (and any line-by-line "
+            "fallback), stage = units and row-level reasons, clean = the cleaning kernel and "
+            "the arrays around it, write = the batch's Parquet files and store entries; "
+            "batch = the whole batch function (for the study, the sum of its steps).\n\n"
             f"{table}\n\nMachine: {machine['cpu']}, {machine['nproc']} CPUs, "
             f"{machine['mem_total_gib']} GiB, load average {machine['load_avg_1_5_15']}; "
             f"Python {machine['python']}, DuckDB {machine['duckdb']}, pyarrow "
-            f"{machine['pyarrow']}, NumPy {machine['numpy']}; git {machine['git_commit']}; "
+            f"{machine['pyarrow']}, NumPy {machine['numpy']}; git {git_version(ROOT)}; "
             f"{machine['date']}.\n")
     print(table)
     args.report.parent.mkdir(parents=True, exist_ok=True)
