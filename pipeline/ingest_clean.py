@@ -16,7 +16,6 @@ from pathlib import Path
 import numpy as np
 import pyarrow as pa
 import pyarrow.compute as pc
-import pyarrow.parquet as pq
 
 from pipeline import clean, ingest
 from pipeline import clean_store as store
@@ -336,19 +335,12 @@ def _rejects_table(con, typed: pa.Table, parts: list[tuple], displays: list[str]
 
 
 def _write_parquet(table: pa.Table, path: Path) -> None:
-    tmp = path.with_name(f".{path.name}.tmp")
-    # one dictionary per name column (chunks with different dictionaries make the writer
-    # fall back to plain strings: 40+ bytes a row), lz4, statistics only on the keys
-    # (row-group pruning for analysts' filters): ~30 B per clean row, so a 100M-row store
-    # (3 GB) stays in the page cache for the passes that read it
-    table = table.unify_dictionaries()
+    # ~25 B per clean row, so a 100M-row store (2.5 GB) stays in the page cache for the
+    # passes that read it
     names = [f.name for f in table.schema if pa.types.is_dictionary(f.type)
              or pa.types.is_string(f.type)]
-    keys = [n for n in ("component", "bus_id", "trip_id", "t_s", "source_file", "source_line")
-            if n in table.schema.names]
-    pq.write_table(table, tmp, compression="lz4", row_group_size=1 << 20,
-                   use_dictionary=names, write_statistics=keys)
-    tmp.replace(path)
+    store.write_batch_file(table, path, names, ["component", "bus_id", "trip_id", "t_s",
+                                                "source_file", "source_line"])
 
 
 def check_counts(entries: list[store.ComponentEntry]) -> None:

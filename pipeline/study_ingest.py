@@ -31,10 +31,9 @@ from pathlib import Path
 import numpy as np
 import pyarrow as pa
 import pyarrow.compute as pc
-import pyarrow.parquet as pq
 
 from pipeline import study_clean as sc
-from pipeline.clean_store import name_codes
+from pipeline.clean_store import name_codes, write_batch_file
 from pipeline.config import SQL_DIR
 from pipeline.warehouse import PipelineError, parse_model, run_model, set_variables
 
@@ -502,17 +501,11 @@ def batch_name(keys: list[str]) -> str:
 
 
 def _write_parquet(table: pa.Table, path: Path) -> None:
-    tmp = path.with_name(f".{path.name}.tmp")
-    table = table.unify_dictionaries()  # one dictionary per column: written encoded
-    keys = [n for n in ("participant_id", "scenario", "source_file", "source_line")
-            if n in table.schema.names]
     # dictionaries for the few-valued text columns only (signal_phase and the numbers
     # would make them large and the write slow)
-    names = [n for n in ("participant_id", "information", "signal_color", "advice",
-                         "source_file", "reason") if n in table.schema.names]
-    pq.write_table(table, tmp, compression="lz4", row_group_size=1 << 20,
-                   use_dictionary=names, write_statistics=keys)
-    tmp.replace(path)
+    write_batch_file(table, path, ["participant_id", "information", "signal_color", "advice",
+                                   "source_file", "reason"],
+                     ["participant_id", "scenario", "source_file", "source_line"])
 
 
 def clean_batch(con, files: list[SimFile], ctx: StudyContext, store_dir: Path) -> BatchResult:
