@@ -33,6 +33,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import shutil
 import sys
 import tempfile
 import time
@@ -76,7 +77,7 @@ def fastest(samples: list[dict]) -> dict:
 
 def calibration_batch(tree: Path, start: int, n_files: int):
     """(a function cleaning the batch into a fresh store and returning its seconds, the
-    count-scan SQL of its files, its number of raw rows)."""
+    count-scan queries of its files, its number of raw rows)."""
     from pipeline import calibration as cal
     from pipeline import ingest, ingest_clean
     from pipeline.config import CalibrationParams, DuckDBSettings, load_params
@@ -100,8 +101,18 @@ def calibration_batch(tree: Path, start: int, n_files: int):
     settings = cal.clean_settings(params)
     catalog = ingest_clean.catalog_digests(con)
     rows = sum(stats[str(p)].data_lines for p in paths)
-    listing = "[" + ", ".join(path_literal(p) for p in paths) + "]"
-    scan = bf.count_scan_sql(bf.csv_source(listing, bf.BUS_COLUMNS), bf.BUS_COLUMNS)
+    # the count scan of each layout among the files (as the floor reads the bench fleet:
+    # the numbers the pipeline reads as DOUBLE, every other column as text)
+    layouts: dict[tuple, list[Path]] = {}
+    for bus_file, _ in files:
+        if bus_file.fmt != "csv":
+            raise SystemExit(f"{bus_file.display}: batch_costs times CSV batches only")
+        numeric = {bus_file.mapping[c] for c in ingest.VALUE_COLUMNS if c in bus_file.mapping}
+        types = tuple((h, "DOUBLE" if h in numeric else "VARCHAR") for h in bus_file.header)
+        layouts.setdefault(types, []).append(bus_file.path)
+    scan = [bf.count_scan_sql(bf.csv_source("[" + ", ".join(path_literal(p) for p in group)
+                                            + "]", dict(types)), dict(types))
+            for types, group in layouts.items()]
 
     def run() -> dict:
         with tempfile.TemporaryDirectory(prefix="batch-costs-") as store:
@@ -126,11 +137,19 @@ def _study_subset(tree: Path, dest: Path, start: int, n_files: int) -> list[Path
     for rel in ["scenarios.csv", *(str(p.relative_to(tree)) for p in
                                    sorted((tree / "surveys").glob("*.csv")))]:
         (dest / rel).parent.mkdir(parents=True, exist_ok=True)
-        os.link(tree / rel, dest / rel)
+        _link(tree / rel, dest / rel)
     (dest / "simulator").mkdir()
     for p in sims:
-        os.link(p, dest / "simulator" / p.name)
+        _link(p, dest / "simulator" / p.name)
     return sims
+
+
+def _link(src: Path, dst: Path) -> None:
+    """A hard link (the same inode: the same page cache), a copy across file systems."""
+    try:
+        os.link(src, dst)
+    except OSError:
+        shutil.copy2(src, dst)
 
 
 def study_batch(tree: Path, start: int, n_files: int, scratch: Path):
@@ -149,7 +168,7 @@ def study_batch(tree: Path, start: int, n_files: int, scratch: Path):
     params = study.load_study_params(None)
     rows = sum(ingest.cached_file_facts(sims, None)[1][str(p)].data_lines for p in sims)
     listing = "[" + ", ".join(path_literal(p) for p in sims) + "]"
-    scan = bf.count_scan_sql(bf.csv_source(listing, bf.SIM_COLUMNS), bf.SIM_COLUMNS)
+    scan = [bf.count_scan_sql(bf.csv_source(listing, bf.SIM_COLUMNS), bf.SIM_COLUMNS)]
 
     def run() -> dict:
         # the job's own staging of the catalogs and one batch (no pool: cleaned in this
@@ -170,12 +189,20 @@ def study_batch(tree: Path, start: int, n_files: int, scratch: Path):
 
 # ----------------------------------------------------------------------------- report --
 
-def scan_seconds(sql: str) -> float:
+def scan_seconds(queries: list[str]) -> float:
+    """Seconds of the count-scan queries (one per file layout) on one DuckDB thread."""
     import duckdb
 
     con = duckdb.connect(":memory:", config={"threads": 1, "memory_limit": "1GB"})
     t0 = time.perf_counter()
-    con.execute(sql).fetchall()
+    for sql in queries:
+        try:
+            con.execute(sql).fetchall()
+        except duckdb.Error as exc:
+            first = str(exc).strip().splitlines()[0]
+            raise SystemExit(f"batch_costs: the count scan failed ({first}): the floor is "
+                             "defined on files DuckDB reads as they are, like the bench "
+                             "data") from exc
     out = time.perf_counter() - t0
     con.close()
     return out

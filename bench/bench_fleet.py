@@ -502,7 +502,9 @@ SIM_COLUMNS = {"participant_id": "VARCHAR", "scenario": "BIGINT", "time_s": "DOU
 def csv_source(listing: str, types: dict[str, str]) -> str:
     """``read_csv`` of ``listing`` (a DuckDB file pattern or list literal) with the columns
     and types given, no sniffing."""
-    cols = "{" + ", ".join(f"'{k}': '{v}'" for k, v in types.items()) + "}"
+    from pipeline.warehouse import quote_literal
+
+    cols = "{" + ", ".join(f"{quote_literal(k)}: '{v}'" for k, v in types.items()) + "}"
     return (f"read_csv({listing}, header = true, delim = ',', columns = {cols}, "
             "auto_detect = false)")
 
@@ -510,9 +512,12 @@ def csv_source(listing: str, types: dict[str, str]) -> str:
 def count_scan_sql(source: str, types: dict[str, str]) -> str:
     """The floor's query over ``source``: count, the sum of each numeric column and the
     max of each text column of ``types``."""
-    sums = ", ".join(f"sum({c})" for c, t in types.items() if t != "VARCHAR")
-    maxes = ", ".join(f"max({c})" for c, t in types.items() if t == "VARCHAR")
-    return f"SELECT count(*), {sums}, {maxes} FROM {source}"
+    def ident(name: str) -> str:
+        return '"' + name.replace('"', '""') + '"'
+
+    aggs = [f"sum({ident(c)})" for c, t in types.items() if t != "VARCHAR"]
+    aggs += [f"max({ident(c)})" for c, t in types.items() if t == "VARCHAR"]
+    return f"SELECT {', '.join(['count(*)', *aggs])} FROM {source}"
 
 
 def worker_floor_bus(spec: dict) -> dict:
