@@ -311,8 +311,8 @@ def write_batch_file(table, path: Path, dictionary_columns: list[str],
     ``dictionary_columns`` (few-valued text: on numbers it makes the write slow and the
     file no smaller); lz4; row groups of 2^20 rows; statistics only on
     ``statistics_columns`` (row-group pruning for analysts' filters); ``source_line``
-    delta-encoded (consecutive line numbers: 14% off a calibration batch file, 8% off a
-    study one, same write time).
+    delta-encoded (consecutive line numbers: 13% off the calibration store and 8% off the
+    study store of the 10M-row bench data, the same write time on one batch).
     """
     import pyarrow.parquet as pq
 

@@ -335,8 +335,8 @@ def _rejects_table(con, typed: pa.Table, parts: list[tuple], displays: list[str]
 
 
 def _write_parquet(table: pa.Table, path: Path) -> None:
-    # ~25 B per clean row, so a 100M-row store (2.5 GB) stays in the page cache for the
-    # passes that read it
+    # about 25 B per clean row (250 MB for the 10M-row bench fleet), small enough to stay
+    # in the page cache for the passes that read it
     names = [f.name for f in table.schema if pa.types.is_dictionary(f.type)
              or pa.types.is_string(f.type)]
     store.write_batch_file(table, path, names, ["component", "bus_id", "trip_id", "t_s",
