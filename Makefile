@@ -48,7 +48,7 @@ lint: $(VENV_STAMP) ## Lint with ruff
 
 bench: $(VENV_STAMP) ## Benchmarks (not tests): eco-cacc throughput; the fleet bench and one batch's step costs at ROWS=10M
 	$(PY) bench/bench_eco_cacc.py
-	@if [ -f bench/bench_fleet.py ]; then $(PY) bench/bench_fleet.py --rows $(ROWS); fi
+	$(PY) bench/bench_fleet.py --rows $(ROWS)
 	$(PY) bench/batch_costs.py --rows $(ROWS)
 
 clean: ## Remove generated data, warehouse and reports (never data_raw/)

@@ -21,7 +21,9 @@ job's fixed stages: see bench/README.md, "Where the time goes").
 With ``--against CHECKOUT`` (another working tree of the project, e.g. ``git worktree add
 /tmp/base main``) it compares the two code versions side by side: each round runs one batch
 of each version, each in a fresh process (the order alternating from round to round), and
-the table gives both versions' steps and their ratio. Both run in this environment.
+the table gives both versions' steps and their ratio. Both run in this environment. Run
+it against a checkout of the same commit first: that spread (2% in a calm hour, up to 12%
+in a busy one on 2026-12-13) is what a ratio has to beat.
 
 The data is the fleet and study that ``bench_fleet.py`` generates and caches (``--rows``
 picks the size; run ``bench_fleet.py --rows N --generate-only`` first), or any raw trees
@@ -55,16 +57,16 @@ STUDY_STEPS = ("read", "stage", "clean", "write")
 
 def cached_tree(work: Path, kind: str, rows: int) -> Path | None:
     """The generated tree of ``kind`` ('fleet' or 'study') and size ``rows`` in ``work``
-    (the first complete one by name), or None."""
+    (of several, e.g. other seeds, the one generated last; the report names it), or None."""
     label = bf.human_rows(rows)
     pattern = f"fleet-{label}-*" if kind == "fleet" else f"study-{label}-*"
-    for d in sorted(work.glob(pattern)):
-        if (d / "DONE.json").exists():
-            tree = d / "csv" if kind == "fleet" else d
-            marker = tree / "bus" if kind == "fleet" else tree / "simulator"
-            if marker.is_dir():
-                return tree
-    return None
+    found = []
+    for d in work.glob(pattern):
+        tree = d / "csv" if kind == "fleet" else d
+        if (d / "DONE.json").exists() and (tree / ("bus" if kind == "fleet" else "simulator")
+                                           ).is_dir():
+            found.append(((d / "DONE.json").stat().st_mtime_ns, str(d), tree))
+    return max(found)[2] if found else None
 
 
 def fastest(samples: list[dict]) -> dict:

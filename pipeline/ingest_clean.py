@@ -191,7 +191,7 @@ class BatchOutcome:
     """Where the batch's time went, s: ``read`` (the typed scan and the line-by-line
     fallback, :func:`stage_files`), ``stage`` (units and row-level reasons,
     :func:`typed_rows`), ``clean`` (the per-component kernel and the arrays around it),
-    ``write`` (the batch's Parquet files and entries)."""
+    ``write`` (the rejects table's query, the batch's Parquet files and entries)."""
 
 
 def clean_batch(con, batch: list[list[tuple]], stats: dict[str, ingest.LineStats],
@@ -335,8 +335,8 @@ def _rejects_table(con, typed: pa.Table, parts: list[tuple], displays: list[str]
 
 
 def _write_parquet(table: pa.Table, path: Path) -> None:
-    # about 25 B per clean row (250 MB for the 10M-row bench fleet), small enough to stay
-    # in the page cache for the passes that read it
+    # about 25 B per clean row (250 MB for the 10M-row bench fleet): the passes that read
+    # the store again read a tenth of the raw CSV's bytes
     names = [f.name for f in table.schema if pa.types.is_dictionary(f.type)
              or pa.types.is_string(f.type)]
     store.write_batch_file(table, path, names, ["component", "bus_id", "trip_id", "t_s",
@@ -377,8 +377,9 @@ class IngestOutcome:
     files_parsed: int
     files_from_cache: int
     seconds: dict[str, float] = field(default_factory=dict)
-    """The batches' :attr:`BatchOutcome.seconds`, summed over the batches (and so over
-    the workers: their total over the stage's wall time is how many cores it kept busy)."""
+    """The batches' :attr:`BatchOutcome.seconds`, summed over the batches (when they ran
+    in the worker pool, their total over the stage's wall time is how many cores the
+    cleaning kept busy; a single batch runs on the job's own multi-threaded connection)."""
 
 
 def ingest_and_clean(con, files: list[tuple[Path, str, str]],
