@@ -911,11 +911,17 @@ def render_timings(results: list[Result]) -> str:
     for r in rows:
         total = r.timings.get("total")
 
-        def cell(k, total=total, r=r):
+        # the batches' steps are summed over the workers (core-seconds): their share is of
+        # the batches' own total, not of the job's wall time
+        batch_total = sum(v for k, v in r.timings.items()
+                          if k.startswith("batches_") and isinstance(v, int | float))
+
+        def cell(k, total=total, r=r, batch_total=batch_total):
             v = r.timings.get(k)
             if not isinstance(v, int | float):
                 return "–" if v is None else str(v)
-            pct = f" ({100 * v / total:.0f}%)" if isinstance(total, int | float) and total else ""
+            whole = batch_total if k.startswith("batches_") else total
+            pct = f" ({100 * v / whole:.0f}%)" if isinstance(whole, int | float) and whole else ""
             return f"{v:.2f}{pct}"
         counts = ", ".join(f"{k} {v}" for k, v in r.timings.items() if _is_count(k, v))
         lines.append(f"| {r.stage} | " + " | ".join(cell(k) for k in keys)
