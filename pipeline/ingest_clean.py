@@ -335,8 +335,8 @@ def _rejects_table(con, typed: pa.Table, parts: list[tuple], displays: list[str]
 
 
 def _write_parquet(table: pa.Table, path: Path) -> None:
-    # about 25 B per clean row (250 MB for the 10M-row bench fleet): the passes that read
-    # the store again read a tenth of the raw CSV's bytes
+    # about 25 B per clean row: the 10M-row bench fleet's store is 250 MB against 790 MB
+    # of raw CSV, and the passes that read it again read only the columns they need
     names = [f.name for f in table.schema if pa.types.is_dictionary(f.type)
              or pa.types.is_string(f.type)]
     store.write_batch_file(table, path, names, ["component", "bus_id", "trip_id", "t_s",

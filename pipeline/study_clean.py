@@ -166,10 +166,11 @@ def speed_before_mph(time_s: np.ndarray, speed_mph: np.ndarray, t_next: np.ndarr
 
 def follow_flags(information: np.ndarray, in_zone: np.ndarray, speed_mph: np.ndarray,
                  recommended_mph: np.ndarray, advice: np.ndarray, speed_before: np.ndarray,
-                 rules: FollowRules) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(dv_mph, eligible, follows) per sample; ``information`` and ``advice`` are codes
-    into :data:`INFORMATION` and :data:`ADVICE` (-1: no advice); ``follows`` is False where
-    not eligible (stored as NULL)."""
+                 rules: FollowRules) -> tuple[np.ndarray, np.ndarray]:
+    """(eligible, follows) per sample; ``information`` and ``advice`` are codes into
+    :data:`INFORMATION` and :data:`ADVICE` (-1: no advice); ``follows`` is False where not
+    eligible (stored as NULL). The speed change is ``speed_mph - speed_before`` (the view
+    ``sim_log_clean`` exposes it as ``dv_mph``)."""
     dv = speed_mph - speed_before
     rec_voice = information == 1
     sc_voice = information == 2
@@ -183,7 +184,7 @@ def follow_flags(information: np.ndarray, in_zone: np.ndarray, speed_mph: np.nda
                  | ((advice == 1) & (dv <= -thr + SPEED_EPS_MPH))
                  | ((advice == 2) & (np.abs(dv) < thr - SPEED_EPS_MPH)))
     follows = eligible & np.where(rec_voice, rec_ok, sc_ok)
-    return dv, eligible, follows
+    return eligible, follows
 
 
 @dataclass(frozen=True)
@@ -196,7 +197,6 @@ class Samples:
     dt_s: np.ndarray
     accel_mps2: np.ndarray
     speed_before_mph: np.ndarray
-    dv_mph: np.ndarray
     in_zone: np.ndarray
     eligible: np.ndarray
     follows: np.ndarray
@@ -222,8 +222,8 @@ def clean_samples(participant: np.ndarray, scenario: np.ndarray, time_s: np.ndar
     """
     if len(time_s) == 0:
         empty, none = np.zeros(0), np.zeros(0, dtype=bool)
-        return Samples(None, np.zeros(0, dtype=np.int64), empty, empty, empty, empty, none,
-                       none, none)
+        return Samples(None, np.zeros(0, dtype=np.int64), empty, empty, empty, none, none,
+                       none)
     order = run_order(participant, scenario, time_s)
 
     def arranged(a: np.ndarray) -> np.ndarray:
@@ -238,10 +238,10 @@ def clean_samples(participant: np.ndarray, scenario: np.ndarray, time_s: np.ndar
     acc = accel_mps2(arranged(logged_accel), v, t_prev, t_next, v_prev, v_next, t)
     before = speed_before_mph(t, v, t_next, v_next, starts, rules.speed_change_window_s)
     in_zone = (d >= -rules.zone_downstream_m) & (d <= rules.zone_upstream_m)
-    dv, eligible, follows = follow_flags(arranged(information), in_zone, v,
+    eligible, follows = follow_flags(arranged(information), in_zone, v,
                                          arranged(recommended_mph), arranged(advice), before,
                                          rules)
-    return Samples(order, starts, dt, acc, before, dv, in_zone, eligible, follows)
+    return Samples(order, starts, dt, acc, before, in_zone, eligible, follows)
 
 
 def group_index(*keys: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
