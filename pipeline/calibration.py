@@ -240,23 +240,34 @@ LAG_SCAN_DOC = {
     "bus_id": "Bus identifier.",
     "lag_s": "Candidate lag of the fuel sensor behind power, s.",
     "correlation": "Pearson correlation of fuel rate at t + lag_s with max(P(t), 0).",
-    "n": "Number of sample pairs.",
+    "n": "Number of sample pairs (calibration trips only).",
     "chosen": "True for the lag used for this bus.",
 }
 
 
-def lag_scan(entries: list[clean_store.ComponentEntry], max_lag_s: int) -> pd.DataFrame:
-    """Fuel-sensor lag scan per bus from the components' moments: the lag with the highest
-    correlation (rounded to 12 digits; the smallest lag on a tie) is chosen."""
+def lag_scan(entries: list[clean_store.ComponentEntry], max_lag_s: int,
+             calibration_trips: set[tuple[str, str]]) -> pd.DataFrame:
+    """Fuel-sensor lag scan per bus from the components' per-trip moments, on the
+    calibration trips alone (the lag is a fitted parameter: validation trips take no part
+    in choosing it). The lag with the highest correlation (rounded to 12 digits; the
+    smallest lag on a tie) is chosen.
+
+    Parameters
+    ----------
+    calibration_trips : (bus_id, trip_id) of the calibration trips (``trip_split``).
+    """
     import pandas as pd
 
     pooled: dict[str, list[list]] = {}
     for e in entries:
-        for bus, per_lag in e.lag_moments.items():
+        for bus, per_trip in e.lag_moments.items():
             acc = pooled.setdefault(bus, [[] for _ in range(max_lag_s + 1)])
-            for lag, m in enumerate(per_lag[:max_lag_s + 1]):
-                if m is not None:
-                    acc[lag].append(clean_store.moments_from_list(m))
+            for trip, per_lag in per_trip.items():
+                if (bus, trip) not in calibration_trips:
+                    continue
+                for lag, m in enumerate(per_lag[:max_lag_s + 1]):
+                    if m is not None:
+                        acc[lag].append(clean_store.moments_from_list(m))
     rows = []
     for bus in sorted(pooled):
         scan = []
@@ -345,7 +356,16 @@ def fit_scopes(groups: list[dict], lags: dict[str, int], params: CalibrationPara
 
     Returns
     -------
-    (fuel_model, fuel_model_a2_sweep, fuel_model_opmode) frames.
+    (fuel_model, fuel_model_a2_sweep, fuel_model_opmode, fuel_model_unfitted) frames. A
+    scope with fewer than ``params.min_fit_samples`` calibration samples, or whose fit is
+    not identifiable (all power one value, P+ on two values only), is not fitted: it is a
+    row of ``fuel_model_unfitted`` with the reason, and every other scope is fitted as
+    usual (one idle-only bus does not stop a fleet's calibration).
+
+    Raises
+    ------
+    PipelineError
+        No scope at all could be fitted.
     """
     import pandas as pd
 
@@ -353,22 +373,27 @@ def fit_scopes(groups: list[dict], lags: dict[str, int], params: CalibrationPara
               for b in sorted({g["bus_id"] for g in groups})]
     scopes += [("vehicle_type", t, [g for g in groups if g["vehicle_type"] == t])
                for t in sorted({g["vehicle_type"] for g in groups})]
-    models, sweeps, opmodes = [], [], []
+    models, sweeps, opmodes, unfitted = [], [], [], []
     scale = params.power_scale_kw
     for scope, scope_id, g in scopes:
         cal_groups = [r for r in g if r["split"] == "calibration"]
         cal = _pool(cal_groups)
         val = _pool([r for r in g if r["split"] == "validation"])
-        if cal is None:
-            raise PipelineError(f"{scope} {scope_id}: no calibration samples to fit")
+        n_cal = cal.n if cal is not None else 0
         lag = lags.get(scope_id) if scope == "bus" else None
         try:
-            sweep = fm.convex_sweep(cal, val, params.a2_grid, scale, params.a2_rmse_tolerance)
+            if n_cal < params.min_fit_samples:
+                raise ValueError(f"{n_cal} calibration samples with aligned fuel, fewer than "
+                                 f"min_fit_samples = {params.min_fit_samples}")
+            unconstrained = fm.unconstrained_fit(cal, scale)
+            sweep = fm.convex_sweep(cal, val, params.a2_grid, scale, params.a2_rmse_tolerance,
+                                    least_squares_a2=unconstrained.a2)
             fitted = {"convex": next(p for p in sweep if p.chosen).model,
-                      "unconstrained": fm.unconstrained_fit(cal, scale),
-                      "linear": fm.linear_fit(cal, scale)}
+                      "unconstrained": unconstrained, "linear": fm.linear_fit(cal, scale)}
         except ValueError as exc:
-            raise PipelineError(f"{scope} {scope_id}: cannot fit the fuel model ({exc})") from exc
+            unfitted.append({"scope": scope, "scope_id": scope_id, "n_calibration": n_cal,
+                             "lag_s": lag, "reason": str(exc)})
+            continue
         for name in MODELS[:3]:
             m = fitted[name]
             models.append({"scope": scope, "scope_id": scope_id, "model": name,
@@ -383,7 +408,7 @@ def fit_scopes(groups: list[dict], lags: dict[str, int], params: CalibrationPara
                            "calibration_rmse_mls": round_sig(p.calibration_rmse_lps * 1000),
                            "r2": round_sig(p.validation_r2),
                            "rmse_mls": round_sig(p.validation_rmse_lps * 1000),
-                           "chosen": p.chosen})
+                           "chosen": p.chosen, "source": p.source})
         for mode in sorted({r["opmode"] for r in cal_groups}):
             pooled = _pool([r for r in cal_groups if r["opmode"] == mode])
             opmodes.append({"scope": scope, "scope_id": scope_id, "opmode": int(mode),
@@ -391,7 +416,12 @@ def fit_scopes(groups: list[dict], lags: dict[str, int], params: CalibrationPara
                             "fuel_rate_lps": round_sig(float(pooled.mean[-1]))})
         opmodes.append({"scope": scope, "scope_id": scope_id, "opmode": -1,
                         "n_calibration": cal.n, "fuel_rate_lps": round_sig(float(cal.mean[-1]))})
-    return pd.DataFrame(models), pd.DataFrame(sweeps), pd.DataFrame(opmodes)
+    if not models:
+        first = unfitted[0] if unfitted else None
+        raise PipelineError("no bus or vehicle type could be fitted" + (
+            f" ({first['scope']} {first['scope_id']}: {first['reason']})" if first else ""))
+    return (pd.DataFrame(models), pd.DataFrame(sweeps), pd.DataFrame(opmodes),
+            pd.DataFrame(unfitted, columns=list(UNFITTED_DOC)))
 
 
 FUEL_MODEL_DOC = {
@@ -414,6 +444,8 @@ SWEEP_DOC = {
     "r2": "R^2 on the validation trips.", "rmse_mls": "RMSE on the validation trips, mL/s.",
     "chosen": "The a2 the rule chose: the largest whose calibration RMSE is within "
               "a2_rmse_tolerance of the sweep's best.",
+    "source": "grid (an order of magnitude of a2_grid) or least_squares (the unconstrained "
+              "fit's a2, swept too when it is positive).",
 }
 OPMODE_DOC = {
     "scope": "bus or vehicle_type.", "scope_id": "bus_id or vehicle_type.",
@@ -422,14 +454,20 @@ OPMODE_DOC = {
     "n_calibration": "Calibration samples in the bin.",
     "fuel_rate_lps": "Mean lag-aligned fuel rate of the bin, L/s.",
 }
+UNFITTED_DOC = {
+    "scope": "bus or vehicle_type.", "scope_id": "bus_id or vehicle_type.",
+    "n_calibration": "Calibration samples with aligned fuel the scope had.",
+    "lag_s": "Fuel-sensor lag of the bus, s (NULL for pooled scopes).",
+    "reason": "Why no model was fitted (too few samples, constant or collinear power).",
+}
 COUNTS_DOC = {
     "source_file": "Raw bus log file.", "raw_rows": "Data rows in the file.",
     "clean_rows": "Rows in bus_log_clean.", "rejected_rows": "Rows in bus_log_rejects.",
 }
 
 
-def write_fit_tables(con, models: pd.DataFrame, sweep: pd.DataFrame, opmodes: pd.DataFrame
-                     ) -> None:
+def write_fit_tables(con, models: pd.DataFrame, sweep: pd.DataFrame, opmodes: pd.DataFrame,
+                     unfitted: pd.DataFrame) -> None:
     """Store the fits with explicit column types and documentation."""
     write_frame(con, "fuel_model", models,
                  "scope VARCHAR, scope_id VARCHAR, model VARCHAR, a0 DOUBLE, a1 DOUBLE, "
@@ -439,14 +477,20 @@ def write_fit_tables(con, models: pd.DataFrame, sweep: pd.DataFrame, opmodes: pd
     write_frame(con, "fuel_model_a2_sweep", sweep,
                  "scope VARCHAR, scope_id VARCHAR, a2 DOUBLE, a0 DOUBLE, a1 DOUBLE, "
                  "calibration_r2 DOUBLE, calibration_rmse_mls DOUBLE, r2 DOUBLE, "
-                 "rmse_mls DOUBLE, chosen BOOLEAN",
-                 "The convex fit's sweep of a2 over orders of magnitude with a0, a1 refitted "
-                 "and the errors of each; one row is chosen.", SWEEP_DOC)
+                 "rmse_mls DOUBLE, chosen BOOLEAN, source VARCHAR",
+                 "The convex fit's sweep of a2 over orders of magnitude (and the least-squares "
+                 "a2 when it is convex) with a0, a1 refitted and the errors of each; one row "
+                 "is chosen.", SWEEP_DOC)
     write_frame(con, "fuel_model_opmode", opmodes,
                  "scope VARCHAR, scope_id VARCHAR, opmode INTEGER, n_calibration BIGINT, "
                  "fuel_rate_lps DOUBLE",
                  "MOVES-style baseline: mean fuel rate per operating-mode bin on the "
                  "calibration trips.", OPMODE_DOC)
+    write_frame(con, "fuel_model_unfitted", unfitted,
+                 "scope VARCHAR, scope_id VARCHAR, n_calibration BIGINT, lag_s INTEGER, "
+                 "reason VARCHAR",
+                 "Scopes (buses, vehicle types) with no fitted model and why; their rows still "
+                 "count in the pooled scopes that could be fitted.", UNFITTED_DOC)
 
 
 # ----------------------------------------------------------------------------- job --
@@ -547,19 +591,23 @@ def _calibrate(source: RawSource, paths: list[Path], vehicles_path: Path,
                         "component VARCHAR, n_files INTEGER, clean_batch VARCHAR",
                         "The cleaned components (sets of raw files sharing trips) this build "
                         "reads from the store.", COMPONENT_DOC)
-            scan = lag_scan(entries, params.max_lag_s)
-            write_frame(con, "fuel_lag_scan", scan,
-                        "bus_id VARCHAR, lag_s INTEGER, correlation DOUBLE, n BIGINT, "
-                        "chosen BOOLEAN",
-                        "Fuel-sensor lag scan per bus: correlation of the fuel rate lag_s seconds "
-                        "later with positive engine power; the lag with the highest correlation "
-                        "is chosen and used to align fuel with power.", LAG_SCAN_DOC)
-            lags = {r.bus_id: int(r.lag_s) for r in scan.itertuples() if r.chosen}
             con.register("trip_summary_df", trip_summary(entries))
             con.execute("CREATE OR REPLACE TABLE build.trip_summary AS SELECT bus_id, trip_id, "
                         "CAST(n_samples AS BIGINT) AS n_samples, t0, t1 FROM trip_summary_df")
             con.unregister("trip_summary_df")
             stage_rows = {"trips": _run(con, "intermediate/01_trip_split.sql")}
+            calibration_trips = set(con.execute(
+                "SELECT bus_id, trip_id FROM main.trip_split "
+                "WHERE split = 'calibration'").fetchall())
+            scan = lag_scan(entries, params.max_lag_s, calibration_trips)
+            write_frame(con, "fuel_lag_scan", scan,
+                        "bus_id VARCHAR, lag_s INTEGER, correlation DOUBLE, n BIGINT, "
+                        "chosen BOOLEAN",
+                        "Fuel-sensor lag scan per bus on its calibration trips: correlation of "
+                        "the fuel rate lag_s seconds later with positive engine power; the lag "
+                        "with the highest correlation is chosen and used to align fuel with "
+                        "power.", LAG_SCAN_DOC)
+            lags = {r.bus_id: int(r.lag_s) for r in scan.itertuples() if r.chosen}
             con.execute("CREATE OR REPLACE VIEW build.stored_rejects AS "
                         + stored_rows_sql(con, cache_dir, entries, "rejects"))
             stage_rows["bus_log_rejects"] = _run(con, "marts/03_bus_log_rejects.sql")
@@ -570,8 +618,11 @@ def _calibrate(source: RawSource, paths: list[Path], vehicles_path: Path,
             t = lap("lags_split", t)
             groups = fit_pass.fit_moment_groups(cache_dir, entries, ctx, params.power_scale_kw,
                                                 map_fn)
-            models, sweep, opmodes = fit_scopes(groups, lags, params)
-            write_fit_tables(con, models, sweep, opmodes)
+            models, sweep, opmodes, unfitted = fit_scopes(groups, lags, params)
+            write_fit_tables(con, models, sweep, opmodes, unfitted)
+            for r in unfitted.itertuples():
+                print(f"calibrate: warning: {r.scope} {r.scope_id} not fitted ({r.reason})",
+                      file=sys.stderr)
             t = lap("fit", t)
             evaluation = fit_pass.evaluate(cache_dir, entries, ctx, predictors(models, opmodes),
                                            example_trips(con), sample_every(con), map_fn)
@@ -598,6 +649,8 @@ def _calibrate(source: RawSource, paths: list[Path], vehicles_path: Path,
                     "stages": {k: int(v) for k, v in stage_rows.items()},
                 },
                 "fuel_sensor_lag_s": {k: int(v) for k, v in sorted(lags.items())},
+                "unfitted_scopes": [f"{r.scope} {r.scope_id}: {r.reason}"
+                                    for r in unfitted.itertuples()],
                 "code_version": provenance.git_commit(),
                 "code_sha256": provenance.code_hash(CODE_SOURCES),
                 "packages": provenance.package_versions(),

@@ -22,8 +22,8 @@ The rules (one implementation; the warehouse view ``bus_log_clean`` only re-expo
 6. Power is equation (9) (:func:`pipeline.physics.tractive_power_kw`), the operating mode
    :func:`pipeline.fuel_model.opmode_codes`.
 7. For the fuel-sensor lag scan, the moments of (max(P, 0), fuel rate L s later) are
-   accumulated per bus for L = 0..``max_lag_s`` over pairs in the same segment exactly L s
-   apart.
+   accumulated per trip for L = 0..``max_lag_s`` over pairs in the same segment exactly L s
+   apart (the calibration chooses each bus's lag on its calibration trips).
 """
 
 from __future__ import annotations
@@ -105,8 +105,9 @@ class CleanResult:
     reasons : list of str
         Reason per rejected row.
     lag_moments : dict
-        bus code -> list (per lag 0..max_lag) of :class:`pipeline.fuel_model.Moments` of
-        (max(P, 0), fuel rate lag s later), or None where no pair exists.
+        trip code (``rows.trip``) -> list (per lag 0..max_lag) of
+        :class:`pipeline.fuel_model.Moments` of (max(P, 0), fuel rate lag s later), or None
+        where no pair exists.
     """
 
     rows: StagedRows
@@ -332,17 +333,6 @@ def lead_values(values: np.ndarray, t_s: np.ndarray, seg_last: np.ndarray, lag) 
     return np.where(hit, values[jj], np.nan)
 
 
-def moments_of(columns: list[np.ndarray]) -> fm.Moments | None:
-    """Count, means and centred co-moments of equal-length columns (None when empty)."""
-    n = len(columns[0])
-    if n == 0:
-        return None
-    data = np.vstack(columns)
-    mean = data.mean(axis=1)
-    centred = data - mean[:, None]
-    return fm.Moments(n=n, mean=mean, comoment=centred @ centred.T)
-
-
 def vehicle_columns(bus: np.ndarray, vehicles: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
     """Per-row catalog values (``vehicles[name][bus code]``)."""
     return {name: vehicles[name][bus] for name in VEHICLE_FIELDS}
@@ -412,7 +402,7 @@ def clean_component(rows: StagedRows, vehicles: dict[str, np.ndarray], gap_s: fl
     veh = vehicle_columns(c.bus, vehicles)
     power = physics.tractive_power_kw(v, accel, grade, **veh)
     opmode = fm.opmode_codes(v, accel, power / (veh["mass_kg"] / 1000.0))
-    lag_moments = lag_scan_moments(c.bus, np.maximum(power, 0.0), c.fuel_rate_lps, t,
+    lag_moments = lag_scan_moments(c.trip, np.maximum(power, 0.0), c.fuel_rate_lps, t,
                                    seg_last, max_lag_s)
     result = CleanResult(rows=c, segment=segment, accel_mps2=accel, grade=grade,
                          distance_m=distance, power_kw=power, opmode=opmode, rejected=rejected,
@@ -431,23 +421,25 @@ def segmented_cumsum(values: np.ndarray, start: np.ndarray) -> np.ndarray:
     return out
 
 
-def lag_scan_moments(bus: np.ndarray, power_pos_kw: np.ndarray, fuel_lps: np.ndarray,
-                     t_s: np.ndarray, seg_last: np.ndarray, max_lag_s: int) -> dict:
-    """Per bus code, the moments of (max(P,0), fuel rate L s later) for L = 0..max_lag_s."""
-    out = {}
-    for code in np.unique(bus):
-        rows = np.flatnonzero(bus == code)
-        lo, hi = rows[0], rows[-1] + 1  # a bus's rows are contiguous (sorted by bus first)
-        p, f, t, last = power_pos_kw[lo:hi], fuel_lps[lo:hi], t_s[lo:hi], seg_last[lo:hi] - lo
-        n = hi - lo
-        per_lag = []
-        for lag in range(max_lag_s + 1):
-            # the pairs lead_values(f, t, last, lag) finds, as slices: row i and row i + lag
-            # in the same segment, exactly lag s apart
-            m = max(n - lag, 0)
-            hit = (np.arange(lag, lag + m) <= last[:m]) & (t[lag:lag + m] - t[:m] == lag)
-            per_lag.append(moments_of([p[:m][hit], f[lag:lag + m][hit]]))
-        out[int(code)] = per_lag
+def lag_scan_moments(trip: np.ndarray, power_pos_kw: np.ndarray, fuel_lps: np.ndarray,
+                     t_s: np.ndarray, seg_last: np.ndarray, max_lag_s: int
+                     ) -> dict[int, list[fm.Moments | None]]:
+    """Per trip code, the moments of (max(P,0), fuel rate L s later) for L = 0..max_lag_s
+    (None where the trip has no pair at that lag).
+
+    Kept per trip so that the lag can be chosen on the calibration trips alone (the split
+    is drawn after every file is cleaned). Pairs are row i and row i + L of one segment
+    (segments lie within trips), exactly L s apart: the pairs :func:`lead_values` finds.
+    """
+    n = len(trip)
+    out: dict[int, list] = {int(code): [None] * (max_lag_s + 1) for code in np.unique(trip)}
+    for lag in range(max_lag_s + 1):
+        m = max(n - lag, 0)
+        hit = (np.arange(lag, lag + m) <= seg_last[:m]) & (t_s[lag:lag + m] - t_s[:m] == lag)
+        pairs = fm.grouped_moments(trip[:m][hit], [power_pos_kw[:m][hit],
+                                                    fuel_lps[lag:lag + m][hit]])
+        for code, moments in pairs.items():
+            out[code][lag] = moments
     return out
 
 

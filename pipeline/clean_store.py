@@ -50,7 +50,8 @@ class ComponentEntry:
     trips: tuple[tuple, ...]
     """(bus_id, trip_id, n_samples, t0_s, t1_s) per trip."""
     lag_moments: dict
-    """bus_id -> per lag 0..max_lag: [n, mean_p, mean_f, c_pp, c_pf, c_ff] or None."""
+    """bus_id -> trip_id -> per lag 0..max_lag: [n, mean_p, mean_f, c_pp, c_pf, c_ff] or
+    None (per trip, so the lag scan can use the calibration trips alone)."""
     catalog: dict
     """bus_id -> digest of the catalog row the cleaning used (the entry is stale when the
     catalog row of one of its buses changes)."""

@@ -64,28 +64,97 @@ class CalibrationParams:
     split_salt: str = "vt-cpfm"
     """Salt of the deterministic trip hash that orders trips for the split."""
     a2_grid: tuple[float, ...] = (1e-11, 1e-10, 1e-9, 1e-8, 1e-7, 1e-6, 1e-5)
-    """Orders of magnitude of a2 swept by the convex fit (L/s/kW^2)."""
+    """Orders of magnitude of a2 swept by the convex fit (L/s/kW^2); each > 0."""
     a2_rmse_tolerance: float = 0.02
-    """Convex rule: the largest a2 whose validation RMSE is within this fraction of the best."""
+    """Convex rule: the largest a2 whose calibration RMSE is within this fraction of the
+    sweep's best."""
     power_scale_kw: float = 100.0
     """Power is divided by this before squaring in the regression (conditioning)."""
+    min_fit_samples: int = 100
+    """A bus or vehicle type with fewer calibration samples (with aligned fuel) is not
+    fitted (listed in ``fuel_model_unfitted``)."""
     default_fuel_density_kg_per_l: float = 0.84
     duckdb: DuckDBSettings = field(default_factory=DuckDBSettings)
+
+    def __post_init__(self) -> None:
+        positive = ("max_speed_kmh", "max_fuel_rate_lps", "gap_s", "gps_jump_m",
+                    "grade_window_m", "power_scale_kw", "default_fuel_density_kg_per_l")
+        for name in positive:
+            if not getattr(self, name) > 0:
+                raise ConfigError(f"{name} must be > 0 (got {getattr(self, name)!r})")
+        for name in ("altitude_median_window", "max_lag_s", "grade_min_span_m",
+                     "a2_rmse_tolerance", "min_fit_samples"):
+            if not getattr(self, name) >= 0:
+                raise ConfigError(f"{name} must be >= 0 (got {getattr(self, name)!r})")
+        if not self.max_lag_s <= 10:
+            # bus_log_clean's view aligns fuel for lags up to 10 s
+            raise ConfigError(f"max_lag_s must be <= 10 (got {self.max_lag_s!r})")
+        if not 0 < self.max_abs_grade < 1:
+            raise ConfigError(f"max_abs_grade must be in (0, 1) (got {self.max_abs_grade!r})")
+        if not 0 < self.calibration_fraction <= 1:
+            raise ConfigError("calibration_fraction must be in (0, 1] "
+                              f"(got {self.calibration_fraction!r})")
+        if not self.a2_grid or not all(0 < a < float("inf") for a in self.a2_grid):
+            # a zero or negative a2 would let a linear or concave model be called convex
+            raise ConfigError(f"a2_grid must list a2 values > 0 (got {list(self.a2_grid)!r})")
+
+
+def _typed(value, default, key: str, source: str):
+    """``value`` of a TOML file as the type of the parameter's default.
+
+    Raises
+    ------
+    ConfigError
+        The value is of another type (a number for a number, text for text, a list of
+        numbers for a tuple).
+    """
+    def wrong(expected: str) -> ConfigError:
+        return ConfigError(f"{source}: parameter '{key}' must be {expected} (got {value!r})")
+
+    if default is None:
+        return value
+    if isinstance(default, bool):
+        if not isinstance(value, bool):
+            raise wrong("true or false")
+        return value
+    if isinstance(default, int):
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise wrong("an integer")
+        return value
+    if isinstance(default, float):
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            raise wrong("a number")
+        return float(value)
+    if isinstance(default, str):
+        if not isinstance(value, str):
+            raise wrong("text")
+        return value
+    if isinstance(default, tuple):
+        if not isinstance(value, list) or any(isinstance(v, bool) or not isinstance(v, int | float)
+                                              for v in value):
+            raise wrong("a list of numbers")
+        return tuple(float(v) for v in value)
+    return value
 
 
 def _coerce(cls, raw: dict, source: str):
     known = {f.name: f for f in fields(cls)}
+    defaults = cls()
     values = {}
     for key, value in raw.items():
         if key not in known:
             raise ConfigError(f"{source}: unknown parameter '{key}'")
-        if key == "duckdb":
-            values[key] = _coerce(DuckDBSettings, value, f"{source} [duckdb]")
-        elif isinstance(value, list):
-            values[key] = tuple(float(v) for v in value)
+        default = getattr(defaults, key)
+        if hasattr(default, "__dataclass_fields__"):
+            if not isinstance(value, dict):
+                raise ConfigError(f"{source}: [{key}] must be a table")
+            values[key] = _coerce(type(default), value, f"{source} [{key}]")
         else:
-            values[key] = value
-    return replace(cls(), **values)
+            values[key] = _typed(value, default, key, source)
+    try:
+        return replace(defaults, **values)
+    except ConfigError as exc:
+        raise ConfigError(f"{source}: {exc}") from exc
 
 
 def load_params(cls, path: Path | None):
@@ -99,7 +168,8 @@ def load_params(cls, path: Path | None):
     Raises
     ------
     ConfigError
-        The file is unreadable, not TOML, or names an unknown parameter.
+        The file is unreadable, not TOML, names an unknown parameter, gives one a value of
+        the wrong type or out of its range.
     """
     if path is None:
         return cls()

@@ -120,32 +120,6 @@ def read_batch(path: Path, live: frozenset, ctx: FleetContext, with_lines: bool 
                  split_code=split_of_trip[trip], trip_split=split_of_trip)
 
 
-def grouped_moments(group: np.ndarray, columns: list[np.ndarray]) -> dict[int, fm.Moments]:
-    """Count, means and centred co-moments of ``columns`` per value of ``group`` (small
-    non-negative integers; two passes: means, then sums of centred products)."""
-    out = {}
-    if len(group) == 0:
-        return out
-    count = np.bincount(group)
-    keys = np.flatnonzero(count)
-    dense = np.full(len(count), -1, dtype=np.int64)
-    dense[keys] = np.arange(len(keys))
-    inv = dense[group]
-    n = count[keys]
-    means = [np.bincount(inv, weights=c) / n for c in columns]
-    centred = [c - m[inv] for c, m in zip(columns, means, strict=True)]
-    k = len(columns)
-    com = np.zeros((len(keys), k, k))
-    for a in range(k):
-        for b in range(a, k):
-            com[:, a, b] = com[:, b, a] = np.bincount(inv, weights=centred[a] * centred[b],
-                                                      minlength=len(keys))
-    mean = np.stack(means, axis=1)
-    for i, key in enumerate(keys):
-        out[int(key)] = fm.Moments(n=int(n[i]), mean=mean[i].copy(), comoment=com[i].copy())
-    return out
-
-
 def batch_fit_moments(path: Path, live: frozenset, ctx: FleetContext, power_scale_kw: float
                       ) -> dict[tuple, fm.Moments]:
     """Moments of (z, z^2, y) per (bus, split, opmode) in one stored batch file."""
@@ -154,7 +128,7 @@ def batch_fit_moments(path: Path, live: frozenset, ctx: FleetContext, power_scal
     z = np.maximum(b.power_kw[ok], 0.0) / power_scale_kw
     group = (b.bus[ok] * 2 + b.split_code[ok]) * 100 + b.opmode[ok]
     return {(b.bus_ids[key // 200], SPLITS[(key // 100) % 2], key % 100): m
-            for key, m in grouped_moments(group, [z, z * z, b.aligned_lps[ok]]).items()}
+            for key, m in fm.grouped_moments(group, [z, z * z, b.aligned_lps[ok]]).items()}
 
 
 def fit_moment_groups(cache_dir: Path, entries: list[store.ComponentEntry], ctx: FleetContext,
@@ -362,17 +336,24 @@ def trip_error_sums(b: Batch, ok: np.ndarray, by_scope: dict, type_of_bus: list[
         for model in ("convex", "unconstrained", "linear", "opmode"):
             preds = [next((p for p in by_scope.get((scope, o), []) if p.model == model), None)
                      for o in owner]
-            if any(p is None for p in preds):
+            # a scope the calibration could not fit (fuel_model_unfitted) has no predictor:
+            # its rows are predicted NaN and its trips left out
+            fitted = np.array([p is not None for p in preds], dtype=bool)
+            if not fitted.any():
                 continue
+            keep = fitted[bus_code_of_trip]
             if model == "opmode":
-                table = np.vstack([p.opmode_table() for p in preds])
+                width = next(p for p in preds if p is not None).opmode_table().shape
+                table = np.vstack([p.opmode_table() if p is not None else np.full(width, np.nan)
+                                   for p in preds])
                 np.take(table.ravel(), bus_row * table.shape[1] + mode, out=h)
                 np.subtract(y, h, out=e)
                 sh = np.add.reduceat(h, starts)
                 shh = np.add.reduceat(h * h, starts)
                 syh = np.add.reduceat(y * h, starts)
             else:
-                coef = np.array([p.coefficients for p in preds], dtype=float)
+                coef = np.array([p.coefficients if p is not None else (np.nan,) * 3
+                                 for p in preds], dtype=float)
                 for s, t in zip(bus_runs, run_ends, strict=True):
                     c0, c1, c2 = coef[bus_row[s]]
                     np.multiply(p2[s:t], c2, out=h[s:t])
@@ -396,5 +377,5 @@ def trip_error_sums(b: Batch, ok: np.ndarray, by_scope: dict, type_of_bus: list[
                     ("bus_id", bus_of_trip), ("trip_id", trip_of_trip), ("n", n),
                     ("sy", sy), ("sh", sh), ("syy", syy), ("shh", shh),
                     ("syh", syh), ("sse", sse), ("sae", sae)):
-                out[name].append(value)
+                out[name].append(value[keep])
     return {k: (np.concatenate(v) if v else np.array([])) for k, v in out.items()}

@@ -60,7 +60,7 @@ def vt_cpfm_macro_sql() -> str:
 
 
 # --------------------------------------------------------------------------------------
-# Sufficient statistics: means and co-moments, computed by DuckDB, combined exactly here.
+# Sufficient statistics: means and centred co-moments per group, combined exactly.
 # --------------------------------------------------------------------------------------
 
 @dataclass(frozen=True)
@@ -104,33 +104,30 @@ def combine_moments(parts: list[Moments]) -> Moments:
     return Moments(n=n, mean=mean, comoment=com)
 
 
-def moments_select_sql(feature_exprs: list[str], response_expr: str) -> str:
-    """SELECT-list of count, means and co-moments for features and response.
-
-    DuckDB's ``avg`` and ``covar_pop`` are single-pass and numerically stable (online
-    co-moment updates), so no raw power sums are formed. Column names: ``n``, ``m{j}``,
-    ``c{j}_{k}`` (j <= k) over variables ``v0..v{p}``, the response last.
-    """
-    exprs = list(feature_exprs) + [response_expr]
-    cols = ["count(*) AS n"]
-    cols += [f"avg({e}) AS m{j}" for j, e in enumerate(exprs)]
-    for j, ej in enumerate(exprs):
-        for k in range(j, len(exprs)):
-            ek = exprs[k]
-            agg = f"var_pop({ej})" if j == k else f"covar_pop({ej}, {ek})"
-            cols.append(f"{agg} * count(*) AS c{j}_{k}")
-    return ", ".join(cols)
-
-
-def moments_from_row(row: dict, n_vars: int) -> Moments:
-    """A :class:`Moments` from one result row of :func:`moments_select_sql`."""
-    mean = np.array([float(row[f"m{j}"]) for j in range(n_vars)])
-    com = np.zeros((n_vars, n_vars))
-    for j in range(n_vars):
-        for k in range(j, n_vars):
-            value = row[f"c{j}_{k}"]
-            com[j, k] = com[k, j] = 0.0 if value is None else float(value)
-    return Moments(n=int(row["n"]), mean=mean, comoment=com)
+def grouped_moments(group: np.ndarray, columns: list[np.ndarray]) -> dict[int, Moments]:
+    """Count, means and centred co-moments of ``columns`` per value of ``group`` (small
+    non-negative integers; two passes: means, then sums of centred products)."""
+    out = {}
+    if len(group) == 0:
+        return out
+    count = np.bincount(group)
+    keys = np.flatnonzero(count)
+    dense = np.full(len(count), -1, dtype=np.int64)
+    dense[keys] = np.arange(len(keys))
+    inv = dense[group]
+    n = count[keys]
+    means = [np.bincount(inv, weights=c) / n for c in columns]
+    centred = [c - m[inv] for c, m in zip(columns, means, strict=True)]
+    k = len(columns)
+    com = np.zeros((len(keys), k, k))
+    for a in range(k):
+        for b in range(a, k):
+            com[:, a, b] = com[:, b, a] = np.bincount(inv, weights=centred[a] * centred[b],
+                                                      minlength=len(keys))
+    mean = np.stack(means, axis=1)
+    for i, key in enumerate(keys):
+        out[int(key)] = Moments(n=int(n[i]), mean=mean[i].copy(), comoment=com[i].copy())
+    return out
 
 
 @dataclass(frozen=True)
@@ -143,6 +140,12 @@ class LinearFit:
     n: int
 
 
+MAX_CONDITION = 1e12
+"""Largest condition number of the features' correlation matrix :func:`ols_from_moments`
+solves (about 4 of 16 digits left; NIST Longley's is about 1.2e4 after the scaling, a
+VT-CPFM fit's 10 to 1e3)."""
+
+
 def ols_from_moments(m: Moments) -> LinearFit:
     """Ordinary least squares of the response on all features, from moments.
 
@@ -152,7 +155,11 @@ def ols_from_moments(m: Moments) -> LinearFit:
     Raises
     ------
     ValueError
-        Fewer observations than parameters, or a constant feature.
+        Fewer observations than parameters, a constant feature, or features so nearly
+        collinear (condition number of their correlation matrix above
+        :data:`MAX_CONDITION`) that the coefficients are not identifiable; for the
+        VT-CPFM this happens when max(P, 0) takes only two distinct values, making z^2 a
+        linear function of z.
     """
     p = m.n_features
     if m.n <= p:
@@ -163,6 +170,10 @@ def ols_from_moments(m: Moments) -> LinearFit:
     if np.any(scale <= 0):
         raise ValueError("a feature is constant: its coefficient is not identifiable")
     corr = sxx / np.outer(scale, scale)
+    condition = np.linalg.cond(corr)
+    if not condition <= MAX_CONDITION:
+        raise ValueError(f"the features are collinear (condition number {condition:.1e}): "
+                         "their coefficients are not identifiable")
     slopes = np.linalg.solve(corr, sxy / scale) / scale
     intercept = m.mean[p] - slopes @ m.mean[:p]
     return LinearFit(intercept=float(intercept), slopes=slopes,
@@ -269,19 +280,35 @@ class SweepPoint:
     validation_rmse_lps: float
     validation_r2: float
     chosen: bool
+    source: str = "grid"
+    """``grid`` (an order of magnitude of ``a2_grid``) or ``least_squares`` (the
+    unconstrained fit's a2, swept too when it is convex)."""
 
 
 def convex_sweep(calibration: Moments, validation: Moments | None, a2_grid: tuple[float, ...],
-                 power_scale_kw: float, rmse_tolerance: float) -> list[SweepPoint]:
-    """Sweep a2 over ``a2_grid``, refit a0, a1 >= 0 for each, and choose one a2.
+                 power_scale_kw: float, rmse_tolerance: float,
+                 least_squares_a2: float | None = None) -> list[SweepPoint]:
+    """Sweep a2 over ``a2_grid`` (and the least-squares a2 when it is convex), refit
+    a0, a1 >= 0 for each, and choose one a2.
 
     Rule (documented in the README): among the swept values, choose the LARGEST a2 (the
     most convex model) whose calibration RMSE is within ``rmse_tolerance`` (a fraction)
     of the smallest calibration RMSE of the sweep. The validation trips play no part in
     the choice, so validation metrics of the chosen model stay out-of-sample.
+
+    Parameters
+    ----------
+    least_squares_a2 : the unconstrained fit's a2, L/(s kW^2). When it is positive the
+        data themselves are convex and that a2 is a candidate too: the orders of
+        magnitude alone could miss it by up to a factor of ten (for example 3e-7 between
+        1e-7 and 1e-6) and cost far more accuracy than the tolerance allows.
     """
+    candidates = {float(a2): "grid" for a2 in a2_grid}
+    if (least_squares_a2 is not None and np.isfinite(least_squares_a2)
+            and least_squares_a2 > 0 and float(least_squares_a2) not in candidates):
+        candidates[float(least_squares_a2)] = "least_squares"
     rows = []
-    for a2 in sorted(a2_grid):
+    for a2 in sorted(candidates):
         model = fixed_a2_fit(calibration, a2, power_scale_kw)
         sse_c = model_sse(calibration, model, power_scale_kw)
         if validation is not None and validation.n > 0:
@@ -293,7 +320,8 @@ def convex_sweep(calibration: Moments, validation: Moments | None, a2_grid: tupl
                      v_rmse, v_r2))
     best = min(r[2] for r in rows)
     chosen_a2 = max(r[0] for r in rows if r[2] <= best * (1.0 + rmse_tolerance))
-    return [SweepPoint(a2, model, float(rc), float(r2c), float(rv), float(r2v), a2 == chosen_a2)
+    return [SweepPoint(a2, model, float(rc), float(r2c), float(rv), float(r2v), a2 == chosen_a2,
+                       candidates[a2])
             for a2, model, rc, r2c, rv, r2v in rows]
 
 

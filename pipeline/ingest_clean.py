@@ -277,8 +277,11 @@ def clean_batch(con, batch: list[list[tuple]], stats: dict[str, ingest.LineStats
         trips = tuple((str(bus_names[c.bus[s]]), str(trip_names[trip_code_clean[s]]), int(e - s),
                        float(c.t_s[s]), float(c.t_s[e - 1])) for s, e in zip(starts, ends,
                                                                            strict=True))
-        lag = {str(bus_names[b]): [store.moments_to_list(m) for m in per_lag]
-               for b, per_lag in result.lag_moments.items()}
+        lag: dict[str, dict[str, list]] = {}
+        for code, per_lag in sorted(result.lag_moments.items()):
+            pair = int(pairs[code])
+            lag.setdefault(str(bus_names[pair // n_trip_ids]), {})[
+                str(trip_names[pair % n_trip_ids])] = [store.moments_to_list(m) for m in per_lag]
         buses = sorted({bus_ids[b] for b in np.flatnonzero(np.bincount(
             bus_code[idx_all], minlength=len(bus_ids)))} - {""})
         entries.append(store.ComponentEntry(key=ckey, files=tuple(file_rows), clean_batch="",

@@ -11,7 +11,8 @@ REFERENCE = Path(__file__).parent / "reference"
 
 
 def read_regression_dataset(name: str) -> dict:
-    """Certified parameters (B0..), residual SD, R^2 and the (x, y) data of a NIST file."""
+    """Certified parameters (B0..), residual SD, R^2 and the data of a NIST file (``x`` the
+    first predictor, ``X`` all of them)."""
     lines = (REFERENCE / f"{name}.dat").read_text().splitlines()
     data_start = next(i for i, line in enumerate(lines) if line.strip().startswith("Data:")
                       and i > 40)
@@ -28,4 +29,5 @@ def read_regression_dataset(name: str) -> dict:
             certified["r2"] = float(m.group(1))
     values = np.array([[float(v) for v in line.split()] for line in lines[data_start + 1:]
                        if line.strip()])
-    return {"certified": certified, "y": values[:, 0], "x": values[:, 1]}
+    return {"certified": certified, "y": values[:, 0], "x": values[:, 1],
+            "X": values[:, 1:]}

@@ -13,7 +13,7 @@ import pytest
 from pipeline import clean, fit_pass
 from pipeline import fuel_model as fm
 from pipeline.calibration import register_macros, run_calibrate
-from pipeline.fit_pass import grouped_moments
+from pipeline.fuel_model import grouped_moments
 from tests.conftest import VEHICLE_HEADER, vehicle_row, write_vtcpfm_logs
 
 RNG = np.random.default_rng(11)
@@ -93,17 +93,19 @@ def test_lead_values_needs_same_segment_and_exact_spacing():
 
 def test_lag_scan_moments_pair_each_row_with_the_sample_lag_seconds_later():
     # definition: for each lag L, the moments of (P+, fuel) over pairs (i, j) with j the
-    # row lead_values finds (same segment, t_j - t_i == L exactly), per bus
+    # row lead_values finds (same segment, t_j - t_i == L exactly), per trip; centred
+    # co-moments computed directly from the pairs (two-pass, by hand)
     n = 500
-    bus = np.repeat([0, 1, 2], [240, 250, 10])
+    trip = np.repeat([0, 1, 2], [240, 250, 10])
     t = np.cumsum(RNG.choice([1.0, 1.0, 1.0, 2.0, 7.0], n))
-    start = np.append(True, (bus[1:] != bus[:-1]) | (np.diff(t) > 5))
+    start = np.append(True, (trip[1:] != trip[:-1]) | (np.diff(t) > 5))
     _, last = clean.run_bounds(start)
     power = np.maximum(RNG.normal(30, 40, n), 0.0)
     fuel = RNG.normal(0.004, 0.001, n)
-    got = clean.lag_scan_moments(bus, power, fuel, t, last, 12)
+    got = clean.lag_scan_moments(trip, power, fuel, t, last, 12)
+    assert sorted(got) == [0, 1, 2]
     for code in range(3):
-        rows = np.flatnonzero(bus == code)
+        rows = np.flatnonzero(trip == code)
         for lag in range(13):
             pairs = [(i, j) for i in rows for j in rows
                      if j - i == lag and j <= last[i] and t[j] - t[i] == lag]
@@ -113,9 +115,11 @@ def test_lag_scan_moments_pair_each_row_with_the_sample_lag_seconds_later():
                 continue
             i, j = np.array(pairs).T
             assert m.n == len(pairs)
-            expect = clean.moments_of([power[i], fuel[j]])
-            np.testing.assert_allclose(m.mean, expect.mean, rtol=1e-15)
-            np.testing.assert_allclose(m.comoment, expect.comoment, rtol=1e-13)
+            data = np.vstack([power[i], fuel[j]])
+            mean = data.mean(axis=1)
+            centred = data - mean[:, None]
+            np.testing.assert_allclose(m.mean, mean, rtol=1e-14)  # summation order
+            np.testing.assert_allclose(m.comoment, centred @ centred.T, rtol=1e-13)
 
 
 def test_consecutive_haversine_is_the_pairwise_formula_bit_for_bit():

@@ -1,14 +1,15 @@
-"""The regression core (moments in DuckDB, solve in NumPy) against NIST StRD certified values."""
+"""The regression core against NIST StRD certified values, through the calibration's own
+path: per-group moments of each stored batch (``fuel_model.grouped_moments``, as
+``fit_pass.batch_fit_moments`` takes them), pooled over batches and groups
+(``combine_moments``) and solved (``ols_from_moments``)."""
 
-import duckdb
 import numpy as np
 import pytest
 
 from pipeline.fuel_model import (
     Moments,
     combine_moments,
-    moments_from_row,
-    moments_select_sql,
+    grouped_moments,
     ols_from_moments,
     polynomial_in_x,
     r2_from_sse,
@@ -16,29 +17,33 @@ from pipeline.fuel_model import (
 from tests.nist_regression import read_regression_dataset
 
 
-def _fit_in_duckdb(x, y, degree: int, shift: float, scale: float, chunks: int = 1):
-    """Fit a polynomial through the same path the calibration uses: DuckDB aggregates."""
-    con = duckdb.connect()
-    con.execute("CREATE TABLE d (x DOUBLE, y DOUBLE, g INTEGER)")
-    groups = np.arange(len(x)) % chunks
-    con.executemany("INSERT INTO d VALUES (?, ?, ?)",
-                    [(float(a), float(b), int(c)) for a, b, c in zip(x, y, groups, strict=True)])
-    z = f"((x - {shift!r}) / {scale!r})"
-    feats = [z] if degree == 1 else [z, f"({z} * {z})"]
-    cur = con.execute(f"SELECT g, {moments_select_sql(feats, 'y')} FROM d GROUP BY g ORDER BY g")
-    names = [c[0] for c in cur.description]
-    parts = [moments_from_row(dict(zip(names, r, strict=True)), degree + 1) for r in cur.fetchall()]
-    m = combine_moments(parts)
+def _pooled_moments(features: list[np.ndarray], y: np.ndarray, chunks: int) -> Moments:
+    """Moments of (features, y) as the calibration pools them: rows cut into ``chunks``
+    consecutive batches, each batch's rows in two groups (like its bus/split/opmode
+    groups), every group's moments combined."""
+    n = len(y)
+    parts = []
+    for rows in np.array_split(np.arange(n), chunks):
+        group = (rows % 2).astype(np.int64)
+        parts += grouped_moments(group, [f[rows] for f in features] + [y[rows]]).values()
+    return combine_moments(parts)
+
+
+def _fit_polynomial(x, y, degree: int, shift: float, scale: float, chunks: int = 1):
+    """Polynomial coefficients in x fitted in z = (x - shift) / scale, as the calibration
+    fits z = P+ / power_scale_kw and z^2."""
+    z = (x - shift) / scale
+    m = _pooled_moments([z] if degree == 1 else [z, z * z], y, chunks)
     fit = ols_from_moments(m)
     return polynomial_in_x(fit.intercept, fit.slopes, shift, scale), fit, m
 
 
 def _residual_pass_sse(x, y, coef) -> float:
-    con = duckdb.connect()
-    con.execute("CREATE TABLE d AS SELECT * FROM (SELECT unnest(?) AS x, unnest(?) AS y)",
-                [list(map(float, x)), list(map(float, y))])
-    terms = " + ".join(f"{float(c)!r} * pow(x, {k})" for k, c in enumerate(coef))
-    return float(con.execute(f"SELECT sum(pow(y - ({terms}), 2)) FROM d").fetchone()[0])
+    """Sum of squared residuals from a second pass over the rows, term by term as
+    ``fit_pass.trip_error_sums`` forms them (y - (c2 x^2 + c0) - c1 x)."""
+    e = y - (coef[2] * x * x + coef[0]) - coef[1] * x if len(coef) == 3 else \
+        y - coef[0] - coef[1] * x
+    return float(np.sum(e * e))
 
 
 def _sig_digits(estimate: float, certified: float) -> float:
@@ -52,10 +57,10 @@ def test_pontius_certified(chunks):
     # NIST StRD Pontius (quadratic, observed data): certified B0, B1, B2, residual SD, R^2
     ds = read_regression_dataset("Pontius")
     x, y, cert = ds["x"], ds["y"], ds["certified"]
-    coef, fit, m = _fit_in_duckdb(x, y, 2, shift=0.0, scale=1e6, chunks=chunks)
+    coef, fit, m = _fit_polynomial(x, y, 2, shift=0.0, scale=1e6, chunks=chunks)
     for k, name in enumerate(["B0", "B1", "B2"]):
         assert _sig_digits(coef[k], cert[name]) >= 9, (name, coef[k], cert[name])
-    # residuals from a second pass over the rows, as the metrics mart computes them
+    # residuals from a second pass over the rows, as the metrics pass computes them
     sse = _residual_pass_sse(x, y, coef)
     assert _sig_digits(np.sqrt(sse / (len(x) - 3)), cert["residual_sd"]) >= 9
     assert _sig_digits(r2_from_sse(m, sse), cert["r2"]) >= 9
@@ -68,11 +73,28 @@ def test_norris_certified(chunks):
     # NIST StRD Norris (linear): certified B0, B1, residual SD, R^2
     ds = read_regression_dataset("Norris")
     x, y, cert = ds["x"], ds["y"], ds["certified"]
-    coef, fit, m = _fit_in_duckdb(x, y, 1, shift=0.0, scale=1.0, chunks=chunks)
+    coef, fit, m = _fit_polynomial(x, y, 1, shift=0.0, scale=1.0, chunks=chunks)
     assert _sig_digits(coef[0], cert["B0"]) >= 9
     assert _sig_digits(coef[1], cert["B1"]) >= 9
     assert _sig_digits(np.sqrt(fit.sse / (fit.n - 2)), cert["residual_sd"]) >= 9
     assert _sig_digits(r2_from_sse(m, fit.sse), cert["r2"]) >= 9
+
+
+@pytest.mark.parametrize("chunks", [1, 5])
+def test_longley_certified(chunks):
+    # NIST StRD Longley (6 predictors, higher difficulty: condition number about 5e9 on
+    # the raw columns): certified B0..B6, residual SD, R^2
+    ds = read_regression_dataset("Longley")
+    X, y, cert = ds["X"], ds["y"], ds["certified"]
+    m = _pooled_moments(list(X.T), y, chunks)
+    fit = ols_from_moments(m)
+    coef = np.concatenate([[fit.intercept], fit.slopes])
+    for k in range(7):
+        assert _sig_digits(coef[k], cert[f"B{k}"]) >= 9, (k, coef[k], cert[f"B{k}"])
+    e = y - coef[0] - X @ coef[1:]
+    sse = float(e @ e)
+    assert _sig_digits(np.sqrt(sse / (len(y) - 7)), cert["residual_sd"]) >= 9
+    assert _sig_digits(r2_from_sse(m, sse), cert["r2"]) >= 9
 
 
 def test_combine_moments_matches_single_group():

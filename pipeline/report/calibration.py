@@ -195,9 +195,11 @@ def build_markdown(con, section: dict, figures: dict[str, str]) -> str:
     if section.get("synthetic_sample"):
         out += [SYNTHETIC_BANNER, ""]
     out += ["Fuel model (study.md eq. 8): FC = a0 + a1·P + a2·P² for P ≥ 0, FC = a0 for P < 0; "
-            "FC in L/s, P in kW from equations (3) and (9). All fits minimise squared error of "
-            "equation (8) over every calibration sample (P < 0 samples inform a0). Trips, not "
-            "samples, are split into calibration and validation.", ""]
+            "FC in L/s, P in kW from equations (3) and (9). The unconstrained and linear models "
+            "minimise the squared error of equation (8) over every calibration sample (P < 0 "
+            "samples inform a0); the convex model fixes a2 by the sweep's rule (below) and "
+            "minimises it over a0, a1 ≥ 0; the operating-mode model is a table of bin means. "
+            "Trips, not samples, are split into calibration and validation.", ""]
     # model comparison (Table 1 role)
     out += ["## Model comparison (validation trips, pooled per vehicle type)", ""]
     cols = [("scope_id", "vehicle type"), ("model", "model"), ("n", "n"), ("r2", "R²"),
@@ -216,7 +218,10 @@ def build_markdown(con, section: dict, figures: dict[str, str]) -> str:
     out += [md_table(cal_type, cols, fmts), ""]
     # coefficients beside published
     out += ["## Fitted coefficients beside the published ones", "",
-            "Published values: study.md section 2 (diesel series 19XX, hybrid series 601X).", ""]
+            "Published values: study.md section 2 (diesel series 19XX, hybrid series 601X). The "
+            "convex model's a2 is not estimated but chosen from the sweep's candidates (orders "
+            "of magnitude, as in the study), so an a2 equal to the published 1e-08 agrees by "
+            "the grid's construction; a0 and a1 are the fitted values to compare.", ""]
     rows = []
     for m in models:
         if m["model"] == "opmode":
@@ -233,22 +238,33 @@ def build_markdown(con, section: dict, figures: dict[str, str]) -> str:
                       "a0": lambda v: fmt_num(v, 4, "e"), "a1": lambda v: fmt_num(v, 4, "e"),
                       "a2": lambda v: fmt_num(v, 3, "e"),
                       "lag_s": lambda v: "—" if v is None else str(int(v))}), ""]
+    unfitted = _records(con, "SELECT * FROM fuel_model_unfitted ORDER BY scope DESC, scope_id")
+    if unfitted:
+        out += ["**Not fitted** (`fuel_model_unfitted`; their rows still count in the pooled "
+                "scopes that were fitted):", ""]
+        out += [md_table(unfitted, [("scope", "scope"), ("scope_id", "id"),
+                                    ("n_calibration", "n"), ("reason", "reason")],
+                         {"scope": str, "scope_id": str, "reason": str}), ""]
     out += ["Per-bus validation metrics of the convex model:", ""]
     bus_val = [m for m in metrics if m["scope"] == "bus" and m["split"] == "validation"
                and m["model"] == "convex"]
     out += [md_table(bus_val, [("scope_id", "bus")] + cols[1:], fmts), ""]
     # sweep
     out += ["## Convexity: the a2 sweep", "",
-            "a2 is fixed at each order of magnitude and a0, a1 ≥ 0 are refitted. Rule: choose the "
+            "a2 is fixed at each order of magnitude (and, where the unconstrained least-squares "
+            "a2 is positive, at that value too: the data's own convex optimum, source "
+            "least_squares) and a0, a1 ≥ 0 are refitted. Rule: choose the "
             "largest a2 whose calibration RMSE is within "
             f"{section['parameters']['a2_rmse_tolerance'] * 100:g}% of the best calibration RMSE "
             "of the sweep (validation trips take no part in the choice).", ""]
-    sweep_types = [r for r in sweep if r["scope"] == "vehicle_type"]
-    out += [md_table(sweep_types, [("scope_id", "vehicle type"), ("a2", "a2"), ("a0", "a0"),
+    sweep_types = [{**r, "a2_label": fmt_num(r["a2"], 0, "e") if r["source"] == "grid"
+                    else f"{fmt_num(r['a2'], 3, 'e')} (least squares)"}
+                   for r in sweep if r["scope"] == "vehicle_type"]
+    out += [md_table(sweep_types, [("scope_id", "vehicle type"), ("a2_label", "a2"), ("a0", "a0"),
                                    ("a1", "a1"), ("calibration_rmse_mls", "cal. RMSE (mL/s)"),
                                    ("rmse_mls", "val. RMSE (mL/s)"), ("r2", "val. R²"),
                                    ("chosen", "chosen")],
-                     {"scope_id": str, "a2": lambda v: fmt_num(v, 0, "e"),
+                     {"scope_id": str, "a2_label": str,
                       "a0": lambda v: fmt_num(v, 4, "e"), "a1": lambda v: fmt_num(v, 4, "e"),
                       "calibration_rmse_mls": lambda v: fmt_num(v, 4, "f"),
                       "rmse_mls": lambda v: fmt_num(v, 4, "f"),
