@@ -1282,6 +1282,11 @@ def _strip_zero(text: str) -> str:
     return text.replace("0.", ".", 1) if text.startswith(("0.", "-0.")) else text
 
 
+P_THRESHOLDS = (0.01, 0.05, 0.10)
+"""Conventional significance levels: a p-value that rounds onto one of them is printed
+with the digits that show which side it lies on."""
+
+
 def format_p_apa(p: float) -> str:
     """Format a p-value the APA way.
 
@@ -1295,7 +1300,11 @@ def format_p_apa(p: float) -> str:
     str
         ``'p < .001'`` below .001, ``'p > .999'`` when three decimals would print
         1.000 (p >= .9995), otherwise ``'p = .034'`` (three decimals, no leading
-        zero). Never ``'p = .000'`` nor ``'p = 1.000'``.
+        zero). Never ``'p = .000'`` nor ``'p = 1.000'``. A p-value that three decimals
+        would round onto a conventional level (:data:`P_THRESHOLDS`) without equalling
+        it gets the fewest further decimals (up to six) that tell the side: 0.04999
+        prints ``'p = .04999'``, not ``'p = .050'`` beside "significant" (closer still:
+        ``'p < .050'``).
     """
     p = _check_p(p)
     if p < 0.001:
@@ -1303,6 +1312,13 @@ def format_p_apa(p: float) -> str:
     text = f"{p:.3f}"
     if text == "1.000":  # p >= .9995 would print as 1.000
         return "p > .999"
+    for level in P_THRESHOLDS:
+        if float(text) == level and p != level:
+            for decimals in range(4, 7):
+                finer = f"{p:.{decimals}f}"
+                if float(finer) != level:
+                    return f"p = {_strip_zero(finer)}"
+            return f"p {'<' if p < level else '>'} {_strip_zero(text)}"
     return f"p = {_strip_zero(text)}"
 
 

@@ -134,7 +134,7 @@ DEFAULT_ANALYSES = (
     Analysis("post_survey", "frequencies", "Post-survey answers", survey="post"),
     Analysis("follow_by_guidance", "ttest",
              "Follow percentage by guidance type (uphill, no traffic, one lane)",
-             factor="scenario", groups=(5, 9), pair_on=("participant_id", "intersection"),
+             factor="scenario", groups=(5, 9), pair_on=("participant_id",),
              published="Table 5"),
     Analysis("follow_by_intersection_recommended_speed", "anova",
              "Follow percentage by intersection, recommended-speed voice",
@@ -148,7 +148,7 @@ DEFAULT_ANALYSES = (
              "Guidance effect per intersection pass (no information vs voice, same road "
              "and traffic)", pairs=((1, 5), (2, 6), (3, 7), (4, 8), (1, 9)),
              metrics=("stops", "min_speed_mph", "fuel_ml"),
-             pair_on=("participant_id", "intersection")),
+             pair_on=("participant_id",)),
 )
 
 
@@ -999,7 +999,8 @@ TABLES = {t.name: t for t in (
           ("cohens_d", D, "mean_diff / pooled SD."),
           ("hedges_g", D, "Cohen's d times the exact small-sample correction J(df)."),
           ("confidence", D, "Confidence level of the intervals."),
-          ("variances_differ", B, "Levene p < alpha: read the Welch row.")),
+          ("variances_differ", B, "Levene p < alpha: read the Welch row (false when "
+                                  "Levene's test cannot be computed).")),
     _spec("anova_result",
           "One-way ANOVAs (classical F with eta^2 and omega^2; Welch's F for unequal "
           "variances; Levene's test).",
@@ -1018,7 +1019,8 @@ TABLES = {t.name: t for t in (
           ("levene_f", D, "Levene statistic (based on the mean)."),
           ("levene_df1", N, "Levene df1."), ("levene_df2", N, "Levene df2."),
           ("levene_p", D, "Levene p."),
-          ("variances_differ", B, "Levene p < alpha: read Welch and Games-Howell.")),
+          ("variances_differ", B, "Levene p < alpha: read Welch and Games-Howell (false "
+                                  "when Levene's test cannot be computed).")),
     _spec("anova_group", "Descriptives of the groups of each ANOVA.",
           AN, ("grp", V, "Group (level of the factor)."), ("n", N, "N."), ("mean", D, "Mean."),
           ("sd", D, "SD (n - 1)."), ("se", D, "Standard error of the mean."),
@@ -1048,7 +1050,8 @@ TABLES = {t.name: t for t in (
           ("df1", N, "Levene df1 (NULL for Shapiro-Wilk)."),
           ("df2", N, "Levene df2 (NULL for Shapiro-Wilk)."),
           ("n", N, "Observations."), ("p", D, "p-value."),
-          ("holds", B, "p >= alpha (no evidence against the assumption).")),
+          ("holds", B, "p >= alpha (no evidence against the assumption); NULL when the test "
+                       "cannot be computed.")),
     _spec("mixed_model_result",
           "Within-subject re-analysis: random-intercept linear mixed model follow_pct ~ "
           "C(factor) + (1 | participant) per analysis (REML, statsmodels), with the joint "
@@ -1116,15 +1119,17 @@ TABLES = {t.name: t for t in (
           ("whisker_low", D, "Lower whisker."), ("whisker_high", D, "Upper whisker.")),
     _spec("guidance_effect",
           "Guidance effect per intersection pass: voice minus no-information scenario with "
-          "the same road and traffic, paired on participant x intersection (complete passes); "
-          "Holm-adjusted over all comparisons x metrics.",
+          "the same road and traffic, paired on pair_on (complete passes; a unit's passes "
+          "averaged first); 'pooled' has one observation per unit, its mean over the "
+          "pairs; Holm-adjusted over all comparisons x metrics.",
           AN, ("comparison", V, "e.g. '1 vs 5' or 'pooled'."),
+          ("pair_on", V, "Matching columns (one pair per distinct value)."),
           ("scenarios_none", V, "No-information scenario(s)."),
           ("scenarios_voice", V, "Voice scenario(s)."),
           ("information", V, "Voice information of the voice scenario(s)."),
           ("road", V, "Road of the pair."), ("traffic", V, "Traffic of the pair."),
-          ("metric", V, "pass_energy column compared."), ("n_pairs", N, "Complete pairs."),
-          ("n_unpaired", N, "Passes without a complete counterpart (left out)."),
+          ("metric", V, "pass_energy column compared."), ("n_pairs", N, "Complete pairs (units of pair_on)."),
+          ("n_unpaired", N, "Units without a complete counterpart (left out)."),
           ("mean_none", D, "Mean without information."), ("mean_voice", D, "Mean with voice."),
           ("mean_diff", D, "Mean of voice - none."), ("sd_diff", D, "SD of the differences."),
           ("t", D, "Paired t (NULL when the differences do not vary)."),
@@ -1240,7 +1245,7 @@ def _residual_checks(a: Analysis, data: pd.DataFrame, levene: st.LeveneResult,
     resid = (data.follow_pct - data.groupby(a.factor).follow_pct.transform("mean")).to_numpy()
     rows = [{"analysis": a.name, "check_name": "levene", "statistic": levene.f,
              "df1": levene.df1, "df2": levene.df2, "n": len(data), "p": levene.p,
-             "holds": _finite(levene.p) is not None and levene.p >= params.alpha}]
+             "holds": None if _finite(levene.p) is None else bool(levene.p >= params.alpha)}]
     if resid.size >= 3 and np.ptp(resid) > 0:
         import warnings
 
@@ -1325,7 +1330,7 @@ def run_ttest(a: Analysis, follow: pd.DataFrame, params: StudyParams, out: dict)
         "ci_low": r.pooled.ci_low, "ci_high": r.pooled.ci_high,
         "ci_low_welch": r.welch.ci_low, "ci_high_welch": r.welch.ci_high,
         "cohens_d": r.cohens_d, "hedges_g": r.hedges_g, "confidence": params.confidence,
-        "variances_differ": bool(r.levene.p < params.alpha)})
+        "variances_differ": bool(_finite(r.levene.p) is not None and r.levene.p < params.alpha)})
     out["assumption_check"] += _residual_checks(a, data, r.levene, params)
     for lvl, x in ((la, xa), (lb, xb)):
         out["figure_distribution"].append({"figure": "follow_by_guidance", "panel": a.name,
@@ -1358,7 +1363,7 @@ def run_anova(a: Analysis, follow: pd.DataFrame, params: StudyParams, out: dict)
         "welch_f": welch.f if welch else None, "welch_df1": welch.df1 if welch else None,
         "welch_df2": welch.df2 if welch else None, "welch_p": welch.p if welch else None,
         "levene_f": lev.f, "levene_df1": lev.df1, "levene_df2": lev.df2, "levene_p": lev.p,
-        "variances_differ": bool(lev.p < params.alpha)})
+        "variances_differ": bool(_finite(lev.p) is not None and lev.p < params.alpha)})
     for g in res.groups:
         x = data.loc[data[a.factor] == g.label, "follow_pct"]
         out["anova_group"].append({"analysis": a.name, "grp": _label(g.label), "n": g.n,
@@ -1462,7 +1467,15 @@ def within_comparisons(params: StudyParams, out: dict) -> None:
 
 def run_guidance_effect(a: Analysis, passes: pd.DataFrame, scenarios: pd.DataFrame,
                         params: StudyParams, out: dict) -> None:
-    """Paired comparison of pass metrics, voice minus no information (complete passes)."""
+    """Paired comparison of pass metrics, voice minus no information (complete passes).
+
+    One comparison per scenario pair, observations matched on ``pair_on`` (values sharing
+    the key averaged first), and, with several pairs, a ``pooled`` comparison with one
+    observation per unit of ``pair_on``: each unit's mean over the pairs of its matched
+    none and voice values. (Pooling the pairs' rows instead would count a control scenario
+    shared by two pairs, such as scenario 1 in 1 vs 5 and 1 vs 9, twice, and take a
+    participant's several differences for independent ones.)
+    """
     info = scenarios.set_index("scenario")
     for none, voice in a.pairs:
         for s in (none, voice):
@@ -1489,14 +1502,20 @@ def run_guidance_effect(a: Analysis, passes: pd.DataFrame, scenarios: pd.DataFra
                     if len(data) else pd.DataFrame())
             both = (wide[["none", "voice"]].dropna() if {"none", "voice"} <= set(wide.columns)
                     else pd.DataFrame())
-            row = {"analysis": a.name, "comparison": label,
+            n_unpaired = int(len(wide) - len(both))
+            if len(pairs) > 1 and len(both):
+                # one observation per unit: its mean over the pairs (each pair once)
+                units = both.groupby(level=keys).mean()
+                n_unpaired = int(wide.groupby(level=keys).size().size - len(units))
+                both = units
+            row = {"analysis": a.name, "comparison": label, "pair_on": ", ".join(keys),
                    "scenarios_none": ",".join(str(n) for n, _ in pairs),
                    "scenarios_voice": ",".join(str(v) for v in voice_scen),
                    "information": ",".join(sorted(set(rows_info.information))),
                    "road": ",".join(sorted(set(rows_info.road.dropna()))) or None,
                    "traffic": ",".join(sorted(set(rows_info.traffic.dropna()))) or None,
                    "metric": metric, "n_pairs": len(both),
-                   "n_unpaired": int(len(wide) - len(both))}
+                   "n_unpaired": n_unpaired}
             if len(both) >= 2:
                 r = st.paired_ttest(both["voice"].to_numpy(), both["none"].to_numpy(),
                                     confidence=params.confidence)

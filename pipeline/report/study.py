@@ -49,13 +49,12 @@ def _finite(x) -> bool:
 
 
 def fmt_p(p) -> str:
-    """A p-value for a table: '< .001' below .001, else three decimals without the zero."""
-    if not _finite(p):
+    """A p-value for a table, as the text prints it (:func:`pipeline.stats.format_p_apa`
+    without the 'p'): '< .001', '.034', '> .999', '.04999' next to a conventional level."""
+    if not _finite(p) or not 0 <= p <= 1:
         return "—"
-    if p < 0.001:
-        return "< .001"
-    text = f"{p:.3f}"
-    return text[1:] if text.startswith("0") else text
+    text = st.format_p_apa(p)[2:]
+    return text[2:] if text.startswith("= ") else text
 
 
 def _f(d: int):
@@ -87,6 +86,22 @@ def _df(v) -> str:
 
 def _m(x, d: int = 2) -> str:
     return fmt_num(x, d, "f")
+
+
+def _level(alpha: float) -> str:
+    """A significance level the APA way (.05)."""
+    text = f"{alpha:g}"
+    return text[1:] if text.startswith("0.") else text
+
+
+def _bounded(x, d: int = 2) -> str:
+    """A statistic that cannot exceed 1 in magnitude (η², ω², W, a proportion) the APA
+    way: no leading zero (.037, −.012)."""
+    text = _m(x, d)
+    for sign in ("", "-", "−"):
+        if text.startswith(sign + "0."):
+            return sign + text[len(sign) + 1:]
+    return text
 
 
 def _analyses(section: dict) -> list[dict]:
@@ -448,27 +463,55 @@ def _paper_layout(rows: list[dict], stats_order: list[str], item_label=str) -> s
     return md_table(out, [("item", ""), ("source", ""), *[(s, s) for s in stats_order]], fmts)
 
 
-def _checks_text(con, analysis: str, alpha: float) -> str:
+CLT_MIN_GROUP_N = 30
+"""Smallest group size at which the report leans on the central limit theorem when the
+residuals are not normal (a common rule of thumb; below it the report warns instead)."""
+
+
+def _checks_text(con, analysis: str, alpha: float, min_group_n: int | None,
+                 welch_available: bool = True) -> str:
+    """The assumption checks in words. ``min_group_n``: the smallest group's size;
+    ``welch_available``: whether the Welch results exist (they do not when a group has
+    zero variance)."""
     checks = {r["check_name"]: r for r in _records(
         con, "SELECT * FROM assumption_check WHERE analysis = ?", [analysis])}
     parts = []
     lev = checks.get("levene")
     if lev:
-        parts.append(f"Levene's test (mean-centred): {_apa_f(lev['statistic'], lev['df1'], lev['df2'], lev['p'])}"
-                     + (" — equal variances hold." if lev["holds"] else
-                        f" — **variances differ** (p < {alpha:g}): read the Welch / "
-                        "Games-Howell results."))
+        if lev["holds"] is None:
+            verdict = None
+        elif lev["holds"]:
+            verdict = " — no evidence that the variances differ."
+        elif welch_available:
+            verdict = (f" — **variances differ** (p < {_level(alpha)}): read the Welch / "
+                       "Games-Howell results.")
+        else:
+            verdict = (f" — **variances differ** (p < {_level(alpha)}), but the Welch results are "
+                       "not computable (a group's values do not vary), so the classical test "
+                       "is reported; read it with caution.")
+        parts.append("Levene's test (mean-centred) is not computable here (the absolute "
+                     "deviations do not vary within the groups), so equal variances are "
+                     "assumed without a test." if verdict is None else
+                     "Levene's test (mean-centred): "
+                     f"{_apa_f(lev['statistic'], lev['df1'], lev['df2'], lev['p'])}{verdict}")
     sw = checks.get("shapiro_residuals")
     if sw:
-        parts.append(f"Shapiro-Wilk on the residuals: W = {_m(sw['statistic'], 3)}, "
+        if sw["holds"]:
+            tail = " — no evidence against normality."
+        elif min_group_n is not None and min_group_n >= CLT_MIN_GROUP_N:
+            tail = (" — **normality fails**; with groups this large (smallest n = "
+                    f"{min_group_n}) the t and F tests are robust to it (central limit "
+                    "theorem), and the mixed model and paired tests below are a check, but "
+                    "bounded proportions (many cells at 0 or 1) mean p-values are approximate.")
+        else:
+            tail = (" — **normality fails** and the smallest group has n = "
+                    f"{min_group_n if min_group_n is not None else '?'}, too few to rely on the "
+                    "central limit theorem: treat the t and F p-values as approximate and "
+                    "check them against the within-subject re-analysis below.")
+        parts.append(f"Shapiro-Wilk on the residuals: W = {_bounded(sw['statistic'], 3)}, "
                      f"{_apa_p(sw['p'])}, n = {sw['n']}"
                      + (" (SciPy's p-value is an approximation above n = 5,000)"
-                        if sw["n"] > 5000 else "")
-                     + (" — normality holds." if sw["holds"] else
-                        " — **normality fails**; with groups this large the t and F tests are "
-                        "robust to it (central limit theorem), and the mixed model and paired "
-                        "tests below are a check, but bounded proportions (many cells at 0 or "
-                        "1) mean p-values are approximate."))
+                        if sw["n"] > 5000 else "") + tail)
     return " ".join(parts)
 
 
@@ -505,22 +548,35 @@ def section_ttests(con, section, info, alpha: float) -> list[str]:
                                    ("p_pooled", "p"), ("t_welch", "t Welch"),
                                    ("df_welch", "df Welch"), ("p_welch", "p Welch")],
                             {"p_pooled": fmt_p, "p_welch": fmt_p}), ""]
-        welch = t["variances_differ"]
+        welch_available = _finite(t["p_welch"])
+        welch = t["variances_differ"] and welch_available
         tt, df, p = ((t["t_welch"], t["df_welch"], t["p_welch"]) if welch
                      else (t["t_pooled"], t["df_pooled"], t["p_pooled"]))
         lo, hi = ((t["ci_low_welch"], t["ci_high_welch"]) if welch else (t["ci_low"], t["ci_high"]))
-        direction = ("lower" if t["mean_diff"] < 0 else "higher") if _finite(t["mean_diff"]) else ""
+        if not _finite(t["mean_diff"]):
+            comparative = "were compared with those"
+        elif t["mean_diff"] == 0:
+            comparative = "were the same on average as those"
+        else:
+            comparative = f"were {'lower' if t['mean_diff'] < 0 else 'higher'} than those"
         sig = _finite(p) and p < alpha
-        out += [f"Follow percentages with {lab(t['group_a'])} (M = {_m(t['mean_a'])}, "
-                f"SD = {_m(t['sd_a'])}, n = {t['n_a']}) were {direction} than with "
-                f"{lab(t['group_b'])} (M = {_m(t['mean_b'])}, SD = {_m(t['sd_b'])}, "
-                f"n = {t['n_b']}); the difference of {_m(t['mean_diff'], 3)} "
-                f"({t['confidence'] * 100:g} % CI [{_m(lo, 3)}, {_m(hi, 3)}]) is "
+        out += [f"Follow percentages with {lab(t['group_a'])} (M = {_bounded(t['mean_a'])}, "
+                f"SD = {_bounded(t['sd_a'])}, n = {t['n_a']}) {comparative} with "
+                f"{lab(t['group_b'])} (M = {_bounded(t['mean_b'])}, SD = {_bounded(t['sd_b'])}, "
+                f"n = {t['n_b']}); the difference of {_bounded(t['mean_diff'], 3)} "
+                f"({t['confidence'] * 100:g} % CI [{_bounded(lo, 3)}, {_bounded(hi, 3)}]) is "
                 f"{'statistically significant' if sig else 'not statistically significant'}, "
                 f"{_apa_t(tt, df, p)} ({'Welch, equal variances not assumed' if welch else 'equal variances assumed'}); "
                 f"Cohen's d = {_m(t['cohens_d'])}, Hedges' g = {_m(t['hedges_g'])}.", "",
-                "Assumptions: " + _checks_text(con, a["name"], alpha), ""]
+                "Assumptions: " + _checks_text(con, a["name"], alpha,
+                                               _min_n(t["n_a"], t["n_b"]), welch_available),
+                ""]
     return out
+
+
+def _min_n(*ns) -> int | None:
+    known = [int(n) for n in ns if _finite(n)]
+    return min(known) if known else None
 
 
 def section_anovas(con, section, alpha: float) -> list[str]:
@@ -558,7 +614,7 @@ def section_anovas(con, section, alpha: float) -> list[str]:
                                                     ("f", "F"), ("p", "p")],
                                        {"source": str, "ss": _f(4), "ms": _f(5), "f": _f(3),
                                         "p": fmt_p, "df": _df}), "",
-                f"η² = {_m(r['eta2'], 4)}, ω² = {_m(r['omega2'], 4)}. (Welch row: df1 = "
+                f"η² = {_bounded(r['eta2'], 4)}, ω² = {_bounded(r['omega2'], 4)}. (Welch row: df1 = "
                 f"{fmt_num(r['welch_df1'], 0, 'f')}, df2 shown.)", ""]
         if pub:
             out += ["Omnibus test beside the paper:", "",
@@ -583,14 +639,16 @@ def section_anovas(con, section, alpha: float) -> list[str]:
                 md_table(tukey, pair_cols, pair_fmt), ""]
         if gh:
             out += [("Games-Howell (variances differ, so these are the comparisons to read):"
-                     if r["variances_differ"] else
+                     if r["variances_differ"] and _finite(r["welch_p"]) else
                      "Games-Howell (for reference; variances do not differ):"), "",
                     md_table(gh, pair_cols, pair_fmt), ""]
-        welch = r["variances_differ"]
+        # Welch's ANOVA and Games-Howell do not exist when a group has zero variance
+        welch_available = _finite(r["welch_p"])
+        welch = r["variances_differ"] and welch_available
         ff, d1, d2, p = ((r["welch_f"], r["welch_df1"], r["welch_df2"], r["welch_p"]) if welch
                          else (r["f"], r["df_between"], r["df_within"], r["p"]))
         sig = _finite(p) and p < alpha
-        means = ", ".join(f"{a['factor']} {g['grp']}: M = {_m(g['mean'])}, SD = {_m(g['sd'])}"
+        means = ", ".join(f"{a['factor']} {g['grp']}: M = {_bounded(g['mean'])}, SD = {_bounded(g['sd'])}"
                           for g in groups)
         posts = gh if welch else tukey
         sig_pairs = [f"{x['group_i']} vs {x['group_j']} ({_apa_p(x['p_adj'])})" for x in posts
@@ -598,11 +656,13 @@ def section_anovas(con, section, alpha: float) -> list[str]:
         out += [f"A one-way {'Welch ' if welch else ''}ANOVA "
                 f"{'found' if sig else 'did not find'} a statistically significant effect of "
                 f"{a['factor']} on the follow percentage, {_apa_f(ff, d1, d2, p)}, "
-                f"η² = {_m(r['eta2'], 3)} ({means}). "
+                f"η² = {_bounded(r['eta2'], 3)} ({means}). "
                 + (f"{'Games-Howell' if welch else 'Tukey HSD'} comparisons: "
                    + ("; ".join(sig_pairs) + " differ" if sig_pairs else "no pair differs")
-                   + f" at α = {alpha:g}." if posts else ""), "",
-                "Assumptions: " + _checks_text(con, a["name"], alpha), ""]
+                   + f" at α = {_level(alpha)}." if posts else ""), "",
+                "Assumptions: " + _checks_text(con, a["name"], alpha,
+                                               _min_n(*(g["n"] for g in groups)),
+                                               welch_available), ""]
     return out
 
 
@@ -616,9 +676,10 @@ def section_within(con, alpha: float, section) -> list[str]:
            "several scenarios), so the independent-groups tests of the paper treat correlated "
            "observations as independent. Re-analysis: a linear mixed model with a random "
            "intercept per participant for each comparison, paired t-tests where observations "
-           "pair (scenario 5 vs 9 per participant × intersection; intersections within "
-           "participant, averaging a participant's scenarios), and Holm's adjustment over the "
-           "whole within-subject family (every paired test and mixed-model Wald test).", ""]
+           "pair (one pair per participant: a participant's values of a level — over "
+           "intersections or scenarios — averaged first; `pair_on` below), and Holm's "
+           "adjustment over the whole within-subject family (every paired test and "
+           "mixed-model Wald test).", ""]
     out += [md_table(mixed, [("analysis", "analysis"), ("n_obs", "obs"),
                              ("n_groups", "participants"),
                              ("random_intercept_variance", "participant variance"),
@@ -667,7 +728,7 @@ def section_within(con, alpha: float, section) -> list[str]:
         return "—" if flag is None else ("significant" if flag else "not significant")
     table = [{**c, "b": sig(c["between_significant"]), "pw": sig(c["paired_significant"]),
               "mx": sig(c["mixed_significant"])} for c in comp]
-    out += [f"Conclusions at α = {alpha:g}:", "",
+    out += [f"Conclusions at α = {_level(alpha)}:", "",
             md_table(table, [("analysis", "analysis"), ("comparison", "comparison"),
                              ("between_method", "between-subjects test"), ("between_p", "p"),
                              ("b", "conclusion"), ("paired_p_holm", "paired Holm p"),
@@ -708,8 +769,12 @@ def section_guidance(con, section, alpha: float, figure: str | None) -> list[str
            "on the driven speed trace — power from equations (3) and (9) with the scenario "
            "grade (acceleration as logged), fuel from the convex VT-CPFM model, integrated "
            "over dt. Each voice scenario is compared with the no-information scenario of the "
-           "same road and traffic, paired per participant × intersection (complete passes "
-           "only; mean difference = voice − none; Holm over all rows).", "",
+           "same road and traffic, paired on "
+           + " × ".join(effects[0]["pair_on"]).replace("participant_id", "participant")
+           + " (complete passes only, a unit's passes averaged first; mean difference = voice − "
+           "none; Holm over all rows). The pooled row has one difference per unit, its mean "
+           "over the scenario pairs, so a control shared by two pairs (scenario 1) is not "
+           "counted as two independent observations.", "",
            f"Energy model used: **{em['fuel_source']}**: a0 = {fmt_num(em['a0'], 4, 'e')} L/s, "
            f"a1 = {fmt_num(em['a1'], 4, 'e')} L/(s·kW), a2 = {fmt_num(em['a2'], 3, 'e')} "
            f"L/(s·kW²). Vehicle: **{em['vehicle_source']}**: mass {fmt_num(em['mass_kg'], 6, 'g')} kg, "
@@ -740,7 +805,7 @@ def section_guidance(con, section, alpha: float, figure: str | None) -> list[str
             f"{r['metric']} in {r['comparison']} by {_m(r['mean_diff'], 3)} "
             f"({_apa_t(r['t'], r['df'], r['p'])}, Holm {_apa_p(r['p_holm'])})" for r in sig)
                  + "." if sig else
-                 f"After Holm's adjustment no comparison differs at α = {alpha:g}."), ""]
+                 f"After Holm's adjustment no comparison differs at α = {_level(alpha)}."), ""]
     if figure:
         out += [f"![stops and energy per pass by information type]({figure})", ""]
     return out

@@ -1,0 +1,128 @@
+"""What the study report says when a test's assumptions or results are degenerate, and the
+pooled guidance comparison's unit of analysis."""
+
+from __future__ import annotations
+
+import duckdb
+import numpy as np
+import pandas as pd
+import pytest
+from scipy import stats as sps
+
+from pipeline import study
+from pipeline.calibration import register_macros
+from pipeline.report import study as rep
+
+INFO = {5: {"information": "recommended_speed_voice"}, 9: {"information": "speed_change_voice"}}
+PIDS = [f"P{i:02d}" for i in range(8)]
+
+
+def _report(follow: pd.DataFrame, analyses: tuple) -> tuple[dict, str]:
+    """Run the analyses as the job does and render their t-test and ANOVA sections."""
+    params = study.StudyParams(analyses=analyses)
+    out = {name: [] for name in study.TABLES}
+    for a in analyses:
+        (study.run_ttest if a.kind == "ttest" else study.run_anova)(a, follow, params, out)
+    study.holm_within(out)
+    study.within_comparisons(params, out)
+    con = duckdb.connect()
+    register_macros(con)
+    for name in ("ttest_result", "anova_result", "anova_group", "tukey_result",
+                 "games_howell_result", "assumption_check", "paper_comparison"):
+        study.write_table(con, study.TABLES[name], out[name])
+    section = {"parameters": {"analyses": [
+        {"name": a.name, "kind": a.kind, "title": a.title, "factor": a.factor,
+         "pair_on": list(a.pair_on)} for a in analyses]}}
+    text = "\n".join(rep.section_ttests(con, section, INFO, 0.05)
+                     + rep.section_anovas(con, section, 0.05))
+    return out, text
+
+
+def test_anova_with_a_zero_variance_group_does_not_cite_a_welch_test_that_does_not_exist():
+    # everyone followed 100 % at intersection 3: Welch's ANOVA and Games-Howell are
+    # undefined; the classical F (17.32, p < .001 on these data) is what the text reports
+    rng = np.random.default_rng(3)
+    rows = []
+    for p in PIDS:
+        rows += [{"participant_id": p, "scenario": 9, "intersection": 1,
+                  "follow_pct": float(rng.uniform(0.2, 1.0))},
+                 {"participant_id": p, "scenario": 9, "intersection": 2,
+                  "follow_pct": float(rng.uniform(0.6, 1.0))},
+                 {"participant_id": p, "scenario": 9, "intersection": 3, "follow_pct": 1.0}]
+    a = study.Analysis("sc", "anova", "by intersection", factor="intersection", scenarios=(9,),
+                       pair_on=("participant_id",))
+    out, text = _report(pd.DataFrame(rows), (a,))
+    r = out["anova_result"][0]
+    assert r["variances_differ"] and r["welch_p"] is None
+    assert "Welch ANOVA" not in text and "read the Welch" not in text
+    assert "A one-way ANOVA found a statistically significant effect" in text
+    assert f"F(2, 21) = {r['f']:.2f}, p < .001" in text
+    assert "the Welch results are not computable" in text
+    assert "Tukey HSD comparisons:" in text
+
+
+def test_levene_not_computable_is_said_so_not_called_a_difference():
+    # the absolute deviations from the group means are all 0.3 in both groups: Levene's
+    # F is 0/0; the text must not say the variances differ while assuming they do not
+    rows = []
+    for i, p in enumerate(PIDS):
+        rows += [{"participant_id": p, "scenario": 5, "intersection": 1,
+                  "follow_pct": 0.2 if i % 2 else 0.8},
+                 {"participant_id": p, "scenario": 9, "intersection": 1,
+                  "follow_pct": 0.3 if i % 2 else 0.9}]
+    t = study.Analysis("g", "ttest", "guidance", factor="scenario", groups=(5, 9),
+                       pair_on=("participant_id",))
+    out, text = _report(pd.DataFrame(rows), (t,))
+    levene = next(c for c in out["assumption_check"] if c["check_name"] == "levene")
+    assert levene["holds"] is None and not out["ttest_result"][0]["variances_differ"]
+    assert "Levene's test (mean-centred) is not computable" in text
+    assert "variances differ" not in text
+    assert "(equal variances assumed)" in text
+
+
+def test_small_groups_do_not_lean_on_the_central_limit_theorem():
+    rng = np.random.default_rng(5)
+    rows = [{"participant_id": p, "scenario": s, "intersection": 1,
+             "follow_pct": float(v)}
+            for s in (5, 9) for p, v in zip(PIDS, rng.choice([0.0, 1.0], 8), strict=True)]
+    t = study.Analysis("g", "ttest", "guidance", factor="scenario", groups=(5, 9),
+                       pair_on=("participant_id",))
+    _, text = _report(pd.DataFrame(rows), (t,))
+    assert "**normality fails** and the smallest group has n = 8, too few" in text
+    assert "central limit theorem), and" not in text
+
+
+def test_pooled_guidance_effect_has_one_observation_per_participant():
+    # reference: scipy.stats.ttest_rel on each participant's mean over the pairs of
+    # (none, voice), each participant's passes of a scenario averaged first; scenario 1 is
+    # the control of two pairs and must not make a participant count twice
+    rng = np.random.default_rng(11)
+    rows = []
+    for k, p in enumerate(PIDS + ["P08", "P09"]):
+        for s in (1, 5, 9):
+            for inter in (1, 2, 3):
+                rows.append({"participant_id": p, "scenario": s, "intersection": inter,
+                             "complete": not (k == 3 and s == 9 and inter == 2),
+                             "fuel_ml": 200 + 10 * (s != 1) + k + rng.normal(0, 4)})
+    scenarios = pd.DataFrame({"scenario": [1, 5, 9],
+                              "information": ["none", "recommended_speed_voice",
+                                              "speed_change_voice"],
+                              "road": ["uphill"] * 3, "traffic": ["none"] * 3})
+    passes = pd.DataFrame(rows).merge(scenarios[["scenario", "information"]], on="scenario")
+    a = study.Analysis("ge", "guidance_effect", "guidance", pairs=((1, 5), (1, 9)),
+                       metrics=("fuel_ml",), pair_on=("participant_id",))
+    out = {name: [] for name in study.TABLES}
+    study.run_guidance_effect(a, passes, scenarios, study.StudyParams(analyses=(a,)), out)
+    pooled = next(r for r in out["guidance_effect"] if r["comparison"] == "pooled")
+    done = passes[passes.complete].groupby(["participant_id", "scenario"]).fuel_ml.mean()
+    per = done.unstack()
+    none = per[1].to_numpy()
+    voice = ((per[5] + per[9]) / 2).to_numpy()  # the two pairs' voice means, averaged
+    ref = sps.ttest_rel(voice, none)
+    assert pooled["n_pairs"] == 10 and pooled["df"] == 9
+    assert pooled["pair_on"] == "participant_id"
+    assert pooled["mean_diff"] == pytest.approx(float(np.mean(voice - none)), rel=1e-12)
+    assert pooled["t"] == pytest.approx(ref.statistic, rel=1e-10)
+    assert pooled["p"] == pytest.approx(ref.pvalue, rel=1e-9)
+    single = next(r for r in out["guidance_effect"] if r["comparison"] == "1 vs 5")
+    assert single["n_pairs"] == 10
