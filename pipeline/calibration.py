@@ -99,6 +99,7 @@ def _display(path: Path, raw_dir: Path) -> str:
 def sql_variables(params: CalibrationParams) -> dict:
     """The parameters the SQL models read with ``getvariable``."""
     return {"max_speed_kmh": params.max_speed_kmh, "max_fuel_rate_lps": params.max_fuel_rate_lps,
+            "max_abs_accel_mps2": params.max_abs_accel_mps2,
             "gap_s": params.gap_s, "gps_jump_m": params.gps_jump_m,
             "altitude_median_window": params.altitude_median_window,
             "grade_window_m": params.grade_window_m, "grade_min_span_m": params.grade_min_span_m,
@@ -130,6 +131,7 @@ def prepare_connection(con, params: CalibrationParams, vehicles_path: Path) -> N
     register_macros(con)
     set_variables(con, sql_variables(params))
     ingest.create_raw_vehicle_view(con, vehicles_path, "vehicles.csv")
+    ingest.check_vehicle_numbers(con, "vehicles.csv")
     try:
         _run(con, "staging/01_stg_vehicle.sql")
     except PipelineError as exc:
@@ -291,6 +293,37 @@ def trip_summary(entries: list[clean_store.ComponentEntry]) -> pd.DataFrame:
 
     rows = [t for e in entries for t in e.trips]
     return pd.DataFrame(rows, columns=["bus_id", "trip_id", "n_samples", "t0", "t1"])
+
+
+def check_trips_disjoint(entries: list[clean_store.ComponentEntry]) -> None:
+    """A bus drives one trip at a time: its trips' time spans must not overlap.
+
+    Raises
+    ------
+    ingest.InputError
+        Two trips of a bus overlap (typically a log file copied under another name, whose
+        rows would otherwise count twice and could land on both sides of the split).
+    """
+    files_of: dict[tuple, list[str]] = {}
+    for e in entries:
+        for f in e.files:
+            for bus, trip in f["trip_keys"]:
+                files_of.setdefault((bus, trip), []).append(f["source_file"])
+    by_bus: dict[str, list[tuple]] = {}
+    for e in entries:
+        for bus, trip, _, t0, t1 in e.trips:
+            by_bus.setdefault(bus, []).append((t0, t1, trip))
+    for bus, spans in sorted(by_bus.items()):
+        spans.sort()
+        for (_, a1, ta), (b0, _, tb) in zip(spans, spans[1:], strict=False):
+            if b0 < a1:
+                fa = ", ".join(sorted(set(files_of.get((bus, ta), ["?"]))))
+                fb = ", ".join(sorted(set(files_of.get((bus, tb), ["?"]))))
+                when = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime(b0))
+                raise ingest.InputError(
+                    f"bus {bus}: trips '{ta}' ({fa}) and '{tb}' ({fb}) overlap in time "
+                    f"(from {when}); a bus drives one trip at a time (a file copied under "
+                    "another name?)")
 
 
 def file_counts(entries: list[clean_store.ComponentEntry]) -> pd.DataFrame:
@@ -578,6 +611,7 @@ def _calibrate(source: RawSource, paths: list[Path], vehicles_path: Path,
             timings["files_from_cache"] = outcome.files_from_cache
             timings["files_parsed"] = outcome.files_parsed
             t = lap("ingest_clean", t)
+            check_trips_disjoint(entries)
             timings.update({f"batches_{k}_s": round(v, 3) for k, v in outcome.seconds.items()})
             counts = file_counts(entries)
             write_frame(con, "calibration_file_counts", counts,

@@ -13,7 +13,7 @@ import traceback
 from pathlib import Path
 
 from pipeline.config import DEFAULT_DB, DEFAULT_REPORTS_DIR, ConfigError
-from pipeline.warehouse import PipelineError, ResourceError, out_of_resources
+from pipeline.warehouse import PipelineError, ResourceError, out_of_resources, unreadable_input
 
 
 def _common(parser: argparse.ArgumentParser, raw: bool = True) -> None:
@@ -76,6 +76,10 @@ def main(argv: list[str] | None = None) -> int:
         if os.environ.get("PIPELINE_DEBUG"):
             traceback.print_exc()
         first = (str(exc).strip().splitlines() or [""])[0]
+        unreadable = unreadable_input(exc)
+        if unreadable:  # bad input the checks before the read could not see
+            print(f"error: {unreadable}", file=sys.stderr)
+            return 2
         if out_of_resources(exc):  # e.g. a worker process's spill files filled the disk
             print(f"error: out of resources: {first}", file=sys.stderr)
             return 3

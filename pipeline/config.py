@@ -45,6 +45,9 @@ class CalibrationParams:
     """Speeds above this are quarantined as impossible."""
     max_fuel_rate_lps: float = 0.05
     """Fuel rates above this (180 L/h) are quarantined as impossible."""
+    max_abs_accel_mps2: float = 10.0
+    """A logged acceleration beyond +/- this (about 1 g; a bus's traction gives about 2 and
+    emergency braking about 7 m/s^2) is quarantined as impossible."""
     gap_s: float = 5.0
     """A trip is split into segments where consecutive samples are more than this apart."""
     gps_jump_m: float = 100.0
@@ -77,7 +80,8 @@ class CalibrationParams:
     duckdb: DuckDBSettings = field(default_factory=DuckDBSettings)
 
     def __post_init__(self) -> None:
-        positive = ("max_speed_kmh", "max_fuel_rate_lps", "gap_s", "gps_jump_m",
+        positive = ("max_speed_kmh", "max_fuel_rate_lps", "max_abs_accel_mps2", "gap_s",
+                    "gps_jump_m",
                     "grade_window_m", "power_scale_kw", "default_fuel_density_kg_per_l")
         for name in positive:
             if not getattr(self, name) > 0:

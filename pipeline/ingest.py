@@ -130,14 +130,16 @@ def _csv_header(path: Path, display: str) -> tuple[str, ...]:
         raise InputError(f"{display}: not a UTF-8 text CSV file") from exc
     except OSError as exc:
         raise InputError(f"{display}: cannot read file ({exc.strerror})") from exc
+    first = first.removeprefix("\ufeff")  # a UTF-8 byte-order mark (DuckDB skips it too)
     if not first.strip():
         raise InputError(f"{display}: empty file (no header line)")
     return tuple(c.strip().strip('"').strip() for c in first.rstrip("\r\n").split(","))
 
 
 def _csv_first_line(path: Path) -> str:
+    """The header line as DuckDB's reader returns it (no byte-order mark, no newline)."""
     with open(path, encoding="utf-8", errors="replace", newline="") as fh:
-        return fh.readline().rstrip("\r\n")
+        return fh.readline().rstrip("\r\n").removeprefix("\ufeff")
 
 
 def _csv_has_data(path: Path) -> bool:
@@ -345,6 +347,10 @@ def create_raw_vehicle_view(con, path: Path, display: str) -> None:
         raise InputError(f"{display}: vehicle catalog not found")
     header = _csv_header(path, display)
     lowered = {h.lower(): h for h in header}
+    if len(lowered) < len(header):
+        seen: set[str] = set()
+        twice = next(h for h in header if h.lower() in seen or seen.add(h.lower()))
+        raise InputError(f"{display}: column '{twice}' appears twice")
     missing = [c for c in VEHICLE_REQUIRED if c not in lowered]
     if missing:
         raise InputError(f"{display}: missing required column '{missing[0]}'")
@@ -357,6 +363,29 @@ def create_raw_vehicle_view(con, path: Path, display: str) -> None:
     except duckdb.Error as exc:
         first = str(exc).strip().splitlines()[0]
         raise InputError(f"{display}: unreadable vehicle catalog ({first})") from exc
+
+
+VEHICLE_NUMBERS = tuple(c for c in VEHICLE_REQUIRED + VEHICLE_OPTIONAL
+                        if c not in ("bus_id", "vehicle_type"))
+
+
+def check_vehicle_numbers(con, display: str) -> None:
+    """Every numeric catalog value given is a finite number (the model's range checks
+    cannot see NaN, which compares above every number, nor text they cast to NULL).
+
+    Raises
+    ------
+    InputError
+        The first bad value, naming the bus and the column.
+    """
+    for column in VEHICLE_NUMBERS:
+        row = con.execute(
+            f"SELECT bus_id, {column} FROM build.raw_vehicle WHERE {column} IS NOT NULL AND "
+            f"NOT coalesce(isfinite(try_cast({column} AS DOUBLE)), false) "
+            "ORDER BY bus_id LIMIT 1").fetchone()
+        if row:
+            raise InputError(f"{display}: bus {row[0]}: {column} '{row[1]}' is not a finite "
+                             "number")
 
 
 def _create_raw_vehicle_table(con, path: Path, cols: list[str]) -> None:

@@ -168,6 +168,9 @@ class StudyParams:
     """increase: dv >= +this; decrease: dv <= -this; no change: |dv| < this."""
     max_speed_mph: float = 100.0
     """Speeds above this are quarantined as impossible."""
+    max_abs_accel_mps2: float = 10.0
+    """A logged acceleration beyond +/- this (about 1 g) is quarantined as impossible (one
+    wild value would dominate a pass's bus energy)."""
     n_intersections: int = 3
     """Intersection numbers outside 1..n stop the run."""
     stop_speed_mph: float = 2.0
@@ -211,7 +214,7 @@ def _validate(params: StudyParams, source: str) -> StudyParams:
 
     for name in ("zone_upstream_m", "zone_downstream_m", "recommended_speed_tolerance_mph",
                  "speed_change_window_s", "speed_change_threshold_mph", "max_speed_mph",
-                 "stop_speed_mph", "speed_profile_bin_m"):
+                 "max_abs_accel_mps2", "stop_speed_mph", "speed_profile_bin_m"):
         value = getattr(params, name)
         if isinstance(value, bool) or not isinstance(value, int | float) or not value > 0:
             raise bad(f"{name} must be a positive number, got {value!r}")
@@ -328,7 +331,7 @@ def sql_variables(params: StudyParams) -> dict:
     """The parameters the SQL models read with ``getvariable``."""
     names = ("zone_upstream_m", "zone_downstream_m", "recommended_speed_tolerance_mph",
              "speed_change_window_s", "speed_change_threshold_mph", "max_speed_mph",
-             "n_intersections", "stop_speed_mph", "pass_complete_tolerance_m",
+             "max_abs_accel_mps2", "n_intersections", "stop_speed_mph", "pass_complete_tolerance_m",
              "speed_profile_bin_m")
     return {n: getattr(params, n) for n in names}
 
@@ -590,6 +593,7 @@ def study_context(con, params: StudyParams, energy: EnergyModel) -> study_ingest
     variables = {**sql_variables(params), **energy_variables(energy)}
     return study_ingest.StudyContext(scenarios=scenarios, roster=roster, variables=variables,
                                      rules=rules, bus=bus, max_speed_mph=params.max_speed_mph,
+                                     max_abs_accel_mps2=params.max_abs_accel_mps2,
                                      n_intersections=int(params.n_intersections))
 
 
@@ -1699,6 +1703,7 @@ PARAM_TEXT = {
     "speed_change_threshold_mph": "increase: dv >= +this; decrease: dv <= -this; no change: "
                                   "|dv| < this (mph).",
     "max_speed_mph": "Speeds above this are quarantined (mph).",
+    "max_abs_accel_mps2": "Logged accelerations beyond +/- this are quarantined (m/s^2).",
     "n_intersections": "Intersections outside 1..n stop the run.",
     "stop_speed_mph": "A stop: consecutive samples below this speed (mph).",
     "pass_complete_tolerance_m": "A complete pass reaches within this of both area ends (m).",

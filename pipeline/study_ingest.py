@@ -92,6 +92,7 @@ class StudyContext:
     rules: sc.FollowRules
     bus: sc.BusModel
     max_speed_mph: float
+    max_abs_accel_mps2: float
     n_intersections: int
 
 
@@ -265,9 +266,11 @@ def suspicious_rows(table: pa.Table, ctx: StudyContext) -> np.ndarray:
         col = table.column(name)
         values = _floats(col)
         bad |= _valid(col) & ~np.isfinite(values)
-        if name == "recommended_speed_mph":
-            with np.errstate(invalid="ignore"):
+        with np.errstate(invalid="ignore"):
+            if name == "recommended_speed_mph":
                 bad |= (values < 0) | (values > ctx.max_speed_mph)
+            elif name == "acceleration_mps2":
+                bad |= np.abs(values) > ctx.max_abs_accel_mps2
     return bad
 
 

@@ -221,6 +221,27 @@ def run_model(con, model: SqlModel) -> int:
     return con.execute(f"SELECT count(*) FROM {model.relation}").fetchall()[0][0]
 
 
+def unreadable_input(exc: BaseException) -> str | None:
+    """The one-line bad-input message for an error that says an input file cannot be read
+    (permission denied, or DuckDB's CSV reader meeting a byte that is not UTF-8 past the
+    part of the file the header check reads), or None for any other error."""
+    import errno
+    import re
+
+    if isinstance(exc, OSError) and exc.errno in (errno.EACCES, errno.EPERM, errno.EISDIR,
+                                                   errno.ELOOP, errno.ENOENT) and exc.filename:
+        return f"{exc.filename}: cannot read file ({exc.strerror})"
+    text = str(exc)
+    if isinstance(exc, duckdb.InvalidInputException) and "Invalid unicode" in text:
+        file = re.search(r"^\s*file = (.+)$", text, re.MULTILINE)
+        line = re.search(r"CSV Error on Line: (\d+)", text)
+        if file:
+            return (f"{file.group(1).strip()}: "
+                    + (f"line {line.group(1)}: " if line else "")
+                    + "not a UTF-8 text CSV file (a byte sequence that is not UTF-8)")
+    return None
+
+
 def out_of_resources(exc: BaseException) -> bool:
     """Whether an error (DuckDB's, or an OS write's) says the machine ran out of memory
     or disk space."""

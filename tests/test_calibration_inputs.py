@@ -140,6 +140,58 @@ def test_garbage_rows_are_quarantined_with_reasons(tmp_path):
     assert row.t.iloc[0] == 1_772_000_000 + 97
 
 
+def test_wild_values_in_optional_columns_and_impossible_times_are_quarantined(tmp_path):
+    # one logged acceleration of 1e6 m/s^2 would make power 1e8 kW and wreck the fit and
+    # the lag scan; inf or 1e300 crashed the kernel; epoch milliseconds read as seconds
+    # land in the year 58000; an altitude glitch of 99999 m over more rows than the median
+    # window sent the grade to its clip (fields: bus, trip, t, speed, fuel, grade, accel)
+    raw = tmp_path / "raw"
+    path = write_vtcpfm_logs(raw, n_trips=2, n_per_trip=300)
+    lines = path.read_text().splitlines()
+
+    def put(line: int, column: int, value: str) -> None:
+        fields = lines[line - 1].split(",")
+        fields[column] = value
+        lines[line - 1] = ",".join(fields)
+
+    put(20, 6, "1e6")
+    put(30, 6, "inf")
+    put(40, 6, "-1e300")
+    put(50, 5, "nan")
+    put(60, 2, "1772000058000")     # milliseconds
+    put(70, 2, "253402300799")      # 9999-12-31
+    put(80, 6, "9.5")               # hard braking-scale values are kept
+    path.write_text("\n".join(lines) + "\n")
+    (raw / "vehicles.csv").write_text(VEHICLE_HEADER + vehicle_row("B1") + vehicle_row("A1"))
+    n = 120
+    alt = np.full(n, 600.0)
+    alt[40:52] = 99999.0
+    pd.DataFrame({"bus_id": "A1", "timestamp": 1_772_100_000 + np.arange(n),
+                  "speed_kmh": 30.0, "fuel_rate_lps": 0.002, "altitude_m": alt}
+                 ).to_csv(raw / "bus" / "a.csv", index=False)
+    db = tmp_path / "wh.duckdb"
+    run_calibrate(raw, db, tmp_path / "rep")
+    rejects = _query(db, "SELECT source_file, source_line, reason FROM bus_log_rejects "
+                         "ORDER BY 1, 2")
+    got = {(f, int(n)): r for f, n, r in zip(rejects.source_file, rejects.source_line,
+                                              rejects.reason, strict=True)}
+    b1 = {n: r for (f, n), r in got.items() if f == "bus/B1.csv"}
+    assert b1[20] == b1[40] == "impossible acceleration (|a| > 10.0 m/s^2)"
+    assert b1[30] == "non-finite acceleration"
+    assert b1[50] == "non-finite road grade"
+    assert b1[60] == b1[70] == "timestamp out of range (1990-2099)"
+    assert set(b1) == {20, 30, 40, 50, 60, 70}
+    a1 = {n: r for (f, n), r in got.items() if f == "bus/a.csv"}
+    assert set(a1) == set(range(42, 54))  # rows 40..51 are file lines 42..53
+    assert set(a1.values()) == {"impossible altitude (outside -500..9000 m)"}
+    power = _query(db, "SELECT max(abs(power_kw)) AS p, max(abs(grade)) AS g FROM bus_log_clean")
+    # (the kept 9.5 m/s^2 sample is about 2 MW: plausible-range values are kept)
+    assert power.p.iloc[0] < 3000 and power.g.iloc[0] < 0.05
+    counts = _query(db, "SELECT sum(raw_rows) AS r, sum(clean_rows + rejected_rows) AS c "
+                        "FROM calibration_file_counts")
+    assert int(counts.r.iloc[0]) == int(counts.c.iloc[0]) == 2 * 300 + n
+
+
 def test_gps_spike_is_quarantined(tmp_path):
     raw = tmp_path / "raw"
     (raw / "bus").mkdir(parents=True)
@@ -172,7 +224,8 @@ def _good_then(tmp_path) -> tuple[Path, Path, Path, str]:
 
 
 @pytest.mark.parametrize("case", ["missing_column", "no_unit", "unknown_bus", "empty_file",
-                                  "unreadable_parquet", "header_only"])
+                                  "unreadable_parquet", "header_only", "late_non_utf8",
+                                  "copied_file", "catalog_nan", "catalog_column_twice"])
 def test_bad_input_fails_cleanly_and_keeps_previous_warehouse(tmp_path, case):
     raw, db, rep, before = _good_then(tmp_path)
     bus = raw / "bus"
@@ -193,6 +246,32 @@ def test_bad_input_fails_cleanly_and_keeps_previous_warehouse(tmp_path, case):
     elif case == "header_only":
         (bus / "x.csv").write_text("bus_id,timestamp,speed_kmh,fuel_rate_lps,altitude_m\n")
         expect = ("bus/x.csv", "no data rows")
+    elif case == "late_non_utf8":
+        # past the part the header check decodes: DuckDB's reader finds it (was exit 3)
+        lines = (bus / "B1.csv").read_bytes().split(b"\n")
+        lines[450] = lines[450].replace(b",", b"\xe9,", 1)
+        (bus / "B1.csv").write_bytes(b"\n".join(lines))
+        expect = ("bus/B1.csv", "line 451", "not a UTF-8 text CSV file")
+    elif case == "copied_file":
+        # a log without trip ids (trip = file name) copied under a second name: its rows
+        # would count twice, on both sides of the split (was exit 0). (With trip ids the
+        # copies share their trips and the repeats are quarantined as duplicates.)
+        text = "bus_id,timestamp,speed_kmh,fuel_rate_lps,road_grade\n" + "".join(
+            f"B1,{1_773_000_000 + i},{20 + i % 7},0.002,0.0\n" for i in range(50))
+        (bus / "day.csv").write_text(text)
+        (bus / "day-copy.csv").write_text(text)
+        expect = ("bus B1", "'day' (bus/day.csv)", "'day-copy' (bus/day-copy.csv)",
+                  "overlap in time")
+    elif case == "catalog_nan":
+        # NaN compares above every number, so 'mass_kg > 0' let it through (was exit 2 with
+        # 'non-finite power_kw (internal error)' after warnings)
+        text = (raw / "vehicles.csv").read_text().replace("12840.0", "nan")
+        (raw / "vehicles.csv").write_text(text)
+        expect = ("vehicles.csv", "bus B1", "mass_kg 'nan' is not a finite number")
+    elif case == "catalog_column_twice":
+        lines = (raw / "vehicles.csv").read_text().splitlines()
+        (raw / "vehicles.csv").write_text(f"{lines[0]},Mass_kg\n{lines[1]},1\n")
+        expect = ("vehicles.csv", "column 'Mass_kg' appears twice")
     else:
         (bus / "x.parquet").write_bytes(b"PAR1 this is not parquet")
         expect = ("bus/x.parquet", "unreadable Parquet file")
@@ -200,6 +279,22 @@ def test_bad_input_fails_cleanly_and_keeps_previous_warehouse(tmp_path, case):
                    str(rep))
     assert_one_line_error(proc, *expect)
     assert _sha(db) == before
+
+
+def test_a_byte_order_mark_changes_nothing(tmp_path):
+    # UTF-8 files written by Excel start with a BOM (was 'missing required column bus_id')
+    results = []
+    for name, bom in (("plain", b""), ("bom", b"\xef\xbb\xbf")):
+        raw = tmp_path / name / "raw"
+        path = write_vtcpfm_logs(raw, n_trips=2, n_per_trip=200)
+        for p in (path, raw / "vehicles.csv"):
+            p.write_bytes(bom + p.read_bytes())
+        db = tmp_path / name / "wh.duckdb"
+        run_calibrate(raw, db, tmp_path / name / "rep")
+        results.append((_query(db, "SELECT * FROM fuel_model ORDER BY ALL"),
+                        _query(db, "SELECT * FROM calibration_file_counts")))
+    for plain, bom in zip(*results, strict=True):
+        pd.testing.assert_frame_equal(plain, bom)
 
 
 def test_user_raw_dir_with_empty_bus_folder(tmp_path):

@@ -33,6 +33,10 @@ reasons as (
                   and c.speed_kmh >= 0 and c.speed_kmh <= getvariable('max_speed_kmh')
                   and c.fuel_rate_lps >= 0 and c.fuel_rate_lps <= getvariable('max_fuel_rate_lps')
                   and coalesce(abs(c.latitude) <= 90, true) and coalesce(abs(c.longitude) <= 180, true)
+                  and c.t_s >= 631152000 and c.t_s < 4102444800
+                  and coalesce(abs(c.acceleration_mps2) <= getvariable('max_abs_accel_mps2'), true)
+                  and coalesce(c.altitude_m between -500 and 9000, true)
+                  and coalesce(isfinite(c.road_grade), true)
             then null else
         nullif(concat_ws('; ',
             c.parse_reason,
@@ -41,7 +45,18 @@ reasons as (
             case when c.speed_kmh > getvariable('max_speed_kmh') then 'impossible speed (> ' || getvariable('max_speed_kmh') || ' km/h)' end,
             case when c.fuel_rate_lps < 0 then 'negative fuel rate' end,
             case when c.fuel_rate_lps > getvariable('max_fuel_rate_lps') then 'impossible fuel rate (> ' || getvariable('max_fuel_rate_lps') || ' L/s)' end,
-            case when abs(c.latitude) > 90 or abs(c.longitude) > 180 then 'impossible GPS position' end
+            case when abs(c.latitude) > 90 or abs(c.longitude) > 180 then 'impossible GPS position' end,
+            -- 1990-01-01 to 2099-12-31 UTC: outside it a timestamp is a unit or export error
+            -- (milliseconds read as seconds give the year 58000)
+            case when c.t_s < 631152000 or c.t_s >= 4102444800 then 'timestamp out of range (1990-2099)' end,
+            -- the optional columns: one wild value would swing power by megawatts
+            case when not isfinite(c.acceleration_mps2) then 'non-finite acceleration'
+                 when abs(c.acceleration_mps2) > getvariable('max_abs_accel_mps2')
+                     then 'impossible acceleration (|a| > ' || getvariable('max_abs_accel_mps2') || ' m/s^2)' end,
+            case when not isfinite(c.altitude_m) then 'non-finite altitude'
+                 when c.altitude_m < -500 or c.altitude_m > 9000 then 'impossible altitude (outside -500..9000 m)' end,
+            -- (a finite logged grade may be wild at standstill: the median and clip handle it)
+            case when not isfinite(c.road_grade) then 'non-finite road grade' end
         ), '') end as reject_reason
     from converted as c
 ),

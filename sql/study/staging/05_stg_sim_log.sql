@@ -102,7 +102,9 @@ reasons as (
             case when not t.throttle_missing and t.throttle is null then 'unparseable throttle' end,
             case when not isfinite(t.throttle) then 'non-finite throttle' end,
             case when not t.accel_missing and t.acceleration_mps2 is null then 'unparseable acceleration' end,
-            case when not isfinite(t.acceleration_mps2) then 'non-finite acceleration' end,
+            case when not isfinite(t.acceleration_mps2) then 'non-finite acceleration'
+                 when abs(t.acceleration_mps2) > getvariable('max_abs_accel_mps2')
+                     then 'impossible acceleration (|a| > ' || getvariable('max_abs_accel_mps2') || ' m/s^2)' end,
             case when not t.recommended_missing and t.recommended_speed_mph is null
                 then 'unparseable recommended speed' end,
             case when not isfinite(t.recommended_speed_mph) then 'non-finite recommended speed' end,
