@@ -34,8 +34,8 @@ calibrate: $(VENV_STAMP) ## Calibrate the fuel models (RAW_DIR, DB, REPORTS_DIR,
 study-report: $(VENV_STAMP) ## Analyse the driving-simulator study (RAW_DIR, DB, REPORTS_DIR, CONFIG)
 	$(PY) -m pipeline study-report $(JOB_ARGS)
 
-eco-cacc: $(VENV_STAMP) ## Evaluate the Eco-CACC advisor on the calibrated models (DB, REPORTS_DIR)
-	$(PY) -m pipeline eco-cacc --db $(DB) --reports-dir $(REPORTS_DIR)
+eco-cacc: $(VENV_STAMP) ## Evaluate the Eco-CACC advisor on the calibrated models (DB, REPORTS_DIR, CONFIG; RAW_DIR calibrates it first)
+	$(if $(RAW_DIR),$(PY) -m pipeline calibrate --raw-dir $(RAW_DIR) --db $(DB) --reports-dir $(REPORTS_DIR) &&) $(PY) -m pipeline eco-cacc --db $(DB) --reports-dir $(REPORTS_DIR) $(if $(CONFIG),--config $(CONFIG))
 
 sample-data: $(VENV_STAMP) ## (Re)write the synthetic sample data into data_sample/
 	$(PY) -m pipeline sample-data

@@ -1052,9 +1052,19 @@ def _prepare_rows(ctx, initial_speed_kmh, time_to_green_s, d_up_m, d_down_m,
     speed, t_r, d_up = (np.atleast_1d(x) for x in (speed, t_r, d_up))
     n = speed.size
     d_down = _optional(d_down_m, n, np.nan)
+    no_default = np.zeros(n, dtype=bool)
+    default_text = ""
     if np.isnan(d_down).any():
-        d_down = np.where(np.isnan(d_down), default_d_down_m(
-            ctx.vehicle, u_f, ctx.settings.d_down_throttle, ctx.grade, ctx.settings.dt_s), d_down)
+        try:
+            default = default_d_down_m(ctx.vehicle, u_f, ctx.settings.d_down_throttle,
+                                       ctx.grade, ctx.settings.dt_s)
+        except ValueError as exc:
+            # e.g. a steep upgrade: the throttle of the default zone exit cannot reach the
+            # limit; the rows without a d_down_m of their own say so (the others still run)
+            no_default = np.isnan(d_down)
+            default_text = f"no default d_down_m ({exc}): give d_down_m"
+        else:
+            d_down = np.where(np.isnan(d_down), default, d_down)
     t_g = _optional(green_remaining_s, n, np.inf)
     t_red = _optional(red_duration_s, n, np.nan)
     reason = np.full(n, "", dtype=object)
@@ -1065,7 +1075,9 @@ def _prepare_rows(ctx, initial_speed_kmh, time_to_green_s, d_up_m, d_down_m,
         (t_r < 0.0, "time_to_green_s is negative"),
         (~np.isfinite(d_up), "d_up_m is missing or not finite"),
         (d_up <= 0.0, "d_up_m must be > 0 (the bus must be upstream of the stop line)"),
-        (~np.isfinite(d_down) | (d_down < 0.0), "d_down_m must be a finite number >= 0"),
+        (no_default, default_text),
+        (~no_default & (~np.isfinite(d_down) | (d_down < 0.0)),
+         "d_down_m must be a finite number >= 0"),
         (t_g < 0.0, "green_remaining_s is negative"),
         (t_red < 0.0, "red_duration_s is negative"),
     )

@@ -20,7 +20,10 @@ from pipeline.warehouse import PipelineError, atomic_build, comment_table, conne
 JOB = "eco-cacc"
 CODE_SOURCES = ("pipeline/eco_cacc.py", "pipeline/eco_cacc_job.py", "pipeline/physics.py",
                 "pipeline/fuel_model.py", "pipeline/warehouse.py", "pipeline/provenance.py",
-                "pipeline/report/__init__.py", "pipeline/report/eco_cacc.py")
+                "pipeline/config.py", "pipeline/report/__init__.py", "pipeline/report/eco_cacc.py",
+                "sql/macros.sql")
+OUTPUT_TABLES = ("eco_cacc_eval", "eco_cacc_saving", "eco_cacc_summary", "eco_cacc_profile")
+"""What a build writes: a stamp is only trusted while the warehouse still holds them."""
 
 
 @dataclass(frozen=True)
@@ -78,6 +81,17 @@ PROFILE_DOC = {
     "speed_kmh": "Speed, km/h.", "accel_mps2": "Acceleration of the step, m/s^2.",
     "fuel_rate_lps": "Fuel rate of the step (equation 8), L/s.",
 }
+
+
+def _holds_outputs(db_path: Path, settings: DuckDBSettings) -> bool:
+    """Whether the warehouse holds every table this job writes."""
+    con = connect(db_path, settings, read_only=True)
+    try:
+        tables = {r[0] for r in con.execute(
+            "SELECT table_name FROM duckdb_tables() WHERE schema_name = 'main'").fetchall()}
+    finally:
+        con.close()
+    return set(OUTPUT_TABLES) <= tables
 
 
 def _vehicles_and_models(db_path: Path, settings: DuckDBSettings):
@@ -155,11 +169,13 @@ def run_eco_cacc(db_path: Path, reports_dir: Path, config_path: Path | None = No
         config_path = CONFIG_DIR / "eco_cacc.toml"
     params = load_params(EcoCaccParams, config_path)
     models = _vehicles_and_models(db_path, params.duckdb)
+    calibrated_now = False
     if not models:
         from pipeline.calibration import run_calibrate
         print("eco-cacc: no calibrated convex models in the warehouse; running calibrate",
               file=sys.stderr)
         run_calibrate(None, Path(db_path), Path(reports_dir))
+        calibrated_now = True
         models = _vehicles_and_models(db_path, params.duckdb)
     if not models:
         raise PipelineError(f"{db_path}: no convex fuel model per vehicle type to evaluate")
@@ -170,7 +186,8 @@ def run_eco_cacc(db_path: Path, reports_dir: Path, config_path: Path | None = No
                                sources=CODE_SOURCES)
     stamp_path = Path(db_path).with_name(Path(db_path).name + f".{JOB}.stamp")
     stamp = provenance.up_to_date_stamp(stamp_path, key, [Path(reports_dir) / "eco_cacc.md"])
-    if not force and stamp:
+    # a warehouse rebuilt (or replaced) since the stamp no longer holds this job's tables
+    if not force and stamp and not calibrated_now and _holds_outputs(db_path, params.duckdb):
         print("eco-cacc: up to date (models, parameters and code unchanged)", file=sys.stderr)
         return stamp
 

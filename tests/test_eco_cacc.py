@@ -327,8 +327,9 @@ def test_exit_below_the_limit_is_infeasible():
     eco = ec.optimise_approach(BUS, DIESEL, uphill)
     assert eco.feasible and eco.throttle > 0.5
     assert abs(eco.profile.speed_kmh[-1] - U_F) < 1e-9
-    with pytest.raises(ValueError):                       # no default d_down at throttle 0.3
-        ec.optimise_approaches(BUS, DIESEL, 50.0, 20.0, 200.0, grade=0.03)
+    # no default d_down at throttle 0.3: the row says so (it used to raise for the batch)
+    row = ec.optimise_approaches(BUS, DIESEL, 50.0, 20.0, 200.0, grade=0.03).iloc[0]
+    assert not row.feasible and row.reason.startswith("no default d_down_m")
 
 
 def test_short_d_up_but_already_late_is_feasible():
@@ -470,3 +471,13 @@ def test_evaluation_grid_defaults_shape():
     assert isinstance(frame, pd.DataFrame) and frame["feasible"].all()
     assert set(frame["d_up_m"]) == {150.0, 200.0, 250.0, 300.0}
     assert frame["stops"].dtype == np.int64
+
+
+def test_an_upgrade_without_a_default_zone_exit_fails_only_the_rows_that_need_it():
+    # at +3 % the default exit throttle (0.3) cannot reach 65 km/h: that used to raise for
+    # the whole batch; now a row with its own d_down_m is still evaluated
+    out = ec.optimise_approaches(BUS, DIESEL, [50.0, 50.0], [10.0, 10.0], [250.0, 250.0],
+                                 d_down_m=[np.nan, 3000.0], speed_limit_kmh=65.0, grade=0.03)
+    assert out.feasible.tolist() == [False, True]
+    assert out.reason.iloc[0].startswith("no default d_down_m (throttle 0.3 cannot reach")
+    assert np.isfinite(out.fuel_ml.iloc[1])
