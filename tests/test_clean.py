@@ -346,7 +346,9 @@ def test_a_file_shorter_than_the_median_window_and_one_wholly_rejected_are_clean
     raw = tmp_path / "raw"
     path = write_vtcpfm_logs(raw, n_trips=2, n_per_trip=200)
     lines = path.read_text().splitlines()
-    short = [",".join(ln.split(",")[:1] + ["SHORT"] + ln.split(",")[2:]) for ln in lines[1:4]]
+    # (a day later: a bus drives one trip at a time, overlapping trips stop the run)
+    short = [",".join(ln.split(",")[:1] + ["SHORT", str(int(ln.split(",")[2]) + 86_400)]
+                      + ln.split(",")[3:]) for ln in lines[1:4]]
     (raw / "bus" / "SHORT.csv").write_text("\n".join([lines[0], *short]) + "\n")
     negative = [",".join(ln.split(",")[:3] + ["-5"] + ln.split(",")[4:]) for ln in lines[1:50]]
     (raw / "bus" / "BAD.csv").write_text("\n".join([lines[0], *negative]) + "\n")
