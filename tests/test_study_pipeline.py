@@ -322,7 +322,8 @@ def _edit(path: Path, line_no: int, column: str, value: str) -> None:
 
 
 @pytest.mark.parametrize("case", ["unknown_scenario", "missing_column", "unknown_participant",
-                                  "time_backwards", "bad_advice", "duplicated_run"])
+                                  "time_backwards", "bad_advice", "duplicated_run",
+                                  "cr_only_lines", "late_non_utf8"])
 def test_bad_input_fails_cleanly_and_keeps_previous_warehouse(built, tmp_path, case):
     raw = tmp_path / "raw"
     shutil.copytree(built["raw"], raw)
@@ -353,6 +354,19 @@ def test_bad_input_fails_cleanly_and_keeps_previous_warehouse(built, tmp_path, c
         (sim / "P05_S9.csv").write_text("\n".join(lines) + "\n")
         expect = ("simulator/P05_S9.csv", f"line {k + 1}",
                   "advice 'speed up' is not one of increase, decrease, no change")
+    elif case == "cr_only_lines":
+        # was '0 raw rows but 952 clean + 0 rejected (rows lost: internal error)'
+        path = sorted(sim.glob("*.csv"))[0]
+        path.write_bytes(path.read_bytes().replace(b"\n", b"\r"))
+        expect = (f"simulator/{path.name}", "lines end in CR only")
+    elif case == "late_non_utf8":
+        # past what the header check decodes: DuckDB's reader finds it (was exit 3)
+        path = max(sim.glob("*.csv"), key=lambda p: (p.stat().st_size, p.name))
+        lines = path.read_bytes().split(b"\n")
+        lines[-2] = lines[-2].replace(b",", b"\xe9,", 1)
+        path.write_bytes(b"\n".join(lines))
+        expect = (f"simulator/{path.name}", f"line {len(lines) - 1}",
+                  "not a UTF-8 text CSV file")
     else:
         shutil.copyfile(sim / "P06_S7.csv", sim / "P06_S7_again.csv")
         expect = ("simulator/P06_S7.csv", "duplicated run", "scenario 7",

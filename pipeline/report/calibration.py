@@ -200,6 +200,19 @@ def build_markdown(con, section: dict, figures: dict[str, str]) -> str:
             "samples inform a0); the convex model fixes a2 by the sweep's rule (below) and "
             "minimises it over a0, a1 ≥ 0; the operating-mode model is a table of bin means. "
             "Trips, not samples, are split into calibration and validation.", ""]
+    shares = _records(con, """
+        SELECT bus_id, count(*) AS trips,
+               sum(n_samples) FILTER (WHERE split = 'calibration') / sum(n_samples) AS share
+        FROM trip_split GROUP BY bus_id ORDER BY bus_id""")
+    if shares:
+        lo, hi = min(r["share"] for r in shares), max(r["share"] for r in shares)
+        outside = [r for r in shares if not 0.6 <= r["share"] <= 0.7]
+        out += [f"Calibration share of each bus's clean samples: {lo * 100:.1f}–{hi * 100:.1f} % "
+                "(the study used 60–70 %)."
+                + (" Outside that range (a bus with few trips cannot be split finer): "
+                   + ", ".join(f"{r['bus_id']} {r['share'] * 100:.1f} % of {r['trips']} trip"
+                               + ("s" if r["trips"] != 1 else "") for r in outside) + "."
+                   if outside else ""), ""]
     # model comparison (Table 1 role)
     out += ["## Model comparison (validation trips, pooled per vehicle type)", ""]
     cols = [("scope_id", "vehicle type"), ("model", "model"), ("n", "n"), ("r2", "R²"),
