@@ -433,13 +433,27 @@ def lag_scan_moments(trip: np.ndarray, power_pos_kw: np.ndarray, fuel_lps: np.nd
     """
     n = len(trip)
     out: dict[int, list] = {int(code): [None] * (max_lag_s + 1) for code in np.unique(trip)}
+    index = np.arange(n)
     for lag in range(max_lag_s + 1):
         m = max(n - lag, 0)
-        hit = (np.arange(lag, lag + m) <= seg_last[:m]) & (t_s[lag:lag + m] - t_s[:m] == lag)
-        pairs = fm.grouped_moments(trip[:m][hit], [power_pos_kw[:m][hit],
-                                                    fuel_lps[lag:lag + m][hit]])
-        for code, moments in pairs.items():
-            out[code][lag] = moments
+        hit = np.flatnonzero((index[lag:] <= seg_last[:m]) & (t_s[lag:] - t_s[:m] == lag))
+        if not len(hit):
+            continue
+        # a trip's rows are contiguous (rows ordered by bus, trip, time): per-trip sums are
+        # sums over runs (two passes: means, then centred products)
+        code = trip[hit]
+        starts = np.flatnonzero(np.append(True, code[1:] != code[:-1]))
+        count = np.diff(np.append(starts, len(hit)))
+        p, f = power_pos_kw[hit], fuel_lps[hit + lag]
+        mp = np.add.reduceat(p, starts) / count
+        mf = np.add.reduceat(f, starts) / count
+        dp, df = p - np.repeat(mp, count), f - np.repeat(mf, count)
+        cpp = np.add.reduceat(dp * dp, starts)
+        cpf = np.add.reduceat(dp * df, starts)
+        cff = np.add.reduceat(df * df, starts)
+        for k, c in enumerate(code[starts].tolist()):
+            out[c][lag] = fm.Moments(n=int(count[k]), mean=np.array([mp[k], mf[k]]),
+                                     comoment=np.array([[cpp[k], cpf[k]], [cpf[k], cff[k]]]))
     return out
 
 
