@@ -76,7 +76,8 @@ PROFILE_DOC = {
     "vehicle_type": "Vehicle type.", "strategy": "Strategy.",
     "initial_speed_kmh": "Arrival speed, km/h.", "time_to_green_s": "Time to green, s.",
     "d_up_m": "Zone entry to stop line, m.", "case": "Case of the chosen plan.",
-    "step": "Sample index (0.1 s steps; the last step is cut to end the phase exactly).",
+    "step": "Sample index (0.1 s steps; a phase's last step is cut to end it exactly, so "
+            "shorter steps occur at every phase boundary).",
     "time_s": "Time since zone entry, s.", "distance_m": "Distance from the zone entry, m.",
     "speed_kmh": "Speed, km/h.", "accel_mps2": "Acceleration of the step, m/s^2.",
     "fuel_rate_lps": "Fuel rate of the step (equation 8), L/s.",
