@@ -211,9 +211,11 @@ CLEAN_CODE = ("pipeline/ingest.py", "pipeline/ingest_clean.py", "pipeline/clean.
               "pipeline/clean_store.py", "pipeline/physics.py", "pipeline/fuel_model.py",
               "pipeline/warehouse.py", "sql/macros.sql", "sql/staging")
 """The code that decides a file's clean rows (part of its store key)."""
-CLEAN_PARAMS = ("max_speed_kmh", "max_fuel_rate_lps", "gap_s", "gps_jump_m",
-                "altitude_median_window", "grade_window_m", "grade_min_span_m", "max_abs_grade",
-                "max_lag_s", "default_fuel_density_kg_per_l")
+CLEAN_PARAMS = ("max_speed_kmh", "max_fuel_rate_lps", "max_abs_accel_mps2", "gap_s",
+                "gps_jump_m", "altitude_median_window", "grade_window_m", "grade_min_span_m",
+                "max_abs_grade", "max_lag_s", "default_fuel_density_kg_per_l")
+"""Every parameter the cleaning reads (its SQL variables included): part of the store key.
+A test checks that each variable the staging SQL reads is listed."""
 
 
 def clean_digest(params: CalibrationParams) -> str:
@@ -642,6 +644,10 @@ def _calibrate(source: RawSource, paths: list[Path], vehicles_path: Path,
                         "with the highest correlation is chosen and used to align fuel with "
                         "power.", LAG_SCAN_DOC)
             lags = {r.bus_id: int(r.lag_s) for r in scan.itertuples() if r.chosen}
+            for bus in sorted(set(scan.bus_id) - set(scan.bus_id[scan.correlation.notna()])):
+                print(f"calibrate: warning: bus {bus}: no fuel-sensor lag can be estimated on "
+                      "its calibration trips (power or fuel does not vary); lag 0 is used",
+                      file=sys.stderr)
             con.execute("CREATE OR REPLACE VIEW build.stored_rejects AS "
                         + stored_rows_sql(con, cache_dir, entries, "rejects"))
             stage_rows["bus_log_rejects"] = _run(con, "marts/03_bus_log_rejects.sql")

@@ -347,9 +347,10 @@ def create_raw_vehicle_view(con, path: Path, display: str) -> None:
         raise InputError(f"{display}: vehicle catalog not found")
     header = _csv_header(path, display)
     lowered = {h.lower(): h for h in header}
-    if len(lowered) < len(header):
+    named = [h for h in header if h]  # (spreadsheets add unnamed empty columns)
+    if len({h.lower() for h in named}) < len(named):
         seen: set[str] = set()
-        twice = next(h for h in header if h.lower() in seen or seen.add(h.lower()))
+        twice = next(h for h in named if h.lower() in seen or seen.add(h.lower()))
         raise InputError(f"{display}: column '{twice}' appears twice")
     missing = [c for c in VEHICLE_REQUIRED if c not in lowered]
     if missing:
@@ -429,7 +430,11 @@ def digest_and_lines(path: Path, chunk_bytes: int = 1 << 23) -> tuple[str, LineS
 
     digest = hashlib.sha256()
     newlines, blank, tail, last = 0, False, b"", b""
-    with open(path, "rb") as fh:
+    try:
+        fh = open(path, "rb")
+    except OSError as exc:  # every input is hashed first: an unreadable one is bad input
+        raise InputError(f"{path}: cannot read file ({exc.strerror})") from exc
+    with fh:
         for chunk in iter(lambda: fh.read(chunk_bytes), b""):
             digest.update(chunk)
             both = np.frombuffer(tail + chunk, dtype=np.uint8)

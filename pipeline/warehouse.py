@@ -222,15 +222,12 @@ def run_model(con, model: SqlModel) -> int:
 
 
 def unreadable_input(exc: BaseException) -> str | None:
-    """The one-line bad-input message for an error that says an input file cannot be read
-    (permission denied, or DuckDB's CSV reader meeting a byte that is not UTF-8 past the
-    part of the file the header check reads), or None for any other error."""
-    import errno
+    """The one-line bad-input message for DuckDB's CSV reader meeting a byte that is not
+    UTF-8 past the part of the file the header check decodes (only inputs are read as
+    CSV), or None for any other error. (An input without read permission is found when
+    every input is hashed first, :func:`pipeline.ingest.digest_and_lines`.)"""
     import re
 
-    if isinstance(exc, OSError) and exc.errno in (errno.EACCES, errno.EPERM, errno.EISDIR,
-                                                   errno.ELOOP, errno.ENOENT) and exc.filename:
-        return f"{exc.filename}: cannot read file ({exc.strerror})"
     text = str(exc)
     if isinstance(exc, duckdb.InvalidInputException) and "Invalid unicode" in text:
         file = re.search(r"^\s*file = (.+)$", text, re.MULTILINE)

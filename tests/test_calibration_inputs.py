@@ -297,6 +297,16 @@ def test_a_byte_order_mark_changes_nothing(tmp_path):
         pd.testing.assert_frame_equal(plain, bom)
 
 
+def test_unnamed_empty_catalog_columns_are_accepted(tmp_path):
+    # spreadsheets save trailing empty columns (',,'): unnamed, they are not duplicates
+    raw = tmp_path / "raw"
+    write_vtcpfm_logs(raw, n_trips=2, n_per_trip=100)
+    lines = (raw / "vehicles.csv").read_text().splitlines()
+    (raw / "vehicles.csv").write_text("".join(f"{ln},,\n" for ln in lines))
+    run_calibrate(raw, tmp_path / "wh.duckdb", tmp_path / "rep")
+    assert _query(tmp_path / "wh.duckdb", "SELECT count(*) AS n FROM vehicle").n.iloc[0] == 1
+
+
 def test_user_raw_dir_with_empty_bus_folder(tmp_path):
     raw = tmp_path / "raw"
     (raw / "bus").mkdir(parents=True)
@@ -549,3 +559,14 @@ def test_out_of_disk_space_is_exit_3_not_bad_input(monkeypatch, capsys):
         assert cli.main(["calibrate"]) == 3
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and err[0].startswith("error: out of resources:")
+
+
+def test_an_input_that_cannot_be_opened_is_bad_input_naming_it(tmp_path):
+    # every input is hashed first; an unreadable one (no permission, here a directory)
+    # used to surface later as an internal error (exit 3)
+    from pipeline import ingest
+
+    path = tmp_path / "x.csv"
+    path.mkdir()
+    with pytest.raises(ingest.InputError, match=r"x\.csv: cannot read file \(Is a directory\)"):
+        ingest.digest_and_lines(path)

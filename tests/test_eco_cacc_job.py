@@ -50,8 +50,8 @@ def test_eco_cacc_job_writes_tables_and_report(tmp_path):
 
 
 def test_a_rebuilt_warehouse_is_never_taken_as_up_to_date(tmp_path):
-    # the warehouse deleted after a run: the job recalibrates to the same models (same
-    # key), and used to stop at "up to date" with none of its tables written
+    # the warehouse deleted after a run and calibrated again: the same models (same key),
+    # and the job used to stop at "up to date" with none of its tables written
     raw = tmp_path / "raw"
     write_vtcpfm_logs(raw, n_trips=3, n_per_trip=300)
     db, rep = tmp_path / "wh.duckdb", tmp_path / "rep"
@@ -59,7 +59,8 @@ def test_a_rebuilt_warehouse_is_never_taken_as_up_to_date(tmp_path):
     cfg.write_text(SMALL_GRID)
     run_calibrate(raw, db, rep)
     run_eco_cacc(db, rep, cfg)
-    run_calibrate(raw, db, rep, force=True)  # a new warehouse file: no eco_cacc tables
+    db.unlink()
+    run_calibrate(raw, db, rep)  # a new warehouse file: no eco_cacc tables
     run_eco_cacc(db, rep, cfg)
     con = duckdb.connect(str(db), read_only=True)
     tables = {r[0] for r in con.execute("SELECT table_name FROM duckdb_tables()").fetchall()}

@@ -168,3 +168,19 @@ def test_good_parameters_load_with_their_types(tmp_path):
     params = load_params(CalibrationParams, path)
     assert params.gap_s == 4.0 and isinstance(params.gap_s, float)
     assert params.a2_grid == (1e-9, 1e-8) and params.duckdb.threads == 1
+
+
+def test_every_parameter_the_cleaning_reads_is_in_its_store_key():
+    # a cleaning parameter left out of CLEAN_PARAMS lets a changed value reuse stale
+    # stored rows (max_abs_accel_mps2 once was); the staging SQL's variables and the
+    # kernel's settings are what the cleaning reads
+    import re
+
+    from pipeline.config import SQL_DIR
+
+    read = set()
+    for path in sorted((SQL_DIR / "staging").glob("*.sql")):
+        read |= set(re.findall(r"getvariable\('([a-z_0-9]+)'\)", path.read_text()))
+    read |= set(vars(calibration.clean_settings(CalibrationParams())))
+    assert read <= set(calibration.CLEAN_PARAMS), sorted(read - set(calibration.CLEAN_PARAMS))
+    assert "max_abs_accel_mps2" in read

@@ -286,17 +286,20 @@ def test_unparseable_speed_is_quarantined_and_counted(tmp_path, odd_lines):
         (8, 4, 4, 4) if odd_lines else (6, 4, 2, 4))
 
 
-@pytest.mark.parametrize("odd_lines", [True, False])
-def test_impossible_logged_acceleration_is_quarantined(tmp_path, odd_lines):
+@pytest.mark.parametrize(("odd_lines", "with_inf"), [(True, True), (False, True),
+                                                     (False, False)])
+def test_impossible_logged_acceleration_is_quarantined(tmp_path, odd_lines, with_inf):
     # one acceleration of 1e6 m/s^2 made a pass's bus energy 4e10 mL; both read paths
-    # (typed fast path and line by line) must quarantine it and keep a braking-scale 9.5
+    # (typed fast path and line by line) must quarantine it and keep a braking-scale 9.5.
+    # (An inf alone already sends the file line by line: without it and without odd lines
+    # only the fast path's own range check can catch the 1e6.)
     raw = tmp_path / "raw"
     write_catalogs(raw, ["P1"])
     rows = [("P1", 9, f"{0.5 * i:.1f}", 1, 150 - 5 * i, "25", "green", None, "increase")
             for i in range(6)]
     path = write_run(raw, "P1_S9.csv", rows)
     lines = path.read_text().splitlines()
-    accel = ["0.1", "0.2", "1e6", "-9.5", "inf", "0.0"]
+    accel = ["0.1", "0.2", "1e6", "-9.5", "inf" if with_inf else "0.3", "0.0"]
     lines = [lines[0] + ",acceleration_mps2"] + [f"{ln},{a}" for ln, a in zip(lines[1:], accel,
                                                                            strict=True)]
     path.write_text("\n".join(lines) + "\n" + ("P1,9,9.9\n" if odd_lines else ""))
@@ -304,10 +307,11 @@ def test_impossible_logged_acceleration_is_quarantined(tmp_path, odd_lines):
     rejects = con.execute("SELECT source_line, reason FROM sim_log_rejects ORDER BY 1").fetchall()
     kept = con.execute("SELECT acceleration_mps2 FROM sim_log_clean ORDER BY time_s").fetchall()
     con.close()
-    assert rejects[:2] == [(4, "impossible acceleration (|a| > 10.0 m/s^2)"),
-                           (6, "non-finite acceleration")]
-    assert len(rejects) == (3 if odd_lines else 2)
-    assert [k[0] for k in kept] == [0.1, 0.2, -9.5, 0.0]
+    expect = [(4, "impossible acceleration (|a| > 10.0 m/s^2)")]
+    expect += [(6, "non-finite acceleration")] if with_inf else []
+    assert rejects[:len(expect)] == expect
+    assert len(rejects) == len(expect) + odd_lines
+    assert [k[0] for k in kept] == [0.1, 0.2, -9.5] + ([] if with_inf else [0.3]) + [0.0]
 
 
 # ------------------------------------------------------------------------ bad input --

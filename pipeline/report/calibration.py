@@ -232,9 +232,10 @@ def build_markdown(con, section: dict, figures: dict[str, str]) -> str:
     # coefficients beside published
     out += ["## Fitted coefficients beside the published ones", "",
             "Published values: study.md section 2 (diesel series 19XX, hybrid series 601X). The "
-            "convex model's a2 is not estimated but chosen from the sweep's candidates (orders "
-            "of magnitude, as in the study), so an a2 equal to the published 1e-08 agrees by "
-            "the grid's construction; a0 and a1 are the fitted values to compare.", ""]
+            "convex model's a2 is chosen by the sweep's rule among its candidates: orders of "
+            "magnitude as in the study, plus the least-squares a2 when that is positive (then "
+            "estimated). An a2 of 1e-08 equal to the published one agrees by the grid's "
+            "construction; a0 and a1 are the fitted values to compare.", ""]
     rows = []
     for m in models:
         if m["model"] == "opmode":
