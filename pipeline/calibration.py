@@ -260,6 +260,7 @@ def lag_scan(entries: list[clean_store.ComponentEntry], max_lag_s: int,
     ----------
     calibration_trips : (bus_id, trip_id) of the calibration trips (``trip_split``).
     """
+    import numpy as np
     import pandas as pd
 
     pooled: dict[str, list[list]] = {}
@@ -271,12 +272,17 @@ def lag_scan(entries: list[clean_store.ComponentEntry], max_lag_s: int,
                     continue
                 for lag, m in enumerate(per_lag[:max_lag_s + 1]):
                     if m is not None:
-                        acc[lag].append(clean_store.moments_from_list(m))
+                        acc[lag].append(m)
     rows = []
     for bus in sorted(pooled):
         scan = []
         for lag, parts in enumerate(pooled[bus]):
-            m = fm.combine_moments(parts) if parts else None
+            m = None
+            if parts:
+                # the stored form [n, mean_p, mean_f, c_pp, c_pf, c_ff] per trip, pooled at once
+                a = np.array(parts, dtype=float)
+                com = np.stack([a[:, 3], a[:, 4], a[:, 4], a[:, 5]], axis=1).reshape(-1, 2, 2)
+                m = fm.pool_moments(a[:, 0], a[:, 1:3], com)
             corr = None
             if m is not None and m.comoment[0, 0] > 0 and m.comoment[1, 1] > 0:
                 corr = round_sig(float(m.comoment[0, 1]

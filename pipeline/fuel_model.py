@@ -104,6 +104,23 @@ def combine_moments(parts: list[Moments]) -> Moments:
     return Moments(n=n, mean=mean, comoment=com)
 
 
+def pool_moments(n: np.ndarray, mean: np.ndarray, comoment: np.ndarray) -> Moments:
+    """Moments of the union of k disjoint groups at once (vectorised; the same pooling as
+    :func:`combine_moments`, up to rounding): N = sum n_i, mean = sum n_i m_i / N,
+    C = sum C_i + sum n_i (m_i - mean)(m_i - mean)^T.
+
+    Parameters
+    ----------
+    n : (k,) counts (each > 0); mean : (k, p) means; comoment : (k, p, p) co-moments.
+    """
+    n = np.asarray(n, dtype=float)
+    total = float(n.sum())
+    pooled_mean = (n[:, None] * mean).sum(axis=0) / total
+    delta = mean - pooled_mean
+    com = comoment.sum(axis=0) + np.einsum("k,ki,kj->ij", n, delta, delta)
+    return Moments(n=int(total), mean=pooled_mean, comoment=com)
+
+
 def grouped_moments(group: np.ndarray, columns: list[np.ndarray]) -> dict[int, Moments]:
     """Count, means and centred co-moments of ``columns`` per value of ``group`` (small
     non-negative integers; two passes: means, then sums of centred products)."""

@@ -111,3 +111,27 @@ def test_combine_moments_matches_single_group():
     whole = moments(data)
     np.testing.assert_allclose(pooled.mean, whole.mean, rtol=1e-14)
     np.testing.assert_allclose(pooled.comoment, whole.comoment, rtol=1e-12)
+
+
+def test_pool_moments_matches_the_pairwise_pooling_and_the_whole():
+    # the vectorised pooling (N, weighted mean, sum C_i + sum n_i d_i d_i^T) must equal
+    # the moments of the concatenated data, as the pairwise Chan update does
+    from pipeline.fuel_model import pool_moments
+
+    rng = np.random.default_rng(2)
+    data = rng.normal(size=(300, 2)) * [40.0, 0.001] + [35.0, 0.004]
+    cuts = [0, 11, 12, 90, 200, 300]
+    parts = []
+    for a, b in zip(cuts[:-1], cuts[1:], strict=True):
+        block = data[a:b]
+        mean = block.mean(axis=0)
+        c = block - mean
+        parts.append(Moments(n=len(block), mean=mean, comoment=c.T @ c))
+    pooled = pool_moments(np.array([p.n for p in parts]), np.stack([p.mean for p in parts]),
+                          np.stack([p.comoment for p in parts]))
+    whole_c = data - data.mean(axis=0)
+    assert pooled.n == 300
+    np.testing.assert_allclose(pooled.mean, data.mean(axis=0), rtol=1e-14)
+    np.testing.assert_allclose(pooled.comoment, whole_c.T @ whole_c, rtol=1e-12)
+    pairwise = combine_moments(parts)
+    np.testing.assert_allclose(pooled.comoment, pairwise.comoment, rtol=1e-12)
