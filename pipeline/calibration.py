@@ -443,7 +443,7 @@ def fit_scopes(groups: list[dict], lags: dict[str, int], params: CalibrationPara
         models.append({"scope": scope, "scope_id": scope_id, "model": "opmode", "a0": None,
                        "a1": None, "a2": None, "n_calibration": cal.n, "lag_s": lag})
         for p in sweep:
-            sweeps.append({"scope": scope, "scope_id": scope_id, "a2": p.a2,
+            sweeps.append({"scope": scope, "scope_id": scope_id, "a2": round_sig(p.a2),
                            "a0": round_sig(p.model.a0), "a1": round_sig(p.model.a1),
                            "calibration_r2": round_sig(p.calibration_r2),
                            "calibration_rmse_mls": round_sig(p.calibration_rmse_lps * 1000),

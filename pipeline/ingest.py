@@ -347,11 +347,11 @@ def create_raw_vehicle_view(con, path: Path, display: str) -> None:
         raise InputError(f"{display}: vehicle catalog not found")
     header = _csv_header(path, display)
     lowered = {h.lower(): h for h in header}
-    named = [h for h in header if h]  # (spreadsheets add unnamed empty columns)
-    if len({h.lower() for h in named}) < len(named):
-        seen: set[str] = set()
-        twice = next(h for h in named if h.lower() in seen or seen.add(h.lower()))
-        raise InputError(f"{display}: column '{twice}' appears twice")
+    seen: set[str] = set()
+    for name in header:
+        if name and name.lower() in seen:  # (unnamed empty columns: spreadsheets add them)
+            raise InputError(f"{display}: column '{name}' appears twice")
+        seen.add(name.lower())
     missing = [c for c in VEHICLE_REQUIRED if c not in lowered]
     if missing:
         raise InputError(f"{display}: missing required column '{missing[0]}'")
