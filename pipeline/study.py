@@ -1094,7 +1094,8 @@ TABLES = {t.name: t for t in (
           ("n_unpaired", N, "Keys with only one of the two levels (left out of the test)."),
           ("mean_a", D, "Mean of a over pairs."), ("mean_b", D, "Mean of b over pairs."),
           ("mean_diff", D, "Mean of a - b."), ("sd_diff", D, "SD of a - b."),
-          ("se_diff", D, "Standard error of the mean difference."), ("t", D, "t."),
+          ("se_diff", D, "Standard error of the mean difference."),
+          ("t", D, "t (NULL, with p, CI and d_z, when the differences do not vary)."),
           ("df", N, "n_pairs - 1."), ("p", D, "Two-sided p."),
           ("p_holm", D, "Holm-adjusted over the within-subject family."),
           ("ci_low", D, "Lower confidence limit of the mean difference."),
@@ -1306,10 +1307,15 @@ def _paired(a: Analysis, data: pd.DataFrame, levels: list, params: StudyParams) 
         if len(both) >= 2:
             r = st.paired_ttest(both[la].to_numpy(), both[lb].to_numpy(),
                                 confidence=params.confidence)
+            # differences that do not vary leave t undefined (as in the guidance test)
+            varies = bool(r.sd_diff > 0)
             row.update({"mean_a": r.mean_a, "mean_b": r.mean_b, "mean_diff": r.mean_diff,
-                        "sd_diff": r.sd_diff, "se_diff": r.se_diff, "t": r.t, "df": r.df,
-                        "p": r.p, "ci_low": r.ci_low, "ci_high": r.ci_high,
-                        "cohens_dz": r.cohens_dz})
+                        "sd_diff": r.sd_diff, "se_diff": r.se_diff,
+                        "t": r.t if varies else None, "df": r.df,
+                        "p": r.p if varies else None,
+                        "ci_low": r.ci_low if varies else None,
+                        "ci_high": r.ci_high if varies else None,
+                        "cohens_dz": r.cohens_dz if varies else None})
         rows.append(row)
     return rows
 

@@ -126,3 +126,20 @@ def test_pooled_guidance_effect_has_one_observation_per_participant():
     assert pooled["p"] == pytest.approx(ref.pvalue, rel=1e-9)
     single = next(r for r in out["guidance_effect"] if r["comparison"] == "1 vs 5")
     assert single["n_pairs"] == 10
+
+
+def test_paired_differences_that_do_not_vary_leave_t_undefined():
+    # every participant exactly 0.1 higher with scenario 9: t = d / 0 is not a test
+    # result (it printed "p < .001, significant"); t, p, CI and d_z are NULL, as in the
+    # guidance comparison
+    rng = np.random.default_rng(9)
+    base = rng.uniform(0.2, 0.8, len(PIDS))
+    rows = [{"participant_id": p, "scenario": s, "intersection": 1,
+             "follow_pct": float(b + (0.125 if s == 9 else 0.0))}
+            for s in (5, 9) for p, b in zip(PIDS, base, strict=True)]
+    t = study.Analysis("g", "ttest", "guidance", factor="scenario", groups=(5, 9),
+                       pair_on=("participant_id",))
+    out, _ = _report(pd.DataFrame(rows), (t,))
+    paired = out["paired_test_result"][0]
+    assert paired["n_pairs"] == 8 and paired["mean_diff"] == pytest.approx(-0.125)
+    assert paired["t"] is None and paired["p"] is None and paired["cohens_dz"] is None
