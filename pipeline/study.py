@@ -1307,17 +1307,20 @@ def _paired(a: Analysis, data: pd.DataFrame, levels: list, params: StudyParams) 
         if len(both) >= 2:
             r = st.paired_ttest(both[la].to_numpy(), both[lb].to_numpy(),
                                 confidence=params.confidence)
-            # differences that do not vary leave t undefined (as in the guidance test)
-            varies = bool(r.sd_diff > 0)
-            row.update({"mean_a": r.mean_a, "mean_b": r.mean_b, "mean_diff": r.mean_diff,
-                        "sd_diff": r.sd_diff, "se_diff": r.se_diff,
-                        "t": r.t if varies else None, "df": r.df,
-                        "p": r.p if varies else None,
-                        "ci_low": r.ci_low if varies else None,
-                        "ci_high": r.ci_high if varies else None,
-                        "cohens_dz": r.cohens_dz if varies else None})
+            row.update({"mean_a": r.mean_a, "mean_b": r.mean_b, "se_diff": r.se_diff,
+                        **_paired_inference(r)})
         rows.append(row)
     return rows
+
+
+def _paired_inference(r) -> dict:
+    """The inference columns of a paired t-test result: mean and SD of the differences,
+    t, df, p, CI and Cohen's d_z, the last five NULL when the differences do not vary
+    (t = d / 0 is no test result)."""
+    varies = bool(r.sd_diff > 0)
+    return {"mean_diff": r.mean_diff, "sd_diff": r.sd_diff, "df": r.df,
+            **{k: getattr(r, k) if varies else None
+               for k in ("t", "p", "ci_low", "ci_high", "cohens_dz")}}
 
 
 def _pair_rows(a: Analysis, comparisons) -> list[dict]:
@@ -1535,14 +1538,8 @@ def run_guidance_effect(a: Analysis, passes: pd.DataFrame, scenarios: pd.DataFra
             if len(both) >= 2:
                 r = st.paired_ttest(both["voice"].to_numpy(), both["none"].to_numpy(),
                                     confidence=params.confidence)
-                varies = bool(r.sd_diff > 0)
                 row.update({"mean_none": r.mean_b, "mean_voice": r.mean_a,
-                            "mean_diff": r.mean_diff, "sd_diff": r.sd_diff,
-                            "t": r.t if varies else None, "df": r.df,
-                            "p": r.p if varies else None,
-                            "ci_low": r.ci_low if varies else None,
-                            "ci_high": r.ci_high if varies else None,
-                            "cohens_dz": r.cohens_dz if varies else None})
+                            **_paired_inference(r)})
             out["guidance_effect"].append(row)
             family.append((row, "p", "p_holm"))
     _holm(family)
