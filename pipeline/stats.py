@@ -61,6 +61,7 @@ __all__ = [
     "holm_adjust",
     "mixed_model_random_intercept",
     "format_p_apa",
+    "strip_leading_zero",
     "apa_t",
     "apa_f",
     "apa_chi2",
@@ -1277,7 +1278,7 @@ def _check_p(p: float) -> float:
     return p
 
 
-def _strip_zero(text: str) -> str:
+def strip_leading_zero(text: str) -> str:
     """APA: no leading zero for values that cannot exceed 1 ('0.034' -> '.034')."""
     return text.replace("0.", ".", 1) if text.startswith(("0.", "-0.")) else text
 
@@ -1317,9 +1318,9 @@ def format_p_apa(p: float) -> str:
             for decimals in range(4, 7):
                 finer = f"{p:.{decimals}f}"
                 if float(finer) != level:
-                    return f"p = {_strip_zero(finer)}"
-            return f"p {'<' if p < level else '>'} {_strip_zero(text)}"
-    return f"p = {_strip_zero(text)}"
+                    return f"p = {strip_leading_zero(finer)}"
+            return f"p {'<' if p < level else '>'} {strip_leading_zero(text)}"
+    return f"p = {strip_leading_zero(text)}"
 
 
 def _format_df(df: float) -> str:

@@ -90,18 +90,13 @@ def _m(x, d: int = 2) -> str:
 
 def _level(alpha: float) -> str:
     """A significance level the APA way (.05)."""
-    text = f"{alpha:g}"
-    return text[1:] if text.startswith("0.") else text
+    return st.strip_leading_zero(f"{alpha:g}")
 
 
 def _bounded(x, d: int = 2) -> str:
     """A statistic that cannot exceed 1 in magnitude (η², ω², W, a proportion) the APA
-    way: no leading zero (.037, −.012)."""
-    text = _m(x, d)
-    for sign in ("", "-", "−"):
-        if text.startswith(sign + "0."):
-            return sign + text[len(sign) + 1:]
-    return text
+    way: no leading zero (.037, -.012)."""
+    return st.strip_leading_zero(_m(x, d))
 
 
 def _analyses(section: dict) -> list[dict]:
