@@ -139,7 +139,9 @@ def data_files(folder: Path, suffixes: tuple[str, ...]) -> list[Path]:
         if not path.is_file():
             what = ("a broken symbolic link" if path.is_symlink() and not path.exists()
                     else "a directory" if path.is_dir() else "not a regular file")
-            raise InputError(f"{path}: {what}, not a data file (move it out of {folder.name}/)")
+            # named relative to the raw directory, as every other input error
+            raise InputError(f"{folder.name}/{path.name}: {what}, not a data file "
+                             f"(move it out of {folder.name}/)")
         out.append(path)
     return out
 
@@ -280,15 +282,18 @@ def _csv_fields(bf: BusFile) -> tuple[dict[str, str], str]:
         return f"nullif(f[{index[col]}], '')"
 
     cols = {canon: field_expr(orig) for canon, orig in bf.mapping.items()}
-    error = malformed_line_sql("f", n_fields)
+    error = line_problem_sql("line", "f", n_fields)
     return cols, error
 
 
-def malformed_line_sql(fields: str, n_fields: int) -> str:
-    """SQL: the malformed-line reason of a line split by ``csv_fields`` into ``fields``
-    (NULL when it has the header's ``n_fields`` fields, or more whose extra ones are all
-    empty: trailing commas, which DuckDB's typed reader ignores too)."""
-    return (f"CASE WHEN len({fields}) = 0 THEN 'malformed line: a quoted field does not "
+def line_problem_sql(line: str, fields: str, n_fields: int) -> str:
+    """SQL: why a data line read whole as ``line`` and split by ``csv_fields`` into
+    ``fields`` cannot be parsed: 'blank line' (empty or only spaces: the line reader gives
+    NULL for an empty one), a malformed-line reason, or NULL when it has the header's
+    ``n_fields`` fields, or more whose extra ones are all empty (trailing commas, which
+    DuckDB's typed reader ignores too)."""
+    return (f"CASE WHEN {line} IS NULL OR trim({line}) = '' THEN 'blank line' "
+            f"WHEN len({fields}) = 0 THEN 'malformed line: a quoted field does not "
             "close or has text after its closing quote' "
             f"WHEN len({fields}) > {n_fields} AND len(list_filter(list_slice({fields}, "
             f"{n_fields + 1}, len({fields})), lambda x: x <> '')) = 0 THEN NULL "
@@ -325,8 +330,9 @@ def csv_group_select(con, group: list[tuple[BusFile, str]], table: str) -> str:
     ident = {"cache_key": "src.cache_key", "source_file": "src.source_file",
              "trip_default": "src.trip_default"}
     # csv_fields (sql/macros.sql): quoted commas kept, blanks and enclosing quotes removed;
-    # an empty list when a quoted field does not close
-    source = ("(SELECT l.line, l.ln, csv_fields(l.line) AS f, m.cache_key, "
+    # an empty list when a quoted field does not close. A blank line (NULL from the line
+    # reader) is kept as '', its raw text, not shown as the parsed values it lacks.
+    source = ("(SELECT coalesce(l.line, '') AS line, l.ln, csv_fields(l.line) AS f, m.cache_key, "
               f"m.source_file, m.trip_default FROM {table} AS l JOIN (VALUES {mapping}) "
               "AS m(filename, cache_key, source_file, trip_default) USING (filename) "
               "WHERE l.ln > 1) AS src")

@@ -474,8 +474,7 @@ def _lines_select(inputs: list[CsvInput], canon: list[str]) -> str:
     first = inputs[0]
     n = first.n_fields
     files = "[" + ", ".join(quote_literal(str(i.path)) for i in inputs) + "]"
-    field_error = (f"CASE WHEN raw_line IS NULL OR trim(raw_line) = '' THEN 'blank line' "
-                   f"ELSE {ingest.malformed_line_sql('f', n)} END")
+    field_error = ingest.line_problem_sql("raw_line", "f", n)
     cols = []
     for c in canon:
         idx = first.columns.get(c)

@@ -362,7 +362,11 @@ def test_quoted_commas_read_the_same_on_the_fast_and_line_by_line_paths(tmp_path
     assert len(fast[0]) == 600 and fast[1].empty
     assert sorted(fast[0].trip_id.unique()) == ["T0, morning", "T1", "T2"]
     pd.testing.assert_frame_equal(fast[0], slow[0])
-    assert slow[1].source_line.tolist() == [602]                    # the blank line
+    # the blank line, quarantined as such (as in the study), its raw text empty; it used
+    # to be "missing bus_id; missing timestamp; ..." shown as "trip_id=<file name>"
+    blank = _query(tmp_path / "blankTrue" / "wh.duckdb",
+                   "SELECT source_line, reason, raw_values FROM bus_log_rejects")
+    assert blank.values.tolist() == [[602, "blank line", ""]]
 
 
 @pytest.mark.parametrize("line, fields", [
@@ -505,8 +509,9 @@ def test_an_unreadable_entry_named_like_a_log_is_bad_input(tmp_path, entry):
         odd.mkdir()
     proc = run_cli("calibrate", "--raw-dir", str(raw), "--db", str(tmp_path / "w.duckdb"),
                    "--reports-dir", str(tmp_path / "rep"))
-    assert_one_line_error(proc, "B2.csv", "broken symbolic link" if entry == "broken_link"
-                          else "a directory")
+    assert_one_line_error(proc, "bus/B2.csv: ", "broken symbolic link"
+                          if entry == "broken_link" else "a directory")
+    assert str(tmp_path) not in proc.stderr          # named as every other input error
     assert not (tmp_path / "w.duckdb").exists()
 
 

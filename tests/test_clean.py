@@ -289,16 +289,23 @@ def test_trip_spanning_two_files_is_cleaned_as_one(tmp_path):
 
 def test_fast_and_line_by_line_reads_agree(tmp_path):
     # the same rows through the typed fast path and through the line-by-line path (a
-    # blank line sends a file there): identical clean rows, lineage shifted by the blank
+    # blank line sends a file there): identical clean rows, lineage shifted by the blank;
+    # a CR-only copy gives the fast path's rows and lines exactly
     fast = tmp_path / "fast"
     path = write_vtcpfm_logs(fast, n_trips=2, n_per_trip=300)
     lines = path.read_text().splitlines()
     slow = _variant(tmp_path, "slow", fast, {"B1.csv": lines[:11] + [""] + lines[11:]})
+    # classic Mac line endings (CR alone): the hash pass counts no data line, so the file
+    # takes the line-by-line read, which DuckDB splits on CR
+    cr_only = _variant(tmp_path, "cr", fast, {})
+    (cr_only / "bus" / "B1.csv").write_bytes(("\r".join(lines) + "\r").encode())
     out = {}
-    for name, db in _calibrated(tmp_path, {"fast": fast, "slow": slow}).items():
+    for name, db in _calibrated(tmp_path, {"fast": fast, "slow": slow, "cr": cr_only}).items():
         out[name] = _query(db, "SELECT * EXCLUDE (source_line), source_line FROM bus_log_clean "
                                "ORDER BY ts")
+    lines_cr = out.pop("cr")
     lines_fast = out["fast"].pop("source_line").to_numpy()
+    pd.testing.assert_frame_equal(lines_cr, out["fast"].assign(source_line=lines_fast))
     lines_slow = out["slow"].pop("source_line").to_numpy()
     pd.testing.assert_frame_equal(out["fast"], out["slow"])
     np.testing.assert_array_equal(lines_slow, np.where(lines_fast >= 12, lines_fast + 1,
