@@ -173,6 +173,37 @@ def bus_files(raw_dir: Path) -> list[Path]:
     return data_files(raw_dir / "bus", BUS_FILE_SUFFIXES)
 
 
+def named_columns(header: tuple[str, ...] | list[str], display: str, key=str.lower,
+                  unnamed_ok: bool = True) -> dict[str, int]:
+    """``key(name)`` -> 1-based position of each named column of ``header``.
+
+    Parameters
+    ----------
+    header : column names in file order.
+    display : the file's name in messages.
+    key : the name as matched (lower-cased by default: names are case-insensitive).
+    unnamed_ok : pass over columns whose key is empty (spreadsheets add them after the
+        last column); else they are an error.
+
+    Raises
+    ------
+    InputError
+        Two columns with the same key, or (``unnamed_ok=False``) a column without a name.
+    """
+    out: dict[str, int] = {}
+    for i, name in enumerate(header, start=1):
+        k = key(name)
+        if not k:
+            if unnamed_ok:
+                continue
+            raise InputError(f"{display}: column {i} has no name")
+        if k in out:
+            raise InputError(f"{display}: column '{name}' appears twice (names are "
+                             "case-insensitive)")
+        out[k] = i
+    return out
+
+
 def _csv_header(path: Path, display: str) -> tuple[str, ...]:
     try:
         with open(path, encoding="utf-8", newline="") as fh:
@@ -246,12 +277,7 @@ def map_bus_file(con, path: Path, display: str) -> BusFile:
         header, n_rows = _parquet_header(path, display)
         if n_rows == 0:
             raise InputError(f"{display}: no data rows")
-    lowered: dict[str, str] = {}
-    for name in header:
-        key = name.lower()
-        if key in lowered:
-            raise InputError(f"{display}: duplicate column '{name}' (names are case-insensitive)")
-        lowered[key] = name
+    lowered = {k: header[i - 1] for k, i in named_columns(header, display).items()}
     for required in ("bus_id", "timestamp"):
         if required not in lowered:
             raise InputError(f"{display}: missing required column '{required}'")
@@ -409,12 +435,7 @@ def create_raw_vehicle_view(con, path: Path, display: str) -> None:
     if not path.is_file():
         raise InputError(f"{display}: vehicle catalog not found")
     header = _csv_header(path, display)
-    lowered = {h.lower(): h for h in header}
-    seen: set[str] = set()
-    for name in header:
-        if name and name.lower() in seen:  # (unnamed empty columns: spreadsheets add them)
-            raise InputError(f"{display}: column '{name}' appears twice")
-        seen.add(name.lower())
+    lowered = {k: header[i - 1] for k, i in named_columns(header, display).items()}
     missing = [c for c in VEHICLE_REQUIRED if c not in lowered]
     if missing:
         raise InputError(f"{display}: missing required column '{missing[0]}'")

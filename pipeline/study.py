@@ -446,15 +446,7 @@ def map_csv(path: Path, display: str, kind: str, required: tuple[str, ...],
         raise ingest.InputError(f"{display}: no data rows (header only)")
     with open(path, encoding="utf-8", newline="") as fh:
         header_line = fh.readline().rstrip("\r\n").lstrip("\ufeff")
-    columns: dict[str, int] = {}
-    for i, name in enumerate(header, start=1):
-        key = _canonical(name)
-        if not key:
-            raise ingest.InputError(f"{display}: column {i} has no name")
-        if key in columns:
-            raise ingest.InputError(f"{display}: duplicate column '{name}' (names are "
-                                    "case-insensitive)")
-        columns[key] = i
+    columns = ingest.named_columns(header, display, key=_canonical, unnamed_ok=False)
     for name in required:
         if name not in columns:
             raise ingest.InputError(f"{display}: missing required column '{name}'")

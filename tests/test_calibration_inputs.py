@@ -789,3 +789,26 @@ def test_an_input_that_cannot_be_opened_is_bad_input_naming_it(tmp_path):
     path.mkdir()
     with pytest.raises(ingest.InputError, match=r"x\.csv: cannot read file \(Is a directory\)"):
         ingest.digest_and_lines(path)
+
+
+def test_one_column_naming_rule_for_every_input(tmp_path):
+    # bus logs, the catalog and the study's files share ingest.named_columns: names match
+    # case-insensitively, a repeat is named, unnamed columns (a spreadsheet's trailing
+    # commas) are passed over unless the file's columns are all answers to keep
+    assert ingest.named_columns(("bus_id", "", "Speed_kmh", ""), "x.csv") == {
+        "bus_id": 1, "speed_kmh": 3}
+    with pytest.raises(ingest.InputError, match=r"^bus/x\.csv: column 'BUS_ID' appears twice"):
+        ingest.named_columns(("bus_id", "BUS_ID"), "bus/x.csv")
+    with pytest.raises(ingest.InputError, match=r"^s\.csv: column 2 has no name$"):
+        ingest.named_columns(("a", " "), "s.csv", key=str.strip, unnamed_ok=False)
+    # a bus log with two unnamed trailing columns reads (it was "duplicate column ''")
+    path = tmp_path / "B1.csv"
+    path.write_text("bus_id,timestamp,speed_kmh,fuel_rate_lph,altitude_m,,\n"
+                    "B1,0,10,5,600,,\n")
+    bf = ingest.map_bus_file(duckdb.connect(), path, "bus/B1.csv")
+    assert set(bf.mapping) == {"bus_id", "timestamp", "speed_value", "fuel_value",
+                               "altitude_value"}
+    path.write_text("bus_id,timestamp,Bus_ID,speed_kmh,fuel_rate_lph,altitude_m\n"
+                    "B1,0,B1,10,5,600\n")
+    with pytest.raises(ingest.InputError, match="column 'Bus_ID' appears twice"):
+        ingest.map_bus_file(duckdb.connect(), path, "bus/B1.csv")
