@@ -46,10 +46,41 @@ RAW_COLUMNS = ("cache_key", "source_file", "source_line", "field_error", "raw_va
                "acceleration_mps2")
 
 
-CSV_LINE_OPTIONS = ("columns = {'line': 'VARCHAR'}, header = false, delim = '\x01', quote = '', "
-                    "escape = '', auto_detect = false, strict_mode = false, null_padding = false")
+LINE_DELIMITER = b"\x01\x02\x03\x04"
+"""The delimiter of the line-by-line read: bytes no text file holds (with a delimiter that
+occurs, DuckDB cuts the line there and drops the rest; a stray \\x01 used to do that)."""
+
+CSV_LINE_OPTIONS = ("columns = {'line': 'VARCHAR'}, header = false, "
+                    f"delim = '{LINE_DELIMITER.decode()}', quote = '', escape = '', "
+                    "auto_detect = false, strict_mode = false, null_padding = false")
 """``read_csv`` options returning every line of a file whole, as text (the line-by-line read:
-no delimiter, quote or type sniffing; a blank line comes back as NULL)."""
+no delimiter, quote or type sniffing; a blank line comes back as NULL). Read through
+:func:`lines_scan`, which checks the delimiter is absent."""
+
+
+def lines_scan(files: list[tuple[Path, str]]) -> str:
+    """SQL: a ``read_csv`` of every line of ``files`` ((path, display name) pairs) whole, with
+    ``filename`` (:data:`CSV_LINE_OPTIONS`).
+
+    Raises
+    ------
+    InputError
+        A file holds :data:`LINE_DELIMITER` (its line would be cut there), named with the
+        line.
+    """
+    import mmap
+
+    for path, display in files:
+        if path.stat().st_size == 0:  # (mmap refuses an empty file; it holds nothing)
+            continue
+        with open(path, "rb") as fh, mmap.mmap(fh.fileno(), 0, access=mmap.ACCESS_READ) as m:
+            at = m.find(LINE_DELIMITER)
+            if at >= 0:
+                line = m[:at].count(b"\n") + 1
+                raise InputError(f"{display} line {line}: holds the bytes 01 02 03 04, which "
+                                 "the line-by-line read reserves (a corrupted file?)")
+    listing = "[" + ", ".join(path_literal(p) for p, _ in files) + "]"
+    return f"read_csv({listing}, {CSV_LINE_OPTIONS}, filename = true)"
 
 
 class InputError(PipelineError):
@@ -339,11 +370,10 @@ def csv_group_select(con, group: list[tuple[BusFile, str]], table: str) -> str:
     every file's line 1 is then checked against the header Python read, which guards the
     numbering (a mismatch is an internal error, never a silent shift of lineage).
     """
-    listing = "[" + ", ".join(path_literal(bf.path) for bf, _ in group) + "]"
+    scan = lines_scan([(bf.path, bf.display) for bf, _ in group])
     con.execute(f"CREATE OR REPLACE TABLE {table} AS SELECT filename, line, "
                 "CAST(rn - min(rn) OVER (PARTITION BY filename) + 1 AS BIGINT) AS ln "
-                "FROM (SELECT filename, line, row_number() OVER () AS rn "
-                f"FROM read_csv({listing}, {CSV_LINE_OPTIONS}, filename = true))")
+                f"FROM (SELECT filename, line, row_number() OVER () AS rn FROM {scan})")
     expected = _values([(str(bf.path), bf.header_line, bf.display) for bf, _ in group])
     bad = con.execute(f"SELECT m.display FROM (VALUES {expected}) AS m(p, h, display) "
                       f"LEFT JOIN {table} AS l ON l.filename = m.p AND l.ln = 1 "

@@ -59,7 +59,6 @@ from pipeline.warehouse import (
     connect,
     first_row,
     parse_model,
-    path_literal,
     quote_literal,
     run_model,
     set_variables,
@@ -483,7 +482,7 @@ def create_line_tables(con, inputs: list[CsvInput], table: str = "raw_lines") ->
     """``build.<table>``: every line of every input with its file and line number.
 
     Lines are numbered in file order (header = 1) by reading each file whole with
-    ``ingest.CSV_LINE_OPTIONS``; the first line of each file is checked against the header
+    ``ingest.lines_scan``; the first line of each file is checked against the header
     Python read, which guards the numbering. An empty ``inputs`` gives an empty table.
     """
     con.execute("CREATE SCHEMA IF NOT EXISTS build")
@@ -497,14 +496,14 @@ def create_line_tables(con, inputs: list[CsvInput], table: str = "raw_lines") ->
     con.register("study_input_df", files)
     con.execute(f"CREATE OR REPLACE TABLE build.{table}_file AS SELECT * FROM study_input_df")
     con.unregister("study_input_df")
-    listing = "[" + ", ".join(path_literal(i.path) for i in inputs) + "]"
+    scan = ingest.lines_scan([(i.path, i.display) for i in inputs])
     con.execute(f"""
         CREATE OR REPLACE TABLE build.{table} AS
         SELECT m.path, m.source_file,
                CAST(r.rn - min(r.rn) OVER (PARTITION BY r.filename) + 1 AS BIGINT) AS source_line,
                rtrim(r.line, chr(13)) AS raw_line
         FROM (SELECT filename, line, row_number() OVER () AS rn
-              FROM read_csv({listing}, {ingest.CSV_LINE_OPTIONS}, filename = true)) AS r
+              FROM {scan}) AS r
         JOIN build.{table}_file AS m ON m.path = r.filename""")
     bad = first_row(con.execute(f"""
         SELECT m.source_file FROM build.{table}_file AS m

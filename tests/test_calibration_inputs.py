@@ -812,3 +812,27 @@ def test_one_column_naming_rule_for_every_input(tmp_path):
                     "B1,0,B1,10,5,600\n")
     with pytest.raises(ingest.InputError, match="column 'Bus_ID' appears twice"):
         ingest.map_bus_file(duckdb.connect(), path, "bus/B1.csv")
+
+
+def test_control_bytes_in_a_line_read_the_same_on_both_paths(tmp_path):
+    # the line-by-line read splits on ingest.LINE_DELIMITER; it used to be the one byte
+    # \x01, so a stray \x01 cut the line there: "...,0.0012\x01" lost the byte and came
+    # out clean line by line while the typed read quarantined it as unparseable
+    got = {}
+    for blank in (False, True):                       # a blank line takes the line path
+        raw = tmp_path / f"b{blank}" / "raw"
+        path = write_vtcpfm_logs(raw, n_trips=2, n_per_trip=300)
+        lines = path.read_text().splitlines()
+        lines[5] += "\x01"
+        path.write_text("\n".join(lines) + ("\n\n" if blank else "\n"))
+        db = tmp_path / f"b{blank}" / "w.duckdb"
+        run_calibrate(raw, db, tmp_path / f"b{blank}" / "rep")
+        got[blank] = _query(db, "SELECT source_line, reason FROM bus_log_rejects ORDER BY 1")
+    assert got[False].values.tolist() == [[6, "unparseable acceleration"]]
+    assert got[True].values.tolist() == [[6, "unparseable acceleration"], [602, "blank line"]]
+    # the delimiter itself is a one-line error naming the line, never a cut line
+    lines[7] += ingest.LINE_DELIMITER.decode()
+    path.write_text("\n".join(lines) + "\n\n")
+    proc = run_cli("calibrate", "--raw-dir", str(raw), "--db", str(tmp_path / "x.duckdb"),
+                   "--reports-dir", str(tmp_path / "rep"))
+    assert_one_line_error(proc, "bus/B1.csv line 8: holds the bytes 01 02 03 04")

@@ -400,3 +400,21 @@ def test_config_errors_are_one_line(tmp_path, built):
 def test_defaults_in_code_match_config_file():
     from pipeline.config import CONFIG_DIR
     assert study.load_study_params(CONFIG_DIR / "study.toml") == study.load_study_params(None)
+
+
+def test_line_reads_keep_control_bytes_and_refuse_the_delimiter(tmp_path):
+    # the study's line-by-line read (ingest.lines_scan) keeps a stray \x01 in its line (it
+    # was cut there) and names the line holding ingest.LINE_DELIMITER
+    from pipeline import ingest
+    path = tmp_path / "post_survey.csv"
+    path.write_text("participant_id,comment\nP1,ok\x01 fine\n\nP2,x\n")
+    inp = study.map_csv(path, "surveys/post_survey.csv", "post_survey", ("participant_id",),
+                        None)
+    con = duckdb.connect()
+    study.create_line_tables(con, [inp])
+    assert con.sql("SELECT source_line, raw_line FROM build.raw_lines ORDER BY 1").fetchall() == [
+        (1, "participant_id,comment"), (2, "P1,ok\x01 fine"), (3, None), (4, "P2,x")]
+    path.write_text("participant_id,comment\nP1,ok\nP2,x" + ingest.LINE_DELIMITER.decode() + "\n")
+    with pytest.raises(ingest.InputError,
+                       match=r"^surveys/post_survey\.csv line 3: holds the bytes 01 02 03 04"):
+        study.create_line_tables(con, [inp])
