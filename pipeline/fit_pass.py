@@ -3,10 +3,16 @@
 Each pass streams the store's clean batch files one at a time (bounded memory) and
 returns small results: moments per group for the fits, sums per trip for the metrics, and
 the few thousand points the report's figures draw.
+
+Fleet sums never depend on how components were grouped into batches (which changes with
+the order files arrived in and with the worker count): partial results are taken per
+component, which one batch always holds whole, and pooled in component-key order or added
+exactly (``math.fsum``). A store built in steps thus gives a fresh build's bits.
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -59,6 +65,10 @@ class Batch:
     """0 calibration, 1 validation, per row."""
     trip_split: np.ndarray
     """0 calibration, 1 validation, per trip code."""
+    component: np.ndarray
+    """Code of the component per row."""
+    component_keys: list
+    """Store key per component code."""
 
 
 COLUMNS = ("component", "bus_id", "trip_id", "segment", "t_s", "fuel_rate_lps", "power_kw",
@@ -77,7 +87,7 @@ def live_batches(cache_dir: Path, entries: list[store.ComponentEntry]
 
 def live_rows(path: Path, live: frozenset, columns: list[str]):
     """``columns`` (and ``component``) of the rows of live components in a stored batch
-    file, as an Arrow table, with the components' dense codes."""
+    file, as an Arrow table, with the components' dense codes and their keys."""
     import pyarrow as pa
 
     table = pq.read_table(path, columns=list(dict.fromkeys(["component", *columns])))
@@ -85,15 +95,15 @@ def live_rows(path: Path, live: frozenset, columns: list[str]):
     keep = np.array([k in live for k in comp_keys], dtype=bool)
     if not keep.all():
         table = table.filter(pa.array(keep[comp_code]))
-        comp_code, _ = store.name_codes(table.column("component"))
-    return table, comp_code
+        comp_code, comp_keys = store.name_codes(table.column("component"))
+    return table, comp_code, comp_keys
 
 
 def read_batch(path: Path, live: frozenset, ctx: FleetContext, with_lines: bool = False
                ) -> Batch:
     """The live clean rows of one stored batch file, with lag-aligned fuel
     (``source_line`` too when ``with_lines``)."""
-    table, comp_code = live_rows(path, live,
+    table, comp_code, comp_keys = live_rows(path, live,
                                  list(COLUMNS) + (["source_line"] if with_lines else []))
     bus, bus_ids = store.name_codes(table.column("bus_id"))
     trip_name, trip_ids = store.name_codes(table.column("trip_id"))
@@ -117,18 +127,25 @@ def read_batch(path: Path, live: frozenset, ctx: FleetContext, with_lines: bool 
                  power_kw=table.column("power_kw").to_numpy(),
                  opmode=table.column("opmode").to_numpy().astype(np.int64),
                  source_line=(table.column("source_line").to_numpy() if with_lines else None),
-                 split_code=split_of_trip[trip], trip_split=split_of_trip)
+                 split_code=split_of_trip[trip], trip_split=split_of_trip,
+                 component=comp_code, component_keys=list(comp_keys))
 
 
 def batch_fit_moments(path: Path, live: frozenset, ctx: FleetContext, power_scale_kw: float
                       ) -> dict[tuple, fm.Moments]:
-    """Moments of (z, z^2, y) per (bus, split, opmode) in one stored batch file."""
+    """Moments of (z, z^2, y) per (bus, split, opmode, component) in one stored batch file
+    (per component: a component's moments do not depend on the batch holding it)."""
     b = read_batch(path, live, ctx)
     ok = ~np.isnan(b.aligned_lps)
     z = np.maximum(b.power_kw[ok], 0.0) / power_scale_kw
-    group = (b.bus[ok] * 2 + b.split_code[ok]) * 100 + b.opmode[ok]
-    return {(b.bus_ids[key // 200], SPLITS[(key // 100) % 2], key % 100): m
-            for key, m in fm.grouped_moments(group, [z, z * z, b.aligned_lps[ok]]).items()}
+    pair, owner = clean.dense_codes(b.component[ok] * len(b.bus_ids) + b.bus[ok])
+    group = (owner * 2 + b.split_code[ok]) * 100 + b.opmode[ok]
+    n_bus = len(b.bus_ids)
+    out = {}
+    for key, m in fm.grouped_moments(group, [z, z * z, b.aligned_lps[ok]]).items():
+        comp, bus = divmod(int(pair[key // 200]), n_bus)
+        out[(b.bus_ids[bus], SPLITS[(key // 100) % 2], key % 100, b.component_keys[comp])] = m
+    return out
 
 
 def fit_moment_groups(cache_dir: Path, entries: list[store.ComponentEntry], ctx: FleetContext,
@@ -136,22 +153,33 @@ def fit_moment_groups(cache_dir: Path, entries: list[store.ComponentEntry], ctx:
     """Moments of (z, z^2, y) per bus, split and operating mode, pooled over the fleet.
 
     z = max(P, 0) / power_scale_kw; y = lag-aligned fuel rate (L/s), rows where it exists.
-    ``map_fn`` maps over the batch files (a process pool's ``map`` runs them in parallel;
-    results are pooled in batch order whatever order they finish in).
+    ``map_fn`` maps over the batch files (a process pool's ``map`` runs them in parallel);
+    each group's per-component moments are pooled in component-key order, so neither the
+    batching nor the order batches finish in changes a bit.
 
     Returns
     -------
     Records with bus_id, vehicle_type, split, opmode and ``moments``, sorted.
     """
     jobs = live_batches(cache_dir, entries)
-    pooled: dict[tuple, list[fm.Moments]] = {}
+    pooled: dict[tuple, list[tuple[str, fm.Moments]]] = {}
     for part in map_fn(batch_fit_moments, [p for p, _ in jobs], [k for _, k in jobs],
                        [ctx] * len(jobs), [power_scale_kw] * len(jobs)):
-        for key, m in part.items():
-            pooled.setdefault(key, []).append(m)
+        for (bus, split, mode, comp), m in part.items():
+            pooled.setdefault((bus, split, mode), []).append((comp, m))
     return [{"bus_id": bus, "vehicle_type": ctx.vehicle_type[bus], "split": split,
-             "opmode": mode, "moments": fm.combine_moments(parts)}
+             "opmode": mode, "moments": _pool_in_key_order(parts)}
             for (bus, split, mode), parts in sorted(pooled.items())]
+
+
+def _pool_in_key_order(parts: list[tuple[str, fm.Moments]]) -> fm.Moments:
+    """The moments of (key, moments) parts pooled in key order (one part: itself)."""
+    ordered = [m for _, m in sorted(parts, key=lambda km: km[0])]
+    if len(ordered) == 1:
+        return ordered[0]
+    return fm.pool_moments(np.array([m.n for m in ordered]),
+                           np.stack([m.mean for m in ordered]),
+                           np.stack([m.comoment for m in ordered]))
 
 
 @dataclass(frozen=True)
@@ -198,7 +226,8 @@ def evaluate(cache_dir: Path, entries: list[store.ComponentEntry], ctx: FleetCon
     -------
     ``trip_sums`` (columns: per scope, model, split and trip, n and sums of y, yhat, y^2,
     yhat^2, y yhat, squared and absolute errors), ``bins`` (per vehicle type, split and 10 kW
-    power bin: n, sum of y, sum of y - convex yhat), ``sample`` and ``example`` rows.
+    power bin: n, mean y and mean y - convex yhat, from per-component sums added exactly),
+    ``sample`` and ``example`` rows.
     """
     jobs = live_batches(cache_dir, entries)
     n = len(jobs)
@@ -209,13 +238,13 @@ def evaluate(cache_dir: Path, entries: list[store.ComponentEntry], ctx: FleetCon
         trip_sums.append(part["trip_sums"])
         sample.extend(part["sample"])
         example.extend(part["example"])
-        for key, (nn, sy, sr) in part["bins"].items():
-            acc = bins.setdefault(key, [0, 0.0, 0.0])
-            acc[0] += nn
-            acc[1] += sy
-            acc[2] += sr
-    bin_rows = [{"vehicle_type": vt, "split": split, "power_bin_kw": k, "n": v[0],
-                 "fuel_mean_lps": v[1] / v[0], "residual_mean_lps": v[2] / v[0]}
+        for key, per_component in part["bins"].items():
+            bins.setdefault(key, []).extend(per_component)
+    # math.fsum: the correctly rounded sum of the per-component sums, whatever their order
+    bin_rows = [{"vehicle_type": vt, "split": split, "power_bin_kw": k,
+                 "n": sum(c[0] for c in v),
+                 "fuel_mean_lps": math.fsum(c[1] for c in v) / sum(c[0] for c in v),
+                 "residual_mean_lps": math.fsum(c[2] for c in v) / sum(c[0] for c in v)}
                 for (vt, split, k), v in sorted(bins.items())]
     sums = {k: np.concatenate([t[k] for t in trip_sums]) if trip_sums else np.array([])
             for k in TRIP_SUM_COLUMNS}
@@ -225,7 +254,8 @@ def evaluate(cache_dir: Path, entries: list[store.ComponentEntry], ctx: FleetCon
 def batch_evaluation(path: Path, live: frozenset, ctx: FleetContext,
                      predictors: list[Predictor], example_trips: dict[str, tuple[str, str]],
                      sample_every: dict[str, int]) -> dict:
-    """:func:`evaluate`'s work on one stored batch file (``bins`` as partial sums)."""
+    """:func:`evaluate`'s work on one stored batch file (``bins``: (vehicle type, split,
+    bin) -> [(n, sum y, sum y - yhat)] per component)."""
     by_scope: dict[tuple[str, str], list[Predictor]] = {}
     for p in predictors:
         by_scope.setdefault((p.scope, p.scope_id), []).append(p)
@@ -248,19 +278,19 @@ def batch_evaluation(path: Path, live: frozenset, ctx: FleetContext,
         yhat = p.predict(b.power_kw[mine], b.opmode[mine])
         ibin = np.floor(b.power_kw[mine] / POWER_BIN_KW).astype(np.int64)
         low = int(ibin.min()) if len(ibin) else 0
+        width = int(ibin.max()) - low + 1 if len(ibin) else 1
         for split_code, split in enumerate(SPLITS):
             sel = b.split_code[mine] == split_code
-            used, inv = clean.dense_codes(ibin[sel] - low)
-            keys = (used + low) * POWER_BIN_KW + POWER_BIN_KW / 2
-            n = np.bincount(inv, minlength=len(keys))
-            sy = np.bincount(inv, weights=b.aligned_lps[mine][sel], minlength=len(keys))
+            # per (component, bin): bincount adds each group's rows in row order, so a
+            # component's sums are those of any batch holding it
+            used, inv = clean.dense_codes(b.component[mine][sel] * width + ibin[sel] - low)
+            n = np.bincount(inv, minlength=len(used))
+            sy = np.bincount(inv, weights=b.aligned_lps[mine][sel], minlength=len(used))
             sr = np.bincount(inv, weights=(b.aligned_lps[mine] - yhat)[sel],
-                             minlength=len(keys))
-            for k, nn, a, r in zip(keys, n, sy, sr, strict=True):
-                acc = bins.setdefault((vt, split, float(k)), [0, 0.0, 0.0])
-                acc[0] += int(nn)
-                acc[1] += float(a)
-                acc[2] += float(r)
+                             minlength=len(used))
+            for code, nn, a, r in zip(used, n, sy, sr, strict=True):
+                k = (int(code) % width + low) * POWER_BIN_KW + POWER_BIN_KW / 2
+                bins.setdefault((vt, split, float(k)), []).append((int(nn), float(a), float(r)))
         keep = mine[(b.split_code[mine] == 1)
                     & (b.source_line[mine] % sample_every.get(vt, 5) == 0)]
         yk = p.predict(b.power_kw[keep], b.opmode[keep])
@@ -274,7 +304,7 @@ def batch_evaluation(path: Path, live: frozenset, ctx: FleetContext,
               if key in b.trip_keys and vt in convex_type}
     if wanted:
         # the example trips' own columns, read only for the batch holding them
-        extra, _ = live_rows(path, live, ["speed_kmh", "grade"])
+        extra = live_rows(path, live, ["speed_kmh", "grade"])[0]
         speed = extra.column("speed_kmh").to_numpy()
         grade = extra.column("grade").to_numpy()
     for vt, key in wanted.items():

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import shutil
 
 import duckdb
 import pytest
@@ -96,3 +97,47 @@ def test_sample_report_and_manifest(sample_run):
         assert (f"| {r['source_file']} |" in data) == (r["rejected_rows"] > 0), r
     assert any(r["rejected_rows"] > 0 for r in rows["per_file"])
     assert any(r["rejected_rows"] == 0 for r in rows["per_file"])
+
+
+def _table_digests(db) -> dict[str, str]:
+    """sha256 of every warehouse table's rows (all columns, fully ordered, as text), but
+    the names of the store's batch files, which record where rows are kept."""
+    import hashlib
+
+    con = duckdb.connect(str(db), read_only=True)
+    try:
+        names = [r[0] for r in con.execute(
+            "SELECT table_name FROM information_schema.tables "
+            "WHERE table_schema = 'main' ORDER BY 1").fetchall()]
+        return {t: hashlib.sha256(repr(con.execute(
+            f'SELECT * EXCLUDE (clean_batch) FROM "{t}" ORDER BY ALL'
+            if t == "calibration_component" else
+            f'SELECT * FROM "{t}" ORDER BY ALL').fetchall()).encode()).hexdigest()
+            for t in names}
+    finally:
+        con.close()
+
+
+def test_a_build_in_steps_equals_a_fresh_build_bit_for_bit(sample_run, tmp_path):
+    # README: the same inputs give byte-identical tables. A store filled in two runs
+    # (three files added later) batches its components otherwise than a fresh build; the
+    # fleet sums used to be pooled per batch, so fuel_model_metrics.total_fuel_error_pct
+    # (a difference of sums, about 0 on the calibration split) and the figure bins'
+    # means differed in their last bits (-1.52007534917e-10 against -1.52034881779e-10)
+    raw = tmp_path / "raw"
+    shutil.copytree(sample_run[0], raw)
+    later = sorted((raw / "bus").glob("1902-*.csv"))[:3]
+    held = tmp_path / "held"
+    held.mkdir()
+    for path in later:
+        shutil.move(path, held / path.name)
+    run_calibrate(raw, tmp_path / "steps" / "wh.duckdb", tmp_path / "steps" / "rep1")
+    for path in later:
+        shutil.move(held / path.name, raw / "bus" / path.name)
+    run_calibrate(raw, tmp_path / "steps" / "wh.duckdb", tmp_path / "steps" / "rep")
+    run_calibrate(raw, tmp_path / "fresh" / "wh.duckdb", tmp_path / "fresh" / "rep")
+    assert _table_digests(tmp_path / "steps" / "wh.duckdb") == _table_digests(
+        tmp_path / "fresh" / "wh.duckdb")
+    for name in ("calibration.md", "calibration.html"):
+        assert ((tmp_path / "steps" / "rep" / name).read_bytes()
+                == (tmp_path / "fresh" / "rep" / name).read_bytes())

@@ -179,6 +179,7 @@ def test_trip_error_sums_match_per_row_definitions():
     power = RNG.normal(40, 60, n_rows)
     opmode = RNG.choice([0, 1, 11, 21, 35], n_rows)
     batch = fit_pass.Batch(bus=bus, bus_ids=bus_ids, trip=trip, trip_keys=trip_keys,
+                           component=np.zeros(n_rows, dtype=np.int64), component_keys=["c"],
                            t_s=np.arange(n_rows, dtype=float), fuel_lps=aligned,
                            aligned_lps=aligned, power_kw=power, opmode=opmode,
                            source_line=None, split_code=trip_split[trip],

@@ -23,20 +23,35 @@ with per_trip as (
     select * from build.metric_trip_sums
 ),
 
-overall as (
+totals as (
+    -- added in trip order (an ordered aggregate): a plain sum adds rows in the order
+    -- threads and batches deliver them, which moves the last bits between builds
     select
         scope, scope_id, model, split,
         sum(n) as n,
         count(*) as n_trips,
-        1.0 - sum(sse) / nullif(sum(syy) - sum(sy) * sum(sy) / sum(n), 0) as r2,
-        sqrt(sum(sse) / sum(n)) * 1000.0 as rmse_mls,
-        sum(sae) / sum(n) * 1000.0 as mae_mls,
-        (sum(syh) - sum(sy) * sum(sh) / sum(n))
-            / nullif(sum(shh) - sum(sh) * sum(sh) / sum(n), 0) as slope,
-        (sum(sh) - sum(sy)) / nullif(sum(sy), 0) * 100.0 as total_fuel_error_pct,
-        avg(abs(sh - sy) / nullif(sy, 0)) * 100.0 as trip_fuel_mape_pct
+        sum(sy order by bus_id, trip_id) as sy,
+        sum(sh order by bus_id, trip_id) as sh,
+        sum(syy order by bus_id, trip_id) as syy,
+        sum(shh order by bus_id, trip_id) as shh,
+        sum(syh order by bus_id, trip_id) as syh,
+        sum(sse order by bus_id, trip_id) as sse,
+        sum(sae order by bus_id, trip_id) as sae,
+        avg(abs(sh - sy) / nullif(sy, 0) order by bus_id, trip_id) as trip_fuel_ape
     from per_trip
     group by all
+),
+
+overall as (
+    select
+        scope, scope_id, model, split, n, n_trips,
+        1.0 - sse / nullif(syy - sy * sy / n, 0) as r2,
+        sqrt(sse / n) * 1000.0 as rmse_mls,
+        sae / n * 1000.0 as mae_mls,
+        (syh - sy * sh / n) / nullif(shh - sh * sh / n, 0) as slope,
+        (sh - sy) / nullif(sy, 0) * 100.0 as total_fuel_error_pct,
+        trip_fuel_ape * 100.0 as trip_fuel_mape_pct
+    from totals
 ),
 
 final as (
