@@ -27,10 +27,12 @@ def package_versions() -> dict[str, str]:
 
 
 def git_commit() -> str:
-    """The checked-out commit of this project, with ``-dirty`` when a tracked file differs
-    or an untracked ``.py``/``.sql`` file sits among the code (``pipeline/``, ``sql/``,
-    what :func:`code_hash` reads); 'unknown' outside git, or when the enclosing repository
-    is another project's (this code exported into it), whose commit says nothing of it."""
+    """The checked-out commit of this project, with ``-dirty`` when the code differs from
+    it: a changed tracked file or an untracked ``.py``/``.sql`` file under ``pipeline/`` or
+    ``sql/`` (what :func:`code_hash` reads; an edited README or config file, an input the
+    reports state apart, does not count); 'unknown' outside git, or when the enclosing
+    repository is another project's (this code exported into it), whose commit says
+    nothing of it."""
     def git(*args: str) -> str:
         return subprocess.run(["git", *args], cwd=PROJECT_ROOT, check=True,
                               capture_output=True, text=True, timeout=10).stdout.strip()
@@ -38,7 +40,7 @@ def git_commit() -> str:
         if Path(git("rev-parse", "--show-toplevel")).resolve() != PROJECT_ROOT.resolve():
             return "unknown"
         head = git("rev-parse", "HEAD")
-        dirty = git("status", "--porcelain", "--untracked-files=no")
+        dirty = git("status", "--porcelain", "--untracked-files=no", "--", "pipeline", "sql")
         untracked = git("ls-files", "--others", "--exclude-standard", "--", "pipeline/*.py",
                         "sql/*.sql")
     except (OSError, subprocess.SubprocessError):

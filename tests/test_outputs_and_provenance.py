@@ -263,6 +263,15 @@ def test_untracked_files_that_are_not_code_leave_the_version_clean(tmp_path, mon
     monkeypatch.setattr(provenance, "PROJECT_ROOT", repo)
     (repo / "pipeline" / "notes.txt").write_text("not code")
     assert not provenance.git_commit().endswith("-dirty")
+    # nor do edits to tracked files outside the code (README, a config the report states);
+    # they made every report say -dirty
+    (repo / "README.md").write_text("a\n")
+    _git(repo, "add", "README.md")
+    _git(repo, "commit", "-q", "-m", "readme")
+    (repo / "README.md").write_text("b\n")
+    assert not provenance.git_commit().endswith("-dirty")
+    (repo / "pipeline" / "a.py").write_text("x = 2\n")                # tracked code edited
+    assert provenance.git_commit().endswith("-dirty")
 
 
 def test_the_outputs_state_the_raw_directory_relative_to_the_project(tmp_path, monkeypatch):
