@@ -41,6 +41,12 @@ class EcoCaccParams:
     times_to_green_s: tuple[float, ...] = tuple(float(t) for t in range(0, 46, 5))
     d_up_m: tuple[float, ...] = (150.0, 200.0, 250.0, 300.0)
     speed_limit_kmh: float = 65.0
+    grade: float = 0.0
+    """Constant road grade of every approach, rise/run (0: level; within +/- 0.15, the
+    calibration's grade clip)."""
+    d_down_m: float = 0.0
+    """Stop line to zone exit, m; 0: the distance to reach the limit from rest at throttle
+    0.3 (which a steep uphill grade may not allow: give one then)."""
     heatmap_d_up_m: float = 250.0
     """The d_up of the saving heatmaps in the report."""
     profile_speed_kmh: float = 50.0
@@ -68,6 +74,10 @@ class EcoCaccParams:
             check(name, 0.0, strict=False)
         for name in ("d_up_m", "speed_limit_kmh", "heatmap_d_up_m", "profile_d_up_m"):
             check(name, 0.0, strict=True)
+        check("d_down_m", 0.0, strict=False)
+        if not (isinstance(self.grade, (int, float)) and math.isfinite(self.grade)
+                and abs(self.grade) <= 0.15):
+            raise ConfigError(f"grade must be a number within +/- 0.15 (got {self.grade!r})")
         if self.heatmap_d_up_m not in self.d_up_m:
             raise ConfigError(f"heatmap_d_up_m ({self.heatmap_d_up_m:g}) must be one of d_up_m")
 
@@ -78,6 +88,7 @@ EVAL_DOC = {
     "time_to_green_s": "Time until the signal turns green at zone entry, s (0 = green now).",
     "d_up_m": "Zone entry to stop line, m.",
     "d_down_m": "Stop line to zone exit, m (distance to reach the limit from 0 at throttle 0.3).",
+    "grade": "Road grade of the approach, rise/run (the job's grade parameter).",
     "strategy": "eco_cacc (optimised), base (holds speed, stops on red) or glosa (plain "
                 "green-light speed advisory).",
     "case": "green_pass, 1 (cruise at min(d_up/t_r, u_f)), 2 (decelerate, cruise, "
@@ -231,14 +242,17 @@ def run_eco_cacc(db_path: Path, reports_dir: Path, config_path: Path | None = No
         t0 = time.perf_counter()
         grid = eco_cacc.evaluation_grid(vehicle, model, params.speeds_kmh,
                                         params.times_to_green_s, params.d_up_m,
-                                        params.speed_limit_kmh)
+                                        params.speed_limit_kmh, params.d_down_m or None,
+                                        grade=params.grade)
         timings[f"grid_{vt}_s"] = round(time.perf_counter() - t0, 3)
         timings[f"grid_{vt}_approaches"] = int(len(grid))
         frames.append(grid.assign(vehicle_type=vt))
         for ttg in params.profile_times_to_green_s:
             for strategy in eco_cacc.STRATEGIES:
                 approach = eco_cacc.Approach(params.profile_speed_kmh, ttg, params.profile_d_up_m,
-                                             speed_limit_kmh=params.speed_limit_kmh)
+                                             d_down_m=params.d_down_m or None,
+                                             speed_limit_kmh=params.speed_limit_kmh,
+                                             grade=params.grade)
                 res = eco_cacc.evaluate_approach(vehicle, model, approach, strategy)
                 if not res.feasible:
                     continue
@@ -249,15 +263,22 @@ def run_eco_cacc(db_path: Path, reports_dir: Path, config_path: Path | None = No
                                             time_to_green_s=ttg, d_up_m=params.profile_d_up_m,
                                             case=res.case))
     evaluation = pd.concat(frames, ignore_index=True)
-    evaluation = evaluation[["vehicle_type"] + [c for c in eco_cacc.EVAL_COLUMNS]]
+    evaluation = evaluation.assign(grade=float(params.grade))
+    columns = list(eco_cacc.EVAL_COLUMNS)
+    columns.insert(columns.index("d_down_m") + 1, "grade")
+    evaluation = evaluation[["vehicle_type", *columns]]
     savings = saving_frame(evaluation)
-    profile = pd.concat(profiles, ignore_index=True)[list(PROFILE_DOC)]
+    # (none when every profile approach is infeasible, e.g. a grade the exit cannot climb)
+    profile = (pd.concat(profiles, ignore_index=True)[list(PROFILE_DOC)] if profiles
+               else pd.DataFrame({c: pd.Series(dtype=float if c not in
+                                               ("vehicle_type", "strategy", "case") else object)
+                                  for c in PROFILE_DOC}))
     with atomic_build(Path(db_path), params.duckdb, keep_existing=True) as build:
         con = build.con
         con.execute((SQL_DIR / "macros.sql").read_text())
         write_frame(con, "eco_cacc_eval", _round_frame(evaluation),
                "vehicle_type VARCHAR, initial_speed_kmh DOUBLE, time_to_green_s DOUBLE, "
-               "d_up_m DOUBLE, d_down_m DOUBLE, strategy VARCHAR, \"case\" VARCHAR, "
+               "d_up_m DOUBLE, d_down_m DOUBLE, grade DOUBLE, strategy VARCHAR, \"case\" VARCHAR, "
                "decel_mps2 DOUBLE, throttle DOUBLE, fuel_ml DOUBLE, travel_time_s DOUBLE, "
                "stops INTEGER, feasible BOOLEAN, reason VARCHAR",
                "Eco-CACC, base driver and GLOSA over a grid of approaches per vehicle type; "
@@ -307,12 +328,16 @@ def run_eco_cacc(db_path: Path, reports_dir: Path, config_path: Path | None = No
 SUMMARY_SQL = """
 CREATE OR REPLACE TABLE main.eco_cacc_summary AS
 WITH joined AS (
-    SELECT s.*, e."case"
+    SELECT s.*, e."case", e.stops AS stops_eco, o.stops AS stops_other
     FROM main.eco_cacc_saving AS s
     JOIN main.eco_cacc_eval AS e
       ON e.vehicle_type = s.vehicle_type AND e.strategy = 'eco_cacc'
      AND e.initial_speed_kmh = s.initial_speed_kmh AND e.time_to_green_s = s.time_to_green_s
      AND e.d_up_m = s.d_up_m
+    JOIN main.eco_cacc_eval AS o
+      ON o.vehicle_type = s.vehicle_type AND o.strategy = s.versus
+     AND o.initial_speed_kmh = s.initial_speed_kmh AND o.time_to_green_s = s.time_to_green_s
+     AND o.d_up_m = s.d_up_m
 ),
 final AS (
     SELECT vehicle_type, versus, coalesce("case", 'all') AS "case",
@@ -321,7 +346,9 @@ final AS (
            round_sig(sum(fuel_ml_other), 12) AS fuel_ml_other,
            round_sig(100.0 * (sum(fuel_ml_other) - sum(fuel_ml_eco)) / sum(fuel_ml_other), 12)
                AS saving_pct,
-           round_sig(avg(time_cost_s), 12) AS mean_time_cost_s
+           round_sig(avg(time_cost_s), 12) AS mean_time_cost_s,
+           count(*) FILTER (WHERE stops_eco > 0) AS stopping_eco,
+           count(*) FILTER (WHERE stops_other > 0) AS stopping_other
     FROM joined
     GROUP BY GROUPING SETS ((vehicle_type, versus, "case"), (vehicle_type, versus))
 )
@@ -334,6 +361,9 @@ SUMMARY_DOC = {
     "fuel_ml_eco": "Summed Eco-CACC fuel, mL.", "fuel_ml_other": "Summed fuel of the other, mL.",
     "saving_pct": "100 * (other - eco) / other on the sums.",
     "mean_time_cost_s": "Mean Eco-CACC travel time minus the other's, s.",
+    "stopping_eco": "Approaches whose Eco-CACC plan comes to a full stop (case 2 may "
+                    "choose a stop when it costs least fuel).",
+    "stopping_other": "Approaches where the other strategy stops.",
 }
 
 

@@ -47,6 +47,70 @@ def test_eco_cacc_job_writes_tables_and_report(tmp_path):
     con.close()
     text = (rep / "eco_cacc.md").read_text()
     assert "saving %" in text and (rep / "figures" / "eco_cacc_profiles.png").exists()
+    assert "road grade 0 (level road" in text
+
+
+def _eval_fuel(db) -> dict:
+    con = duckdb.connect(str(db), read_only=True)
+    try:
+        # the summary's stop counts are those of the approaches it sums
+        bad = con.execute("""
+            SELECT count(*) FROM eco_cacc_summary AS m WHERE "case" = 'all' AND stopping_eco <> (
+                SELECT count(*) FROM eco_cacc_saving AS s JOIN eco_cacc_eval AS e
+                  ON e.vehicle_type = s.vehicle_type AND e.strategy = 'eco_cacc'
+                 AND e.initial_speed_kmh = s.initial_speed_kmh
+                 AND e.time_to_green_s = s.time_to_green_s AND e.d_up_m = s.d_up_m
+                WHERE s.vehicle_type = m.vehicle_type AND s.versus = m.versus AND e.stops > 0)
+            """).fetchall()[0][0]
+        assert bad == 0
+        return {r[:4]: (r[4], r[5]) for r in con.execute(
+            "SELECT strategy, initial_speed_kmh, time_to_green_s, d_up_m, grade, fuel_ml "
+            "FROM eco_cacc_eval WHERE feasible").fetchall()}
+    finally:
+        con.close()
+
+
+def test_the_grade_parameter_sets_every_approachs_road(tmp_path):
+    # the job evaluated a level road only, without saying so; an uphill grade costs fuel in
+    # every strategy (equation 9: m g sin(theta) enters the resistance)
+    raw = tmp_path / "raw"
+    write_vtcpfm_logs(raw, n_trips=3, n_per_trip=300)
+    db, rep = tmp_path / "wh.duckdb", tmp_path / "rep"
+    run_calibrate(raw, db, rep)
+    # a fixed d_down: the default (reach the limit from rest at throttle 0.3) does not
+    # exist on a climb the bus cannot take at that throttle
+    zone = "d_down_m = 500.0\n"
+    (tmp_path / "level.toml").write_text(SMALL_GRID + zone)
+    (tmp_path / "uphill.toml").write_text(SMALL_GRID + zone + "grade = 0.01\n")
+    run_eco_cacc(db, rep, tmp_path / "level.toml")
+    level = _eval_fuel(db)
+    run_eco_cacc(db, rep, tmp_path / "uphill.toml")
+    uphill = _eval_fuel(db)
+    assert level.keys() == uphill.keys() and len(level) == 18
+    assert {g for g, _ in level.values()} == {0.0} and {g for g, _ in uphill.values()} == {0.01}
+    assert all(uphill[k][1] > level[k][1] for k in level)
+    assert "road grade 0.01, d_down 500 m." in (rep / "eco_cacc.md").read_text()
+    # too steep for the default d_down: every row infeasible with the reason, and the
+    # report says there is nothing to draw (the job crashed on the empty profiles)
+    (tmp_path / "steep.toml").write_text(SMALL_GRID + "grade = 0.08\n")
+    run_eco_cacc(db, rep, tmp_path / "steep.toml")
+    text = (rep / "eco_cacc.md").read_text()
+    assert "No speed profiles: no approach they draw is feasible" in text
+    assert "give d_down_m" in text
+
+
+def test_the_shipped_config_files_hold_the_defaults():
+    # config/calibration.toml and config/eco_cacc.toml list every parameter at its default
+    # (the README pointed at a calibration.toml that did not exist)
+    from pipeline.config import CONFIG_DIR, CalibrationParams, load_params
+    from pipeline.eco_cacc_job import EcoCaccParams
+    assert load_params(CalibrationParams, CONFIG_DIR / "calibration.toml") == CalibrationParams()
+    assert load_params(EcoCaccParams, CONFIG_DIR / "eco_cacc.toml") == EcoCaccParams()
+    for cls, name in ((CalibrationParams, "calibration.toml"), (EcoCaccParams, "eco_cacc.toml")):
+        text = (CONFIG_DIR / name).read_text()
+        missing = [f for f in cls.__dataclass_fields__ if f"{f} =" not in text
+                   and f"[{f}]" not in text]
+        assert not missing, (name, missing)
 
 
 def test_a_rebuilt_warehouse_is_never_taken_as_up_to_date(tmp_path):

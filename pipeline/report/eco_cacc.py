@@ -28,11 +28,15 @@ def _records(con, sql, params=None):
     return [dict(zip(names, r, strict=True)) for r in cur.fetchall()]
 
 
-def figure_profiles(con, fig_dir: Path) -> Path:
+def figure_profiles(con, fig_dir: Path) -> Path | None:
+    """The stored speed profiles; None when there is none (every profile approach
+    infeasible, e.g. on a grade the zone exit cannot climb)."""
     types = [r[0] for r in con.execute(
         "SELECT DISTINCT vehicle_type FROM eco_cacc_profile ORDER BY 1").fetchall()]
     ttgs = [r[0] for r in con.execute(
         "SELECT DISTINCT time_to_green_s FROM eco_cacc_profile ORDER BY 1").fetchall()]
+    if not types:
+        return None
     fig, axes = plt.subplots(len(types), len(ttgs), figsize=(3.6 * len(ttgs), 3.2 * len(types)),
                              squeeze=False, sharey=True)
     for i, vt in enumerate(types):
@@ -56,9 +60,12 @@ def figure_profiles(con, fig_dir: Path) -> Path:
     return save_figure(fig, fig_dir / "eco_cacc_profiles.png")
 
 
-def figure_heatmaps(con, d_up: float, fig_dir: Path) -> Path:
+def figure_heatmaps(con, d_up: float, fig_dir: Path) -> Path | None:
+    """Saving heatmaps at ``d_up``; None when no approach is feasible for two strategies."""
     types = [r[0] for r in con.execute(
         "SELECT DISTINCT vehicle_type FROM eco_cacc_saving ORDER BY 1").fetchall()]
+    if not types:
+        return None
     fig, axes = plt.subplots(len(types), 2, figsize=(10, 3.8 * len(types)), squeeze=False)
     for i, vt in enumerate(types):
         for j, versus in enumerate(("base", "glosa")):
@@ -107,21 +114,31 @@ def build_markdown(con, section: dict, figures: dict) -> str:
            f"Grid: arrival speeds {', '.join(f'{v:g}' for v in p['speeds_kmh'])} km/h, "
            f"time to green {', '.join(f'{t:g}' for t in p['times_to_green_s'])} s, "
            f"d_up {', '.join(f'{d:g}' for d in p['d_up_m'])} m, limit "
-           f"{p['speed_limit_kmh']:g} km/h.", "",
+           f"{p['speed_limit_kmh']:g} km/h, road grade {p['grade']:g}"
+           + (" (level road: the `grade` parameter sets another)" if p["grade"] == 0 else "")
+           + (f", d_down {p['d_down_m']:g} m" if p["d_down_m"] else "") + ".", "",
            "## Fuel saving of Eco-CACC and its travel-time cost", "",
            md_table(summary, [("vehicle_type", "vehicle type"), ("versus", "versus"),
                               ("case", "Eco-CACC case"), ("approaches", "approaches"),
                               ("fuel_ml_eco", "Eco-CACC fuel (mL)"),
                               ("fuel_ml_other", "other (mL)"), ("saving_pct", "saving %"),
-                              ("mean_time_cost_s", "mean time cost (s)")],
+                              ("mean_time_cost_s", "mean time cost (s)"),
+                              ("stopping_eco", "Eco-CACC stops"),
+                              ("stopping_other", "other stops")],
                     {"vehicle_type": str, "versus": str, "case": str,
                      "fuel_ml_eco": lambda v: fmt_num(v, 1, "f"),
                      "fuel_ml_other": lambda v: fmt_num(v, 1, "f"),
                      "saving_pct": lambda v: fmt_num(v, 2, "f"),
                      "mean_time_cost_s": lambda v: fmt_num(v, 2, "f")}), "",
-           "A negative time cost means Eco-CACC covers the zone faster.", "",
-           f"![speed profiles]({figures['profiles']})", "",
-           f"![saving heatmaps]({figures['heatmaps']})", ""]
+           "A negative time cost means Eco-CACC covers the zone faster. The stop columns "
+           "count approaches whose plan comes to a full stop. Eco-CACC's case 2 stops when "
+           "green is far off for the zone's length (long time to green, short d_up): its "
+           "chosen deceleration brings the bus to rest at the line to wait for green, where "
+           "GLOSA slows to arrive on green without stopping.", "",
+           *(line for key, alt in (("profiles", "speed profiles"),
+                                   ("heatmaps", "saving heatmaps"))
+             for line in (f"![{alt}]({figures[key]})" if figures[key] else
+                          f"No {alt}: no approach they draw is feasible (see below).", ""))]
     if infeasible:
         out += ["## Infeasible approaches", "",
                 md_table(infeasible, [("vehicle_type", "vehicle type"), ("strategy", "strategy"),
@@ -140,7 +157,8 @@ def write_eco_cacc_report(db_path: Path, reports_dir: Path, section: dict) -> No
         figures = {"profiles": figure_profiles(con, fig_dir),
                    "heatmaps": figure_heatmaps(con, section["parameters"]["heatmap_d_up_m"],
                                                fig_dir)}
-        figures = {k: str(v.relative_to(reports_dir)) for k, v in figures.items()}
+        figures = {k: str(v.relative_to(reports_dir)) if v else None
+                   for k, v in figures.items()}
         text = build_markdown(con, section, figures)
     finally:
         con.close()
