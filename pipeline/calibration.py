@@ -45,7 +45,7 @@ CONTRACT_TABLES = ("bus_log_clean", "bus_log_rejects", "vehicle", "trip_split", 
                    "fuel_model", "fuel_model_opmode", "fuel_model_metrics", "fuel_model_a2_sweep",
                    "calibration_file_counts", "calibration_component", "calibration_run",
                    "calibration_figure_bins", "calibration_figure_sample",
-                   "calibration_example_trip")
+                   "calibration_example_trip", "fuel_model_unfitted", "fuel_model_trip_metrics")
 MODELS = ("convex", "unconstrained", "linear", "opmode")
 CODE_SOURCES = ("pipeline/__init__.py", "pipeline/calibration.py", "pipeline/config.py",
                 "pipeline/fuel_model.py", "pipeline/ingest.py", "pipeline/physics.py",
@@ -676,6 +676,7 @@ def _calibrate(source: RawSource, paths: list[Path], vehicles_path: Path,
                                            example_trips(con), sample_every(con), map_fn)
             write_evaluation(con, evaluation)
             _run(con, "marts/02_fuel_model_metrics.sql")
+            _run(con, "marts/04_fuel_model_trip_metrics.sql")
             t = lap("metrics", t)
             rejects_by_reason = con.execute(
                 "SELECT regexp_replace(reason, ' \\(.*\\)', '') AS reason, count(*) AS n "

@@ -38,7 +38,8 @@ def test_every_contract_table_and_column_is_documented(sample_run):
             "SELECT column_name FROM duckdb_columns() WHERE schema_name = 'main' AND "
             "table_name = ? AND (comment IS NULL OR comment = '')", [table]).fetchall()
         assert not undocumented, (table, undocumented)
-        assert con.execute(f"SELECT count(*) FROM {table}").fetchall()[0][0] > 0, table
+        if table != "fuel_model_unfitted":  # (every scope of the sample is fitted)
+            assert con.execute(f"SELECT count(*) FROM {table}").fetchall()[0][0] > 0, table
     # no internal build tables are left for analysts
     assert con.execute("SELECT count(*) FROM duckdb_tables() WHERE schema_name = 'build'"
                        ).fetchall()[0][0] == 0
@@ -141,3 +142,29 @@ def test_a_build_in_steps_equals_a_fresh_build_bit_for_bit(sample_run, tmp_path)
     for name in ("calibration.md", "calibration.html"):
         assert ((tmp_path / "steps" / "rep" / name).read_bytes()
                 == (tmp_path / "fresh" / "rep" / name).read_bytes())
+
+
+def test_per_trip_metrics_add_up_to_the_pooled_ones(sample_run):
+    # fuel_model_trip_metrics: sum over trips of n * rmse^2 is the pooled SSE of
+    # fuel_model_metrics (to 1e-9 relative), and trips match n_trips
+    import numpy as np
+    _, db, reports = sample_run
+    con = duckdb.connect(str(db), read_only=True)
+    rows = con.execute("""
+        SELECT m.scope, m.scope_id, m.model, m.split, m.rmse_mls, m.n, m.n_trips,
+               sqrt(sum(t.n * t.rmse_mls * t.rmse_mls) / sum(t.n)) AS pooled, sum(t.n),
+               count(*)
+        FROM fuel_model_metrics AS m JOIN fuel_model_trip_metrics AS t
+          USING (scope, scope_id, model, split) GROUP BY ALL""").fetchall()
+    assert len(rows) == con.execute("SELECT count(*) FROM fuel_model_metrics").fetchall()[0][0]
+    for r in rows:
+        np.testing.assert_allclose(r[7], r[4], rtol=1e-9, err_msg=str(r[:4]))
+        assert (r[8], r[9]) == (r[5], r[6]), r[:4]
+    # the report's count of samples above the engine power, against the rows themselves
+    over = con.execute("SELECT count(*) FROM bus_log_clean AS c JOIN vehicle AS v "
+                       "USING (bus_id) WHERE c.bus_id = '6011' AND c.power_kw > v.max_power_kw"
+                       ).fetchall()[0][0]
+    con.close()
+    line = next(ln for ln in (reports / "calibration.md").read_text().splitlines()
+                if ln.startswith("| 6011 | 11051 |"))
+    assert line.split(" | ")[3] == str(over) and over > 0

@@ -29,7 +29,8 @@ plt.rcParams.update({"figure.dpi": 100, "savefig.dpi": 100, "font.size": 9,
 
 
 def fmt_num(value, digits: int = 4, style: str = "g") -> str:
-    """A number for a table: NaN/None as an em dash, else ``format(value, f'.{digits}{style}')``."""
+    """A number for a table: NaN/None as an em dash, else ``format(value, f'.{digits}{style}')``
+    without the sign of a value that rounds to zero (-1e-12 is '0.00', not '-0.00')."""
     if value is None:
         return "—"
     if isinstance(value, bool):
@@ -42,7 +43,10 @@ def fmt_num(value, digits: int = 4, style: str = "g") -> str:
         return str(value)
     if math.isnan(x):
         return "—"
-    return format(x, f".{digits}{style}")
+    text = format(x, f".{digits}{style}")
+    if text.startswith("-") and float(text) == 0:
+        return text[1:]
+    return text
 
 
 def md_table(rows: Sequence[dict], columns: Sequence[tuple[str, str]],

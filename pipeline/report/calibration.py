@@ -182,6 +182,71 @@ def _pct(v) -> str:
     return fmt_num(v, 2, "f")
 
 
+def _trip_spread_section(con) -> list[str]:
+    """Markdown: how the convex vehicle-type models' validation errors vary across trips
+    (the pooled figures above rest on a few held-back trips)."""
+    spread = _records(con, """
+        SELECT scope_id, count(*) AS trips,
+               min(rmse_mls) AS rmse_min, median(rmse_mls) AS rmse_median,
+               max(rmse_mls) AS rmse_max, min(fuel_error_pct) AS err_min,
+               max(fuel_error_pct) AS err_max
+        FROM fuel_model_trip_metrics
+        WHERE scope = 'vehicle_type' AND model = 'convex' AND split = 'validation'
+        GROUP BY scope_id ORDER BY scope_id""")
+    if not spread:
+        return []
+    few = min(r["trips"] for r in spread) < 10
+    return ["Across validation trips (convex vehicle-type models; every trip and model in "
+            "`fuel_model_trip_metrics`):", "",
+            md_table(spread, [("scope_id", "vehicle type"), ("trips", "trips"),
+                              ("rmse_min", "RMSE min"), ("rmse_median", "median"),
+                              ("rmse_max", "max (mL/s)"), ("err_min", "trip fuel error % min"),
+                              ("err_max", "max")],
+                     {"scope_id": str, "rmse_min": lambda v: fmt_num(v, 3, "f"),
+                      "rmse_median": lambda v: fmt_num(v, 3, "f"),
+                      "rmse_max": lambda v: fmt_num(v, 3, "f"),
+                      "err_min": lambda v: fmt_num(v, 2, "f"),
+                      "err_max": lambda v: fmt_num(v, 2, "f")}), "",
+            *(["With fewer than 10 validation trips per type, differences between the models' "
+               "pooled RMSE smaller than this trip-to-trip spread are not evidence that one "
+               "model is better.", ""] if few else [])]
+
+
+def _sample_use_section(con) -> list[str]:
+    """Markdown: per bus, the clean samples the fits and metrics use (those with a
+    lag-aligned fuel rate) and the samples whose power exceeds the catalog's engine power."""
+    rows = _records(con, """
+        WITH clean AS (
+            SELECT c.bus_id, count(*) AS n_clean,
+                   count(*) FILTER (WHERE c.power_kw > v.max_power_kw) AS n_over,
+                   max(c.power_kw) AS p_max, any_value(v.max_power_kw) AS rated
+            FROM bus_log_clean AS c JOIN vehicle AS v USING (bus_id)
+            GROUP BY c.bus_id),
+        used AS (
+            SELECT scope_id AS bus_id, sum(n) AS n_used FROM fuel_model_metrics
+            WHERE scope = 'bus' AND model = 'convex' GROUP BY scope_id)
+        SELECT bus_id, n_clean, n_used, n_over, p_max, rated,
+               100.0 * n_over / n_clean AS pct_over
+        FROM clean LEFT JOIN used USING (bus_id) ORDER BY bus_id""")
+    if not rows:
+        return []
+    out = ["Samples used per bus. A sample enters the fits and metrics only with a lag-aligned "
+           "fuel rate (the last lag seconds of each segment have none). Power above the "
+           "catalog's engine power (`max_power_kw`) cannot be delivered: such samples are "
+           "kept and fitted, but they point at noise in the logged speed or acceleration, "
+           "or at a catalog value set too low.", "",
+           md_table(rows, [("bus_id", "bus"), ("n_clean", "clean"),
+                           ("n_used", "with aligned fuel"), ("n_over", "above max power"),
+                           ("pct_over", "%"), ("p_max", "highest P (kW)"),
+                           ("rated", "max_power_kw")],
+                    {"bus_id": str, "n_used": lambda v: "—" if v is None else str(int(v)),
+                     "n_over": lambda v: "—" if v is None else str(int(v)),
+                     "pct_over": lambda v: fmt_num(v, 2, "f"),
+                     "p_max": lambda v: fmt_num(v, 1, "f"),
+                     "rated": lambda v: fmt_num(v, 1, "f")}), ""]
+    return out
+
+
 def build_markdown(con, section: dict, figures: dict[str, str]) -> str:
     types = [r["vehicle_type"] for r in _records(
         con, "SELECT DISTINCT vehicle_type FROM vehicle ORDER BY 1")]
@@ -263,6 +328,7 @@ def build_markdown(con, section: dict, figures: dict[str, str]) -> str:
     bus_val = [m for m in metrics if m["scope"] == "bus" and m["split"] == "validation"
                and m["model"] == "convex"]
     out += [md_table(bus_val, [("scope_id", "bus")] + cols[1:], fmts), ""]
+    out += _trip_spread_section(con)
     # sweep
     out += ["## Convexity: the a2 sweep", "",
             "a2 is fixed at each order of magnitude (and, where the unconstrained least-squares "
@@ -313,6 +379,7 @@ def build_markdown(con, section: dict, figures: dict[str, str]) -> str:
     out += [md_table(lags, [("bus_id", "bus"), ("lag_s", "lag (s)"),
                             ("correlation", "correlation"), ("n", "pairs")],
                      {"bus_id": str, "correlation": lambda v: fmt_num(v, 4, "f")}), ""]
+    out += _sample_use_section(con)
     out += [provenance_section(folded_inputs(section, "bus/", "bus_inputs_sha256", "bus/*"))]
     out += ["Tables in the warehouse: " + ", ".join(f"`{t}`" for t in section["tables"]) + ".",
             ""]
