@@ -42,6 +42,9 @@ class FollowRules:
     stop_speed_mph: float
     pass_complete_tolerance_m: float
     speed_profile_bin_m: float
+    max_dt_s: float = float("inf")
+    """An interval between consecutive samples of a run longer than this is a logging gap
+    (s; the default, no gap ever, is for callers that do not check)."""
 
 
 @dataclass(frozen=True)
@@ -114,15 +117,52 @@ def run_median_step(step: np.ndarray, starts: np.ndarray) -> np.ndarray:
     return out
 
 
-def sample_weights_s(time_s: np.ndarray, t_next: np.ndarray, starts: np.ndarray) -> np.ndarray:
+def sample_weights_s(time_s: np.ndarray, t_next: np.ndarray, starts: np.ndarray,
+                     median: np.ndarray | None = None) -> np.ndarray:
     """dt_s: time to the next sample of the run; the last sample gets the run's median
-    step (0 for a one-sample run), s."""
+    step (0 for a one-sample run), s. ``median``: the runs' median steps when already
+    known (:func:`run_median_step`)."""
     step = t_next - time_s
-    median = run_median_step(step, starts)
+    if median is None:
+        median = run_median_step(step, starts)
     last = np.r_[starts[1:] - 1, len(time_s) - 1]
     out = step.copy()
     out[last] = np.where(np.isfinite(median), median, 0.0)
     return out
+
+
+def gap_weights_s(dt_s: np.ndarray, median_step_s: np.ndarray, starts: np.ndarray,
+                  max_dt_s: float) -> tuple[np.ndarray, np.ndarray]:
+    """(weight_s, gap): the observed time each sample stands for, s, and whether the
+    interval after it is a logging gap.
+
+    Parameters
+    ----------
+    dt_s : time to the next sample of the run (:func:`sample_weights_s`), s.
+    median_step_s : median step of each run (:func:`run_median_step`), s.
+    starts : first row of each run.
+    max_dt_s : an interval longer than this is a gap, s.
+
+    An interval longer than ``max_dt_s`` lost the rows inside it: the sample before it
+    weighs its run's median step (as the last sample of a run does) and the rest of the
+    interval is unobserved, so it counts in no follow percentage. Elsewhere weight = dt.
+    """
+    n = len(dt_s)
+    if n == 0:
+        return np.zeros(0), np.zeros(0, dtype=bool)
+    lengths = np.diff(np.r_[starts, n])
+    median = np.repeat(np.where(np.isfinite(median_step_s), median_step_s, 0.0), lengths)
+    gap = dt_s > max_dt_s
+    return np.where(gap, np.minimum(median, dt_s), dt_s), gap
+
+
+def below_fraction(v0: np.ndarray, v1: np.ndarray, threshold: float) -> np.ndarray:
+    """Share of an interval during which a speed linear from ``v0`` to ``v1`` is below
+    ``threshold`` (0-1; all speeds in one unit)."""
+    lo, hi = np.minimum(v0, v1), np.maximum(v0, v1)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        part = (threshold - lo) / (hi - lo)
+    return np.where(hi < threshold, 1.0, np.where(lo >= threshold, 0.0, part))
 
 
 def accel_mps2(logged: np.ndarray, speed_mph: np.ndarray, t_prev: np.ndarray,
@@ -142,10 +182,12 @@ def accel_mps2(logged: np.ndarray, speed_mph: np.ndarray, t_prev: np.ndarray,
 
 
 def speed_before_mph(time_s: np.ndarray, speed_mph: np.ndarray, t_next: np.ndarray,
-                     v_next: np.ndarray, starts: np.ndarray, window_s: float) -> np.ndarray:
+                     v_next: np.ndarray, starts: np.ndarray, window_s: float,
+                     max_dt_s: float = float("inf")) -> np.ndarray:
     """Speed ``window_s`` earlier, linearly interpolated between the samples around that
     instant (the latest sample at or before it and the one after); NaN when the run has no
-    sample that early, mph."""
+    sample that early, or when that instant falls inside a logging gap (an interval
+    longer than ``max_dt_s``, s: the speed there was not observed), mph."""
     n = len(time_s)
     out = np.full(n, np.nan)
     ends = np.r_[starts[1:], n]
@@ -160,7 +202,8 @@ def speed_before_mph(time_s: np.ndarray, speed_mph: np.ndarray, t_next: np.ndarr
         with np.errstate(divide="ignore", invalid="ignore"):
             frac = np.maximum(0.0, np.minimum(1.0, (target - t0) / (t1 - t0)))
         value = np.where(flat, v0, v0 + (v1 - v0) * frac)
-        out[a:b] = np.where(ok, value, np.nan)
+        in_gap = ~flat & (t1 - t0 > max_dt_s) & (target > t0 + TIME_EPS_S)
+        out[a:b] = np.where(ok & ~in_gap, value, np.nan)
     return out
 
 
@@ -195,6 +238,10 @@ class Samples:
     order: np.ndarray | None
     starts: np.ndarray
     dt_s: np.ndarray
+    weight_s: np.ndarray
+    """Observed time of the sample (:func:`gap_weights_s`), s."""
+    gap: np.ndarray
+    """The interval after the sample is a logging gap (longer than ``max_dt_s``)."""
     accel_mps2: np.ndarray
     speed_before_mph: np.ndarray
     in_zone: np.ndarray
@@ -222,8 +269,8 @@ def clean_samples(participant: np.ndarray, scenario: np.ndarray, time_s: np.ndar
     """
     if len(time_s) == 0:
         empty, none = np.zeros(0), np.zeros(0, dtype=bool)
-        return Samples(None, np.zeros(0, dtype=np.int64), empty, empty, empty, none, none,
-                       none)
+        return Samples(None, np.zeros(0, dtype=np.int64), empty, empty, none, empty, empty,
+                       none, none, none)
     order = run_order(participant, scenario, time_s)
 
     def arranged(a: np.ndarray) -> np.ndarray:
@@ -234,14 +281,17 @@ def clean_samples(participant: np.ndarray, scenario: np.ndarray, time_s: np.ndar
     starts = run_starts(p, s)
     t_prev, t_next = neighbours(t, starts)
     v_prev, v_next = neighbours(v, starts)
-    dt = sample_weights_s(t, t_next, starts)
+    median = run_median_step(t_next - t, starts)
+    dt = sample_weights_s(t, t_next, starts, median)
+    weight, gap = gap_weights_s(dt, median, starts, rules.max_dt_s)
     acc = accel_mps2(arranged(logged_accel), v, t_prev, t_next, v_prev, v_next, t)
-    before = speed_before_mph(t, v, t_next, v_next, starts, rules.speed_change_window_s)
+    before = speed_before_mph(t, v, t_next, v_next, starts, rules.speed_change_window_s,
+                              rules.max_dt_s)
     in_zone = (d >= -rules.zone_downstream_m) & (d <= rules.zone_upstream_m)
     eligible, follows = follow_flags(arranged(information), in_zone, v,
                                          arranged(recommended_mph), arranged(advice), before,
                                          rules)
-    return Samples(order, starts, dt, acc, before, in_zone, eligible, follows)
+    return Samples(order, starts, dt, weight, gap, acc, before, in_zone, eligible, follows)
 
 
 def group_index(*keys: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -284,20 +334,37 @@ def group_index(*keys: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 def pass_stats(group: np.ndarray, n_groups: int, dt_s: np.ndarray, distance_m: np.ndarray,
                speed_mph: np.ndarray, accel: np.ndarray, grade: np.ndarray,
                eligible: np.ndarray, follows: np.ndarray, rules: FollowRules,
-               bus: BusModel) -> dict[str, np.ndarray]:
+               bus: BusModel, weight_s: np.ndarray | None = None,
+               gap: np.ndarray | None = None, next_speed_mph: np.ndarray | None = None,
+               next_accel: np.ndarray | None = None) -> dict[str, np.ndarray]:
     """Per intersection pass (the in-area samples of a participant x scenario x
     intersection, rows in time order within each pass): the follow-percentage sums and the
     travel and energy figures of ``pass_energy`` (unrounded).
 
+    Parameters
+    ----------
+    weight_s : observed time per sample (:func:`gap_weights_s`), s; default ``dt_s``.
+    gap : the interval after the sample is a logging gap; default none.
+    next_speed_mph, next_accel : speed (mph) and acceleration (m/s^2) of the run's next
+        sample (needed where ``gap``).
+
+    Follow sums (eligible_s, following_s) use ``weight_s``: a gap is no observed time.
+    Time integrals over the elapsed time (duration, mean speed, stopped time, fuel,
+    positive energy) bridge a gap linearly: over a gap interval the speed is taken as
+    linear between the samples on either side, and fuel rate and power as linear
+    (trapezoid) between their values there; elsewhere the sample's value holds for dt.
+
     Returns
     -------
-    Columns: n_samples, duration_s, d_max_m, d_min_m, min_speed_mph, speed_dt_sum,
-    mean_speed_mph, stops, stopped_s, fuel_ml, positive_energy_kwh, n_eligible,
-    eligible_s, following_s.
+    Columns: n_samples, duration_s, d_max_m, d_min_m, min_speed_mph, mean_speed_mph,
+    stops, stopped_s, fuel_ml, positive_energy_kwh, n_eligible,
+    eligible_s, following_s, n_gaps, gap_s (summed length of the gap intervals, s).
     """
     def total(w: np.ndarray) -> np.ndarray:
         return np.bincount(group, weights=w, minlength=n_groups)
 
+    weight = dt_s if weight_s is None else weight_s
+    gap_at = np.zeros(0, dtype=np.int64) if gap is None else np.flatnonzero(gap)
     n = np.bincount(group, minlength=n_groups)
     duration = total(dt_s)
     d_max = np.full(n_groups, -np.inf)
@@ -306,18 +373,33 @@ def pass_stats(group: np.ndarray, n_groups: int, dt_s: np.ndarray, distance_m: n
     np.minimum.at(d_min, group, distance_m)
     v_min = np.full(n_groups, np.inf)
     np.minimum.at(v_min, group, speed_mph)
-    speed_dt = total(speed_mph * dt_s)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        mean_speed = np.where(duration > 0, speed_dt / duration, total(speed_mph) / n)
     stopped = speed_mph < rules.stop_speed_mph
+    power = vehicle_power_kw(bus.vehicle, speed_mph * MPH_TO_KMH, accel, grade)
+    fuel = vt_cpfm_fuel_rate_lps(power, bus.a0, bus.a1, bus.a2)
+    speed_dt = speed_mph * dt_s
+    stopped_dt = np.where(stopped, dt_s, 0.0)
+    fuel_dt = fuel * dt_s
+    positive_dt = np.maximum(power, 0.0) * dt_s
+    if len(gap_at):
+        # linear across each gap: the trapezoid between this sample and the run's next
+        v1 = next_speed_mph[gap_at]
+        p1 = vehicle_power_kw(bus.vehicle, v1 * MPH_TO_KMH, next_accel[gap_at], grade[gap_at])
+        f1 = vt_cpfm_fuel_rate_lps(p1, bus.a0, bus.a1, bus.a2)
+        h = dt_s[gap_at]
+        speed_dt[gap_at] = 0.5 * (speed_mph[gap_at] + v1) * h
+        stopped_dt[gap_at] = below_fraction(speed_mph[gap_at], v1, rules.stop_speed_mph) * h
+        fuel_dt[gap_at] = 0.5 * (fuel[gap_at] + f1) * h
+        positive_dt[gap_at] = 0.5 * (np.maximum(power[gap_at], 0.0) + np.maximum(p1, 0.0)) * h
+    speed_sum = total(speed_dt)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        mean_speed = np.where(duration > 0, speed_sum / duration, total(speed_mph) / n)
     # a stop starts at a stopped sample whose predecessor in the pass is not stopped
     order = np.argsort(group, kind="stable")
     g, st = group[order], stopped[order]
     before = np.r_[False, st[:-1]] & np.r_[False, g[1:] == g[:-1]]
     starts_stop = np.zeros(len(group), dtype=bool)
     starts_stop[order] = st & ~before
-    power = vehicle_power_kw(bus.vehicle, speed_mph * MPH_TO_KMH, accel, grade)
-    fuel = vt_cpfm_fuel_rate_lps(power, bus.a0, bus.a1, bus.a2)
+    is_gap = np.zeros(len(group)) if gap is None else gap.astype(float)
     return {
         "n_samples": n.astype(np.int64),
         "duration_s": duration,
@@ -326,12 +408,14 @@ def pass_stats(group: np.ndarray, n_groups: int, dt_s: np.ndarray, distance_m: n
         "min_speed_mph": v_min,
         "mean_speed_mph": mean_speed,
         "stops": np.bincount(group, weights=starts_stop, minlength=n_groups).astype(np.int64),
-        "stopped_s": total(np.where(stopped, dt_s, 0.0)),
-        "fuel_ml": total(fuel * dt_s) * 1000.0,
-        "positive_energy_kwh": total(np.maximum(power, 0.0) * dt_s) / 3600.0,
+        "stopped_s": total(stopped_dt),
+        "fuel_ml": total(fuel_dt) * 1000.0,
+        "positive_energy_kwh": total(positive_dt) / 3600.0,
         "n_eligible": np.bincount(group, weights=eligible, minlength=n_groups).astype(np.int64),
-        "eligible_s": total(np.where(eligible, dt_s, 0.0)),
-        "following_s": total(np.where(follows, dt_s, 0.0)),
+        "eligible_s": total(np.where(eligible, weight, 0.0)),
+        "following_s": total(np.where(follows, weight, 0.0)),
+        "n_gaps": np.bincount(group, weights=is_gap, minlength=n_groups).astype(np.int64),
+        "gap_s": total(np.where(is_gap > 0, dt_s, 0.0)),
     }
 
 

@@ -47,6 +47,7 @@ TEXT = pa.dictionary(pa.int32(), pa.string())
 CLEAN_COLUMNS = (
     ("participant_id", TEXT), ("scenario", pa.int32()), ("information", TEXT),
     ("intersection", pa.int32()), ("time_s", pa.float64()), ("dt_s", pa.float64()),
+    ("gap_weight_s", pa.float64()),
     ("distance_to_stopbar_m", pa.float64()), ("in_zone", pa.bool_()),
     ("speed_mph", pa.float64()), ("signal_color", TEXT),
     ("signal_phase", pa.string()), ("throttle", pa.float64()),
@@ -58,7 +59,9 @@ CLEAN_COLUMNS = (
 more from them: ``accel_mps2 = coalesce(accel_derived_mps2, acceleration_mps2)`` and
 ``dv_mph = speed_mph - speed_before_mph``, so the store does not hold them twice (the
 acceleration used is the logged value wherever one was logged; ``accel_derived_mps2`` is
-NULL there, and the central difference elsewhere)."""
+NULL there, and the central difference elsewhere). ``gap_weight_s`` is NULL except before
+a logging gap (an interval longer than ``max_dt_s``), where it holds the sample's observed
+time; the view exposes ``weight_s = coalesce(gap_weight_s, dt_s)`` and ``gap_after``."""
 
 STAGED_COLUMNS = ("source_file", "source_line", "participant_id", "scenario", "time_s",
                   "intersection", "distance_to_stopbar_m", "speed_mph", "signal_color",
@@ -434,6 +437,7 @@ def clean_table(staged: pa.Table, ctx: StudyContext) -> tuple[pa.Table, pa.Table
         "participant_id": rows.column("participant_id"), "scenario": rows.column("scenario"),
         "information": info_names, "intersection": rows.column("intersection"),
         "time_s": rows.column("time_s"), "dt_s": pa.array(s.dt_s),
+        "gap_weight_s": pa.array(s.weight_s, mask=~s.gap),
         "distance_to_stopbar_m": rows.column("distance_to_stopbar_m"),
         "in_zone": pa.array(s.in_zone), "speed_mph": rows.column("speed_mph"),
         "signal_color": rows.column("signal_color"), "signal_phase": rows.column("signal_phase"),
@@ -453,9 +457,12 @@ def clean_table(staged: pa.Table, ctx: StudyContext) -> tuple[pa.Table, pa.Table
     names = np.array(p_names, dtype=object)
     files = rows.column("source_file").take(pa.array(zone))
     gid, first = sc.group_index(p[zone], scen_a[zone], inter[zone])
+    _, v_next = sc.neighbours(v, s.starts)
+    _, a_next = sc.neighbours(s.accel_mps2, s.starts)
     stats = sc.pass_stats(gid, len(first), s.dt_s[zone], d[zone], v[zone], s.accel_mps2[zone],
                           grade_a[zone], s.eligible[zone], s.follows[zone], ctx.rules,
-                          ctx.bus)
+                          ctx.bus, weight_s=s.weight_s[zone], gap=s.gap[zone],
+                          next_speed_mph=v_next[zone], next_accel=a_next[zone])
     passes = pa.table({"participant_id": pa.array(names[p[zone][first]].tolist(), pa.string()),
                        "scenario": pa.array(scen_a[zone][first], pa.int32()),
                        "intersection": pa.array(inter[zone][first], pa.int32()),
@@ -463,7 +470,7 @@ def clean_table(staged: pa.Table, ctx: StudyContext) -> tuple[pa.Table, pa.Table
                        "source_file": files.take(pa.array(first))})
     centre = sc.bin_centre_m(d[zone], ctx.rules.speed_profile_bin_m)
     bgid, bfirst = sc.group_index(p[zone], scen_a[zone], inter[zone], centre)
-    bins = sc.bin_stats(bgid, len(bfirst), s.dt_s[zone], v[zone], rec[zone])
+    bins = sc.bin_stats(bgid, len(bfirst), s.weight_s[zone], v[zone], rec[zone])
     bins_t = pa.table({"participant_id": pa.array(names[p[zone][bfirst]].tolist(), pa.string()),
                        "scenario": pa.array(scen_a[zone][bfirst], pa.int32()),
                        "intersection": pa.array(inter[zone][bfirst], pa.int32()),

@@ -1,13 +1,15 @@
 -- model: sim_log_clean
 -- schema: main
--- description: One row per clean simulator sample, with its duration, the Eco-Speed-Control area flag and the follow-percentage rules applied: eligible samples and whether the driver followed the advice. A view over the rows stored as Parquet in data_clean/study_cache/ (cleaned in NumPy by pipeline.study_clean, one batch of files at a time); ORDER BY participant_id, scenario, time_s where order matters. Guaranteed by the cleaning (checked there, or by construction): unique (participant_id, scenario, time_s) and (source_file, source_line); dt_s >= 0; speed_mph >= 0; follows IS NOT NULL exactly when eligible; signal_color green, yellow or red; advice increase, decrease or no change.
+-- description: One row per clean simulator sample, with its duration, the Eco-Speed-Control area flag and the follow-percentage rules applied: eligible samples and whether the driver followed the advice. A view over the rows stored as Parquet in data_clean/study_cache/ (cleaned in NumPy by pipeline.study_clean, one batch of files at a time); ORDER BY participant_id, scenario, time_s where order matters. Guaranteed by the cleaning (checked there, or by construction): unique (participant_id, scenario, time_s) and (source_file, source_line); dt_s >= 0; 0 <= weight_s <= dt_s; speed_mph >= 0; follows IS NOT NULL exactly when eligible; signal_color green, yellow or red; advice increase, decrease or no change.
 -- materialized: view
 -- column participant_id: Participant identifier.
 -- column scenario: Scenario number (see table scenario).
 -- column information: Voice information of the scenario (none, recommended_speed_voice, speed_change_voice).
 -- column intersection: Intersection the sample belongs to (1 = first of the drive).
 -- column time_s: Time since the run start, s.
--- column dt_s: Weight of the sample: time to the next sample of the run, s; the last sample of a run gets the run's median dt (0 for a one-sample run).
+-- column dt_s: Time to the next sample of the run, s; the last sample of a run gets the run's median dt (0 for a one-sample run). The weight of the time integrals of pass_energy (a logging gap bridged linearly there).
+-- column weight_s: Observed time the sample stands for in follow percentages and speed profiles, s: dt_s, except before a logging gap (gap_after), where it is the run's median step and the rest of the interval is unobserved.
+-- column gap_after: The interval to the next sample is a logging gap: dt_s > max_dt_s (rows lost in the log).
 -- column distance_to_stopbar_m: Distance to the stop bar, m (positive before it, negative after).
 -- column in_zone: True inside the Eco-Speed-Control area: -zone_downstream_m <= distance_to_stopbar_m <= zone_upstream_m.
 -- column speed_mph: Speed, mph.
@@ -32,6 +34,9 @@ with stored as (
 final as (
     select
         participant_id, scenario, information, intersection, time_s, dt_s,
+        -- the store holds the observed time only where it differs from dt_s (a gap)
+        coalesce(gap_weight_s, dt_s) as weight_s,
+        gap_weight_s is not null as gap_after,
         distance_to_stopbar_m, in_zone, speed_mph, signal_color, signal_phase, throttle,
         acceleration_mps2,
         -- the store holds the derived value only where none was logged

@@ -4,14 +4,14 @@
 -- column participant_id: Participant identifier.
 -- column scenario: Scenario number.
 -- column intersection: Intersection (1-3).
--- column follow_pct: Sum of dt_s over following samples / sum of dt_s over eligible samples: a proportion 0-1, as in the paper's tables.
--- column eligible_s: Sum of dt_s over the eligible samples of the cell, s.
+-- column follow_pct: Sum of weight_s over following samples / sum of weight_s over eligible samples: a proportion 0-1, as in the paper's tables (weight_s = dt_s except before a logging gap, whose unobserved time counts neither way).
+-- column eligible_s: Sum of weight_s (observed time) over the eligible samples of the cell, s.
 -- column n_samples: Eligible samples of the cell.
 -- check: unique(participant_id, scenario, intersection)
 -- check: not_null(participant_id, scenario, intersection, follow_pct, eligible_s, n_samples)
 -- check: expression(follow_pct >= 0 AND follow_pct <= 1 AND eligible_s > 0)
 with eligible as (
-    -- per intersection pass: the sums of dt_s over its eligible and following samples
+    -- per intersection pass: the sums of weight_s over its eligible and following samples
     -- (build.sim_pass, summed in pipeline.study_clean.pass_stats)
     select participant_id, scenario, intersection, following_s, eligible_s, n_eligible
     from build.sim_pass
