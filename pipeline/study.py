@@ -178,6 +178,11 @@ class StudyParams:
     """A pass is complete when it reaches within this of both ends of the area."""
     speed_profile_bin_m: float = 10.0
     """Distance bins of the speed profiles."""
+    max_dt_s: float = 1.0
+    """An interval between consecutive samples of a run longer than this is a logging gap
+    (s): ten steps of the 10 Hz log (0.1 s, jitter 0.08-0.12 s) and the speed-change
+    window, so jitter, a few lost rows and irregular sampling up to 1 s are ordinary
+    sampling, while a longer interval hides a whole window of driving."""
     alpha: float = 0.05
     """Significance level of conclusions and assumption checks."""
     confidence: float = 0.95
@@ -213,7 +218,7 @@ def _validate(params: StudyParams, source: str) -> StudyParams:
 
     for name in ("zone_upstream_m", "zone_downstream_m", "recommended_speed_tolerance_mph",
                  "speed_change_window_s", "speed_change_threshold_mph", "max_speed_mph",
-                 "max_abs_accel_mps2", "stop_speed_mph", "speed_profile_bin_m"):
+                 "max_abs_accel_mps2", "stop_speed_mph", "speed_profile_bin_m", "max_dt_s"):
         value = getattr(params, name)
         if isinstance(value, bool) or not isinstance(value, int | float) or not value > 0:
             raise bad(f"{name} must be a positive number, got {value!r}")
@@ -795,7 +800,7 @@ def stage_and_clean(con, source: StudySource, params: StudyParams,
         "SELECT count(*) FROM main.sim_log_rejects").fetchall()[0][0])
     rows["sim_log_clean"] = rows["kinematics"]
     for name in ("01_participant", "02_post_survey", "04_follow_pct", "05_descriptives",
-                 "06_speed_profile", "07_pass_energy"):
+                 "06_speed_profile", "07_pass_energy", "08_run_coverage"):
         rows[name[3:]] = _run(con, f"marts/{name}.sql")
     _comment_survey_columns(con, "participant", pre)
     _comment_survey_columns(con, "post_survey", post)
@@ -1093,11 +1098,15 @@ TABLES = {t.name: t for t in (
           ("ci_high", D, "Upper Wald confidence limit.")),
     _spec("paired_test_result",
           "Within-subject paired t-tests: observations matched on pair_on (values sharing a "
-          "key and level are averaged first); mean_diff = mean_a - mean_b.",
+          "key and level are averaged first, over the cells the key has at both levels); "
+          "mean_diff = mean_a - mean_b.",
           AN, ("factor", V, "Factor compared."), ("group_a", V, "Level a."),
           ("group_b", V, "Level b."), ("pair_on", V, "Matching columns."),
           ("n_pairs", N, "Complete pairs."),
           ("n_unpaired", N, "Keys with only one of the two levels (left out of the test)."),
+          ("n_matched_cells", N, "Cells averaged into the pairs: a key's cells (other "
+                                 "scenarios or intersections) present at both levels; a cell "
+                                 "missing at one level drops its counterpart too."),
           ("mean_a", D, "Mean of a over pairs."), ("mean_b", D, "Mean of b over pairs."),
           ("mean_diff", D, "Mean of a - b."), ("sd_diff", D, "SD of a - b."),
           ("se_diff", D, "Standard error of the mean difference."),
@@ -1140,7 +1149,8 @@ TABLES = {t.name: t for t in (
     _spec("guidance_effect",
           "Guidance effect per intersection pass: voice minus no-information scenario with "
           "the same road and traffic, paired on pair_on (complete passes; a unit's passes "
-          "averaged first); 'pooled' has one observation per unit, its mean over the "
+          "averaged first, over the intersections with a complete pass in both scenarios); "
+          "'pooled' has one observation per unit, its mean over the "
           "pairs; Holm-adjusted over all comparisons x metrics.",
           AN, ("comparison", V, "e.g. '1 vs 5' or 'pooled'."),
           ("pair_on", V, "Matching columns (one pair per distinct value)."),
@@ -1150,6 +1160,9 @@ TABLES = {t.name: t for t in (
           ("road", V, "Road of the pair."), ("traffic", V, "Traffic of the pair."),
           ("metric", V, "pass_energy column compared."), ("n_pairs", N, "Complete pairs (units of pair_on)."),
           ("n_unpaired", N, "Units without a complete counterpart (left out)."),
+          ("n_matched_passes", N, "Pairs of passes averaged into the pairs: a unit's complete "
+                                  "passes at the intersections it has in both scenarios (a "
+                                  "missing or partial pass drops its counterpart too)."),
           ("mean_none", D, "Mean without information."), ("mean_voice", D, "Mean with voice."),
           ("mean_diff", D, "Mean of voice - none."), ("sd_diff", D, "SD of the differences."),
           ("t", D, "Paired t (NULL when the differences do not vary beyond rounding)."),
@@ -1178,7 +1191,8 @@ TABLES = {t.name: t for t in (
 )}
 
 CONTRACT_TABLES = ("sim_log_clean", "sim_log_rejects", "scenario", "participant", "post_survey",
-                   "follow_pct", "descriptives", "speed_profile", "pass_energy", *TABLES)
+                   "follow_pct", "descriptives", "speed_profile", "pass_energy", "run_coverage",
+                   *TABLES)
 
 
 def _column_values(rows: list[dict], name: str, typ: str):
@@ -1300,21 +1314,51 @@ def _mixed(a: Analysis, data: pd.DataFrame, params: StudyParams) -> tuple[dict, 
     return model, effects
 
 
-def _participant_means(a: Analysis, data: pd.DataFrame) -> pd.DataFrame:
-    keys = list(a.pair_on)
-    return (data.groupby([*keys, a.factor]).follow_pct.agg(["mean", "count"]).reset_index())
+def matched_means(data: pd.DataFrame, keys: list[str], match: list[str], factor: str,
+                  value: str, levels: tuple) -> tuple[pd.DataFrame, int, int]:
+    """Per unit of ``keys``, the mean of ``value`` at each of two levels of ``factor`` over
+    the ``match`` cells the unit has at both levels (matched available-case).
+
+    A unit missing a cell at one level (an aborted run's intersection) is compared on the
+    cells it has at both, so its difference is never a mean over other intersections (or
+    scenarios) on one side than on the other; it stays in the test.
+
+    Returns
+    -------
+    (means indexed by ``keys`` with one column per level, units with a value at either
+    level, matched cells averaged).
+    """
+    la, lb = levels
+    empty = pd.DataFrame(columns=[la, lb])
+    data = data.dropna(subset=[value])
+    if data.empty:
+        return empty, 0, 0
+    wide = data.pivot_table(index=[*keys, *match], columns=factor, values=value,
+                            aggfunc="mean")
+    cols = [c for c in levels if c in wide.columns]
+    present = (int(wide[cols].notna().any(axis=1).groupby(level=keys).any().sum())
+               if cols else 0)
+    if len(cols) < 2:
+        return empty, present, 0
+    cells = wide[[la, lb]].dropna()
+    return cells.groupby(level=keys).mean(), present, len(cells)
+
+
+def _match_columns(factor: str, pair_on: tuple) -> list[str]:
+    """The cell columns a paired comparison matches on besides its units: the other
+    design factors (scenario, intersection) not in ``pair_on``."""
+    return [c for c in ("scenario", "intersection") if c != factor and c not in pair_on]
 
 
 def _paired(a: Analysis, data: pd.DataFrame, levels: list, params: StudyParams) -> list[dict]:
-    means = _participant_means(a, data)
-    wide = means.pivot_table(index=list(a.pair_on), columns=a.factor, values="mean")
     rows = []
+    match = _match_columns(a.factor, a.pair_on)
     for la, lb in combinations(levels, 2):
-        both = wide[[la, lb]].dropna() if la in wide and lb in wide else pd.DataFrame()
-        present = wide[[c for c in (la, lb) if c in wide]].notna().any(axis=1).sum()
+        both, present, n_cells = matched_means(data, list(a.pair_on), match, a.factor,
+                                               "follow_pct", (la, lb))
         row = {"analysis": a.name, "factor": a.factor, "group_a": _label(la),
                "group_b": _label(lb), "pair_on": ", ".join(a.pair_on), "n_pairs": len(both),
-               "n_unpaired": int(present - len(both))}
+               "n_unpaired": int(present - len(both)), "n_matched_cells": n_cells}
         if len(both) >= 2:
             r = st.paired_ttest(both[la].to_numpy(), both[lb].to_numpy(),
                                 confidence=params.confidence)
@@ -1509,8 +1553,9 @@ def run_guidance_effect(a: Analysis, passes: pd.DataFrame, scenarios: pd.DataFra
                         params: StudyParams, out: dict) -> None:
     """Paired comparison of pass metrics, voice minus no information (complete passes).
 
-    One comparison per scenario pair, observations matched on ``pair_on`` (values sharing
-    the key averaged first), and, with several pairs, a ``pooled`` comparison with one
+    One comparison per scenario pair, observations matched on ``pair_on`` (a unit's
+    passes averaged first, over the intersections it has a complete pass at in both
+    scenarios: :func:`matched_means`), and, with several pairs, a ``pooled`` comparison with one
     observation per unit of ``pair_on``: each unit's mean over the pairs of its matched
     none and voice values. (Pooling the pairs' rows instead would count a control scenario
     shared by two pairs, such as scenario 1 in 1 vs 5 and 1 vs 9, twice, and take a
@@ -1535,18 +1580,19 @@ def run_guidance_effect(a: Analysis, passes: pd.DataFrame, scenarios: pd.DataFra
                 frames.append(f)
         data = pd.concat(frames, ignore_index=True)
         key = [*keys, "pair_index"]
+        match = [] if "intersection" in keys else ["intersection"]
         voice_scen = [v for _, v in pairs]
         rows_info = info.loc[voice_scen]
         for metric in a.metrics:
-            wide = (data.pivot_table(index=key, columns="role", values=metric, aggfunc="mean")
-                    if len(data) else pd.DataFrame())
-            both = (wide[["none", "voice"]].dropna() if {"none", "voice"} <= set(wide.columns)
-                    else pd.DataFrame())
-            n_unpaired = int(len(wide) - len(both))
-            if len(pairs) > 1 and len(both):
+            # a unit's none and voice passes at the same intersections (matched)
+            both, present, n_passes = matched_means(data, key, match, "role", metric,
+                                                    ("none", "voice"))
+            n_unpaired = int(present - len(both))
+            if len(pairs) > 1:
                 # one observation per unit: its mean over the pairs (each pair once)
-                units = both.groupby(level=keys).mean()
-                n_unpaired = int(wide.groupby(level=keys).size().size - len(units))
+                units = both.groupby(level=keys).mean() if len(both) else both
+                n_unpaired = int(data.dropna(subset=[metric]).groupby(keys).ngroups
+                                 - len(units))
                 both = units
             row = {"analysis": a.name, "comparison": label, "pair_on": ", ".join(keys),
                    "scenarios_none": ",".join(str(n) for n, _ in pairs),
@@ -1555,7 +1601,7 @@ def run_guidance_effect(a: Analysis, passes: pd.DataFrame, scenarios: pd.DataFra
                    "road": ",".join(sorted(set(rows_info.road.dropna()))) or None,
                    "traffic": ",".join(sorted(set(rows_info.traffic.dropna()))) or None,
                    "metric": metric, "n_pairs": len(both),
-                   "n_unpaired": n_unpaired}
+                   "n_unpaired": n_unpaired, "n_matched_passes": n_passes}
             if len(both) >= 2:
                 r = st.paired_ttest(both["voice"].to_numpy(), both["none"].to_numpy(),
                                     confidence=params.confidence)
@@ -1738,6 +1784,9 @@ PARAM_TEXT = {
     "stop_speed_mph": "A stop: consecutive samples below this speed (mph).",
     "pass_complete_tolerance_m": "A complete pass reaches within this of both area ends (m).",
     "speed_profile_bin_m": "Distance bins of the speed profiles (m).",
+    "max_dt_s": "An interval between consecutive samples longer than this is a logging gap "
+                "(s): no observed time in follow percentages, bridged linearly in pass "
+                "integrals.",
     "alpha": "Significance level of conclusions and assumption checks.",
     "confidence": "Level of every confidence interval.",
     "vehicle_defaults": "Diesel bus used when the warehouse has no vehicle table.",
@@ -1786,8 +1835,26 @@ def summary_rows(con) -> list[dict]:
          "'simulator/%' AND source_file NOT IN (SELECT source_file FROM main.sim_log_rejects)",
          "Simulator files without a quarantined line."),
         ("passes", "SELECT count(*) FROM main.pass_energy", "Intersection passes."),
-        ("incomplete_passes", "SELECT count(*) FROM main.pass_energy WHERE NOT complete",
-         "Passes that do not cover the whole area (left out of the guidance effect)."),
+        ("expected_passes", "SELECT coalesce(sum(expected_passes), 0) FROM main.run_coverage",
+         "Passes expected: participants with logs x scenarios x n_intersections."),
+        ("missing_passes", "SELECT coalesce(sum(n_missing), 0) FROM main.run_coverage",
+         "Expected passes with no sample in the area (aborted or short runs)."),
+        ("partial_passes", "SELECT count(*) FROM main.pass_energy WHERE NOT complete",
+         "Passes that do not cover the whole area."),
+        ("incomplete_passes", "SELECT (SELECT count(*) FROM main.pass_energy WHERE NOT "
+                              "complete) + (SELECT coalesce(sum(n_missing), 0) FROM "
+                              "main.run_coverage)",
+         "Partial passes + missing passes (none of them enters the guidance effect)."),
+        ("runs_with_missing_passes", "SELECT count(*) FROM main.run_coverage WHERE n_missing > 0",
+         "Expected runs with at least one missing pass (listed in run_coverage)."),
+        ("missing_runs", "SELECT count(*) FROM main.run_coverage WHERE NOT has_run",
+         "Expected runs without any clean sample."),
+        ("logging_gaps", "SELECT coalesce(sum(n_gaps), 0) FROM main.run_coverage",
+         "Intervals between consecutive samples longer than max_dt_s."),
+        ("runs_with_gaps", "SELECT count(*) FROM main.run_coverage WHERE n_gaps > 0",
+         "Runs with a logging gap (listed in run_coverage)."),
+        ("passes_with_gaps", "SELECT count(*) FROM main.pass_energy WHERE n_gaps > 0",
+         "Passes with a logging gap inside the area."),
     )
     rows = [{"item": item, "value": int(con.execute(sql).fetchall()[0][0]), "description": d}
             for item, sql, d in queries]

@@ -53,6 +53,10 @@ def write_run(raw: Path, name: str, rows: list[tuple]) -> Path:
     return path
 
 
+SPARSE = study.StudyParams(max_dt_s=2.0)
+"""Parameters for the hand-made runs, whose irregular steps reach 1.2 s (no gap below 2 s)."""
+
+
 def stage(raw: Path, params: study.StudyParams | None = None):
     """Run ingest and the SQL models on an in-memory warehouse; return the connection."""
     params = params or study.load_study_params(None)
@@ -112,7 +116,9 @@ def staged(tmp_path_factory):
     # P2, scenario 9: 0.1 s steps written as decimals (binary rounding), v = 20 + t
     write_run(raw, "P2_S9.csv", [("P2", 9, f"{0.1 * i:.1f}", 1, 150 - i, f"{20 + 0.1 * i:.3f}",
                                   "green", None, "increase") for i in range(16)])
-    con = stage(raw)
+    # the hand-made runs step up to 1.2 s on purpose: max_dt_s = 2 keeps them gap-free
+    # (the gap rule is tested in test_study_gaps.py)
+    con = stage(raw, SPARSE)
     yield con
     con.close()
 
@@ -189,9 +195,8 @@ def test_thresholds_come_from_the_parameters(tmp_path):
     write_run(raw, "P1_S5.csv", _recommended_run())
     # a 1 mph tolerance: |2|, |4|, |3|, |3| all exceed it, so the cell is eligible and its
     # follow percentage is a true zero; a 195 m area leaves out the sample at d = 200
-    params = study.load_study_params(None)
     from dataclasses import replace
-    con = stage(raw, replace(params, recommended_speed_tolerance_mph=1.0,
+    con = stage(raw, replace(SPARSE, recommended_speed_tolerance_mph=1.0,
                              zone_upstream_m=195.0))
     row = con.execute("SELECT follow_pct, eligible_s FROM follow_pct").fetchall()
     con.close()

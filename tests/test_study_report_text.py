@@ -94,7 +94,8 @@ def test_small_groups_do_not_lean_on_the_central_limit_theorem():
 
 def test_pooled_guidance_effect_has_one_observation_per_participant():
     # reference: scipy.stats.ttest_rel on each participant's mean over the pairs of
-    # (none, voice), each participant's passes of a scenario averaged first; scenario 1 is
+    # (none, voice), each participant's passes of a pair averaged first over the
+    # intersections it has complete in both scenarios (matched); scenario 1 is
     # the control of two pairs and must not make a participant count twice
     rng = np.random.default_rng(11)
     rows = []
@@ -114,10 +115,14 @@ def test_pooled_guidance_effect_has_one_observation_per_participant():
     out = {name: [] for name in study.TABLES}
     study.run_guidance_effect(a, passes, scenarios, study.StudyParams(analyses=(a,)), out)
     pooled = next(r for r in out["guidance_effect"] if r["comparison"] == "pooled")
-    done = passes[passes.complete].groupby(["participant_id", "scenario"]).fuel_ml.mean()
-    per = done.unstack()
-    none = per[1].to_numpy()
-    voice = ((per[5] + per[9]) / 2).to_numpy()  # the two pairs' voice means, averaged
+    # each pair on the intersections with a complete pass in both of its scenarios (P03's
+    # partial pass at scenario 9, intersection 2 drops its scenario-1 counterpart in 1 vs 9)
+    done = passes[passes.complete].set_index(["participant_id", "scenario", "intersection"])
+    cells = done.fuel_ml.unstack("scenario")
+    pair_means = [cells[[n, v]].dropna().groupby(level="participant_id").mean()
+                  for n, v in ((1, 5), (1, 9))]
+    none = ((pair_means[0][1] + pair_means[1][1]) / 2).to_numpy()
+    voice = ((pair_means[0][5] + pair_means[1][9]) / 2).to_numpy()  # the pairs, averaged
     ref = sps.ttest_rel(voice, none)
     assert pooled["n_pairs"] == 10 and pooled["df"] == 9
     assert pooled["pair_on"] == "participant_id"

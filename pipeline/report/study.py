@@ -329,8 +329,11 @@ def section_data(con, summary: dict) -> list[str]:
             f"{summary['simulator_raw_lines']:,} = clean samples {summary['clean_samples']:,} + "
             f"quarantined {summary['rejected_lines']:,} (checked per file).",
             f"- Runs (participant × scenario): {summary['runs']}; intersection passes with "
-            f"samples in the Eco-Speed-Control area: {summary['passes']} (incomplete: "
-            f"{summary['incomplete_passes']}).",
+            f"samples in the Eco-Speed-Control area: {summary['passes']} of "
+            f"{summary['expected_passes']} expected (every participant with logs × every "
+            f"scenario of the catalog × its intersections; incomplete: "
+            f"{summary['incomplete_passes']} = {summary['partial_passes']} partial + "
+            f"{summary['missing_passes']} missing entirely).",
             f"- Voice-scenario cells (participant × scenario × intersection) with samples in "
             f"the area: {summary['voice_cells_in_zone']}; with a follow percentage: "
             f"{summary['follow_cells']}; without any eligible sample (no follow percentage, "
@@ -353,6 +356,103 @@ def section_data(con, summary: dict) -> list[str]:
     out += ["Whole-file problems stop the run instead (unknown scenario, intersection out of "
             "range, unknown signal colour or advice word, participant not in the pre-survey, "
             "time running backwards within a run, a run split over two files).", ""]
+    return out + section_coverage(con, summary)
+
+
+def section_coverage(con, summary: dict) -> list[str]:
+    """Runs with missing passes and logging gaps (table ``run_coverage``), and how the
+    analyses treat them."""
+    params = _params(con)
+    out = ["### Missing passes and logging gaps (table `run_coverage`)", ""]
+    missing = _records(con, "SELECT * FROM run_coverage WHERE n_missing > 0 "
+                            "ORDER BY participant_id, scenario")
+    if missing:
+        for r in missing:
+            r["run"] = "yes" if r["has_run"] else "no (no clean sample)"
+        out += [f"Runs with missing passes: {summary['runs_with_missing_passes']}, "
+                f"passes missing: {summary['missing_passes']} (a run ending before an "
+                "intersection's area, or a missing run):", "",
+                md_table(missing, [("participant_id", "participant"), ("scenario", "scenario"),
+                                   ("run", "run logged"), ("n_passes", "passes"),
+                                   ("expected_passes", "expected"),
+                                   ("missing_intersections", "intersections missing")],
+                         {"participant_id": str, "run": str, "missing_intersections": str}),
+                "",
+                "How the analyses treat them: the independent-groups tests of the paper "
+                "(Tables 5–9, descriptives) use every cell present, so a missing pass lowers "
+                "its group's N (stated with each test below). The paired tests and the "
+                "guidance effect compare, within a participant, only the cells present at "
+                "both levels — the same intersections (or scenarios) on both sides (matched "
+                "available-case): the participant stays in the test, and its difference is "
+                "never a mean over different intersections on the two sides, which would mix "
+                "the guidance effect with the intersections' different signal timing; "
+                "`n_matched_cells` (paired_test_result) and `n_matched_passes` "
+                "(guidance_effect) count the cells used. The mixed models use every cell "
+                "present (likelihood-based, valid when a pass is missing for reasons "
+                "unrelated to the driving in it).", ""]
+    else:
+        out += [f"Every run has all its passes ({summary['expected_passes']} expected, "
+                f"{summary['passes']} present).", ""]
+    gaps = _records(con, "SELECT r.*, (SELECT count(*) FROM pass_energy AS p WHERE "
+                         "p.participant_id = r.participant_id AND p.scenario = r.scenario "
+                         "AND p.n_gaps > 0) AS gap_passes FROM run_coverage AS r "
+                         "WHERE n_gaps > 0 ORDER BY participant_id, scenario")
+    rule = (f"an interval between consecutive samples longer than max_dt_s = "
+            f"{params['max_dt_s']:g} s is a logging gap (rows lost): the sample before it "
+            "counts for its run's median step in follow percentages and speed profiles (the "
+            "rest of the interval is unobserved, neither eligible nor following), and the "
+            "pass's fuel, positive energy, mean speed and stopped time bridge it linearly "
+            "(trapezoid between the samples on either side; duration keeps the elapsed "
+            "time); a stop entirely inside a gap cannot be seen.")
+    if gaps:
+        out += [f"Logging gaps: {summary['logging_gaps']} in {summary['runs_with_gaps']} "
+                f"run(s), {summary['passes_with_gaps']} inside a pass; " + rule, "",
+                md_table(gaps, [("participant_id", "participant"), ("scenario", "scenario"),
+                                ("n_gaps", "gaps"), ("gap_s", "total (s)"),
+                                ("max_gap_s", "longest (s)"),
+                                ("gap_passes", "passes with a gap")],
+                         {"participant_id": str, "gap_s": _f(3), "max_gap_s": _f(3)}), "",
+                "Per pass: `pass_energy.n_gaps` and `gap_s`; per sample: "
+                "`sim_log_clean.gap_after` and `weight_s`.", ""]
+    else:
+        out += ["No logging gap: " + rule, ""]
+    return out
+
+
+def _n_note(con, factor: str, levels: list, scenarios: list | None) -> str:
+    """What the N of each group of a follow comparison is out of: cells expected (runs x
+    intersections of ``run_coverage``) and the missing passes that lower it ('' without
+    that table)."""
+    if not _records(con, "SELECT 1 FROM duckdb_tables() WHERE table_name = 'run_coverage'"):
+        return ""
+    scen = "" if not scenarios else (" AND scenario IN (" + ", ".join(
+        str(int(s)) for s in scenarios) + ")")
+    parts, notes = [], []
+    for level in levels:
+        if factor == "scenario":
+            where = f"scenario = {int(level)}"
+            exp = _records(con, f"SELECT coalesce(sum(expected_passes), 0) AS n FROM "
+                                f"run_coverage WHERE {where}")[0]["n"]
+            miss = _records(con, f"SELECT participant_id, missing_intersections AS m FROM "
+                                 f"run_coverage WHERE {where} AND n_missing > 0 "
+                                 f"ORDER BY participant_id")
+            text = [f"{r['participant_id']} intersection {r['m']}" for r in miss]
+        else:
+            i = int(level)
+            exp = _records(con, f"SELECT count(*) AS n FROM run_coverage WHERE "
+                                f"expected_passes >= {i}{scen}")[0]["n"]
+            miss = _records(con, f"SELECT participant_id, scenario FROM run_coverage WHERE "
+                                 f"list_contains(string_split(coalesce(missing_intersections, "
+                                 f"''), ','), '{i}'){scen} ORDER BY participant_id, scenario")
+            text = [f"{r['participant_id']} scenario {r['scenario']}" for r in miss]
+        parts.append(f"{exp} for {factor} {level}")
+        if text:
+            notes.append(f"{factor} {level}: no pass for " + ", ".join(text))
+    out = ("N counts participant × scenario × intersection cells with a follow percentage; "
+           "cells expected: " + ", ".join(parts) + ".")
+    if notes:
+        out += (" Missing passes lower it (" + "; ".join(notes) + "); the paired tests "
+                "compare matched cells only (see Missing passes above).")
     return out
 
 
@@ -367,7 +467,8 @@ def section_definition(params: dict) -> list[str]:
         "- **Weight**: each sample counts for dt = the time to the next sample of the same run "
         "(participant × scenario); the last sample of a run gets the run's median dt. "
         "follow % = Σ dt (following) / Σ dt (eligible), per participant × scenario × "
-        "intersection.",
+        f"intersection. An interval longer than max_dt_s = {p['max_dt_s']:g} s is a logging "
+        "gap, not observed time: the sample before it counts for the run's median dt.",
         "- **Recommended-speed scenarios**: eligible where a recommended speed is present; "
         f"follows when |speed − recommended| ≤ {p['recommended_speed_tolerance_mph']:g} mph.",
         "- **Speed-change scenario**: eligible where advice is present and the run has a "
@@ -574,6 +675,8 @@ def section_ttests(con, section, info, alpha: float) -> list[str]:
                 + ("; d, g and their intervals use the pooled SD and assume equal variances, "
                    "which Levene's test rejects" if welch else "") + ".",
                 "",
+                *([note, ""] if (note := _n_note(con, a["factor"], [t["group_a"], t["group_b"]],
+                                                 a.get("scenarios") or None)) else []),
                 "Assumptions: " + _checks_text(con, a["name"], alpha,
                                                _min_n(t["n_a"], t["n_b"]), welch_available),
                 ""]
@@ -597,6 +700,10 @@ def section_anovas(con, section, alpha: float) -> list[str]:
         out += [f"## {heading + ' — ' if heading else ''}{_title(a)}", ""]
         out += [f"Scenarios pooled: {r['scenarios'] or 'all'}; one follow percentage per "
                 f"participant × scenario × {a['factor']}.", ""]
+        levels = [g["grp"] for g in _records(con, "SELECT grp FROM anova_group WHERE "
+                                                  "analysis = ? ORDER BY grp", [a["name"]])]
+        note = _n_note(con, a["factor"], levels, a.get("scenarios") or None)
+        out += [note, ""] if note else []
         groups = _records(con, "SELECT * FROM anova_group WHERE analysis = ? ORDER BY grp",
                           [a["name"]])
         if pub:
@@ -785,8 +892,10 @@ def section_guidance(con, section, alpha: float, figure: str | None) -> list[str
            "over dt. Each voice scenario is compared with the no-information scenario of the "
            "same road and traffic, paired on "
            + " × ".join(effects[0]["pair_on"]).replace("participant_id", "participant")
-           + " (complete passes only, a unit's passes averaged first; mean difference = voice − "
-           "none; Holm over all rows). The pooled row has one difference per unit, its mean "
+           + " (complete passes only, a unit's passes averaged first over the intersections "
+           "with a complete pass in both scenarios — matched, so a missing pass drops its "
+           "counterpart too (column passes); mean difference = voice − none; Holm over all "
+           "rows). The pooled row has one difference per unit, its mean "
            "over the scenario pairs, so a control shared by two pairs (scenario 1) is not "
            "counted as two independent observations.", "",
            f"Energy model used: **{em['fuel_source']}**: a0 = {fmt_num(em['a0'], 4, 'e')} L/s, "
@@ -807,7 +916,7 @@ def section_guidance(con, section, alpha: float, figure: str | None) -> list[str
         out += [md_table(rows, [("comparison", "comparison"), ("road", "road"),
                                 ("traffic", "traffic"), ("metric", "metric"),
                                 ("n_pairs", "pairs"), ("n_unpaired", "unpaired"),
-                                ("mean_none", "none"), ("mean_voice", "voice"),
+                                ("n_matched_passes", "passes"), ("mean_none", "none"), ("mean_voice", "voice"),
                                 ("mean_diff", "voice − none"), ("ci_low", "CI lower"),
                                 ("ci_high", "CI upper"), ("t", "t"), ("p", "p"),
                                 ("p_holm", "Holm p"), ("cohens_dz", "d_z"),
