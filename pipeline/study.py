@@ -1249,14 +1249,20 @@ def _finite(x) -> float | None:
     return x if np.isfinite(x) else None
 
 
-def _box_stats(values: np.ndarray) -> dict:
+def _box_rows(base: dict, values: np.ndarray) -> list[dict]:
+    """``[base + box-plot statistics]`` of the finite ``values`` (n, mean, quartiles and
+    Tukey whiskers), or [] when none is finite (a metric a pass could not measure is NaN:
+    one NaN made every quartile NaN and the whiskers fail)."""
     x = np.sort(np.asarray(values, dtype=float))
+    x = x[np.isfinite(x)]
+    if x.size == 0:
+        return []
     q1, med, q3 = np.percentile(x, [25, 50, 75])
     iqr = q3 - q1
     inside = x[(x >= q1 - 1.5 * iqr) & (x <= q3 + 1.5 * iqr)]
-    return {"n": int(x.size), "mean": float(x.mean()), "q1": float(q1), "median": float(med),
-            "q3": float(q3), "whisker_low": float(inside.min()),
-            "whisker_high": float(inside.max())}
+    return [{**base, "n": int(x.size), "mean": float(x.mean()), "q1": float(q1),
+             "median": float(med), "q3": float(q3), "whisker_low": float(inside.min()),
+             "whisker_high": float(inside.max())}]
 
 
 def _analysis_data(a: Analysis, follow: pd.DataFrame) -> pd.DataFrame:
@@ -1413,8 +1419,8 @@ def run_ttest(a: Analysis, follow: pd.DataFrame, params: StudyParams, out: dict)
         "variances_differ": bool(_finite(r.levene.p) is not None and r.levene.p < params.alpha)})
     out["assumption_check"] += _residual_checks(a, data, r.levene, params)
     for lvl, x in ((la, xa), (lb, xb)):
-        out["figure_distribution"].append({"figure": "follow_by_guidance", "panel": a.name,
-                                           "grp": _label(lvl), **_box_stats(x)})
+        out["figure_distribution"] += _box_rows({"figure": "follow_by_guidance",
+                                                 "panel": a.name, "grp": _label(lvl)}, x)
     _within(a, data, [la, lb], params, out)
 
 
@@ -1453,9 +1459,9 @@ def run_anova(a: Analysis, follow: pd.DataFrame, params: StudyParams, out: dict)
         out["anova_group"].append({"analysis": a.name, "grp": _label(g.label), "n": g.n,
                                    "mean": g.mean, "sd": g.sd, "se": g.se,
                                    "min": float(x.min()), "max": float(x.max())})
-        out["figure_distribution"].append({"figure": "follow_by_intersection",
-                                           "panel": a.name, "grp": _label(g.label),
-                                           **_box_stats(x.to_numpy())})
+        out["figure_distribution"] += _box_rows({"figure": "follow_by_intersection",
+                                                 "panel": a.name, "grp": _label(g.label)},
+                                                x.to_numpy())
     out["tukey_result"] += _pair_rows(a, st.tukey_hsd(values, groups,
                                                       confidence=params.confidence))
     try:
@@ -1612,9 +1618,9 @@ def run_guidance_effect(a: Analysis, passes: pd.DataFrame, scenarios: pd.DataFra
     _holm(family)
     for metric in a.metrics:
         for information, g in passes[passes.complete].groupby("information", sort=True):
-            out["figure_distribution"].append({"figure": "pass_metrics", "panel": metric,
-                                               "grp": information,
-                                               **_box_stats(g[metric].to_numpy())})
+            out["figure_distribution"] += _box_rows({"figure": "pass_metrics",
+                                                     "panel": metric, "grp": information},
+                                                    g[metric].to_numpy())
 
 
 def run_frequencies(a: Analysis, con, out: dict) -> None:

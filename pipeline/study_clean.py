@@ -153,6 +153,9 @@ def gap_weights_s(dt_s: np.ndarray, median_step_s: np.ndarray, starts: np.ndarra
     lengths = np.diff(np.r_[starts, n])
     median = np.repeat(np.where(np.isfinite(median_step_s), median_step_s, 0.0), lengths)
     gap = dt_s > max_dt_s
+    # a run's last sample has no next one: its dt is the run's median step already, never
+    # a gap (with a median above max_dt_s it was, and the pass integrals bridged it to NaN)
+    gap[np.r_[starts[1:] - 1, n - 1]] = False
     return np.where(gap, np.minimum(median, dt_s), dt_s), gap
 
 

@@ -168,3 +168,22 @@ def test_max_dt_s_is_validated(tmp_path):
     path.write_text("max_dt_s = 0\n")
     with pytest.raises(ConfigError, match="max_dt_s must be a positive number"):
         study.load_study_params(path)
+
+
+def test_a_runs_last_sample_is_never_a_gap():
+    # two runs sampled every 0.6 s with max_dt_s = 0.5: every inner interval is a gap, but
+    # a run's last sample has no next one (its dt is the run's median step); it was flagged
+    # and the pass integrals bridged it to a NaN next speed (NaN fuel in a complete pass)
+    dt = np.array([0.6, 0.6, 0.6, 0.6, 0.6])
+    weight, gap = sc.gap_weights_s(dt, np.array([0.6, 0.6]), np.array([0, 3]), 0.5)
+    assert gap.tolist() == [True, True, False, True, False]
+    assert weight.tolist() == [0.6] * 5
+
+
+def test_box_rows_leave_out_values_a_pass_could_not_measure():
+    # one NaN made every quartile NaN and the whiskers' min() fail on an empty array
+    # ("zero-size array to reduction operation minimum"), stopping the study
+    rows = study._box_rows({"figure": "f"}, np.array([1.0, np.nan, 2.0, 3.0]))
+    assert rows == [{"figure": "f", "n": 3, "mean": 2.0, "q1": 1.5, "median": 2.0,
+                     "q3": 2.5, "whisker_low": 1.0, "whisker_high": 3.0}]
+    assert study._box_rows({"figure": "f"}, np.array([np.nan])) == []
