@@ -202,3 +202,53 @@ def test_effect_size_intervals_beside_a_welch_test_say_they_assume_equal_varianc
     assert "their intervals use the pooled SD and assume equal variances" in text
     assert out["anova_result"][0]["variances_differ"] and "A one-way Welch ANOVA" in text
     assert "(from the classical F, which assumes equal variances)" in text
+
+
+def test_a_guidance_effect_is_reported_with_its_direction_interval_and_effect_size():
+    # APA 7th ed. section 6.6: the text said "fuel ... in 1 vs 5 by 19.491", with no
+    # direction, interval or effect size; now each change names its sign, the CI of the
+    # mean difference and d_z with its CI, as the table holds them
+    rng = np.random.default_rng(5)
+    rows = [{"participant_id": p, "scenario": s, "intersection": i, "complete": True,
+             "fuel_ml": 200 + 15 * (s == 5) + k + rng.normal(0, 4)}
+            for k, p in enumerate(PIDS) for s in (1, 5) for i in (1, 2, 3)]
+    scenarios = pd.DataFrame({"scenario": [1, 5], "information": ["none", "voice"],
+                              "road": ["uphill"] * 2, "traffic": ["none"] * 2})
+    passes = pd.DataFrame(rows).merge(scenarios[["scenario", "information"]], on="scenario")
+    a = study.Analysis("ge", "guidance_effect", "guidance", pairs=((1, 5),),
+                       metrics=("fuel_ml",), pair_on=("participant_id",))
+    out = {name: [] for name in study.TABLES}
+    study.run_guidance_effect(a, passes, scenarios, study.StudyParams(analyses=(a,)), out)
+    con = duckdb.connect()
+    register_macros(con)
+    study.write_table(con, study.TABLES["guidance_effect"], out["guidance_effect"])
+    con.execute("CREATE TABLE study_parameter AS SELECT * FROM (VALUES ('alpha', '0.05'), "
+                "('confidence', '0.95')) AS t(name, value)")
+    con.execute("CREATE TABLE energy_model AS SELECT 'test' AS fuel_source, 1e-3 AS a0, "
+                "1e-4 AS a1, 1e-8 AS a2, 'test' AS vehicle_source, 12840.0 AS mass_kg, "
+                "0.78 AS drag_coefficient, 7.4 AS frontal_area_m2, 1.25 AS cr0, "
+                "0.0328 AS cr1, 4.575 AS cr2, 0.94 AS driveline_efficiency, "
+                "0.1 AS rotational_mass_factor")
+    section = {"parameters": {"analyses": [{"name": "ge", "kind": "guidance_effect",
+                                            "pair_on": ["participant_id"]}]}}
+    text = "\n".join(rep.section_guidance(con, section, 0.05, None))
+    r = out["guidance_effect"][0]
+    assert r["mean_diff"] > 0 and r["p_holm"] < 0.05
+    assert (f"higher with voice in 1 vs 5: voice − none = {r['mean_diff']:.3f}, 95 % CI "
+            f"[{r['ci_low']:.3f}, {r['ci_high']:.3f}]") in text
+    assert (f"d_z = {r['cohens_dz']:.2f}, 95 % CI [{r['cohens_dz_ci_low']:.2f}, "
+            f"{r['cohens_dz_ci_high']:.2f}]") in text
+
+
+def test_a_negative_omega_squared_is_said_to_be_read_as_zero():
+    # omega^2 = (SS_b - df_b MS_w) / (SS_t + MS_w) < 0 when F < 1; printed bare (-.0033 on
+    # the sample), it is conventionally reported as 0
+    base = np.linspace(0.4, 0.9, len(PIDS))
+    rows = [{"participant_id": p, "scenario": 5, "intersection": i,
+             "follow_pct": float(base[(k + i) % len(PIDS)])}   # the same values per level
+            for k, p in enumerate(PIDS) for i in (1, 2, 3)]
+    a = study.Analysis("i", "anova", "by intersection", factor="intersection",
+                       scenarios=(5,), pair_on=("participant_id",))
+    out, text = _report(pd.DataFrame(rows), (a,))
+    assert out["anova_result"][0]["omega2"] < 0
+    assert "(below zero: no effect beyond chance; conventionally reported as 0)" in text

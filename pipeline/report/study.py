@@ -729,8 +729,10 @@ def section_anovas(con, section, alpha: float) -> list[str]:
                                         "p": fmt_p, "df": _df}), "",
                 f"η² = {_bounded(r['eta2'], 4)} ({r['confidence'] * 100:g} % CI "
                 f"{_interval(r['eta2_ci_low'], r['eta2_ci_high'], lambda v: _bounded(v, 4))}), "
-                f"ω² = {_bounded(r['omega2'], 4)}. (Welch row: df1 = "
-                f"{fmt_num(r['welch_df1'], 0, 'f')}, df2 shown.)", ""]
+                f"ω² = {_bounded(r['omega2'], 4)}"
+                + (" (below zero: no effect beyond chance; conventionally reported as 0)"
+                   if _finite(r["omega2"]) and r["omega2"] < 0 else "")
+                + f". (Welch row: df1 = {fmt_num(r['welch_df1'], 0, 'f')}, df2 shown.)", ""]
         if pub:
             out += ["Omnibus test beside the paper:", "",
                     _paper_layout([x for x in _paper_rows(con, pub)
@@ -819,9 +821,16 @@ def section_within(con, alpha: float, section) -> list[str]:
                 + (f"; its warnings: {' '.join(own)}" if own else "")
                 + " (all messages in `mixed_model_result.warnings`)."]
     if warn:
-        out += ["", "A variance component on the boundary (\"MLE may be on the boundary\") means "
-                "the participant variance is small next to the residual variance; the fixed "
-                "effects are still estimated.", ""]
+        iccs = [m["icc"] for m in warn if _finite(m["icc"])]
+        out += ["", "statsmodels warns \"MLE may be on the boundary\" when a variance "
+                "component may be estimated at zero. The warning alone is no diagnosis"
+                + (f" (the warned fits here have ICC {_bounded(min(iccs), 3)}"
+                   + (f"–{_bounded(max(iccs), 3)}" if max(iccs) > min(iccs) else "") + ")"
+                   if iccs else "")
+                + ": read the participant variance and ICC for the size of the participant "
+                "effect; a likelihood-ratio test against the model without the random "
+                "intercept would test it (not run here). The fixed effects are estimated "
+                "either way.", ""]
     effects = _records(con, "SELECT * FROM mixed_model_effect ORDER BY analysis, term")
     out += ["Fixed effects (treatment coding against the first level):", "",
             md_table(effects, [("analysis", "analysis"), ("term", "term"),
@@ -879,6 +888,18 @@ def section_within(con, alpha: float, section) -> list[str]:
     return out
 
 
+def _guidance_change(r: dict, level: str) -> str:
+    """One significant guidance_effect row as APA text: direction, mean difference with its
+    CI, the test, and d_z with its CI (``level``: the intervals' level, e.g. '95 %')."""
+    where = ("pooled over the scenario pairs" if r["comparison"] == "pooled"
+             else f"in {r['comparison']}")
+    way = "higher" if r["mean_diff"] > 0 else "lower"
+    ci = _interval(r["ci_low"], r["ci_high"], lambda v: _m(v, 3))
+    return (f"{r['metric']} {way} with voice {where}: voice − none = {_m(r['mean_diff'], 3)}, "
+            f"{level} CI {ci} ({_apa_t(r['t'], r['df'], r['p'])}, Holm {_apa_p(r['p_holm'])}; "
+            f"d_z = {_m(r['cohens_dz'])}, {level} CI {r['dz_ci']})")
+
+
 def section_guidance(con, section, alpha: float, figure: str | None) -> list[str]:
     effects = [a for a in _analyses(section) if a["kind"] == "guidance_effect"]
     if not effects:
@@ -927,10 +948,9 @@ def section_guidance(con, section, alpha: float, figure: str | None) -> list[str
                          "ci_low": _f(3), "ci_high": _f(3), "t": _f(2), "p": fmt_p,
                          "p_holm": fmt_p}), ""]
         sig = [r for r in rows if _finite(r["p_holm"]) and r["p_holm"] < alpha]
+        level = f"{float(_params(con)['confidence']) * 100:g} %"
         out += [("After Holm's adjustment, voice guidance changed: " + "; ".join(
-            f"{r['metric']} in {r['comparison']} by {_m(r['mean_diff'], 3)} "
-            f"({_apa_t(r['t'], r['df'], r['p'])}, Holm {_apa_p(r['p_holm'])})" for r in sig)
-                 + "." if sig else
+            _guidance_change(r, level) for r in sig) + "." if sig else
                  f"After Holm's adjustment no comparison differs at α = {_level(alpha)}."), ""]
     if figure:
         out += [f"![stops and energy per pass by information type]({figure})", ""]
