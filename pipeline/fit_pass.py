@@ -132,20 +132,22 @@ def read_batch(path: Path, live: frozenset, ctx: FleetContext, with_lines: bool 
 
 
 def batch_fit_moments(path: Path, live: frozenset, ctx: FleetContext, power_scale_kw: float
-                      ) -> dict[tuple, fm.Moments]:
+                      ) -> dict:
     """Moments of (z, z^2, y) per (bus, split, opmode, component) in one stored batch file
-    (per component: a component's moments do not depend on the batch holding it)."""
+    (per component: a component's moments do not depend on the batch holding it), as
+    arrays: ``keys`` (bus_id, split, opmode, component key) and ``n``, ``mean``,
+    ``comoment`` (see :func:`fuel_model.grouped_moment_arrays`)."""
     b = read_batch(path, live, ctx)
     ok = ~np.isnan(b.aligned_lps)
     z = np.maximum(b.power_kw[ok], 0.0) / power_scale_kw
     pair, owner = clean.dense_codes(b.component[ok] * len(b.bus_ids) + b.bus[ok])
     group = (owner * 2 + b.split_code[ok]) * 100 + b.opmode[ok]
-    n_bus = len(b.bus_ids)
-    out = {}
-    for key, m in fm.grouped_moments(group, [z, z * z, b.aligned_lps[ok]]).items():
-        comp, bus = divmod(int(pair[key // 200]), n_bus)
-        out[(b.bus_ids[bus], SPLITS[(key // 100) % 2], key % 100, b.component_keys[comp])] = m
-    return out
+    codes, n, mean, com = fm.grouped_moment_arrays(group, [z, z * z, b.aligned_lps[ok]])
+    comp, bus = np.divmod(pair[codes // 200], len(b.bus_ids))
+    keys = [(b.bus_ids[bu], SPLITS[sp], int(mo), b.component_keys[co]) for bu, sp, mo, co in
+            zip(bus.tolist(), ((codes // 100) % 2).tolist(), (codes % 100).tolist(),
+                comp.tolist(), strict=True)]
+    return {"keys": keys, "n": n, "mean": mean, "comoment": com}
 
 
 def fit_moment_groups(cache_dir: Path, entries: list[store.ComponentEntry], ctx: FleetContext,
@@ -162,24 +164,26 @@ def fit_moment_groups(cache_dir: Path, entries: list[store.ComponentEntry], ctx:
     Records with bus_id, vehicle_type, split, opmode and ``moments``, sorted.
     """
     jobs = live_batches(cache_dir, entries)
-    pooled: dict[tuple, list[tuple[str, fm.Moments]]] = {}
+    pooled: dict[tuple, list[tuple]] = {}
     for part in map_fn(batch_fit_moments, [p for p, _ in jobs], [k for _, k in jobs],
                        [ctx] * len(jobs), [power_scale_kw] * len(jobs)):
-        for (bus, split, mode, comp), m in part.items():
-            pooled.setdefault((bus, split, mode), []).append((comp, m))
+        for i, (bus, split, mode, comp) in enumerate(part["keys"]):
+            pooled.setdefault((bus, split, mode), []).append(
+                (comp, part["n"][i], part["mean"][i], part["comoment"][i]))
     return [{"bus_id": bus, "vehicle_type": ctx.vehicle_type[bus], "split": split,
              "opmode": mode, "moments": _pool_in_key_order(parts)}
             for (bus, split, mode), parts in sorted(pooled.items())]
 
 
-def _pool_in_key_order(parts: list[tuple[str, fm.Moments]]) -> fm.Moments:
-    """The moments of (key, moments) parts pooled in key order (one part: itself)."""
-    ordered = [m for _, m in sorted(parts, key=lambda km: km[0])]
+def _pool_in_key_order(parts: list[tuple]) -> fm.Moments:
+    """The moments of (key, n, mean, comoment) parts pooled in key order (one part:
+    itself)."""
+    ordered = sorted(parts, key=lambda part: part[0])
     if len(ordered) == 1:
-        return ordered[0]
-    return fm.pool_moments(np.array([m.n for m in ordered]),
-                           np.stack([m.mean for m in ordered]),
-                           np.stack([m.comoment for m in ordered]))
+        _, n, mean, com = ordered[0]
+        return fm.Moments(n=int(n), mean=mean.copy(), comoment=com.copy())
+    return fm.pool_moments(np.array([p[1] for p in ordered]), np.stack([p[2] for p in ordered]),
+                           np.stack([p[3] for p in ordered]))
 
 
 @dataclass(frozen=True)

@@ -124,9 +124,19 @@ def pool_moments(n: np.ndarray, mean: np.ndarray, comoment: np.ndarray) -> Momen
 def grouped_moments(group: np.ndarray, columns: list[np.ndarray]) -> dict[int, Moments]:
     """Count, means and centred co-moments of ``columns`` per value of ``group`` (small
     non-negative integers; two passes: means, then sums of centred products)."""
-    out = {}
+    keys, n, mean, com = grouped_moment_arrays(group, columns)
+    return {int(key): Moments(n=int(n[i]), mean=mean[i].copy(), comoment=com[i].copy())
+            for i, key in enumerate(keys)}
+
+
+def grouped_moment_arrays(group: np.ndarray, columns: list[np.ndarray]
+                          ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`grouped_moments` as arrays: (group values present, counts (k,), means (k, p),
+    co-moments (k, p, p)); compact to send between processes when groups are many."""
+    p = len(columns)
     if len(group) == 0:
-        return out
+        return (np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64), np.zeros((0, p)),
+                np.zeros((0, p, p)))
     count = np.bincount(group)
     keys = np.flatnonzero(count)
     dense = np.full(len(count), -1, dtype=np.int64)
@@ -141,10 +151,7 @@ def grouped_moments(group: np.ndarray, columns: list[np.ndarray]) -> dict[int, M
         for b in range(a, k):
             com[:, a, b] = com[:, b, a] = np.bincount(inv, weights=centred[a] * centred[b],
                                                       minlength=len(keys))
-    mean = np.stack(means, axis=1)
-    for i, key in enumerate(keys):
-        out[int(key)] = Moments(n=int(n[i]), mean=mean[i].copy(), comoment=com[i].copy())
-    return out
+    return keys, n, np.stack(means, axis=1), com
 
 
 @dataclass(frozen=True)
