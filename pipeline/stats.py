@@ -418,6 +418,9 @@ class MixedModelResult:
     warnings : tuple of str
         ``"<method>: <message>"`` for every warning or error of every optimizer tried
         (earlier failed attempts included).
+    lrt_chi2, lrt_p : float
+        Likelihood-ratio test of the random intercept (:func:`random_intercept_lrt`); NaN
+        when not computed.
     """
 
     outcome: str
@@ -438,6 +441,8 @@ class MixedModelResult:
     wald_df: int
     wald_p: float
     warnings: tuple[str, ...]
+    lrt_chi2: float = math.nan
+    lrt_p: float = math.nan
 
 
 def results_frame(rows: Sequence[object]) -> pd.DataFrame:
@@ -1400,6 +1405,7 @@ def mixed_model_random_intercept(frame: pd.DataFrame, outcome: str, factor: str,
     wald_df = n_fe - 1
     var_re = float(np.asarray(res.cov_re)[0, 0])
     scale = float(res.scale)
+    lrt_chi2, lrt_p = random_intercept_lrt(y, exog, subj_codes, method, start)
     return MixedModelResult(outcome=outcome, factor=factor, subject=subject,
                             reference_level=level_ref, fixed_effects=tuple(effects),
                             random_intercept_variance=var_re, residual_variance=scale,
@@ -1408,7 +1414,42 @@ def mixed_model_random_intercept(frame: pd.DataFrame, outcome: str, factor: str,
                             log_likelihood=float(res.llf), wald_chi2=wald, wald_df=wald_df,
                             wald_p=float(sps.chi2.sf(wald, wald_df)) if math.isfinite(wald)
                             else math.nan,
-                            warnings=messages)
+                            warnings=messages, lrt_chi2=lrt_chi2, lrt_p=lrt_p)
+
+
+def random_intercept_lrt(y: np.ndarray, exog: np.ndarray, groups: np.ndarray,
+                         method: str = "lbfgs", start=None) -> tuple[float, float]:
+    """Likelihood-ratio test of a random intercept: the mixed model ``y = X b + u_group +
+    e`` against the linear model ``y = X b + e`` (same fixed effects), both by maximum
+    likelihood.
+
+    LR = 2 (l_mixed - l_OLS), clipped at 0. Under H0 the variance sits on the boundary of
+    its space, so LR follows the 50:50 mixture of chi-square(0) and chi-square(1) (Self &
+    Liang, 1987, JASA 82, 605-610; Stram & Lee, 1994, Biometrics 50, 1171-1177): p =
+    0.5 P(chi2_1 > LR), and 1 when LR = 0.
+
+    Returns
+    -------
+    (LR, p); NaN when the mixed model's ML fit fails.
+    """
+    from statsmodels.regression.mixed_linear_model import MixedLM
+
+    y = np.asarray(y, dtype=float)
+    beta, *_ = np.linalg.lstsq(exog, y, rcond=None)
+    rss = float(np.sum((y - exog @ beta) ** 2))
+    n = y.size
+    llf_ols = -0.5 * n * (math.log(2.0 * math.pi * rss / n) + 1.0)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        try:
+            res = MixedLM(y, exog, groups=groups, exog_re=np.ones((n, 1))).fit(
+                start_params=start, reml=False, method=method)
+        except (np.linalg.LinAlgError, ValueError, FloatingPointError):
+            return math.nan, math.nan
+    if not np.isfinite(res.llf):
+        return math.nan, math.nan
+    lr = max(0.0, 2.0 * (float(res.llf) - llf_ols))
+    return lr, (0.5 * float(sps.chi2.sf(lr, 1)) if lr > 0 else 1.0)
 
 
 # ---------------------------------------------------------------------------

@@ -1087,6 +1087,10 @@ TABLES = {t.name: t for t in (
           ("wald_chi2", D, "Joint Wald chi-square of the factor."),
           ("wald_df", N, "Its df."), ("wald_p", D, "Its p."),
           ("wald_p_holm", D, "Holm-adjusted over the within-subject family."),
+          ("lrt_chi2", D, "Likelihood-ratio statistic of the random intercept (ML fits "
+                          "with and without it, same fixed effects)."),
+          ("lrt_p", D, "Its p from the 50:50 mixture of chi-square(0) and chi-square(1) "
+                       "(the variance tested on its boundary; Self & Liang 1987)."),
           ("converged", B, "An optimizer converged cleanly."),
           ("method", V, "Optimizer reported."),
           ("warnings", V, "Optimizer warnings, '; '-joined (NULL when none).")),
@@ -1311,7 +1315,8 @@ def _mixed(a: Analysis, data: pd.DataFrame, params: StudyParams) -> tuple[dict, 
              "random_intercept_variance": res.random_intercept_variance,
              "residual_variance": res.residual_variance, "icc": res.icc,
              "log_likelihood": res.log_likelihood, "wald_chi2": res.wald_chi2,
-             "wald_df": res.wald_df, "wald_p": res.wald_p, "converged": res.converged,
+             "wald_df": res.wald_df, "wald_p": res.wald_p, "lrt_chi2": res.lrt_chi2,
+             "lrt_p": res.lrt_p, "converged": res.converged,
              "method": res.method,
              "warnings": "; ".join(sorted(set(res.warnings))) or None}
     effects = [{"analysis": a.name, "term": e.term, "estimate": e.estimate,

@@ -914,3 +914,26 @@ def test_mixed_model_small_icc_converges_first_try_at_the_powell_optimum():
     assert res.log_likelihood >= float(ref.llf) - 1e-9
     assert res.random_intercept_variance == pytest.approx(float(ref.cov_re[0, 0]), rel=1e-3)
     assert res.residual_variance == pytest.approx(float(ref.scale), rel=1e-6)
+
+
+def test_random_intercept_lrt_against_statsmodels_ml_fits(simulated_fit):
+    # LR = 2 (llf of smf.mixedlm(..., reml=False) - llf of smf.ols), p = 0.5 chi2_1.sf(LR)
+    # (Self & Liang 1987: the variance tested on its boundary); the truth has an ICC of
+    # 0.735, so the test rejects, and a subject-free outcome (shuffled over subjects with
+    # no subject effect) does not
+    import statsmodels.formula.api as smf
+
+    frame, res = simulated_fit
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        ml = smf.mixedlm("follow ~ C(intersection)", frame,
+                         groups=frame["participant"]).fit(reml=False)
+    ols = smf.ols("follow ~ C(intersection)", frame).fit()
+    lr = 2 * (ml.llf - ols.llf)
+    assert res.lrt_chi2 == pytest.approx(lr, rel=1e-6)
+    assert res.lrt_p == pytest.approx(0.5 * sps.chi2.sf(lr, 1), rel=1e-4)
+    assert res.lrt_p < 1e-10
+    flat = _simulated_repeated_measures(sd_subject=0.0, seed=3)
+    res0 = st.mixed_model_random_intercept(flat, "follow", "intersection", "participant")
+    assert res0.lrt_chi2 >= 0 and res0.lrt_p > 0.05
+    assert (res0.lrt_p == 1.0) == (res0.lrt_chi2 == 0.0)

@@ -805,10 +805,18 @@ def section_within(con, alpha: float, section) -> list[str]:
                              ("random_intercept_variance", "participant variance"),
                              ("residual_variance", "residual variance"), ("icc", "ICC"),
                              ("wald_chi2", "Wald χ²"), ("wald_df", "df"), ("wald_p", "p"),
-                             ("wald_p_holm", "Holm p"), ("converged", "converged")],
+                             ("wald_p_holm", "Holm p"), ("lrt_chi2", "LRT χ²"),
+                             ("lrt_p", "LRT p"), ("converged", "converged")],
                      {"analysis": str, "random_intercept_variance": _f(5),
                       "residual_variance": _f(5), "icc": _f(3), "wald_chi2": _f(2),
-                      "wald_p": fmt_p, "wald_p_holm": fmt_p}), ""]
+                      "wald_p": fmt_p, "wald_p_holm": fmt_p, "lrt_chi2": _f(2),
+                      "lrt_p": fmt_p}), "",
+            "LRT: likelihood-ratio test of the participant random intercept (maximum-"
+            "likelihood fits with and without it, the same fixed effects; p from the 50:50 "
+            "mixture of χ²(0) and χ²(1), as the variance is tested on its boundary: Self & "
+            "Liang, 1987). A small p says participants differ beyond the residual noise, so "
+            "the independent-groups tests above treat correlated observations as "
+            "independent.", ""]
     warn = [m for m in mixed if m["warnings"] or not m["converged"]]
     for m in warn:
         notes = (m["warnings"] or "").split("; ")
@@ -821,16 +829,12 @@ def section_within(con, alpha: float, section) -> list[str]:
                 + (f"; its warnings: {' '.join(own)}" if own else "")
                 + " (all messages in `mixed_model_result.warnings`)."]
     if warn:
-        iccs = [m["icc"] for m in warn if _finite(m["icc"])]
-        out += ["", "statsmodels warns \"MLE may be on the boundary\" when a variance "
-                "component may be estimated at zero. The warning alone is no diagnosis"
-                + (f" (the warned fits here have ICC {_bounded(min(iccs), 3)}"
-                   + (f"–{_bounded(max(iccs), 3)}" if max(iccs) > min(iccs) else "") + ")"
-                   if iccs else "")
-                + ": read the participant variance and ICC for the size of the participant "
-                "effect; a likelihood-ratio test against the model without the random "
-                "intercept would test it (not run here). The fixed effects are estimated "
-                "either way.", ""]
+        out += ["", "statsmodels warns \"MLE may be on the boundary\" whenever a "
+                "random-effect variance is below 0.01 in the outcome's squared units (a fixed "
+                "threshold in its MixedLM). Follow percentages are proportions, so a "
+                "participant variance below 0.01 is common and the warning alone is no "
+                "diagnosis: whether the participant effect is there is the LRT's question, "
+                "its size the ICC's. The fixed effects are estimated either way.", ""]
     effects = _records(con, "SELECT * FROM mixed_model_effect ORDER BY analysis, term")
     out += ["Fixed effects (treatment coding against the first level):", "",
             md_table(effects, [("analysis", "analysis"), ("term", "term"),
