@@ -4,6 +4,7 @@ sample plants: P047's 15 lost rows, P048's run ending before intersection 3)."""
 
 from __future__ import annotations
 
+import duckdb
 import numpy as np
 import pandas as pd
 import pytest
@@ -187,3 +188,25 @@ def test_box_rows_leave_out_values_a_pass_could_not_measure():
     assert rows == [{"figure": "f", "n": 3, "mean": 2.0, "q1": 1.5, "median": 2.0,
                      "q3": 2.5, "whisker_low": 1.0, "whisker_high": 3.0}]
     assert study._box_rows({"figure": "f"}, np.array([np.nan])) == []
+
+
+def test_a_log_slower_than_max_dt_s_runs_and_its_report_lists_the_largest_runs(tmp_path):
+    # the tiny study samples every 0.3-0.7 s: with max_dt_s = 0.5 most intervals are gaps.
+    # The job stopped on a NaN pass fuel ('zero-size array'); the report listed every run
+    # with a gap, which at a thousand participants is thousands of lines
+    from pipeline.report import study as rep
+    from tests.test_study_pipeline import write_tiny_study
+    raw = tmp_path / "raw"
+    write_tiny_study(raw)
+    cfg = tmp_path / "c.toml"
+    cfg.write_text("max_dt_s = 0.5\n")
+    study.run_study(raw, tmp_path / "wh.duckdb", tmp_path / "rep", cfg)
+    text = (tmp_path / "rep" / "study.md").read_text()
+    con = duckdb.connect(str(tmp_path / "wh.duckdb"), read_only=True)
+    n_runs = con.execute("SELECT count(*) FROM run_coverage WHERE n_gaps > 0").fetchall()[0][0]
+    nan_fuel = con.execute("SELECT count(*) FROM pass_energy WHERE complete AND "
+                           "isnan(fuel_ml)").fetchall()[0][0]
+    con.close()
+    assert n_runs > rep.COVERAGE_ROWS and nan_fuel == 0
+    assert (f"The {rep.COVERAGE_ROWS} largest of {n_runs} runs are shown; `run_coverage` "
+            "lists every run.") in text

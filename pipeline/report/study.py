@@ -359,13 +359,27 @@ def section_data(con, summary: dict) -> list[str]:
     return out + section_coverage(con, summary)
 
 
+COVERAGE_ROWS = 20
+"""Most runs the report lists per coverage table (the largest first)."""
+
+
+def _more_runs(total: int, shown: int) -> list[str]:
+    """A line naming the runs a capped table leaves out ([] when it shows them all)."""
+    if total <= shown:
+        return []
+    return [f"The {shown} largest of {total} runs are shown; `run_coverage` lists every run.",
+            ""]
+
+
 def section_coverage(con, summary: dict) -> list[str]:
     """Runs with missing passes and logging gaps (table ``run_coverage``), and how the
     analyses treat them."""
     params = _params(con)
     out = ["### Missing passes and logging gaps (table `run_coverage`)", ""]
-    missing = _records(con, "SELECT * FROM run_coverage WHERE n_missing > 0 "
-                            "ORDER BY participant_id, scenario")
+    # a study of a thousand participants may have hundreds of such runs: the report lists
+    # the COVERAGE_ROWS largest, run_coverage holds them all
+    missing = _records(con, "SELECT * FROM run_coverage WHERE n_missing > 0 ORDER BY "
+                            f"n_missing DESC, participant_id, scenario LIMIT {COVERAGE_ROWS}")
     if missing:
         for r in missing:
             r["run"] = "yes" if r["has_run"] else "no (no clean sample)"
@@ -377,7 +391,7 @@ def section_coverage(con, summary: dict) -> list[str]:
                                    ("expected_passes", "expected"),
                                    ("missing_intersections", "intersections missing")],
                          {"participant_id": str, "run": str, "missing_intersections": str}),
-                "",
+                "", *_more_runs(summary["runs_with_missing_passes"], len(missing)),
                 "How the analyses treat them: the independent-groups tests of the paper "
                 "(Tables 5–9, descriptives) use every cell present, so a missing pass lowers "
                 "its group's N (stated with each test below). The paired tests and the "
@@ -396,7 +410,8 @@ def section_coverage(con, summary: dict) -> list[str]:
     gaps = _records(con, "SELECT r.*, (SELECT count(*) FROM pass_energy AS p WHERE "
                          "p.participant_id = r.participant_id AND p.scenario = r.scenario "
                          "AND p.n_gaps > 0) AS gap_passes FROM run_coverage AS r "
-                         "WHERE n_gaps > 0 ORDER BY participant_id, scenario")
+                         "WHERE n_gaps > 0 ORDER BY gap_s DESC, participant_id, scenario "
+                         f"LIMIT {COVERAGE_ROWS}")
     rule = (f"an interval between consecutive samples longer than max_dt_s = "
             f"{params['max_dt_s']:g} s is a logging gap (rows lost): the sample before it "
             "counts for its run's median step in follow percentages and speed profiles (the "
@@ -412,6 +427,7 @@ def section_coverage(con, summary: dict) -> list[str]:
                                 ("max_gap_s", "longest (s)"),
                                 ("gap_passes", "passes with a gap")],
                          {"participant_id": str, "gap_s": _f(3), "max_gap_s": _f(3)}), "",
+                *_more_runs(summary["runs_with_gaps"], len(gaps)),
                 "Per pass: `pass_energy.n_gaps` and `gap_s`; per sample: "
                 "`sim_log_clean.gap_after` and `weight_s`.", ""]
     else:
