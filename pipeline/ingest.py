@@ -76,7 +76,10 @@ def lines_scan(files: list[tuple[Path, str]]) -> str:
         with open(path, "rb") as fh, mmap.mmap(fh.fileno(), 0, access=mmap.ACCESS_READ) as m:
             at = m.find(LINE_DELIMITER)
             if at >= 0:
-                line = m[:at].count(b"\n") + 1
+                prefix = m[:at]
+                # lines end in LF (or CRLF), or in CR alone (classic Mac, read by the calibration)
+                newlines = prefix.count(b"\n") or prefix.count(b"\r")
+                line = newlines + 1
                 raise InputError(f"{display} line {line}: holds the bytes 01 02 03 04, which "
                                  "the line-by-line read reserves (a corrupted file?)")
     listing = "[" + ", ".join(path_literal(p) for p, _ in files) + "]"

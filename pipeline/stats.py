@@ -1430,7 +1430,8 @@ def random_intercept_lrt(y: np.ndarray, exog: np.ndarray, groups: np.ndarray,
 
     Returns
     -------
-    (LR, p); NaN when the mixed model's ML fit fails.
+    (LR, p); NaN when the mixed model's ML fit fails or ends clearly below the linear
+    model's likelihood (which it contains at variance 0).
     """
     from statsmodels.regression.mixed_linear_model import MixedLM
 
@@ -1448,7 +1449,12 @@ def random_intercept_lrt(y: np.ndarray, exog: np.ndarray, groups: np.ndarray,
             return math.nan, math.nan
     if not np.isfinite(res.llf):
         return math.nan, math.nan
-    lr = max(0.0, 2.0 * (float(res.llf) - llf_ols))
+    lr = 2.0 * (float(res.llf) - llf_ols)
+    # the linear model is the mixed one at variance 0: a fit clearly below it did not
+    # reach the maximum (a tiny negative LR is the optimizer's tolerance)
+    if lr < -1e-6 * max(1.0, abs(llf_ols)):
+        return math.nan, math.nan
+    lr = max(0.0, lr)
     return lr, (0.5 * float(sps.chi2.sf(lr, 1)) if lr > 0 else 1.0)
 
 

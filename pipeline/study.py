@@ -552,26 +552,27 @@ def _raise_first(con, relation: str, column: str) -> None:
 
 def _raise_problems(problems: list, staged_runs: dict[str, list]) -> None:
     """Stop on the first problem of the batches, in the order the staging checks them:
-    a wrong export or catalog value, then a run in two files (``staged_runs``: per file,
-    the [participant, scenario] pairs of its staged rows, quarantined ones included),
-    then time running backwards.
+    a wrong export or catalog value, a run logged no faster than max_dt_s, then a run in
+    two files (``staged_runs``: per file, the [participant, scenario] pairs of its staged
+    rows, quarantined ones included), then time running backwards.
 
     Raises
     ------
     ingest.InputError
         One line naming file, line and problem.
     """
-    def raise_first(kind: str) -> None:
+    def raise_first(kind: str, unit: str = "line") -> None:
         found = sorted((p for p in problems if p.kind == kind),
                        key=lambda p: (p.source_file, p.source_line))
         if found:
             first, total = found[0], sum(p.count for p in found)
-            more = (f" (and {total - 1} more line{'s' if total > 2 else ''})"
+            more = (f" (and {total - 1} more {unit}{'s' if total > 2 else ''})"
                     if total > 1 else "")
             raise ingest.InputError(f"{first.source_file}: line {first.source_line}: "
                                     f"{first.message}{more}")
 
     raise_first("file")
+    raise_first("step", "run")
     files: dict[tuple, set[str]] = {}
     for source_file, runs in staged_runs.items():
         for pid, scenario in runs:
@@ -1140,7 +1141,10 @@ TABLES = {t.name: t for t in (
           ("agree", B, "Every available test reaches the same conclusion at alpha.")),
     _spec("follow_participant_mean",
           "Per participant and level of an analysis factor: the mean follow percentage over "
-          "the analysis's cells (the paired tests and the spaghetti figure use these).",
+          "every cell the participant has at that level (the spaghetti figure draws these; "
+          "the paired tests average only the cells present at both levels compared, see "
+          "paired_test_result.n_matched_cells, so a participant with a missing pass differs "
+          "there).",
           AN, ("participant_id", V, "Participant."), ("grp", V, "Level of the factor."),
           ("follow_pct_mean", D, "Mean follow percentage."), ("n_cells", N, "Cells averaged.")),
     _spec("figure_distribution",

@@ -245,6 +245,8 @@ class Samples:
     """Observed time of the sample (:func:`gap_weights_s`), s."""
     gap: np.ndarray
     """The interval after the sample is a logging gap (longer than ``max_dt_s``)."""
+    median_step_s: np.ndarray
+    """Median step of each run (NaN for a one-sample run), s."""
     accel_mps2: np.ndarray
     speed_before_mph: np.ndarray
     in_zone: np.ndarray
@@ -273,7 +275,7 @@ def clean_samples(participant: np.ndarray, scenario: np.ndarray, time_s: np.ndar
     if len(time_s) == 0:
         empty, none = np.zeros(0), np.zeros(0, dtype=bool)
         return Samples(None, np.zeros(0, dtype=np.int64), empty, empty, none, empty, empty,
-                       none, none, none)
+                       empty, none, none, none)
     order = run_order(participant, scenario, time_s)
 
     def arranged(a: np.ndarray) -> np.ndarray:
@@ -294,7 +296,8 @@ def clean_samples(participant: np.ndarray, scenario: np.ndarray, time_s: np.ndar
     eligible, follows = follow_flags(arranged(information), in_zone, v,
                                          arranged(recommended_mph), arranged(advice), before,
                                          rules)
-    return Samples(order, starts, dt, weight, gap, acc, before, in_zone, eligible, follows)
+    return Samples(order, starts, dt, weight, gap, median, acc, before, in_zone, eligible,
+                   follows)
 
 
 def group_index(*keys: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

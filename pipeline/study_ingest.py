@@ -104,7 +104,8 @@ class Problem:
     """A value that stops the run: the first such line of a batch and how many."""
 
     kind: str
-    """``file`` (a wrong export or catalog) or ``time`` (time running backwards)."""
+    """``file`` (a wrong export or catalog), ``step`` (a run logged no faster than
+    max_dt_s; ``count`` is then runs) or ``time`` (time running backwards)."""
     source_file: str
     source_line: int
     message: str
@@ -396,8 +397,11 @@ def _codes(column: pa.ChunkedArray, values: tuple) -> np.ndarray:
     return pc.fill_null(idx, -1).to_numpy(zero_copy_only=False).astype(np.int64)
 
 
-def clean_table(staged: pa.Table, ctx: StudyContext) -> tuple[pa.Table, pa.Table, pa.Table]:
-    """(clean rows, passes, bins) of usable staged rows (runs in time order per file)."""
+def clean_table(staged: pa.Table, ctx: StudyContext
+                ) -> tuple[pa.Table, pa.Table, pa.Table, list[Problem]]:
+    """(clean rows, passes, bins, problems) of usable staged rows (runs in time order per
+    file); the problems are the runs logged no faster than ``max_dt_s`` (see
+    :func:`slow_log_problems`), and the tables are not meant to be stored then."""
     scen = {int(s["scenario"]): s for s in ctx.scenarios}
     p_codes, p_names = name_codes(staged.column("participant_id"))
     scenario = staged.column("scenario").to_numpy(zero_copy_only=False).astype(np.int64)
@@ -419,6 +423,7 @@ def clean_table(staged: pa.Table, ctx: StudyContext) -> tuple[pa.Table, pa.Table
     s = sc.clean_samples(p_codes, scenario, t, d, v, logged_accel, rec, advice, information,
                          ctx.rules)
     rows = staged if s.order is None else staged.take(pa.array(s.order))
+    problems = slow_log_problems(rows, s, ctx.rules.max_dt_s)
 
     def arranged(a: np.ndarray) -> np.ndarray:
         return a if s.order is None else a[s.order]
@@ -478,7 +483,24 @@ def clean_table(staged: pa.Table, ctx: StudyContext) -> tuple[pa.Table, pa.Table
                        "speed_mph": pa.array(bins["speed_mph"]),
                        "recommended_speed_mph": nullable(bins["recommended_speed_mph"]),
                        "source_file": files.take(pa.array(bfirst))})
-    return clean, passes, bins_t
+    return clean, passes, bins_t, problems
+
+
+def slow_log_problems(rows: pa.Table, s: sc.Samples, max_dt_s: float) -> list[Problem]:
+    """The runs whose median step is not below ``max_dt_s``, as one problem (the first such
+    run's first row; how many runs, in the message): every interval of theirs would count
+    as a logging gap, which changes follow percentages without a word. ``rows``: the
+    staged rows in run order (``s``'s)."""
+    slow = np.flatnonzero(np.isfinite(s.median_step_s) & (s.median_step_s >= max_dt_s))
+    if not len(slow):
+        return []
+    first = int(s.starts[slow[0]])
+    row = rows.slice(first, 1).to_pylist()[0]
+    return [Problem("step", row["source_file"], int(row["source_line"]),
+                    f"participant '{row['participant_id']}' scenario {row['scenario']} is "
+                    f"logged every {s.median_step_s[slow[0]]:.3g} s (median step), not faster "
+                    f"than max_dt_s = {max_dt_s:g} s: every interval would count as a "
+                    "logging gap; set max_dt_s above the log's step", len(slow))]
 
 
 def check_clean(clean: pa.Table, s: sc.Samples) -> None:
@@ -563,7 +585,9 @@ def clean_batch(con, files: list[SimFile], ctx: StudyContext, store_dir: Path) -
     staged = pa.concat_tables([t.select(list(STAGED_COLUMNS)).cast(_staged_schema())
                                for t in parts]) if parts else _staged_schema().empty_table()
     seconds["stage"] = time.perf_counter() - t0 - seconds["read"]
-    clean, passes, bins = clean_table(staged, ctx)
+    clean, passes, bins, problems = clean_table(staged, ctx)
+    if problems:
+        return BatchResult(problems=problems, staged_runs=staged_runs)
     seconds["clean"] = time.perf_counter() - t0 - seconds["read"] - seconds["stage"]
     name = batch_name([f.key for f in files])
     store_dir.mkdir(parents=True, exist_ok=True)

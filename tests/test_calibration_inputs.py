@@ -836,3 +836,13 @@ def test_control_bytes_in_a_line_read_the_same_on_both_paths(tmp_path):
     proc = run_cli("calibrate", "--raw-dir", str(raw), "--db", str(tmp_path / "x.duckdb"),
                    "--reports-dir", str(tmp_path / "rep"))
     assert_one_line_error(proc, "bus/B1.csv line 8: holds the bytes 01 02 03 04")
+
+
+@pytest.mark.parametrize("ending", [b"\n", b"\r\n", b"\r"])
+def test_the_reserved_bytes_are_named_with_their_line_whatever_the_line_ending(tmp_path,
+                                                                               ending):
+    # CR-only files (read by the calibration) had their lines counted by LF: "line 1"
+    path = tmp_path / "x.csv"
+    path.write_bytes(ending.join([b"a,b", b"1,2", b"3,4" + ingest.LINE_DELIMITER, b""]))
+    with pytest.raises(ingest.InputError, match=r"^bus/x\.csv line 3: holds the bytes"):
+        ingest.lines_scan([(path, "bus/x.csv")])

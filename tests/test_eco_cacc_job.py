@@ -89,7 +89,9 @@ def test_the_grade_parameter_sets_every_approachs_road(tmp_path):
     assert level.keys() == uphill.keys() and len(level) == 18
     assert {g for g, _ in level.values()} == {0.0} and {g for g, _ in uphill.values()} == {0.01}
     assert all(uphill[k][1] > level[k][1] for k in level)
-    assert "road grade 0.01, d_down 500 m." in (rep / "eco_cacc.md").read_text()
+    text = (rep / "eco_cacc.md").read_text()
+    assert "road grade 0.01, d_down 500 m." in text
+    assert "(d_down: 500 m, the `d_down_m` parameter)" in text and "throttle 0.3)" not in text
     # too steep for the default d_down: every row infeasible with the reason, and the
     # report says there is nothing to draw (the job crashed on the empty profiles)
     (tmp_path / "steep.toml").write_text(SMALL_GRID + "grade = 0.08\n")
@@ -97,6 +99,8 @@ def test_the_grade_parameter_sets_every_approachs_road(tmp_path):
     text = (rep / "eco_cacc.md").read_text()
     assert "No speed profiles: no approach they draw is feasible" in text
     assert "give d_down_m" in text
+    # nothing is feasible, so nothing stops: the report does not say case 2 does
+    assert "case 2 stops" not in text
 
 
 def test_the_shipped_config_files_hold_the_defaults():

@@ -9,7 +9,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from pipeline import study
+from pipeline import ingest, study
 from pipeline import study_clean as sc
 from pipeline.config import ConfigError
 from pipeline.physics import Vehicle
@@ -191,15 +191,22 @@ def test_box_rows_leave_out_values_a_pass_could_not_measure():
 
 
 def test_a_log_slower_than_max_dt_s_runs_and_its_report_lists_the_largest_runs(tmp_path):
-    # the tiny study samples every 0.3-0.7 s: with max_dt_s = 0.5 most intervals are gaps.
-    # The job stopped on a NaN pass fuel ('zero-size array'); the report listed every run
-    # with a gap, which at a thousand participants is thousands of lines
+    # the tiny study samples every 0.3-0.7 s (median about 0.5 s): with max_dt_s = 0.6
+    # a quarter of the intervals are gaps. The job stopped on a NaN pass fuel ('zero-size
+    # array') at 0.5; the report listed every run with a gap, which at a thousand
+    # participants is thousands of lines
     from pipeline.report import study as rep
     from tests.test_study_pipeline import write_tiny_study
     raw = tmp_path / "raw"
     write_tiny_study(raw)
     cfg = tmp_path / "c.toml"
-    cfg.write_text("max_dt_s = 0.5\n")
+    # below the log's own step every interval would be a gap: one line naming the run
+    cfg.write_text("max_dt_s = 0.4\n")
+    with pytest.raises(ingest.InputError, match=r"^simulator/P01_S1\.csv: line 2: "
+                       r"participant 'P01' scenario 1 is logged every 0\.\d+ s \(median "
+                       r"step\), not faster than max_dt_s = 0\.4 s.* \(and 53 more runs\)$"):
+        study.run_study(raw, tmp_path / "wh.duckdb", tmp_path / "rep", cfg)
+    cfg.write_text("max_dt_s = 0.6\n")
     study.run_study(raw, tmp_path / "wh.duckdb", tmp_path / "rep", cfg)
     text = (tmp_path / "rep" / "study.md").read_text()
     con = duckdb.connect(str(tmp_path / "wh.duckdb"), read_only=True)

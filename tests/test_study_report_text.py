@@ -252,3 +252,17 @@ def test_a_negative_omega_squared_is_said_to_be_read_as_zero():
     out, text = _report(pd.DataFrame(rows), (a,))
     assert out["anova_result"][0]["omega2"] < 0
     assert "(below zero: no effect beyond chance; conventionally reported as 0)" in text
+
+
+def test_the_expected_cells_of_a_comparison_count_voice_scenarios_only():
+    # an analysis without a scenario filter: follow percentages exist only in voice
+    # scenarios, and the note counted the no-information runs too (621 cells expected for
+    # intersection 1 on the sample, against 345 that can have one)
+    con = duckdb.connect()
+    con.execute("CREATE TABLE scenario AS SELECT * FROM (VALUES (1, 'none'), "
+                "(5, 'recommended_speed_voice')) AS t(scenario, information)")
+    con.execute("CREATE TABLE run_coverage AS SELECT * FROM (VALUES ('P1', 1, 3, NULL), "
+                "('P1', 5, 3, NULL), ('P2', 1, 3, NULL), ('P2', 5, 3, NULL)) "
+                "AS t(participant_id, scenario, expected_passes, missing_intersections)")
+    note = rep._n_note(con, "intersection", ["1", "2"], None)
+    assert "cells expected: 2 for intersection 1, 2 for intersection 2." in note

@@ -92,6 +92,22 @@ def figure_heatmaps(con, d_up: float, fig_dir: Path) -> Path | None:
     return save_figure(fig, fig_dir / "eco_cacc_saving_heatmaps.png")
 
 
+def _stop_note(summary: list[dict]) -> str:
+    """What the stop counts of ``summary`` (eco_cacc_summary rows) show, said only when they
+    show it: Eco-CACC's case 2 stopping, and GLOSA never stopping."""
+    eco = sum(r["stopping_eco"] for r in summary if r["case"] == "2" and r["versus"] == "glosa")
+    glosa = sum(r["stopping_other"] for r in summary
+                if r["case"] == "all" and r["versus"] == "glosa")
+    if not eco:
+        return ""
+    return (" Eco-CACC's case 2 stops in " + f"{eco} approach{'es' if eco != 1 else ''} "
+            "(summed over vehicle types) when green is far off for the zone's length (long "
+            "time to green, short d_up): its chosen deceleration brings the bus to rest at "
+            "the line to wait for green"
+            + (", where GLOSA slows to arrive on green without stopping." if not glosa
+               else f"; GLOSA stops in {glosa}."))
+
+
 def build_markdown(con, section: dict, figures: dict) -> str:
     summary = _records(con, "SELECT * FROM eco_cacc_summary")
     infeasible = _records(con, """SELECT vehicle_type, strategy, reason, count(*) AS n
@@ -101,8 +117,9 @@ def build_markdown(con, section: dict, figures: dict) -> str:
            *([SYNTHETIC_BANNER, ""] if section.get("synthetic_sample") else []),
            "Computed from the convex VT-CPFM models in the warehouse (`fuel_model`, scope "
            "vehicle_type) and the mean catalog parameters of each type.", "",
-           "Strategies, every one over the same zone d_up + d_down (d_down: the distance to "
-           "reach the limit from rest at throttle 0.3):",
+           "Strategies, every one over the same zone d_up + d_down (d_down: "
+           + (f"{p['d_down_m']:g} m, the `d_down_m` parameter" if p["d_down_m"] else
+              "the distance to reach the limit from rest at throttle 0.3") + "):",
            "- **eco_cacc**: case 1 cruises at u_c = min(d_up/t_r, u_f) reached at throttle "
            "0.6; case 2 decelerates at a, cruises to reach the line exactly at green, then "
            "accelerates at throttle f_p; (a, f_p) minimise the zone's fuel over a grid "
@@ -131,10 +148,7 @@ def build_markdown(con, section: dict, figures: dict) -> str:
                      "saving_pct": lambda v: fmt_num(v, 2, "f"),
                      "mean_time_cost_s": lambda v: fmt_num(v, 2, "f")}), "",
            "A negative time cost means Eco-CACC covers the zone faster. The stop columns "
-           "count approaches whose plan comes to a full stop. Eco-CACC's case 2 stops when "
-           "green is far off for the zone's length (long time to green, short d_up): its "
-           "chosen deceleration brings the bus to rest at the line to wait for green, where "
-           "GLOSA slows to arrive on green without stopping.", "",
+           "count approaches whose plan comes to a full stop." + _stop_note(summary), "",
            *(line for key, alt in (("profiles", "speed profiles"),
                                    ("heatmaps", "saving heatmaps"))
              for line in (f"![{alt}]({figures[key]})" if figures[key] else

@@ -441,8 +441,10 @@ def _n_note(con, factor: str, levels: list, scenarios: list | None) -> str:
     that table)."""
     if not _records(con, "SELECT 1 FROM duckdb_tables() WHERE table_name = 'run_coverage'"):
         return ""
-    scen = "" if not scenarios else (" AND scenario IN (" + ", ".join(
-        str(int(s)) for s in scenarios) + ")")
+    # only voice scenarios have follow percentages (no information: nothing to follow)
+    scen = (" AND scenario IN (SELECT scenario FROM scenario WHERE information <> 'none')"
+            if not scenarios else
+            " AND scenario IN (" + ", ".join(str(int(s)) for s in scenarios) + ")")
     parts, notes = [], []
     for level in levels:
         if factor == "scenario":
