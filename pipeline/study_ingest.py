@@ -488,9 +488,9 @@ def clean_table(staged: pa.Table, ctx: StudyContext
 
 def slow_log_problems(rows: pa.Table, s: sc.Samples, max_dt_s: float) -> list[Problem]:
     """The runs whose median step is not below ``max_dt_s``, as one problem (the first such
-    run's first row; how many runs, in the message): every interval of theirs would count
-    as a logging gap, which changes follow percentages without a word. ``rows``: the
-    staged rows in run order (``s``'s)."""
+    run's first row; ``count`` = how many runs): every interval of theirs would count as a
+    logging gap, which changes follow percentages without a word. ``rows``: the staged
+    rows in run order (``s``'s)."""
     slow = np.flatnonzero(np.isfinite(s.median_step_s) & (s.median_step_s >= max_dt_s))
     if not len(slow):
         return []
