@@ -552,7 +552,7 @@ def _raise_first(con, relation: str, column: str) -> None:
 
 def _raise_problems(problems: list, staged_runs: dict[str, list]) -> None:
     """Stop on the first problem of the batches, in the order the staging checks them:
-    a wrong export or catalog value, a run logged no faster than max_dt_s, then a run in
+    a wrong export or catalog value, a run logged slower than max_dt_s, then a run in
     two files (``staged_runs``: per file, the [participant, scenario] pairs of its staged
     rows, quarantined ones included), then time running backwards.
 

@@ -104,7 +104,7 @@ class Problem:
     """A value that stops the run: the first such line of a batch and how many."""
 
     kind: str
-    """``file`` (a wrong export or catalog), ``step`` (a run logged no faster than
+    """``file`` (a wrong export or catalog), ``step`` (a run logged slower than
     max_dt_s; ``count`` is then runs) or ``time`` (time running backwards)."""
     source_file: str
     source_line: int
@@ -400,7 +400,7 @@ def _codes(column: pa.ChunkedArray, values: tuple) -> np.ndarray:
 def clean_table(staged: pa.Table, ctx: StudyContext
                 ) -> tuple[pa.Table, pa.Table, pa.Table, list[Problem]]:
     """(clean rows, passes, bins, problems) of usable staged rows (runs in time order per
-    file); the problems are the runs logged no faster than ``max_dt_s`` (see
+    file); the problems are the runs logged slower than ``max_dt_s`` (see
     :func:`slow_log_problems`), and the tables are not meant to be stored then."""
     scen = {int(s["scenario"]): s for s in ctx.scenarios}
     p_codes, p_names = name_codes(staged.column("participant_id"))
@@ -487,20 +487,20 @@ def clean_table(staged: pa.Table, ctx: StudyContext
 
 
 def slow_log_problems(rows: pa.Table, s: sc.Samples, max_dt_s: float) -> list[Problem]:
-    """The runs whose median step is not below ``max_dt_s``, as one problem (the first such
-    run's first row; ``count`` = how many runs): every interval of theirs would count as a
-    logging gap, which changes follow percentages without a word. ``rows``: the staged
-    rows in run order (``s``'s)."""
-    slow = np.flatnonzero(np.isfinite(s.median_step_s) & (s.median_step_s >= max_dt_s))
+    """The runs whose median step exceeds ``max_dt_s``, as one problem (the first such run's
+    first row; ``count`` = how many runs): most intervals of theirs would count as logging
+    gaps, which changes follow percentages without a word (a step equal to ``max_dt_s`` is
+    no gap: a gap is longer). ``rows``: the staged rows in run order (``s``'s)."""
+    slow = np.flatnonzero(np.isfinite(s.median_step_s) & (s.median_step_s > max_dt_s))
     if not len(slow):
         return []
     first = int(s.starts[slow[0]])
     row = rows.slice(first, 1).to_pylist()[0]
     return [Problem("step", row["source_file"], int(row["source_line"]),
                     f"participant '{row['participant_id']}' scenario {row['scenario']} is "
-                    f"logged every {s.median_step_s[slow[0]]:.3g} s (median step), not faster "
-                    f"than max_dt_s = {max_dt_s:g} s: every interval would count as a "
-                    "logging gap; set max_dt_s above the log's step", len(slow))]
+                    f"logged every {s.median_step_s[slow[0]]:.3g} s (median step), slower "
+                    f"than max_dt_s = {max_dt_s:g} s: most intervals would count as logging "
+                    "gaps; set max_dt_s above the log's step", len(slow))]
 
 
 def check_clean(clean: pa.Table, s: sc.Samples) -> None:

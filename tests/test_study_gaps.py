@@ -204,7 +204,7 @@ def test_a_log_slower_than_max_dt_s_runs_and_its_report_lists_the_largest_runs(t
     cfg.write_text("max_dt_s = 0.4\n")
     with pytest.raises(ingest.InputError, match=r"^simulator/P01_S1\.csv: line 2: "
                        r"participant 'P01' scenario 1 is logged every 0\.\d+ s \(median "
-                       r"step\), not faster than max_dt_s = 0\.4 s.* \(and 53 more runs\)$"):
+                       r"step\), slower than max_dt_s = 0\.4 s.* \(and 53 more runs\)$"):
         study.run_study(raw, tmp_path / "wh.duckdb", tmp_path / "rep", cfg)
     cfg.write_text("max_dt_s = 0.6\n")
     study.run_study(raw, tmp_path / "wh.duckdb", tmp_path / "rep", cfg)
