@@ -168,3 +168,22 @@ def test_per_trip_metrics_add_up_to_the_pooled_ones(sample_run):
     line = next(ln for ln in (reports / "calibration.md").read_text().splitlines()
                 if ln.startswith("| 6011 | 11051 |"))
     assert line.split(" | ")[3] == str(over) and over > 0
+
+
+def test_a_fleet_with_many_faulty_files_lists_those_with_most_rejects(sample_run,
+                                                                      monkeypatch):
+    # the report listed every file with a quarantined row: thousands of lines for a fleet;
+    # it lists REJECT_FILE_ROWS of them, most rejects first (the sample has 8 such files)
+    from pipeline.report import calibration as rc
+
+    _, db, reports = sample_run
+    section = json.loads((reports / "manifest.json").read_text())["calibrate"]
+    monkeypatch.setattr(rc, "REJECT_FILE_ROWS", 3)
+    con = duckdb.connect(str(db), read_only=True)
+    text = rc.build_markdown(con, section, dict.fromkeys(
+        ("sweep", "series", "trip", "scatter", "power", "residuals"), "f.png"))
+    con.close()
+    assert "The 3 files with the most quarantined rows, of 8 with any:" in text
+    rows = [ln.split(" | ")[0].lstrip("| ") for ln in text.splitlines()
+            if ln.startswith("| bus/") and "sha256" not in ln]   # (not the inputs table)
+    assert rows == ["bus/1901.csv", "bus/6012.parquet", "bus/6011.csv"]  # 8, 7, 5 rejects

@@ -22,6 +22,8 @@ from pipeline.report import (
 from pipeline.warehouse import connect
 
 COLORS = {"diesel": "#1f77b4", "hybrid": "#2ca02c"}
+REJECT_FILE_ROWS = 20
+"""Most files the report lists with their quarantined rows (the most first)."""
 
 
 def _records(con, sql: str, params=None) -> list[dict]:
@@ -361,15 +363,20 @@ def build_markdown(con, section: dict, figures: dict[str, str]) -> str:
     out += ["## Data: rows, quarantine and sensor lag", "",
             f"Raw rows {counts['raw_total']:,} = clean {counts['clean_total']:,} + quarantined "
             f"{counts['rejected_total']:,}.", ""]
-    # a fleet has thousands of files: the report names those with quarantined rows
+    # a fleet has thousands of files: the report names those with quarantined rows, the
+    # REJECT_FILE_ROWS with most of them when there are more
     with_rejects = [r for r in counts["per_file"] if r["rejected_rows"] > 0]
     n_files = len(counts["per_file"])
+    shown = sorted(with_rejects, key=lambda r: (-r["rejected_rows"], r["source_file"])
+                   )[:REJECT_FILE_ROWS] if len(with_rejects) > REJECT_FILE_ROWS else with_rejects
     out += [f"Bus log files: {n_files:,}; entirely clean: {n_files - len(with_rejects):,} "
             "(every file's counts are in `calibration_file_counts`)"
-            + (". Files with quarantined rows:" if with_rejects else "."), ""]
+            + ((f". The {len(shown)} files with the most quarantined rows, of "
+                f"{len(with_rejects):,} with any:" if len(shown) < len(with_rejects)
+                else ". Files with quarantined rows:") if with_rejects else "."), ""]
     if with_rejects:
-        out += [md_table(with_rejects, [("source_file", "file"), ("raw_rows", "raw"),
-                                        ("clean_rows", "clean"), ("rejected_rows", "rejected")],
+        out += [md_table(shown, [("source_file", "file"), ("raw_rows", "raw"),
+                                 ("clean_rows", "clean"), ("rejected_rows", "rejected")],
                          {"source_file": str}), ""]
     reasons = [{"reason": k, "n": v} for k, v in counts["rejected_by_reason"].items()]
     out += [md_table(reasons, [("reason", "quarantine reason"), ("n", "rows")], {"reason": str}),
