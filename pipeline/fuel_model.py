@@ -121,18 +121,12 @@ def pool_moments(n: np.ndarray, mean: np.ndarray, comoment: np.ndarray) -> Momen
     return Moments(n=int(total), mean=pooled_mean, comoment=com)
 
 
-def grouped_moments(group: np.ndarray, columns: list[np.ndarray]) -> dict[int, Moments]:
-    """Count, means and centred co-moments of ``columns`` per value of ``group`` (small
-    non-negative integers; two passes: means, then sums of centred products)."""
-    keys, n, mean, com = grouped_moment_arrays(group, columns)
-    return {int(key): Moments(n=int(n[i]), mean=mean[i].copy(), comoment=com[i].copy())
-            for i, key in enumerate(keys)}
-
-
 def grouped_moment_arrays(group: np.ndarray, columns: list[np.ndarray]
                           ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """:func:`grouped_moments` as arrays: (group values present, counts (k,), means (k, p),
-    co-moments (k, p, p)); compact to send between processes when groups are many."""
+    """Count, means and centred co-moments of ``columns`` per value of ``group`` (small
+    non-negative integers; two passes: means, then sums of centred products), as arrays:
+    (group values present, counts (k,), means (k, p), co-moments (k, p, p)); compact to
+    send between processes when groups are many (see :class:`Moments` for one group)."""
     p = len(columns)
     if len(group) == 0:
         return (np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64), np.zeros((0, p)),

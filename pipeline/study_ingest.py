@@ -398,10 +398,10 @@ def _codes(column: pa.ChunkedArray, values: tuple) -> np.ndarray:
 
 
 def clean_table(staged: pa.Table, ctx: StudyContext
-                ) -> tuple[pa.Table, pa.Table, pa.Table, list[Problem]]:
+                ) -> tuple[pa.Table | None, pa.Table | None, pa.Table | None, list[Problem]]:
     """(clean rows, passes, bins, problems) of usable staged rows (runs in time order per
     file); the problems are the runs logged slower than ``max_dt_s`` (see
-    :func:`slow_log_problems`), and the tables are not meant to be stored then."""
+    :func:`slow_log_problems`), and the tables are None then."""
     scen = {int(s["scenario"]): s for s in ctx.scenarios}
     p_codes, p_names = name_codes(staged.column("participant_id"))
     scenario = staged.column("scenario").to_numpy(zero_copy_only=False).astype(np.int64)
@@ -424,6 +424,8 @@ def clean_table(staged: pa.Table, ctx: StudyContext
                          ctx.rules)
     rows = staged if s.order is None else staged.take(pa.array(s.order))
     problems = slow_log_problems(rows, s, ctx.rules.max_dt_s)
+    if problems:  # the run stops: no table is built
+        return None, None, None, problems
 
     def arranged(a: np.ndarray) -> np.ndarray:
         return a if s.order is None else a[s.order]

@@ -13,7 +13,7 @@ import pytest
 from pipeline import clean, fit_pass
 from pipeline import fuel_model as fm
 from pipeline.calibration import register_macros, run_calibrate
-from pipeline.fuel_model import grouped_moments
+from pipeline.fuel_model import grouped_moment_arrays
 from tests.conftest import VEHICLE_HEADER, vehicle_row, write_vtcpfm_logs
 
 RNG = np.random.default_rng(11)
@@ -146,13 +146,14 @@ def test_opmode_codes_match_the_sql_macro():
 def test_grouped_moments_match_direct_computation():
     g = RNG.integers(0, 5, 1000)
     cols = [RNG.normal(2, 1, 1000), RNG.normal(-1, 3, 1000)]
-    got = grouped_moments(g, cols)
-    for key, m in got.items():
+    keys, counts, means, comoments = grouped_moment_arrays(g, cols)
+    assert keys.tolist() == [0, 1, 2, 3, 4]
+    for key, n, mean, comoment in zip(keys, counts, means, comoments, strict=True):
         data = np.vstack([c[g == key] for c in cols])
-        assert m.n == data.shape[1]
-        np.testing.assert_allclose(m.mean, data.mean(axis=1), rtol=1e-14)
+        assert n == data.shape[1]
+        np.testing.assert_allclose(mean, data.mean(axis=1), rtol=1e-14)
         centred = data - data.mean(axis=1, keepdims=True)
-        np.testing.assert_allclose(m.comoment, centred @ centred.T, rtol=1e-12)
+        np.testing.assert_allclose(comoment, centred @ centred.T, rtol=1e-12)
 
 
 def _query(db, sql):

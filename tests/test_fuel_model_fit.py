@@ -26,7 +26,8 @@ def _rows(a2_true: float, n: int, seed: int = 1) -> tuple[np.ndarray, np.ndarray
 
 def _moments(p: np.ndarray, y: np.ndarray) -> fm.Moments:
     z = np.maximum(p, 0.0) / SCALE
-    return fm.grouped_moments(np.zeros(len(z), dtype=np.int64), [z, z * z, y])[0]
+    _, n, mean, com = fm.grouped_moment_arrays(np.zeros(len(z), dtype=np.int64), [z, z * z, y])
+    return fm.Moments(n=int(n[0]), mean=mean[0], comoment=com[0])
 
 
 def _group(bus: str, split: str, p: np.ndarray, y: np.ndarray, vehicle_type: str = "diesel"

@@ -1,15 +1,18 @@
 """The regression core against NIST StRD certified values, through the calibration's own
-path: per-group moments of each stored batch (``fuel_model.grouped_moments``, as
-``fit_pass.batch_fit_moments`` takes them), pooled over batches and groups
-(``combine_moments``) and solved (``ols_from_moments``)."""
+path: per-group moments of each stored batch (``fuel_model.grouped_moment_arrays``, as
+``fit_pass.batch_fit_moments`` takes them), each group's parts pooled in key order
+(``fit_pass._pool_in_key_order``, as ``fit_moment_groups`` pools a group's components),
+the groups combined (``combine_moments``, as ``calibration.fit_scopes`` does) and solved
+(``ols_from_moments``)."""
 
 import numpy as np
 import pytest
 
+from pipeline.fit_pass import _pool_in_key_order
 from pipeline.fuel_model import (
     Moments,
     combine_moments,
-    grouped_moments,
+    grouped_moment_arrays,
     ols_from_moments,
     polynomial_in_x,
     r2_from_sse,
@@ -20,13 +23,17 @@ from tests.nist_regression import read_regression_dataset
 def _pooled_moments(features: list[np.ndarray], y: np.ndarray, chunks: int) -> Moments:
     """Moments of (features, y) as the calibration pools them: rows cut into ``chunks``
     consecutive batches, each batch's rows in two groups (like its bus/split/opmode
-    groups), every group's moments combined."""
+    groups), each group's batch parts pooled in key order, the groups combined."""
     n = len(y)
-    parts = []
-    for rows in np.array_split(np.arange(n), chunks):
+    parts: dict[int, list[tuple]] = {}
+    for chunk, rows in enumerate(np.array_split(np.arange(n), chunks)):
         group = (rows % 2).astype(np.int64)
-        parts += grouped_moments(group, [f[rows] for f in features] + [y[rows]]).values()
-    return combine_moments(parts)
+        keys, counts, means, coms = grouped_moment_arrays(
+            group, [f[rows] for f in features] + [y[rows]])
+        for i, key in enumerate(keys):
+            parts.setdefault(int(key), []).append((f"c{chunk:03d}", counts[i], means[i],
+                                                   coms[i]))
+    return combine_moments([_pool_in_key_order(v) for _, v in sorted(parts.items())])
 
 
 def _fit_polynomial(x, y, degree: int, shift: float, scale: float, chunks: int = 1):
