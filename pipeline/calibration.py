@@ -46,7 +46,8 @@ CONTRACT_TABLES = ("bus_log_clean", "bus_log_rejects", "vehicle", "trip_split", 
                    "calibration_file_counts", "calibration_component", "calibration_run",
                    "calibration_figure_bins", "calibration_figure_sample",
                    "calibration_example_trip", "calibration_bus_samples", "fuel_model_unfitted",
-                   "fuel_model_trip_metrics")
+                   "fuel_model_trip_metrics", "fuel_model_coefficient_se",
+                   "calibration_trip_moments")
 MODELS = ("convex", "unconstrained", "linear", "opmode")
 CODE_SOURCES = ("pipeline/__init__.py", "pipeline/calibration.py", "pipeline/config.py",
                 "pipeline/fuel_model.py", "pipeline/ingest.py", "pipeline/physics.py",
@@ -378,6 +379,14 @@ COMPONENT_DOC = {
 }
 
 
+def fit_scope_groups(groups: list[dict]) -> list[tuple[str, str, list[dict]]]:
+    """(scope, scope_id, its moment groups) for every bus, then every vehicle type."""
+    scopes = [("bus", b, [g for g in groups if g["bus_id"] == b])
+              for b in sorted({g["bus_id"] for g in groups})]
+    return scopes + [("vehicle_type", t, [g for g in groups if g["vehicle_type"] == t])
+                     for t in sorted({g["vehicle_type"] for g in groups})]
+
+
 def _pool(records: list[dict]) -> fm.Moments | None:
     parts = [r["moments"] for r in records]
     return fm.combine_moments(parts) if parts else None
@@ -407,13 +416,9 @@ def fit_scopes(groups: list[dict], lags: dict[str, int], params: CalibrationPara
     """
     import pandas as pd
 
-    scopes = [("bus", b, [g for g in groups if g["bus_id"] == b])
-              for b in sorted({g["bus_id"] for g in groups})]
-    scopes += [("vehicle_type", t, [g for g in groups if g["vehicle_type"] == t])
-               for t in sorted({g["vehicle_type"] for g in groups})]
     models, sweeps, opmodes, unfitted = [], [], [], []
     scale = params.power_scale_kw
-    for scope, scope_id, g in scopes:
+    for scope, scope_id, g in fit_scope_groups(groups):
         cal_groups = [r for r in g if r["split"] == "calibration"]
         cal = _pool(cal_groups)
         val = _pool([r for r in g if r["split"] == "validation"])
@@ -460,6 +465,117 @@ def fit_scopes(groups: list[dict], lags: dict[str, int], params: CalibrationPara
             f" ({first['scope']} {first['scope_id']}: {first['reason']})" if first else ""))
     return (pd.DataFrame(models), pd.DataFrame(sweeps), pd.DataFrame(opmodes),
             pd.DataFrame(unfitted, columns=list(UNFITTED_DOC)))
+
+
+COEFFICIENT_SE_CONFIDENCE = 0.95
+
+
+def coefficient_uncertainty(groups: list[dict], trip_moments: list[dict], models: pd.DataFrame,
+                            params: CalibrationParams) -> pd.DataFrame:
+    """Standard errors and confidence intervals of every fitted polynomial coefficient.
+
+    Two standard errors per estimated coefficient: the ordinary least-squares one (rows
+    independent) and the cluster-robust one with the calibration trips as clusters (CR1,
+    as Stata and statsmodels compute it), which allows any correlation among one trip's
+    1 Hz samples. The interval is estimate +/- t(G - 1) times the clustered error, G the
+    scope's calibration trips. A coefficient fixed before the fit (the convex model's a2,
+    chosen by the sweep; the linear model's a2 = 0) has no error, and the others' are
+    conditional on it. A fixed-a2 fit whose a0 or a1 sits at its bound 0 has none either
+    (the least-squares errors do not apply at a bound).
+
+    Parameters
+    ----------
+    groups : the fit's moment groups (:func:`pipeline.fit_pass.fit_moment_groups`).
+    trip_moments : per-trip sums of the evaluation pass (``fit_pass.TRIP_MOMENT_COLUMNS``).
+    models : the ``fuel_model`` frame (:func:`fit_scopes`).
+    params : calibration parameters (``power_scale_kw``).
+
+    Returns
+    -------
+    The ``fuel_model_coefficient_se`` frame (columns of :data:`COEFFICIENT_SE_DOC`).
+    """
+    import numpy as np
+    import pandas as pd
+    from scipy import special  # t quantile; scipy.stats would cost ~1 s of import
+
+    from pipeline import fit_pass
+
+    scale = params.power_scale_kw
+    vehicle_type = {g["bus_id"]: g["vehicle_type"] for g in groups}
+    trips = pd.DataFrame(trip_moments, columns=list(fit_pass.TRIP_MOMENT_COLUMNS))
+    trips = trips[trips["split"] == "calibration"]
+    fitted = {(r.scope, r.scope_id, r.model): r for r in models.itertuples()}
+    rows = []
+    for scope, scope_id, g in fit_scope_groups(groups):
+        if (scope, scope_id, "convex") not in fitted:
+            continue
+        cal = _pool([r for r in g if r["split"] == "calibration"])
+        mine = trips[trips["bus_id"] == scope_id] if scope == "bus" else \
+            trips[trips["bus_id"].map(vehicle_type) == scope_id]
+        cross = fm.vt_cpfm_cross_products(
+            *(mine[c].to_numpy() for c in ("n", "sum_p", "sum_p2", "sum_p3", "sum_p4",
+                                           "sum_y", "sum_yp", "sum_yp2", "sum_yy")), scale)
+        for name in ("convex", "unconstrained", "linear"):
+            r = fitted[(scope, scope_id, name)]
+            model = fm.QuadraticFuelModel(float(r.a0), float(r.a1), float(r.a2))
+            a2_fixed = name != "unconstrained"
+            at_bound = a2_fixed and (model.a0 <= 0.0 or model.a1 <= 0.0)
+            cov = None if at_bound else fm.vt_cpfm_covariance(cal, cross, model, a2_fixed,
+                                                              scale)
+            for k, coef in enumerate(("a0", "a1", "a2")):
+                row = {"scope": scope, "scope_id": scope_id, "model": name,
+                       "coefficient": coef, "estimate": getattr(r, coef),
+                       "n_calibration": int(cal.n), "n_trips": len(mine),
+                       "se_iid": None, "se_trip": None, "ci_low": None, "ci_high": None}
+                if a2_fixed and coef == "a2":
+                    row["status"] = "fixed"
+                    row["note"] = ("fixed at 0" if name == "linear"
+                                   else "fixed by the a2 sweep; a0, a1 are conditional on it")
+                elif at_bound:
+                    row["status"] = "at_bound"
+                    row["note"] = ("a0 or a1 is at its bound 0: least-squares standard errors "
+                                   "do not apply")
+                else:
+                    row["status"] = "estimated"
+                    row["se_iid"] = round_sig(float(np.sqrt(cov.iid[k, k])))
+                    if cov.clustered is None:
+                        row["note"] = (f"{len(cov.iid) + 1} or more calibration trips needed "
+                                       "for trip-clustered errors")
+                    else:
+                        se = float(np.sqrt(cov.clustered[k, k]))
+                        half = float(special.stdtrit(cov.df_clustered,
+                                                     0.5 + COEFFICIENT_SE_CONFIDENCE / 2)) * se
+                        row.update(se_trip=round_sig(se),
+                                   ci_low=round_sig(float(getattr(r, coef)) - half),
+                                   ci_high=round_sig(float(getattr(r, coef)) + half),
+                                   note=None)
+                rows.append(row)
+    return pd.DataFrame(rows, columns=list(COEFFICIENT_SE_DOC))
+
+
+COEFFICIENT_SE_DOC = {
+    "scope": "bus or vehicle_type.", "scope_id": "bus_id or vehicle_type.",
+    "model": "convex, unconstrained or linear (the polynomial models of fuel_model).",
+    "coefficient": "a0 (L/s), a1 (L/(s kW)) or a2 (L/(s kW^2)).",
+    "estimate": "The fitted value (as in fuel_model).",
+    "status": "estimated; fixed (a2 of the convex model, chosen by the sweep, or of the "
+              "linear model, 0: the other coefficients' errors are conditional on it); "
+              "at_bound (a fixed-a2 fit with a0 or a1 at 0: no least-squares error).",
+    "se_iid": "Ordinary least-squares standard error (independent samples), coefficient "
+              "units. 1 Hz samples of one trip are correlated, so this understates the "
+              "uncertainty.",
+    "se_trip": "Cluster-robust standard error with the calibration trips as clusters (CR1: "
+               "factor G/(G-1) (n-1)/(n-k)), coefficient units; NULL with too few trips.",
+    "ci_low": "Lower end of the 95 % interval: estimate - t(n_trips - 1) se_trip.",
+    "ci_high": "Upper end of the 95 % interval: estimate + t(n_trips - 1) se_trip.",
+    "n_calibration": "Calibration samples the fit used.",
+    "n_trips": "Calibration trips (the clusters) of the scope.",
+    "note": "Why an error is missing, or what it is conditional on.",
+}
+COEFFICIENT_SE_DDL = ("scope VARCHAR, scope_id VARCHAR, model VARCHAR, coefficient VARCHAR, "
+                      "estimate DOUBLE, status VARCHAR, se_iid DOUBLE, se_trip DOUBLE, "
+                      "ci_low DOUBLE, ci_high DOUBLE, n_calibration BIGINT, n_trips BIGINT, "
+                      "note VARCHAR")
 
 
 FUEL_MODEL_DOC = {
@@ -676,6 +792,13 @@ def _calibrate(source: RawSource, paths: list[Path], vehicles_path: Path,
             evaluation = fit_pass.evaluate(cache_dir, entries, ctx, predictors(models, opmodes),
                                            example_trips(con), sample_every(con), map_fn)
             write_evaluation(con, evaluation)
+            write_frame(con, "fuel_model_coefficient_se",
+                        coefficient_uncertainty(groups, evaluation["trip_moments"], models,
+                                                params),
+                        COEFFICIENT_SE_DDL,
+                        "Standard errors and 95 % intervals of the polynomial models' "
+                        "coefficients: ordinary least squares and cluster-robust with the "
+                        "calibration trips as clusters.", COEFFICIENT_SE_DOC)
             _run(con, "marts/02_fuel_model_metrics.sql")
             _run(con, "marts/04_fuel_model_trip_metrics.sql")
             t = lap("metrics", t)
@@ -872,6 +995,20 @@ EVALUATION_TABLES = {
                            "seconds of each segment have none).",
          "n_above_max_power": "Clean samples with power_kw above the bus's max_power_kw.",
          "power_max_kw": "Highest engine power P of the bus's clean samples, kW."}),
+    "calibration_trip_moments": (
+        "trip_moments", "bus_id VARCHAR, trip_id VARCHAR, split VARCHAR, n BIGINT, "
+                        "sum_p DOUBLE, sum_p2 DOUBLE, sum_p3 DOUBLE, sum_p4 DOUBLE, "
+                        "sum_y DOUBLE, sum_yp DOUBLE, sum_yp2 DOUBLE, sum_yy DOUBLE",
+        "Per trip, the sums over its samples with a lag-aligned fuel rate that make up the "
+        "raw cross-products of (1, P+, P+^2, y), P+ = max(P, 0) in kW and y the aligned fuel "
+        "rate in L/s: enough to refit the polynomial models on any set of trips, and the "
+        "clusters of fuel_model_coefficient_se.",
+        {"bus_id": "Bus.", "trip_id": "Trip.", "split": "calibration or validation.",
+         "n": "Samples with a lag-aligned fuel rate.", "sum_p": "Sum of P+, kW.",
+         "sum_p2": "Sum of P+^2, kW^2.", "sum_p3": "Sum of P+^3, kW^3.",
+         "sum_p4": "Sum of P+^4, kW^4.", "sum_y": "Sum of y, L/s.",
+         "sum_yp": "Sum of y P+, L/s kW.", "sum_yp2": "Sum of y P+^2, L/s kW^2.",
+         "sum_yy": "Sum of y^2, (L/s)^2."}),
 }
 
 

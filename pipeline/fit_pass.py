@@ -240,12 +240,13 @@ def evaluate(cache_dir: Path, entries: list[store.ComponentEntry], ctx: FleetCon
     jobs = live_batches(cache_dir, entries)
     n = len(jobs)
     trip_sums: list[dict] = []
-    bins, sample, example, per_bus = {}, [], [], {}
+    bins, sample, example, per_bus, trip_moments = {}, [], [], {}, []
     for part in map_fn(batch_evaluation, [p for p, _ in jobs], [k for _, k in jobs],
                        [ctx] * n, [predictors] * n, [example_trips] * n, [sample_every] * n):
         trip_sums.append(part["trip_sums"])
         sample.extend(part["sample"])
         example.extend(part["example"])
+        trip_moments.extend(part["trip_moments"])
         for key, per_component in part["bins"].items():
             bins.setdefault(key, []).extend(per_component)
         for bus, counts in part["bus_samples"].items():
@@ -263,7 +264,8 @@ def evaluate(cache_dir: Path, entries: list[store.ComponentEntry], ctx: FleetCon
                  "n_above_max_power": sum(c[2] for c in v),
                  "power_max_kw": max(c[3] for c in v)} for bus, v in sorted(per_bus.items())]
     return {"trip_sums": sums, "bins": bin_rows, "sample": sample, "example": example,
-            "bus_samples": bus_rows}
+            "bus_samples": bus_rows,
+            "trip_moments": sorted(trip_moments, key=lambda r: (r["bus_id"], r["trip_id"]))}
 
 
 def bus_sample_counts(b: Batch, ok: np.ndarray, max_power_kw: dict[str, float]
@@ -298,7 +300,8 @@ def batch_evaluation(path: Path, live: frozenset, ctx: FleetContext,
     b = read_batch(path, live, ctx, with_lines=True)
     ok = ~np.isnan(b.aligned_lps)
     type_of_bus = [ctx.vehicle_type[x] for x in b.bus_ids]
-    trip_sums = trip_error_sums(b, ok, by_scope, type_of_bus)
+    power_sums = trip_power_sums(b, ok)
+    trip_sums = trip_error_sums(b, ok, by_scope, type_of_bus, power_sums)
     types = sorted(set(type_of_bus))
     row_type = np.array([types.index(t) for t in type_of_bus], dtype=np.int64)[b.bus] \
         if types else b.bus
@@ -352,38 +355,90 @@ def batch_evaluation(path: Path, live: frozenset, ctx: FleetContext,
                             "predicted_lps": float(yhat[i]),
                             "power_kw": float(b.power_kw[j]), "grade": float(grade[j])})
     return {"trip_sums": trip_sums, "bins": bins, "sample": sample, "example": example,
-            "bus_samples": bus_sample_counts(b, ok, ctx.max_power_kw)}
+            "bus_samples": bus_sample_counts(b, ok, ctx.max_power_kw),
+            "trip_moments": trip_moment_records(b, power_sums)}
 
 
-def trip_error_sums(b: Batch, ok: np.ndarray, by_scope: dict, type_of_bus: list[str]
-                    ) -> dict[str, np.ndarray]:
+@dataclass(frozen=True)
+class TripPowerSums:
+    """Per trip of a batch, over its rows with aligned fuel: n and the sums of powers of
+    P+ = max(P, 0) (kW) and of y (aligned fuel rate, L/s) that make up the trip's raw
+    cross-products of (1, P+, P+^2, y). Each trip's sums run over its rows in stored order,
+    so they do not depend on the batch holding the trip."""
+
+    starts: np.ndarray
+    """Position of each trip's first row among the rows with aligned fuel."""
+    trip_code: np.ndarray
+    """The batch's trip code of each trip."""
+    n: np.ndarray
+    sp: np.ndarray
+    sp2: np.ndarray
+    sp3: np.ndarray
+    sp4: np.ndarray
+    sy: np.ndarray
+    syy: np.ndarray
+    syp: np.ndarray
+    syp2: np.ndarray
+
+
+def trip_power_sums(b: Batch, ok: np.ndarray) -> TripPowerSums:
+    """:class:`TripPowerSums` of the rows ``ok`` (with aligned fuel) of a batch."""
+    rows = np.flatnonzero(ok)
+    if len(rows) == 0:
+        empty = np.zeros(0)
+        return TripPowerSums(np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64),
+                             np.zeros(0, dtype=np.int64), *([empty] * 8))
+    y = b.aligned_lps[rows]
+    trip = b.trip[rows]
+    # rows are stored trip by trip: per-trip sums are sums over contiguous runs
+    starts = np.flatnonzero(np.append(True, trip[1:] != trip[:-1]))
+    p = np.maximum(b.power_kw[rows], 0.0)
+    p2 = p * p
+    yp = y * p
+    return TripPowerSums(
+        starts=starts, trip_code=trip[starts], n=np.diff(np.append(starts, len(rows))),
+        sp=np.add.reduceat(p, starts), sp2=np.add.reduceat(p2, starts),
+        sp3=np.add.reduceat(p2 * p, starts), sp4=np.add.reduceat(p2 * p2, starts),
+        sy=np.add.reduceat(y, starts), syy=np.add.reduceat(y * y, starts),
+        syp=np.add.reduceat(yp, starts), syp2=np.add.reduceat(yp * p, starts))
+
+
+TRIP_MOMENT_COLUMNS = ("bus_id", "trip_id", "split", "n", "sum_p", "sum_p2", "sum_p3",
+                       "sum_p4", "sum_y", "sum_yp", "sum_yp2", "sum_yy")
+
+
+def trip_moment_records(b: Batch, sums: TripPowerSums) -> list[dict]:
+    """One record per trip of the batch: its :class:`TripPowerSums` by name
+    (:data:`TRIP_MOMENT_COLUMNS`)."""
+    values = zip(sums.trip_code.tolist(), sums.n.tolist(), sums.sp.tolist(), sums.sp2.tolist(),
+                 sums.sp3.tolist(), sums.sp4.tolist(), sums.sy.tolist(), sums.syp.tolist(),
+                 sums.syp2.tolist(), sums.syy.tolist(), strict=True)
+    return [dict(zip(TRIP_MOMENT_COLUMNS, (*b.trip_keys[code], SPLITS[int(b.trip_split[code])],
+                                          *rest), strict=True))
+            for code, *rest in values]
+
+
+def trip_error_sums(b: Batch, ok: np.ndarray, by_scope: dict, type_of_bus: list[str],
+                    sums: TripPowerSums) -> dict[str, np.ndarray]:
     """Per trip and model (every scope), n and the sums of y, yhat, y^2, yhat^2, y yhat,
     squared and absolute errors over rows with aligned fuel; as columns.
 
     ``type_of_bus``: the vehicle type of each bus code. For the polynomials, the sums of
     yhat, yhat^2 and y yhat follow exactly from per-trip sums of powers of P+ = max(P, 0)
-    (shared by every polynomial model); the errors are summed per row, each model applied
-    with its own scalar coefficients to each run of rows of one bus. Operating-mode models
-    look their means up per row.
+    (``sums``, shared by every polynomial model); the errors are summed per row, each model
+    applied with its own scalar coefficients to each run of rows of one bus. Operating-mode
+    models look their means up per row.
     """
     rows = np.flatnonzero(ok)
     if len(rows) == 0:
         return {k: np.array([]) for k in TRIP_SUM_COLUMNS}
     y = b.aligned_lps[rows]
-    trip = b.trip[rows]
     bus_row = b.bus[rows]
-    # rows are stored trip by trip: per-trip sums are sums over contiguous runs
-    starts = np.flatnonzero(np.append(True, trip[1:] != trip[:-1]))
-    has = trip[starts]
-    n = np.diff(np.append(starts, len(rows)))
+    starts, has = sums.starts, sums.trip_code
+    n, s1, s2, s3, s4 = sums.n, sums.sp, sums.sp2, sums.sp3, sums.sp4
+    sy, syy, t1, t2 = sums.sy, sums.syy, sums.syp, sums.syp2
     p = np.maximum(b.power_kw[rows], 0.0)
     p2 = p * p
-    yp = y * p
-    s1, s2 = np.add.reduceat(p, starts), np.add.reduceat(p2, starts)
-    s3, s4 = np.add.reduceat(p2 * p, starts), np.add.reduceat(p2 * p2, starts)
-    sy, syy = np.add.reduceat(y, starts), np.add.reduceat(y * y, starts)
-    t1, t2 = np.add.reduceat(yp, starts), np.add.reduceat(yp * p, starts)
-    del yp
     bus_runs = np.flatnonzero(np.append(True, bus_row[1:] != bus_row[:-1]))
     run_ends = np.append(bus_runs[1:], len(rows))
     bus_of_trip = np.array([k[0] for k in b.trip_keys], dtype=object)[has]

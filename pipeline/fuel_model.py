@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -180,22 +181,29 @@ def ols_from_moments(m: Moments) -> LinearFit:
         linear function of z.
     """
     p = m.n_features
+    corr, scale = _feature_correlation(m)
+    slopes = np.linalg.solve(corr, m.comoment[:p, p] / scale) / scale
+    intercept = m.mean[p] - slopes @ m.mean[:p]
+    return LinearFit(intercept=float(intercept), slopes=slopes,
+                     sse=sse_from_moments(m, float(intercept), slopes), n=m.n)
+
+
+def _feature_correlation(m: Moments) -> tuple[np.ndarray, np.ndarray]:
+    """The features' correlation matrix and their root sums of squares about the mean
+    (``corr``, ``scale``: co-moments = corr * outer(scale, scale)), checked as
+    :func:`ols_from_moments` documents (raises ValueError)."""
+    p = m.n_features
     if m.n <= p:
         raise ValueError(f"{m.n} observations cannot fit {p + 1} parameters")
-    sxx = m.comoment[:p, :p]
-    sxy = m.comoment[:p, p]
-    scale = np.sqrt(np.diag(sxx))
+    scale = np.sqrt(np.diag(m.comoment[:p, :p]))
     if np.any(scale <= 0):
         raise ValueError("a feature is constant: its coefficient is not identifiable")
-    corr = sxx / np.outer(scale, scale)
+    corr = m.comoment[:p, :p] / np.outer(scale, scale)
     condition = np.linalg.cond(corr)
     if not condition <= MAX_CONDITION:
         raise ValueError(f"the features are collinear (condition number {condition:.1e}): "
                          "their coefficients are not identifiable")
-    slopes = np.linalg.solve(corr, sxy / scale) / scale
-    intercept = m.mean[p] - slopes @ m.mean[:p]
-    return LinearFit(intercept=float(intercept), slopes=slopes,
-                     sse=sse_from_moments(m, float(intercept), slopes), n=m.n)
+    return corr, scale
 
 
 def sse_from_moments(m: Moments, intercept: float, slopes: np.ndarray) -> float:
@@ -220,6 +228,169 @@ def polynomial_in_x(intercept: float, slopes: np.ndarray, shift: float, scale: f
         for j in range(k + 1):
             out[j] += bk * comb(k, j) * (-shift) ** (k - j) / scale ** k
     return out
+
+
+# --------------------------------------------------------------------------------------
+# Coefficient uncertainty: ordinary (iid) and cluster-robust covariances of a least-squares
+# fit, from its moments and per-cluster cross-products (no second pass over the rows).
+# --------------------------------------------------------------------------------------
+
+def inverse_cross_product(m: Moments) -> np.ndarray:
+    """(X'X)^-1 for X = [1, features] of the rows ``m`` describes, (p+1, p+1).
+
+    From the centred moments by the partitioned inverse: with C the features' co-moments
+    and x their means, (X'X)^-1 = [[1/n + x' C^-1 x, -(C^-1 x)'], [-C^-1 x, C^-1]]; C^-1
+    comes from the correlation-scaled matrix, as :func:`ols_from_moments` solves it.
+
+    Raises
+    ------
+    ValueError
+        As :func:`ols_from_moments` (too few rows, a constant feature, collinearity).
+    """
+    corr, scale = _feature_correlation(m)
+    p = m.n_features
+    inv_c = np.linalg.inv(corr) / np.outer(scale, scale)
+    inv_c = (inv_c + inv_c.T) / 2.0
+    g = inv_c @ m.mean[:p]
+    out = np.empty((p + 1, p + 1))
+    out[0, 0] = 1.0 / m.n + float(m.mean[:p] @ g)
+    out[0, 1:] = out[1:, 0] = -g
+    out[1:, 1:] = inv_c
+    return out
+
+
+def cluster_scores(cross: np.ndarray, coef: np.ndarray) -> np.ndarray:
+    """Each cluster's score X_g'(r_g - X_g b) from its raw cross-products.
+
+    Parameters
+    ----------
+    cross : (G, k+1, k+1) array
+        Per cluster, the sum over its rows of w w' with w = (x_1, ..., x_k, r): the
+        regressors (x_1 = 1 for an intercept) and the response.
+    coef : (k,) array
+        Coefficients b.
+
+    Returns
+    -------
+    (G, k) array: the sum over the cluster's rows of x (r - x'b).
+    """
+    k = len(coef)
+    return cross[:, :k, k] - np.einsum("gij,j->gi", cross[:, :k, :k], np.asarray(coef))
+
+
+@dataclass(frozen=True)
+class CoefficientCovariance:
+    """Covariance matrices of least-squares coefficients (their units squared)."""
+
+    iid: np.ndarray
+    """s^2 (X'X)^-1 with s^2 = SSE / (n - k): rows independent, one error variance."""
+    clustered: np.ndarray | None
+    """Cluster-robust CR1 (Liang-Zeger sandwich with Stata's and statsmodels' small-sample
+    factor G/(G-1) (n-1)/(n-k)); None with fewer than k + 1 clusters."""
+    n: int
+    n_clusters: int
+
+    @property
+    def df_clustered(self) -> int:
+        """Degrees of freedom of the t reference for the clustered errors, G - 1."""
+        return self.n_clusters - 1
+
+
+def coefficient_covariance(bread: np.ndarray, sse: float, n: int, scores: np.ndarray
+                           ) -> CoefficientCovariance:
+    """Ordinary and cluster-robust covariances of k least-squares coefficients.
+
+    Parameters
+    ----------
+    bread : (k, k) array, (X'X)^-1.
+    sse : sum of squared residuals.
+    n : rows fitted.
+    scores : (G, k) array, each cluster's X_g' e_g (:func:`cluster_scores`).
+
+    Returns
+    -------
+    :class:`CoefficientCovariance`. The meat sum_g s_g s_g' is added exactly
+    (``math.fsum``), so the clusters' order does not change a bit.
+    """
+    k = bread.shape[0]
+    if n <= k:
+        raise ValueError(f"{n} observations cannot fit {k} parameters")
+    iid = bread * (max(sse, 0.0) / (n - k))
+    g = len(scores)
+    clustered = None
+    if g > k:
+        meat = np.array([[math.fsum(scores[:, i] * scores[:, j]) for j in range(k)]
+                         for i in range(k)])
+        factor = g / (g - 1.0) * (n - 1.0) / (n - k)
+        clustered = factor * (bread @ meat @ bread)
+        clustered = (clustered + clustered.T) / 2.0
+    return CoefficientCovariance(iid=iid, clustered=clustered, n=int(n), n_clusters=g)
+
+
+def vt_cpfm_cross_products(n, sum_p, sum_p2, sum_p3, sum_p4, sum_y, sum_yp, sum_yp2, sum_yy,
+                           power_scale_kw: float) -> np.ndarray:
+    """Per cluster (trip), the raw cross-products of u = (1, z, z^2, y), (G, 4, 4).
+
+    Parameters
+    ----------
+    n, sum_p ... sum_yy : (G,) arrays
+        Rows and the sums of P+, P+^2, P+^3, P+^4 (P+ = max(P, 0) in kW), y (fuel rate,
+        L/s), y P+, y P+^2 and y^2 over each cluster's rows.
+    power_scale_kw : z = P+ / power_scale_kw, as the fits use.
+    """
+    s = float(power_scale_kw)
+    z = [np.asarray(n, dtype=float), np.asarray(sum_p) / s, np.asarray(sum_p2) / s ** 2,
+         np.asarray(sum_p3) / s ** 3, np.asarray(sum_p4) / s ** 4]
+    yz = [np.asarray(sum_y, dtype=float), np.asarray(sum_yp) / s, np.asarray(sum_yp2) / s ** 2]
+    out = np.empty((len(z[0]), 4, 4))
+    for i in range(3):
+        for j in range(3):
+            out[:, i, j] = z[i + j]
+        out[:, i, 3] = out[:, 3, i] = yz[i]
+    out[:, 3, 3] = np.asarray(sum_yy, dtype=float)
+    return out
+
+
+def vt_cpfm_covariance(calibration: Moments, trip_cross: np.ndarray, model: QuadraticFuelModel,
+                       a2_fixed: bool, power_scale_kw: float) -> CoefficientCovariance:
+    """Covariances of a fitted VT-CPFM model's estimated coefficients, in the model's units.
+
+    Parameters
+    ----------
+    calibration : moments of (z, z^2, y) over the calibration rows the model was fitted on.
+    trip_cross : (G, 4, 4) raw cross-products of (1, z, z^2, y) per calibration trip of the
+        same rows (:func:`vt_cpfm_cross_products`); the trips are the clusters.
+    model : the fitted coefficients.
+    a2_fixed : True for a model whose a2 was fixed before fitting (convex: by the sweep;
+        linear: 0). Its covariance is that of (a0, a1) conditional on a2, valid while
+        neither a0 nor a1 sits at its bound 0; otherwise (a0, a1, a2) are all estimated.
+    power_scale_kw : the fits' z = P+ / power_scale_kw.
+
+    Returns
+    -------
+    :class:`CoefficientCovariance` of (a0, a1) or (a0, a1, a2): L/s, L/(s kW), L/(s kW^2).
+    """
+    s = float(power_scale_kw)
+    if a2_fixed:
+        a2_z = model.a2 * s * s
+        moments = _moments_without_quadratic(calibration, a2_z)
+        transform = np.array([[1.0, 0.0, 0.0, 0.0], [0.0, 1.0, 0.0, 0.0],
+                              [0.0, 0.0, -a2_z, 1.0]])
+        coef_z = np.array([model.a0, model.a1 * s])
+        units = np.array([1.0, 1.0 / s])
+    else:
+        moments = calibration
+        transform = np.eye(4)
+        coef_z = np.array([model.a0, model.a1 * s, model.a2 * s * s])
+        units = np.array([1.0, 1.0 / s, 1.0 / s ** 2])
+    cross = np.einsum("ai,gij,bj->gab", transform, trip_cross, transform)
+    sse = sse_from_moments(moments, float(coef_z[0]), coef_z[1:])
+    cov = coefficient_covariance(inverse_cross_product(moments), sse, moments.n,
+                                 cluster_scores(cross, coef_z))
+    d = np.outer(units, units)
+    return CoefficientCovariance(iid=cov.iid * d,
+                                 clustered=None if cov.clustered is None else cov.clustered * d,
+                                 n=cov.n, n_clusters=cov.n_clusters)
 
 
 # --------------------------------------------------------------------------------------

@@ -214,6 +214,82 @@ def _trip_spread_section(con) -> list[str]:
                "model is better.", ""] if few else [])]
 
 
+FEW_CLUSTERS = 20
+"""Below this many trips, cluster-robust errors are known to run small (Cameron and Miller
+2015, J. Human Resources 50(2), section VI: 'few' is somewhere below 20 to 50)."""
+
+
+def _coefficient_se_section(con) -> list[str]:
+    """Markdown: standard errors and intervals of the vehicle-type coefficients, ordinary
+    and trip-clustered, beside the published values; the per-bus spread in one line."""
+    rows = _records(con, """
+        SELECT * FROM fuel_model_coefficient_se
+        ORDER BY scope DESC, scope_id, model, coefficient""")
+    if not rows:
+        return []
+    chosen_a2 = {r["scope_id"]: r["estimate"] for r in rows
+                 if r["scope"] == "vehicle_type" and r["model"] == "convex"
+                 and r["coefficient"] == "a2"}
+    shown = []
+    for r in rows:
+        if r["scope"] != "vehicle_type" or r["status"] == "fixed":
+            continue
+        pub = PUBLISHED_COEFFICIENTS.get(r["scope_id"])
+        comparable = (pub is not None and r["model"] == "convex"
+                      and chosen_a2.get(r["scope_id"]) == pub[2])
+        value = pub[("a0", "a1", "a2").index(r["coefficient"])] if comparable else None
+        inside = (None if value is None or r["ci_low"] is None
+                  else r["ci_low"] <= value <= r["ci_high"])
+        shown.append({**r, "ratio": (r["se_trip"] / r["se_iid"]
+                                     if r["se_trip"] is not None and r["se_iid"] else None),
+                      "ci": ("—" if r["ci_low"] is None else
+                             f"[{fmt_num(r['ci_low'], 4, 'e')}, {fmt_num(r['ci_high'], 4, 'e')}]"),
+                      "published": value, "inside": inside})
+    e4 = lambda v: fmt_num(v, 4, "e")  # noqa: E731
+    e3 = lambda v: fmt_num(v, 3, "e")  # noqa: E731
+    out = ["### Coefficient uncertainty", "",
+           "Standard errors of the estimated coefficients (`fuel_model_coefficient_se`, every "
+           "bus too). The ordinary least-squares error treats every 1 Hz sample as independent; "
+           "samples a second apart in one trip are not, so it understates the uncertainty. The "
+           "trip-clustered error (cluster-robust CR1, calibration trips as clusters) allows any "
+           "correlation within a trip; the 95 % interval is the estimate ± t(trips − 1) times "
+           "it. The convex and linear models' a2 is fixed before their fit (by the sweep; at "
+           "0), so their a0 and a1 errors are conditional on it.", "",
+           md_table(shown, [("scope_id", "vehicle type"), ("model", "model"),
+                            ("coefficient", "coef."), ("estimate", "estimate"),
+                            ("se_iid", "SE (iid)"), ("se_trip", "SE (trip-clustered)"),
+                            ("ratio", "ratio"), ("ci", "95 % interval"),
+                            ("n_trips", "trips"), ("published", "published"),
+                            ("inside", "published inside")],
+                    {"scope_id": str, "model": str, "coefficient": str, "estimate": e4,
+                     "se_iid": e3, "se_trip": e3, "ratio": lambda v: fmt_num(v, 2, "f"),
+                     "ci": str, "n_trips": str, "published": e3}), ""]
+    ratios = [r["se_trip"] / r["se_iid"] for r in rows
+              if r["se_trip"] is not None and r["se_iid"]]
+    if ratios:
+        out += [f"Over every scope, model and coefficient, the trip-clustered error is "
+                f"{min(ratios):.2f}–{max(ratios):.2f} times the ordinary one.", ""]
+    concave = [r["scope_id"] for r in rows
+               if r["scope"] == "vehicle_type" and r["model"] == "unconstrained"
+               and r["coefficient"] == "a2" and r["ci_high"] is not None and r["ci_high"] < 0]
+    if concave:
+        out += ["The unconstrained a2 is negative with its 95 % interval below 0 ("
+                + ", ".join(concave) + "): as in the study (section 2), the best-fitting model "
+                "is concave, and the convex model's a2 > 0 is a physical constraint, not what "
+                "these data estimate.", ""]
+    lo, hi = min(r["n_trips"] for r in rows), max(r["n_trips"] for r in rows)
+    if lo < FEW_CLUSTERS:
+        out += [f"The scopes have {lo}" + (f"–{hi}" if hi != lo else "") + " calibration trips "
+                f"each. With fewer than about {FEW_CLUSTERS} clusters, cluster-robust errors "
+                "tend to be too small and their intervals too narrow (Cameron & Miller 2015): "
+                "more trips, not more seconds per trip, narrow them.", ""]
+    missing = [r for r in rows if r["status"] != "fixed" and r["se_trip"] is None]
+    if missing:
+        out += [f"{len(missing)} estimated coefficients have no trip-clustered error (see "
+                "`note`: too few trips, or a coefficient at its bound).", ""]
+    return out
+
+
 def _sample_use_section(con) -> list[str]:
     """Markdown: per bus, the clean samples the fits and metrics use (those with a
     lag-aligned fuel rate) and the samples whose power exceeds the catalog's engine power."""
@@ -318,6 +394,7 @@ def build_markdown(con, section: dict, figures: dict[str, str]) -> str:
         out += [md_table(unfitted, [("scope", "scope"), ("scope_id", "id"),
                                     ("n_calibration", "n"), ("reason", "reason")],
                          {"scope": str, "scope_id": str, "reason": str}), ""]
+    out += _coefficient_se_section(con)
     out += ["Per-bus validation metrics of the convex model:", ""]
     bus_val = [m for m in metrics if m["scope"] == "bus" and m["split"] == "validation"
                and m["model"] == "convex"]

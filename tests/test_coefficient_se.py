@@ -1,0 +1,264 @@
+"""Standard errors of the fitted coefficients from moments and per-trip cross-products:
+ordinary errors against NIST StRD certified standard deviations, cluster-robust (CR1)
+errors against statsmodels, and the calibration's table against statsmodels run on the
+sample warehouse's own rows."""
+
+from __future__ import annotations
+
+import duckdb
+import numpy as np
+import pandas as pd
+import pytest
+import statsmodels.api as sm
+
+from pipeline import calibration
+from pipeline import fuel_model as fm
+from pipeline.config import CalibrationParams
+from pipeline.sample_data.bus import write_bus_sample
+from tests.nist_regression import read_regression_dataset
+
+SCALE = CalibrationParams().power_scale_kw
+
+
+def _moments(columns: list[np.ndarray]) -> fm.Moments:
+    _, n, mean, com = fm.grouped_moment_arrays(np.zeros(len(columns[0]), dtype=np.int64),
+                                               columns)
+    return fm.Moments(n=int(n[0]), mean=mean[0], comoment=com[0])
+
+
+def _digits(estimate: float, certified: float) -> float:
+    return 16.0 if estimate == certified else -np.log10(abs(estimate / certified - 1.0))
+
+
+def _iid_se(columns: list[np.ndarray], y: np.ndarray, coef: np.ndarray) -> np.ndarray:
+    """Ordinary errors from the moments' inverse cross-product, SSE from the rows (as the
+    certified residual SD is tested in test_regression_nist)."""
+    m = _moments([*columns, y])
+    e = y - coef[0] - np.column_stack(columns) @ coef[1:]
+    cov = fm.coefficient_covariance(fm.inverse_cross_product(m), float(e @ e), m.n,
+                                    np.zeros((0, len(coef))))
+    return np.sqrt(np.diag(cov.iid))
+
+
+def test_pontius_certified_standard_deviations():
+    # NIST StRD Pontius (quadratic): certified SD of B0 0.107938612033077E-03,
+    # B1 0.157817399981659E-09, B2 0.486652849992036E-16; fitted in z = x / 1e6 (13.6
+    # digits measured)
+    ds = read_regression_dataset("Pontius")
+    x, y, cert = ds["x"], ds["y"], ds["certified"]
+    z = x / 1e6
+    fit = fm.ols_from_moments(_moments([z, z * z, y]))
+    se_z = _iid_se([z, z * z], y, np.concatenate([[fit.intercept], fit.slopes]))
+    se_x = se_z / np.array([1.0, 1e6, 1e12])
+    for k in range(3):
+        assert _digits(se_x[k], cert[f"SD_B{k}"]) >= 12, (k, se_x[k], cert[f"SD_B{k}"])
+
+
+def test_longley_certified_standard_deviations():
+    # NIST StRD Longley (6 predictors, condition number about 5e9 on the raw columns):
+    # certified SD of B0..B6 (12.3 digits measured)
+    ds = read_regression_dataset("Longley")
+    X, y, cert = ds["X"], ds["y"], ds["certified"]
+    fit = fm.ols_from_moments(_moments([*X.T, y]))
+    se = _iid_se(list(X.T), y, np.concatenate([[fit.intercept], fit.slopes]))
+    for k in range(7):
+        assert _digits(se[k], cert[f"SD_B{k}"]) >= 11, (k, se[k], cert[f"SD_B{k}"])
+
+
+def _clustered_rows(n_trips: int, seed: int) -> pd.DataFrame:
+    """1 Hz-like trips: P+ (kW) and a fuel rate with a smooth (autocorrelated) error and a
+    per-trip offset, so clustered and ordinary errors differ."""
+    rng = np.random.default_rng(seed)
+    parts = []
+    for g in range(n_trips):
+        n = int(rng.integers(150, 500))
+        p = np.maximum(rng.normal(40.0, 70.0, n), 0.0)
+        smooth = np.convolve(rng.normal(0.0, 2e-3, n + 29), np.ones(30) / 30, "valid")
+        y = 1.7e-3 + 8e-5 * p + 1e-8 * p * p + smooth + rng.normal(0.0, 4e-4)
+        parts.append(pd.DataFrame({"trip": g, "p": p, "y": y}))
+    return pd.concat(parts, ignore_index=True)
+
+
+def _trip_cross(rows: pd.DataFrame) -> np.ndarray:
+    sums = rows.assign(p2=rows.p ** 2, p3=rows.p ** 3, p4=rows.p ** 4, yp=rows.y * rows.p,
+                       yp2=rows.y * rows.p ** 2, yy=rows.y ** 2).groupby("trip")
+    agg = sums.agg(n=("p", "size"), sp=("p", "sum"), sp2=("p2", "sum"), sp3=("p3", "sum"),
+                   sp4=("p4", "sum"), sy=("y", "sum"), syp=("yp", "sum"),
+                   syp2=("yp2", "sum"), syy=("yy", "sum"))
+    return fm.vt_cpfm_cross_products(*(agg[c].to_numpy() for c in agg.columns), SCALE)
+
+
+def _statsmodels(rows: pd.DataFrame, a2_fixed: float | None):
+    """(ordinary, clustered) statsmodels OLS results of the same fit (reference)."""
+    p = rows.p.to_numpy()
+    if a2_fixed is None:
+        X, y = sm.add_constant(np.column_stack([p, p * p])), rows.y.to_numpy()
+    else:
+        X, y = sm.add_constant(p), rows.y.to_numpy() - a2_fixed * p * p
+    return (sm.OLS(y, X).fit(),
+            sm.OLS(y, X).fit(cov_type="cluster", cov_kwds={"groups": rows.trip.to_numpy()},
+                             use_t=True))
+
+
+@pytest.mark.parametrize("a2_fixed", [None, 1e-8, 0.0])
+def test_clustered_errors_equal_statsmodels_cluster_covariance(a2_fixed):
+    # reference: statsmodels OLS cov_type="cluster" (CR1, factor G/(G-1) (n-1)/(n-k)) on
+    # the rows; here from moments and per-trip cross-products alone
+    rows = _clustered_rows(12, seed=5)
+    z = rows.p.to_numpy() / SCALE
+    m = _moments([z, z * z, rows.y.to_numpy()])
+    model = (fm.unconstrained_fit(m, SCALE) if a2_fixed is None
+             else fm.fixed_a2_fit(m, a2_fixed, SCALE))
+    cov = fm.vt_cpfm_covariance(m, _trip_cross(rows), model, a2_fixed is not None, SCALE)
+    iid, clustered = _statsmodels(rows, a2_fixed)
+    k = 3 if a2_fixed is None else 2
+    np.testing.assert_allclose([model.a0, model.a1, model.a2][:k], clustered.params,
+                               rtol=1e-10)
+    np.testing.assert_allclose(np.sqrt(np.diag(cov.clustered)), clustered.bse, rtol=1e-9)
+    np.testing.assert_allclose(cov.clustered, clustered.cov_params(), rtol=1e-9,
+                               atol=1e-9 * np.abs(clustered.cov_params()).max())
+    np.testing.assert_allclose(np.sqrt(np.diag(cov.iid)), iid.bse, rtol=1e-9)
+    assert cov.df_clustered == 11 == clustered.df_resid_inference
+    # the fixture's per-trip offsets are real: a0's clustered error is far the larger
+    assert np.sqrt(cov.clustered[0, 0]) > 3 * np.sqrt(cov.iid[0, 0])
+
+
+def test_one_row_clusters_are_white_hc1():
+    # with every row its own cluster, CR1's factor n/(n-1) (n-1)/(n-k) is HC1's n/(n-k):
+    # reference statsmodels cov_type="HC1"
+    rows = _clustered_rows(3, seed=6)
+    rows = rows.assign(trip=np.arange(len(rows)))
+    z = rows.p.to_numpy() / SCALE
+    m = _moments([z, z * z, rows.y.to_numpy()])
+    model = fm.unconstrained_fit(m, SCALE)
+    cov = fm.vt_cpfm_covariance(m, _trip_cross(rows), model, False, SCALE)
+    p = rows.p.to_numpy()
+    hc1 = sm.OLS(rows.y.to_numpy(), sm.add_constant(np.column_stack([p, p * p]))).fit(
+        cov_type="HC1")
+    np.testing.assert_allclose(np.sqrt(np.diag(cov.clustered)), hc1.bse, rtol=1e-8)
+
+
+def test_the_clusters_order_does_not_change_a_bit():
+    rows = _clustered_rows(9, seed=7)
+    z = rows.p.to_numpy() / SCALE
+    m = _moments([z, z * z, rows.y.to_numpy()])
+    model = fm.unconstrained_fit(m, SCALE)
+    cross = _trip_cross(rows)
+    first = fm.vt_cpfm_covariance(m, cross, model, False, SCALE).clustered
+    again = fm.vt_cpfm_covariance(m, cross[::-1], model, False, SCALE).clustered
+    assert np.array_equal(first, again)
+
+
+def test_too_few_clusters_give_no_clustered_error():
+    # three parameters need four trips: the meat of G clusters has rank G - 1 at most
+    rows = _clustered_rows(3, seed=8)
+    z = rows.p.to_numpy() / SCALE
+    m = _moments([z, z * z, rows.y.to_numpy()])
+    cov = fm.vt_cpfm_covariance(m, _trip_cross(rows), fm.unconstrained_fit(m, SCALE), False,
+                                SCALE)
+    assert cov.clustered is None and np.all(np.diag(cov.iid) > 0)
+
+
+def _group(bus: str, split: str, rows: pd.DataFrame) -> dict:
+    z = rows.p.to_numpy() / SCALE
+    return {"bus_id": bus, "vehicle_type": "diesel", "split": split, "opmode": 1,
+            "moments": _moments([z, z * z, rows.y.to_numpy()])}
+
+
+def _trip_records(bus: str, split: str, rows: pd.DataFrame) -> list[dict]:
+    cross = _trip_cross(rows)
+    return [{"bus_id": bus, "trip_id": f"{bus}-{i}", "split": split, "n": c[0, 0],
+             "sum_p": c[0, 1] * SCALE, "sum_p2": c[0, 2] * SCALE ** 2,
+             "sum_p3": c[1, 2] * SCALE ** 3, "sum_p4": c[2, 2] * SCALE ** 4, "sum_y": c[0, 3],
+             "sum_yp": c[1, 3] * SCALE, "sum_yp2": c[2, 3] * SCALE ** 2, "sum_yy": c[3, 3]}
+            for i, c in enumerate(cross)]
+
+
+def test_the_table_says_why_an_error_is_missing():
+    # bus B1: 3 calibration trips (too few for the unconstrained model's 3 parameters,
+    # enough for the fixed-a2 models' 2); bus B2: fuel falls with power, so the fixed-a2
+    # fits put a1 at its bound 0
+    params = CalibrationParams()
+    b1 = _clustered_rows(3, seed=9)
+    b2 = _clustered_rows(6, seed=10).assign(y=lambda d: 5e-3 - 1e-5 * d.p
+                                            + np.random.default_rng(1).normal(0, 1e-4, len(d)))
+    groups = [_group("B1", "calibration", b1), _group("B2", "calibration", b2)]
+    models, *_ = calibration.fit_scopes(groups, {"B1": 0, "B2": 0}, params)
+    trips = _trip_records("B1", "calibration", b1) + _trip_records("B2", "calibration", b2)
+    table = calibration.coefficient_uncertainty(groups, trips, models, params)
+    got = {(r.scope_id, r.model, r.coefficient): r for r in table.itertuples()}
+    assert pd.isna(got[("B1", "unconstrained", "a2")].se_trip)
+    assert "4 or more calibration trips" in got[("B1", "unconstrained", "a2")].note
+    assert got[("B1", "unconstrained", "a2")].se_iid > 0
+    assert got[("B1", "convex", "a1")].se_trip > 0 and got[("B1", "convex", "a1")].n_trips == 3
+    assert got[("B1", "convex", "a2")].status == "fixed"
+    b2_convex = models[(models.scope_id == "B2") & (models.model == "convex")].iloc[0]
+    assert b2_convex.a1 == 0.0
+    assert got[("B2", "convex", "a0")].status == "at_bound"
+    assert pd.isna(got[("B2", "convex", "a0")].se_iid)
+    assert got[("B2", "unconstrained", "a1")].status == "estimated"
+    assert got[("diesel", "unconstrained", "a1")].n_trips == 9
+    assert set(table.status) <= {"estimated", "fixed", "at_bound"}
+
+
+@pytest.fixture(scope="module")
+def sample_warehouse(tmp_path_factory):
+    root = tmp_path_factory.mktemp("se")
+    write_bus_sample(root / "raw")
+    calibration.run_calibrate(root / "raw", root / "wh.duckdb", root / "reports")
+    return root / "wh.duckdb"
+
+
+def test_sample_table_equals_statsmodels_on_the_warehouse_rows(sample_warehouse):
+    # reference: statsmodels OLS (ordinary and cluster by trip, t with G - 1 df) on the
+    # calibration rows of bus_log_clean that have an aligned fuel rate, per scope and model
+    con = duckdb.connect(str(sample_warehouse), read_only=True)
+    rows = con.execute("""
+        SELECT bus_id, vehicle_type, bus_id || '/' || trip_id AS trip,
+               greatest(power_kw, 0) AS p, fuel_rate_aligned_lps AS y
+        FROM bus_log_clean
+        WHERE split = 'calibration' AND fuel_rate_aligned_lps IS NOT NULL""").df()
+    table = con.execute("SELECT * FROM fuel_model_coefficient_se").df()
+    models = con.execute("SELECT * FROM fuel_model WHERE model <> 'opmode'").df()
+    checked = 0
+    for m in models.itertuples():
+        mine = rows[rows.bus_id == m.scope_id] if m.scope == "bus" else \
+            rows[rows.vehicle_type == m.scope_id]
+        a2_fixed = None if m.model == "unconstrained" else m.a2
+        iid, clustered = _statsmodels(mine, a2_fixed)
+        want_ci = clustered.conf_int(alpha=0.05)
+        for k, coef in enumerate(["a0", "a1", "a2"][:len(clustered.params)]):
+            r = table[(table.scope == m.scope) & (table.scope_id == m.scope_id)
+                      & (table.model == m.model) & (table.coefficient == coef)].iloc[0]
+            assert r.status == "estimated" and r.n_trips == mine.trip.nunique()
+            assert r.se_iid == pytest.approx(iid.bse[k], rel=1e-8)
+            assert r.se_trip == pytest.approx(clustered.bse[k], rel=1e-8)
+            assert r.ci_low == pytest.approx(want_ci[k][0], rel=1e-8)
+            assert r.ci_high == pytest.approx(want_ci[k][1], rel=1e-8)
+            checked += 1
+    assert checked == 6 * 7  # 6 scopes: 3 + 2 + 2 estimated coefficients
+    assert (table.status == "fixed").sum() == 6 * 2
+
+
+def test_sample_report_states_the_table(sample_warehouse):
+    # the report's uncertainty section against the table it reads (hand-derived lines)
+    con = duckdb.connect(str(sample_warehouse), read_only=True)
+    t = con.execute("SELECT * FROM fuel_model_coefficient_se").df()
+    text = (sample_warehouse.parent / "reports" / "calibration.md").read_text()
+    section = text.split("### Coefficient uncertainty")[1].split("Per-bus validation")[0]
+    est = t[t.status == "estimated"]
+    ratio = est.se_trip / est.se_iid
+    assert (f"the trip-clustered error is {ratio.min():.2f}–{ratio.max():.2f} times the "
+            "ordinary one") in section
+    concave = t[(t.scope == "vehicle_type") & (t.model == "unconstrained")
+                & (t.coefficient == "a2") & (t.ci_high < 0)].scope_id.tolist()
+    assert concave == ["diesel", "hybrid"]
+    assert "interval below 0 (diesel, hybrid)" in section
+    assert f"{t.n_trips.min()}–{t.n_trips.max()} calibration trips each" in section
+    # one table row per estimated vehicle-type coefficient, with its interval
+    diesel_a1 = est[(est.scope_id == "diesel") & (est.model == "convex")
+                    & (est.coefficient == "a1")].iloc[0]
+    assert (f"| diesel | convex | a1 | {diesel_a1.estimate:.4e} | {diesel_a1.se_iid:.3e} | "
+            f"{diesel_a1.se_trip:.3e} |") in section
+    assert f"[{diesel_a1.ci_low:.4e}, {diesel_a1.ci_high:.4e}]" in section
+    assert section.count("\n| diesel |") + section.count("\n| hybrid |") == 14
