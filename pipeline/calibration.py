@@ -47,14 +47,14 @@ CONTRACT_TABLES = ("bus_log_clean", "bus_log_rejects", "vehicle", "trip_split", 
                    "calibration_figure_bins", "calibration_figure_sample",
                    "calibration_example_trip", "calibration_bus_samples", "fuel_model_unfitted",
                    "fuel_model_trip_metrics", "fuel_model_coefficient_se",
-                   "calibration_trip_moments")
+                   "fuel_model_comparison", "calibration_trip_moments")
 MODELS = ("convex", "unconstrained", "linear", "opmode")
 CODE_SOURCES = ("pipeline/__init__.py", "pipeline/calibration.py", "pipeline/config.py",
                 "pipeline/fuel_model.py", "pipeline/ingest.py", "pipeline/physics.py",
                 "pipeline/provenance.py", "pipeline/warehouse.py", "pipeline/report/__init__.py",
                 "pipeline/clean.py", "pipeline/clean_store.py", "pipeline/ingest_clean.py",
                 "pipeline/fit_pass.py",
-                "pipeline/progress.py",
+                "pipeline/progress.py", "pipeline/stats.py",
                 "pipeline/report/calibration.py", "pipeline/sample_data/bus.py",
                 "sql/macros.sql", "sql/staging", "sql/intermediate", "sql/marts")
 """The code that decides the calibration's outputs (its build key and manifest hash)."""
@@ -553,6 +553,96 @@ def coefficient_uncertainty(groups: list[dict], trip_moments: list[dict], models
     return pd.DataFrame(rows, columns=list(COEFFICIENT_SE_DOC))
 
 
+COMPARED_MODEL = "convex"
+"""The model every other is compared with, trip by trip (the study's choice)."""
+
+
+def model_comparison(trip_sums: dict, split: str = "validation") -> pd.DataFrame:
+    """Each scope's convex model against its other models on the same trips of ``split``.
+
+    The quantity is the difference of squared errors, convex minus the other model, per
+    sample: its mean over the split's samples is MSE(convex) - MSE(other), and its
+    standard error is cluster-robust with the trips as clusters
+    (:func:`pipeline.stats.clustered_mean`), so samples of one trip are not taken as
+    independent evidence. A positive difference means the convex model is the less
+    accurate. p is two-sided (t on trips - 1 df) and Holm-adjusted over the scope's
+    comparisons.
+
+    Parameters
+    ----------
+    trip_sums : the evaluation pass's per-trip sums (``fit_pass.TRIP_SUM_COLUMNS``).
+    split : which trips to compare on.
+
+    Returns
+    -------
+    The ``fuel_model_comparison`` frame (columns of :data:`COMPARISON_DOC`); a scope with
+    fewer than two trips in ``split`` has no row.
+    """
+    import pandas as pd
+
+    from pipeline import stats
+
+    sums = pd.DataFrame({k: trip_sums[k] for k in ("scope", "scope_id", "model", "split",
+                                                   "bus_id", "trip_id", "n", "sse")})
+    sums = sums[sums["split"] == split]
+    rows = []
+    for (scope, scope_id), mine in sums.groupby(["scope", "scope_id"], sort=True):
+        by_model = {m: g.set_index(["bus_id", "trip_id"]).sort_index()
+                    for m, g in mine.groupby("model")}
+        base = by_model.get(COMPARED_MODEL)
+        if base is None or len(base) < 2:
+            continue
+        found = []
+        for other in sorted(set(by_model) - {COMPARED_MODEL}):
+            theirs = by_model[other]
+            if not theirs.index.equals(base.index) or not (theirs["n"] == base["n"]).all():
+                raise PipelineError(f"{scope} {scope_id}: models {COMPARED_MODEL} and {other} "
+                                    f"were evaluated on different {split} rows")
+            n = base["n"].to_numpy()
+            diff = stats.clustered_mean(base["sse"].to_numpy() - theirs["sse"].to_numpy(), n)
+            total = float(n.sum())
+            found.append({"scope": scope, "scope_id": scope_id, "split": split,
+                          "model": COMPARED_MODEL, "versus": other, "n": int(total),
+                          "n_trips": diff.n_clusters,
+                          "rmse_mls": round_sig(1000 * (base["sse"].sum() / total) ** 0.5),
+                          "rmse_versus_mls": round_sig(1000 * (theirs["sse"].sum() / total)
+                                                       ** 0.5),
+                          "mse_difference": round_sig(diff.estimate * 1e6),
+                          "se": round_sig(diff.std_error * 1e6),
+                          "ci_low": round_sig(diff.ci_low * 1e6),
+                          "ci_high": round_sig(diff.ci_high * 1e6),
+                          "t": round_sig(diff.t), "df": diff.df, "p": round_sig(diff.p)})
+        if found:
+            adjusted = stats.holm_adjust([r["p"] for r in found])
+            rows += [{**r, "p_holm": round_sig(float(a))}
+                     for r, a in zip(found, adjusted, strict=True)]
+    return pd.DataFrame(rows, columns=list(COMPARISON_DOC))
+
+
+COMPARISON_DOC = {
+    "scope": "bus or vehicle_type.", "scope_id": "bus_id or vehicle_type.",
+    "split": "The trips compared on (validation: held back from every fit).",
+    "model": "The model compared (convex).",
+    "versus": "The model it is compared with (unconstrained, linear, opmode).",
+    "n": "Samples compared (the same for both models).",
+    "n_trips": "Trips (the clusters).",
+    "rmse_mls": "RMSE of the convex model on these samples, mL/s.",
+    "rmse_versus_mls": "RMSE of the other model on them, mL/s.",
+    "mse_difference": "MSE(convex) - MSE(other), (mL/s)^2: the mean per sample of the "
+                      "difference of squared errors; > 0 means convex is the less accurate.",
+    "se": "Cluster-robust standard error of mse_difference (trips as clusters), (mL/s)^2.",
+    "ci_low": "Lower end of its 95 % interval (t on n_trips - 1 df), (mL/s)^2.",
+    "ci_high": "Upper end of its 95 % interval, (mL/s)^2.",
+    "t": "mse_difference / se.", "df": "n_trips - 1.",
+    "p": "Two-sided p of no difference (t on df).",
+    "p_holm": "p Holm-adjusted over the scope's comparisons.",
+}
+COMPARISON_DDL = ("scope VARCHAR, scope_id VARCHAR, split VARCHAR, model VARCHAR, "
+                  "versus VARCHAR, n BIGINT, n_trips BIGINT, rmse_mls DOUBLE, "
+                  "rmse_versus_mls DOUBLE, mse_difference DOUBLE, se DOUBLE, ci_low DOUBLE, "
+                  "ci_high DOUBLE, t DOUBLE, df INTEGER, p DOUBLE, p_holm DOUBLE")
+
+
 COEFFICIENT_SE_DOC = {
     "scope": "bus or vehicle_type.", "scope_id": "bus_id or vehicle_type.",
     "model": "convex, unconstrained or linear (the polynomial models of fuel_model).",
@@ -799,6 +889,11 @@ def _calibrate(source: RawSource, paths: list[Path], vehicles_path: Path,
                         "Standard errors and 95 % intervals of the polynomial models' "
                         "coefficients: ordinary least squares and cluster-robust with the "
                         "calibration trips as clusters.", COEFFICIENT_SE_DOC)
+            write_frame(con, "fuel_model_comparison", model_comparison(evaluation["trip_sums"]),
+                        COMPARISON_DDL,
+                        "Each scope's convex model against its other models on the same "
+                        "validation trips: difference in mean squared error with a "
+                        "trip-clustered standard error, interval and test.", COMPARISON_DOC)
             _run(con, "marts/02_fuel_model_metrics.sql")
             _run(con, "marts/04_fuel_model_trip_metrics.sql")
             t = lap("metrics", t)

@@ -262,3 +262,106 @@ def test_sample_report_states_the_table(sample_warehouse):
             f"{diesel_a1.se_trip:.3e} |") in section
     assert f"[{diesel_a1.ci_low:.4e}, {diesel_a1.ci_high:.4e}]" in section
     assert section.count("\n| diesel |") + section.count("\n| hybrid |") == 14
+
+
+# ----------------------------------------------------------------- model comparison --
+
+def test_clustered_mean_of_one_row_clusters_is_the_one_sample_t_test():
+    # with one row per cluster, CR1's G/(G-1) sum (x - m)^2 / G^2 is s^2 / G: the
+    # one-sample t test (reference scipy.stats.ttest_1samp; by hand for 1, 2, 3:
+    # mean 2, SE 1/sqrt(3), t(2) = 3.4641, p = .0742)
+    from scipy import stats as sps
+
+    from pipeline.stats import clustered_mean
+
+    got = clustered_mean([1.0, 2.0, 3.0], [1, 1, 1])
+    assert got.estimate == 2.0 and got.df == 2
+    assert got.std_error == pytest.approx(1 / np.sqrt(3), rel=1e-14)
+    assert got.t == pytest.approx(2 * np.sqrt(3), rel=1e-14)
+    assert got.p == pytest.approx(0.07417990022744853, rel=1e-12)
+    x = np.random.default_rng(4).normal(0.3, 1.0, 25)
+    ref = sps.ttest_1samp(x, 0.0)
+    got = clustered_mean(x, np.ones_like(x))
+    assert got.t == pytest.approx(ref.statistic, rel=1e-12)
+    assert got.p == pytest.approx(ref.pvalue, rel=1e-10)
+    low, high = ref.confidence_interval(0.95)
+    assert (got.ci_low, got.ci_high) == (pytest.approx(low, rel=1e-12),
+                                         pytest.approx(high, rel=1e-12))
+
+
+def test_clustered_mean_equals_statsmodels_intercept_only_cluster_fit():
+    # reference: statsmodels OLS of the rows on a constant, cov_type="cluster", use_t
+    from pipeline.stats import clustered_mean
+
+    rows = _clustered_rows(7, seed=11)
+    fit = sm.OLS(rows.y.to_numpy(), np.ones(len(rows))).fit(
+        cov_type="cluster", cov_kwds={"groups": rows.trip.to_numpy()}, use_t=True)
+    agg = rows.groupby("trip").y.agg(["sum", "size"])
+    got = clustered_mean(agg["sum"].to_numpy(), agg["size"].to_numpy())
+    assert got.estimate == pytest.approx(fit.params[0], rel=1e-12)
+    assert got.std_error == pytest.approx(fit.bse[0], rel=1e-10)
+    assert got.p == pytest.approx(fit.pvalues[0], rel=1e-8)
+    assert got.ci_low == pytest.approx(fit.conf_int()[0][0], rel=1e-10)
+    with pytest.raises(ValueError, match="at least 2 clusters"):
+        clustered_mean([1.0], [3])
+
+
+def test_sample_comparison_equals_statsmodels_on_the_warehouse_rows(sample_warehouse):
+    # reference: per validation sample of a vehicle type, the squared error of the convex
+    # model minus that of the other (polynomials from fuel_model, opmode from its bin
+    # means), regressed on a constant with trip-clustered errors by statsmodels
+    con = duckdb.connect(str(sample_warehouse), read_only=True)
+    rows = con.execute("""
+        SELECT c.vehicle_type AS scope_id, c.bus_id || '/' || c.trip_id AS trip, m.model,
+               c.fuel_rate_aligned_lps - coalesce(
+                   m.a0 + m.a1 * greatest(c.power_kw, 0) + m.a2 * greatest(c.power_kw, 0) ^ 2,
+                   o.fuel_rate_lps, f.fuel_rate_lps) AS e
+        FROM bus_log_clean AS c
+        JOIN fuel_model AS m ON m.scope = 'vehicle_type' AND m.scope_id = c.vehicle_type
+        LEFT JOIN fuel_model_opmode AS o ON m.model = 'opmode' AND o.scope = m.scope
+             AND o.scope_id = m.scope_id AND o.opmode = c.opmode
+        LEFT JOIN fuel_model_opmode AS f ON m.model = 'opmode' AND f.scope = m.scope
+             AND f.scope_id = m.scope_id AND f.opmode = -1
+        WHERE c.split = 'validation' AND c.fuel_rate_aligned_lps IS NOT NULL
+        ORDER BY c.bus_id, c.trip_id, c.ts""").df()
+    table = con.execute("SELECT * FROM fuel_model_comparison WHERE scope = 'vehicle_type'").df()
+    assert len(table) == 6
+    for r in table.itertuples():
+        mine = rows[rows.scope_id == r.scope_id]
+        base = mine[mine.model == "convex"].reset_index(drop=True)
+        other = mine[mine.model == r.versus].reset_index(drop=True)
+        d = (base.e ** 2 - other.e ** 2).to_numpy() * 1e6
+        fit = sm.OLS(d, np.ones(len(d))).fit(cov_type="cluster",
+                                             cov_kwds={"groups": base.trip.to_numpy()},
+                                             use_t=True)
+        assert r.n == len(d) and r.n_trips == base.trip.nunique() and r.df == r.n_trips - 1
+        assert r.mse_difference == pytest.approx(fit.params[0], rel=1e-8)
+        assert r.se == pytest.approx(fit.bse[0], rel=1e-8)
+        assert r.p == pytest.approx(fit.pvalues[0], rel=1e-7)
+        assert (r.ci_low, r.ci_high) == (pytest.approx(fit.conf_int()[0][0], rel=1e-8),
+                                         pytest.approx(fit.conf_int()[0][1], rel=1e-8))
+        assert r.rmse_mls == pytest.approx(1000 * np.sqrt(np.mean(base.e ** 2)), rel=1e-9)
+    # Holm over a type's three comparisons (reference statsmodels multipletests)
+    from statsmodels.stats.multitest import multipletests
+
+    for _, g in table.groupby("scope_id"):
+        np.testing.assert_allclose(g.p_holm, multipletests(g.p, method="holm")[1], rtol=1e-9)
+
+
+def test_sample_report_names_the_comparisons_beyond_noise(sample_warehouse):
+    con = duckdb.connect(str(sample_warehouse), read_only=True)
+    t = con.execute("SELECT * FROM fuel_model_comparison WHERE scope = 'vehicle_type' "
+                    "ORDER BY scope_id, versus").df()
+    text = (sample_warehouse.parent / "reports" / "calibration.md").read_text()
+    line = next(x for x in text.splitlines() if "beyond the trip-to-trip noise" in x)
+    named = [f"{r.scope_id} against {r.versus}" for r in t.itertuples()
+             if r.ci_low > 0 and r.p_holm < 0.05]
+    # on the sample: convex is worse than linear and unconstrained (diesel) and opmode
+    # (hybrid); hybrid against linear has p = .033 but Holm .066
+    assert named == ["diesel against linear", "diesel against unconstrained",
+                     "hybrid against opmode"]
+    for name in named:
+        assert name in line
+    assert "hybrid against linear" not in line
+    assert "rests on 3 degrees of freedom" in line
+    assert "| diesel | unconstrained | 1.6769 | 1.5721 |" in text

@@ -284,3 +284,41 @@ def test_the_outputs_state_the_raw_directory_relative_to_the_project(tmp_path, m
     assert con.execute("SELECT raw_dir FROM calibration_run").fetchall() == [("raw",)]
     con.close()
     assert "- Raw directory: `raw`" in (rep / "calibration.md").read_text()
+
+
+LOADED_MODULES = """
+import sys
+from pathlib import Path
+job, raw, db, rep, cfg = sys.argv[1:]
+if job == "calibrate":
+    from pipeline.calibration import run_calibrate
+    run_calibrate(Path(raw), Path(db), Path(rep), force=True)
+else:
+    from pipeline.eco_cacc_job import run_eco_cacc
+    run_eco_cacc(Path(db), Path(rep), Path(cfg), force=True)
+root = Path.cwd()
+print("\\n".join(sorted(str(Path(m.__file__).resolve().relative_to(root))
+                       for n, m in list(sys.modules.items())
+                       if n.startswith("pipeline") and getattr(m, "__file__", None))))
+"""
+
+
+def test_every_module_a_job_runs_is_in_its_build_key(tmp_path):
+    # a module missing from CODE_SOURCES could change a job's outputs while its stamp still
+    # says "up to date"; each job runs in a fresh process, which then lists what it loaded
+    from pipeline import calibration, eco_cacc_job
+    from tests.conftest import ROOT
+
+    raw, db, rep = _calibrated(tmp_path)
+    cfg = tmp_path / "grid.toml"
+    cfg.write_text(SMALL_GRID)
+    for job, sources in (("calibrate", calibration.CODE_SOURCES),
+                         ("eco-cacc", eco_cacc_job.CODE_SOURCES)):
+        proc = subprocess.run([os.sys.executable, "-c", LOADED_MODULES, job, str(raw),
+                               str(db), str(rep), str(cfg)], cwd=ROOT, capture_output=True,
+                              text=True, check=True)
+        loaded = set(proc.stdout.split())
+        assert f"pipeline/{'calibration' if job == 'calibrate' else 'eco_cacc_job'}.py" in loaded
+        missing = sorted(m for m in loaded - {"pipeline/__init__.py"}
+                         if not any(m == s or m.startswith(s + "/") for s in sources))
+        assert missing == [], (job, missing)

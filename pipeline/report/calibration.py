@@ -19,6 +19,7 @@ from pipeline.report import (
     save_figure,
     write_report,
 )
+from pipeline.stats import apa_t, format_p_apa
 from pipeline.warehouse import connect
 
 COLORS = {"diesel": "#1f77b4", "hybrid": "#2ca02c"}
@@ -197,7 +198,6 @@ def _trip_spread_section(con) -> list[str]:
         GROUP BY scope_id ORDER BY scope_id""")
     if not spread:
         return []
-    few = min(r["trips"] for r in spread) < 10
     return ["Across validation trips (convex vehicle-type models; every trip and model in "
             "`fuel_model_trip_metrics`):", "",
             md_table(spread, [("scope_id", "vehicle type"), ("trips", "trips"),
@@ -209,9 +209,49 @@ def _trip_spread_section(con) -> list[str]:
                       "rmse_max": lambda v: fmt_num(v, 3, "f"),
                       "err_min": lambda v: fmt_num(v, 2, "f"),
                       "err_max": lambda v: fmt_num(v, 2, "f")}), "",
-            *(["With fewer than 10 validation trips per type, differences between the models' "
-               "pooled RMSE smaller than this trip-to-trip spread are not evidence that one "
-               "model is better.", ""] if few else [])]
+            *_comparison_section(con)]
+
+
+def _comparison_section(con) -> list[str]:
+    """Markdown: the convex vehicle-type models against the others on the same validation
+    trips (difference in MSE, trip-clustered interval and t test)."""
+    rows = _records(con, """
+        SELECT * FROM fuel_model_comparison WHERE scope = 'vehicle_type'
+        ORDER BY scope_id, versus""")
+    if not rows:
+        return []
+    for r in rows:
+        r["test"] = apa_t(r["t"], r["df"], r["p"]) if r["se"] > 0 else "—"
+        r["interval"] = f"[{fmt_num(r['ci_low'], 3, 'f')}, {fmt_num(r['ci_high'], 3, 'f')}]"
+    f3 = lambda v: fmt_num(v, 3, "f")  # noqa: E731
+    out = ["Is the convex model less accurate? Each type's convex model against its other "
+           "models on the same validation samples (`fuel_model_comparison`, per bus too): the "
+           "difference in mean squared error, convex minus the other (> 0: convex is the less "
+           "accurate), with a trip-clustered 95 % interval and t test on trips − 1 degrees of "
+           "freedom, so one trip's samples count as one piece of evidence; p Holm-adjusted over "
+           "a type's comparisons.", "",
+           md_table(rows, [("scope_id", "vehicle type"), ("versus", "versus"),
+                           ("rmse_mls", "RMSE convex"), ("rmse_versus_mls", "RMSE other (mL/s)"),
+                           ("mse_difference", "ΔMSE (mL/s)²"), ("interval", "95 % interval"),
+                           ("test", "test"), ("p_holm", "p (Holm)")],
+                    {"scope_id": str, "versus": str, "rmse_mls": lambda v: fmt_num(v, 4, "f"),
+                     "rmse_versus_mls": lambda v: fmt_num(v, 4, "f"), "mse_difference": f3,
+                     "interval": str, "test": str,
+                     "p_holm": lambda v: format_p_apa(v).removeprefix("p ").removeprefix("= ")}),
+           ""]
+    worse = [f"{r['scope_id']} against {r['versus']} (RMSE "
+             f"{fmt_num(100 * (r['rmse_mls'] / r['rmse_versus_mls'] - 1), 1, 'f')} % higher)"
+             for r in rows if r["ci_low"] > 0 and r["p_holm"] < 0.05]
+    out += [("The convex model is less accurate, beyond the trip-to-trip noise and after Holm: "
+             + "; ".join(worse) + "." if worse else
+             "No comparison shows the convex model less accurate beyond the trip-to-trip noise "
+             "after Holm.")
+            + " A comparison that is not significant is not evidence of equal accuracy."]
+    fewest = min(r["n_trips"] for r in rows)
+    if fewest < 10:
+        out[-1] += (f" With {fewest} validation trips a type's test rests on {fewest - 1} "
+                    "degrees of freedom: hold back more trips to tell the models apart.")
+    return out + [""]
 
 
 FEW_CLUSTERS = 20
