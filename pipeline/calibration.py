@@ -578,34 +578,56 @@ def model_comparison(trip_sums: dict, split: str = "validation") -> pd.DataFrame
     The ``fuel_model_comparison`` frame (columns of :data:`COMPARISON_DOC`); a scope with
     fewer than two trips in ``split`` has no row.
     """
+    import math
+
+    import numpy as np
     import pandas as pd
 
     from pipeline import stats
 
-    sums = pd.DataFrame({k: trip_sums[k] for k in ("scope", "scope_id", "model", "split",
-                                                   "bus_id", "trip_id", "n", "sse")})
-    sums = sums[sums["split"] == split]
+    keep = np.asarray(trip_sums["split"]) == split
+    keys = ("scope", "scope_id", "model", "bus_id", "trip_id")
+    codes, names = {}, {}
+    for k in keys:
+        codes[k], names[k] = pd.factorize(np.asarray(trip_sums[k])[keep], sort=True)
+    # rows ordered by scope, model and trip (NumPy throughout: pandas' per-group copies
+    # each cost a garbage collection, seconds in a fleet-sized process)
+    order = np.lexsort([codes[k] for k in reversed(keys)])
+    code = {k: v[order] for k, v in codes.items()}
+    trip = code["bus_id"].astype(np.int64) * (len(names["trip_id"]) + 1) + code["trip_id"]
+    n_all = np.asarray(trip_sums["n"], dtype=float)[keep][order]
+    sse_all = np.asarray(trip_sums["sse"], dtype=float)[keep][order]
+    owner = code["scope"].astype(np.int64) * (len(names["scope_id"]) + 1) + code["scope_id"]
+    cuts = np.flatnonzero(np.diff(owner)) + 1
     rows = []
-    for (scope, scope_id), mine in sums.groupby(["scope", "scope_id"], sort=True):
-        by_model = {m: g.set_index(["bus_id", "trip_id"]).sort_index()
-                    for m, g in mine.groupby("model")}
-        base = by_model.get(COMPARED_MODEL)
-        if base is None or len(base) < 2:
+    for lo, hi in zip(np.append(0, cuts), np.append(cuts, len(owner)), strict=True):
+        if lo == hi:
             continue
-        found = []
-        for other in sorted(set(by_model) - {COMPARED_MODEL}):
-            theirs = by_model[other]
-            if not theirs.index.equals(base.index) or not (theirs["n"] == base["n"]).all():
+        scope, scope_id = names["scope"][code["scope"][lo]], names["scope_id"][code["scope_id"][lo]]
+        model_cuts = np.flatnonzero(np.diff(code["model"][lo:hi])) + 1 + lo
+        blocks = {names["model"][code["model"][a]]: slice(a, b) for a, b in
+                  zip(np.append(lo, model_cuts), np.append(model_cuts, hi), strict=True)}
+        if COMPARED_MODEL not in blocks:
+            continue
+        mine = blocks[COMPARED_MODEL]
+        for other, theirs in blocks.items():
+            if not (np.array_equal(trip[theirs], trip[mine])
+                    and np.array_equal(n_all[theirs], n_all[mine])):
                 raise PipelineError(f"{scope} {scope_id}: models {COMPARED_MODEL} and {other} "
                                     f"were evaluated on different {split} rows")
-            n = base["n"].to_numpy()
-            diff = stats.clustered_mean(base["sse"].to_numpy() - theirs["sse"].to_numpy(), n)
-            total = float(n.sum())
+        if mine.stop - mine.start < 2:
+            continue
+        n, base = n_all[mine], sse_all[mine]
+        total = float(n.sum())
+        found = []
+        for other in sorted(set(blocks) - {COMPARED_MODEL}):
+            theirs = sse_all[blocks[other]]
+            diff = stats.clustered_mean(base - theirs, n)
             found.append({"scope": scope, "scope_id": scope_id, "split": split,
                           "model": COMPARED_MODEL, "versus": other, "n": int(total),
                           "n_trips": diff.n_clusters,
-                          "rmse_mls": round_sig(1000 * (base["sse"].sum() / total) ** 0.5),
-                          "rmse_versus_mls": round_sig(1000 * (theirs["sse"].sum() / total)
+                          "rmse_mls": round_sig(1000 * (math.fsum(base) / total) ** 0.5),
+                          "rmse_versus_mls": round_sig(1000 * (math.fsum(theirs) / total)
                                                        ** 0.5),
                           "mse_difference": round_sig(diff.estimate * 1e6),
                           "se": round_sig(diff.std_error * 1e6),

@@ -1303,16 +1303,27 @@ def holm_adjust(pvalues) -> np.ndarray:
     Returns
     -------
     numpy.ndarray
-        Adjusted p-values in the input order (a new array).
-    """
-    from statsmodels.stats.multitest import multipletests
+        Adjusted p-values in the input order (a new array): with p sorted ascending,
+        min(1, max_{j <= i} (m - j + 1) p_(j)).
 
+    Notes
+    -----
+    The arithmetic of statsmodels' ``multipletests(method="holm")`` (the tests' reference),
+    written out because that function calls ``gc.collect()`` on every Holm call
+    (statsmodels 0.15.0; upstream pull request #8671): a full garbage collection, 0.26 s
+    per call in a process holding a fleet's per-trip records (measured), and the jobs call
+    it once per family.
+    """
     p = _finite_vector(pvalues, "pvalues")
     if np.any((p < 0) | (p > 1)):
         raise ValueError("p-values must lie in [0, 1]")
     if p.size == 0:
         return p
-    return np.asarray(multipletests(p, method="holm")[1], dtype=np.float64)
+    order = np.argsort(p)
+    stepped = np.maximum.accumulate(p[order] * np.arange(p.size, 0, -1))
+    out = np.empty_like(p)
+    out[order] = np.minimum(stepped, 1.0)
+    return out
 
 
 # ---------------------------------------------------------------------------

@@ -511,6 +511,20 @@ def test_holm_adjust_known_example():
         st.holm_adjust([0.2, 1.5])
 
 
+def test_holm_adjust_equals_statsmodels_bit_for_bit():
+    # reference: statsmodels multipletests(method="holm"), whose arithmetic holm_adjust
+    # writes out (without its gc.collect); ties, ones, zeros and random families
+    from statsmodels.stats.multitest import multipletests
+
+    rng = np.random.default_rng(12)
+    families = [np.array([0.01, 0.01, 0.2, 0.2, 0.0, 1.0]), np.array([0.3]), np.array([])]
+    families += [rng.uniform(0, 0.2, k) ** rng.uniform(0.5, 3) for k in (2, 5, 17, 200)]
+    families += [np.round(rng.uniform(0, 1, 40), 2)]
+    for p in families:
+        want = multipletests(p, method="holm")[1] if p.size else p
+        assert np.array_equal(st.holm_adjust(p), want), p
+
+
 # ---------------------------------------------------------------------------
 # Published Tables 5-9 (study.md section 5) from their printed N, mean and SD
 # ---------------------------------------------------------------------------
