@@ -515,6 +515,11 @@ def coefficient_uncertainty(groups: list[dict], trip_moments: list[dict], models
         cross = fm.vt_cpfm_cross_products(
             *(mine[c].to_numpy() for c in ("n", "sum_p", "sum_p2", "sum_p3", "sum_p4",
                                            "sum_y", "sum_yp", "sum_yp2", "sum_yy")), scale)
+        # a pooled scope's buses as clusters too (trip records come sorted by bus)
+        bus = mine["bus_id"].to_numpy()
+        firsts = np.flatnonzero(np.append(True, bus[1:] != bus[:-1])) if len(bus) else bus
+        bus_cross = (np.add.reduceat(cross, firsts, axis=0) if scope != "bus" and len(bus)
+                     else None)
         for name in ("convex", "unconstrained", "linear"):
             r = fitted[(scope, scope_id, name)]
             model = fm.QuadraticFuelModel(float(r.a0), float(r.a1), float(r.a2))
@@ -522,11 +527,14 @@ def coefficient_uncertainty(groups: list[dict], trip_moments: list[dict], models
             at_bound = a2_fixed and (model.a0 <= 0.0 or model.a1 <= 0.0)
             cov = None if at_bound else fm.vt_cpfm_covariance(cal, cross, model, a2_fixed,
                                                               scale)
+            by_bus = (None if at_bound or bus_cross is None else
+                      fm.vt_cpfm_covariance(cal, bus_cross, model, a2_fixed, scale).clustered)
             for k, coef in enumerate(("a0", "a1", "a2")):
                 row = {"scope": scope, "scope_id": scope_id, "model": name,
                        "coefficient": coef, "estimate": getattr(r, coef),
                        "n_calibration": int(cal.n), "n_trips": len(mine),
-                       "se_iid": None, "se_trip": None, "ci_low": None, "ci_high": None}
+                       "n_buses": len(firsts), "se_iid": None, "se_trip": None,
+                       "se_bus": None, "ci_low": None, "ci_high": None}
                 if a2_fixed and coef == "a2":
                     row["status"] = "fixed"
                     row["note"] = ("fixed at 0" if name == "linear"
@@ -538,6 +546,8 @@ def coefficient_uncertainty(groups: list[dict], trip_moments: list[dict], models
                 else:
                     row["status"] = "estimated"
                     row["se_iid"] = round_sig(float(np.sqrt(cov.iid[k, k])))
+                    if by_bus is not None:
+                        row["se_bus"] = round_sig(float(np.sqrt(by_bus[k, k])))
                     if cov.clustered is None:
                         row["note"] = (f"{len(cov.iid) + 1} or more calibration trips needed "
                                        "for trip-clustered errors")
@@ -678,16 +688,20 @@ COEFFICIENT_SE_DOC = {
               "uncertainty.",
     "se_trip": "Cluster-robust standard error with the calibration trips as clusters (CR1: "
                "factor G/(G-1) (n-1)/(n-k)), coefficient units; NULL with too few trips.",
+    "se_bus": "Cluster-robust standard error with the buses as clusters (pooled scopes: "
+              "what a further bus of the type would vary by), coefficient units; NULL for a "
+              "bus, or with no more buses than parameters.",
     "ci_low": "Lower end of the 95 % interval: estimate - t(n_trips - 1) se_trip.",
     "ci_high": "Upper end of the 95 % interval: estimate + t(n_trips - 1) se_trip.",
     "n_calibration": "Calibration samples the fit used.",
     "n_trips": "Calibration trips (the clusters) of the scope.",
+    "n_buses": "Buses with calibration trips in the scope (the clusters of se_bus).",
     "note": "Why an error is missing, or what it is conditional on.",
 }
 COEFFICIENT_SE_DDL = ("scope VARCHAR, scope_id VARCHAR, model VARCHAR, coefficient VARCHAR, "
                       "estimate DOUBLE, status VARCHAR, se_iid DOUBLE, se_trip DOUBLE, "
-                      "ci_low DOUBLE, ci_high DOUBLE, n_calibration BIGINT, n_trips BIGINT, "
-                      "note VARCHAR")
+                      "se_bus DOUBLE, ci_low DOUBLE, ci_high DOUBLE, n_calibration BIGINT, "
+                      "n_trips BIGINT, n_buses BIGINT, note VARCHAR")
 
 
 FUEL_MODEL_DOC = {

@@ -365,3 +365,34 @@ def test_sample_report_names_the_comparisons_beyond_noise(sample_warehouse):
     assert "hybrid against linear" not in line
     assert "rests on 3 degrees of freedom" in line
     assert "| diesel | unconstrained | 1.6769 | 1.5721 |" in text
+
+
+def test_a_vehicle_types_buses_as_clusters_equal_statsmodels():
+    # five diesel buses with a bus-level offset in fuel rate: se_bus of the pooled fit is
+    # statsmodels' cluster covariance with the bus as group; a bus's own rows have none
+    params = CalibrationParams()
+    rng = np.random.default_rng(13)
+    parts, groups, trips = [], [], []
+    for b in range(5):
+        rows = _clustered_rows(4, seed=20 + b)
+        rows = rows.assign(y=rows.y + rng.normal(0, 3e-4))
+        bus = f"B{b}"
+        parts.append(rows.assign(bus=bus, trip=rows.trip + 10 * b))
+        groups.append(_group(bus, "calibration", rows))
+        trips += _trip_records(bus, "calibration", rows)
+    models, *_ = calibration.fit_scopes(groups, {f"B{b}": 0 for b in range(5)}, params)
+    table = calibration.coefficient_uncertainty(groups, trips, models, params)
+    allrows = pd.concat(parts, ignore_index=True)
+    for name, a2_fixed in (("unconstrained", None), ("convex", "chosen")):
+        m = models[(models.scope == "vehicle_type") & (models.model == name)].iloc[0]
+        fixed = None if a2_fixed is None else m.a2
+        _, by_trip = _statsmodels(allrows, fixed)
+        _, by_bus = _statsmodels(allrows.assign(trip=allrows.bus.map(lambda s: int(s[1:]))),
+                                 fixed)
+        got = table[(table.scope == "vehicle_type") & (table.model == name)
+                    & (table.status == "estimated")].sort_values("coefficient")
+        np.testing.assert_allclose(got.se_bus, by_bus.bse, rtol=1e-8)
+        np.testing.assert_allclose(got.se_trip, by_trip.bse, rtol=1e-8)
+        assert (got.n_buses == 5).all() and (got.n_trips == 20).all()
+    assert table[table.scope == "bus"].se_bus.isna().all()
+    assert (table[table.scope == "bus"].n_buses == 1).all()

@@ -259,6 +259,12 @@ FEW_CLUSTERS = 20
 2015, J. Human Resources 50(2), section VI: 'few' is somewhere below 20 to 50)."""
 
 
+def _span(values) -> str:
+    """'4' or '4–8': the range of some counts."""
+    lo, hi = min(values), max(values)
+    return str(lo) if lo == hi else f"{lo}–{hi}"
+
+
 def _coefficient_se_section(con) -> list[str]:
     """Markdown: standard errors and intervals of the vehicle-type coefficients, ordinary
     and trip-clustered, beside the published values; the per-bus spread in one line."""
@@ -287,6 +293,13 @@ def _coefficient_se_section(con) -> list[str]:
                       "published": value, "inside": inside})
     e4 = lambda v: fmt_num(v, 4, "e")  # noqa: E731
     e3 = lambda v: fmt_num(v, 3, "e")  # noqa: E731
+    by_bus = any(r["se_bus"] is not None for r in shown)
+    columns = [("scope_id", "vehicle type"), ("model", "model"), ("coefficient", "coef."),
+               ("estimate", "estimate"), ("se_iid", "SE (iid)"),
+               ("se_trip", "SE (trip-clustered)"), ("ratio", "ratio"),
+               *([("se_bus", "SE (bus-clustered)")] if by_bus else []),
+               ("ci", "95 % interval"), ("n_trips", "trips"), ("published", "published"),
+               ("inside", "published inside")]
     out = ["### Coefficient uncertainty", "",
            "Standard errors of the estimated coefficients (`fuel_model_coefficient_se`, every "
            "bus too). The ordinary least-squares error treats every 1 Hz sample as independent; "
@@ -295,15 +308,21 @@ def _coefficient_se_section(con) -> list[str]:
            "correlation within a trip; the 95 % interval is the estimate ± t(trips − 1) times "
            "it. The convex and linear models' a2 is fixed before their fit (by the sweep; at "
            "0), so their a0 and a1 errors are conditional on it.", "",
-           md_table(shown, [("scope_id", "vehicle type"), ("model", "model"),
-                            ("coefficient", "coef."), ("estimate", "estimate"),
-                            ("se_iid", "SE (iid)"), ("se_trip", "SE (trip-clustered)"),
-                            ("ratio", "ratio"), ("ci", "95 % interval"),
-                            ("n_trips", "trips"), ("published", "published"),
-                            ("inside", "published inside")],
+           md_table(shown, columns,
                     {"scope_id": str, "model": str, "coefficient": str, "estimate": e4,
-                     "se_iid": e3, "se_trip": e3, "ratio": lambda v: fmt_num(v, 2, "f"),
-                     "ci": str, "n_trips": str, "published": e3}), ""]
+                     "se_iid": e3, "se_trip": e3, "se_bus": e3,
+                     "ratio": lambda v: fmt_num(v, 2, "f"), "ci": str, "n_trips": str,
+                     "published": e3}), ""]
+    buses = [r["n_buses"] for r in rows if r["scope"] == "vehicle_type"]
+    if by_bus:
+        out += ["The bus-clustered error takes a type's buses as the clusters: how much the "
+                "pooled coefficients would move with other buses of the type, not only other "
+                "trips.", ""]
+    elif buses:
+        out += ["With a type's buses as the clusters instead (how much the pooled "
+                "coefficients would move with other buses, not only other trips), an error "
+                f"needs more buses than coefficients; these types have {_span(buses)} buses "
+                "each.", ""]
     ratios = [r["se_trip"] / r["se_iid"] for r in rows
               if r["se_trip"] is not None and r["se_iid"]]
     if ratios:
@@ -317,10 +336,10 @@ def _coefficient_se_section(con) -> list[str]:
                 + ", ".join(concave) + "): as in the study (section 2), the best-fitting model "
                 "is concave, and the convex model's a2 > 0 is a physical constraint, not what "
                 "these data estimate.", ""]
-    lo, hi = min(r["n_trips"] for r in rows), max(r["n_trips"] for r in rows)
-    if lo < FEW_CLUSTERS:
-        out += [f"The scopes have {lo}" + (f"–{hi}" if hi != lo else "") + " calibration trips "
-                f"each. With fewer than about {FEW_CLUSTERS} clusters, cluster-robust errors "
+    trips = [r["n_trips"] for r in rows]
+    if min(trips) < FEW_CLUSTERS:
+        out += [f"The scopes have {_span(trips)} calibration trips each. With fewer than "
+                f"about {FEW_CLUSTERS} clusters, cluster-robust errors "
                 "tend to be too small and their intervals too narrow (Cameron & Miller 2015): "
                 "more trips, not more seconds per trip, narrow them.", ""]
     missing = [r for r in rows if r["status"] != "fixed" and r["se_trip"] is None]
