@@ -47,7 +47,8 @@ CONTRACT_TABLES = ("bus_log_clean", "bus_log_rejects", "vehicle", "trip_split", 
                    "calibration_figure_bins", "calibration_figure_sample",
                    "calibration_example_trip", "calibration_bus_samples", "fuel_model_unfitted",
                    "fuel_model_trip_metrics", "fuel_model_coefficient_se",
-                   "fuel_model_comparison", "calibration_trip_moments")
+                   "fuel_model_comparison", "fuel_model_a2_bootstrap",
+                   "calibration_trip_moments")
 MODELS = ("convex", "unconstrained", "linear", "opmode")
 CODE_SOURCES = ("pipeline/__init__.py", "pipeline/calibration.py", "pipeline/config.py",
                 "pipeline/fuel_model.py", "pipeline/ingest.py", "pipeline/physics.py",
@@ -379,6 +380,28 @@ COMPONENT_DOC = {
 }
 
 
+def _calibration_trips(trip_moments: list[dict]) -> pd.DataFrame:
+    """The evaluation pass's per-trip sums of the calibration trips, as a frame."""
+    import pandas as pd
+
+    from pipeline import fit_pass
+
+    trips = pd.DataFrame(trip_moments, columns=list(fit_pass.TRIP_MOMENT_COLUMNS))
+    return trips[trips["split"] == "calibration"]
+
+
+def _scope_trip_cross(trips: pd.DataFrame, scope: str, scope_id: str,
+                      vehicle_type: dict[str, str], power_scale_kw: float):
+    """A scope's calibration trips (frame rows, sorted by bus and trip) and their raw
+    cross-products of (1, z, z^2, y), (G, 4, 4)."""
+    mine = trips[trips["bus_id"] == scope_id] if scope == "bus" else \
+        trips[trips["bus_id"].map(vehicle_type) == scope_id]
+    cross = fm.vt_cpfm_cross_products(
+        *(mine[c].to_numpy() for c in ("n", "sum_p", "sum_p2", "sum_p3", "sum_p4", "sum_y",
+                                       "sum_yp", "sum_yp2", "sum_yy")), power_scale_kw)
+    return mine, cross
+
+
 def fit_scope_groups(groups: list[dict]) -> list[tuple[str, str, list[dict]]]:
     """(scope, scope_id, its moment groups) for every bus, then every vehicle type."""
     scopes = [("bus", b, [g for g in groups if g["bus_id"] == b])
@@ -498,23 +521,16 @@ def coefficient_uncertainty(groups: list[dict], trip_moments: list[dict], models
     import pandas as pd
     from scipy import special  # t quantile; scipy.stats would cost ~1 s of import
 
-    from pipeline import fit_pass
-
     scale = params.power_scale_kw
     vehicle_type = {g["bus_id"]: g["vehicle_type"] for g in groups}
-    trips = pd.DataFrame(trip_moments, columns=list(fit_pass.TRIP_MOMENT_COLUMNS))
-    trips = trips[trips["split"] == "calibration"]
+    trips = _calibration_trips(trip_moments)
     fitted = {(r.scope, r.scope_id, r.model): r for r in models.itertuples()}
     rows = []
     for scope, scope_id, g in fit_scope_groups(groups):
         if (scope, scope_id, "convex") not in fitted:
             continue
         cal = _pool([r for r in g if r["split"] == "calibration"])
-        mine = trips[trips["bus_id"] == scope_id] if scope == "bus" else \
-            trips[trips["bus_id"].map(vehicle_type) == scope_id]
-        cross = fm.vt_cpfm_cross_products(
-            *(mine[c].to_numpy() for c in ("n", "sum_p", "sum_p2", "sum_p3", "sum_p4",
-                                           "sum_y", "sum_yp", "sum_yp2", "sum_yy")), scale)
+        mine, cross = _scope_trip_cross(trips, scope, scope_id, vehicle_type, scale)
         # a pooled scope's buses as clusters too (trip records come sorted by bus)
         bus = mine["bus_id"].to_numpy()
         firsts = np.flatnonzero(np.append(True, bus[1:] != bus[:-1])) if len(bus) else bus
@@ -561,6 +577,95 @@ def coefficient_uncertainty(groups: list[dict], trip_moments: list[dict], models
                                    note=None)
                 rows.append(row)
     return pd.DataFrame(rows, columns=list(COEFFICIENT_SE_DOC))
+
+
+def trip_resample_counts(seed: int, scope_id: str, n_trips: int, replicates: int):
+    """(replicates, n_trips) array: how often each trip is drawn in each resample of
+    ``n_trips`` trips with replacement. One random stream per scope (the seed and the
+    scope's name), so adding a vehicle type leaves the others' resamples as they were."""
+    import numpy as np
+
+    rng = np.random.default_rng([int(seed), *scope_id.encode()])
+    return rng.multinomial(n_trips, np.full(n_trips, 1.0 / n_trips), size=replicates)
+
+
+def a2_choice_bootstrap(groups: list[dict], trip_moments: list[dict], sweep: pd.DataFrame,
+                        params: CalibrationParams) -> pd.DataFrame:
+    """How stable the convex rule's choice of a2 is: the rule rerun on resamples of each
+    vehicle type's calibration trips (``sweep``: the fit's ``fuel_model_a2_sweep`` frame,
+    whose chosen row is the choice on all trips).
+
+    Each of ``params.a2_bootstrap_replicates`` resamples draws the type's G calibration
+    trips G times with replacement (seeded: the same inputs give the same table), pools
+    their raw cross-products, fits the unconstrained model (its a2 is a candidate when
+    positive) and applies the sweep's rule over ``a2_grid`` exactly as the fit does.
+    Trips, not samples, are resampled, so a trip's correlated samples stay together.
+
+    Returns
+    -------
+    The ``fuel_model_a2_bootstrap`` frame (columns of :data:`A2_BOOTSTRAP_DOC`): per
+    vehicle type and chosen a2 (grid values each; least-squares choices, which vary from
+    resample to resample, as one row with their range), how often it was chosen.
+    """
+    import numpy as np
+    import pandas as pd
+
+    rows = []
+    replicates = int(params.a2_bootstrap_replicates)
+    if replicates == 0:
+        return pd.DataFrame(rows, columns=list(A2_BOOTSTRAP_DOC))
+    scale = params.power_scale_kw
+    vehicle_type = {g["bus_id"]: g["vehicle_type"] for g in groups}
+    trips = _calibration_trips(trip_moments)
+    # the fit's own choice (on every trip) per type, keyed as the resamples' outcomes
+    fit_choice = {r.scope_id: (r.source, float(r.a2) if r.source == "grid" else None)
+                  for r in sweep.itertuples() if r.scope == "vehicle_type" and r.chosen}
+    for scope_id in sorted(fit_choice):
+        mine, cross = _scope_trip_cross(trips, "vehicle_type", scope_id, vehicle_type, scale)
+        g = len(mine)
+        counts = trip_resample_counts(params.a2_bootstrap_seed, scope_id, g, replicates)
+        pooled = np.einsum("bg,gij->bij", counts.astype(float), cross)
+        outcomes: dict[tuple[str, float | None], list[float]] = {}
+        for a in pooled:
+            m = fm.moments_from_cross_products(a)
+            try:
+                least_squares = fm.unconstrained_fit(m, scale).a2
+                points = fm.convex_sweep(m, None, params.a2_grid, scale,
+                                         params.a2_rmse_tolerance,
+                                         least_squares_a2=least_squares)
+            except ValueError:  # a resample of too few distinct trips to fit
+                outcomes.setdefault(("not_fitted", None), []).append(float("nan"))
+                continue
+            pick = next(p for p in points if p.chosen)
+            key = (pick.source, pick.a2 if pick.source == "grid" else None)
+            outcomes.setdefault(key, []).append(pick.a2)
+        for (source, a2), picks in sorted(outcomes.items(),
+                                          key=lambda kv: (kv[0][0], kv[0][1] or 0.0)):
+            finite = [x for x in picks if x == x]
+            rows.append({"scope": "vehicle_type", "scope_id": scope_id, "source": source,
+                         "a2_min": round_sig(min(finite)) if finite else None,
+                         "a2_max": round_sig(max(finite)) if finite else None,
+                         "n_chosen": len(picks), "share": len(picks) / replicates,
+                         "n_replicates": replicates, "n_trips": g,
+                         "fit_choice": (source, a2) == fit_choice[scope_id]})
+    return pd.DataFrame(rows, columns=list(A2_BOOTSTRAP_DOC))
+
+
+A2_BOOTSTRAP_DOC = {
+    "scope": "vehicle_type.", "scope_id": "Vehicle type.",
+    "source": "grid (an order of magnitude of a2_grid), least_squares (the resample's own "
+              "convex least-squares a2) or not_fitted (a resample that could not be fitted).",
+    "a2_min": "Smallest a2 chosen in these resamples, L/(s kW^2) (grid: the value).",
+    "a2_max": "Largest a2 chosen in these resamples, L/(s kW^2).",
+    "n_chosen": "Resamples whose rule chose this a2.",
+    "share": "n_chosen / n_replicates.",
+    "n_replicates": "Resamples of the type's calibration trips (a2_bootstrap_replicates).",
+    "n_trips": "Calibration trips resampled (each resample draws this many).",
+    "fit_choice": "This row holds the a2 the fit on all trips chose.",
+}
+A2_BOOTSTRAP_DDL = ("scope VARCHAR, scope_id VARCHAR, source VARCHAR, a2_min DOUBLE, "
+                    "a2_max DOUBLE, n_chosen BIGINT, share DOUBLE, n_replicates BIGINT, "
+                    "n_trips BIGINT, fit_choice BOOLEAN")
 
 
 COMPARED_MODEL = "convex"
@@ -925,6 +1030,12 @@ def _calibrate(source: RawSource, paths: list[Path], vehicles_path: Path,
                         "Standard errors and 95 % intervals of the polynomial models' "
                         "coefficients: ordinary least squares and cluster-robust with the "
                         "calibration trips as clusters.", COEFFICIENT_SE_DOC)
+            write_frame(con, "fuel_model_a2_bootstrap",
+                        a2_choice_bootstrap(groups, evaluation["trip_moments"], sweep, params),
+                        A2_BOOTSTRAP_DDL,
+                        "How often the convex rule chose each a2 when rerun on resamples "
+                        "(with replacement) of each vehicle type's calibration trips.",
+                        A2_BOOTSTRAP_DOC)
             write_frame(con, "fuel_model_comparison", model_comparison(evaluation["trip_sums"]),
                         COMPARISON_DDL,
                         "Each scope's convex model against its other models on the same "

@@ -121,6 +121,11 @@ class CalibrationParams:
     """A bus or vehicle type with fewer calibration samples (with aligned fuel) is not
     fitted (listed in ``fuel_model_unfitted``)."""
     default_fuel_density_kg_per_l: float = 0.84
+    a2_bootstrap_replicates: int = 200
+    """Resamples (with replacement) of each vehicle type's calibration trips on which the
+    convex rule is rerun, to show how stable its choice of a2 is (0: none)."""
+    a2_bootstrap_seed: int = 20260302
+    """Seed of those resamples (the same seed gives the same table)."""
     duckdb: DuckDBSettings = field(default_factory=DuckDBSettings)
 
     def __post_init__(self) -> None:
@@ -131,7 +136,8 @@ class CalibrationParams:
             if not getattr(self, name) > 0:
                 raise ConfigError(f"{name} must be > 0 (got {getattr(self, name)!r})")
         for name in ("altitude_median_window", "max_lag_s", "grade_min_span_m",
-                     "a2_rmse_tolerance", "min_fit_samples"):
+                     "a2_rmse_tolerance", "min_fit_samples", "a2_bootstrap_replicates",
+                     "a2_bootstrap_seed"):
             if not getattr(self, name) >= 0:
                 raise ConfigError(f"{name} must be >= 0 (got {getattr(self, name)!r})")
         if not self.max_lag_s <= 10:

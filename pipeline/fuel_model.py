@@ -211,9 +211,12 @@ def sse_from_moments(m: Moments, intercept: float, slopes: np.ndarray) -> float:
 
     Uses centred co-moments: SSE = w' C w + n (mean residual)^2 with w = (-slopes, 1).
     """
-    w = np.append(-np.asarray(slopes, dtype=float), 1.0)
+    s = np.asarray(slopes, dtype=float)
+    w = np.empty(len(s) + 1)
+    np.negative(s, out=w[:-1])
+    w[-1] = 1.0
     spread = float(w @ m.comoment @ w)
-    bias = float(m.mean[-1] - intercept - np.asarray(slopes) @ m.mean[:-1])
+    bias = float(m.mean[-1] - intercept - s @ m.mean[:-1])
     return max(spread, 0.0) + m.n * bias * bias
 
 
@@ -349,6 +352,17 @@ def vt_cpfm_cross_products(n, sum_p, sum_p2, sum_p3, sum_p4, sum_y, sum_yp, sum_
         out[:, i, 3] = out[:, 3, i] = yz[i]
     out[:, 3, 3] = np.asarray(sum_yy, dtype=float)
     return out
+
+
+def moments_from_cross_products(cross: np.ndarray) -> Moments:
+    """Moments of (v_1, ..., v_p) from the raw cross-products of (1, v_1, ..., v_p), a
+    (p+1, p+1) array of sums (its [0, 0] the count): mean = sums / n, co-moments =
+    sum v v' - n mean mean'. Loses the digits the centring would keep when a variable's
+    mean dwarfs its spread (not so for z and fuel rates)."""
+    n = float(cross[0, 0])
+    mean = cross[0, 1:] / n
+    com = cross[1:, 1:] - n * np.outer(mean, mean)
+    return Moments(n=int(round(n)), mean=mean, comoment=(com + com.T) / 2.0)
 
 
 def vt_cpfm_covariance(calibration: Moments, trip_cross: np.ndarray, model: QuadraticFuelModel,

@@ -396,3 +396,93 @@ def test_a_vehicle_types_buses_as_clusters_equal_statsmodels():
         assert (got.n_buses == 5).all() and (got.n_trips == 20).all()
     assert table[table.scope == "bus"].se_bus.isna().all()
     assert (table[table.scope == "bus"].n_buses == 1).all()
+
+
+# ----------------------------------------------------------------- a2 choice bootstrap --
+
+def _borderline_trips(seed: int = 1) -> pd.DataFrame:
+    """Eight trips whose curvature differs (a2 near 0 or 8e-8): the rule's choice
+    depends on which trips are drawn."""
+    rng = np.random.default_rng(seed)
+    parts = []
+    for g in range(8):
+        p = np.maximum(rng.normal(60, 70, 400), 0)
+        a2 = [0.0, 8e-8][g % 2] + rng.normal(0, 2e-8)
+        y = 1.7e-3 + 8e-5 * p + a2 * p * p + rng.normal(0, 1.5e-3, len(p))
+        parts.append(pd.DataFrame({"trip": g, "p": p, "y": y}))
+    return pd.concat(parts, ignore_index=True)
+
+
+def test_each_resample_chooses_as_a_fit_on_its_drawn_rows():
+    # reference: for every resample, the rows of the drawn trips materialised (a trip
+    # drawn twice appears twice) and fitted the calibration's way (moments, unconstrained
+    # fit, sweep); the table's tallies must be those of these 200 refits
+    params = CalibrationParams()
+    rows = _borderline_trips()
+    groups = [_group("B1", "calibration", rows)]
+    models, sweep, *_ = calibration.fit_scopes(groups, {"B1": 0}, params)
+    table = calibration.a2_choice_bootstrap(
+        groups, _trip_records("B1", "calibration", rows), sweep, params)
+    counts = calibration.trip_resample_counts(params.a2_bootstrap_seed, "diesel", 8,
+                                              params.a2_bootstrap_replicates)
+    tally: dict[tuple, int] = {}
+    for draw in counts:
+        picked = pd.concat([rows[rows.trip == g] for g in range(8) for _ in range(draw[g])])
+        z = picked.p.to_numpy() / SCALE
+        m = _moments([z, z * z, picked.y.to_numpy()])
+        points = fm.convex_sweep(m, None, params.a2_grid, SCALE, params.a2_rmse_tolerance,
+                                 least_squares_a2=fm.unconstrained_fit(m, SCALE).a2)
+        pick = next(p for p in points if p.chosen)
+        key = (pick.source, pick.a2 if pick.source == "grid" else None)
+        tally[key] = tally.get(key, 0) + 1
+    got = {(r.source, r.a2_min if r.source == "grid" else None): r.n_chosen
+           for r in table.itertuples()}
+    assert got == tally
+    assert len(got) == 3 and table.share.sum() == pytest.approx(1.0)
+    # the fit on all trips chose its own least-squares a2: that row is marked
+    fit = sweep[(sweep.scope == "vehicle_type") & sweep.chosen].iloc[0]
+    assert fit.source == "least_squares"
+    assert table[table.fit_choice].source.tolist() == ["least_squares"]
+    ls = table[table.source == "least_squares"].iloc[0]
+    assert ls.a2_min <= fit.a2 <= ls.a2_max
+    # the same seed, the same table
+    again = calibration.a2_choice_bootstrap(
+        groups, _trip_records("B1", "calibration", rows), sweep, params)
+    pd.testing.assert_frame_equal(table, again)
+
+
+def test_an_unstable_choice_is_called_so_and_none_is_drawn_without_replicates():
+    from dataclasses import replace
+
+    from pipeline.report.calibration import _a2_bootstrap_section
+
+    params = CalibrationParams()
+    rows = _borderline_trips()
+    groups = [_group("B1", "calibration", rows)]
+    _, sweep, *_ = calibration.fit_scopes(groups, {"B1": 0}, params)
+    trips = _trip_records("B1", "calibration", rows)
+    table = calibration.a2_choice_bootstrap(groups, trips, sweep, params)
+    con = duckdb.connect()
+    con.register("t", table)
+    con.execute("CREATE TABLE fuel_model_a2_bootstrap AS SELECT * FROM t")
+    text = " ".join(_a2_bootstrap_section(con))
+    own = table[table.fit_choice].share.iloc[0]
+    assert own < 0.95
+    assert f"The fit's choice is not stable for diesel ({100 * own:.1f} %)" in text
+    assert "rule of three" not in text
+    none = calibration.a2_choice_bootstrap(groups, trips, sweep,
+                                           replace(params, a2_bootstrap_replicates=0))
+    assert none.empty and list(none.columns) == list(table.columns)
+
+
+def test_sample_a2_choice_is_stable_and_the_report_says_so(sample_warehouse):
+    con = duckdb.connect(str(sample_warehouse), read_only=True)
+    t = con.execute("SELECT * FROM fuel_model_a2_bootstrap ORDER BY scope_id").df()
+    # on the sample, 1e-7 costs 8 % of calibration RMSE against 1e-8's 0.7 %: every one
+    # of the 200 resamples of 8 trips keeps 1e-8
+    assert t[["scope_id", "source", "a2_min", "n_chosen", "fit_choice"]].values.tolist() == [
+        ["diesel", "grid", 1e-8, 200, True], ["hybrid", "grid", 1e-8, 200, True]]
+    text = (sample_warehouse.parent / "reports" / "calibration.md").read_text()
+    assert ("diesel (8 trips): a2 = 1e-08 in 100.0 % (the fit's choice); hybrid (8 trips): "
+            "a2 = 1e-08 in 100.0 % (the fit's choice).") in text
+    assert "at least 98.5 % at 95 % confidence (rule of three)" in text

@@ -349,6 +349,49 @@ def _coefficient_se_section(con) -> list[str]:
     return out
 
 
+STABLE_CHOICE = 0.95
+"""A choice made in fewer resamples than this share is called unstable."""
+
+
+def _a2_bootstrap_section(con) -> list[str]:
+    """Markdown: how often the rule chose each a2 on resamples of each type's trips."""
+    rows = _records(con, "SELECT * FROM fuel_model_a2_bootstrap ORDER BY scope_id, "
+                         "n_chosen DESC, source, a2_min")
+    if not rows:
+        return []
+
+    def label(r) -> str:
+        if r["source"] == "grid":
+            return f"a2 = {fmt_num(r['a2_min'], 0, 'e')}"
+        if r["source"] == "least_squares":
+            return (f"its own least-squares a2 ({fmt_num(r['a2_min'], 2, 'e')}–"
+                    f"{fmt_num(r['a2_max'], 2, 'e')})")
+        return "no fit"
+
+    parts, unstable = [], []
+    for vt in sorted({r["scope_id"] for r in rows}):
+        mine = [r for r in rows if r["scope_id"] == vt]
+        parts.append(f"{vt} ({mine[0]['n_trips']} trips): " + ", ".join(
+            f"{label(r)} in {100 * r['share']:.1f} %" + (" (the fit's choice)"
+                                                          if r["fit_choice"] else "")
+            for r in mine))
+        own = sum(r["share"] for r in mine if r["fit_choice"])
+        if own < STABLE_CHOICE:
+            unstable.append(f"{vt} ({100 * own:.1f} %)")
+    n = rows[0]["n_replicates"]
+    out = [f"Stability of the choice: the rule rerun on {n} resamples of each type's calibration "
+           "trips (drawn with replacement, whole trips; `fuel_model_a2_bootstrap`) chose "
+           + "; ".join(parts) + "."]
+    if unstable:
+        out[-1] += (" The fit's choice is not stable for " + ", ".join(unstable) + ": another "
+                    "set of trips could well have given another a2, so read the convex "
+                    "coefficients with the sweep's neighbouring rows.")
+    elif all(r["share"] == 1.0 for r in rows if r["fit_choice"]):
+        out[-1] += (f" With {n} resamples, a share of 100 % means at least "
+                    f"{100 * (1 - 3 / n):.1f} % at 95 % confidence (rule of three).")
+    return out + [""]
+
+
 def _sample_use_section(con) -> list[str]:
     """Markdown: per bus, the clean samples the fits and metrics use (those with a
     lag-aligned fuel rate) and the samples whose power exceeds the catalog's engine power."""
@@ -479,6 +522,7 @@ def build_markdown(con, section: dict, figures: dict[str, str]) -> str:
                       "calibration_rmse_mls": lambda v: fmt_num(v, 4, "f"),
                       "rmse_mls": lambda v: fmt_num(v, 4, "f"),
                       "r2": lambda v: fmt_num(v, 4, "f")}), ""]
+    out += _a2_bootstrap_section(con)
     out += [f"![a2 sweep]({figures['sweep']})", ""]
     # figures
     out += ["## Figures", "",
