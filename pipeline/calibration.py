@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import sys
 import time
 from contextlib import contextmanager
@@ -541,10 +542,15 @@ def coefficient_uncertainty(groups: list[dict], trip_moments: list[dict], models
             model = fm.QuadraticFuelModel(float(r.a0), float(r.a1), float(r.a2))
             a2_fixed = name != "unconstrained"
             at_bound = a2_fixed and (model.a0 <= 0.0 or model.a1 <= 0.0)
-            cov = None if at_bound else fm.vt_cpfm_covariance(cal, cross, model, a2_fixed,
-                                                              scale)
-            by_bus = (None if at_bound or bus_cross is None else
-                      fm.vt_cpfm_covariance(cal, bus_cross, model, a2_fixed, scale).clustered)
+            cov = by_bus = problem = None
+            if not at_bound:
+                try:
+                    cov = fm.vt_cpfm_covariance(cal, cross, model, a2_fixed, scale)
+                    if bus_cross is not None:
+                        by_bus = fm.vt_cpfm_covariance(cal, bus_cross, model, a2_fixed,
+                                                       scale).clustered
+                except ValueError as exc:  # as many samples as coefficients (min_fit_samples 0)
+                    problem = f"no standard error: {exc}"
             for k, coef in enumerate(("a0", "a1", "a2")):
                 row = {"scope": scope, "scope_id": scope_id, "model": name,
                        "coefficient": coef, "estimate": getattr(r, coef),
@@ -559,6 +565,9 @@ def coefficient_uncertainty(groups: list[dict], trip_moments: list[dict], models
                     row["status"] = "at_bound"
                     row["note"] = ("a0 or a1 is at its bound 0: least-squares standard errors "
                                    "do not apply")
+                elif problem is not None:
+                    row["status"] = "estimated"
+                    row["note"] = problem
                 else:
                     row["status"] = "estimated"
                     row["se_iid"] = round_sig(float(np.sqrt(cov.iid[k, k])))
@@ -672,29 +681,43 @@ COMPARED_MODEL = "convex"
 """The model every other is compared with, trip by trip (the study's choice)."""
 
 
-def model_comparison(trip_sums: dict, split: str = "validation") -> pd.DataFrame:
+SAME_MODEL_RTOL = 1e-9
+"""Two fitted models whose coefficients agree to this relative tolerance are one model
+reached by two routes (the convex model is the least-squares fit when that is convex):
+they differ only by rounding, and no test compares them."""
+
+
+def model_comparison(trip_sums: dict, models: pd.DataFrame, split: str = "validation"
+                     ) -> pd.DataFrame:
     """Each scope's convex model against its other models on the same trips of ``split``.
 
-    The quantity is the difference of squared errors, convex minus the other model, per
-    sample: its mean over the split's samples is MSE(convex) - MSE(other), and its
-    standard error is cluster-robust with the trips as clusters
-    (:func:`pipeline.stats.clustered_mean`), so samples of one trip are not taken as
-    independent evidence. A positive difference means the convex model is the less
-    accurate. p is two-sided (t on trips - 1 df) and Holm-adjusted over the scope's
+    Per trip, each model's mean squared error; per pair of models, a paired t-test over
+    the trips of the difference, convex minus the other (> 0: the convex model is the
+    less accurate there). Each trip is one observation whatever its length, so one long
+    trip's correlated samples do not count as many pieces of evidence, and the test keeps
+    its level with few trips of unequal length (a sample-weighted mean with a
+    cluster-robust error does not: 13-27 % false positives at 5 % with 4-8 trips of
+    300-4000 samples, simulated). p is two-sided and Holm-adjusted over the scope's
     comparisons.
 
     Parameters
     ----------
     trip_sums : the evaluation pass's per-trip sums (``fit_pass.TRIP_SUM_COLUMNS``).
+    models : the ``fuel_model`` frame (to tell a model that is another one by a second
+        route, :data:`SAME_MODEL_RTOL`).
     split : which trips to compare on.
 
     Returns
     -------
     The ``fuel_model_comparison`` frame (columns of :data:`COMPARISON_DOC`); a scope with
-    fewer than two trips in ``split`` has no row.
-    """
-    import math
+    fewer than two trips in ``split`` has no row. A pair with no test (the same model, or
+    per-trip differences constant to rounding) has NULL t, p, interval and a ``note``.
 
+    Raises
+    ------
+    PipelineError
+        A scope's models were evaluated on different trips or rows.
+    """
     import numpy as np
     import pandas as pd
 
@@ -713,6 +736,8 @@ def model_comparison(trip_sums: dict, split: str = "validation") -> pd.DataFrame
     n_all = np.asarray(trip_sums["n"], dtype=float)[keep][order]
     sse_all = np.asarray(trip_sums["sse"], dtype=float)[keep][order]
     owner = code["scope"].astype(np.int64) * (len(names["scope_id"]) + 1) + code["scope_id"]
+    coefficients = {(r.scope, r.scope_id, r.model): np.array([r.a0, r.a1, r.a2], dtype=float)
+                    for r in models.itertuples() if r.model != "opmode"}
     cuts = np.flatnonzero(np.diff(owner)) + 1
     rows = []
     for lo, hi in zip(np.append(0, cuts), np.append(cuts, len(owner)), strict=True):
@@ -732,27 +757,37 @@ def model_comparison(trip_sums: dict, split: str = "validation") -> pd.DataFrame
                                     f"were evaluated on different {split} rows")
         if mine.stop - mine.start < 2:
             continue
-        n, base = n_all[mine], sse_all[mine]
-        total = float(n.sum())
+        n = n_all[mine]
+        base = sse_all[mine]
         found = []
         for other in sorted(set(blocks) - {COMPARED_MODEL}):
             theirs = sse_all[blocks[other]]
-            diff = stats.clustered_mean(base - theirs, n)
-            found.append({"scope": scope, "scope_id": scope_id, "split": split,
-                          "model": COMPARED_MODEL, "versus": other, "n": int(total),
-                          "n_trips": diff.n_clusters,
-                          "rmse_mls": round_sig(1000 * (math.fsum(base) / total) ** 0.5),
-                          "rmse_versus_mls": round_sig(1000 * (math.fsum(theirs) / total)
-                                                       ** 0.5),
-                          "mse_difference": round_sig(diff.estimate * 1e6),
-                          "se": round_sig(diff.std_error * 1e6),
-                          "ci_low": round_sig(diff.ci_low * 1e6),
-                          "ci_high": round_sig(diff.ci_high * 1e6),
-                          "t": round_sig(diff.t), "df": diff.df, "p": round_sig(diff.p)})
-        if found:
-            adjusted = stats.holm_adjust([r["p"] for r in found])
-            rows += [{**r, "p_holm": round_sig(float(a))}
-                     for r, a in zip(found, adjusted, strict=True)]
+            test = stats.paired_ttest(base / n * 1e6, theirs / n * 1e6)
+            mine_coef = coefficients.get((scope, scope_id, COMPARED_MODEL))
+            their_coef = coefficients.get((scope, scope_id, other))
+            same = (mine_coef is not None and their_coef is not None
+                    and np.allclose(mine_coef, their_coef, rtol=SAME_MODEL_RTOL, atol=0.0))
+            note = ("the same model: the least-squares fit is already convex" if same else
+                    None if test.differences_vary else
+                    "per-trip differences constant to rounding: no test")
+            tested = note is None
+            found.append({
+                "scope": scope, "scope_id": scope_id, "split": split, "model": COMPARED_MODEL,
+                "versus": other, "n": int(n.sum()), "n_trips": test.n,
+                "rmse_mls": round_sig(1000 * (math.fsum(base) / n.sum()) ** 0.5),
+                "rmse_versus_mls": round_sig(1000 * (math.fsum(theirs) / n.sum()) ** 0.5),
+                "mse_difference": round_sig(test.mean_diff),
+                "se": round_sig(test.se_diff) if tested else None,
+                "ci_low": round_sig(test.ci_low) if tested else None,
+                "ci_high": round_sig(test.ci_high) if tested else None,
+                "t": round_sig(test.t) if tested else None, "df": test.df,
+                "p": round_sig(test.p) if tested else None,
+                "cohens_dz": round_sig(test.cohens_dz) if tested else None, "note": note})
+        tested = [r for r in found if r["p"] is not None]
+        adjusted = stats.holm_adjust([r["p"] for r in tested])
+        for r, a in zip(tested, adjusted, strict=True):
+            r["p_holm"] = round_sig(float(a))
+        rows += found
     return pd.DataFrame(rows, columns=list(COMPARISON_DOC))
 
 
@@ -762,22 +797,25 @@ COMPARISON_DOC = {
     "model": "The model compared (convex).",
     "versus": "The model it is compared with (unconstrained, linear, opmode).",
     "n": "Samples compared (the same for both models).",
-    "n_trips": "Trips (the clusters).",
-    "rmse_mls": "RMSE of the convex model on these samples, mL/s.",
-    "rmse_versus_mls": "RMSE of the other model on them, mL/s.",
-    "mse_difference": "MSE(convex) - MSE(other), (mL/s)^2: the mean per sample of the "
-                      "difference of squared errors; > 0 means convex is the less accurate.",
-    "se": "Cluster-robust standard error of mse_difference (trips as clusters), (mL/s)^2.",
+    "n_trips": "Trips compared: the paired observations.",
+    "rmse_mls": "RMSE of the convex model over these samples, mL/s.",
+    "rmse_versus_mls": "RMSE of the other model over them, mL/s.",
+    "mse_difference": "Mean over the trips of each trip's MSE(convex) - MSE(other), "
+                      "(mL/s)^2; > 0 means convex is the less accurate.",
+    "se": "Its standard error (SD of the per-trip differences / sqrt(n_trips)), (mL/s)^2.",
     "ci_low": "Lower end of its 95 % interval (t on n_trips - 1 df), (mL/s)^2.",
     "ci_high": "Upper end of its 95 % interval, (mL/s)^2.",
-    "t": "mse_difference / se.", "df": "n_trips - 1.",
-    "p": "Two-sided p of no difference (t on df).",
-    "p_holm": "p Holm-adjusted over the scope's comparisons.",
+    "t": "Paired t: mse_difference / se.", "df": "n_trips - 1.",
+    "p": "Two-sided p of no difference (NULL: no test, see note).",
+    "p_holm": "p Holm-adjusted over the scope's tested comparisons.",
+    "cohens_dz": "Effect size d_z: mse_difference / SD of the per-trip differences.",
+    "note": "Why a pair has no test (the same model; differences constant to rounding).",
 }
 COMPARISON_DDL = ("scope VARCHAR, scope_id VARCHAR, split VARCHAR, model VARCHAR, "
                   "versus VARCHAR, n BIGINT, n_trips BIGINT, rmse_mls DOUBLE, "
                   "rmse_versus_mls DOUBLE, mse_difference DOUBLE, se DOUBLE, ci_low DOUBLE, "
-                  "ci_high DOUBLE, t DOUBLE, df INTEGER, p DOUBLE, p_holm DOUBLE")
+                  "ci_high DOUBLE, t DOUBLE, df INTEGER, p DOUBLE, p_holm DOUBLE, "
+                  "cohens_dz DOUBLE, note VARCHAR")
 
 
 COEFFICIENT_SE_DOC = {
@@ -1036,11 +1074,11 @@ def _calibrate(source: RawSource, paths: list[Path], vehicles_path: Path,
                         "How often the convex rule chose each a2 when rerun on resamples "
                         "(with replacement) of each vehicle type's calibration trips.",
                         A2_BOOTSTRAP_DOC)
-            write_frame(con, "fuel_model_comparison", model_comparison(evaluation["trip_sums"]),
-                        COMPARISON_DDL,
+            write_frame(con, "fuel_model_comparison",
+                        model_comparison(evaluation["trip_sums"], models), COMPARISON_DDL,
                         "Each scope's convex model against its other models on the same "
-                        "validation trips: difference in mean squared error with a "
-                        "trip-clustered standard error, interval and test.", COMPARISON_DOC)
+                        "validation trips: paired t-test over the trips of each trip's "
+                        "difference in mean squared error.", COMPARISON_DOC)
             _run(con, "marts/02_fuel_model_metrics.sql")
             _run(con, "marts/04_fuel_model_trip_metrics.sql")
             t = lap("metrics", t)

@@ -1,5 +1,5 @@
-"""Statistics of the driving-simulator study (study.md section 5), SPSS conventions, and
-the calibration's trip-clustered comparison of fuel models (:func:`clustered_mean`).
+"""Statistics of the driving-simulator study (study.md section 5), SPSS conventions; the
+calibration's comparison of fuel models uses the paired t-test and Holm too.
 
 Pure functions over NumPy arrays and pandas objects: no I/O, no printing, inputs are
 never modified. Invalid input raises :class:`ValueError`. Results are frozen
@@ -61,8 +61,6 @@ __all__ = [
     "games_howell_from_summary",
     "paired_ttest",
     "holm_adjust",
-    "ClusteredMeanResult",
-    "clustered_mean",
     "mann_whitney_u",
     "brunner_munzel",
     "kruskal_wallis",
@@ -1324,80 +1322,6 @@ def holm_adjust(pvalues) -> np.ndarray:
     out = np.empty_like(p)
     out[order] = np.minimum(stepped, 1.0)
     return out
-
-
-# ---------------------------------------------------------------------------
-# Mean of a per-row quantity over clustered rows
-# ---------------------------------------------------------------------------
-
-
-@dataclass(frozen=True)
-class ClusteredMeanResult:
-    """Mean of a per-row quantity with its cluster-robust standard error and t test of 0."""
-
-    estimate: float
-    std_error: float
-    df: int
-    """Clusters - 1 (the t reference of cluster-robust inference)."""
-    t: float
-    p: float
-    """Two-sided, of the mean being 0."""
-    ci_low: float
-    ci_high: float
-    n: int
-    n_clusters: int
-
-
-def clustered_mean(cluster_sums, cluster_counts, *, confidence: float = 0.95
-                   ) -> ClusteredMeanResult:
-    """Mean of a quantity over all rows of G clusters, from per-cluster sums, with the
-    cluster-robust (CR1) standard error of an intercept-only regression.
-
-    Parameters
-    ----------
-    cluster_sums : array_like, (G,)
-        Sum of the quantity over each cluster's rows.
-    cluster_counts : array_like, (G,)
-        Rows per cluster (each > 0).
-    confidence : float, default 0.95
-        Coverage of the interval.
-
-    Returns
-    -------
-    ClusteredMeanResult
-        mean = sum S_g / N; SE^2 = G/(G-1) sum_g (S_g - mean n_g)^2 / N^2 (statsmodels'
-        cluster covariance of the intercept, whose factor (N-1)/(N-k) is 1 for k = 1);
-        t = mean / SE on G - 1 degrees of freedom. With SE = 0 (every cluster at the
-        mean), t is 0 and p 1 when the mean is 0, else infinite and 0.
-
-    Raises
-    ------
-    ValueError
-        Fewer than two clusters, a count below 1, or non-finite input.
-    """
-    confidence = _check_confidence(confidence)
-    sums = _finite_vector(cluster_sums, "cluster_sums")
-    counts = _finite_vector(cluster_counts, "cluster_counts")
-    if sums.shape != counts.shape:
-        raise ValueError("cluster_sums and cluster_counts must have the same length")
-    g = sums.size
-    if g < 2:
-        raise ValueError(f"a clustered mean needs at least 2 clusters, got {g}")
-    if np.any(counts < 1):
-        raise ValueError("every cluster needs at least one row")
-    n = math.fsum(counts)
-    mean = math.fsum(sums) / n
-    se = math.sqrt(g / (g - 1.0) * math.fsum((sums - mean * counts) ** 2)) / n
-    df = g - 1
-    if se > 0:
-        t = mean / se
-        p = float(2.0 * sps.t.sf(abs(t), df))
-    else:
-        t, p = (0.0, 1.0) if mean == 0 else (math.copysign(math.inf, mean), 0.0)
-    half = float(sps.t.ppf(0.5 + confidence / 2.0, df)) * se
-    return ClusteredMeanResult(estimate=mean, std_error=se, df=df, t=t, p=p,
-                               ci_low=mean - half, ci_high=mean + half, n=int(n),
-                               n_clusters=g)
 
 
 # ---------------------------------------------------------------------------

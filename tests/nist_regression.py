@@ -11,8 +11,8 @@ REFERENCE = Path(__file__).parent / "reference"
 
 
 def read_regression_dataset(name: str) -> dict:
-    """Certified parameters (B0..) and their standard deviations (SD_B0..), residual SD, R^2 and the data of a NIST file (``x`` the
-    first predictor, ``X`` all of them)."""
+    """Certified parameters (B0..) and their standard deviations (SD_B0..), residual SD,
+    R^2 and the data of a NIST file (``x`` the first predictor, ``X`` all of them)."""
     lines = (REFERENCE / f"{name}.dat").read_text().splitlines()
     data_start = next(i for i, line in enumerate(lines) if line.strip().startswith("Data:")
                       and i > 40)

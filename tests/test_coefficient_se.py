@@ -30,39 +30,36 @@ def _digits(estimate: float, certified: float) -> float:
     return 16.0 if estimate == certified else -np.log10(abs(estimate / certified - 1.0))
 
 
-def _iid_se(columns: list[np.ndarray], y: np.ndarray, coef: np.ndarray) -> np.ndarray:
-    """Ordinary errors from the moments' inverse cross-product, SSE from the rows (as the
-    certified residual SD is tested in test_regression_nist)."""
+def _iid_se(columns: list[np.ndarray], y: np.ndarray) -> np.ndarray:
+    """Ordinary errors the production way: the fit, its SSE and the inverse cross-product
+    all from the moments (``sse_from_moments``, as ``vt_cpfm_covariance`` takes them)."""
     m = _moments([*columns, y])
-    e = y - coef[0] - np.column_stack(columns) @ coef[1:]
-    cov = fm.coefficient_covariance(fm.inverse_cross_product(m), float(e @ e), m.n,
-                                    np.zeros((0, len(coef))))
+    fit = fm.ols_from_moments(m)
+    cov = fm.coefficient_covariance(fm.inverse_cross_product(m), fit.sse, m.n,
+                                    np.zeros((0, len(columns) + 1)))
     return np.sqrt(np.diag(cov.iid))
 
 
 def test_pontius_certified_standard_deviations():
     # NIST StRD Pontius (quadratic): certified SD of B0 0.107938612033077E-03,
-    # B1 0.157817399981659E-09, B2 0.486652849992036E-16; fitted in z = x / 1e6 (13.6
-    # digits measured)
+    # B1 0.157817399981659E-09, B2 0.486652849992036E-16; fitted in z = x / 1e6. The SSE
+    # from moments loses digits as R^2 -> 1 (here 1 - R^2 = 1e-7): 8.7 digits measured
     ds = read_regression_dataset("Pontius")
     x, y, cert = ds["x"], ds["y"], ds["certified"]
     z = x / 1e6
-    fit = fm.ols_from_moments(_moments([z, z * z, y]))
-    se_z = _iid_se([z, z * z], y, np.concatenate([[fit.intercept], fit.slopes]))
-    se_x = se_z / np.array([1.0, 1e6, 1e12])
+    se_x = _iid_se([z, z * z], y) / np.array([1.0, 1e6, 1e12])
     for k in range(3):
-        assert _digits(se_x[k], cert[f"SD_B{k}"]) >= 12, (k, se_x[k], cert[f"SD_B{k}"])
+        assert _digits(se_x[k], cert[f"SD_B{k}"]) >= 8, (k, se_x[k], cert[f"SD_B{k}"])
 
 
 def test_longley_certified_standard_deviations():
     # NIST StRD Longley (6 predictors, condition number about 5e9 on the raw columns):
-    # certified SD of B0..B6 (12.3 digits measured)
+    # certified SD of B0..B6 (12.8 digits or more measured)
     ds = read_regression_dataset("Longley")
     X, y, cert = ds["X"], ds["y"], ds["certified"]
-    fit = fm.ols_from_moments(_moments([*X.T, y]))
-    se = _iid_se(list(X.T), y, np.concatenate([[fit.intercept], fit.slopes]))
+    se = _iid_se(list(X.T), y)
     for k in range(7):
-        assert _digits(se[k], cert[f"SD_B{k}"]) >= 11, (k, se[k], cert[f"SD_B{k}"])
+        assert _digits(se[k], cert[f"SD_B{k}"]) >= 12, (k, se[k], cert[f"SD_B{k}"])
 
 
 def _clustered_rows(n_trips: int, seed: int) -> pd.DataFrame:
@@ -254,7 +251,7 @@ def test_sample_report_states_the_table(sample_warehouse):
                 & (t.coefficient == "a2") & (t.ci_high < 0)].scope_id.tolist()
     assert concave == ["diesel", "hybrid"]
     assert "interval below 0 (diesel, hybrid)" in section
-    assert f"{t.n_trips.min()}–{t.n_trips.max()} calibration trips each" in section
+    assert "Calibration trips per scope: vehicle types 8, buses 4." in section
     # one table row per estimated vehicle-type coefficient, with its interval
     diesel_a1 = est[(est.scope_id == "diesel") & (est.model == "convex")
                     & (est.coefficient == "a1")].iloc[0]
@@ -266,56 +263,22 @@ def test_sample_report_states_the_table(sample_warehouse):
 
 # ----------------------------------------------------------------- model comparison --
 
-def test_clustered_mean_of_one_row_clusters_is_the_one_sample_t_test():
-    # with one row per cluster, CR1's G/(G-1) sum (x - m)^2 / G^2 is s^2 / G: the
-    # one-sample t test (reference scipy.stats.ttest_1samp; by hand for 1, 2, 3:
-    # mean 2, SE 1/sqrt(3), t(2) = 3.4641, p = .0742)
+def test_sample_comparison_equals_a_paired_t_test_on_the_warehouse_rows(sample_warehouse):
+    # reference: per validation trip of a vehicle type, each model's MSE from its own
+    # predictions of the rows (polynomials from fuel_model, opmode from its bin means),
+    # then scipy.stats.ttest_rel over the trips; Holm by statsmodels' multipletests
     from scipy import stats as sps
+    from statsmodels.stats.multitest import multipletests
 
-    from pipeline.stats import clustered_mean
-
-    got = clustered_mean([1.0, 2.0, 3.0], [1, 1, 1])
-    assert got.estimate == 2.0 and got.df == 2
-    assert got.std_error == pytest.approx(1 / np.sqrt(3), rel=1e-14)
-    assert got.t == pytest.approx(2 * np.sqrt(3), rel=1e-14)
-    assert got.p == pytest.approx(0.07417990022744853, rel=1e-12)
-    x = np.random.default_rng(4).normal(0.3, 1.0, 25)
-    ref = sps.ttest_1samp(x, 0.0)
-    got = clustered_mean(x, np.ones_like(x))
-    assert got.t == pytest.approx(ref.statistic, rel=1e-12)
-    assert got.p == pytest.approx(ref.pvalue, rel=1e-10)
-    low, high = ref.confidence_interval(0.95)
-    assert (got.ci_low, got.ci_high) == (pytest.approx(low, rel=1e-12),
-                                         pytest.approx(high, rel=1e-12))
-
-
-def test_clustered_mean_equals_statsmodels_intercept_only_cluster_fit():
-    # reference: statsmodels OLS of the rows on a constant, cov_type="cluster", use_t
-    from pipeline.stats import clustered_mean
-
-    rows = _clustered_rows(7, seed=11)
-    fit = sm.OLS(rows.y.to_numpy(), np.ones(len(rows))).fit(
-        cov_type="cluster", cov_kwds={"groups": rows.trip.to_numpy()}, use_t=True)
-    agg = rows.groupby("trip").y.agg(["sum", "size"])
-    got = clustered_mean(agg["sum"].to_numpy(), agg["size"].to_numpy())
-    assert got.estimate == pytest.approx(fit.params[0], rel=1e-12)
-    assert got.std_error == pytest.approx(fit.bse[0], rel=1e-10)
-    assert got.p == pytest.approx(fit.pvalues[0], rel=1e-8)
-    assert got.ci_low == pytest.approx(fit.conf_int()[0][0], rel=1e-10)
-    with pytest.raises(ValueError, match="at least 2 clusters"):
-        clustered_mean([1.0], [3])
-
-
-def test_sample_comparison_equals_statsmodels_on_the_warehouse_rows(sample_warehouse):
-    # reference: per validation sample of a vehicle type, the squared error of the convex
-    # model minus that of the other (polynomials from fuel_model, opmode from its bin
-    # means), regressed on a constant with trip-clustered errors by statsmodels
     con = duckdb.connect(str(sample_warehouse), read_only=True)
-    rows = con.execute("""
-        SELECT c.vehicle_type AS scope_id, c.bus_id || '/' || c.trip_id AS trip, m.model,
-               c.fuel_rate_aligned_lps - coalesce(
+    per_trip = con.execute("""
+        SELECT c.vehicle_type AS scope_id, c.bus_id, c.trip_id, m.model,
+               avg(power(c.fuel_rate_aligned_lps - coalesce(
                    m.a0 + m.a1 * greatest(c.power_kw, 0) + m.a2 * greatest(c.power_kw, 0) ^ 2,
-                   o.fuel_rate_lps, f.fuel_rate_lps) AS e
+                   o.fuel_rate_lps, f.fuel_rate_lps), 2)) * 1e6 AS mse,
+               sum(power(c.fuel_rate_aligned_lps - coalesce(
+                   m.a0 + m.a1 * greatest(c.power_kw, 0) + m.a2 * greatest(c.power_kw, 0) ^ 2,
+                   o.fuel_rate_lps, f.fuel_rate_lps), 2)) AS sse, count(*) AS n
         FROM bus_log_clean AS c
         JOIN fuel_model AS m ON m.scope = 'vehicle_type' AND m.scope_id = c.vehicle_type
         LEFT JOIN fuel_model_opmode AS o ON m.model = 'opmode' AND o.scope = m.scope
@@ -323,29 +286,93 @@ def test_sample_comparison_equals_statsmodels_on_the_warehouse_rows(sample_wareh
         LEFT JOIN fuel_model_opmode AS f ON m.model = 'opmode' AND f.scope = m.scope
              AND f.scope_id = m.scope_id AND f.opmode = -1
         WHERE c.split = 'validation' AND c.fuel_rate_aligned_lps IS NOT NULL
-        ORDER BY c.bus_id, c.trip_id, c.ts""").df()
+        GROUP BY ALL ORDER BY c.bus_id, c.trip_id""").df()
     table = con.execute("SELECT * FROM fuel_model_comparison WHERE scope = 'vehicle_type'").df()
-    assert len(table) == 6
+    assert len(table) == 6 and table.note.isna().all()
     for r in table.itertuples():
-        mine = rows[rows.scope_id == r.scope_id]
+        mine = per_trip[per_trip.scope_id == r.scope_id]
         base = mine[mine.model == "convex"].reset_index(drop=True)
         other = mine[mine.model == r.versus].reset_index(drop=True)
-        d = (base.e ** 2 - other.e ** 2).to_numpy() * 1e6
-        fit = sm.OLS(d, np.ones(len(d))).fit(cov_type="cluster",
-                                             cov_kwds={"groups": base.trip.to_numpy()},
-                                             use_t=True)
-        assert r.n == len(d) and r.n_trips == base.trip.nunique() and r.df == r.n_trips - 1
-        assert r.mse_difference == pytest.approx(fit.params[0], rel=1e-8)
-        assert r.se == pytest.approx(fit.bse[0], rel=1e-8)
-        assert r.p == pytest.approx(fit.pvalues[0], rel=1e-7)
-        assert (r.ci_low, r.ci_high) == (pytest.approx(fit.conf_int()[0][0], rel=1e-8),
-                                         pytest.approx(fit.conf_int()[0][1], rel=1e-8))
-        assert r.rmse_mls == pytest.approx(1000 * np.sqrt(np.mean(base.e ** 2)), rel=1e-9)
-    # Holm over a type's three comparisons (reference statsmodels multipletests)
-    from statsmodels.stats.multitest import multipletests
-
+        assert (base.trip_id == other.trip_id).all()
+        ref = sps.ttest_rel(base.mse, other.mse)
+        low, high = ref.confidence_interval(0.95)
+        assert r.n_trips == len(base) == r.df + 1 and r.n == base.n.sum()
+        assert r.mse_difference == pytest.approx((base.mse - other.mse).mean(), rel=1e-8)
+        assert r.t == pytest.approx(ref.statistic, rel=1e-7)
+        assert r.p == pytest.approx(ref.pvalue, rel=1e-7)
+        assert (r.ci_low, r.ci_high) == (pytest.approx(low, rel=1e-7),
+                                         pytest.approx(high, rel=1e-7))
+        assert r.rmse_mls == pytest.approx(1000 * np.sqrt(base.sse.sum() / base.n.sum()),
+                                           rel=1e-9)
     for _, g in table.groupby("scope_id"):
         np.testing.assert_allclose(g.p_holm, multipletests(g.p, method="holm")[1], rtol=1e-9)
+
+
+def _trip_sums(records: list[tuple]) -> dict:
+    """Evaluation-pass trip sums from (scope_id, model, trip_id, n, sse) records (bus
+    scope, validation split)."""
+    cols = {k: [] for k in ("scope", "scope_id", "model", "split", "bus_id", "trip_id", "n",
+                            "sse")}
+    for scope_id, model, trip, n, sse in records:
+        for k, v in zip(cols, ("bus", scope_id, model, "validation", scope_id, trip, n, sse),
+                        strict=True):
+            cols[k].append(v)
+    return {k: np.array(v, dtype=object if k not in ("n", "sse") else float)
+            for k, v in cols.items()}
+
+
+def _models(rows: list[tuple]) -> pd.DataFrame:
+    return pd.DataFrame(rows, columns=["scope", "scope_id", "model", "a0", "a1", "a2"])
+
+
+def test_comparison_leaves_out_one_trip_and_the_same_model_and_refuses_mismatched_rows():
+    rng = np.random.default_rng(14)
+    records = []
+    for trip in ("t1", "t2", "t3", "t4"):
+        n = int(rng.integers(300, 900))
+        base = float(n * rng.uniform(2e-6, 3e-6))
+        records += [("B1", "convex", trip, n, base),
+                    # the unconstrained fit is the convex one by another route: its SSE
+                    # differs in the last digits only
+                    ("B1", "unconstrained", trip, n, base * (1 + 3e-12)),
+                    ("B1", "linear", trip, n, base * rng.uniform(0.97, 1.02)),
+                    # a model worse by the same amount on every trip, to rounding
+                    ("B1", "opmode", trip, n, base + n * 1e-7)]
+    records += [("B2", "convex", "u1", 500, 1e-3), ("B2", "linear", "u1", 500, 1.1e-3)]
+    models = _models([("bus", "B1", "convex", 1.5e-3, 8e-5, 3e-8),
+                      ("bus", "B1", "unconstrained", 1.5e-3 * (1 + 1e-12), 8e-5, 3e-8),
+                      ("bus", "B1", "linear", 1.6e-3, 8.2e-5, 0.0),
+                      ("bus", "B1", "opmode", None, None, None)])
+    table = calibration.model_comparison(_trip_sums(records), models)
+    got = {r.versus: r for r in table.itertuples()}
+    assert set(table.scope_id) == {"B1"}  # B2 has one validation trip: no test
+    assert got["unconstrained"].note.startswith("the same model")
+    assert pd.isna(got["unconstrained"].p) and pd.isna(got["unconstrained"].p_holm)
+    assert got["opmode"].note.startswith("per-trip differences constant to rounding")
+    assert got["opmode"].mse_difference == pytest.approx(-0.1, rel=1e-9)
+    assert pd.isna(got["opmode"].t)
+    # the one tested pair is its own Holm family
+    assert pd.isna(got["linear"].note) and got["linear"].p_holm == got["linear"].p
+    bad = records[:-2] + [("B1", "linear", "t9", 100, 1e-4)]
+    with pytest.raises(calibration.PipelineError, match="evaluated on different validation"):
+        calibration.model_comparison(_trip_sums(bad), models)
+
+
+def test_a_fit_on_as_many_samples_as_coefficients_has_no_error_and_no_crash():
+    # min_fit_samples = 0 lets a bus with 3 samples be fitted: its unconstrained model
+    # has no residual degree of freedom
+    from dataclasses import replace
+
+    params = replace(CalibrationParams(), min_fit_samples=0)
+    rows = pd.DataFrame({"trip": [0, 1, 2], "p": [10.0, 60.0, 150.0],
+                         "y": [2.5e-3, 6.5e-3, 1.5e-2]})
+    groups = [_group("B1", "calibration", rows)]
+    models, *_ = calibration.fit_scopes(groups, {"B1": 0}, params)
+    table = calibration.coefficient_uncertainty(
+        groups, _trip_records("B1", "calibration", rows), models, params)
+    unc = table[(table.scope == "bus") & (table.model == "unconstrained")]
+    assert unc.note.str.contains("3 observations cannot fit 3 parameters").all()
+    assert unc.se_iid.isna().all()
 
 
 def test_sample_report_names_the_comparisons_beyond_noise(sample_warehouse):
@@ -353,7 +380,7 @@ def test_sample_report_names_the_comparisons_beyond_noise(sample_warehouse):
     t = con.execute("SELECT * FROM fuel_model_comparison WHERE scope = 'vehicle_type' "
                     "ORDER BY scope_id, versus").df()
     text = (sample_warehouse.parent / "reports" / "calibration.md").read_text()
-    line = next(x for x in text.splitlines() if "beyond the trip-to-trip noise" in x)
+    line = next(x for x in text.splitlines() if "beyond the trip-to-trip variation" in x)
     named = [f"{r.scope_id} against {r.versus}" for r in t.itertuples()
              if r.ci_low > 0 and r.p_holm < 0.05]
     # on the sample: convex is worse than linear and unconstrained (diesel) and opmode

@@ -214,43 +214,58 @@ def _trip_spread_section(con) -> list[str]:
 
 def _comparison_section(con) -> list[str]:
     """Markdown: the convex vehicle-type models against the others on the same validation
-    trips (difference in MSE, trip-clustered interval and t test)."""
+    trips (paired t-test over the trips of their MSE differences)."""
     rows = _records(con, """
         SELECT * FROM fuel_model_comparison WHERE scope = 'vehicle_type'
         ORDER BY scope_id, versus""")
+    trips = {r["scope_id"]: r["n"] for r in _records(con, """
+        SELECT scope_id, count(*) AS n FROM fuel_model_trip_metrics
+        WHERE scope = 'vehicle_type' AND model = 'convex' AND split = 'validation'
+        GROUP BY 1 ORDER BY 1""")}
+    out = []
+    missing = sorted(set(trips) - {r["scope_id"] for r in rows})
+    if missing:
+        out += ["Too few validation trips to compare the models (two needed): "
+                + ", ".join(f"{t} ({trips[t]})" for t in missing) + ".", ""]
     if not rows:
-        return []
+        return out
     for r in rows:
-        r["test"] = apa_t(r["t"], r["df"], r["p"]) if r["se"] > 0 else "—"
-        r["interval"] = f"[{fmt_num(r['ci_low'], 3, 'f')}, {fmt_num(r['ci_high'], 3, 'f')}]"
+        r["test"] = apa_t(r["t"], r["df"], r["p"]) if r["p"] is not None else r["note"]
+        r["interval"] = ("—" if r["ci_low"] is None else
+                         f"[{fmt_num(r['ci_low'], 3, 'f')}, {fmt_num(r['ci_high'], 3, 'f')}]")
     f3 = lambda v: fmt_num(v, 3, "f")  # noqa: E731
-    out = ["Is the convex model less accurate? Each type's convex model against its other "
-           "models on the same validation samples (`fuel_model_comparison`, per bus too): the "
-           "difference in mean squared error, convex minus the other (> 0: convex is the less "
-           "accurate), with a trip-clustered 95 % interval and t test on trips − 1 degrees of "
-           "freedom, so one trip's samples count as one piece of evidence; p Holm-adjusted over "
-           "a type's comparisons.", "",
-           md_table(rows, [("scope_id", "vehicle type"), ("versus", "versus"),
-                           ("rmse_mls", "RMSE convex"), ("rmse_versus_mls", "RMSE other (mL/s)"),
-                           ("mse_difference", "ΔMSE (mL/s)²"), ("interval", "95 % interval"),
-                           ("test", "test"), ("p_holm", "p (Holm)")],
-                    {"scope_id": str, "versus": str, "rmse_mls": lambda v: fmt_num(v, 4, "f"),
-                     "rmse_versus_mls": lambda v: fmt_num(v, 4, "f"), "mse_difference": f3,
-                     "interval": str, "test": str,
-                     "p_holm": lambda v: format_p_apa(v).removeprefix("p ").removeprefix("= ")}),
-           ""]
+    out += ["Is the convex model less accurate? Each type's convex model against its other "
+            "models on the same validation trips (`fuel_model_comparison`, per bus too): per "
+            "trip, the difference in mean squared error, convex minus the other (> 0: convex "
+            "is the less accurate), and a paired t-test over the trips, so each trip is one "
+            "observation whatever its length; p Holm-adjusted over a type's comparisons.", "",
+            md_table(rows, [("scope_id", "vehicle type"), ("versus", "versus"),
+                            ("rmse_mls", "RMSE convex (mL/s)"),
+                            ("rmse_versus_mls", "RMSE other (mL/s)"),
+                            ("mse_difference", "mean ΔMSE (mL/s)²"),
+                            ("interval", "95 % interval"), ("test", "test"),
+                            ("p_holm", "p (Holm)"), ("cohens_dz", "d_z")],
+                     {"scope_id": str, "versus": str,
+                      "rmse_mls": lambda v: fmt_num(v, 4, "f"),
+                      "rmse_versus_mls": lambda v: fmt_num(v, 4, "f"), "mse_difference": f3,
+                      "interval": str, "test": str, "cohens_dz": lambda v: fmt_num(v, 2, "f"),
+                      "p_holm": lambda v: "—" if v is None else
+                      format_p_apa(v).removeprefix("p ").removeprefix("= ")}),
+            ""]
     worse = [f"{r['scope_id']} against {r['versus']} (RMSE "
              f"{fmt_num(100 * (r['rmse_mls'] / r['rmse_versus_mls'] - 1), 1, 'f')} % higher)"
-             for r in rows if r["ci_low"] > 0 and r["p_holm"] < 0.05]
-    out += [("The convex model is less accurate, beyond the trip-to-trip noise and after Holm: "
-             + "; ".join(worse) + "." if worse else
-             "No comparison shows the convex model less accurate beyond the trip-to-trip noise "
-             "after Holm.")
+             for r in rows if r["p_holm"] is not None and r["ci_low"] > 0
+             and r["p_holm"] < 0.05]
+    out += [("The convex model is less accurate, beyond the trip-to-trip variation and after "
+             "Holm: " + "; ".join(worse) + "." if worse else
+             "No comparison shows the convex model less accurate beyond the trip-to-trip "
+             "variation after Holm.")
             + " A comparison that is not significant is not evidence of equal accuracy."]
     fewest = min(r["n_trips"] for r in rows)
     if fewest < 10:
         out[-1] += (f" With {fewest} validation trips a type's test rests on {fewest - 1} "
-                    "degrees of freedom: hold back more trips to tell the models apart.")
+                    "degrees of freedom and on the per-trip differences being roughly normal: "
+                    "hold back more trips to tell the models apart.")
     return out + [""]
 
 
@@ -286,8 +301,11 @@ def _coefficient_se_section(con) -> list[str]:
         value = pub[("a0", "a1", "a2").index(r["coefficient"])] if comparable else None
         inside = (None if value is None or r["ci_low"] is None
                   else r["ci_low"] <= value <= r["ci_high"])
+        if r["status"] == "at_bound":
+            r = {**r, "se_iid": "at bound 0", "se_trip": "at bound 0"}
         shown.append({**r, "ratio": (r["se_trip"] / r["se_iid"]
-                                     if r["se_trip"] is not None and r["se_iid"] else None),
+                                     if isinstance(r["se_trip"], float) and r["se_iid"]
+                                     else None),
                       "ci": ("—" if r["ci_low"] is None else
                              f"[{fmt_num(r['ci_low'], 4, 'e')}, {fmt_num(r['ci_high'], 4, 'e')}]"),
                       "published": value, "inside": inside})
@@ -302,12 +320,14 @@ def _coefficient_se_section(con) -> list[str]:
                ("inside", "published inside")]
     out = ["### Coefficient uncertainty", "",
            "Standard errors of the estimated coefficients (`fuel_model_coefficient_se`, every "
-           "bus too). The ordinary least-squares error treats every 1 Hz sample as independent; "
-           "samples a second apart in one trip are not, so it understates the uncertainty. The "
-           "trip-clustered error (cluster-robust CR1, calibration trips as clusters) allows any "
-           "correlation within a trip; the 95 % interval is the estimate ± t(trips − 1) times "
-           "it. The convex and linear models' a2 is fixed before their fit (by the sweep; at "
-           "0), so their a0 and a1 errors are conditional on it.", "",
+           "bus too). The ordinary least-squares error treats every 1 Hz sample as independent, "
+           "and samples a second apart in one trip are not. The trip-clustered error "
+           "(cluster-robust CR1, calibration trips as clusters) allows any correlation within "
+           "a trip; the 95 % interval is the estimate ± t(trips − 1) times it. The linear "
+           "model's a2 is 0 by definition. The convex model's a2 is chosen by the sweep from "
+           "the same calibration trips, and its a0 and a1 errors are conditional on that "
+           "choice: they leave out the uncertainty of the choice itself (see its stability "
+           "under the sweep below).", "",
            md_table(shown, columns,
                     {"scope_id": str, "model": str, "coefficient": str, "estimate": e4,
                      "se_iid": e3, "se_trip": e3, "se_bus": e3,
@@ -326,8 +346,9 @@ def _coefficient_se_section(con) -> list[str]:
     ratios = [r["se_trip"] / r["se_iid"] for r in rows
               if r["se_trip"] is not None and r["se_iid"]]
     if ratios:
-        out += [f"Over every scope, model and coefficient, the trip-clustered error is "
-                f"{min(ratios):.2f}–{max(ratios):.2f} times the ordinary one.", ""]
+        out += [f"Over every scope (buses too), model and coefficient, the trip-clustered "
+                f"error is {min(ratios):.2f}–{max(ratios):.2f} times the ordinary one, larger "
+                f"for {sum(x > 1 for x in ratios)} of {len(ratios)} coefficients.", ""]
     concave = [r["scope_id"] for r in rows
                if r["scope"] == "vehicle_type" and r["model"] == "unconstrained"
                and r["coefficient"] == "a2" and r["ci_high"] is not None and r["ci_high"] < 0]
@@ -336,16 +357,28 @@ def _coefficient_se_section(con) -> list[str]:
                 + ", ".join(concave) + "): as in the study (section 2), the best-fitting model "
                 "is concave, and the convex model's a2 > 0 is a physical constraint, not what "
                 "these data estimate.", ""]
-    trips = [r["n_trips"] for r in rows]
+    type_trips = [r["n_trips"] for r in rows if r["scope"] == "vehicle_type"]
+    bus_trips = [r["n_trips"] for r in rows if r["scope"] == "bus"]
+    trips = type_trips + bus_trips
     if min(trips) < FEW_CLUSTERS:
-        out += [f"The scopes have {_span(trips)} calibration trips each. With fewer than "
+        counts = [f"vehicle types {_span(type_trips)}"] if type_trips else []
+        counts += [f"buses {_span(bus_trips)}"] if bus_trips else []
+        out += [f"Calibration trips per scope: {', '.join(counts)}. With fewer than "
                 f"about {FEW_CLUSTERS} clusters, cluster-robust errors "
                 "tend to be too small and their intervals too narrow (Cameron & Miller 2015): "
                 "more trips, not more seconds per trip, narrow them.", ""]
-    missing = [r for r in rows if r["status"] != "fixed" and r["se_trip"] is None]
+    missing = [r for r in rows if r["status"] == "estimated" and r["se_trip"] is None]
     if missing:
-        out += [f"{len(missing)} estimated coefficients have no trip-clustered error (see "
-                "`note`: too few trips, or a coefficient at its bound).", ""]
+        where = sorted({f"{r['scope']} {r['scope_id']}" for r in missing})
+        out += [f"{len(missing)} estimated coefficients have no trip-clustered error (too few "
+                "trips or samples; `note` says which): " + ", ".join(where[:20])
+                + (f" and {len(where) - 20} more" if len(where) > 20 else "") + ".", ""]
+    bound = sorted({f"{r['scope']} {r['scope_id']} {r['model']}" for r in rows
+                    if r["status"] == "at_bound"})
+    if bound:
+        out += [f"{len(bound)} fits have a0 or a1 at its bound 0, where least-squares errors "
+                "do not apply: " + ", ".join(bound[:20])
+                + (f" and {len(bound) - 20} more" if len(bound) > 20 else "") + ".", ""]
     return out
 
 
