@@ -556,7 +556,8 @@ def coefficient_uncertainty(groups: list[dict], trip_moments: list[dict], models
                        "coefficient": coef, "estimate": getattr(r, coef),
                        "n_calibration": int(cal.n), "n_trips": len(mine),
                        "n_buses": len(firsts), "se_iid": None, "se_trip": None,
-                       "se_bus": None, "ci_low": None, "ci_high": None}
+                       "se_trip_cr2": None, "df_bm": None, "se_bus": None, "ci_low": None,
+                       "ci_high": None}
                 if a2_fixed and coef == "a2":
                     row["status"] = "fixed"
                     row["note"] = ("fixed at 0" if name == "linear"
@@ -577,13 +578,18 @@ def coefficient_uncertainty(groups: list[dict], trip_moments: list[dict], models
                         row["note"] = (f"{len(cov.iid) + 1} or more calibration trips needed "
                                        "for trip-clustered errors")
                     else:
-                        se = float(np.sqrt(cov.clustered[k, k]))
-                        half = float(special.stdtrit(cov.df_clustered,
-                                                     0.5 + COEFFICIENT_SE_CONFIDENCE / 2)) * se
-                        row.update(se_trip=round_sig(se),
+                        row["se_trip"] = round_sig(float(np.sqrt(cov.clustered[k, k])))
+                        row["note"] = None
+                    if cov.cr2 is not None and np.isfinite(cov.df_bm[k]):
+                        se = float(np.sqrt(cov.cr2[k, k]))
+                        df = float(cov.df_bm[k])
+                        half = float(special.stdtrit(df, 0.5 + COEFFICIENT_SE_CONFIDENCE / 2)
+                                     ) * se
+                        row.update(se_trip_cr2=round_sig(se), df_bm=round_sig(df),
                                    ci_low=round_sig(float(getattr(r, coef)) - half),
-                                   ci_high=round_sig(float(getattr(r, coef)) + half),
-                                   note=None)
+                                   ci_high=round_sig(float(getattr(r, coef)) + half))
+                    elif cov.clustered is not None:
+                        row["note"] = ("a trip has leverage 1: no CR2 error or interval")
                 rows.append(row)
     return pd.DataFrame(rows, columns=list(COEFFICIENT_SE_DOC))
 
@@ -827,15 +833,19 @@ COEFFICIENT_SE_DOC = {
               "linear model, 0: the other coefficients' errors are conditional on it); "
               "at_bound (a fixed-a2 fit with a0 or a1 at 0: no least-squares error).",
     "se_iid": "Ordinary least-squares standard error (independent samples), coefficient "
-              "units. 1 Hz samples of one trip are correlated, so this understates the "
-              "uncertainty.",
+              "units. It ignores that 1 Hz samples of one trip are correlated.",
     "se_trip": "Cluster-robust standard error with the calibration trips as clusters (CR1: "
                "factor G/(G-1) (n-1)/(n-k)), coefficient units; NULL with too few trips.",
+    "se_trip_cr2": "Bias-reduced cluster-robust (CR2, Bell-McCaffrey) standard error, trips "
+                   "as clusters, coefficient units: closer to the truth than se_trip with few "
+                   "or unequal trips.",
+    "df_bm": "Bell-McCaffrey degrees of freedom of se_trip_cr2 (at most n_trips - 1; fewer "
+             "when trips differ in length or leverage).",
     "se_bus": "Cluster-robust standard error with the buses as clusters (pooled scopes: "
               "what a further bus of the type would vary by), coefficient units; NULL for a "
               "bus, or with no more buses than parameters.",
-    "ci_low": "Lower end of the 95 % interval: estimate - t(n_trips - 1) se_trip.",
-    "ci_high": "Upper end of the 95 % interval: estimate + t(n_trips - 1) se_trip.",
+    "ci_low": "Lower end of the 95 % interval: estimate - t(df_bm) se_trip_cr2.",
+    "ci_high": "Upper end of the 95 % interval: estimate + t(df_bm) se_trip_cr2.",
     "n_calibration": "Calibration samples the fit used.",
     "n_trips": "Calibration trips (the clusters) of the scope.",
     "n_buses": "Buses with calibration trips in the scope (the clusters of se_bus).",
@@ -843,7 +853,8 @@ COEFFICIENT_SE_DOC = {
 }
 COEFFICIENT_SE_DDL = ("scope VARCHAR, scope_id VARCHAR, model VARCHAR, coefficient VARCHAR, "
                       "estimate DOUBLE, status VARCHAR, se_iid DOUBLE, se_trip DOUBLE, "
-                      "se_bus DOUBLE, ci_low DOUBLE, ci_high DOUBLE, n_calibration BIGINT, "
+                      "se_trip_cr2 DOUBLE, df_bm DOUBLE, se_bus DOUBLE, ci_low DOUBLE, "
+                      "ci_high DOUBLE, n_calibration BIGINT, "
                       "n_trips BIGINT, n_buses BIGINT, note VARCHAR")
 
 

@@ -292,6 +292,11 @@ class CoefficientCovariance:
     factor G/(G-1) (n-1)/(n-k)); None with fewer than k + 1 clusters."""
     n: int
     n_clusters: int
+    cr2: np.ndarray | None = None
+    """Bias-reduced cluster-robust CR2 (:func:`cr2_covariance`); None where CR1 is, or
+    where a cluster has leverage 1."""
+    df_bm: np.ndarray | None = None
+    """Bell-McCaffrey degrees of freedom per coefficient, for t intervals with CR2."""
 
     @property
     def df_clustered(self) -> int:
@@ -299,8 +304,8 @@ class CoefficientCovariance:
         return self.n_clusters - 1
 
 
-def coefficient_covariance(bread: np.ndarray, sse: float, n: int, scores: np.ndarray
-                           ) -> CoefficientCovariance:
+def coefficient_covariance(bread: np.ndarray, sse: float, n: int, scores: np.ndarray,
+                           cluster_xtx: np.ndarray | None = None) -> CoefficientCovariance:
     """Ordinary and cluster-robust covariances of k least-squares coefficients.
 
     Parameters
@@ -309,6 +314,8 @@ def coefficient_covariance(bread: np.ndarray, sse: float, n: int, scores: np.nda
     sse : sum of squared residuals.
     n : rows fitted.
     scores : (G, k) array, each cluster's X_g' e_g (:func:`cluster_scores`).
+    cluster_xtx : (G, k, k) array, each cluster's X_g'X_g; given, CR2 and its
+        Bell-McCaffrey degrees of freedom are computed too (:func:`cr2_covariance`).
 
     Returns
     -------
@@ -327,7 +334,80 @@ def coefficient_covariance(bread: np.ndarray, sse: float, n: int, scores: np.nda
         factor = g / (g - 1.0) * (n - 1.0) / (n - k)
         clustered = factor * (bread @ meat @ bread)
         clustered = (clustered + clustered.T) / 2.0
-    return CoefficientCovariance(iid=iid, clustered=clustered, n=int(n), n_clusters=g)
+    cr2 = df_bm = None
+    if clustered is not None and cluster_xtx is not None:
+        try:
+            cr2, df_bm = cr2_covariance(bread, cluster_xtx, scores)
+        except ValueError:  # a cluster with leverage 1: CR1 only
+            cr2 = df_bm = None
+    return CoefficientCovariance(iid=iid, clustered=clustered, n=int(n), n_clusters=g,
+                                 cr2=cr2, df_bm=df_bm)
+
+
+MAX_CLUSTER_LEVERAGE = 1.0 - 1e-9
+"""A cluster whose leverage (largest eigenvalue of its block of the hat matrix) reaches
+this alone determines some combination of the coefficients: CR2 is undefined."""
+
+
+def cr2_covariance(bread: np.ndarray, cluster_xtx: np.ndarray, scores: np.ndarray
+                   ) -> tuple[np.ndarray, np.ndarray]:
+    """Bias-reduced cluster-robust covariance (CR2, Bell and McCaffrey 2002) and the
+    Bell-McCaffrey degrees of freedom of each coefficient, from per-cluster X_g'X_g.
+
+    CR2 replaces each cluster's residuals e_g by (I - H_gg)^(-1/2) e_g, H_gg its block of
+    the hat matrix. With B = (X'X)^-1 = R^2 (R symmetric) and T_g = R X_g'X_g R
+    (eigenvalues: the cluster's leverages), the adjusted score is
+    R^-1 (I - T_g)^(-1/2) R s_g, so no n_g x n_g matrix is formed. The degrees of freedom
+    of coefficient j are tr(O)^2 / tr(O^2) with O_gh = delta_gh c'L_g c - (K_g c)'(K_h c),
+    c = R e_j, K_g = T_g (I - T_g)^(-1/2), L_g = T_g (I - T_g)^-1 (Satterthwaite under
+    independent errors of one variance; Imbens and Kolesar 2016, Pustejovsky and Tipton
+    2018), which with few or unequal clusters keeps t intervals near their level where
+    CR1 with G - 1 df does not.
+
+    Parameters
+    ----------
+    bread : (k, k) array, (X'X)^-1.
+    cluster_xtx : (G, k, k) array, each cluster's X_g'X_g.
+    scores : (G, k) array, each cluster's X_g' e_g.
+
+    Returns
+    -------
+    (covariance (k, k), degrees of freedom (k,)). Sums over clusters are exact
+    (``math.fsum``), so the clusters' order does not change a bit.
+
+    Raises
+    ------
+    ValueError
+        A cluster with leverage 1 (:data:`MAX_CLUSTER_LEVERAGE`).
+    """
+    vals, vecs = np.linalg.eigh((bread + bread.T) / 2.0)
+    root = (vecs * np.sqrt(np.maximum(vals, 0.0))) @ vecs.T
+    t = np.einsum("ij,gjk,kl->gil", root, cluster_xtx, root)
+    lev, w = np.linalg.eigh((t + np.swapaxes(t, 1, 2)) / 2.0)
+    if lev.size and lev.max() >= MAX_CLUSTER_LEVERAGE:
+        raise ValueError("a cluster has leverage 1: the CR2 adjustment is undefined")
+    lev = np.clip(lev, 0.0, None)
+
+    def spectral(f):
+        return np.einsum("gij,gj,gkj->gik", w, f, w)
+
+    adjusted = np.einsum("gij,gj->gi", spectral(1.0 / np.sqrt(1.0 - lev)), scores @ root)
+    k = bread.shape[0]
+    meat = np.array([[math.fsum(adjusted[:, i] * adjusted[:, j]) for j in range(k)]
+                     for i in range(k)])
+    cov = root @ meat @ root
+    big_k, big_l = spectral(lev / np.sqrt(1.0 - lev)), spectral(lev / (1.0 - lev))
+    df = np.empty(k)
+    for j in range(k):
+        c = root[:, j]
+        kc = big_k @ c                                     # (G, k)
+        lc = np.einsum("i,gij,j->g", c, big_l, c)          # (G,)
+        kk = np.einsum("gi,gj->ij", kc, kc)
+        trace = math.fsum(lc) - math.fsum((kc * kc).ravel())
+        trace_sq = (math.fsum(lc * lc) - 2.0 * math.fsum(lc * (kc * kc).sum(axis=1))
+                    + math.fsum((kk * kk).ravel()))
+        df[j] = trace * trace / trace_sq if trace_sq > 0 else math.nan
+    return (cov + cov.T) / 2.0, df
 
 
 def vt_cpfm_cross_products(n, sum_p, sum_p2, sum_p3, sum_p4, sum_y, sum_yp, sum_yp2, sum_yy,
@@ -399,12 +479,15 @@ def vt_cpfm_covariance(calibration: Moments, trip_cross: np.ndarray, model: Quad
         units = np.array([1.0, 1.0 / s, 1.0 / s ** 2])
     cross = np.einsum("ai,gij,bj->gab", transform, trip_cross, transform)
     sse = sse_from_moments(moments, float(coef_z[0]), coef_z[1:])
+    k = len(coef_z)
     cov = coefficient_covariance(inverse_cross_product(moments), sse, moments.n,
-                                 cluster_scores(cross, coef_z))
+                                 cluster_scores(cross, coef_z), cross[:, :k, :k])
     d = np.outer(units, units)
     return CoefficientCovariance(iid=cov.iid * d,
                                  clustered=None if cov.clustered is None else cov.clustered * d,
-                                 n=cov.n, n_clusters=cov.n_clusters)
+                                 n=cov.n, n_clusters=cov.n_clusters,
+                                 cr2=None if cov.cr2 is None else cov.cr2 * d,
+                                 df_bm=cov.df_bm)
 
 
 # --------------------------------------------------------------------------------------

@@ -209,6 +209,8 @@ def sample_warehouse(tmp_path_factory):
 def test_sample_table_equals_statsmodels_on_the_warehouse_rows(sample_warehouse):
     # reference: statsmodels OLS (ordinary and cluster by trip, t with G - 1 df) on the
     # calibration rows of bus_log_clean that have an aligned fuel rate, per scope and model
+    from scipy import stats as sps
+
     con = duckdb.connect(str(sample_warehouse), read_only=True)
     rows = con.execute("""
         SELECT bus_id, vehicle_type, bus_id || '/' || trip_id AS trip,
@@ -230,8 +232,13 @@ def test_sample_table_equals_statsmodels_on_the_warehouse_rows(sample_warehouse)
             assert r.status == "estimated" and r.n_trips == mine.trip.nunique()
             assert r.se_iid == pytest.approx(iid.bse[k], rel=1e-8)
             assert r.se_trip == pytest.approx(clustered.bse[k], rel=1e-8)
-            assert r.ci_low == pytest.approx(want_ci[k][0], rel=1e-8)
-            assert r.ci_high == pytest.approx(want_ci[k][1], rel=1e-8)
+            # the interval is CR2's with Bell-McCaffrey df (CR2 itself: the brute-force and
+            # HC2 tests below); CR1's on G - 1 df is statsmodels' conf_int
+            half = sps.t.ppf(0.975, r.df_bm) * r.se_trip_cr2
+            assert (r.ci_low, r.ci_high) == (pytest.approx(r.estimate - half, rel=1e-9),
+                                             pytest.approx(r.estimate + half, rel=1e-9))
+            assert 1.0 <= r.df_bm <= r.n_trips - 1 + 1e-9
+            assert want_ci[k][0] < r.estimate < want_ci[k][1]
             checked += 1
     assert checked == 6 * 7  # 6 scopes: 3 + 2 + 2 estimated coefficients
     assert (table.status == "fixed").sum() == 6 * 2
@@ -245,7 +252,7 @@ def test_sample_report_states_the_table(sample_warehouse):
     section = text.split("### Coefficient uncertainty")[1].split("Per-bus validation")[0]
     est = t[t.status == "estimated"]
     ratio = est.se_trip / est.se_iid
-    assert (f"the trip-clustered error is {ratio.min():.2f}–{ratio.max():.2f} times the "
+    assert (f"the CR1 error is {ratio.min():.2f}–{ratio.max():.2f} times the "
             "ordinary one") in section
     concave = t[(t.scope == "vehicle_type") & (t.model == "unconstrained")
                 & (t.coefficient == "a2") & (t.ci_high < 0)].scope_id.tolist()
@@ -256,7 +263,8 @@ def test_sample_report_states_the_table(sample_warehouse):
     diesel_a1 = est[(est.scope_id == "diesel") & (est.model == "convex")
                     & (est.coefficient == "a1")].iloc[0]
     assert (f"| diesel | convex | a1 | {diesel_a1.estimate:.4e} | {diesel_a1.se_iid:.3e} | "
-            f"{diesel_a1.se_trip:.3e} |") in section
+            f"{diesel_a1.se_trip:.3e} | {diesel_a1.se_trip_cr2:.3e} | "
+            f"{diesel_a1.df_bm:.1f} |") in section
     assert f"[{diesel_a1.ci_low:.4e}, {diesel_a1.ci_high:.4e}]" in section
     assert section.count("\n| diesel |") + section.count("\n| hybrid |") == 14
 
@@ -513,3 +521,94 @@ def test_sample_a2_choice_is_stable_and_the_report_says_so(sample_warehouse):
     assert ("diesel (8 trips): a2 = 1e-08 in 100.0 % (the fit's choice); hybrid (8 trips): "
             "a2 = 1e-08 in 100.0 % (the fit's choice).") in text
     assert "at least 98.5 % at 95 % confidence (rule of three)" in text
+
+
+
+# ----------------------------------------------------------------------------- CR2 --
+
+def _cr2_by_hand(X: np.ndarray, y: np.ndarray, g: np.ndarray):
+    """CR2 and Bell-McCaffrey df from the textbook formulas on the rows: the hat matrix,
+    (I - H_gg)^(-1/2) per cluster, G = (I - H)_{.g} A_g X_g B c, df = tr(G'G)^2 /
+    tr((G'G)^2) (Bell and McCaffrey 2002; Imbens and Kolesar 2016, eq. 9)."""
+    B = np.linalg.inv(X.T @ X)
+    e = y - X @ (B @ X.T @ y)
+    H = X @ B @ X.T
+    n, k = X.shape
+    adjust, meat = {}, np.zeros((k, k))
+    for h in np.unique(g):
+        idx = np.flatnonzero(g == h)
+        w, v = np.linalg.eigh(np.eye(len(idx)) - H[np.ix_(idx, idx)])
+        adjust[h] = v @ np.diag(w ** -0.5) @ v.T
+        u = X[idx].T @ adjust[h] @ e[idx]
+        meat += np.outer(u, u)
+    dfs = []
+    for j in range(k):
+        cols = []
+        for h in np.unique(g):
+            idx = np.flatnonzero(g == h)
+            col = np.zeros(n)
+            col[idx] = adjust[h] @ X[idx] @ B[:, j]
+            cols.append(col - H @ col)
+        big_g = np.array(cols).T
+        omega = big_g.T @ big_g
+        dfs.append(np.trace(omega) ** 2 / np.trace(omega @ omega))
+    return B @ meat @ B, np.array(dfs), e
+
+
+def _cr2_inputs(X, e, g):
+    groups = np.unique(g)
+    xtx = np.array([X[g == h].T @ X[g == h] for h in groups])
+    scores = np.array([X[g == h].T @ e[g == h] for h in groups])
+    return np.linalg.inv(X.T @ X), xtx, scores
+
+
+def test_cr2_equals_the_textbook_formulas_on_the_rows():
+    # six clusters of 3 to 22 rows, a quadratic design, a cluster effect: the per-cluster
+    # k x k route equals the n_g x n_g hat-matrix route
+    rng = np.random.default_rng(15)
+    sizes = [5, 9, 14, 3, 22, 7]
+    g = np.repeat(np.arange(len(sizes)), sizes)
+    x = rng.normal(size=len(g)) + 0.3 * g
+    X = np.column_stack([np.ones(len(g)), x, x * x])
+    y = 1 + 0.5 * x + 0.1 * x * x + rng.normal(size=len(g)) + rng.normal(size=6)[g]
+    want_cov, want_df, e = _cr2_by_hand(X, y, g)
+    cov, df = fm.cr2_covariance(*_cr2_inputs(X, e, g))
+    np.testing.assert_allclose(cov, want_cov, rtol=1e-10)
+    np.testing.assert_allclose(df, want_df, rtol=1e-10)
+    assert np.all(df < len(sizes) - 1)  # unequal clusters: fewer than G - 1
+
+
+def test_cr2_of_one_row_clusters_is_hc2_and_of_equal_clusters_the_t_on_their_means():
+    # references: statsmodels cov_type="HC2" (MacKinnon-White) for one-row clusters; for
+    # the mean of G equal clusters, CR2 is the one-sample t on the cluster means with
+    # G - 1 df exactly (Bell and McCaffrey 2002)
+    rng = np.random.default_rng(16)
+    x = rng.normal(size=40)
+    X = np.column_stack([np.ones(40), x, x * x])
+    y = 1 + x + rng.normal(size=40) * (1 + np.abs(x))
+    fit = sm.OLS(y, X).fit(cov_type="HC2")
+    cov, _ = fm.cr2_covariance(*_cr2_inputs(X, y - X @ fit.params, np.arange(40)))
+    np.testing.assert_allclose(np.sqrt(np.diag(cov)), fit.bse, rtol=1e-12)
+    g = np.repeat(np.arange(7), 6)
+    y = rng.normal(size=42) + rng.normal(size=7)[g]
+    ones = np.ones((42, 1))
+    cov, df = fm.cr2_covariance(*_cr2_inputs(ones, y - y.mean(), g))
+    means = np.array([y[g == h].mean() for h in range(7)])
+    assert df[0] == pytest.approx(6.0, rel=1e-12)
+    assert np.sqrt(cov[0, 0]) == pytest.approx(means.std(ddof=1) / np.sqrt(7), rel=1e-12)
+
+
+def test_a_cluster_of_leverage_one_has_no_cr2_but_keeps_cr1():
+    # one trip alone has power above 0: it alone determines the slope
+    rows = _clustered_rows(5, seed=17)
+    rows = rows.assign(p=np.where(rows.trip == 0, rows.p, 0.0))
+    z = rows.p.to_numpy() / SCALE
+    m = _moments([z, z * z, rows.y.to_numpy()])
+    model = fm.fixed_a2_fit(m, 0.0, SCALE)
+    assert model.a0 > 0 and model.a1 > 0
+    cov = fm.vt_cpfm_covariance(m, _trip_cross(rows), model, True, SCALE)
+    assert cov.clustered is not None and cov.cr2 is None and cov.df_bm is None
+    with pytest.raises(ValueError, match="leverage 1"):
+        z_rows = np.column_stack([np.ones(len(rows)), z])
+        e = rows.y.to_numpy() - z_rows @ np.array([model.a0, model.a1 * SCALE])
+        fm.cr2_covariance(*_cr2_inputs(z_rows, e, rows.trip.to_numpy()))

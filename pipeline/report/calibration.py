@@ -302,10 +302,8 @@ def _coefficient_se_section(con) -> list[str]:
         inside = (None if value is None or r["ci_low"] is None
                   else r["ci_low"] <= value <= r["ci_high"])
         if r["status"] == "at_bound":
-            r = {**r, "se_iid": "at bound 0", "se_trip": "at bound 0"}
-        shown.append({**r, "ratio": (r["se_trip"] / r["se_iid"]
-                                     if isinstance(r["se_trip"], float) and r["se_iid"]
-                                     else None),
+            r = {**r, "se_iid": "at bound 0", "se_trip": "at bound 0", "se_trip_cr2": "—"}
+        shown.append({**r,
                       "ci": ("—" if r["ci_low"] is None else
                              f"[{fmt_num(r['ci_low'], 4, 'e')}, {fmt_num(r['ci_high'], 4, 'e')}]"),
                       "published": value, "inside": inside})
@@ -313,25 +311,30 @@ def _coefficient_se_section(con) -> list[str]:
     e3 = lambda v: fmt_num(v, 3, "e")  # noqa: E731
     by_bus = any(r["se_bus"] is not None for r in shown)
     columns = [("scope_id", "vehicle type"), ("model", "model"), ("coefficient", "coef."),
-               ("estimate", "estimate"), ("se_iid", "SE (iid)"),
-               ("se_trip", "SE (trip-clustered)"), ("ratio", "ratio"),
-               *([("se_bus", "SE (bus-clustered)")] if by_bus else []),
+               ("estimate", "estimate"), ("se_iid", "SE iid"), ("se_trip", "SE CR1"),
+               ("se_trip_cr2", "SE CR2"), ("df_bm", "df"),
+               *([("se_bus", "SE by bus")] if by_bus else []),
                ("ci", "95 % interval"), ("n_trips", "trips"), ("published", "published"),
                ("inside", "published inside")]
     out = ["### Coefficient uncertainty", "",
            "Standard errors of the estimated coefficients (`fuel_model_coefficient_se`, every "
-           "bus too). The ordinary least-squares error treats every 1 Hz sample as independent, "
-           "and samples a second apart in one trip are not. The trip-clustered error "
-           "(cluster-robust CR1, calibration trips as clusters) allows any correlation within "
-           "a trip; the 95 % interval is the estimate ± t(trips − 1) times it. The linear "
+           "bus too). The ordinary least-squares error (iid) treats every 1 Hz sample as "
+           "independent, and samples a second apart in one trip are not. The trip-clustered "
+           "errors (calibration trips as clusters) allow any correlation within a trip: CR1, "
+           "the Liang-Zeger sandwich as Stata and statsmodels compute it, and CR2, its "
+           "bias-reduced form (Bell & McCaffrey 2002), with Bell-McCaffrey degrees of freedom "
+           "(df, at most trips − 1, fewer for trips unequal in length or leverage). The 95 % "
+           "interval is the estimate ± t(df) times the CR2 error, which keeps near its level "
+           "with few trips where CR1 on trips − 1 df runs narrow (Imbens & Kolesár 2016; "
+           "Pustejovsky & Tipton 2018). The linear "
            "model's a2 is 0 by definition. The convex model's a2 is chosen by the sweep from "
            "the same calibration trips, and its a0 and a1 errors are conditional on that "
            "choice: they leave out the uncertainty of the choice itself (see its stability "
            "under the sweep below).", "",
            md_table(shown, columns,
                     {"scope_id": str, "model": str, "coefficient": str, "estimate": e4,
-                     "se_iid": e3, "se_trip": e3, "se_bus": e3,
-                     "ratio": lambda v: fmt_num(v, 2, "f"), "ci": str, "n_trips": str,
+                     "se_iid": e3, "se_trip": e3, "se_trip_cr2": e3, "se_bus": e3,
+                     "df_bm": lambda v: fmt_num(v, 1, "f"), "ci": str, "n_trips": str,
                      "published": e3}), ""]
     buses = [r["n_buses"] for r in rows if r["scope"] == "vehicle_type"]
     if by_bus:
@@ -346,8 +349,8 @@ def _coefficient_se_section(con) -> list[str]:
     ratios = [r["se_trip"] / r["se_iid"] for r in rows
               if r["se_trip"] is not None and r["se_iid"]]
     if ratios:
-        out += [f"Over every scope (buses too), model and coefficient, the trip-clustered "
-                f"error is {min(ratios):.2f}–{max(ratios):.2f} times the ordinary one, larger "
+        out += [f"Over every scope (buses too), model and coefficient, the CR1 error is "
+                f"{min(ratios):.2f}–{max(ratios):.2f} times the ordinary one, larger "
                 f"for {sum(x > 1 for x in ratios)} of {len(ratios)} coefficients.", ""]
     concave = [r["scope_id"] for r in rows
                if r["scope"] == "vehicle_type" and r["model"] == "unconstrained"
@@ -364,14 +367,16 @@ def _coefficient_se_section(con) -> list[str]:
         counts = [f"vehicle types {_span(type_trips)}"] if type_trips else []
         counts += [f"buses {_span(bus_trips)}"] if bus_trips else []
         out += [f"Calibration trips per scope: {', '.join(counts)}. With fewer than "
-                f"about {FEW_CLUSTERS} clusters, cluster-robust errors "
-                "tend to be too small and their intervals too narrow (Cameron & Miller 2015): "
-                "more trips, not more seconds per trip, narrow them.", ""]
-    missing = [r for r in rows if r["status"] == "estimated" and r["se_trip"] is None]
+                f"about {FEW_CLUSTERS} clusters, CR1 errors tend to be too small (Cameron & "
+                "Miller 2015); CR2 with its degrees of freedom is built to correct that "
+                "(Imbens & Kolesár 2016), and more trips, not more seconds per trip, narrow "
+                "the intervals.", ""]
+    missing = [r for r in rows if r["status"] == "estimated" and r["ci_low"] is None]
     if missing:
         where = sorted({f"{r['scope']} {r['scope_id']}" for r in missing})
-        out += [f"{len(missing)} estimated coefficients have no trip-clustered error (too few "
-                "trips or samples; `note` says which): " + ", ".join(where[:20])
+        out += [f"{len(missing)} estimated coefficients have no trip-clustered interval (too "
+                "few trips or samples, or a trip of leverage 1; `note` says which): "
+                + ", ".join(where[:20])
                 + (f" and {len(where) - 20} more" if len(where) > 20 else "") + ".", ""]
     bound = sorted({f"{r['scope']} {r['scope_id']} {r['model']}" for r in rows
                     if r["status"] == "at_bound"})
