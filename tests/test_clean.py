@@ -198,8 +198,22 @@ def test_trip_error_sums_match_per_row_definitions():
     for p in predictors:
         by_scope.setdefault((p.scope, p.scope_id), []).append(p)
     ok = ~np.isnan(aligned)
-    got = pd.DataFrame(fit_pass.trip_error_sums(batch, ok, by_scope, type_of_bus))
+    sums = fit_pass.trip_power_sums(batch, ok)
+    got = pd.DataFrame(fit_pass.trip_error_sums(batch, ok, by_scope, type_of_bus, sums))
     assert len(got) == 2 * 4 * len(trip_keys)
+    # the per-trip sums of powers of P+ behind them (calibration_trip_moments), row by row
+    records = fit_pass.trip_moment_records(batch, sums)
+    assert len(records) == len(trip_keys)
+    for r in records:
+        k = trip_keys.index((r["bus_id"], r["trip_id"]))
+        sel = ok & (trip == k)
+        pp, y = np.maximum(power[sel], 0.0), aligned[sel]
+        assert r["split"] == fit_pass.SPLITS[trip_split[k]] and r["n"] == sel.sum()
+        for name, value in {"sum_p": pp.sum(), "sum_p2": (pp ** 2).sum(),
+                            "sum_p3": (pp ** 3).sum(), "sum_p4": (pp ** 4).sum(),
+                            "sum_y": y.sum(), "sum_yp": (y * pp).sum(),
+                            "sum_yp2": (y * pp * pp).sum(), "sum_yy": (y * y).sum()}.items():
+            assert r[name] == pytest.approx(value, rel=1e-12), (r, name)
     for row in got.itertuples():
         k = trip_keys.index((row.bus_id, row.trip_id))
         sel = ok & (trip == k)
