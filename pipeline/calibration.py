@@ -498,12 +498,13 @@ def coefficient_uncertainty(groups: list[dict], trip_moments: list[dict], models
                             params: CalibrationParams) -> pd.DataFrame:
     """Standard errors and confidence intervals of every fitted polynomial coefficient.
 
-    Two standard errors per estimated coefficient: the ordinary least-squares one (rows
-    independent) and the cluster-robust one with the calibration trips as clusters (CR1,
-    as Stata and statsmodels compute it), which allows any correlation among one trip's
-    1 Hz samples. The interval is estimate +/- t(G - 1) times the clustered error, G the
-    scope's calibration trips. A coefficient fixed before the fit (the convex model's a2,
-    chosen by the sweep; the linear model's a2 = 0) has no error, and the others' are
+    Per estimated coefficient: the ordinary least-squares error (rows independent); the
+    cluster-robust ones with the calibration trips as clusters, which allow any
+    correlation among one trip's 1 Hz samples: CR1 (as Stata and statsmodels compute it)
+    and CR2 with Bell-McCaffrey degrees of freedom (:func:`fuel_model.cr2_covariance`);
+    for a vehicle type, CR1 with its buses as clusters. The interval is estimate +/-
+    t(df_BM) times the CR2 error. A coefficient fixed before the fit (the convex model's
+    a2, chosen by the sweep; the linear model's a2 = 0) has no error, and the others' are
     conditional on it. A fixed-a2 fit whose a0 or a1 sits at its bound 0 has none either
     (the least-squares errors do not apply at a bound).
 
@@ -580,7 +581,7 @@ def coefficient_uncertainty(groups: list[dict], trip_moments: list[dict], models
                     else:
                         row["se_trip"] = round_sig(float(np.sqrt(cov.clustered[k, k])))
                         row["note"] = None
-                    if cov.cr2 is not None and np.isfinite(cov.df_bm[k]):
+                    if cov.cr2 is not None and np.isfinite(cov.df_bm[k]) and cov.df_bm[k] > 0:
                         se = float(np.sqrt(cov.cr2[k, k]))
                         df = float(cov.df_bm[k])
                         half = float(special.stdtrit(df, 0.5 + COEFFICIENT_SE_CONFIDENCE / 2)
@@ -588,8 +589,11 @@ def coefficient_uncertainty(groups: list[dict], trip_moments: list[dict], models
                         row.update(se_trip_cr2=round_sig(se), df_bm=round_sig(df),
                                    ci_low=round_sig(float(getattr(r, coef)) - half),
                                    ci_high=round_sig(float(getattr(r, coef)) + half))
+                    elif cov.clustered is not None and cov.cr2 is None:
+                        row["note"] = ("a trip has leverage (near) 1: it alone fixes a "
+                                       "coefficient, so no CR2 error or interval")
                     elif cov.clustered is not None:
-                        row["note"] = ("a trip has leverage 1: no CR2 error or interval")
+                        row["note"] = ("no Bell-McCaffrey degrees of freedom: no interval")
                 rows.append(row)
     return pd.DataFrame(rows, columns=list(COEFFICIENT_SE_DOC))
 
@@ -639,10 +643,14 @@ def a2_choice_bootstrap(groups: list[dict], trip_moments: list[dict], sweep: pd.
         mine, cross = _scope_trip_cross(trips, "vehicle_type", scope_id, vehicle_type, scale)
         g = len(mine)
         counts = trip_resample_counts(params.a2_bootstrap_seed, scope_id, g, replicates)
-        pooled = np.einsum("bg,gij->bij", counts.astype(float), cross)
         outcomes: dict[tuple[str, float | None], list[float]] = {}
-        for a in pooled:
+        for a in (a for block in range(0, replicates, 100)
+                  for a in np.einsum("bg,gij->bij",
+                                     counts[block:block + 100].astype(float), cross)):
             m = fm.moments_from_cross_products(a)
+            if m.n < params.min_fit_samples:  # as the fit refuses such a scope
+                outcomes.setdefault(("not_fitted", None), []).append(float("nan"))
+                continue
             try:
                 least_squares = fm.unconstrained_fit(m, scale).a2
                 points = fm.convex_sweep(m, None, params.a2_grid, scale,
@@ -652,7 +660,8 @@ def a2_choice_bootstrap(groups: list[dict], trip_moments: list[dict], sweep: pd.
                 outcomes.setdefault(("not_fitted", None), []).append(float("nan"))
                 continue
             pick = next(p for p in points if p.chosen)
-            key = (pick.source, pick.a2 if pick.source == "grid" else None)
+            # rounded as the sweep table stores it, so a grid value matches the fit's own
+            key = (pick.source, round_sig(pick.a2) if pick.source == "grid" else None)
             outcomes.setdefault(key, []).append(pick.a2)
         for (source, a2), picks in sorted(outcomes.items(),
                                           key=lambda kv: (kv[0][0], kv[0][1] or 0.0)):
@@ -839,8 +848,8 @@ COEFFICIENT_SE_DOC = {
     "se_trip_cr2": "Bias-reduced cluster-robust (CR2, Bell-McCaffrey) standard error, trips "
                    "as clusters, coefficient units: closer to the truth than se_trip with few "
                    "or unequal trips.",
-    "df_bm": "Bell-McCaffrey degrees of freedom of se_trip_cr2 (at most n_trips - 1; fewer "
-             "when trips differ in length or leverage).",
+    "df_bm": "Bell-McCaffrey degrees of freedom of se_trip_cr2 (usually below n_trips - 1; "
+             "lower when trips differ in length or leverage).",
     "se_bus": "Cluster-robust standard error with the buses as clusters (pooled scopes: "
               "what a further bus of the type would vary by), coefficient units; NULL for a "
               "bus, or with no more buses than parameters.",

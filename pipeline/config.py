@@ -140,6 +140,9 @@ class CalibrationParams:
                      "a2_bootstrap_seed"):
             if not getattr(self, name) >= 0:
                 raise ConfigError(f"{name} must be >= 0 (got {getattr(self, name)!r})")
+        if not self.a2_bootstrap_replicates <= 10_000:
+            raise ConfigError("a2_bootstrap_replicates must be <= 10000 "
+                              f"(got {self.a2_bootstrap_replicates!r})")
         if not self.max_lag_s <= 10:
             # bus_log_clean's view aligns fuel for lags up to 10 s
             raise ConfigError(f"max_lag_s must be <= 10 (got {self.max_lag_s!r})")

@@ -344,9 +344,10 @@ def coefficient_covariance(bread: np.ndarray, sse: float, n: int, scores: np.nda
                                  cr2=cr2, df_bm=df_bm)
 
 
-MAX_CLUSTER_LEVERAGE = 1.0 - 1e-9
+MAX_CLUSTER_LEVERAGE = 1.0 - 1e-6
 """A cluster whose leverage (largest eigenvalue of its block of the hat matrix) reaches
-this alone determines some combination of the coefficients: CR2 is undefined."""
+this (near) alone determines some combination of the coefficients: CR2 is undefined, or
+rests on (1 - leverage)^(-1/2) factors the computed eigenvalues cannot give reliably."""
 
 
 def cr2_covariance(bread: np.ndarray, cluster_xtx: np.ndarray, scores: np.ndarray
@@ -362,7 +363,10 @@ def cr2_covariance(bread: np.ndarray, cluster_xtx: np.ndarray, scores: np.ndarra
     c = R e_j, K_g = T_g (I - T_g)^(-1/2), L_g = T_g (I - T_g)^-1 (Satterthwaite under
     independent errors of one variance; Imbens and Kolesar 2016, Pustejovsky and Tipton
     2018), which with few or unequal clusters keeps t intervals near their level where
-    CR1 with G - 1 df does not.
+    CR1 with G - 1 df does not. Both traces are taken without cancellation: O_gg =
+    c'T_g c, so tr(O) = c'c (the T_g add up to I), and tr(O^2) = sum_g (c'T_g c)^2 +
+    sum_g (K_g c)' S_-g (K_g c) with S_-g the sum of (K_h c)(K_h c)' over h != g, from
+    prefix and suffix sums (a difference of large terms lost every digit near leverage 1).
 
     Parameters
     ----------
@@ -372,8 +376,9 @@ def cr2_covariance(bread: np.ndarray, cluster_xtx: np.ndarray, scores: np.ndarra
 
     Returns
     -------
-    (covariance (k, k), degrees of freedom (k,)). Sums over clusters are exact
-    (``math.fsum``), so the clusters' order does not change a bit.
+    (covariance (k, k), degrees of freedom (k,)). The covariance's sums over clusters
+    are exact (``math.fsum``): the clusters' order does not change a bit of it. The
+    degrees of freedom are order-free to rounding (about 1e-14).
 
     Raises
     ------
@@ -396,16 +401,19 @@ def cr2_covariance(bread: np.ndarray, cluster_xtx: np.ndarray, scores: np.ndarra
     meat = np.array([[math.fsum(adjusted[:, i] * adjusted[:, j]) for j in range(k)]
                      for i in range(k)])
     cov = root @ meat @ root
-    big_k, big_l = spectral(lev / np.sqrt(1.0 - lev)), spectral(lev / (1.0 - lev))
+    big_k = spectral(lev / np.sqrt(1.0 - lev))
     df = np.empty(k)
     for j in range(k):
         c = root[:, j]
         kc = big_k @ c                                     # (G, k)
-        lc = np.einsum("i,gij,j->g", c, big_l, c)          # (G,)
-        kk = np.einsum("gi,gj->ij", kc, kc)
-        trace = math.fsum(lc) - math.fsum((kc * kc).ravel())
-        trace_sq = (math.fsum(lc * lc) - 2.0 * math.fsum(lc * (kc * kc).sum(axis=1))
-                    + math.fsum((kk * kk).ravel()))
+        diag = np.einsum("i,gij,j->g", c, t, c)            # O_gg = c'T_g c
+        outer = np.einsum("gi,gj->gij", kc, kc)
+        others = np.zeros_like(outer)                      # sum over h != g, by adding
+        others[1:] = np.cumsum(outer[:-1], axis=0)         # those before g
+        others[:-1] += np.cumsum(outer[:0:-1], axis=0)[::-1]  # and those after g
+        cross = np.einsum("gi,gij,gj->g", kc, others, kc)
+        trace = float(c @ c)
+        trace_sq = math.fsum(diag * diag) + math.fsum(cross)
         df[j] = trace * trace / trace_sq if trace_sq > 0 else math.nan
     return (cov + cov.T) / 2.0, df
 
@@ -442,7 +450,10 @@ def moments_from_cross_products(cross: np.ndarray) -> Moments:
     n = float(cross[0, 0])
     mean = cross[0, 1:] / n
     com = cross[1:, 1:] - n * np.outer(mean, mean)
-    return Moments(n=int(round(n)), mean=mean, comoment=(com + com.T) / 2.0)
+    com = (com + com.T) / 2.0
+    # a constant variable's sum of squares may come out a rounding error below 0
+    np.fill_diagonal(com, np.maximum(np.diag(com), 0.0))
+    return Moments(n=int(round(n)), mean=mean, comoment=com)
 
 
 def vt_cpfm_covariance(calibration: Moments, trip_cross: np.ndarray, model: QuadraticFuelModel,

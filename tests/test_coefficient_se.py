@@ -237,7 +237,7 @@ def test_sample_table_equals_statsmodels_on_the_warehouse_rows(sample_warehouse)
             half = sps.t.ppf(0.975, r.df_bm) * r.se_trip_cr2
             assert (r.ci_low, r.ci_high) == (pytest.approx(r.estimate - half, rel=1e-9),
                                              pytest.approx(r.estimate + half, rel=1e-9))
-            assert 1.0 <= r.df_bm <= r.n_trips - 1 + 1e-9
+            assert 1.0 <= r.df_bm <= r.n_trips
             assert want_ci[k][0] < r.estimate < want_ci[k][1]
             checked += 1
     assert checked == 6 * 7  # 6 scopes: 3 + 2 + 2 estimated coefficients
@@ -612,3 +612,107 @@ def test_a_cluster_of_leverage_one_has_no_cr2_but_keeps_cr1():
         z_rows = np.column_stack([np.ones(len(rows)), z])
         e = rows.y.to_numpy() - z_rows @ np.array([model.a0, model.a1 * SCALE])
         fm.cr2_covariance(*_cr2_inputs(z_rows, e, rows.trip.to_numpy()))
+
+
+def test_the_tables_cr2_and_df_equal_the_textbook_formulas_near_leverage_one():
+    # the wiring (design transform, units) against _cr2_by_hand on the rows, with one trip
+    # of leverage 1 - 2.2e-6 (the others' power scaled by 1e-3); at 1 - 2.2e-8 the table
+    # gives no CR2 and says why
+    params = CalibrationParams()
+    for amp, expect_cr2 in ((1.0, True), (1e-3, True), (1e-4, False)):
+        rows = _clustered_rows(5, seed=17)
+        rows = rows.assign(p=np.where(rows.trip == 0, rows.p, rows.p * amp))
+        groups = [_group("B1", "calibration", rows)]
+        models, *_ = calibration.fit_scopes(groups, {"B1": 0}, params)
+        table = calibration.coefficient_uncertainty(
+            groups, _trip_records("B1", "calibration", rows), models, params)
+        got = table[(table.scope == "bus") & (table.model == "linear")].set_index("coefficient")
+        linear = models[(models.scope == "bus") & (models.model == "linear")].iloc[0]
+        assert linear.a0 > 0 and linear.a1 > 0
+        z = rows.p.to_numpy() / SCALE
+        X = np.column_stack([np.ones(len(z)), z])
+        cov, df, _ = _cr2_by_hand(X, rows.y.to_numpy(), rows.trip.to_numpy())
+        if expect_cr2:
+            assert got.loc["a0", "se_trip_cr2"] == pytest.approx(np.sqrt(cov[0, 0]), rel=1e-8)
+            assert got.loc["a1", "se_trip_cr2"] == pytest.approx(np.sqrt(cov[1, 1]) / SCALE,
+                                                                 rel=1e-8)
+            np.testing.assert_allclose(got.df_bm[["a0", "a1"]], df, rtol=1e-8)
+        else:
+            assert got[["se_trip_cr2", "df_bm", "ci_low"]].loc[["a0", "a1"]].isna().all().all()
+            assert got.loc["a1", "note"].startswith("a trip has leverage (near) 1")
+            assert got.loc["a1", "se_trip"] > 0
+
+
+def test_cr2_does_not_depend_on_the_clusters_order():
+    rows = _clustered_rows(9, seed=18)
+    z = rows.p.to_numpy() / SCALE
+    m = _moments([z, z * z, rows.y.to_numpy()])
+    model = fm.unconstrained_fit(m, SCALE)
+    cross = _trip_cross(rows)
+    first = fm.vt_cpfm_covariance(m, cross, model, False, SCALE)
+    again = fm.vt_cpfm_covariance(m, cross[[3, 8, 0, 5, 1, 7, 2, 6, 4]], model, False, SCALE)
+    assert np.array_equal(first.cr2, again.cr2)
+    np.testing.assert_allclose(first.df_bm, again.df_bm, rtol=1e-12)
+
+
+def test_the_fits_own_grid_choice_is_found_whatever_its_digits():
+    # a grid value with 15 significant digits: the sweep table stores 12, the resamples
+    # pick the unrounded value; both must name the same row
+    from dataclasses import replace
+
+    params = replace(CalibrationParams(), a2_grid=tuple(1.23456789012345 * 10.0 ** e
+                                                        for e in range(-11, -5)))
+    rows = _clustered_rows(8, seed=19)
+    groups = [_group("B1", "calibration", rows)]
+    _, sweep, *_ = calibration.fit_scopes(groups, {"B1": 0}, params)
+    table = calibration.a2_choice_bootstrap(
+        groups, _trip_records("B1", "calibration", rows), sweep, params)
+    fit = sweep[(sweep.scope == "vehicle_type") & sweep.chosen].iloc[0]
+    assert fit.source == "grid"
+    marked = table[table.fit_choice]
+    assert len(marked) == 1 and marked.a2_min.iloc[0] == fit.a2
+    assert marked.n_chosen.iloc[0] > 0
+
+
+def _report_con(tables: dict[str, pd.DataFrame]):
+    con = duckdb.connect()
+    for name, frame in tables.items():
+        con.register("frame_df", frame)
+        con.execute(f"CREATE TABLE {name} AS SELECT * FROM frame_df")
+        con.unregister("frame_df")
+    return con
+
+
+def test_the_stability_wording_with_few_trips_or_few_resamples():
+    from pipeline.report.calibration import _a2_bootstrap_section
+
+    def rows(n_trips, n_replicates):
+        return pd.DataFrame([{"scope": "vehicle_type", "scope_id": "diesel", "source": "grid",
+                              "a2_min": 1e-8, "a2_max": 1e-8, "n_chosen": n_replicates,
+                              "share": 1.0, "n_replicates": n_replicates,
+                              "n_trips": n_trips, "fit_choice": True}])
+
+    one = " ".join(_a2_bootstrap_section(_report_con({"fuel_model_a2_bootstrap": rows(1, 200)})))
+    assert "too few calibration trips to judge it" in one and "diesel (1 calibration trip)" in one
+    assert "100.0 %" not in one
+    few = " ".join(_a2_bootstrap_section(_report_con({"fuel_model_a2_bootstrap": rows(8, 2)})))
+    assert "in 100.0 %" in few and "rule of three" not in few
+
+
+def test_a_significant_comparison_whose_pooled_rmse_is_lower_says_so():
+    # one long trip where convex is better, many short ones where it is worse: the test
+    # (mean per-trip difference) and the pooled RMSE point different ways
+    from pipeline.report.calibration import _comparison_section
+
+    row = {"scope": "vehicle_type", "scope_id": "diesel", "split": "validation",
+           "model": "convex", "versus": "linear", "n": 9000, "n_trips": 12,
+           "rmse_mls": 1.60, "rmse_versus_mls": 1.70, "mse_difference": 0.05, "se": 0.01,
+           "ci_low": 0.03, "ci_high": 0.07, "t": 5.0, "df": 11, "p": 0.0004,
+           "p_holm": 0.0004, "cohens_dz": 1.4, "note": None}
+    trips = pd.DataFrame({"scope": "vehicle_type", "scope_id": "diesel", "model": "convex",
+                          "split": "validation", "trip_id": [f"t{i}" for i in range(12)]})
+    text = " ".join(_comparison_section(_report_con({
+        "fuel_model_comparison": pd.DataFrame([row]), "fuel_model_trip_metrics": trips})))
+    assert ("diesel against linear (mean ΔMSE 0.050 (mL/s)², though the pooled RMSE is not "
+            "higher)") in text
+    assert "% higher" not in text

@@ -252,10 +252,17 @@ def _comparison_section(con) -> list[str]:
                       "p_holm": lambda v: "—" if v is None else
                       format_p_apa(v).removeprefix("p ").removeprefix("= ")}),
             ""]
-    worse = [f"{r['scope_id']} against {r['versus']} (RMSE "
-             f"{fmt_num(100 * (r['rmse_mls'] / r['rmse_versus_mls'] - 1), 1, 'f')} % higher)"
-             for r in rows if r["p_holm"] is not None and r["ci_low"] > 0
-             and r["p_holm"] < 0.05]
+    def worse_label(r) -> str:
+        # the test is on the mean per-trip difference; the pooled RMSE weights trips by
+        # length and can point the other way
+        gap = 100 * (r["rmse_mls"] / r["rmse_versus_mls"] - 1)
+        return (f"{r['scope_id']} against {r['versus']} ("
+                + (f"RMSE {fmt_num(gap, 1, 'f')} % higher" if gap > 0 else
+                   f"mean ΔMSE {fmt_num(r['mse_difference'], 3, 'f')} (mL/s)², though the "
+                   "pooled RMSE is not higher") + ")")
+
+    worse = [worse_label(r) for r in rows
+             if r["p_holm"] is not None and r["ci_low"] > 0 and r["p_holm"] < 0.05]
     out += [("The convex model is less accurate, beyond the trip-to-trip variation and after "
              "Holm: " + "; ".join(worse) + "." if worse else
              "No comparison shows the convex model less accurate beyond the trip-to-trip "
@@ -263,8 +270,9 @@ def _comparison_section(con) -> list[str]:
             + " A comparison that is not significant is not evidence of equal accuracy."]
     fewest = min(r["n_trips"] for r in rows)
     if fewest < 10:
-        out[-1] += (f" With {fewest} validation trips a type's test rests on {fewest - 1} "
-                    "degrees of freedom and on the per-trip differences being roughly normal: "
+        out[-1] += (f" With {_plural(fewest, 'validation trip')} a type's test rests on "
+                    f"{_plural(fewest - 1, 'degree')} of freedom and on the per-trip "
+                    "differences being roughly normal: "
                     "hold back more trips to tell the models apart.")
     return out + [""]
 
@@ -272,6 +280,15 @@ def _comparison_section(con) -> list[str]:
 FEW_CLUSTERS = 20
 """Below this many trips, cluster-robust errors are known to run small (Cameron and Miller
 2015, J. Human Resources 50(2), section VI: 'few' is somewhere below 20 to 50)."""
+
+
+def _has_rows(con, table: str) -> bool:
+    return con.execute(f"SELECT count(*) > 0 FROM {table}").fetchone()[0]
+
+
+def _plural(n: int, word: str) -> str:
+    """'1 trip', '4 trips'."""
+    return f"{n} {word}" + ("" if n == 1 else "s")
 
 
 def _span(values) -> str:
@@ -323,14 +340,16 @@ def _coefficient_se_section(con) -> list[str]:
            "errors (calibration trips as clusters) allow any correlation within a trip: CR1, "
            "the Liang-Zeger sandwich as Stata and statsmodels compute it, and CR2, its "
            "bias-reduced form (Bell & McCaffrey 2002), with Bell-McCaffrey degrees of freedom "
-           "(df, at most trips − 1, fewer for trips unequal in length or leverage). The 95 % "
+           "(df, usually below trips − 1, lower for trips unequal in length or leverage). "
+           "The 95 % "
            "interval is the estimate ± t(df) times the CR2 error, which keeps near its level "
            "with few trips where CR1 on trips − 1 df runs narrow (Imbens & Kolesár 2016; "
            "Pustejovsky & Tipton 2018). The linear "
            "model's a2 is 0 by definition. The convex model's a2 is chosen by the sweep from "
            "the same calibration trips, and its a0 and a1 errors are conditional on that "
-           "choice: they leave out the uncertainty of the choice itself (see its stability "
-           "under the sweep below).", "",
+           "choice: they leave out the uncertainty of the choice itself"
+           + (" (see its stability under the sweep below)." if _has_rows(
+               con, "fuel_model_a2_bootstrap") else "."), "",
            md_table(shown, columns,
                     {"scope_id": str, "model": str, "coefficient": str, "estimate": e4,
                      "se_iid": e3, "se_trip": e3, "se_trip_cr2": e3, "se_bus": e3,
@@ -381,7 +400,8 @@ def _coefficient_se_section(con) -> list[str]:
     bound = sorted({f"{r['scope']} {r['scope_id']} {r['model']}" for r in rows
                     if r["status"] == "at_bound"})
     if bound:
-        out += [f"{len(bound)} fits have a0 or a1 at its bound 0, where least-squares errors "
+        out += [f"{_plural(len(bound), 'fit')} with a0 or a1 at its bound 0, where "
+                "least-squares errors "
                 "do not apply: " + ", ".join(bound[:20])
                 + (f" and {len(bound) - 20} more" if len(bound) > 20 else "") + ".", ""]
     return out
@@ -389,6 +409,9 @@ def _coefficient_se_section(con) -> list[str]:
 
 STABLE_CHOICE = 0.95
 """A choice made in fewer resamples than this share is called unstable."""
+MIN_RESAMPLED_TRIPS = 5
+"""Below this many trips, resamples are too few and too alike to judge a choice's
+stability (2 trips give 3 distinct resamples)."""
 
 
 def _a2_bootstrap_section(con) -> list[str]:
@@ -400,16 +423,19 @@ def _a2_bootstrap_section(con) -> list[str]:
 
     def label(r) -> str:
         if r["source"] == "grid":
-            return f"a2 = {fmt_num(r['a2_min'], 0, 'e')}"
+            return f"a2 = {fmt_num(r['a2_min'], 4, 'g')}"
         if r["source"] == "least_squares":
             return (f"its own least-squares a2 ({fmt_num(r['a2_min'], 2, 'e')}–"
                     f"{fmt_num(r['a2_max'], 2, 'e')})")
         return "no fit"
 
-    parts, unstable = [], []
+    parts, unstable, few = [], [], []
     for vt in sorted({r["scope_id"] for r in rows}):
         mine = [r for r in rows if r["scope_id"] == vt]
-        parts.append(f"{vt} ({mine[0]['n_trips']} trips): " + ", ".join(
+        if mine[0]["n_trips"] < MIN_RESAMPLED_TRIPS:
+            few.append(f"{vt} ({_plural(mine[0]['n_trips'], 'calibration trip')})")
+            continue
+        parts.append(f"{vt} ({_plural(mine[0]['n_trips'], 'trip')}): " + ", ".join(
             f"{label(r)} in {100 * r['share']:.1f} %" + (" (the fit's choice)"
                                                           if r["fit_choice"] else "")
             for r in mine))
@@ -417,14 +443,20 @@ def _a2_bootstrap_section(con) -> list[str]:
         if own < STABLE_CHOICE:
             unstable.append(f"{vt} ({100 * own:.1f} %)")
     n = rows[0]["n_replicates"]
+    if not parts:
+        return [f"Stability of the choice: too few calibration trips to judge it by resampling "
+                f"(fewer than {MIN_RESAMPLED_TRIPS}): " + ", ".join(few) + ".", ""]
     out = [f"Stability of the choice: the rule rerun on {n} resamples of each type's calibration "
            "trips (drawn with replacement, whole trips; `fuel_model_a2_bootstrap`) chose "
            + "; ".join(parts) + "."]
+    if few:
+        out[-1] += (f" Too few calibration trips to judge it by resampling (fewer than "
+                    f"{MIN_RESAMPLED_TRIPS}): " + ", ".join(few) + ".")
     if unstable:
         out[-1] += (" The fit's choice is not stable for " + ", ".join(unstable) + ": another "
                     "set of trips could well have given another a2, so read the convex "
                     "coefficients with the sweep's neighbouring rows.")
-    elif all(r["share"] == 1.0 for r in rows if r["fit_choice"]):
+    elif n >= 30 and all(r["share"] == 1.0 for r in rows if r["fit_choice"]):
         out[-1] += (f" With {n} resamples, a share of 100 % means at least "
                     f"{100 * (1 - 3 / n):.1f} % at 95 % confidence (rule of three).")
     return out + [""]
