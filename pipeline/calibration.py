@@ -549,7 +549,7 @@ def coefficient_uncertainty(groups: list[dict], trip_moments: list[dict], models
                     cov = fm.vt_cpfm_covariance(cal, cross, model, a2_fixed, scale)
                     if bus_cross is not None:
                         by_bus = fm.vt_cpfm_covariance(cal, bus_cross, model, a2_fixed,
-                                                       scale).clustered
+                                                       scale, with_cr2=False).clustered
                 except ValueError as exc:  # as many samples as coefficients (min_fit_samples 0)
                     problem = f"no standard error: {exc}"
             for k, coef in enumerate(("a0", "a1", "a2")):
@@ -712,7 +712,7 @@ def model_comparison(trip_sums: dict, models: pd.DataFrame, split: str = "valida
     trip's correlated samples do not count as many pieces of evidence, and the test keeps
     its level with few trips of unequal length (a sample-weighted mean with a
     cluster-robust error does not: 13-27 % false positives at 5 % with 4-8 trips of
-    300-4000 samples, simulated). p is two-sided and Holm-adjusted over the scope's
+    300-4000 samples, simulated in review). p is two-sided and Holm-adjusted over the scope's
     comparisons.
 
     Parameters
@@ -743,8 +743,8 @@ def model_comparison(trip_sums: dict, models: pd.DataFrame, split: str = "valida
     codes, names = {}, {}
     for k in keys:
         codes[k], names[k] = pd.factorize(np.asarray(trip_sums[k])[keep], sort=True)
-    # rows ordered by scope, model and trip (NumPy throughout: pandas' per-group copies
-    # each cost a garbage collection, seconds in a fleet-sized process)
+    # one sort of the per-trip sums by scope, model and trip; each scope's models are then
+    # slices of it
     order = np.lexsort([codes[k] for k in reversed(keys)])
     code = {k: v[order] for k, v in codes.items()}
     trip = code["bus_id"].astype(np.int64) * (len(names["trip_id"]) + 1) + code["trip_id"]

@@ -387,16 +387,16 @@ def cr2_covariance(bread: np.ndarray, cluster_xtx: np.ndarray, scores: np.ndarra
     """
     vals, vecs = np.linalg.eigh((bread + bread.T) / 2.0)
     root = (vecs * np.sqrt(np.maximum(vals, 0.0))) @ vecs.T
-    t = np.einsum("ij,gjk,kl->gil", root, cluster_xtx, root)
+    t = root @ cluster_xtx @ root
     lev, w = np.linalg.eigh((t + np.swapaxes(t, 1, 2)) / 2.0)
     if lev.size and lev.max() >= MAX_CLUSTER_LEVERAGE:
         raise ValueError("a cluster has leverage 1: the CR2 adjustment is undefined")
     lev = np.clip(lev, 0.0, None)
 
     def spectral(f):
-        return np.einsum("gij,gj,gkj->gik", w, f, w)
+        return (w * f[:, None, :]) @ np.swapaxes(w, 1, 2)
 
-    adjusted = np.einsum("gij,gj->gi", spectral(1.0 / np.sqrt(1.0 - lev)), scores @ root)
+    adjusted = (spectral(1.0 / np.sqrt(1.0 - lev)) @ (scores @ root)[:, :, None])[:, :, 0]
     k = bread.shape[0]
     meat = np.array([[math.fsum(adjusted[:, i] * adjusted[:, j]) for j in range(k)]
                      for i in range(k)])
@@ -406,12 +406,12 @@ def cr2_covariance(bread: np.ndarray, cluster_xtx: np.ndarray, scores: np.ndarra
     for j in range(k):
         c = root[:, j]
         kc = big_k @ c                                     # (G, k)
-        diag = np.einsum("i,gij,j->g", c, t, c)            # O_gg = c'T_g c
-        outer = np.einsum("gi,gj->gij", kc, kc)
+        diag = (t @ c) @ c                                 # O_gg = c'T_g c
+        outer = kc[:, :, None] * kc[:, None, :]
         others = np.zeros_like(outer)                      # sum over h != g, by adding
         others[1:] = np.cumsum(outer[:-1], axis=0)         # those before g
         others[:-1] += np.cumsum(outer[:0:-1], axis=0)[::-1]  # and those after g
-        cross = np.einsum("gi,gij,gj->g", kc, others, kc)
+        cross = ((others @ kc[:, :, None])[:, :, 0] * kc).sum(axis=1)
         trace = float(c @ c)
         trace_sq = math.fsum(diag * diag) + math.fsum(cross)
         df[j] = trace * trace / trace_sq if trace_sq > 0 else math.nan
@@ -457,7 +457,8 @@ def moments_from_cross_products(cross: np.ndarray) -> Moments:
 
 
 def vt_cpfm_covariance(calibration: Moments, trip_cross: np.ndarray, model: QuadraticFuelModel,
-                       a2_fixed: bool, power_scale_kw: float) -> CoefficientCovariance:
+                       a2_fixed: bool, power_scale_kw: float, with_cr2: bool = True
+                       ) -> CoefficientCovariance:
     """Covariances of a fitted VT-CPFM model's estimated coefficients, in the model's units.
 
     Parameters
@@ -470,6 +471,7 @@ def vt_cpfm_covariance(calibration: Moments, trip_cross: np.ndarray, model: Quad
         linear: 0). Its covariance is that of (a0, a1) conditional on a2, valid while
         neither a0 nor a1 sits at its bound 0; otherwise (a0, a1, a2) are all estimated.
     power_scale_kw : the fits' z = P+ / power_scale_kw.
+    with_cr2 : compute CR2 and its degrees of freedom too.
 
     Returns
     -------
@@ -488,11 +490,12 @@ def vt_cpfm_covariance(calibration: Moments, trip_cross: np.ndarray, model: Quad
         transform = np.eye(4)
         coef_z = np.array([model.a0, model.a1 * s, model.a2 * s * s])
         units = np.array([1.0, 1.0 / s, 1.0 / s ** 2])
-    cross = np.einsum("ai,gij,bj->gab", transform, trip_cross, transform)
+    cross = transform @ trip_cross @ transform.T
     sse = sse_from_moments(moments, float(coef_z[0]), coef_z[1:])
     k = len(coef_z)
     cov = coefficient_covariance(inverse_cross_product(moments), sse, moments.n,
-                                 cluster_scores(cross, coef_z), cross[:, :k, :k])
+                                 cluster_scores(cross, coef_z),
+                                 cross[:, :k, :k] if with_cr2 else None)
     d = np.outer(units, units)
     return CoefficientCovariance(iid=cov.iid * d,
                                  clustered=None if cov.clustered is None else cov.clustered * d,
