@@ -136,14 +136,18 @@ def test_one_row_clusters_are_white_hc1():
 
 
 def test_the_clusters_order_does_not_change_a_bit():
+    # CR1 and CR2 sum over clusters exactly; the Bell-McCaffrey df to rounding
     rows = _clustered_rows(9, seed=7)
     z = rows.p.to_numpy() / SCALE
     m = _moments([z, z * z, rows.y.to_numpy()])
     model = fm.unconstrained_fit(m, SCALE)
     cross = _trip_cross(rows)
-    first = fm.vt_cpfm_covariance(m, cross, model, False, SCALE).clustered
-    again = fm.vt_cpfm_covariance(m, cross[::-1], model, False, SCALE).clustered
-    assert np.array_equal(first, again)
+    first = fm.vt_cpfm_covariance(m, cross, model, False, SCALE)
+    for order in (np.arange(9)[::-1], [3, 8, 0, 5, 1, 7, 2, 6, 4]):
+        again = fm.vt_cpfm_covariance(m, cross[order], model, False, SCALE)
+        assert np.array_equal(first.clustered, again.clustered)
+        assert np.array_equal(first.cr2, again.cr2)
+        np.testing.assert_allclose(first.df_bm, again.df_bm, rtol=1e-12)
 
 
 def test_too_few_clusters_give_no_clustered_error():
@@ -641,18 +645,6 @@ def test_the_tables_cr2_and_df_equal_the_textbook_formulas_near_leverage_one():
             assert got[["se_trip_cr2", "df_bm", "ci_low"]].loc[["a0", "a1"]].isna().all().all()
             assert got.loc["a1", "note"].startswith("a trip has leverage (near) 1")
             assert got.loc["a1", "se_trip"] > 0
-
-
-def test_cr2_does_not_depend_on_the_clusters_order():
-    rows = _clustered_rows(9, seed=18)
-    z = rows.p.to_numpy() / SCALE
-    m = _moments([z, z * z, rows.y.to_numpy()])
-    model = fm.unconstrained_fit(m, SCALE)
-    cross = _trip_cross(rows)
-    first = fm.vt_cpfm_covariance(m, cross, model, False, SCALE)
-    again = fm.vt_cpfm_covariance(m, cross[[3, 8, 0, 5, 1, 7, 2, 6, 4]], model, False, SCALE)
-    assert np.array_equal(first.cr2, again.cr2)
-    np.testing.assert_allclose(first.df_bm, again.df_bm, rtol=1e-12)
 
 
 def test_the_fits_own_grid_choice_is_found_whatever_its_digits():
