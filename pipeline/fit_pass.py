@@ -364,8 +364,11 @@ class TripPowerSums:
     """Per trip of a batch, over its rows with aligned fuel: n and the sums of powers of
     P+ = max(P, 0) (kW) and of y (aligned fuel rate, L/s) that make up the trip's raw
     cross-products of (1, P+, P+^2, y). Each trip's sums run over its rows in stored order,
-    so they do not depend on the batch holding the trip."""
+    so they do not depend on the batch holding the trip. ``p``, ``p2``: P+ and P+^2 per
+    row with aligned fuel, which the error sums reuse."""
 
+    p: np.ndarray
+    p2: np.ndarray
     starts: np.ndarray
     """Position of each trip's first row among the rows with aligned fuel."""
     trip_code: np.ndarray
@@ -386,8 +389,9 @@ def trip_power_sums(b: Batch, ok: np.ndarray) -> TripPowerSums:
     rows = np.flatnonzero(ok)
     if len(rows) == 0:
         empty = np.zeros(0)
-        return TripPowerSums(np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64),
-                             np.zeros(0, dtype=np.int64), *([empty] * 8))
+        return TripPowerSums(empty, empty, np.zeros(0, dtype=np.int64),
+                             np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64),
+                             *([empty] * 8))
     y = b.aligned_lps[rows]
     trip = b.trip[rows]
     # rows are stored trip by trip: per-trip sums are sums over contiguous runs
@@ -396,7 +400,7 @@ def trip_power_sums(b: Batch, ok: np.ndarray) -> TripPowerSums:
     p2 = p * p
     yp = y * p
     return TripPowerSums(
-        starts=starts, trip_code=trip[starts], n=np.diff(np.append(starts, len(rows))),
+        p=p, p2=p2, starts=starts, trip_code=trip[starts], n=np.diff(np.append(starts, len(rows))),
         sp=np.add.reduceat(p, starts), sp2=np.add.reduceat(p2, starts),
         sp3=np.add.reduceat(p2 * p, starts), sp4=np.add.reduceat(p2 * p2, starts),
         sy=np.add.reduceat(y, starts), syy=np.add.reduceat(y * y, starts),
@@ -437,8 +441,7 @@ def trip_error_sums(b: Batch, ok: np.ndarray, by_scope: dict, type_of_bus: list[
     starts, has = sums.starts, sums.trip_code
     n, s1, s2, s3, s4 = sums.n, sums.sp, sums.sp2, sums.sp3, sums.sp4
     sy, syy, t1, t2 = sums.sy, sums.syy, sums.syp, sums.syp2
-    p = np.maximum(b.power_kw[rows], 0.0)
-    p2 = p * p
+    p, p2 = sums.p, sums.p2
     bus_runs = np.flatnonzero(np.append(True, bus_row[1:] != bus_row[:-1]))
     run_ends = np.append(bus_runs[1:], len(rows))
     bus_of_trip = np.array([k[0] for k in b.trip_keys], dtype=object)[has]
