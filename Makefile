@@ -18,6 +18,8 @@ ifneq ($(and $(filter all,$(MAKECMDGOALS)),$(CONFIG)),)
 $(error make all: CONFIG holds one job's parameters; give CALIBRATE_CONFIG, STUDY_CONFIG and ECO_CACC_CONFIG (one TOML per job) instead)
 endif
 ROWS ?= 10M
+# test processes (pytest-xdist): one per core; TEST_WORKERS=0 runs the suite in this process
+TEST_WORKERS ?= auto
 DIRS = --db $(DB) --reports-dir $(REPORTS_DIR)
 JOB_ARGS = $(if $(RAW_DIR),--raw-dir $(RAW_DIR)) $(DIRS)
 
@@ -51,8 +53,8 @@ eco-cacc: $(VENV_STAMP) ## Evaluate the Eco-CACC advisor on the calibrated model
 sample-data: $(VENV_STAMP) ## (Re)write the synthetic sample data into data_sample/
 	$(PY) -m pipeline sample-data
 
-test: $(VENV_STAMP) ## Run the test suite
-	$(PY) -m pytest
+test: $(VENV_STAMP) ## Run the test suite (TEST_WORKERS processes, default one per core)
+	$(PY) -m pytest -n $(TEST_WORKERS)
 
 lint: $(VENV_STAMP) ## Lint with ruff
 	$(VENV)/bin/ruff check .

@@ -291,3 +291,58 @@ def test_direct_quadratic_fit_near_published(truth, vehicle_type):
     assert a0 == pytest.approx(pub0, rel=0.25)
     assert a1 == pytest.approx(pub1, rel=0.25)
     assert abs(a2) < 2e-7
+
+
+def _lock_held(path: Path) -> bool:
+    import fcntl
+
+    with open(path, "a") as fh:
+        try:
+            fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            return True
+        fcntl.flock(fh, fcntl.LOCK_UN)
+        return False
+
+
+def test_a_missing_sample_is_written_once_under_its_lock(tmp_path):
+    from pipeline.sample_data import SAMPLE_LOCK_NAME, ensure_sample
+
+    out = tmp_path / "sample"
+    calls = []
+
+    def write(target: Path) -> None:
+        calls.append(_lock_held(target / SAMPLE_LOCK_NAME))
+        (target / "MARKER.json").write_text("{}\n")
+
+    assert ensure_sample(out, "MARKER.json", write) is True
+    assert ensure_sample(out, "MARKER.json", write) is False
+    assert calls == [True]  # written once, and while the lock was held
+    (out / "MARKER.json").unlink()  # a run killed before its marker: written again
+    assert ensure_sample(out, "MARKER.json", write) is True
+    assert calls == [True, True]
+    assert not _lock_held(out / SAMPLE_LOCK_NAME)
+
+
+def test_a_job_waits_for_a_sample_another_is_writing(tmp_path):
+    """Two jobs on a fresh clone: the second waits on the lock and then finds the marker
+    the first put down, instead of rewriting files the first may be reading."""
+    import fcntl
+    import threading
+
+    from pipeline.sample_data import SAMPLE_LOCK_NAME, ensure_sample
+
+    out = tmp_path / "sample"
+    out.mkdir()
+    calls, result = [], []
+    with open(out / SAMPLE_LOCK_NAME, "a") as first:
+        fcntl.flock(first, fcntl.LOCK_EX)  # the first job, writing
+        second = threading.Thread(target=lambda: result.append(
+            ensure_sample(out, "MARKER.json", lambda target: calls.append(target))))
+        second.start()
+        second.join(timeout=0.5)
+        assert second.is_alive() and calls == []  # waiting, not writing
+        (out / "MARKER.json").write_text("{}\n")  # the first job's last file
+        fcntl.flock(first, fcntl.LOCK_UN)
+    second.join(timeout=60)
+    assert result == [False] and calls == []

@@ -7,11 +7,14 @@ below are re-exported lazily so that ``python -m pipeline.sample_data.bus`` runs
 
 from __future__ import annotations
 
+import fcntl
 import importlib
+from collections.abc import Callable
 from pathlib import Path
 
-__all__ = ["BUSES", "TRUE_ENGINE", "BusSpec", "simulate_trip", "write_all_samples",
-           "write_bus_sample"]
+__all__ = ["BUSES", "TRUE_ENGINE", "BusSpec", "ensure_sample", "simulate_trip",
+           "write_all_samples", "write_bus_sample"]
+SAMPLE_LOCK_NAME = ".sample.lock"
 _BUS_NAMES = ("BUSES", "TRUE_ENGINE", "BusSpec", "simulate_trip", "write_bus_sample")
 
 
@@ -34,6 +37,38 @@ def write_all_samples(out_dir: Path, seed: int | None = None) -> dict:
         kwargs = {} if seed is None else {"seed": seed}
         summaries["simulator"] = simulator.write_simulator_sample(out_dir, **kwargs)
     return summaries
+
+
+def ensure_sample(out_dir: Path, marker: str, write: Callable[[Path], object]) -> bool:
+    """Write a sample into ``out_dir`` with ``write(out_dir)`` unless its ``marker`` file
+    is there already; return whether it was written.
+
+    The check and the write happen under an exclusive lock on ``out_dir/.sample.lock``, so
+    that two jobs started at once on a fresh clone (``make -j2 all``, a parallel test run)
+    write the sample once, and neither reads files the other is still writing: the
+    writers put their marker down last, and the second job finds it once the lock is
+    free. A run killed half-way leaves no marker, so the next one writes the sample again.
+
+    Parameters
+    ----------
+    out_dir : Path
+        The sample directory (created if missing).
+    marker : str
+        The file name, inside ``out_dir``, that ``write`` writes last.
+    write : callable
+        Writes the sample into the directory it is given.
+    """
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    with open(out_dir / SAMPLE_LOCK_NAME, "a") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        try:
+            if (out_dir / marker).exists():
+                return False
+            write(out_dir)
+            return True
+        finally:
+            fcntl.flock(lock, fcntl.LOCK_UN)
 
 
 def __getattr__(name: str):
