@@ -83,15 +83,8 @@ def resolve_bus_source(raw_dir: Path | None) -> RawSource:
         if ingest.bus_files(DEFAULT_RAW_DIR):
             return RawSource(DEFAULT_RAW_DIR, (DEFAULT_RAW_DIR / SAMPLE_MARKER).exists())
         if not (SAMPLE_DIR / SAMPLE_MARKER).exists():
-            from pipeline.sample_data import ensure_sample
-
-            def write(out_dir: Path) -> None:
-                from pipeline.sample_data.bus import write_bus_sample
-                print(f"data_raw/bus/ is empty: generating the synthetic sample in "
-                      f"{out_dir.name}/", file=sys.stderr)
-                write_bus_sample(out_dir)
-
-            ensure_sample(SAMPLE_DIR, SAMPLE_MARKER, write)
+            from pipeline.sample_data import ensure_bundled_sample
+            ensure_bundled_sample(SAMPLE_DIR, "bus")
         return RawSource(SAMPLE_DIR, True)
     raw_dir = Path(raw_dir)
     if not raw_dir.is_dir():

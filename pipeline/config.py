@@ -21,6 +21,8 @@ DEFAULT_REPORTS_DIR = PROJECT_ROOT / "reports"
 CONFIG_DIR = PROJECT_ROOT / "config"
 SAMPLE_MARKER = "SAMPLE_DATA.json"
 """A raw directory holding this file was written by the synthetic sample generator."""
+SIMULATOR_MARKER = "SIMULATOR_SAMPLE.json"
+"""... by the synthetic driving-simulator sample generator."""
 
 
 class ConfigError(ValueError):

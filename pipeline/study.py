@@ -46,6 +46,7 @@ from pipeline.config import (
     DEFAULT_RAW_DIR,
     SAMPLE_DIR,
     SAMPLE_MARKER,
+    SIMULATOR_MARKER,
     SQL_DIR,
     ConfigError,
     DuckDBSettings,
@@ -66,7 +67,6 @@ from pipeline.warehouse import (
 )
 
 JOB = "study-report"
-SIMULATOR_MARKER = "SIMULATOR_SAMPLE.json"
 """A raw directory holding this file was written by the simulator sample generator."""
 
 # ------------------------------------------------------------------------- parameters --
@@ -394,15 +394,8 @@ def resolve_study_source(raw_dir: Path | None) -> StudySource:
         if simulator_files(DEFAULT_RAW_DIR):
             return StudySource(DEFAULT_RAW_DIR, _is_synthetic(DEFAULT_RAW_DIR))
         if not (SAMPLE_DIR / SIMULATOR_MARKER).exists():
-            from pipeline.sample_data import ensure_sample
-
-            def write(out_dir: Path) -> None:
-                from pipeline.sample_data.simulator import write_simulator_sample
-                print(f"data_raw/simulator/ is empty: generating the synthetic simulator "
-                      f"sample in {out_dir.name}/", file=sys.stderr)
-                write_simulator_sample(out_dir)
-
-            ensure_sample(SAMPLE_DIR, SIMULATOR_MARKER, write)
+            from pipeline.sample_data import ensure_bundled_sample
+            ensure_bundled_sample(SAMPLE_DIR, "simulator")
         return StudySource(SAMPLE_DIR, True)
     raw_dir = Path(raw_dir)
     if not raw_dir.is_dir():

@@ -9,12 +9,21 @@ from __future__ import annotations
 
 import fcntl
 import importlib
+import sys
 from collections.abc import Callable
 from pathlib import Path
 
-__all__ = ["BUSES", "TRUE_ENGINE", "BusSpec", "ensure_sample", "simulate_trip",
-           "write_all_samples", "write_bus_sample"]
+from pipeline.config import SAMPLE_MARKER, SIMULATOR_MARKER
+
+__all__ = ["BUSES", "TRUE_ENGINE", "BusSpec", "ensure_bundled_sample", "ensure_sample",
+           "simulate_trip", "write_all_samples", "write_bus_sample"]
 SAMPLE_LOCK_NAME = ".sample.lock"
+# kind of sample: (its marker file, written last; its module; its writer; what it is called)
+BUNDLED_SAMPLES = {
+    "bus": (SAMPLE_MARKER, "pipeline.sample_data.bus", "write_bus_sample", "sample"),
+    "simulator": (SIMULATOR_MARKER, "pipeline.sample_data.simulator",
+                  "write_simulator_sample", "simulator sample"),
+}
 _BUS_NAMES = ("BUSES", "TRUE_ENGINE", "BusSpec", "simulate_trip", "write_bus_sample")
 
 
@@ -69,6 +78,20 @@ def ensure_sample(out_dir: Path, marker: str, write: Callable[[Path], object]) -
             return True
         finally:
             fcntl.flock(lock, fcntl.LOCK_UN)
+
+
+def ensure_bundled_sample(out_dir: Path, kind: str) -> bool:
+    """Write the bundled synthetic ``kind`` sample (``"bus"`` or ``"simulator"``) into
+    ``out_dir`` unless it is there (:func:`ensure_sample`), saying so on stderr; return
+    whether it was written. Jobs call this when ``data_raw/<kind>/`` holds no logs."""
+    marker, module, writer, label = BUNDLED_SAMPLES[kind]
+
+    def write(target: Path) -> None:
+        print(f"data_raw/{kind}/ is empty: generating the synthetic {label} in "
+              f"{target.name}/", file=sys.stderr)
+        getattr(importlib.import_module(module), writer)(target)
+
+    return ensure_sample(out_dir, marker, write)
 
 
 def __getattr__(name: str):

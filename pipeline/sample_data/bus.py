@@ -78,6 +78,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from pipeline import physics
+from pipeline.config import SAMPLE_MARKER
 
 DEFAULT_SEED = 20261213
 GENERATOR = "pipeline.sample_data.bus"
@@ -1102,7 +1103,7 @@ def write_bus_sample(out_dir: Path, seed: int = DEFAULT_SEED) -> dict:
         "rows": total_rows,
     }
     text = json.dumps(summary, indent=2, sort_keys=True) + "\n"
-    (out_dir / "SAMPLE_DATA.json").write_text(text, encoding="utf-8")
+    (out_dir / SAMPLE_MARKER).write_text(text, encoding="utf-8")
     return summary
 
 

@@ -52,6 +52,7 @@ import pandas as pd
 import pyarrow as pa
 import pyarrow.csv as pa_csv
 
+from pipeline.config import SIMULATOR_MARKER
 from pipeline.physics import (
     Vehicle,
     dynamics_accel_mps2,
@@ -561,7 +562,7 @@ def write_simulator_sample(out_dir: Path, seed: int = DEFAULT_SEED) -> dict:
                          "offset_s": float(SIGNAL_OFFSET_S[i])} for i in range(N_INTERSECTIONS)],
         },
     }
-    (out_dir / "SIMULATOR_SAMPLE.json").write_text(json.dumps(summary, indent=2) + "\n")
+    (out_dir / SIMULATOR_MARKER).write_text(json.dumps(summary, indent=2) + "\n")
     return summary
 
 
