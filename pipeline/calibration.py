@@ -27,6 +27,7 @@ from pipeline.progress import Progress
 from pipeline.provenance import round_sig
 
 if TYPE_CHECKING:
+    import numpy as np
     import pandas as pd
 
     from pipeline import fit_pass, ingest_clean
@@ -49,6 +50,7 @@ CONTRACT_TABLES = ("bus_log_clean", "bus_log_rejects", "vehicle", "trip_split", 
                    "calibration_example_trip", "calibration_bus_samples", "fuel_model_unfitted",
                    "fuel_model_trip_metrics", "fuel_model_coefficient_se",
                    "fuel_model_comparison", "fuel_model_a2_bootstrap",
+                   "fuel_model_convex_bootstrap",
                    "calibration_trip_moments")
 MODELS = ("convex", "unconstrained", "linear", "opmode")
 CODE_SOURCES = ("pipeline/__init__.py", "pipeline/calibration.py", "pipeline/config.py",
@@ -606,48 +608,56 @@ def trip_resample_counts(seed: int, scope_id: str, n_trips: int, replicates: int
     return rng.multinomial(n_trips, np.full(n_trips, 1.0 / n_trips), size=replicates)
 
 
-def a2_choice_bootstrap(groups: list[dict], trip_moments: list[dict], sweep: pd.DataFrame,
-                        params: CalibrationParams) -> pd.DataFrame:
-    """How stable the convex rule's choice of a2 is: the rule rerun on resamples of each
-    vehicle type's calibration trips (``sweep``: the fit's ``fuel_model_a2_sweep`` frame,
-    whose chosen row is the choice on all trips).
+@dataclass(frozen=True)
+class ConvexResamples:
+    """The convex rule rerun on resamples of one vehicle type's calibration trips
+    (:func:`convex_rule_resamples`)."""
+
+    scope_id: str
+    n_trips: int
+    """Calibration trips resampled (each resample draws this many)."""
+    choices: tuple[tuple[str, float | None], ...]
+    """Per resample: (``grid``, the chosen a2 rounded as the sweep table stores it),
+    (``least_squares``, None) or (``not_fitted``, None)."""
+    coefficients: np.ndarray
+    """(replicates, 3): the chosen convex model's a0 (L/s), a1 (L/(s kW)) and a2
+    (L/(s kW^2)) per resample, unrounded; NaN for a resample that could not be fitted."""
+
+
+def convex_rule_resamples(groups: list[dict], trip_moments: list[dict],
+                          scope_ids: list[str], params: CalibrationParams
+                          ) -> list[ConvexResamples]:
+    """The convex fit, a2 choice included, rerun on resamples of each vehicle type's
+    calibration trips (``scope_ids``: the types with a convex model).
 
     Each of ``params.a2_bootstrap_replicates`` resamples draws the type's G calibration
-    trips G times with replacement (seeded: the same inputs give the same table), pools
-    their raw cross-products, fits the unconstrained model (its a2 is a candidate when
-    positive) and applies the sweep's rule over ``a2_grid`` exactly as the fit does.
+    trips G times with replacement (seeded: the same inputs give the same resamples),
+    pools their raw cross-products, fits the unconstrained model (its a2 is a candidate
+    when positive) and applies the sweep's rule over ``a2_grid`` exactly as the fit does.
     Trips, not samples, are resampled, so a trip's correlated samples stay together.
-
-    Returns
-    -------
-    The ``fuel_model_a2_bootstrap`` frame (columns of :data:`A2_BOOTSTRAP_DOC`): per
-    vehicle type and chosen a2 (grid values each; least-squares choices, which vary from
-    resample to resample, as one row with their range), how often it was chosen.
     """
     import numpy as np
-    import pandas as pd
 
-    rows = []
     replicates = int(params.a2_bootstrap_replicates)
     if replicates == 0:
-        return pd.DataFrame(rows, columns=list(A2_BOOTSTRAP_DOC))
+        return []
     scale = params.power_scale_kw
     vehicle_type = {g["bus_id"]: g["vehicle_type"] for g in groups}
     trips = _calibration_trips(trip_moments)
-    # the fit's own choice (on every trip) per type, keyed as the resamples' outcomes
-    fit_choice = {r.scope_id: (r.source, float(r.a2) if r.source == "grid" else None)
-                  for r in sweep.itertuples() if r.scope == "vehicle_type" and r.chosen}
-    for scope_id in sorted(fit_choice):
+    out = []
+    for scope_id in sorted(scope_ids):
         mine, cross = _scope_trip_cross(trips, "vehicle_type", scope_id, vehicle_type, scale)
         g = len(mine)
         counts = trip_resample_counts(params.a2_bootstrap_seed, scope_id, g, replicates)
-        outcomes: dict[tuple[str, float | None], list[float]] = {}
-        for a in (a for block in range(0, replicates, 100)
-                  for a in np.einsum("bg,gij->bij",
-                                     counts[block:block + 100].astype(float), cross)):
+        choices: list[tuple[str, float | None]] = []
+        coefficients = np.full((replicates, 3), np.nan)
+        draws = (a for block in range(0, replicates, 100)
+                 for a in np.einsum("bg,gij->bij", counts[block:block + 100].astype(float),
+                                    cross))
+        for b, a in enumerate(draws):
             m = fm.moments_from_cross_products(a)
             if m.n < params.min_fit_samples:  # as the fit refuses such a scope
-                outcomes.setdefault(("not_fitted", None), []).append(float("nan"))
+                choices.append(("not_fitted", None))
                 continue
             try:
                 least_squares = fm.unconstrained_fit(m, scale).a2
@@ -655,22 +665,130 @@ def a2_choice_bootstrap(groups: list[dict], trip_moments: list[dict], sweep: pd.
                                          params.a2_rmse_tolerance,
                                          least_squares_a2=least_squares)
             except ValueError:  # a resample of too few distinct trips to fit
-                outcomes.setdefault(("not_fitted", None), []).append(float("nan"))
+                choices.append(("not_fitted", None))
                 continue
             pick = next(p for p in points if p.chosen)
             # rounded as the sweep table stores it, so a grid value matches the fit's own
-            key = (pick.source, round_sig(pick.a2) if pick.source == "grid" else None)
-            outcomes.setdefault(key, []).append(pick.a2)
+            choices.append((pick.source, round_sig(pick.a2) if pick.source == "grid"
+                            else None))
+            coefficients[b] = (pick.model.a0, pick.model.a1, pick.model.a2)
+        out.append(ConvexResamples(scope_id, g, tuple(choices), coefficients))
+    return out
+
+
+def _convex_scope_ids(sweep: pd.DataFrame) -> list[str]:
+    """The vehicle types whose sweep chose an a2 (they have a convex model)."""
+    return sorted({r.scope_id for r in sweep.itertuples()
+                   if r.scope == "vehicle_type" and r.chosen})
+
+
+def a2_choice_table(resamples: list[ConvexResamples], sweep: pd.DataFrame,
+                    replicates: int) -> pd.DataFrame:
+    """How often the convex rule chose each a2 on the resamples (``sweep``: the fit's
+    ``fuel_model_a2_sweep`` frame, whose chosen row is the choice on all trips).
+
+    Returns
+    -------
+    The ``fuel_model_a2_bootstrap`` frame (columns of :data:`A2_BOOTSTRAP_DOC`): per
+    vehicle type and chosen a2 (grid values each; least-squares choices, which vary from
+    resample to resample, as one row with their range), how often it was chosen.
+    """
+    import pandas as pd
+
+    fit_choice = {r.scope_id: (r.source, float(r.a2) if r.source == "grid" else None)
+                  for r in sweep.itertuples() if r.scope == "vehicle_type" and r.chosen}
+    rows = []
+    for res in resamples:
+        outcomes: dict[tuple[str, float | None], list[float]] = {}
+        for key, a2 in zip(res.choices, res.coefficients[:, 2], strict=True):
+            outcomes.setdefault(key, []).append(float(a2))
         for (source, a2), picks in sorted(outcomes.items(),
                                           key=lambda kv: (kv[0][0], kv[0][1] or 0.0)):
             finite = [x for x in picks if x == x]
-            rows.append({"scope": "vehicle_type", "scope_id": scope_id, "source": source,
+            rows.append({"scope": "vehicle_type", "scope_id": res.scope_id, "source": source,
                          "a2_min": round_sig(min(finite)) if finite else None,
                          "a2_max": round_sig(max(finite)) if finite else None,
                          "n_chosen": len(picks), "share": len(picks) / replicates,
-                         "n_replicates": replicates, "n_trips": g,
-                         "fit_choice": (source, a2) == fit_choice[scope_id]})
+                         "n_replicates": replicates, "n_trips": res.n_trips,
+                         "fit_choice": (source, a2) == fit_choice[res.scope_id]})
     return pd.DataFrame(rows, columns=list(A2_BOOTSTRAP_DOC))
+
+
+def a2_choice_bootstrap(groups: list[dict], trip_moments: list[dict], sweep: pd.DataFrame,
+                        params: CalibrationParams) -> pd.DataFrame:
+    """How stable the convex rule's choice of a2 is: :func:`a2_choice_table` of
+    :func:`convex_rule_resamples` for every vehicle type the sweep chose an a2 for."""
+    resamples = convex_rule_resamples(groups, trip_moments, _convex_scope_ids(sweep), params)
+    return a2_choice_table(resamples, sweep, int(params.a2_bootstrap_replicates))
+
+
+def convex_bootstrap_intervals(resamples: list[ConvexResamples], models: pd.DataFrame,
+                               confidence: float = 0.95) -> pd.DataFrame:
+    """Trip-bootstrap intervals of each vehicle type's convex coefficients that count the
+    a2 choice: the whole fit (least squares, sweep, choice, refit of a0 and a1) is rerun
+    on every resample, so the spread includes the cases where another a2 is chosen. The
+    trip-clustered intervals of ``fuel_model_coefficient_se`` are conditional on the
+    fit's own a2.
+
+    Per coefficient: the standard deviation of the resamples' estimates (ddof 1) and the
+    percentile interval, the ``(1 - confidence) / 2`` and ``(1 + confidence) / 2``
+    quantiles of the fitted resamples (linear interpolation between order statistics,
+    numpy's default). Resamples that could not be fitted are left out, and the note says
+    how many.
+
+    Returns
+    -------
+    The ``fuel_model_convex_bootstrap`` frame (columns of :data:`CONVEX_BOOTSTRAP_DOC`).
+    """
+    import numpy as np
+    import pandas as pd
+
+    fitted = {r.scope_id: r for r in models.itertuples()
+              if r.scope == "vehicle_type" and r.model == "convex"}
+    rows = []
+    tail = (1.0 - confidence) / 2.0
+    for res in resamples:
+        ok = res.coefficients[np.isfinite(res.coefficients).all(axis=1)]
+        n_fitted = len(ok)
+        left_out = len(res.choices) - n_fitted
+        note = (f"{left_out} of {len(res.choices)} resamples could not be fitted and are left "
+                "out" if left_out else None)
+        for k, coef in enumerate(("a0", "a1", "a2")):
+            row = {"scope": "vehicle_type", "scope_id": res.scope_id, "model": "convex",
+                   "coefficient": coef, "estimate": getattr(fitted[res.scope_id], coef),
+                   "boot_mean": None, "boot_se": None, "ci_low": None, "ci_high": None,
+                   "n_fitted": n_fitted, "n_replicates": len(res.choices),
+                   "n_trips": res.n_trips, "note": note}
+            if n_fitted >= 2:
+                values = ok[:, k]
+                low, high = np.quantile(values, [tail, 1.0 - tail])
+                row.update(boot_mean=round_sig(float(values.mean())),
+                           boot_se=round_sig(float(values.std(ddof=1))),
+                           ci_low=round_sig(float(low)), ci_high=round_sig(float(high)))
+            else:
+                row["note"] = "fewer than 2 fitted resamples: no interval"
+            rows.append(row)
+    return pd.DataFrame(rows, columns=list(CONVEX_BOOTSTRAP_DOC))
+
+
+CONVEX_BOOTSTRAP_DOC = {
+    "scope": "vehicle_type.", "scope_id": "Vehicle type.", "model": "convex.",
+    "coefficient": "a0 (L/s), a1 (L/(s kW)) or a2 (L/(s kW^2)).",
+    "estimate": "The fit's coefficient on all calibration trips (as in fuel_model).",
+    "boot_mean": "Mean of the coefficient over the fitted resamples.",
+    "boot_se": "Standard deviation (ddof 1) of the coefficient over the fitted resamples: "
+               "its bootstrap standard error, the a2 choice included.",
+    "ci_low": "Lower end of the 95 % percentile interval over the fitted resamples.",
+    "ci_high": "Upper end of the 95 % percentile interval.",
+    "n_fitted": "Resamples fitted (those that could not be are left out).",
+    "n_replicates": "Resamples of the type's calibration trips (a2_bootstrap_replicates).",
+    "n_trips": "Calibration trips resampled (each resample draws this many).",
+    "note": "Why a value is missing, or how many resamples were left out.",
+}
+CONVEX_BOOTSTRAP_DDL = ("scope VARCHAR, scope_id VARCHAR, model VARCHAR, coefficient VARCHAR, "
+                        "estimate DOUBLE, boot_mean DOUBLE, boot_se DOUBLE, ci_low DOUBLE, "
+                        "ci_high DOUBLE, n_fitted BIGINT, n_replicates BIGINT, n_trips BIGINT, "
+                        "note VARCHAR")
 
 
 A2_BOOTSTRAP_DOC = {
@@ -1086,12 +1204,20 @@ def _calibrate(source: RawSource, paths: list[Path], vehicles_path: Path,
                         "Standard errors and 95 % intervals of the polynomial models' "
                         "coefficients: ordinary least squares and cluster-robust with the "
                         "calibration trips as clusters.", COEFFICIENT_SE_DOC)
+            resamples = convex_rule_resamples(groups, evaluation["trip_moments"],
+                                              _convex_scope_ids(sweep), params)
             write_frame(con, "fuel_model_a2_bootstrap",
-                        a2_choice_bootstrap(groups, evaluation["trip_moments"], sweep, params),
+                        a2_choice_table(resamples, sweep, int(params.a2_bootstrap_replicates)),
                         A2_BOOTSTRAP_DDL,
                         "How often the convex rule chose each a2 when rerun on resamples "
                         "(with replacement) of each vehicle type's calibration trips.",
                         A2_BOOTSTRAP_DOC)
+            write_frame(con, "fuel_model_convex_bootstrap",
+                        convex_bootstrap_intervals(resamples, models, COEFFICIENT_SE_CONFIDENCE),
+                        CONVEX_BOOTSTRAP_DDL,
+                        "Trip-bootstrap standard errors and 95 % percentile intervals of each "
+                        "vehicle type's convex coefficients, the a2 choice included.",
+                        CONVEX_BOOTSTRAP_DOC)
             write_frame(con, "fuel_model_comparison",
                         model_comparison(evaluation["trip_sums"], models), COMPARISON_DDL,
                         "Each scope's convex model against its other models on the same "

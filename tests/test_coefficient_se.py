@@ -465,6 +465,7 @@ def test_each_resample_chooses_as_a_fit_on_its_drawn_rows():
     counts = calibration.trip_resample_counts(params.a2_bootstrap_seed, "diesel", 8,
                                               params.a2_bootstrap_replicates)
     tally: dict[tuple, int] = {}
+    refits = []
     for draw in counts:
         picked = pd.concat([rows[rows.trip == g] for g in range(8) for _ in range(draw[g])])
         z = picked.p.to_numpy() / SCALE
@@ -474,9 +475,26 @@ def test_each_resample_chooses_as_a_fit_on_its_drawn_rows():
         pick = next(p for p in points if p.chosen)
         key = (pick.source, pick.a2 if pick.source == "grid" else None)
         tally[key] = tally.get(key, 0) + 1
+        refits.append((pick.model.a0, pick.model.a1, pick.model.a2))
     got = {(r.source, r.a2_min if r.source == "grid" else None): r.n_chosen
            for r in table.itertuples()}
     assert got == tally
+    # the intervals that count the choice: the same refits' standard deviations and
+    # 2.5 % / 97.5 % quantiles (numpy's linear interpolation), to the table's 12 digits
+    resamples = calibration.convex_rule_resamples(
+        groups, _trip_records("B1", "calibration", rows), ["diesel"], params)
+    boot = calibration.convex_bootstrap_intervals(resamples, models).set_index("coefficient")
+    refits = np.array(refits)
+    convex = models[(models.scope == "vehicle_type") & (models.model == "convex")].iloc[0]
+    for k, coef in enumerate(("a0", "a1", "a2")):
+        row = boot.loc[coef]
+        assert row.estimate == convex[coef] and row.n_fitted == 200 and row.note is None
+        assert row.boot_se == pytest.approx(refits[:, k].std(ddof=1), rel=1e-9)
+        assert row.boot_mean == pytest.approx(refits[:, k].mean(), rel=1e-9)
+        assert [row.ci_low, row.ci_high] == pytest.approx(
+            np.quantile(refits[:, k], [0.025, 0.975]), rel=1e-9)
+    # a2 varies with the choice, so its spread is not 0; a0, a1 move with it
+    assert boot.loc["a2", "boot_se"] > 0 and boot.loc["a2", "ci_low"] < boot.loc["a2", "ci_high"]
     assert len(got) == 3 and table.share.sum() == pytest.approx(1.0)
     # the fit on all trips chose its own least-squares a2: that row is marked
     fit = sweep[(sweep.scope == "vehicle_type") & sweep.chosen].iloc[0]
@@ -514,6 +532,42 @@ def test_an_unstable_choice_is_called_so_and_none_is_drawn_without_replicates():
     assert none.empty and list(none.columns) == list(table.columns)
 
 
+def test_the_intervals_wording_where_the_choice_varies_and_with_unfitted_resamples():
+    from dataclasses import replace
+
+    from pipeline.report.calibration import _convex_bootstrap_section
+
+    params = CalibrationParams()
+    rows = _borderline_trips()
+    groups = [_group("B1", "calibration", rows)]
+    models, sweep, *_ = calibration.fit_scopes(groups, {"B1": 0}, params)
+    trips = _trip_records("B1", "calibration", rows)
+    resamples = calibration.convex_rule_resamples(groups, trips, ["diesel"], params)
+    tables = {"fuel_model_a2_bootstrap": calibration.a2_choice_table(resamples, sweep, 200),
+              "fuel_model_convex_bootstrap": calibration.convex_bootstrap_intervals(
+                  resamples, models),
+              "fuel_model_coefficient_se": calibration.coefficient_uncertainty(
+                  groups, trips, models, params)}
+    text = " ".join(_convex_bootstrap_section(_report_con(tables)))
+    boot = tables["fuel_model_convex_bootstrap"].set_index("coefficient")
+    se = tables["fuel_model_coefficient_se"]
+    se = se[(se.scope == "vehicle_type") & (se.model == "convex")].set_index("coefficient")
+    ratios = [boot.loc[c, "boot_se"] / se.loc[c, "se_trip_cr2"] for c in ("a0", "a1")]
+    assert (f"Where the choice varies (diesel), the bootstrap errors of a0 and a1 are "
+            f"{min(ratios):.2f}–{max(ratios):.2f} times the conditional CR2 ones") in text
+    assert "Every resample chose" not in text
+    assert "percentile intervals of a trip bootstrap run narrow" in text  # 8 trips
+    assert "so neither holds its 95 %" in text and "the one to quote" not in text
+    # resamples below min_fit_samples are not fitted: left out of the intervals, and said
+    small = replace(params, min_fit_samples=3300)  # 8 trips of 400: every resample 3200
+    unfit = calibration.convex_rule_resamples(groups, trips, ["diesel"], small)
+    none = calibration.convex_bootstrap_intervals(unfit, models)
+    assert (none.n_fitted == 0).all() and none.boot_se.isna().all()
+    assert (none.note == "fewer than 2 fitted resamples: no interval").all()
+    assert calibration.a2_choice_table(unfit, sweep, 200).source.tolist() == ["not_fitted"]
+    assert calibration.convex_bootstrap_intervals([], models).empty
+
+
 def test_sample_a2_choice_is_stable_and_the_report_says_so(sample_warehouse):
     con = duckdb.connect(str(sample_warehouse), read_only=True)
     t = con.execute("SELECT * FROM fuel_model_a2_bootstrap ORDER BY scope_id").df()
@@ -525,6 +579,19 @@ def test_sample_a2_choice_is_stable_and_the_report_says_so(sample_warehouse):
     assert ("diesel (8 trips): a2 = 1e-08 in 100.0 % (the fit's choice); hybrid (8 trips): "
             "a2 = 1e-08 in 100.0 % (the fit's choice).") in text
     assert "at least 98.5 % at 95 % confidence (rule of three)" in text
+    # the a2 choice never varies, so the bootstrap a2 is the fit's and a0, a1's bootstrap
+    # errors estimate the same (conditional) error as CR2 does: near it, not equal
+    boot = con.execute("""
+        SELECT b.scope_id, b.coefficient, b.boot_se, b.ci_low, b.ci_high, s.se_trip_cr2
+        FROM fuel_model_convex_bootstrap AS b JOIN fuel_model_coefficient_se AS s
+        USING (scope, scope_id, model, coefficient) ORDER BY 1, 2""").df()
+    a2 = boot[boot.coefficient == "a2"]
+    assert (a2.boot_se == 0).all() and (a2.ci_low == 1e-8).all() and (a2.ci_high == 1e-8).all()
+    ab = boot[boot.coefficient != "a2"]
+    assert ((ab.boot_se / ab.se_trip_cr2).between(0.7, 1.3)).all(), ab
+    assert ("Every resample chose the fit's own a2 for diesel and hybrid, so there the choice "
+            "adds no spread") in text
+    assert "the t(df) × CR2 interval above is the one to quote." in text
 
 
 

@@ -291,6 +291,12 @@ def _plural(n: int, word: str) -> str:
     return f"{n} {word}" + ("" if n == 1 else "s")
 
 
+def _and_list(items) -> str:
+    """'a', 'a and b', 'a, b and c'."""
+    items = list(items)
+    return " and ".join(items) if len(items) < 3 else ", ".join(items[:-1]) + " and " + items[-1]
+
+
 def _span(values) -> str:
     """'4' or '4–8': the range of some counts."""
     lo, hi = min(values), max(values)
@@ -348,8 +354,8 @@ def _coefficient_se_section(con) -> list[str]:
            "model's a2 is 0 by definition. The convex model's a2 is chosen by the sweep from "
            "the same calibration trips, and its a0 and a1 errors are conditional on that "
            "choice: they leave out the uncertainty of the choice itself"
-           + (" (see its stability under the sweep below)." if _has_rows(
-               con, "fuel_model_a2_bootstrap") else "."), "",
+           + (" (see its stability, and intervals that count it, under the sweep below)."
+              if _has_rows(con, "fuel_model_a2_bootstrap") else "."), "",
            md_table(shown, columns,
                     {"scope_id": str, "model": str, "coefficient": str, "estimate": e4,
                      "se_iid": e3, "se_trip": e3, "se_trip_cr2": e3, "se_bus": e3,
@@ -460,6 +466,76 @@ def _a2_bootstrap_section(con) -> list[str]:
         out[-1] += (f" With {n} resamples, a share of 100 % means at least "
                     f"{100 * (1 - 3 / n):.1f} % at 95 % confidence (rule of three).")
     return out + [""]
+
+
+def _convex_bootstrap_section(con) -> list[str]:
+    """Markdown: the convex coefficients' trip-bootstrap errors and percentile intervals,
+    the a2 choice included, beside the conditional CR2 ones."""
+    rows = _records(con, """
+        SELECT b.*, s.se_trip_cr2, s.ci_low AS cr2_low, s.ci_high AS cr2_high
+        FROM fuel_model_convex_bootstrap AS b
+        LEFT JOIN fuel_model_coefficient_se AS s
+          ON s.scope = b.scope AND s.scope_id = b.scope_id AND s.model = b.model
+         AND s.coefficient = b.coefficient
+        WHERE b.n_trips >= ? ORDER BY b.scope_id, b.coefficient""", [MIN_RESAMPLED_TRIPS])
+    if not rows:
+        return []
+    choices = _records(con, "SELECT scope_id, share FROM fuel_model_a2_bootstrap "
+                            "WHERE fit_choice")
+    always = sorted(r["scope_id"] for r in choices if r["share"] == 1.0)
+
+    def interval(low, high) -> str:
+        return ("—" if low is None else
+                f"[{fmt_num(low, 4, 'e')}, {fmt_num(high, 4, 'e')}]")
+
+    shown = [{**r, "conditional": interval(r["cr2_low"], r["cr2_high"]),
+              "percentile": interval(r["ci_low"], r["ci_high"])} for r in rows]
+    n = rows[0]["n_replicates"]
+    e3 = lambda v: fmt_num(v, 3, "e")  # noqa: E731
+    out = [f"Intervals that count the a2 choice (`fuel_model_convex_bootstrap`): the whole "
+           f"convex fit, the choice of a2 included, rerun on the same {n} resamples of "
+           "each type's calibration trips. The bootstrap standard error is the resamples' "
+           "standard deviation, the interval their 2.5 % and 97.5 % quantiles; beside them, "
+           "the trip-clustered CR2 error and interval, which hold a2 at the fit's own "
+           "choice.", "",
+           md_table(shown, [("scope_id", "vehicle type"), ("coefficient", "coef."),
+                            ("estimate", "estimate"), ("se_trip_cr2", "SE CR2 (a2 fixed)"),
+                            ("conditional", "95 % interval (a2 fixed)"),
+                            ("boot_se", "SE bootstrap"),
+                            ("percentile", "95 % percentile interval"),
+                            ("n_fitted", "resamples fitted")],
+                    {"scope_id": str, "coefficient": str,
+                     "estimate": lambda v: fmt_num(v, 4, "e"), "se_trip_cr2": e3,
+                     "conditional": str, "boot_se": e3, "percentile": str,
+                     "n_fitted": str}), ""]
+    notes = []
+    if always:
+        notes.append("Every resample chose the fit's own a2 for " + _and_list(always)
+                     + ", so there the choice adds no spread: the bootstrap intervals are "
+                     "those of a0 and a1 at that a2, and differ from the CR2 ones only as two "
+                     "estimates of one error do.")
+    varied = [r for r in rows if r["scope_id"] not in always and r["coefficient"] != "a2"
+              and r["boot_se"] is not None and r["se_trip_cr2"]]
+    if varied:
+        ratios = [r["boot_se"] / r["se_trip_cr2"] for r in varied]
+        notes.append("Where the choice varies (" + _and_list(sorted({r["scope_id"]
+                                                                    for r in varied}))
+                     + f"), the bootstrap errors of a0 and a1 are {min(ratios):.2f}–"
+                     f"{max(ratios):.2f} times the conditional CR2 ones: that is what "
+                     "the choice of a2 adds.")
+    if min(r["n_trips"] for r in rows) < FEW_CLUSTERS:
+        notes.append(f"With fewer than about {FEW_CLUSTERS} trips, percentile intervals of a "
+                     "trip bootstrap run narrow, as CR1 errors do (Cameron, Gelbach & Miller "
+                     "2008)"
+                     + ("; where the choice varies, the conditional interval leaves out its "
+                        "spread and the percentile interval runs narrow, so neither holds "
+                        "its 95 %: more calibration trips are the remedy." if varied else
+                        ": the t(df) × CR2 interval above is the one to quote."))
+    left = [r for r in rows if r["note"] and r["coefficient"] == "a0"]
+    notes += [f"{r['scope_id']}: {r['note']}." for r in left]
+    if notes:
+        out += [" ".join(notes), ""]
+    return out
 
 
 def _sample_use_section(con) -> list[str]:
@@ -593,6 +669,7 @@ def build_markdown(con, section: dict, figures: dict[str, str]) -> str:
                       "rmse_mls": lambda v: fmt_num(v, 4, "f"),
                       "r2": lambda v: fmt_num(v, 4, "f")}), ""]
     out += _a2_bootstrap_section(con)
+    out += _convex_bootstrap_section(con)
     out += [f"![a2 sweep]({figures['sweep']})", ""]
     # figures
     out += ["## Figures", "",
