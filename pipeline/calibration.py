@@ -608,10 +608,10 @@ def trip_resample_counts(seed: int, scope_id: str, n_trips: int, replicates: int
     return rng.multinomial(n_trips, np.full(n_trips, 1.0 / n_trips), size=replicates)
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class ConvexResamples:
     """The convex rule rerun on resamples of one vehicle type's calibration trips
-    (:func:`convex_rule_resamples`)."""
+    (:func:`convex_rule_resamples`). Compared by identity (it holds an array)."""
 
     scope_id: str
     n_trips: int
@@ -628,13 +628,27 @@ def convex_rule_resamples(groups: list[dict], trip_moments: list[dict],
                           scope_ids: list[str], params: CalibrationParams
                           ) -> list[ConvexResamples]:
     """The convex fit, a2 choice included, rerun on resamples of each vehicle type's
-    calibration trips (``scope_ids``: the types with a convex model).
+    calibration trips.
 
     Each of ``params.a2_bootstrap_replicates`` resamples draws the type's G calibration
     trips G times with replacement (seeded: the same inputs give the same resamples),
     pools their raw cross-products, fits the unconstrained model (its a2 is a candidate
     when positive) and applies the sweep's rule over ``a2_grid`` exactly as the fit does.
     Trips, not samples, are resampled, so a trip's correlated samples stay together.
+
+    Parameters
+    ----------
+    groups : the fit's moment groups (:func:`pipeline.fit_pass.fit_moment_groups`; they
+        give each bus's vehicle type).
+    trip_moments : per-trip sums of the evaluation pass (``fit_pass.TRIP_MOMENT_COLUMNS``).
+    scope_ids : the vehicle types to resample (those with a convex model).
+    params : calibration parameters (replicates, seed, ``a2_grid``, tolerance,
+        ``min_fit_samples``, ``power_scale_kw``).
+
+    Returns
+    -------
+    One :class:`ConvexResamples` per vehicle type, sorted by type; none when
+    ``a2_bootstrap_replicates`` is 0.
     """
     import numpy as np
 
@@ -684,8 +698,14 @@ def _convex_scope_ids(sweep: pd.DataFrame) -> list[str]:
 
 def a2_choice_table(resamples: list[ConvexResamples], sweep: pd.DataFrame,
                     replicates: int) -> pd.DataFrame:
-    """How often the convex rule chose each a2 on the resamples (``sweep``: the fit's
-    ``fuel_model_a2_sweep`` frame, whose chosen row is the choice on all trips).
+    """How often the convex rule chose each a2 on the resamples.
+
+    Parameters
+    ----------
+    resamples : :func:`convex_rule_resamples` of the types.
+    sweep : the fit's ``fuel_model_a2_sweep`` frame, whose chosen row is the choice on
+        all trips.
+    replicates : resamples per type (``a2_bootstrap_replicates``).
 
     Returns
     -------
@@ -723,18 +743,26 @@ def a2_choice_bootstrap(groups: list[dict], trip_moments: list[dict], sweep: pd.
 
 
 def convex_bootstrap_intervals(resamples: list[ConvexResamples], models: pd.DataFrame,
-                               confidence: float = 0.95) -> pd.DataFrame:
-    """Trip-bootstrap intervals of each vehicle type's convex coefficients that count the
-    a2 choice: the whole fit (least squares, sweep, choice, refit of a0 and a1) is rerun
-    on every resample, so the spread includes the cases where another a2 is chosen. The
-    trip-clustered intervals of ``fuel_model_coefficient_se`` are conditional on the
-    fit's own a2.
+                               confidence: float = COEFFICIENT_SE_CONFIDENCE) -> pd.DataFrame:
+    """Trip-bootstrap errors and intervals of each vehicle type's convex coefficients that
+    count the a2 choice: the whole fit (least squares, sweep, choice, refit of a0 and a1)
+    is rerun on every resample, so the spread includes the resamples where another a2 is
+    chosen. The trip-clustered intervals of ``fuel_model_coefficient_se`` are conditional
+    on the fit's own a2.
 
-    Per coefficient: the standard deviation of the resamples' estimates (ddof 1) and the
-    percentile interval, the ``(1 - confidence) / 2`` and ``(1 + confidence) / 2``
-    quantiles of the fitted resamples (linear interpolation between order statistics,
-    numpy's default). Resamples that could not be fitted are left out, and the note says
-    how many.
+    Per coefficient, over the fitted resamples (those that could not be fitted are left
+    out, and the note says how many): the standard deviation (ddof 1) and the percentile
+    interval, the ``(1 - confidence) / 2`` and ``(1 + confidence) / 2`` quantiles (linear
+    interpolation between order statistics, numpy's default). A coefficient with the same
+    value in every fitted resample (a grid a2 chosen every time) gets ``same_in_every``
+    true, standard deviation 0 and no interval: a choice among grid values has no
+    percentile interval to speak of.
+
+    Parameters
+    ----------
+    resamples : :func:`convex_rule_resamples` of the types.
+    models : the ``fuel_model`` frame (:func:`fit_scopes`), for the fit's own estimates.
+    confidence : level of the percentile intervals.
 
     Returns
     -------
@@ -757,14 +785,17 @@ def convex_bootstrap_intervals(resamples: list[ConvexResamples], models: pd.Data
             row = {"scope": "vehicle_type", "scope_id": res.scope_id, "model": "convex",
                    "coefficient": coef, "estimate": getattr(fitted[res.scope_id], coef),
                    "boot_mean": None, "boot_se": None, "ci_low": None, "ci_high": None,
-                   "n_fitted": n_fitted, "n_replicates": len(res.choices),
-                   "n_trips": res.n_trips, "note": note}
+                   "same_in_every": None, "confidence": confidence, "n_fitted": n_fitted,
+                   "n_replicates": len(res.choices), "n_trips": res.n_trips, "note": note}
             if n_fitted >= 2:
                 values = ok[:, k]
-                low, high = np.quantile(values, [tail, 1.0 - tail])
-                row.update(boot_mean=round_sig(float(values.mean())),
-                           boot_se=round_sig(float(values.std(ddof=1))),
-                           ci_low=round_sig(float(low)), ci_high=round_sig(float(high)))
+                same = bool(values.min() == values.max())
+                row.update(boot_mean=round_sig(float(values[0] if same else values.mean())),
+                           boot_se=0.0 if same else round_sig(float(values.std(ddof=1))),
+                           same_in_every=same)
+                if not same:
+                    low, high = np.quantile(values, [tail, 1.0 - tail])
+                    row.update(ci_low=round_sig(float(low)), ci_high=round_sig(float(high)))
             else:
                 row["note"] = "fewer than 2 fitted resamples: no interval"
             rows.append(row)
@@ -774,12 +805,18 @@ def convex_bootstrap_intervals(resamples: list[ConvexResamples], models: pd.Data
 CONVEX_BOOTSTRAP_DOC = {
     "scope": "vehicle_type.", "scope_id": "Vehicle type.", "model": "convex.",
     "coefficient": "a0 (L/s), a1 (L/(s kW)) or a2 (L/(s kW^2)).",
-    "estimate": "The fit's coefficient on all calibration trips (as in fuel_model).",
-    "boot_mean": "Mean of the coefficient over the fitted resamples.",
-    "boot_se": "Standard deviation (ddof 1) of the coefficient over the fitted resamples: "
-               "its bootstrap standard error, the a2 choice included.",
-    "ci_low": "Lower end of the 95 % percentile interval over the fitted resamples.",
-    "ci_high": "Upper end of the 95 % percentile interval.",
+    "estimate": "The fit's coefficient on all calibration trips (as in fuel_model), in the "
+                "coefficient's units.",
+    "boot_mean": "Mean of the coefficient over the fitted resamples (its units).",
+    "boot_se": "Standard deviation (ddof 1) of the coefficient over the fitted resamples, "
+               "its units: its bootstrap standard error, the a2 choice included (0 when "
+               "same_in_every).",
+    "ci_low": "Lower end of the percentile interval over the fitted resamples (its units; "
+              "NULL when same_in_every).",
+    "ci_high": "Upper end of the percentile interval.",
+    "same_in_every": "Every fitted resample gave this coefficient the same value (a grid a2 "
+                     "chosen every time).",
+    "confidence": "Level of the percentile interval.",
     "n_fitted": "Resamples fitted (those that could not be are left out).",
     "n_replicates": "Resamples of the type's calibration trips (a2_bootstrap_replicates).",
     "n_trips": "Calibration trips resampled (each resample draws this many).",
@@ -787,8 +824,8 @@ CONVEX_BOOTSTRAP_DOC = {
 }
 CONVEX_BOOTSTRAP_DDL = ("scope VARCHAR, scope_id VARCHAR, model VARCHAR, coefficient VARCHAR, "
                         "estimate DOUBLE, boot_mean DOUBLE, boot_se DOUBLE, ci_low DOUBLE, "
-                        "ci_high DOUBLE, n_fitted BIGINT, n_replicates BIGINT, n_trips BIGINT, "
-                        "note VARCHAR")
+                        "ci_high DOUBLE, same_in_every BOOLEAN, confidence DOUBLE, "
+                        "n_fitted BIGINT, n_replicates BIGINT, n_trips BIGINT, note VARCHAR")
 
 
 A2_BOOTSTRAP_DOC = {

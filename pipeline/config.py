@@ -22,7 +22,7 @@ CONFIG_DIR = PROJECT_ROOT / "config"
 SAMPLE_MARKER = "SAMPLE_DATA.json"
 """A raw directory holding this file was written by the synthetic sample generator."""
 SIMULATOR_MARKER = "SIMULATOR_SAMPLE.json"
-"""... by the synthetic driving-simulator sample generator."""
+"""A raw directory holding this file was written by the synthetic simulator sample generator."""
 
 
 class ConfigError(ValueError):

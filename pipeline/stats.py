@@ -61,6 +61,10 @@ __all__ = [
     "games_howell_from_summary",
     "paired_ttest",
     "holm_adjust",
+    "ttest_power",
+    "anova_power",
+    "ttest_sensitivity",
+    "anova_sensitivity",
     "mann_whitney_u",
     "brunner_munzel",
     "kruskal_wallis",
@@ -1813,6 +1817,103 @@ def random_intercept_lrt(y: np.ndarray, exog: np.ndarray, groups: np.ndarray,
         return math.nan, math.nan
     lr = max(0.0, lr)
     return lr, (0.5 * float(sps.chi2.sf(lr, 1)) if lr > 0 else 1.0)
+
+
+# ---------------------------------------------------------------------------
+# Sensitivity (the smallest effect a test detects)
+# ---------------------------------------------------------------------------
+
+
+def _check_power(alpha: float, power: float) -> None:
+    if not (isinstance(alpha, int | float) and 0.0 < alpha < 1.0):
+        raise ValueError(f"alpha must be in (0, 1), got {alpha!r}")
+    if not (isinstance(power, int | float) and alpha < power < 1.0):
+        raise ValueError(f"power must be in (alpha, 1) = ({alpha:g}, 1), got {power!r}")
+
+
+def _smallest_effect(power_of, power: float) -> float:
+    """The effect size >= 0 at which ``power_of`` (increasing from ``alpha`` at 0 towards
+    1) reaches ``power``: Brent's method on a bracket doubled until it holds the root."""
+    from scipy.optimize import brentq
+
+    high = 1.0
+    while power_of(high) < power:
+        high *= 2.0
+        if high > 1e8:
+            raise ValueError("no effect size reaches that power")
+    return float(brentq(lambda e: power_of(e) - power, 0.0, high, xtol=1e-14, rtol=1e-13,
+                        maxiter=500))
+
+
+def ttest_power(d: float, n_a: float, n_b: float, alpha: float) -> float:
+    """Power of the two-sided Student independent-samples t-test at level ``alpha`` on
+    groups of ``n_a`` and ``n_b`` when the true standardised difference is ``d``:
+    ``P(T > c) + P(T < -c)``, T noncentral t with df ``n_a + n_b - 2`` and noncentrality
+    ``d sqrt(n_a n_b / (n_a + n_b))``, ``c`` the t quantile ``1 - alpha / 2``.
+
+    The same definition as statsmodels' ``TTestIndPower.power(alternative="two-sided")``,
+    but the far tail is taken as ``sf(c)`` at noncentrality ``-nc``: scipy 1.17's
+    ``nct.cdf(-c)`` returns NaN there once the noncentrality passes about 10 (df 411),
+    and statsmodels' power with it.
+    """
+    df = float(n_a) + float(n_b) - 2.0
+    nc = float(d) * math.sqrt(float(n_a) * float(n_b) / (float(n_a) + float(n_b)))
+    c = float(sps.t.isf(alpha / 2.0, df))
+    return float(sps.nct.sf(c, df, nc)) + float(sps.nct.sf(c, df, -nc))
+
+
+def anova_power(f: float, n_total: float, k: int, alpha: float) -> float:
+    """Power of the one-way ANOVA F test at level ``alpha`` (``n_total`` observations,
+    ``k`` groups) when the true effect is Cohen's ``f``: noncentral F with df ``k - 1``,
+    ``N - k`` and noncentrality ``f^2 N`` beyond the central F quantile ``1 - alpha``, as
+    statsmodels' ``FTestAnovaPower`` and R's ``pwr.anova.test`` define it (with unequal
+    groups f is defined from the n-weighted group means, so ``f^2 N`` still holds)."""
+    d1, d2 = float(k) - 1.0, float(n_total) - float(k)
+    crit = float(sps.f.isf(alpha, d1, d2))
+    nc = float(f) ** 2 * float(n_total)
+    if nc == 0.0:  # scipy 1.17's ncf.sf is wrong at noncentrality 0 (1 - alpha below 0)
+        return float(sps.f.sf(crit, d1, d2))
+    return float(sps.ncf.sf(crit, d1, d2, nc))
+
+
+def ttest_sensitivity(n_a: float, n_b: float, *, alpha: float = 0.05,
+                      power: float = 0.80) -> float:
+    """The smallest standardised difference (Cohen's d, absolute) that a two-sided
+    Student independent-samples t-test on groups of ``n_a`` and ``n_b`` detects with
+    probability ``power`` at level ``alpha``: a sensitivity analysis (G*Power's
+    "sensitivity" mode; Cohen 1988, chapter 2). Power is :func:`ttest_power`; the root
+    is found to about 13 digits. It assumes independent observations and equal
+    variances, as the Student test does.
+
+    Raises
+    ------
+    ValueError
+        A group smaller than 2, or ``alpha``/``power`` outside ``0 < alpha < power < 1``.
+    """
+    if not (n_a >= 2 and n_b >= 2):
+        raise ValueError(f"each group needs at least 2 observations, got {n_a} and {n_b}")
+    _check_power(alpha, power)
+    return _smallest_effect(lambda d: ttest_power(d, n_a, n_b, alpha), power)
+
+
+def anova_sensitivity(n_total: float, k: int, *, alpha: float = 0.05,
+                      power: float = 0.80) -> float:
+    """The smallest effect (Cohen's f) that the one-way ANOVA F test on ``n_total``
+    observations in ``k`` groups detects with probability ``power`` at level ``alpha``
+    (sensitivity analysis; Cohen 1988, chapter 8); ``eta^2 = f^2 / (1 + f^2)``. Power is
+    :func:`anova_power`.
+
+    Raises
+    ------
+    ValueError
+        Fewer than 2 groups, ``n_total <= k``, or ``alpha``/``power`` outside
+        ``0 < alpha < power < 1``.
+    """
+    if not (isinstance(k, int | np.integer) and k >= 2 and n_total > k):
+        raise ValueError(f"an ANOVA needs k >= 2 groups and more observations than groups, "
+                         f"got N = {n_total}, k = {k}")
+    _check_power(alpha, power)
+    return _smallest_effect(lambda f: anova_power(f, n_total, int(k), alpha), power)
 
 
 # ---------------------------------------------------------------------------

@@ -67,7 +67,6 @@ from pipeline.warehouse import (
 )
 
 JOB = "study-report"
-"""A raw directory holding this file was written by the simulator sample generator."""
 
 # ------------------------------------------------------------------------- parameters --
 
@@ -188,6 +187,10 @@ class StudyParams:
     """Significance level of conclusions and assumption checks."""
     confidence: float = 0.95
     """Level of the confidence intervals."""
+    power: float = 0.80
+    """Power of the sensitivity analyses: the smallest effect each between-groups test
+    (t-test, ANOVA) detects with this probability at ``alpha`` (table
+    ``sensitivity_result``)."""
     vehicle_defaults: VehicleDefaults = field(default_factory=VehicleDefaults)
     duckdb: DuckDBSettings = field(default_factory=DuckDBSettings)
     analyses: tuple[Analysis, ...] = DEFAULT_ANALYSES
@@ -228,10 +231,12 @@ def _validate(params: StudyParams, source: str) -> StudyParams:
     tol = params.pass_complete_tolerance_m
     if isinstance(tol, bool) or not isinstance(tol, int | float) or tol < 0:
         raise bad("pass_complete_tolerance_m must be a number >= 0")
-    for name in ("alpha", "confidence"):
+    for name in ("alpha", "confidence", "power"):
         value = getattr(params, name)
         if isinstance(value, bool) or not isinstance(value, int | float) or not 0 < value < 1:
             raise bad(f"{name} must be a number in (0, 1)")
+    if not params.power > params.alpha:
+        raise bad(f"power ({params.power:g}) must exceed alpha ({params.alpha:g})")
     names = [a.name for a in params.analyses]
     if len(set(names)) != len(names):
         raise bad("analysis names must be unique")
@@ -1073,6 +1078,22 @@ TABLES = {t.name: t for t in (
           ("n", N, "Observations."), ("p", D, "p-value."),
           ("holds", B, "p >= alpha (no evidence against the assumption); NULL when the test "
                        "cannot be computed.")),
+    _spec("sensitivity_result",
+          "Sensitivity of every between-groups test (t-test, ANOVA): the smallest effect it "
+          "detects with probability `power` at `alpha`, given its group sizes (Student t, "
+          "classical F: independent cells, equal variances), beside the observed effect.",
+          AN, ("test", V, "ttest (Student, two-sided) or anova (one-way F)."),
+          ("n_total", N, "Observations."), ("k", N, "Groups."),
+          ("n_a", N, "t-test: group a's N (NULL for an ANOVA)."),
+          ("n_b", N, "t-test: group b's N (NULL for an ANOVA)."),
+          ("alpha", D, "Significance level."), ("power", D, "Power asked for."),
+          ("effect_measure", V, "d (Cohen's d, t-test) or f (Cohen's f, ANOVA)."),
+          ("min_effect", D, "Smallest |d| or f detected with that power."),
+          ("min_eta2", D, "ANOVA: that f as eta^2 = f^2 / (1 + f^2) (NULL for a t-test)."),
+          ("observed_effect", D, "The data's |d| (pooled SD) or f = sqrt(eta^2 / "
+                                 "(1 - eta^2))."),
+          ("p", D, "p of the test the report reads (Welch's when Levene's test says the "
+                   "variances differ).")),
     _spec("mixed_model_result",
           "Within-subject re-analysis: random-intercept linear mixed model follow_pct ~ "
           "C(factor) + (1 | participant) per analysis (REML, statsmodels), with the joint "
@@ -1542,6 +1563,10 @@ def run_ttest(a: Analysis, follow: pd.DataFrame, params: StudyParams, out: dict)
         "confidence": params.confidence,
         "variances_differ": bool(_finite(r.levene.p) is not None and r.levene.p < params.alpha)})
     out["assumption_check"] += _residual_checks(a, data, r.levene, params)
+    t_row = out["ttest_result"][-1]
+    out["sensitivity_result"].append(_sensitivity_row(
+        a, "ttest", (r.group_a.n, r.group_b.n), abs(r.cohens_d),
+        t_row["p_welch"] if t_row["variances_differ"] else t_row["p_pooled"], params))
     out["rank_test_result"] += _between_rank_rows(
         a, data, [la, lb], out["ttest_result"][-1]["variances_differ"])
     for lvl, x in ((la, xa), (lb, xb)):
@@ -1596,9 +1621,40 @@ def run_anova(a: Analysis, follow: pd.DataFrame, params: StudyParams, out: dict)
     except ValueError:
         pass
     out["assumption_check"] += _residual_checks(a, data, lev, params)
+    a_row = out["anova_result"][-1]
+    eta2 = _finite(res.eta_squared)
+    out["sensitivity_result"].append(_sensitivity_row(
+        a, "anova", tuple(g.n for g in res.groups),
+        None if eta2 is None or eta2 >= 1 else math.sqrt(eta2 / (1.0 - eta2)),
+        a_row["welch_p"] if a_row["variances_differ"] and a_row["welch_p"] is not None
+        else a_row["p"], params))
     out["rank_test_result"] += _between_rank_rows(
         a, data, levels, out["anova_result"][-1]["variances_differ"])
     _within(a, data, levels, params, out)
+
+
+def _sensitivity_row(a: Analysis, test: str, ns: tuple[int, ...], observed: float | None,
+                     p: float | None, params: StudyParams) -> dict:
+    """A ``sensitivity_result`` row: the smallest effect (d for a t-test, f for an ANOVA)
+    that the test on groups of ``ns`` detects with ``params.power`` at ``params.alpha``;
+    NULL when a group is too small for the power calculation."""
+    n_total = int(sum(ns))
+    row = {"analysis": a.name, "test": test, "n_total": n_total, "k": len(ns),
+           "n_a": int(ns[0]) if test == "ttest" else None,
+           "n_b": int(ns[1]) if test == "ttest" else None,
+           "alpha": params.alpha, "power": params.power,
+           "effect_measure": "d" if test == "ttest" else "f", "min_effect": None,
+           "min_eta2": None, "observed_effect": _finite(observed), "p": _finite(p)}
+    try:
+        if test == "ttest":
+            row["min_effect"] = st.ttest_sensitivity(ns[0], ns[1], alpha=params.alpha,
+                                                     power=params.power)
+        else:
+            f = st.anova_sensitivity(n_total, len(ns), alpha=params.alpha, power=params.power)
+            row.update(min_effect=f, min_eta2=f * f / (1.0 + f * f))
+    except ValueError:  # a group of 1, or no more observations than groups
+        pass
+    return row
 
 
 def _within(a: Analysis, data: pd.DataFrame, levels: list, params: StudyParams,
@@ -1980,6 +2036,8 @@ PARAM_TEXT = {
                 "integrals.",
     "alpha": "Significance level of conclusions and assumption checks.",
     "confidence": "Level of every confidence interval.",
+    "power": "Power of the sensitivity analyses (smallest effect each between-groups test "
+             "detects with this probability at alpha).",
     "vehicle_defaults": "Diesel bus used when the warehouse has no vehicle table.",
     "duckdb": "DuckDB resource limits.",
     "analyses": "Analyses declared in the config.",

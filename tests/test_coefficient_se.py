@@ -495,6 +495,7 @@ def test_each_resample_chooses_as_a_fit_on_its_drawn_rows():
             np.quantile(refits[:, k], [0.025, 0.975]), rel=1e-9)
     # a2 varies with the choice, so its spread is not 0; a0, a1 move with it
     assert boot.loc["a2", "boot_se"] > 0 and boot.loc["a2", "ci_low"] < boot.loc["a2", "ci_high"]
+    assert not boot.same_in_every.any() and (boot.confidence == 0.95).all()
     assert len(got) == 3 and table.share.sum() == pytest.approx(1.0)
     # the fit on all trips chose its own least-squares a2: that row is marked
     fit = sweep[(sweep.scope == "vehicle_type") & sweep.chosen].iloc[0]
@@ -553,10 +554,12 @@ def test_the_intervals_wording_where_the_choice_varies_and_with_unfitted_resampl
     se = tables["fuel_model_coefficient_se"]
     se = se[(se.scope == "vehicle_type") & (se.model == "convex")].set_index("coefficient")
     ratios = [boot.loc[c, "boot_se"] / se.loc[c, "se_trip_cr2"] for c in ("a0", "a1")]
-    assert (f"Where the choice varies (diesel), the bootstrap errors of a0 and a1 are "
-            f"{min(ratios):.2f}–{max(ratios):.2f} times the conditional CR2 ones") in text
-    assert "Every resample chose" not in text
-    assert "percentile intervals of a trip bootstrap run narrow" in text  # 8 trips
+    assert (f"The a2 choice varies over the resamples for diesel; there the bootstrap errors "
+            f"of a0 and a1 are {min(ratios):.2f}–{max(ratios):.2f} times the conditional CR2 "
+            "ones, a ratio that mixes what the choice adds") in text
+    assert "Every fitted resample chose" not in text
+    assert "200 resamples leave about 5 beyond each end" in text
+    assert "a pairs trip bootstrap's errors and percentile intervals run small" in text  # 8 trips
     assert "so neither holds its 95 %" in text and "the one to quote" not in text
     # resamples below min_fit_samples are not fitted: left out of the intervals, and said
     small = replace(params, min_fit_samples=3300)  # 8 trips of 400: every resample 3200
@@ -566,6 +569,72 @@ def test_the_intervals_wording_where_the_choice_varies_and_with_unfitted_resampl
     assert (none.note == "fewer than 2 fitted resamples: no interval").all()
     assert calibration.a2_choice_table(unfit, sweep, 200).source.tolist() == ["not_fitted"]
     assert calibration.convex_bootstrap_intervals([], models).empty
+
+
+def _unequal_trips(seed: int = 1) -> pd.DataFrame:
+    """Six short trips and two long ones, curvature about 0 (a2 ~ N(0, 2e-8) per trip):
+    a resample that draws few long trips has few samples."""
+    rng = np.random.default_rng(seed)
+    parts = []
+    for g, n in enumerate([100] * 6 + [2000] * 2):
+        p = np.maximum(rng.normal(60, 70, n), 0)
+        a2 = rng.normal(0, 2e-8)
+        y = 1.7e-3 + 8e-5 * p + a2 * p * p + rng.normal(0, 1.5e-3, n)
+        parts.append(pd.DataFrame({"trip": g, "p": p, "y": y}))
+    return pd.concat(parts, ignore_index=True)
+
+
+def test_unfitted_resamples_are_left_out_and_a_stable_choice_still_reads_stable():
+    # review case: resamples below min_fit_samples are not fitted; every fitted one keeps
+    # the fit's grid a2, so the report must say the choice adds no spread, and how many
+    # resamples it left out
+    from dataclasses import replace
+
+    from pipeline.report.calibration import _convex_bootstrap_section
+
+    params = replace(CalibrationParams(), min_fit_samples=1500)
+    rows = _unequal_trips()
+    groups = [_group("B1", "calibration", rows)]
+    models, sweep, *_ = calibration.fit_scopes(groups, {"B1": 0}, params)
+    trips = _trip_records("B1", "calibration", rows)
+    resamples = calibration.convex_rule_resamples(groups, trips, ["diesel"], params)
+    unfitted = sum(c == ("not_fitted", None) for c in resamples[0].choices)
+    assert 0 < unfitted < 200
+    choice = calibration.a2_choice_table(resamples, sweep, 200)
+    assert set(choice.source) == {"grid", "not_fitted"} and choice.a2_min.dropna().nunique() == 1
+    boot = calibration.convex_bootstrap_intervals(resamples, models)
+    assert (boot.n_fitted == 200 - unfitted).all()
+    assert (boot.note == f"{unfitted} of 200 resamples could not be fitted and are left out"
+            ).all()
+    a2 = boot.set_index("coefficient").loc["a2"]
+    assert a2.same_in_every and a2.boot_se == 0 and np.isnan(a2.ci_low)
+    text = " ".join(_convex_bootstrap_section(_report_con({
+        "fuel_model_a2_bootstrap": choice, "fuel_model_convex_bootstrap": boot,
+        "fuel_model_coefficient_se": calibration.coefficient_uncertainty(
+            groups, trips, models, params)})))
+    assert "Every fitted resample chose the same a2 for diesel" in text
+    assert "varies" not in text
+    assert f"diesel: {unfitted} of 200 resamples could not be fitted and are left out." in text
+    assert "in every fitted resample)" in text  # a2's "interval"
+
+
+def test_types_with_too_few_trips_to_resample_get_no_intervals():
+    from pipeline.report.calibration import _convex_bootstrap_rows, _convex_bootstrap_section
+
+    params = CalibrationParams()
+    rows = _clustered_rows(4, seed=5)
+    groups = [_group("B1", "calibration", rows)]
+    models, sweep, *_ = calibration.fit_scopes(groups, {"B1": 0}, params)
+    trips = _trip_records("B1", "calibration", rows)
+    resamples = calibration.convex_rule_resamples(groups, trips, ["diesel"], params)
+    con = _report_con({
+        "fuel_model_a2_bootstrap": calibration.a2_choice_table(resamples, sweep, 200),
+        "fuel_model_convex_bootstrap": calibration.convex_bootstrap_intervals(resamples,
+                                                                              models),
+        "fuel_model_coefficient_se": calibration.coefficient_uncertainty(
+            groups, trips, models, params)})
+    assert con.execute("SELECT min(n_trips) FROM fuel_model_convex_bootstrap").fetchone() == (4,)
+    assert _convex_bootstrap_rows(con) == [] and _convex_bootstrap_section(con) == []
 
 
 def test_sample_a2_choice_is_stable_and_the_report_says_so(sample_warehouse):
@@ -582,16 +651,23 @@ def test_sample_a2_choice_is_stable_and_the_report_says_so(sample_warehouse):
     # the a2 choice never varies, so the bootstrap a2 is the fit's and a0, a1's bootstrap
     # errors estimate the same (conditional) error as CR2 does: near it, not equal
     boot = con.execute("""
-        SELECT b.scope_id, b.coefficient, b.boot_se, b.ci_low, b.ci_high, s.se_trip_cr2
+        SELECT b.scope_id, b.coefficient, b.boot_se, b.boot_mean, b.ci_low, b.ci_high,
+               b.same_in_every, s.se_trip_cr2
         FROM fuel_model_convex_bootstrap AS b JOIN fuel_model_coefficient_se AS s
         USING (scope, scope_id, model, coefficient) ORDER BY 1, 2""").df()
     a2 = boot[boot.coefficient == "a2"]
-    assert (a2.boot_se == 0).all() and (a2.ci_low == 1e-8).all() and (a2.ci_high == 1e-8).all()
+    assert a2.same_in_every.all() and (a2.boot_se == 0).all() and (a2.boot_mean == 1e-8).all()
+    assert a2.ci_low.isna().all() and a2.ci_high.isna().all()
+    # a pairs bootstrap estimates about CR0 (CR1 times (G - 1)/G in variance: 0.94 in SE
+    # at 8 trips), and 200 resamples carry about 5 % noise in an SD
     ab = boot[boot.coefficient != "a2"]
-    assert ((ab.boot_se / ab.se_trip_cr2).between(0.7, 1.3)).all(), ab
-    assert ("Every resample chose the fit's own a2 for diesel and hybrid, so there the choice "
-            "adds no spread") in text
+    assert ((ab.boot_se / ab.se_trip_cr2).between(0.75, 1.1)).all(), ab
+    assert not ab.same_in_every.any()
+    assert ("Every fitted resample chose the same a2 for diesel and hybrid, so there the "
+            "choice adds no spread") in text
+    assert "(0.94 at G = 8 trips)" in text
     assert "the t(df) × CR2 interval above is the one to quote." in text
+    assert "intervals that count it, under the sweep below" in text
 
 
 

@@ -346,3 +346,40 @@ def test_a_job_waits_for_a_sample_another_is_writing(tmp_path):
         fcntl.flock(first, fcntl.LOCK_UN)
     second.join(timeout=60)
     assert result == [False] and calls == []
+
+
+def test_a_sample_with_its_marker_is_taken_without_the_lock(tmp_path):
+    # (a read-only copy of a sample works: nothing is written, not even the lock file)
+    from pipeline.sample_data import SAMPLE_LOCK_NAME, ensure_sample
+
+    (tmp_path / "MARKER.json").write_text("{}\n")
+    assert ensure_sample(tmp_path, "MARKER.json", lambda target: pytest.fail("rewritten")) is False
+    assert not (tmp_path / SAMPLE_LOCK_NAME).exists()
+
+
+def test_make_sample_data_rewrites_under_the_lock_markers_first(tmp_path, monkeypatch):
+    # a job starting during `make sample-data` must wait, and one finding a rewrite killed
+    # half-way must write the sample again: the rewrite holds the lock and drops the markers
+    import pipeline.sample_data as samples
+    from pipeline.config import SAMPLE_MARKER, SIMULATOR_MARKER
+    from pipeline.sample_data import simulator
+
+    for marker in (SAMPLE_MARKER, SIMULATOR_MARKER):
+        (tmp_path / marker).write_text("{}\n")
+    seen = []
+
+    def writer(name, marker):
+        def write(out_dir, *args, **kwargs):
+            seen.append((name, _lock_held(out_dir / samples.SAMPLE_LOCK_NAME),
+                         (out_dir / SAMPLE_MARKER).exists(),
+                         (out_dir / SIMULATOR_MARKER).exists()))
+            (out_dir / marker).write_text("{}\n")
+            return {}
+        return write
+
+    monkeypatch.setattr(sample, "write_bus_sample", writer("bus", SAMPLE_MARKER))
+    monkeypatch.setattr(simulator, "write_simulator_sample",
+                        writer("simulator", SIMULATOR_MARKER))
+    samples.write_all_samples(tmp_path)
+    assert seen == [("bus", True, False, False), ("simulator", True, True, False)]
+    assert not _lock_held(tmp_path / samples.SAMPLE_LOCK_NAME)

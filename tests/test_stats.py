@@ -1234,3 +1234,69 @@ def test_rank_tests_with_nothing_to_rank_say_so_and_bad_input_raises():
         st.kruskal_wallis([1, 2, 3], ["a", "a", "a"])
     with pytest.raises(ValueError):
         st.mann_whitney_u([1, np.nan], [2, 3])
+
+
+# ---------------------------------------------------------------------------
+# Sensitivity (smallest detectable effect)
+# ---------------------------------------------------------------------------
+
+
+def test_sensitivity_reproduces_r_and_cohens_tables():
+    # R stats::power.t.test(power = .90, delta = 1) -> n = 22.02110 per group (its help
+    # page example); R solves with uniroot's default tolerance (~1e-4), so 1e-5 here
+    assert st.ttest_sensitivity(22.02110, 22.02110, power=0.90) == pytest.approx(1.0, rel=1e-5)
+    # R pwr::pwr.anova.test(f = .28, k = 4, power = .80) -> n = 35.75789 per group (Cohen
+    # 1988, exercise 8.10)
+    assert st.anova_sensitivity(4 * 35.75789, 4) == pytest.approx(0.28, rel=1e-5)
+    # Cohen (1988) Table 2.4.1: d = .50 at power .80, two-sided alpha .05 needs n = 64 per
+    # group: 64 detect d = .50, 63 do not
+    assert st.ttest_sensitivity(64, 64) <= 0.5 < st.ttest_sensitivity(63, 63)
+    # G*Power (exact noncentral F): f = .25, k = 3, power .80 needs N = 159, not 156
+    assert st.anova_sensitivity(159, 3) <= 0.25 < st.anova_sensitivity(156, 3)
+
+
+@pytest.mark.parametrize("n_a, n_b, alpha, power", [
+    (206, 207, 0.05, 0.80), (10, 30, 0.01, 0.90), (2, 3, 0.05, 0.80), (500, 40, 0.10, 0.5)])
+def test_the_smallest_effect_has_the_power_asked_for(n_a, n_b, alpha, power):
+    # the root's defining property, checked with the power functions, and those against
+    # statsmodels' TTestIndPower / FTestAnovaPower wherever statsmodels is finite
+    from statsmodels.stats.power import FTestAnovaPower, TTestIndPower
+
+    d = st.ttest_sensitivity(n_a, n_b, alpha=alpha, power=power)
+    assert st.ttest_power(d, n_a, n_b, alpha) == pytest.approx(power, abs=1e-10)
+    assert st.ttest_power(0.999 * d, n_a, n_b, alpha) < power
+    f = st.anova_sensitivity(n_a + n_b, 3, alpha=alpha, power=power)
+    assert st.anova_power(f, n_a + n_b, 3, alpha) == pytest.approx(power, abs=1e-10)
+    for effect in (0.0, 0.3 * d, d, 2 * d):
+        ours = st.ttest_power(effect, n_a, n_b, alpha)
+        theirs = TTestIndPower().power(effect_size=effect, nobs1=n_a, ratio=n_b / n_a,
+                                       alpha=alpha, alternative="two-sided")
+        if np.isfinite(theirs):
+            assert ours == pytest.approx(theirs, rel=1e-12)
+        assert FTestAnovaPower().power(effect_size=effect, nobs=n_a + n_b, alpha=alpha,
+                                       k_groups=3) == pytest.approx(
+            st.anova_power(effect, n_a + n_b, 3, alpha), rel=1e-12)
+    assert st.ttest_power(0.0, n_a, n_b, alpha) == pytest.approx(alpha, rel=1e-12)
+    # no effect: the level (scipy 1.17's ncf.sf gives alpha - 1 at noncentrality 0)
+    assert st.anova_power(0.0, n_a + n_b, 3, alpha) == pytest.approx(alpha, rel=1e-12)
+
+
+def test_t_power_stays_finite_where_statsmodels_gives_nan():
+    # scipy 1.17's nct.cdf(-c) is NaN at noncentrality ~10 with df 411, and statsmodels'
+    # two-sided power with it; the far tail taken as sf(c) at -nc is 0 there
+    from statsmodels.stats.power import TTestIndPower
+
+    assert np.isnan(TTestIndPower().power(effect_size=1.0, nobs1=206, ratio=207 / 206,
+                                          alpha=0.05, alternative="two-sided"))
+    assert st.ttest_power(1.0, 206, 207, 0.05) == pytest.approx(1.0, abs=1e-15)
+
+
+def test_sensitivity_rejects_what_it_cannot_compute():
+    with pytest.raises(ValueError, match="at least 2"):
+        st.ttest_sensitivity(1, 20)
+    with pytest.raises(ValueError, match="power must be in"):
+        st.ttest_sensitivity(20, 20, alpha=0.05, power=0.05)
+    with pytest.raises(ValueError, match="more observations than groups"):
+        st.anova_sensitivity(3, 3)
+    with pytest.raises(ValueError, match="alpha must be in"):
+        st.anova_sensitivity(30, 3, alpha=0.0)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import hashlib
+import math
 import shutil
 from pathlib import Path
 
@@ -395,6 +396,58 @@ def test_config_errors_are_one_line(tmp_path, built):
                    str(tmp_path / "w.duckdb"), "--reports-dir", str(tmp_path / "rep"),
                    "--config", str(cfg))
     assert_one_line_error(proc, "bad.toml", "exactly two groups")
+
+
+def test_sensitivity_rows_recompute_from_the_tests_and_the_report_reads_them(built):
+    # each t-test / ANOVA's smallest detectable effect recomputed from its own table's group
+    # sizes (stats.ttest_sensitivity / anova_sensitivity, checked in test_stats against R
+    # and Cohen 1988), the observed effect from its d or eta^2, the p the report reads
+    from pipeline import stats as st
+
+    params = study.load_study_params(None)
+    con = duckdb.connect(str(built["db"]), read_only=True)
+    sens = {r["analysis"]: r for r in con.execute(
+        "SELECT * FROM sensitivity_result").df().to_dict("records")}
+    tt = con.execute("SELECT * FROM ttest_result").df().to_dict("records")
+    an = con.execute("SELECT * FROM anova_result").df().to_dict("records")
+    con.close()
+    assert set(sens) == {r["analysis"] for r in tt + an}
+    text = (built["rep"] / "study.md").read_text()
+    for r in tt:
+        row = sens[r["analysis"]]
+        assert (row["test"], row["n_a"], row["n_b"], row["k"]) == ("ttest", r["n_a"], r["n_b"], 2)
+        # (tables store 12 significant digits)
+        assert row["min_effect"] == pytest.approx(st.ttest_sensitivity(
+            r["n_a"], r["n_b"], alpha=0.05, power=0.80), rel=1e-11)
+        assert row["observed_effect"] == pytest.approx(abs(r["cohens_d"]), rel=1e-11)
+        assert row["p"] == (r["p_welch"] if r["variances_differ"] else r["p_pooled"])
+    for r in an:
+        row = sens[r["analysis"]]
+        assert (row["test"], row["n_total"], row["k"]) == ("anova", r["n_total"], r["k"])
+        f = st.anova_sensitivity(r["n_total"], r["k"], alpha=0.05, power=0.80)
+        assert row["min_effect"] == pytest.approx(f, rel=1e-11)
+        assert row["min_eta2"] == pytest.approx(f * f / (1 + f * f), rel=1e-11)
+        assert row["observed_effect"] == pytest.approx(
+            math.sqrt(r["eta2"] / (1 - r["eta2"])), rel=1e-11)
+    quiet = [r for r in sens.values() if r["p"] >= params.alpha]
+    assert text.count("Not significant is not evidence of no effect") == len(quiet)
+    for r in quiet:
+        measure = "|d|" if r["test"] == "ttest" else "f"
+        assert f"only for effects of {measure} ≥ {r['min_effect']:.2f}" in text
+    assert "### Sensitivity of the between-groups tests" in text
+
+
+def test_power_must_be_a_probability_above_alpha(tmp_path):
+    from pipeline.config import ConfigError
+
+    cfg = tmp_path / "p.toml"
+    for text, message in (("power = 0.04\n", r"power \(0.04\) must exceed alpha \(0.05\)"),
+                          ("power = 1.0\n", "power must be a number in")):
+        cfg.write_text(text)
+        with pytest.raises(ConfigError, match=message):
+            study.load_study_params(cfg)
+    cfg.write_text("power = 0.9\n")
+    assert study.load_study_params(cfg).power == 0.9
 
 
 def test_defaults_in_code_match_config_file():

@@ -60,10 +60,14 @@ def md_table(rows: Sequence[dict], columns: Sequence[tuple[str, str]],
     formats : key -> function turning a value into text (default :func:`fmt_num`).
     """
     formats = formats or {}
-    head = "| " + " | ".join(h for _, h in columns) + " |"
+
+    def cell(text: str) -> str:  # a "|" in a cell (|d|) would end it: escaped, as GFM reads
+        return text.replace("|", "\\|")
+
+    head = "| " + " | ".join(cell(h) for _, h in columns) + " |"
     rule = "|" + "|".join("---" for _ in columns) + "|"
-    body = ["| " + " | ".join(formats.get(k, fmt_num)(r.get(k)) for k, _ in columns) + " |"
-            for r in rows]
+    body = ["| " + " | ".join(cell(formats.get(k, fmt_num)(r.get(k))) for k, _ in columns)
+            + " |" for r in rows]
     return "\n".join([head, rule, *body])
 
 

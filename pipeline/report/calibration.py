@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 
 import matplotlib.pyplot as plt
@@ -354,7 +355,9 @@ def _coefficient_se_section(con) -> list[str]:
            "model's a2 is 0 by definition. The convex model's a2 is chosen by the sweep from "
            "the same calibration trips, and its a0 and a1 errors are conditional on that "
            "choice: they leave out the uncertainty of the choice itself"
-           + (" (see its stability, and intervals that count it, under the sweep below)."
+           + ((" (see its stability, and intervals that count it, under the sweep below)."
+               if _convex_bootstrap_rows(con) else
+               " (see its stability under the sweep below).")
               if _has_rows(con, "fuel_model_a2_bootstrap") else "."), "",
            md_table(shown, columns,
                     {"scope_id": str, "model": str, "coefficient": str, "estimate": e4,
@@ -468,74 +471,105 @@ def _a2_bootstrap_section(con) -> list[str]:
     return out + [""]
 
 
-def _convex_bootstrap_section(con) -> list[str]:
-    """Markdown: the convex coefficients' trip-bootstrap errors and percentile intervals,
-    the a2 choice included, beside the conditional CR2 ones."""
-    rows = _records(con, """
+CAMERON_GELBACH_MILLER = ("Cameron, Gelbach & Miller 2008, Review of Economics and "
+                          "Statistics 90(3), 414-427")
+"""With few clusters the pairs cluster bootstrap's standard errors and percentile intervals
+run small; their remedy is the wild cluster bootstrap-t."""
+
+
+def _convex_bootstrap_rows(con) -> list[dict]:
+    """``fuel_model_convex_bootstrap`` rows of the types with enough trips to resample
+    (:data:`MIN_RESAMPLED_TRIPS`), each with its conditional CR2 error and interval."""
+    if not _has_rows(con, "fuel_model_convex_bootstrap"):
+        return []
+    return _records(con, """
         SELECT b.*, s.se_trip_cr2, s.ci_low AS cr2_low, s.ci_high AS cr2_high
         FROM fuel_model_convex_bootstrap AS b
         LEFT JOIN fuel_model_coefficient_se AS s
           ON s.scope = b.scope AND s.scope_id = b.scope_id AND s.model = b.model
          AND s.coefficient = b.coefficient
         WHERE b.n_trips >= ? ORDER BY b.scope_id, b.coefficient""", [MIN_RESAMPLED_TRIPS])
+
+
+def _convex_bootstrap_section(con) -> list[str]:
+    """Markdown: the convex coefficients' trip-bootstrap errors and percentile intervals,
+    the a2 choice included, beside the conditional CR2 ones."""
+    rows = _convex_bootstrap_rows(con)
     if not rows:
         return []
-    choices = _records(con, "SELECT scope_id, share FROM fuel_model_a2_bootstrap "
-                            "WHERE fit_choice")
-    always = sorted(r["scope_id"] for r in choices if r["share"] == 1.0)
+    level = f"{rows[0]['confidence'] * 100:g} %"
+    lo_q, hi_q = (f"{(1 - rows[0]['confidence']) * 50:g} %",
+                  f"{(1 + rows[0]['confidence']) * 50:g} %")
 
     def interval(low, high) -> str:
         return ("—" if low is None else
                 f"[{fmt_num(low, 4, 'e')}, {fmt_num(high, 4, 'e')}]")
 
+    def percentile(r) -> str:
+        if r["same_in_every"]:
+            return f"— ({fmt_num(r['boot_mean'], 4, 'g')} in every fitted resample)"
+        return interval(r["ci_low"], r["ci_high"])
+
     shown = [{**r, "conditional": interval(r["cr2_low"], r["cr2_high"]),
-              "percentile": interval(r["ci_low"], r["ci_high"])} for r in rows]
+              "percentile": percentile(r)} for r in rows]
     n = rows[0]["n_replicates"]
     e3 = lambda v: fmt_num(v, 3, "e")  # noqa: E731
     out = [f"Intervals that count the a2 choice (`fuel_model_convex_bootstrap`): the whole "
            f"convex fit, the choice of a2 included, rerun on the same {n} resamples of "
-           "each type's calibration trips. The bootstrap standard error is the resamples' "
-           "standard deviation, the interval their 2.5 % and 97.5 % quantiles; beside them, "
-           "the trip-clustered CR2 error and interval, which hold a2 at the fit's own "
-           "choice.", "",
+           "each type's calibration trips. The bootstrap standard error is the fitted "
+           f"resamples' standard deviation, the interval their {lo_q} and {hi_q} "
+           "quantiles; beside them, the trip-clustered CR2 error and interval, which hold a2 "
+           "at the fit's own choice.", "",
            md_table(shown, [("scope_id", "vehicle type"), ("coefficient", "coef."),
                             ("estimate", "estimate"), ("se_trip_cr2", "SE CR2 (a2 fixed)"),
-                            ("conditional", "95 % interval (a2 fixed)"),
+                            ("conditional", f"{level} interval (a2 fixed)"),
                             ("boot_se", "SE bootstrap"),
-                            ("percentile", "95 % percentile interval"),
+                            ("percentile", f"{level} percentile interval"),
                             ("n_fitted", "resamples fitted")],
                     {"scope_id": str, "coefficient": str,
                      "estimate": lambda v: fmt_num(v, 4, "e"), "se_trip_cr2": e3,
                      "conditional": str, "boot_se": e3, "percentile": str,
                      "n_fitted": str}), ""]
+    a2 = {r["scope_id"]: r for r in rows if r["coefficient"] == "a2"}
+    fixed = sorted(vt for vt, r in a2.items() if r["same_in_every"])
+    varies = sorted(vt for vt, r in a2.items() if r["same_in_every"] is False)
+    g = _span([r["n_trips"] for r in a2.values()])
+    shrink = min(r["n_trips"] for r in a2.values())
     notes = []
-    if always:
-        notes.append("Every resample chose the fit's own a2 for " + _and_list(always)
-                     + ", so there the choice adds no spread: the bootstrap intervals are "
-                     "those of a0 and a1 at that a2, and differ from the CR2 ones only as two "
-                     "estimates of one error do.")
-    varied = [r for r in rows if r["scope_id"] not in always and r["coefficient"] != "a2"
+    if fixed:
+        notes.append("Every fitted resample chose the same a2 for " + _and_list(fixed)
+                     + ", so there the choice adds no spread: the bootstrap errors are those "
+                     "of a0 and a1 at that a2. A trip bootstrap estimates about the CR0 "
+                     f"variance, so its errors run about √((G − 1)/G) below the CR1 and CR2 "
+                     "errors "
+                     f"({math.sqrt((shrink - 1) / shrink):.2f} at G = {shrink} trips), and "
+                     f"with {n} resamples a standard deviation carries about "
+                     f"{100 / math.sqrt(2 * (n - 1)):.0f} % resampling error.")
+    ratios = [r["boot_se"] / r["se_trip_cr2"] for r in rows
+              if r["scope_id"] in varies and r["coefficient"] != "a2"
               and r["boot_se"] is not None and r["se_trip_cr2"]]
-    if varied:
-        ratios = [r["boot_se"] / r["se_trip_cr2"] for r in varied]
-        notes.append("Where the choice varies (" + _and_list(sorted({r["scope_id"]
-                                                                    for r in varied}))
-                     + f"), the bootstrap errors of a0 and a1 are {min(ratios):.2f}–"
-                     f"{max(ratios):.2f} times the conditional CR2 ones: that is what "
-                     "the choice of a2 adds.")
-    if min(r["n_trips"] for r in rows) < FEW_CLUSTERS:
-        notes.append(f"With fewer than about {FEW_CLUSTERS} trips, percentile intervals of a "
-                     "trip bootstrap run narrow, as CR1 errors do (Cameron, Gelbach & Miller "
-                     "2008)"
+    if varies:
+        notes.append("The a2 choice varies over the resamples for " + _and_list(varies)
+                     + ("; there the bootstrap errors of a0 and a1 are "
+                        f"{min(ratios):.2f}–{max(ratios):.2f} times the conditional CR2 "
+                        "ones, a ratio that mixes what the choice adds with the bootstrap's "
+                        "(G − 1)/G shrinkage and its resampling noise." if ratios else "."))
+    if shrink < FEW_CLUSTERS:
+        notes.append(f"With {g} trips (fewer than about {FEW_CLUSTERS}), a pairs trip "
+                     "bootstrap's errors and percentile intervals run small "
+                     f"({CAMERON_GELBACH_MILLER}; their remedy is the wild cluster "
+                     "bootstrap-t)"
                      + ("; where the choice varies, the conditional interval leaves out its "
                         "spread and the percentile interval runs narrow, so neither holds "
-                        "its 95 %: more calibration trips are the remedy." if varied else
+                        f"its {level}: more calibration trips are the remedy." if varies else
                         ": the t(df) × CR2 interval above is the one to quote."))
-    left = [r for r in rows if r["note"] and r["coefficient"] == "a0"]
-    notes += [f"{r['scope_id']}: {r['note']}." for r in left]
-    if notes:
-        out += [" ".join(notes), ""]
-    return out
+    if n < 1000 and any(r["same_in_every"] is False for r in rows):
+        notes.append(f"{n} resamples leave about {n * (1 - rows[0]['confidence']) / 2:.0f} "
+                     "beyond each end of a percentile interval, so its ends move with the "
+                     "seed; raise `a2_bootstrap_replicates` for steadier ends.")
+    notes += [f"{r['scope_id']}: {r['note']}." for r in rows
+              if r["note"] and r["coefficient"] == "a0"]
+    return out + [" ".join(notes), ""]
 
 
 def _sample_use_section(con) -> list[str]:

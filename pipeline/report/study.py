@@ -693,7 +693,8 @@ def section_ttests(con, section, info, alpha: float) -> list[str]:
                 f"{_interval(t['cohens_d_ci_low'], t['cohens_d_ci_high'])}), Hedges' g = "
                 f"{_m(t['hedges_g'])} (CI {_interval(t['hedges_g_ci_low'], t['hedges_g_ci_high'])})"
                 + ("; d, g and their intervals use the pooled SD and assume equal variances, "
-                   "which Levene's test rejects" if welch else "") + ".",
+                   "which Levene's test rejects" if welch else "") + "."
+                + ("" if sig else _sensitivity_text(con, a["name"], alpha)),
                 "",
                 *([note, ""] if (note := _n_note(con, a["factor"], [t["group_a"], t["group_b"]],
                                                  a.get("scenarios") or None)) else []),
@@ -701,6 +702,26 @@ def section_ttests(con, section, info, alpha: float) -> list[str]:
                                                _min_n(t["n_a"], t["n_b"]), welch_available),
                 ""]
     return out
+
+
+def _sensitivity_text(con, analysis: str, alpha: float) -> str:
+    """' Not significant is not evidence of no effect: ...' for a between-groups test
+    that did not reach ``alpha`` (table ``sensitivity_result``); '' when there is none."""
+    rows = _records(con, "SELECT * FROM sensitivity_result WHERE analysis = ?", [analysis])
+    if not rows or not _finite(rows[0]["min_effect"]):
+        return ""
+    r = rows[0]
+    if r["test"] == "ttest":
+        effect, test, interval = f"|d| ≥ {r['min_effect']:.2f}", "Student t", "d"
+    else:
+        eta2 = st.strip_leading_zero(f"{r['min_eta2']:.3f}")
+        effect, test, interval = f"f ≥ {r['min_effect']:.2f} (η² ≥ {eta2})", "classical F", "η²"
+    return (f" Not significant is not evidence of no effect: with these group sizes the "
+            f"test had {r['power'] * 100:g} % power at α = {_level(alpha)} only for effects of "
+            f"{effect} (`sensitivity_result`; {test} on independent cells: with a "
+            f"participant's cells correlated, the smallest detectable effect is larger "
+            f"still), and the confidence interval of {interval} holds the effects these data "
+            "are compatible with.")
 
 
 def _min_n(*ns) -> int | None:
@@ -799,7 +820,8 @@ def section_anovas(con, section, alpha: float) -> list[str]:
                 + f" ({means}). "
                 + (f"{'Games-Howell' if welch else 'Tukey HSD'} comparisons: "
                    + ("; ".join(sig_pairs) + " differ" if sig_pairs else "no pair differs")
-                   + f" at α = {_level(alpha)}." if posts else ""), "",
+                   + f" at α = {_level(alpha)}." if posts else "")
+                + ("" if sig else _sensitivity_text(con, a["name"], alpha)), "",
                 "Assumptions: " + _checks_text(con, a["name"], alpha,
                                                _min_n(*(g["n"] for g in groups)),
                                                welch_available), ""]
@@ -1122,7 +1144,34 @@ def section_checks(con) -> list[str]:
                             ("statistic", "statistic"), ("df1", "df1"), ("df2", "df2"),
                             ("n", "n"), ("p", "p"), ("holds", "holds")],
                      {"analysis": str, "check_name": str, "statistic": _f(4), "p": fmt_p}),
-            ""]
+            ""] + _sensitivity_table(con)
+
+
+def _sensitivity_table(con) -> list[str]:
+    """Markdown: the smallest effect each between-groups test detects (``sensitivity_result``)."""
+    rows = _records(con, "SELECT * FROM sensitivity_result ORDER BY analysis")
+    if not rows:
+        return []
+    r0 = rows[0]
+    label = {"d": "|d|", "f": "f"}
+    shown = [{**r, "detects": ("—" if not _finite(r["min_effect"]) else
+                               f"{label[r['effect_measure']]} ≥ {r['min_effect']:.3f}"
+                               + (f" (η² ≥ {st.strip_leading_zero(f'{r_eta:.4f}')})"
+                                  if _finite(r_eta := r["min_eta2"]) else "")),
+              "observed": ("—" if not _finite(r["observed_effect"]) else
+                           f"{label[r['effect_measure']]} = {r['observed_effect']:.3f}")}
+             for r in rows]
+    return ["### Sensitivity of the between-groups tests", "",
+            f"The smallest effect each t-test or ANOVA detects with {r0['power'] * 100:g} % "
+            f"power at α = {_level(r0['alpha'])}, given its group sizes (table "
+            "`sensitivity_result`; Student t and classical F on independent cells, so with a "
+            "participant's cells correlated the true smallest effect is larger), beside the "
+            "effect observed (|d| with the pooled SD; f = √(η² / (1 − η²))).", "",
+            md_table(shown, [("analysis", "analysis"), ("test", "test"), ("n_total", "N"),
+                             ("k", "groups"), ("detects", f"detects with {r0['power'] * 100:g} % power"),
+                             ("observed", "observed"), ("p", "p")],
+                     {"analysis": str, "test": str, "detects": str, "observed": str,
+                      "p": fmt_p}), ""]
 
 
 def _provenance_view(section: dict) -> dict:

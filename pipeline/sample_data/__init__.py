@@ -10,13 +10,14 @@ from __future__ import annotations
 import fcntl
 import importlib
 import sys
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 from pipeline.config import SAMPLE_MARKER, SIMULATOR_MARKER
 
 __all__ = ["BUSES", "TRUE_ENGINE", "BusSpec", "ensure_bundled_sample", "ensure_sample",
-           "simulate_trip", "write_all_samples", "write_bus_sample"]
+           "sample_lock", "simulate_trip", "write_all_samples", "write_bus_sample"]
 SAMPLE_LOCK_NAME = ".sample.lock"
 # kind of sample: (its marker file, written last; its module; its writer; what it is called)
 BUNDLED_SAMPLES = {
@@ -27,24 +28,45 @@ BUNDLED_SAMPLES = {
 _BUS_NAMES = ("BUSES", "TRUE_ENGINE", "BusSpec", "simulate_trip", "write_bus_sample")
 
 
+@contextmanager
+def sample_lock(out_dir: Path) -> Iterator[Path]:
+    """Hold ``out_dir/.sample.lock`` exclusively (the directory is created if missing):
+    whoever writes a sample into ``out_dir`` holds it."""
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    with open(out_dir / SAMPLE_LOCK_NAME, "a") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        try:
+            yield out_dir
+        finally:
+            fcntl.flock(lock, fcntl.LOCK_UN)
+
+
 def write_all_samples(out_dir: Path, seed: int | None = None) -> dict:
     """Write every synthetic sample into ``out_dir``; return their summaries by name.
 
     The bus logs (``bus/``, ``vehicles.csv``, ``SAMPLE_DATA.json``) and, when its module is
-    present, the driving-simulator sample (``pipeline.sample_data.simulator``).
+    present, the driving-simulator sample (``pipeline.sample_data.simulator``). They are
+    rewritten under :func:`sample_lock` with their markers removed first, so a job
+    starting meanwhile waits for the whole sample, and a rewrite killed half-way leaves no
+    marker: the next job writes the sample again. (A job already reading the sample when
+    the rewrite starts is not held back: the files it reads are rewritten in place, with
+    the same bytes for the same seed.)
     """
-    out_dir = Path(out_dir)
-    bus = importlib.import_module("pipeline.sample_data.bus")
-    summaries = {"bus": bus.write_bus_sample(out_dir, bus.DEFAULT_SEED if seed is None
-                                             else seed)}
-    try:
-        simulator = importlib.import_module("pipeline.sample_data.simulator")
-    except ModuleNotFoundError as exc:
-        if exc.name != "pipeline.sample_data.simulator":
-            raise
-    else:
-        kwargs = {} if seed is None else {"seed": seed}
-        summaries["simulator"] = simulator.write_simulator_sample(out_dir, **kwargs)
+    with sample_lock(out_dir) as out_dir:
+        for marker in (SAMPLE_MARKER, SIMULATOR_MARKER):
+            (out_dir / marker).unlink(missing_ok=True)
+        bus = importlib.import_module("pipeline.sample_data.bus")
+        summaries = {"bus": bus.write_bus_sample(out_dir, bus.DEFAULT_SEED if seed is None
+                                                 else seed)}
+        try:
+            simulator = importlib.import_module("pipeline.sample_data.simulator")
+        except ModuleNotFoundError as exc:
+            if exc.name != "pipeline.sample_data.simulator":
+                raise
+        else:
+            kwargs = {} if seed is None else {"seed": seed}
+            summaries["simulator"] = simulator.write_simulator_sample(out_dir, **kwargs)
     return summaries
 
 
@@ -52,11 +74,13 @@ def ensure_sample(out_dir: Path, marker: str, write: Callable[[Path], object]) -
     """Write a sample into ``out_dir`` with ``write(out_dir)`` unless its ``marker`` file
     is there already; return whether it was written.
 
-    The check and the write happen under an exclusive lock on ``out_dir/.sample.lock``, so
-    that two jobs started at once on a fresh clone (``make -j2 all``, a parallel test run)
-    write the sample once, and neither reads files the other is still writing: the
-    writers put their marker down last, and the second job finds it once the lock is
-    free. A run killed half-way leaves no marker, so the next one writes the sample again.
+    A sample whose marker is there is taken as it is, without the lock (so a read-only
+    copy works). Otherwise the check is made again and the sample written under
+    :func:`sample_lock`, so that two jobs started at once on a fresh clone (``make -j2
+    all``, a parallel test run) write it once, and neither reads files the other is still
+    writing: the writers put their marker down last, and the second job finds it once the
+    lock is free. A run killed half-way leaves no marker, so the next one writes the
+    sample again.
 
     Parameters
     ----------
@@ -68,16 +92,13 @@ def ensure_sample(out_dir: Path, marker: str, write: Callable[[Path], object]) -
         Writes the sample into the directory it is given.
     """
     out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    with open(out_dir / SAMPLE_LOCK_NAME, "a") as lock:
-        fcntl.flock(lock, fcntl.LOCK_EX)
-        try:
-            if (out_dir / marker).exists():
-                return False
-            write(out_dir)
-            return True
-        finally:
-            fcntl.flock(lock, fcntl.LOCK_UN)
+    if (out_dir / marker).exists():
+        return False
+    with sample_lock(out_dir):
+        if (out_dir / marker).exists():
+            return False
+        write(out_dir)
+        return True
 
 
 def ensure_bundled_sample(out_dir: Path, kind: str) -> bool:
