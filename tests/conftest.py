@@ -77,20 +77,25 @@ def assert_one_line_error(proc: subprocess.CompletedProcess, *fragments: str) ->
         assert fragment in lines[0], lines[0]
 
 
-def store_lock_held(store_dir: Path) -> bool:
-    """Whether someone holds ``clean_store.store_lock`` on ``store_dir`` (a non-blocking
-    try on a new open file: flock locks belong to open files, so this works in-process)."""
+def lock_held(path: Path) -> bool:
+    """Whether someone holds an flock on the file ``path`` (a non-blocking try on a new
+    open file: flock locks belong to open files, so this works in-process)."""
     import fcntl
 
-    from pipeline.clean_store import store_lock_path
-
-    with open(store_lock_path(store_dir), "a") as fh:
+    with open(path, "a") as fh:
         try:
             fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
             return True
         fcntl.flock(fh, fcntl.LOCK_UN)
         return False
+
+
+def store_lock_held(store_dir: Path) -> bool:
+    """Whether someone holds ``clean_store.store_lock`` on ``store_dir``."""
+    from pipeline.clean_store import store_lock_path
+
+    return lock_held(store_lock_path(store_dir))
 
 
 def record_store_lock(monkeypatch, store_dir: Path, calls: dict[str, tuple]) -> list:

@@ -533,6 +533,22 @@ def test_an_unstable_choice_is_called_so_and_none_is_drawn_without_replicates():
     assert none.empty and list(none.columns) == list(table.columns)
 
 
+def _bootstrap_tables(rows: pd.DataFrame, params: CalibrationParams) -> tuple[list, dict]:
+    """One bus's trips fitted and resampled as the calibration does: (its resamples, the
+    a2-choice, convex-bootstrap and coefficient-SE frames by table name)."""
+    groups = [_group("B1", "calibration", rows)]
+    models, sweep, *_ = calibration.fit_scopes(groups, {"B1": 0}, params)
+    trips = _trip_records("B1", "calibration", rows)
+    resamples = calibration.convex_rule_resamples(groups, trips, ["diesel"], params)
+    return resamples, {
+        "fuel_model_a2_bootstrap": calibration.a2_choice_table(
+            resamples, sweep, params.a2_bootstrap_replicates),
+        "fuel_model_convex_bootstrap": calibration.convex_bootstrap_intervals(resamples,
+                                                                              models),
+        "fuel_model_coefficient_se": calibration.coefficient_uncertainty(groups, trips,
+                                                                         models, params)}
+
+
 def test_the_intervals_wording_where_the_choice_varies_and_with_unfitted_resamples():
     from dataclasses import replace
 
@@ -543,12 +559,7 @@ def test_the_intervals_wording_where_the_choice_varies_and_with_unfitted_resampl
     groups = [_group("B1", "calibration", rows)]
     models, sweep, *_ = calibration.fit_scopes(groups, {"B1": 0}, params)
     trips = _trip_records("B1", "calibration", rows)
-    resamples = calibration.convex_rule_resamples(groups, trips, ["diesel"], params)
-    tables = {"fuel_model_a2_bootstrap": calibration.a2_choice_table(resamples, sweep, 200),
-              "fuel_model_convex_bootstrap": calibration.convex_bootstrap_intervals(
-                  resamples, models),
-              "fuel_model_coefficient_se": calibration.coefficient_uncertainty(
-                  groups, trips, models, params)}
+    _, tables = _bootstrap_tables(rows, params)
     text = " ".join(_convex_bootstrap_section(_report_con(tables)))
     boot = tables["fuel_model_convex_bootstrap"].set_index("coefficient")
     se = tables["fuel_model_coefficient_se"]
@@ -593,25 +604,18 @@ def test_unfitted_resamples_are_left_out_and_a_stable_choice_still_reads_stable(
     from pipeline.report.calibration import _convex_bootstrap_section
 
     params = replace(CalibrationParams(), min_fit_samples=1500)
-    rows = _unequal_trips()
-    groups = [_group("B1", "calibration", rows)]
-    models, sweep, *_ = calibration.fit_scopes(groups, {"B1": 0}, params)
-    trips = _trip_records("B1", "calibration", rows)
-    resamples = calibration.convex_rule_resamples(groups, trips, ["diesel"], params)
+    resamples, tables = _bootstrap_tables(_unequal_trips(), params)
     unfitted = sum(c == ("not_fitted", None) for c in resamples[0].choices)
     assert 0 < unfitted < 200
-    choice = calibration.a2_choice_table(resamples, sweep, 200)
+    choice = tables["fuel_model_a2_bootstrap"]
     assert set(choice.source) == {"grid", "not_fitted"} and choice.a2_min.dropna().nunique() == 1
-    boot = calibration.convex_bootstrap_intervals(resamples, models)
+    boot = tables["fuel_model_convex_bootstrap"]
     assert (boot.n_fitted == 200 - unfitted).all()
     assert (boot.note == f"{unfitted} of 200 resamples could not be fitted and are left out"
             ).all()
     a2 = boot.set_index("coefficient").loc["a2"]
     assert a2.same_in_every and a2.boot_se == 0 and np.isnan(a2.ci_low)
-    text = " ".join(_convex_bootstrap_section(_report_con({
-        "fuel_model_a2_bootstrap": choice, "fuel_model_convex_bootstrap": boot,
-        "fuel_model_coefficient_se": calibration.coefficient_uncertainty(
-            groups, trips, models, params)})))
+    text = " ".join(_convex_bootstrap_section(_report_con(tables)))
     assert "Every fitted resample chose the same a2 for diesel" in text
     assert "varies" not in text
     assert f"diesel: {unfitted} of 200 resamples could not be fitted and are left out." in text
@@ -621,18 +625,7 @@ def test_unfitted_resamples_are_left_out_and_a_stable_choice_still_reads_stable(
 def test_types_with_too_few_trips_to_resample_get_no_intervals():
     from pipeline.report.calibration import _convex_bootstrap_rows, _convex_bootstrap_section
 
-    params = CalibrationParams()
-    rows = _clustered_rows(4, seed=5)
-    groups = [_group("B1", "calibration", rows)]
-    models, sweep, *_ = calibration.fit_scopes(groups, {"B1": 0}, params)
-    trips = _trip_records("B1", "calibration", rows)
-    resamples = calibration.convex_rule_resamples(groups, trips, ["diesel"], params)
-    con = _report_con({
-        "fuel_model_a2_bootstrap": calibration.a2_choice_table(resamples, sweep, 200),
-        "fuel_model_convex_bootstrap": calibration.convex_bootstrap_intervals(resamples,
-                                                                              models),
-        "fuel_model_coefficient_se": calibration.coefficient_uncertainty(
-            groups, trips, models, params)})
+    con = _report_con(_bootstrap_tables(_clustered_rows(4, seed=5), CalibrationParams())[1])
     assert con.execute("SELECT min(n_trips) FROM fuel_model_convex_bootstrap").fetchone() == (4,)
     assert _convex_bootstrap_rows(con) == [] and _convex_bootstrap_section(con) == []
 

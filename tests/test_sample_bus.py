@@ -15,6 +15,7 @@ import pytest
 from pipeline import physics
 from pipeline.fuel_model import PUBLISHED_COEFFICIENTS
 from pipeline.sample_data import bus as sample
+from tests.conftest import lock_held
 
 SEED = sample.DEFAULT_SEED
 EXPECTED_COLUMNS = {
@@ -293,18 +294,6 @@ def test_direct_quadratic_fit_near_published(truth, vehicle_type):
     assert abs(a2) < 2e-7
 
 
-def _lock_held(path: Path) -> bool:
-    import fcntl
-
-    with open(path, "a") as fh:
-        try:
-            fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            return True
-        fcntl.flock(fh, fcntl.LOCK_UN)
-        return False
-
-
 def test_a_missing_sample_is_written_once_under_its_lock(tmp_path):
     from pipeline.sample_data import SAMPLE_LOCK_NAME, ensure_sample
 
@@ -312,7 +301,7 @@ def test_a_missing_sample_is_written_once_under_its_lock(tmp_path):
     calls = []
 
     def write(target: Path) -> None:
-        calls.append(_lock_held(target / SAMPLE_LOCK_NAME))
+        calls.append(lock_held(target / SAMPLE_LOCK_NAME))
         (target / "MARKER.json").write_text("{}\n")
 
     assert ensure_sample(out, "MARKER.json", write) is True
@@ -321,7 +310,7 @@ def test_a_missing_sample_is_written_once_under_its_lock(tmp_path):
     (out / "MARKER.json").unlink()  # a run killed before its marker: written again
     assert ensure_sample(out, "MARKER.json", write) is True
     assert calls == [True, True]
-    assert not _lock_held(out / SAMPLE_LOCK_NAME)
+    assert not lock_held(out / SAMPLE_LOCK_NAME)
 
 
 def test_a_job_waits_for_a_sample_another_is_writing(tmp_path):
@@ -370,7 +359,7 @@ def test_make_sample_data_rewrites_under_the_lock_markers_first(tmp_path, monkey
 
     def writer(name, marker):
         def write(out_dir, *args, **kwargs):
-            seen.append((name, _lock_held(out_dir / samples.SAMPLE_LOCK_NAME),
+            seen.append((name, lock_held(out_dir / samples.SAMPLE_LOCK_NAME),
                          (out_dir / SAMPLE_MARKER).exists(),
                          (out_dir / SIMULATOR_MARKER).exists()))
             (out_dir / marker).write_text("{}\n")
@@ -382,4 +371,4 @@ def test_make_sample_data_rewrites_under_the_lock_markers_first(tmp_path, monkey
                         writer("simulator", SIMULATOR_MARKER))
     samples.write_all_samples(tmp_path)
     assert seen == [("bus", True, False, False), ("simulator", True, True, False)]
-    assert not _lock_held(tmp_path / samples.SAMPLE_LOCK_NAME)
+    assert not lock_held(tmp_path / samples.SAMPLE_LOCK_NAME)
