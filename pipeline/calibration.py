@@ -1104,8 +1104,8 @@ def run_calibrate(raw_dir: Path | None, db_path: Path, reports_dir: Path,
     if config_path is None and (CONFIG_DIR / "calibration.toml").exists():
         config_path = CONFIG_DIR / "calibration.toml"
     params = load_params(CalibrationParams, config_path)
-    from pipeline.report import writable_reports_dir
-    writable_reports_dir(reports_dir)  # before the build: a bad --reports-dir swaps nothing
+    from pipeline.report import check_output_dirs
+    check_output_dirs(db_path, reports_dir)  # before the build: a bad --db swaps nothing
     source = resolve_bus_source(raw_dir)
     paths = ingest.bus_files(source.raw_dir)
     ingest.warn_of_ignored_entries("calibrate", source.raw_dir / "bus", ingest.BUS_FILE_SUFFIXES)

@@ -207,8 +207,8 @@ def run_eco_cacc(db_path: Path, reports_dir: Path, config_path: Path | None = No
     if config_path is None and (CONFIG_DIR / "eco_cacc.toml").exists():
         config_path = CONFIG_DIR / "eco_cacc.toml"
     params = load_params(EcoCaccParams, config_path)
-    from pipeline.report import writable_reports_dir
-    writable_reports_dir(reports_dir)  # before the build: a bad --reports-dir swaps nothing
+    from pipeline.report import check_output_dirs
+    check_output_dirs(db_path, reports_dir)  # before the build: a bad --db swaps nothing
     models = _vehicles_and_models(db_path, params.duckdb)
     calibrated_now = False
     if not models:

@@ -2185,8 +2185,8 @@ def run_study(raw_dir: Path | None, db_path: Path, reports_dir: Path,
     if config_path is None and (CONFIG_DIR / "study.toml").exists():
         config_path = CONFIG_DIR / "study.toml"
     params = load_study_params(config_path)
-    from pipeline.report import writable_reports_dir
-    writable_reports_dir(reports_dir)  # before the build: a bad --reports-dir swaps nothing
+    from pipeline.report import check_output_dirs
+    check_output_dirs(db_path, reports_dir)  # before the build: a bad --db swaps nothing
     source = resolve_study_source(raw_dir)
     raw = source.raw_dir
     paths = simulator_files(raw) + [p for p in (raw / "scenarios.csv",

@@ -65,6 +65,25 @@ def test_a_reports_directory_that_cannot_be_written_fails_before_the_swap(tmp_pa
     assert hashlib.sha256(db.read_bytes()).hexdigest() == before
 
 
+def test_a_warehouse_directory_that_cannot_be_written_is_a_one_line_error(tmp_path):
+    # was exit 3 "internal error (OSError: Read-only file system: .../.hash_cache.json)"
+    from pipeline.eco_cacc_job import run_eco_cacc
+    from pipeline.study import run_study
+    from pipeline.warehouse import PipelineError
+
+    not_a_dir = tmp_path / "file"
+    not_a_dir.write_text("x")
+    db = not_a_dir / "w.duckdb"
+    proc = run_cli("calibrate", "--raw-dir", str(tmp_path / "none"), "--db", str(db),
+                   "--reports-dir", str(tmp_path / "rep"))
+    assert_one_line_error(proc, str(not_a_dir), "warehouse directory cannot be written")
+    for job in (lambda: run_study(None, db, tmp_path / "rep"),
+                lambda: run_eco_cacc(db, tmp_path / "rep")):
+        with pytest.raises(PipelineError, match="warehouse directory cannot be written"):
+            job()
+    assert not (tmp_path / "rep").exists() or not any((tmp_path / "rep").iterdir())
+
+
 def test_a_deleted_report_file_is_a_rerun_not_up_to_date(tmp_path, capsys, monkeypatch):
     raw, db, _ = _calibrated(tmp_path)
     # a reports directory given relative to the working directory: the stamp lists its

@@ -109,28 +109,52 @@ STAGING_LOCK = ".in-use"
 PROBE_PREFIX = ".write-probe-"
 
 
+def _writable_dir(directory: Path, role: str) -> Path:
+    """``directory``, created if missing, after checking a file can be written in it.
+
+    Raises
+    ------
+    PipelineError
+        The directory cannot be created or written (named with its ``role``).
+    """
+    from pipeline.warehouse import PipelineError
+
+    directory = Path(directory)
+    try:
+        directory.mkdir(parents=True, exist_ok=True)
+        fd, probe = tempfile.mkstemp(dir=directory, prefix=PROBE_PREFIX)
+        os.close(fd)
+        os.unlink(probe)
+    except OSError as exc:
+        raise PipelineError(f"{directory}: {role} cannot be written "
+                            f"({exc.strerror or exc})") from exc
+    return directory
+
+
 def writable_reports_dir(reports_dir: Path) -> Path:
-    """``reports_dir``, created if missing, after checking a file can be written in it
-    (checked before a job builds, so that a bad ``--reports-dir`` fails before the
-    warehouse is swapped).
+    """``reports_dir``, created if missing, after checking a file can be written in it.
 
     Raises
     ------
     PipelineError
         The directory cannot be created or written.
     """
-    from pipeline.warehouse import PipelineError
+    return _writable_dir(reports_dir, "reports directory")
 
-    reports_dir = Path(reports_dir)
-    try:
-        reports_dir.mkdir(parents=True, exist_ok=True)
-        fd, probe = tempfile.mkstemp(dir=reports_dir, prefix=PROBE_PREFIX)
-        os.close(fd)
-        os.unlink(probe)
-    except OSError as exc:
-        raise PipelineError(f"{reports_dir}: reports directory cannot be written "
-                            f"({exc.strerror or exc})") from exc
-    return reports_dir
+
+def check_output_dirs(db_path: Path, reports_dir: Path) -> None:
+    """Check, before a job builds, that its warehouse's directory (the warehouse, its
+    stamp, lock, caches and clean store live there) and its reports directory can be
+    written, creating them if missing: a bad ``--db`` or ``--reports-dir`` fails with one
+    line naming it, before anything is built or swapped.
+
+    Raises
+    ------
+    PipelineError
+        Either directory cannot be created or written.
+    """
+    _writable_dir(Path(db_path).parent, "warehouse directory")
+    writable_reports_dir(reports_dir)
 
 
 def _remove_stale_stagings(reports_dir: Path) -> None:
