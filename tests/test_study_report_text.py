@@ -28,7 +28,8 @@ def _report(follow: pd.DataFrame, analyses: tuple) -> tuple[dict, str]:
     con = duckdb.connect()
     register_macros(con)
     for name in ("ttest_result", "anova_result", "anova_group", "tukey_result",
-                 "games_howell_result", "assumption_check", "paper_comparison"):
+                 "games_howell_result", "assumption_check", "paper_comparison",
+                 "sensitivity_result"):
         study.write_table(con, study.TABLES[name], out[name])
     section = {"parameters": {"analyses": [
         {"name": a.name, "kind": a.kind, "title": a.title, "factor": a.factor,
