@@ -1566,7 +1566,8 @@ def run_ttest(a: Analysis, follow: pd.DataFrame, params: StudyParams, out: dict)
     t_row = out["ttest_result"][-1]
     out["sensitivity_result"].append(_sensitivity_row(
         a, "ttest", (r.group_a.n, r.group_b.n), abs(r.cohens_d),
-        t_row["p_welch"] if t_row["variances_differ"] else t_row["p_pooled"], params))
+        t_row["p_welch"] if t_row["variances_differ"] and _finite(t_row["p_welch"]) is not None
+        else t_row["p_pooled"], params))
     out["rank_test_result"] += _between_rank_rows(
         a, data, [la, lb], out["ttest_result"][-1]["variances_differ"])
     for lvl, x in ((la, xa), (lb, xb)):

@@ -616,7 +616,7 @@ def test_unfitted_resamples_are_left_out_and_a_stable_choice_still_reads_stable(
     a2 = boot.set_index("coefficient").loc["a2"]
     assert a2.same_in_every and a2.boot_se == 0 and np.isnan(a2.ci_low)
     text = " ".join(_convex_bootstrap_section(_report_con(tables)))
-    assert "Every fitted resample chose the same a2 for diesel" in text
+    assert "Every fitted resample chose the same a2 for diesel, the fit's own" in text
     assert "varies" not in text
     assert f"diesel: {unfitted} of 200 resamples could not be fitted and are left out." in text
     assert "in every fitted resample)" in text  # a2's "interval"
@@ -656,8 +656,8 @@ def test_sample_a2_choice_is_stable_and_the_report_says_so(sample_warehouse):
     ab = boot[boot.coefficient != "a2"]
     assert ((ab.boot_se / ab.se_trip_cr2).between(0.75, 1.1)).all(), ab
     assert not ab.same_in_every.any()
-    assert ("Every fitted resample chose the same a2 for diesel and hybrid, so there the "
-            "choice adds no spread") in text
+    assert ("Every fitted resample chose the same a2 for diesel and hybrid, the fit's own, "
+            "so there the choice adds no spread") in text
     assert "(0.94 at G = 8 trips)" in text
     assert "the t(df) × CR2 interval above is the one to quote." in text
     assert "intervals that count it, under the sweep below" in text

@@ -372,3 +372,21 @@ def test_make_sample_data_rewrites_under_the_lock_markers_first(tmp_path, monkey
     samples.write_all_samples(tmp_path)
     assert seen == [("bus", True, False, False), ("simulator", True, True, False)]
     assert not lock_held(tmp_path / samples.SAMPLE_LOCK_NAME)
+
+
+def test_a_sample_file_is_replaced_whole_or_not_at_all(tmp_path):
+    # readers of a sample being rewritten see the old file or the new one
+    from pipeline.sample_data import atomic_path
+
+    target = tmp_path / "1901.csv"
+    target.write_text("old\n")
+    with pytest.raises(RuntimeError), atomic_path(target) as tmp:
+        tmp.write_text("half")
+        assert target.read_text() == "old\n"
+        raise RuntimeError("killed")
+    assert target.read_text() == "old\n" and sorted(p.name for p in tmp_path.iterdir()) == [
+        "1901.csv"]
+    with atomic_path(target) as tmp:
+        tmp.write_text("new\n")
+        assert target.read_text() == "old\n"
+    assert target.read_text() == "new\n" and len(list(tmp_path.iterdir())) == 1

@@ -1281,14 +1281,14 @@ def test_the_smallest_effect_has_the_power_asked_for(n_a, n_b, alpha, power):
     assert st.anova_power(0.0, n_a + n_b, 3, alpha) == pytest.approx(alpha, rel=1e-12)
 
 
-def test_t_power_stays_finite_where_statsmodels_gives_nan():
-    # scipy 1.17's nct.cdf(-c) is NaN at noncentrality ~10 with df 411, and statsmodels'
-    # two-sided power with it; the far tail taken as sf(c) at -nc is 0 there
-    from statsmodels.stats.power import TTestIndPower
-
-    assert np.isnan(TTestIndPower().power(effect_size=1.0, nobs1=206, ratio=207 / 206,
-                                          alpha=0.05, alternative="two-sided"))
-    assert st.ttest_power(1.0, 206, 207, 0.05) == pytest.approx(1.0, abs=1e-15)
+def test_t_power_stays_finite_at_large_noncentrality():
+    # scipy 1.17's nct.cdf(-c) is NaN at noncentrality ~10 with df 411 (and statsmodels'
+    # two-sided power with it); the far tail taken as sf(c) at -nc is 0 there. Reference:
+    # the near tail alone, P(T > c) = 1 - 2.6e-21 by the normal approximation, is 1 to
+    # double precision (scipy's nct.sf gives 1 - 1.1e-16), and the far tail P(T < -c) < 1e-30
+    assert st.ttest_power(1.0, 206, 207, 0.05) == pytest.approx(1.0, abs=2e-16)
+    for d in (0.9, 1.5, 3.0):
+        assert np.isfinite(st.ttest_power(d, 206, 207, 0.05))
 
 
 def test_sensitivity_rejects_what_it_cannot_compute():

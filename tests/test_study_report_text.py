@@ -274,3 +274,78 @@ def test_the_expected_cells_of_a_comparison_count_voice_scenarios_only():
                 "AS t(participant_id, scenario, expected_passes, missing_intersections)")
     note = rep._n_note(con, "intersection", ["1", "2"], None)
     assert "cells expected: 2 for intersection 1, 2 for intersection 2." in note
+
+
+def _two_groups(spread_b: float, shift: float, seed: int, n_a: int = 8, n_b: int = 20):
+    """A t-test's cells: n_a participants in scenario 5 (SD 0.05), n_b in 9 (SD spread_b)."""
+    rng = np.random.default_rng(seed)
+    pids = [f"P{i:02d}" for i in range(max(n_a, n_b))]
+    rows = [{"participant_id": p, "scenario": 5, "intersection": 1,
+             "follow_pct": float(np.clip(0.6 + rng.normal(0, 0.05), 0, 1))} for p in pids[:n_a]]
+    rows += [{"participant_id": p, "scenario": 9, "intersection": 1,
+              "follow_pct": float(np.clip(0.6 + shift + rng.normal(0, spread_b), 0, 1))}
+             for p in pids[:n_b]]
+    return pd.DataFrame(rows), study.Analysis("g", "ttest", "guidance", factor="scenario",
+                                              groups=(5, 9), pair_on=("participant_id",))
+
+
+def test_a_non_significant_t_test_says_what_effect_it_could_have_detected():
+    # reference: stats.ttest_sensitivity (checked against R and Cohen 1988 in test_stats)
+    from pipeline import stats as st
+
+    follow, t = _two_groups(0.05, 0.0, seed=11)
+    out, text = _report(follow, (t,))
+    r = out["ttest_result"][0]
+    assert not r["variances_differ"] and r["p_pooled"] >= 0.05
+    d = st.ttest_sensitivity(8, 20)
+    assert (f"Not significant is not evidence of no effect: with these group sizes the test "
+            f"had 80 % power at α = .05 only for effects of |d| ≥ {d:.2f} "
+            "(`sensitivity_result`). The calculation treats the cells as independent") in text
+    assert "The 95 % confidence interval of d above shows" in text
+    # Welch read (variances differ): the Student power is said to be a Student test's
+    follow, t = _two_groups(0.3, 0.0, seed=12)
+    out, text = _report(follow, (t,))
+    r = out["ttest_result"][0]
+    assert r["variances_differ"] and r["p_welch"] >= 0.05
+    assert out["sensitivity_result"][0]["p"] == r["p_welch"]
+    assert ("a Student t-test of these group sizes would have had 80 % power at α = .05 "
+            f"only for effects of |d| ≥ {d:.2f} (`sensitivity_result`), and Welch's test, "
+            "read here for unequal variances, has less.") in text
+    # a significant test gets no such sentence
+    follow, t = _two_groups(0.05, 0.3, seed=13)
+    _, text = _report(follow, (t,))
+    assert "Not significant is not evidence" not in text
+
+
+def test_an_anova_read_as_welch_gives_its_sensitivity_the_welch_p():
+    rng = np.random.default_rng(21)
+    rows = [{"participant_id": p, "scenario": 9, "intersection": k,
+             "follow_pct": float(np.clip(0.7 + rng.normal(0, sd), 0, 1))}
+            for k, sd in ((1, 0.02), (2, 0.2), (3, 0.02)) for p in PIDS]
+    a = study.Analysis("sc", "anova", "by intersection", factor="intersection", scenarios=(9,),
+                       pair_on=("participant_id",))
+    out, _ = _report(pd.DataFrame(rows), (a,))
+    r = out["anova_result"][0]
+    assert r["variances_differ"] and r["welch_p"] is not None and r["welch_p"] != r["p"]
+    assert out["sensitivity_result"][0]["p"] == r["welch_p"]
+
+
+def test_the_interval_clause_needs_the_interval_to_match_alpha():
+    # with alpha .001 a 95 % interval can exclude 0 beside "not significant": no clause
+    follow, t = _two_groups(0.05, 0.0, seed=11)
+    con = duckdb.connect()
+    register_macros(con)
+    params = study.StudyParams(analyses=(t,))
+    out = {name: [] for name in study.TABLES}
+    study.run_ttest(t, follow, params, out)
+    study.write_table(con, study.TABLES["sensitivity_result"], out["sensitivity_result"])
+    assert "confidence interval of d" in rep._sensitivity_text(con, "g", 0.05, False, 0.95)
+    assert "confidence interval" not in rep._sensitivity_text(con, "g", 0.001, False, 0.95)
+
+
+def test_a_pipe_in_a_table_cell_is_escaped_not_a_column():
+    from pipeline.report import md_table
+
+    table = md_table([{"a": "|d| ≥ 0.3", "b": 1.0}], [("a", "x|y"), ("b", "b")], {"a": str})
+    head, rule, row = table.splitlines()
+    assert row == "| \\|d\\| ≥ 0.3 | 1 |" and head == "| x\\|y | b |"

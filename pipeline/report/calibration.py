@@ -532,14 +532,20 @@ def _convex_bootstrap_section(con) -> list[str]:
                      "n_fitted": str}), ""]
     a2 = {r["scope_id"]: r for r in rows if r["coefficient"] == "a2"}
     fixed = sorted(vt for vt, r in a2.items() if r["same_in_every"])
+    other = [vt for vt in fixed if a2[vt]["boot_mean"] != a2[vt]["estimate"]]
     varies = sorted(vt for vt, r in a2.items() if r["same_in_every"] is False)
     g = _span([r["n_trips"] for r in a2.values()])
     shrink = min(r["n_trips"] for r in a2.values())
     notes = []
     if fixed:
         notes.append("Every fitted resample chose the same a2 for " + _and_list(fixed)
+                     + (", the fit's own" if not other else "")
                      + ", so there the choice adds no spread: the bootstrap errors are those "
-                     "of a0 and a1 at that a2. A trip bootstrap estimates about the CR0 "
+                     "of a0 and a1 at that a2"
+                     + ("" if not other else
+                        " (for " + _and_list(other) + " not the fit's own a2, so the CR2 "
+                        "errors beside them hold another a2)")
+                     + ". A trip bootstrap estimates about the CR0 "
                      f"variance, so its errors run about √((G − 1)/G) below the CR1 and CR2 "
                      "errors "
                      f"({math.sqrt((shrink - 1) / shrink):.2f} at G = {shrink} trips), and "

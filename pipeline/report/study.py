@@ -694,7 +694,8 @@ def section_ttests(con, section, info, alpha: float) -> list[str]:
                 f"{_m(t['hedges_g'])} (CI {_interval(t['hedges_g_ci_low'], t['hedges_g_ci_high'])})"
                 + ("; d, g and their intervals use the pooled SD and assume equal variances, "
                    "which Levene's test rejects" if welch else "") + "."
-                + ("" if sig else _sensitivity_text(con, a["name"], alpha)),
+                + ("" if sig or not _finite(p) else _sensitivity_text(
+                    con, a["name"], alpha, welch, t["confidence"])),
                 "",
                 *([note, ""] if (note := _n_note(con, a["factor"], [t["group_a"], t["group_b"]],
                                                  a.get("scenarios") or None)) else []),
@@ -704,24 +705,38 @@ def section_ttests(con, section, info, alpha: float) -> list[str]:
     return out
 
 
-def _sensitivity_text(con, analysis: str, alpha: float) -> str:
+def _sensitivity_text(con, analysis: str, alpha: float, welch: bool,
+                      confidence: float) -> str:
     """' Not significant is not evidence of no effect: ...' for a between-groups test
-    that did not reach ``alpha`` (table ``sensitivity_result``); '' when there is none."""
+    that did not reach ``alpha`` (table ``sensitivity_result``; ``welch``: the report
+    reads Welch's test, whose power the Student / classical calculation overstates);
+    '' when there is none."""
     rows = _records(con, "SELECT * FROM sensitivity_result WHERE analysis = ?", [analysis])
     if not rows or not _finite(rows[0]["min_effect"]):
         return ""
     r = rows[0]
     if r["test"] == "ttest":
-        effect, test, interval = f"|d| ≥ {r['min_effect']:.2f}", "Student t", "d"
+        effect, test, interval = f"|d| ≥ {r['min_effect']:.2f}", "Student t-test", "d"
     else:
         eta2 = st.strip_leading_zero(f"{r['min_eta2']:.3f}")
-        effect, test, interval = f"f ≥ {r['min_effect']:.2f} (η² ≥ {eta2})", "classical F", "η²"
-    return (f" Not significant is not evidence of no effect: with these group sizes the "
-            f"test had {r['power'] * 100:g} % power at α = {_level(alpha)} only for effects of "
-            f"{effect} (`sensitivity_result`; {test} on independent cells: with a "
-            f"participant's cells correlated, the smallest detectable effect is larger "
-            f"still), and the confidence interval of {interval} holds the effects these data "
-            "are compatible with.")
+        effect, test, interval = (f"f ≥ {r['min_effect']:.2f} (η² ≥ {eta2}",
+                                  "classical F test", "η²")
+    effect += "; " if r["test"] != "ttest" else " ("
+    who = f"a {test} of these group sizes would have had" if welch else \
+        "with these group sizes the test had"
+    text = (f" Not significant is not evidence of no effect: {who} "
+            f"{r['power'] * 100:g} % power at α = {_level(alpha)} only for effects of "
+            f"{effect}`sensitivity_result`)"
+            + (", and Welch's test, read here for unequal variances, has less" if welch
+               else "")
+            + ". The calculation treats the cells as independent, which they are not (a "
+            "participant contributes several, often to every group), so the true power "
+            "differs from it in a direction set by how the cells pair and cluster; the "
+            "within-subject tests below model that.")
+    if abs(confidence - (1.0 - alpha)) < 1e-9:
+        text += (f" The {confidence * 100:g} % confidence interval of {interval} above shows "
+                 "the effects these data leave plausible.")
+    return text
 
 
 def _min_n(*ns) -> int | None:
@@ -821,7 +836,8 @@ def section_anovas(con, section, alpha: float) -> list[str]:
                 + (f"{'Games-Howell' if welch else 'Tukey HSD'} comparisons: "
                    + ("; ".join(sig_pairs) + " differ" if sig_pairs else "no pair differs")
                    + f" at α = {_level(alpha)}." if posts else "")
-                + ("" if sig else _sensitivity_text(con, a["name"], alpha)), "",
+                + ("" if sig or not _finite(p) else _sensitivity_text(
+                    con, a["name"], alpha, welch, r["confidence"])), "",
                 "Assumptions: " + _checks_text(con, a["name"], alpha,
                                                _min_n(*(g["n"] for g in groups)),
                                                welch_available), ""]
@@ -1157,21 +1173,22 @@ def _sensitivity_table(con) -> list[str]:
     shown = [{**r, "detects": ("—" if not _finite(r["min_effect"]) else
                                f"{label[r['effect_measure']]} ≥ {r['min_effect']:.3f}"
                                + (f" (η² ≥ {st.strip_leading_zero(f'{r_eta:.4f}')})"
-                                  if _finite(r_eta := r["min_eta2"]) else "")),
-              "observed": ("—" if not _finite(r["observed_effect"]) else
-                           f"{label[r['effect_measure']]} = {r['observed_effect']:.3f}")}
+                                  if _finite(r_eta := r["min_eta2"]) else ""))}
              for r in rows]
     return ["### Sensitivity of the between-groups tests", "",
             f"The smallest effect each t-test or ANOVA detects with {r0['power'] * 100:g} % "
             f"power at α = {_level(r0['alpha'])}, given its group sizes (table "
-            "`sensitivity_result`; Student t and classical F on independent cells, so with a "
-            "participant's cells correlated the true smallest effect is larger), beside the "
-            "effect observed (|d| with the pooled SD; f = √(η² / (1 − η²))).", "",
+            "`sensitivity_result`, which also holds the observed effects): Student t and "
+            "classical F power, treating the cells as independent. A participant's cells are "
+            "not, so the true power differs in a direction set by how they pair and cluster "
+            "(the within-subject tests model it), and where the report reads Welch's test its "
+            "power is lower. Compare an effect's confidence interval with these values, not "
+            "its point estimate: an observed effect is no argument about power.", "",
             md_table(shown, [("analysis", "analysis"), ("test", "test"), ("n_total", "N"),
-                             ("k", "groups"), ("detects", f"detects with {r0['power'] * 100:g} % power"),
-                             ("observed", "observed"), ("p", "p")],
-                     {"analysis": str, "test": str, "detects": str, "observed": str,
-                      "p": fmt_p}), ""]
+                             ("k", "groups"),
+                             ("detects", f"detects with {r0['power'] * 100:g} % power"),
+                             ("p", "p (of the test the report reads)")],
+                     {"analysis": str, "test": str, "detects": str, "p": fmt_p}), ""]
 
 
 def _provenance_view(section: dict) -> dict:

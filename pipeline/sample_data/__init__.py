@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import fcntl
 import importlib
+import os
 import sys
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
@@ -26,6 +27,20 @@ BUNDLED_SAMPLES = {
                   "write_simulator_sample", "simulator sample"),
 }
 _BUS_NAMES = ("BUSES", "TRUE_ENGINE", "BusSpec", "simulate_trip", "write_bus_sample")
+
+
+@contextmanager
+def atomic_path(path: Path) -> Iterator[Path]:
+    """A temporary path beside ``path`` to write a sample file to; moved onto ``path`` in
+    one step (``os.replace``) when the block ends without an error, removed otherwise.
+    A reader of ``path`` meanwhile sees the old file or the new one, never part of one."""
+    path = Path(path)
+    tmp = path.with_name(f".{path.name}.partial-{os.getpid()}")
+    try:
+        yield tmp
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
 
 
 @contextmanager
@@ -49,9 +64,9 @@ def write_all_samples(out_dir: Path, seed: int | None = None) -> dict:
     present, the driving-simulator sample (``pipeline.sample_data.simulator``). They are
     rewritten under :func:`sample_lock` with their markers removed first, so a job
     starting meanwhile waits for the whole sample, and a rewrite killed half-way leaves no
-    marker: the next job writes the sample again. (A job already reading the sample when
-    the rewrite starts is not held back: the files it reads are rewritten in place, with
-    the same bytes for the same seed.)
+    marker: the next job writes the sample again. A job already reading the sample when
+    the rewrite starts is not held back, but each file is replaced whole
+    (:func:`atomic_path`), so it reads the old file or the new one, never part of one.
     """
     with sample_lock(out_dir) as out_dir:
         for marker in (SAMPLE_MARKER, SIMULATOR_MARKER):

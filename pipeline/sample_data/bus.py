@@ -79,6 +79,7 @@ import pyarrow.parquet as pq
 
 from pipeline import physics
 from pipeline.config import SAMPLE_MARKER
+from pipeline.sample_data import atomic_path
 
 DEFAULT_SEED = 20261213
 GENERATOR = "pipeline.sample_data.bus"
@@ -966,7 +967,8 @@ def _write_parquet(ff: _FileFrame, order: np.ndarray, layout: _FileLayout, path:
             arrays[col.name] = pa.array(vals, type=pa.float64())
         else:
             arrays[col.name] = pa.array(vals.tolist(), type=pa.string())
-    pq.write_table(pa.table(arrays), path, compression="snappy", version="2.6")
+    with atomic_path(path) as tmp:
+        pq.write_table(pa.table(arrays), tmp, compression="snappy", version="2.6")
 
 
 def _fmt_number(x) -> str:
@@ -989,7 +991,8 @@ def write_vehicles_csv(path: Path, buses: tuple[BusSpec, ...] = BUSES) -> None:
                 v.rotational_mass_factor, v.max_power_kw, v.tractive_mass_kg, v.road_adhesion,
                 b.fuel_density_kg_per_l, b.description)
         lines.append(",".join(_fmt_number(x) for x in vals))
-    path.write_text("\n".join(lines) + "\n", encoding="utf-8")
+    with atomic_path(path) as tmp:
+        tmp.write_text("\n".join(lines) + "\n", encoding="utf-8")
 
 
 def write_bus_sample(out_dir: Path, seed: int = DEFAULT_SEED) -> dict:
@@ -1023,7 +1026,8 @@ def write_bus_sample(out_dir: Path, seed: int = DEFAULT_SEED) -> dict:
         for stem, order in groups.items():
             rel = f"bus/{stem}.{layout.kind}"
             if layout.kind == "csv":
-                (out_dir / rel).write_bytes(_render_csv(ff, order, layout))
+                with atomic_path(out_dir / rel) as tmp:
+                    tmp.write_bytes(_render_csv(ff, order, layout))
             else:
                 _write_parquet(ff, order, layout, out_dir / rel)
             trip_list = sorted(set(ff.trip_ids[order].tolist()))
@@ -1103,7 +1107,8 @@ def write_bus_sample(out_dir: Path, seed: int = DEFAULT_SEED) -> dict:
         "rows": total_rows,
     }
     text = json.dumps(summary, indent=2, sort_keys=True) + "\n"
-    (out_dir / SAMPLE_MARKER).write_text(text, encoding="utf-8")
+    with atomic_path(out_dir / SAMPLE_MARKER) as tmp:
+        tmp.write_text(text, encoding="utf-8")
     return summary
 
 

@@ -60,6 +60,7 @@ from pipeline.physics import (
     vehicle_resistance_n,
 )
 from pipeline.published import TABLE4_COUNTS
+from pipeline.sample_data import atomic_path
 
 DEFAULT_SEED = 20261213
 MPS_PER_MPH = 0.44704
@@ -531,13 +532,14 @@ def write_simulator_sample(out_dir: Path, seed: int = DEFAULT_SEED) -> dict:
                 speed[i] = bad_text[int(take[i])]
             part = part.set_column(LOG_COLUMNS.index("speed_mph"), "speed_mph",
                                    pa.array(speed.tolist(), pa.string()))
-        with open(sim_dir / name, "wb") as fh:
+        with atomic_path(sim_dir / name) as tmp, open(tmp, "wb") as fh:
             fh.write(header)
             pa_csv.write_csv(part, fh, options)
 
-    SCENARIOS.to_csv(out_dir / "scenarios.csv", index=False, lineterminator="\n")
-    pre.to_csv(out_dir / "surveys" / "pre_survey.csv", index=False, lineterminator="\n")
-    post.to_csv(out_dir / "surveys" / "post_survey.csv", index=False, lineterminator="\n")
+    for frame, rel in ((SCENARIOS, "scenarios.csv"), (pre, "surveys/pre_survey.csv"),
+                       (post, "surveys/post_survey.csv")):
+        with atomic_path(out_dir / rel) as tmp:
+            frame.to_csv(tmp, index=False, lineterminator="\n")
 
     summary = {
         "synthetic": True,
@@ -562,7 +564,8 @@ def write_simulator_sample(out_dir: Path, seed: int = DEFAULT_SEED) -> dict:
                          "offset_s": float(SIGNAL_OFFSET_S[i])} for i in range(N_INTERSECTIONS)],
         },
     }
-    (out_dir / SIMULATOR_MARKER).write_text(json.dumps(summary, indent=2) + "\n")
+    with atomic_path(out_dir / SIMULATOR_MARKER) as tmp:
+        tmp.write_text(json.dumps(summary, indent=2) + "\n")
     return summary
 
 
