@@ -734,14 +734,6 @@ def a2_choice_table(resamples: list[ConvexResamples], sweep: pd.DataFrame,
     return pd.DataFrame(rows, columns=list(A2_BOOTSTRAP_DOC))
 
 
-def a2_choice_bootstrap(groups: list[dict], trip_moments: list[dict], sweep: pd.DataFrame,
-                        params: CalibrationParams) -> pd.DataFrame:
-    """How stable the convex rule's choice of a2 is: :func:`a2_choice_table` of
-    :func:`convex_rule_resamples` for every vehicle type the sweep chose an a2 for."""
-    resamples = convex_rule_resamples(groups, trip_moments, _convex_scope_ids(sweep), params)
-    return a2_choice_table(resamples, sweep, int(params.a2_bootstrap_replicates))
-
-
 def convex_bootstrap_intervals(resamples: list[ConvexResamples], models: pd.DataFrame,
                                confidence: float = COEFFICIENT_SE_CONFIDENCE) -> pd.DataFrame:
     """Trip-bootstrap errors and intervals of each vehicle type's convex coefficients that

@@ -439,6 +439,13 @@ def test_a_vehicle_types_buses_as_clusters_equal_statsmodels():
 
 # ----------------------------------------------------------------- a2 choice bootstrap --
 
+def _a2_choice_bootstrap(groups, trip_moments, sweep, params) -> pd.DataFrame:
+    """The ``fuel_model_a2_bootstrap`` frame as the job builds it."""
+    resamples = calibration.convex_rule_resamples(
+        groups, trip_moments, calibration._convex_scope_ids(sweep), params)
+    return calibration.a2_choice_table(resamples, sweep, params.a2_bootstrap_replicates)
+
+
 def _borderline_trips(seed: int = 1) -> pd.DataFrame:
     """Eight trips whose curvature differs (a2 near 0 or 8e-8): the rule's choice
     depends on which trips are drawn."""
@@ -460,7 +467,7 @@ def test_each_resample_chooses_as_a_fit_on_its_drawn_rows():
     rows = _borderline_trips()
     groups = [_group("B1", "calibration", rows)]
     models, sweep, *_ = calibration.fit_scopes(groups, {"B1": 0}, params)
-    table = calibration.a2_choice_bootstrap(
+    table = _a2_choice_bootstrap(
         groups, _trip_records("B1", "calibration", rows), sweep, params)
     counts = calibration.trip_resample_counts(params.a2_bootstrap_seed, "diesel", 8,
                                               params.a2_bootstrap_replicates)
@@ -504,7 +511,7 @@ def test_each_resample_chooses_as_a_fit_on_its_drawn_rows():
     ls = table[table.source == "least_squares"].iloc[0]
     assert ls.a2_min <= fit.a2 <= ls.a2_max
     # the same seed, the same table
-    again = calibration.a2_choice_bootstrap(
+    again = _a2_choice_bootstrap(
         groups, _trip_records("B1", "calibration", rows), sweep, params)
     pd.testing.assert_frame_equal(table, again)
 
@@ -519,7 +526,7 @@ def test_an_unstable_choice_is_called_so_and_none_is_drawn_without_replicates():
     groups = [_group("B1", "calibration", rows)]
     _, sweep, *_ = calibration.fit_scopes(groups, {"B1": 0}, params)
     trips = _trip_records("B1", "calibration", rows)
-    table = calibration.a2_choice_bootstrap(groups, trips, sweep, params)
+    table = _a2_choice_bootstrap(groups, trips, sweep, params)
     con = duckdb.connect()
     con.register("t", table)
     con.execute("CREATE TABLE fuel_model_a2_bootstrap AS SELECT * FROM t")
@@ -528,7 +535,7 @@ def test_an_unstable_choice_is_called_so_and_none_is_drawn_without_replicates():
     assert own < 0.95
     assert f"The fit's choice is not stable for diesel ({100 * own:.1f} %)" in text
     assert "rule of three" not in text
-    none = calibration.a2_choice_bootstrap(groups, trips, sweep,
+    none = _a2_choice_bootstrap(groups, trips, sweep,
                                            replace(params, a2_bootstrap_replicates=0))
     assert none.empty and list(none.columns) == list(table.columns)
 
@@ -793,7 +800,7 @@ def test_the_fits_own_grid_choice_is_found_whatever_its_digits():
     rows = _clustered_rows(8, seed=19)
     groups = [_group("B1", "calibration", rows)]
     _, sweep, *_ = calibration.fit_scopes(groups, {"B1": 0}, params)
-    table = calibration.a2_choice_bootstrap(
+    table = _a2_choice_bootstrap(
         groups, _trip_records("B1", "calibration", rows), sweep, params)
     fit = sweep[(sweep.scope == "vehicle_type") & sweep.chosen].iloc[0]
     assert fit.source == "grid"
