@@ -62,8 +62,10 @@ __all__ = [
     "paired_ttest",
     "holm_adjust",
     "ttest_power",
+    "paired_ttest_power",
     "anova_power",
     "ttest_sensitivity",
+    "paired_ttest_sensitivity",
     "anova_sensitivity",
     "mann_whitney_u",
     "brunner_munzel",
@@ -1856,10 +1858,24 @@ def ttest_power(d: float, n_a: float, n_b: float, alpha: float) -> float:
     ``nct.cdf(-c)`` returns NaN there once the noncentrality passes about 10 (df 411),
     and statsmodels' power with it.
     """
-    df = float(n_a) + float(n_b) - 2.0
     nc = float(d) * math.sqrt(float(n_a) * float(n_b) / (float(n_a) + float(n_b)))
+    return _two_sided_t_power(nc, float(n_a) + float(n_b) - 2.0, alpha)
+
+
+def _two_sided_t_power(nc: float, df: float, alpha: float) -> float:
+    """``P(|T| > c)`` for T noncentral t (df, nc), c the central t quantile
+    ``1 - alpha / 2``; the far tail as ``sf(c)`` at ``-nc`` (see :func:`ttest_power`)."""
     c = float(sps.t.isf(alpha / 2.0, df))
     return float(sps.nct.sf(c, df, nc)) + float(sps.nct.sf(c, df, -nc))
+
+
+def paired_ttest_power(dz: float, n_pairs: float, alpha: float) -> float:
+    """Power of the two-sided paired t-test (a one-sample t-test of the differences) on
+    ``n_pairs`` pairs at level ``alpha`` when the true standardised mean difference is
+    Cohen's ``dz`` (mean / SD of the differences): noncentral t with df ``n - 1`` and
+    noncentrality ``dz sqrt(n)``, as statsmodels' ``TTestPower`` defines it."""
+    return _two_sided_t_power(float(dz) * math.sqrt(float(n_pairs)), float(n_pairs) - 1.0,
+                              alpha)
 
 
 def anova_power(f: float, n_total: float, k: int, alpha: float) -> float:
@@ -1894,6 +1910,23 @@ def ttest_sensitivity(n_a: float, n_b: float, *, alpha: float = 0.05,
         raise ValueError(f"each group needs at least 2 observations, got {n_a} and {n_b}")
     _check_power(alpha, power)
     return _smallest_effect(lambda d: ttest_power(d, n_a, n_b, alpha), power)
+
+
+def paired_ttest_sensitivity(n_pairs: float, *, alpha: float = 0.05,
+                             power: float = 0.80) -> float:
+    """The smallest |d_z| the two-sided paired t-test on ``n_pairs`` pairs detects with
+    probability ``power`` at level ``alpha`` (:func:`paired_ttest_power`; G*Power's
+    "difference from constant" sensitivity).
+
+    Raises
+    ------
+    ValueError
+        Fewer than 2 pairs, or ``alpha``/``power`` outside ``0 < alpha < power < 1``.
+    """
+    if not n_pairs >= 2:
+        raise ValueError(f"a paired t-test needs at least 2 pairs, got {n_pairs}")
+    _check_power(alpha, power)
+    return _smallest_effect(lambda dz: paired_ttest_power(dz, n_pairs, alpha), power)
 
 
 def anova_sensitivity(n_total: float, k: int, *, alpha: float = 0.05,

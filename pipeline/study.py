@@ -1142,7 +1142,10 @@ TABLES = {t.name: t for t in (
           ("ci_low", D, "Lower confidence limit of the mean difference."),
           ("ci_high", D, "Upper confidence limit."), ("cohens_dz", D, "mean_diff / sd_diff."),
           ("cohens_dz_ci_low", D, "Lower confidence limit of d_z (noncentral t)."),
-          ("cohens_dz_ci_high", D, "Upper confidence limit of d_z.")),
+          ("cohens_dz_ci_high", D, "Upper confidence limit of d_z."),
+          ("dz_detectable", D, "Smallest |d_z| this test detects with probability `power` at "
+                               "`alpha` (before Holm's adjustment, which lowers it), given "
+                               "n_pairs.")),
     _spec("within_subject_comparison",
           "Does accounting for repeated measures change the conclusion? Per comparison: the "
           "between-subjects test the paper used (Welch/Games-Howell when variances differ) "
@@ -1243,7 +1246,10 @@ TABLES = {t.name: t for t in (
           ("ci_low", D, "Lower confidence limit of the mean difference."),
           ("ci_high", D, "Upper confidence limit."), ("cohens_dz", D, "mean_diff / sd_diff."),
           ("cohens_dz_ci_low", D, "Lower confidence limit of d_z (noncentral t)."),
-          ("cohens_dz_ci_high", D, "Upper confidence limit of d_z.")),
+          ("cohens_dz_ci_high", D, "Upper confidence limit of d_z."),
+          ("dz_detectable", D, "Smallest |d_z| this test detects with probability `power` at "
+                               "`alpha` (before Holm's adjustment, which lowers it), given "
+                               "n_pairs.")),
     _spec("paper_comparison",
           "This data's results beside the paper's (Tables 5-9): published value, ours and "
           "ours - published.",
@@ -1451,22 +1457,25 @@ def _paired(a: Analysis, pairs: list, params: StudyParams) -> list[dict]:
             r = st.paired_ttest(both[la].to_numpy(), both[lb].to_numpy(),
                                 confidence=params.confidence)
             row.update({"mean_a": r.mean_a, "mean_b": r.mean_b, "se_diff": r.se_diff,
-                        **_paired_inference(r)})
+                        **_paired_inference(r, params)})
         rows.append(row)
     return rows
 
 
-def _paired_inference(r) -> dict:
+def _paired_inference(r, params: StudyParams) -> dict:
     """The inference columns of a paired t-test result: mean and SD of the differences,
     df, and t, p, CI and Cohen's d_z with its CI, these last NULL when the differences do
     not vary beyond rounding (t = d / 0, or d / 1e-17, is no test result; see
-    ``stats.PairedTTestResult.differences_vary``)."""
+    ``stats.PairedTTestResult.differences_vary``); and the smallest |d_z| the test detects
+    with ``params.power`` at ``params.alpha``."""
     varies = r.differences_vary
     return {"mean_diff": r.mean_diff, "sd_diff": r.sd_diff, "df": r.df,
             **{k: getattr(r, k) if varies else None
                for k in ("t", "p", "ci_low", "ci_high", "cohens_dz")},
             "cohens_dz_ci_low": r.cohens_dz_ci[0] if varies else None,
-            "cohens_dz_ci_high": r.cohens_dz_ci[1] if varies else None}
+            "cohens_dz_ci_high": r.cohens_dz_ci[1] if varies else None,
+            "dz_detectable": st.paired_ttest_sensitivity(r.n, alpha=params.alpha,
+                                                         power=params.power)}
 
 
 def _pair_rows(a: Analysis, comparisons) -> list[dict]:
@@ -1849,7 +1858,7 @@ def run_guidance_effect(a: Analysis, passes: pd.DataFrame, scenarios: pd.DataFra
                 r = st.paired_ttest(both["voice"].to_numpy(), both["none"].to_numpy(),
                                     confidence=params.confidence)
                 row.update({"mean_none": r.mean_b, "mean_voice": r.mean_a,
-                            **_paired_inference(r)})
+                            **_paired_inference(r, params)})
                 ranks.append(_rank_row(a, "within", st.wilcoxon_signed_rank(
                     both["voice"].to_numpy(float), both["none"].to_numpy(float)),
                     (row["scenarios_voice"], row["scenarios_none"]), label, metric))

@@ -1291,6 +1291,23 @@ def test_t_power_stays_finite_at_large_noncentrality():
         assert np.isfinite(st.ttest_power(d, 206, 207, 0.05))
 
 
+def test_paired_sensitivity_reproduces_gpower_and_statsmodels():
+    # G*Power, "difference from constant" (paired), d_z = .50, power .80, two-sided
+    # alpha .05: 34 pairs (actual power 0.8078); 33 do not reach .80
+    from statsmodels.stats.power import TTestPower
+
+    assert st.paired_ttest_power(0.5, 34, 0.05) == pytest.approx(0.8078, abs=5e-5)
+    assert st.paired_ttest_sensitivity(34) <= 0.5 < st.paired_ttest_sensitivity(33)
+    for n, alpha, power in ((69, 0.05, 0.8), (5, 0.01, 0.9), (2, 0.05, 0.5)):
+        dz = st.paired_ttest_sensitivity(n, alpha=alpha, power=power)
+        assert st.paired_ttest_power(dz, n, alpha) == pytest.approx(power, abs=1e-10)
+        for effect in (0.0, 0.5 * dz, dz):
+            assert st.paired_ttest_power(effect, n, alpha) == pytest.approx(TTestPower().power(
+                effect_size=effect, nobs=n, alpha=alpha, alternative="two-sided"), rel=1e-12)
+    with pytest.raises(ValueError, match="at least 2 pairs"):
+        st.paired_ttest_sensitivity(1)
+
+
 def test_sensitivity_rejects_what_it_cannot_compute():
     with pytest.raises(ValueError, match="at least 2"):
         st.ttest_sensitivity(1, 20)

@@ -429,6 +429,12 @@ def test_sensitivity_rows_recompute_from_the_tests_and_the_report_reads_them(bui
         assert row["min_eta2"] == pytest.approx(f * f / (1 + f * f), rel=1e-11)
         assert row["observed_effect"] == pytest.approx(
             math.sqrt(r["eta2"] / (1 - r["eta2"])), rel=1e-11)
+    con = duckdb.connect(str(built["db"]), read_only=True)
+    for table in ("paired_test_result", "guidance_effect"):
+        rows = con.execute(f"SELECT n_pairs, dz_detectable FROM {table}").fetchall()
+        assert rows and all(dz == pytest.approx(st.paired_ttest_sensitivity(n), rel=1e-11)
+                            for n, dz in rows if n >= 2), table
+    con.close()
     quiet = [r for r in sens.values() if r["p"] >= params.alpha]
     assert text.count("Not significant is not evidence of no effect") == len(quiet)
     for r in quiet:

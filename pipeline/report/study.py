@@ -901,6 +901,7 @@ def section_within(con, alpha: float, section) -> list[str]:
                      {"analysis": str, "term": str, "estimate": _f(4), "std_error": _f(4),
                       "z": _f(2), "p": fmt_p, "ci_low": _f(4), "ci_high": _f(4)}), ""]
     paired = _records(con, "SELECT * FROM paired_test_result ORDER BY analysis, group_a, group_b")
+    power = f"{float(_params(con)['power']) * 100:g} %"
     for r in paired:
         r["dz_ci"] = _interval(r["cohens_dz_ci_low"], r["cohens_dz_ci_high"])
     out += ["Paired t-tests (mean difference = a − b):", "",
@@ -908,11 +909,16 @@ def section_within(con, alpha: float, section) -> list[str]:
                               ("pair_on", "paired on"), ("n_pairs", "pairs"),
                               ("n_unpaired", "unpaired"), ("mean_diff", "mean diff"),
                               ("sd_diff", "SD diff"), ("t", "t"), ("df", "df"), ("p", "p"),
-                              ("p_holm", "Holm p"), ("cohens_dz", "d_z"), ("dz_ci", "d_z CI")],
+                              ("p_holm", "Holm p"), ("cohens_dz", "d_z"), ("dz_ci", "d_z CI"),
+                              ("dz_detectable", f"d_z detectable ({power})")],
                      {"analysis": str, "group_a": str, "group_b": str, "pair_on": str,
                       "dz_ci": str,
                       "mean_diff": _f(4), "sd_diff": _f(4), "t": _f(2), "p": fmt_p,
-                      "p_holm": fmt_p, "cohens_dz": _f(2)}), ""]
+                      "p_holm": fmt_p, "cohens_dz": _f(2), "dz_detectable": _f(2)}), "",
+            f"d_z detectable: the smallest |d_z| each paired test detects with {power} "
+            f"power at α = {_level(alpha)} given its pairs (before Holm's adjustment, which "
+            "lowers the power; `dz_detectable`); a non-significant paired test is no evidence "
+            "against effects smaller than that.", ""]
     comp = _records(con, "SELECT * FROM within_subject_comparison ORDER BY analysis, "
                          "comparison = 'omnibus' DESC, comparison")
 
@@ -1111,9 +1117,10 @@ def section_guidance(con, section, alpha: float, figure: str | None) -> list[str
                                 ("mean_diff", "voice − none"), ("ci_low", "CI lower"),
                                 ("ci_high", "CI upper"), ("t", "t"), ("p", "p"),
                                 ("p_holm", "Holm p"), ("cohens_dz", "d_z"),
-                                ("dz_ci", "d_z CI")],
+                                ("dz_ci", "d_z CI"),
+                                ("dz_detectable", "d_z detectable")],
                         {"comparison": str, "road": str, "traffic": str, "metric": str,
-                         "cohens_dz": _f(2), "dz_ci": str,
+                         "cohens_dz": _f(2), "dz_ci": str, "dz_detectable": _f(2),
                          "mean_none": _f(3), "mean_voice": _f(3), "mean_diff": _f(3),
                          "ci_low": _f(3), "ci_high": _f(3), "t": _f(2), "p": fmt_p,
                          "p_holm": fmt_p}), ""]
