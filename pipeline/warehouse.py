@@ -77,6 +77,36 @@ class Check:
         return f"{self.kind}({self.args})"
 
 
+DUCKDB_MAGIC = b"DUCK"
+"""A DuckDB database file holds these bytes at offset 8 (after its header checksum)."""
+
+
+def check_warehouse_path(db_path: Path) -> None:
+    """Check that ``db_path`` is free or holds a DuckDB database, before a job builds
+    over it: a directory or another kind of file there is bad ``--db`` input, named in
+    one line (DuckDB's own error would come only once the build copies it).
+
+    Raises
+    ------
+    PipelineError
+        ``db_path`` is a directory, cannot be read, or is not a DuckDB database file.
+    """
+    db_path = Path(db_path)
+    if not db_path.exists():
+        return
+    if not db_path.is_file():
+        raise PipelineError(f"{db_path}: not a warehouse file (a directory or special file)")
+    try:
+        with open(db_path, "rb") as fh:
+            head = fh.read(12)
+    except OSError as exc:
+        raise PipelineError(f"{db_path}: warehouse file cannot be read "
+                            f"({exc.strerror or exc})") from exc
+    if head[8:12] != DUCKDB_MAGIC:
+        raise PipelineError(f"{db_path}: not a DuckDB database file; move it away or give "
+                            "another --db")
+
+
 def _split_cols(args: str) -> list[str]:
     return [c.strip() for c in args.split(",") if c.strip()]
 

@@ -84,6 +84,32 @@ def test_a_warehouse_directory_that_cannot_be_written_is_a_one_line_error(tmp_pa
     assert not (tmp_path / "rep").exists() or not any((tmp_path / "rep").iterdir())
 
 
+@pytest.mark.parametrize("kind", ["directory", "text", "empty"])
+def test_a_db_path_holding_something_else_is_a_one_line_error(tmp_path, kind):
+    # were exit 3 "internal error (IsADirectoryError ...)" / "(IOException: ... not a valid
+    # DuckDB database file)", the latter only once the build had copied the file
+    from pipeline.eco_cacc_job import run_eco_cacc
+    from pipeline.study import run_study
+    from pipeline.warehouse import PipelineError
+
+    db = tmp_path / "w.duckdb"
+    if kind == "directory":
+        db.mkdir()
+    else:
+        db.write_text("" if kind == "empty" else "id,value\n1,2\n")
+    expect = ("not a warehouse file" if kind == "directory" else "not a DuckDB database file")
+    proc = run_cli("calibrate", "--raw-dir", str(tmp_path / "none"), "--db", str(db),
+                   "--reports-dir", str(tmp_path / "rep"))
+    assert_one_line_error(proc, str(db), expect)
+    for job in (lambda: run_study(None, db, tmp_path / "rep"),
+                lambda: run_eco_cacc(db, tmp_path / "rep")):
+        with pytest.raises(PipelineError, match=expect):
+            job()
+    if kind == "text":
+        assert db.read_text() == "id,value\n1,2\n"  # left as it was
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["w.duckdb"]
+
+
 def test_a_deleted_report_file_is_a_rerun_not_up_to_date(tmp_path, capsys, monkeypatch):
     raw, db, _ = _calibrated(tmp_path)
     # a reports directory given relative to the working directory: the stamp lists its

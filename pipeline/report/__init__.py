@@ -145,15 +145,20 @@ def writable_reports_dir(reports_dir: Path) -> Path:
 def check_output_dirs(db_path: Path, reports_dir: Path) -> None:
     """Check, before a job builds, that its warehouse's directory (the warehouse, its
     stamp, lock, caches and clean store live there) and its reports directory can be
-    written, creating them if missing: a bad ``--db`` or ``--reports-dir`` fails with one
-    line naming it, before anything is built or swapped.
+    written, creating them if missing, and that the warehouse path is free or a DuckDB
+    database (:func:`pipeline.warehouse.check_warehouse_path`): a bad ``--db`` or
+    ``--reports-dir`` fails with one line naming it, before anything is built or swapped.
 
     Raises
     ------
     PipelineError
-        Either directory cannot be created or written.
+        Either directory cannot be created or written, or the warehouse path holds
+        something else.
     """
+    from pipeline.warehouse import check_warehouse_path
+
     _writable_dir(Path(db_path).parent, "warehouse directory")
+    check_warehouse_path(db_path)
     writable_reports_dir(reports_dir)
 
 
