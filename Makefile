@@ -40,8 +40,10 @@ $(VENV_STAMP): requirements.lock pyproject.toml
 setup: $(VENV_STAMP) ## Create .venv with the locked dependencies
 
 all: calibrate study-report eco-cacc ## Run every job on data_raw/ (or the bundled sample)
-# under `make -jN all`, eco-cacc waits for calibrate (it reads its models) instead of calibrating beside it
-eco-cacc: | $(if $(filter all,$(MAKECMDGOALS)),calibrate)
+# when calibrate runs in the same make (`make -jN all`, `make -j2 calibrate eco-cacc`), the
+# jobs that read its models wait for it: eco-cacc would calibrate beside it, the study fall
+# back to the published coefficients
+eco-cacc study-report: | $(if $(filter all calibrate,$(MAKECMDGOALS)),calibrate)
 
 calibrate: $(VENV_STAMP) ## Calibrate the fuel models (RAW_DIR, DB, REPORTS_DIR, CONFIG)
 	$(PY) -m pipeline calibrate $(JOB_ARGS) $(call config_arg,$(or $(CALIBRATE_CONFIG),$(CONFIG)))

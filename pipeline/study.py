@@ -1144,8 +1144,10 @@ TABLES = {t.name: t for t in (
           ("cohens_dz_ci_low", D, "Lower confidence limit of d_z (noncentral t)."),
           ("cohens_dz_ci_high", D, "Upper confidence limit of d_z."),
           ("dz_detectable", D, "Smallest |d_z| this test detects with probability `power` at "
-                               "`alpha` (before Holm's adjustment, which lowers it), given "
-                               "n_pairs.")),
+                               "`alpha`, given n_pairs (before Holm's adjustment)."),
+          ("dz_detectable_holm", D, "... at alpha / m, m the tests of its Holm family: the "
+                                    "smallest |d_z| Holm's procedure detects with that power "
+                                    "lies between dz_detectable and this.")),
     _spec("within_subject_comparison",
           "Does accounting for repeated measures change the conclusion? Per comparison: the "
           "between-subjects test the paper used (Welch/Games-Howell when variances differ) "
@@ -1248,8 +1250,10 @@ TABLES = {t.name: t for t in (
           ("cohens_dz_ci_low", D, "Lower confidence limit of d_z (noncentral t)."),
           ("cohens_dz_ci_high", D, "Upper confidence limit of d_z."),
           ("dz_detectable", D, "Smallest |d_z| this test detects with probability `power` at "
-                               "`alpha` (before Holm's adjustment, which lowers it), given "
-                               "n_pairs.")),
+                               "`alpha`, given n_pairs (before Holm's adjustment)."),
+          ("dz_detectable_holm", D, "... at alpha / m, m the tests of its Holm family: the "
+                                    "smallest |d_z| Holm's procedure detects with that power "
+                                    "lies between dz_detectable and this.")),
     _spec("paper_comparison",
           "This data's results beside the paper's (Tables 5-9): published value, ours and "
           "ours - published.",
@@ -1683,18 +1687,31 @@ def _within(a: Analysis, data: pd.DataFrame, levels: list, params: StudyParams,
         for r in means.to_dict("records")]
 
 
-def holm_within(out: dict) -> None:
+def holm_within(out: dict, params: StudyParams) -> None:
     """Holm-adjust the within-subject family (every paired test and mixed-model Wald test),
     and apart from it the within-subject rank tests."""
     family = [(r, "p", "p_holm") for r in out["paired_test_result"]]
     family += [(r, "wald_p", "wald_p_holm") for r in out["mixed_model_result"]]
     _holm(family)
+    _holm_sensitivity(family, params)
     # the rank twins of that family, adjusted among themselves. They have no twin of a
     # two-level analysis's mixed-model Wald test (Friedman needs three levels), so their
     # family is one test smaller per such analysis. The guidance effect's are adjusted with
     # their own family, in run_guidance_effect.
     _holm([(r, "p", "p_adj") for r in out["rank_test_result"]
            if r["design"] == "within" and r["metric"] is None])
+
+
+def _holm_sensitivity(family: list[tuple[dict, str, str]], params: StudyParams) -> None:
+    """``dz_detectable_holm`` of each paired t-test row of a Holm family of m tests: the
+    smallest |d_z| it detects with ``params.power`` at alpha / m. Holm's first step tests
+    at alpha / m and later steps at larger levels, so the effect Holm detects with that
+    power lies between this and ``dz_detectable`` (at alpha)."""
+    m = sum(_finite(r.get(src)) is not None for r, src, _ in family)
+    for r, _, _ in family:
+        if "n_pairs" in r and r.get("dz_detectable") is not None and m >= 1:
+            r["dz_detectable_holm"] = st.paired_ttest_sensitivity(
+                r["n_pairs"], alpha=params.alpha / m, power=params.power)
 
 
 def _holm(family: list[tuple[dict, str, str]]) -> None:
@@ -1865,6 +1882,7 @@ def run_guidance_effect(a: Analysis, passes: pd.DataFrame, scenarios: pd.DataFra
             out["guidance_effect"].append(row)
             family.append((row, "p", "p_holm"))
     _holm(family)
+    _holm_sensitivity(family, params)
     _holm([(r, "p", "p_adj") for r in ranks])  # the rank twins of that family, apart
     out["rank_test_result"] += ranks
     for metric in a.metrics:
@@ -2154,7 +2172,7 @@ def run_analyses(con, params: StudyParams) -> dict[str, list[dict]]:
                 run_guidance_effect(a, passes, scenarios, params, out)
         except ValueError as exc:
             raise PipelineError(f"analysis '{a.name}': {exc}") from exc
-    holm_within(out)
+    holm_within(out, params)
     within_comparisons(params, out)
     rank_twins(params, out)
     paper_tables(params.analyses, follow, params, out)

@@ -443,7 +443,7 @@ def _a2_choice_bootstrap(groups, trip_moments, sweep, params) -> pd.DataFrame:
     """The ``fuel_model_a2_bootstrap`` frame as the job builds it."""
     resamples = calibration.convex_rule_resamples(
         groups, trip_moments, calibration._convex_scope_ids(sweep), params)
-    return calibration.a2_choice_table(resamples, sweep, params.a2_bootstrap_replicates)
+    return calibration.a2_choice_table(resamples, sweep, int(params.a2_bootstrap_replicates))
 
 
 def _borderline_trips(seed: int = 1) -> pd.DataFrame:
@@ -536,7 +536,7 @@ def test_an_unstable_choice_is_called_so_and_none_is_drawn_without_replicates():
     assert f"The fit's choice is not stable for diesel ({100 * own:.1f} %)" in text
     assert "rule of three" not in text
     none = _a2_choice_bootstrap(groups, trips, sweep,
-                                           replace(params, a2_bootstrap_replicates=0))
+                                replace(params, a2_bootstrap_replicates=0))
     assert none.empty and list(none.columns) == list(table.columns)
 
 

@@ -430,17 +430,50 @@ def test_sensitivity_rows_recompute_from_the_tests_and_the_report_reads_them(bui
         assert row["observed_effect"] == pytest.approx(
             math.sqrt(r["eta2"] / (1 - r["eta2"])), rel=1e-11)
     con = duckdb.connect(str(built["db"]), read_only=True)
-    for table in ("paired_test_result", "guidance_effect"):
-        rows = con.execute(f"SELECT n_pairs, dz_detectable FROM {table}").fetchall()
-        assert rows and all(dz == pytest.approx(st.paired_ttest_sensitivity(n), rel=1e-11)
-                            for n, dz in rows if n >= 2), table
+    # the paired tests: at alpha, and at alpha / m for their Holm family of m tests (the
+    # within-subject family: paired tests and mixed-model Wald tests; the guidance family)
+    m_within = con.execute("SELECT (SELECT count(p) FROM paired_test_result) + "
+                           "(SELECT count(wald_p) FROM mixed_model_result)").fetchone()[0]
+    for table, m in (("paired_test_result", m_within), ("guidance_effect", None)):
+        rows = con.execute(f"SELECT analysis, n_pairs, dz_detectable, dz_detectable_holm, p "
+                           f"FROM {table}").fetchall()
+        assert rows, table
+        for analysis, n, dz, dz_holm, _ in rows:
+            if n < 2:
+                assert dz is None and dz_holm is None
+                continue
+            family = m or sum(r[4] is not None for r in rows if r[0] == analysis)
+            assert dz == pytest.approx(st.paired_ttest_sensitivity(n), rel=1e-11), table
+            assert dz_holm == pytest.approx(st.paired_ttest_sensitivity(
+                n, alpha=0.05 / family), rel=1e-11), table
+            assert dz_holm > dz
     con.close()
+    assert text.count("d_z detectable (80 %): α – Holm") == 2
+    assert text.count("so the effect it detects with that power lies between the two") == 2
     quiet = [r for r in sens.values() if r["p"] >= params.alpha]
     assert text.count("Not significant is not evidence of no effect") == len(quiet)
     for r in quiet:
         measure = "|d|" if r["test"] == "ttest" else "f"
         assert f"only for effects of {measure} ≥ {r['min_effect']:.2f}" in text
     assert "### Sensitivity of the between-groups tests" in text
+
+
+def test_the_paired_sensitivity_takes_the_configured_alpha_and_power():
+    from dataclasses import replace
+
+    from pipeline import stats as st
+
+    params = replace(study.StudyParams(), alpha=0.01, power=0.9)
+    r = st.paired_ttest(np.array([0.1, 0.4, 0.3, 0.8, 0.5]), np.array([0.2, 0.1, 0.1, 0.3, 0.6]))
+    row = study._paired_inference(r, params)
+    assert row["dz_detectable"] == st.paired_ttest_sensitivity(5, alpha=0.01, power=0.9)
+    family = [({"n_pairs": 5, **row, "p": r.p}, "p", "p_holm"),
+              ({"n_pairs": 1, "p": None}, "p", "p_holm"),  # fewer than 2 pairs: no test
+              ({"wald_p": 0.2}, "wald_p", "wald_p_holm")]  # a mixed model: no d_z
+    study._holm_sensitivity(family, params)
+    assert family[0][0]["dz_detectable_holm"] == st.paired_ttest_sensitivity(
+        5, alpha=0.01 / 2, power=0.9)
+    assert "dz_detectable_holm" not in family[1][0] and "dz_detectable_holm" not in family[2][0]
 
 
 def test_power_must_be_a_probability_above_alpha(tmp_path):

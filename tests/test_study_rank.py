@@ -25,7 +25,7 @@ def _run(follow: pd.DataFrame, analyses: tuple) -> dict:
     out = {name: [] for name in study.TABLES}
     for a in analyses:
         (study.run_ttest if a.kind == "ttest" else study.run_anova)(a, follow, params, out)
-    study.holm_within(out)
+    study.holm_within(out, params)
     study.within_comparisons(params, out)
     study.rank_twins(params, out)
     return out
@@ -192,7 +192,7 @@ def test_guidance_effect_rank_twins_use_its_matched_pass_means_and_its_own_famil
     params = study.StudyParams(analyses=(a,))
     out = {name: [] for name in study.TABLES}
     study.run_guidance_effect(a, passes, scenarios, params, out)
-    study.holm_within(out)  # must leave the guidance family alone
+    study.holm_within(out, params)  # must leave the guidance family alone
     study.rank_twins(params, out)
     ranks = {(r["comparison"], r["metric"]): r for r in out["rank_test_result"]}
     assert len(ranks) == 6 and all(r["design"] == "within" for r in ranks.values())

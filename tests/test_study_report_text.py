@@ -23,7 +23,7 @@ def _report(follow: pd.DataFrame, analyses: tuple) -> tuple[dict, str]:
     out = {name: [] for name in study.TABLES}
     for a in analyses:
         (study.run_ttest if a.kind == "ttest" else study.run_anova)(a, follow, params, out)
-    study.holm_within(out)
+    study.holm_within(out, params)
     study.within_comparisons(params, out)
     con = duckdb.connect()
     register_macros(con)
@@ -231,7 +231,7 @@ def test_a_guidance_effect_is_reported_with_its_direction_interval_and_effect_si
     register_macros(con)
     study.write_table(con, study.TABLES["guidance_effect"], out["guidance_effect"])
     con.execute("CREATE TABLE study_parameter AS SELECT * FROM (VALUES ('alpha', '0.05'), "
-                "('confidence', '0.95')) AS t(name, value)")
+                "('confidence', '0.95'), ('power', '0.8')) AS t(name, value)")
     con.execute("CREATE TABLE energy_model AS SELECT 'test' AS fuel_source, 1e-3 AS a0, "
                 "1e-4 AS a1, 1e-8 AS a2, 'test' AS vehicle_source, 12840.0 AS mass_kg, "
                 "0.78 AS drag_coefficient, 7.4 AS frontal_area_m2, 1.25 AS cr0, "
@@ -246,6 +246,9 @@ def test_a_guidance_effect_is_reported_with_its_direction_interval_and_effect_si
             f"[{r['ci_low']:.3f}, {r['ci_high']:.3f}]") in text
     assert (f"d_z = {r['cohens_dz']:.2f}, 95 % CI [{r['cohens_dz_ci_low']:.2f}, "
             f"{r['cohens_dz_ci_high']:.2f}]") in text
+    # the column of detectable effects is explained under the guidance table itself
+    assert "d_z detectable (80 %): α – Holm" in text
+    assert "A non-significant comparison is no evidence against effects smaller" in text
 
 
 def test_a_negative_omega_squared_is_said_to_be_read_as_zero():

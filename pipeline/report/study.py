@@ -739,6 +739,24 @@ def _sensitivity_text(con, analysis: str, alpha: float, welch: bool,
     return text
 
 
+def _detectable(r: dict) -> str:
+    """'0.34–0.48': the smallest |d_z| a paired test detects at alpha and at alpha / m."""
+    lo, hi = r.get("dz_detectable"), r.get("dz_detectable_holm")
+    if not _finite(lo):
+        return "—"
+    return f"{lo:.2f}" + (f"–{hi:.2f}" if _finite(hi) else "")
+
+
+def _detectable_note(power: str, alpha: float, what: str) -> str:
+    """The sentence under a table with a 'd_z detectable' column."""
+    return (f"d_z detectable: the smallest |d_z| each {what} detects with {power} power "
+            f"given its pairs, at α = {_level(alpha)} and at α / m for its Holm family of m "
+            "tests (`dz_detectable`, `dz_detectable_holm`): Holm's first step tests at α / m "
+            "and later steps at larger levels, so the effect it detects with that power lies "
+            f"between the two. A non-significant {what} is no evidence against effects "
+            "smaller than that.")
+
+
 def _min_n(*ns) -> int | None:
     known = [int(n) for n in ns if _finite(n)]
     return min(known) if known else None
@@ -904,21 +922,19 @@ def section_within(con, alpha: float, section) -> list[str]:
     power = f"{float(_params(con)['power']) * 100:g} %"
     for r in paired:
         r["dz_ci"] = _interval(r["cohens_dz_ci_low"], r["cohens_dz_ci_high"])
+        r["detectable"] = _detectable(r)
     out += ["Paired t-tests (mean difference = a − b):", "",
             md_table(paired, [("analysis", "analysis"), ("group_a", "a"), ("group_b", "b"),
                               ("pair_on", "paired on"), ("n_pairs", "pairs"),
                               ("n_unpaired", "unpaired"), ("mean_diff", "mean diff"),
                               ("sd_diff", "SD diff"), ("t", "t"), ("df", "df"), ("p", "p"),
                               ("p_holm", "Holm p"), ("cohens_dz", "d_z"), ("dz_ci", "d_z CI"),
-                              ("dz_detectable", f"d_z detectable ({power})")],
+                              ("detectable", f"d_z detectable ({power}): α – Holm")],
                      {"analysis": str, "group_a": str, "group_b": str, "pair_on": str,
-                      "dz_ci": str,
+                      "dz_ci": str, "detectable": str,
                       "mean_diff": _f(4), "sd_diff": _f(4), "t": _f(2), "p": fmt_p,
-                      "p_holm": fmt_p, "cohens_dz": _f(2), "dz_detectable": _f(2)}), "",
-            f"d_z detectable: the smallest |d_z| each paired test detects with {power} "
-            f"power at α = {_level(alpha)} given its pairs (before Holm's adjustment, which "
-            "lowers the power; `dz_detectable`); a non-significant paired test is no evidence "
-            "against effects smaller than that.", ""]
+                      "p_holm": fmt_p, "cohens_dz": _f(2)}), "",
+            _detectable_note(power, alpha, "paired test"), ""]
     comp = _records(con, "SELECT * FROM within_subject_comparison ORDER BY analysis, "
                          "comparison = 'omnibus' DESC, comparison")
 
@@ -1110,6 +1126,8 @@ def section_guidance(con, section, alpha: float, figure: str | None) -> list[str
             r["metric"] = METRIC_LABEL.get(r["metric"], r["metric"])
             r["pair"] = f"{r['scenarios_none']} → {r['scenarios_voice']}"
             r["dz_ci"] = _interval(r["cohens_dz_ci_low"], r["cohens_dz_ci_high"])
+            r["detectable"] = _detectable(r)
+        power = f"{float(_params(con)['power']) * 100:g} %"
         out += [md_table(rows, [("comparison", "comparison"), ("road", "road"),
                                 ("traffic", "traffic"), ("metric", "metric"),
                                 ("n_pairs", "pairs"), ("n_unpaired", "unpaired"),
@@ -1118,12 +1136,13 @@ def section_guidance(con, section, alpha: float, figure: str | None) -> list[str
                                 ("ci_high", "CI upper"), ("t", "t"), ("p", "p"),
                                 ("p_holm", "Holm p"), ("cohens_dz", "d_z"),
                                 ("dz_ci", "d_z CI"),
-                                ("dz_detectable", "d_z detectable")],
+                                ("detectable", f"d_z detectable ({power}): α – Holm")],
                         {"comparison": str, "road": str, "traffic": str, "metric": str,
-                         "cohens_dz": _f(2), "dz_ci": str, "dz_detectable": _f(2),
+                         "cohens_dz": _f(2), "dz_ci": str, "detectable": str,
                          "mean_none": _f(3), "mean_voice": _f(3), "mean_diff": _f(3),
                          "ci_low": _f(3), "ci_high": _f(3), "t": _f(2), "p": fmt_p,
                          "p_holm": fmt_p}), ""]
+        out += [_detectable_note(power, alpha, "comparison"), ""]
         sig = [r for r in rows if _finite(r["p_holm"]) and r["p_holm"] < alpha]
         level = f"{float(_params(con)['confidence']) * 100:g} %"
         out += [("After Holm's adjustment, voice guidance changed: " + "; ".join(
