@@ -951,6 +951,12 @@ def _spec(name: str, description: str, *columns: tuple[str, str, str]) -> TableS
 
 D, N, V, B = "DOUBLE", "BIGINT", "VARCHAR", "BOOLEAN"
 AN = ("analysis", V, "Analysis name (config/study.toml).")
+PAIRED_SENSITIVITY_COLUMNS = (
+    ("dz_detectable", D, "Smallest |d_z| this test detects with probability `power` at "
+                         "`alpha`, given n_pairs (before Holm's adjustment)."),
+    ("dz_detectable_holm", D, "... at alpha / m, m the tests of its Holm family: the smallest "
+                              "|d_z| Holm's procedure detects with that power lies between "
+                              "dz_detectable and this."))
 
 TABLES = {t.name: t for t in (
     _spec("study_file_counts",
@@ -1143,11 +1149,7 @@ TABLES = {t.name: t for t in (
           ("ci_high", D, "Upper confidence limit."), ("cohens_dz", D, "mean_diff / sd_diff."),
           ("cohens_dz_ci_low", D, "Lower confidence limit of d_z (noncentral t)."),
           ("cohens_dz_ci_high", D, "Upper confidence limit of d_z."),
-          ("dz_detectable", D, "Smallest |d_z| this test detects with probability `power` at "
-                               "`alpha`, given n_pairs (before Holm's adjustment)."),
-          ("dz_detectable_holm", D, "... at alpha / m, m the tests of its Holm family: the "
-                                    "smallest |d_z| Holm's procedure detects with that power "
-                                    "lies between dz_detectable and this.")),
+          *PAIRED_SENSITIVITY_COLUMNS),
     _spec("within_subject_comparison",
           "Does accounting for repeated measures change the conclusion? Per comparison: the "
           "between-subjects test the paper used (Welch/Games-Howell when variances differ) "
@@ -1249,11 +1251,7 @@ TABLES = {t.name: t for t in (
           ("ci_high", D, "Upper confidence limit."), ("cohens_dz", D, "mean_diff / sd_diff."),
           ("cohens_dz_ci_low", D, "Lower confidence limit of d_z (noncentral t)."),
           ("cohens_dz_ci_high", D, "Upper confidence limit of d_z."),
-          ("dz_detectable", D, "Smallest |d_z| this test detects with probability `power` at "
-                               "`alpha`, given n_pairs (before Holm's adjustment)."),
-          ("dz_detectable_holm", D, "... at alpha / m, m the tests of its Holm family: the "
-                                    "smallest |d_z| Holm's procedure detects with that power "
-                                    "lies between dz_detectable and this.")),
+          *PAIRED_SENSITIVITY_COLUMNS),
     _spec("paper_comparison",
           "This data's results beside the paper's (Tables 5-9): published value, ours and "
           "ours - published.",
