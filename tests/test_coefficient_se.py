@@ -439,6 +439,14 @@ def test_a_vehicle_types_buses_as_clusters_equal_statsmodels():
 
 # ----------------------------------------------------------------- a2 choice bootstrap --
 
+def _one_bus_fit(rows: pd.DataFrame, params: CalibrationParams):
+    """Bus B1's calibration trips fitted as the calibration does: (groups, fuel_model
+    frame, a2 sweep frame, per-trip records)."""
+    groups = [_group("B1", "calibration", rows)]
+    models, sweep, *_ = calibration.fit_scopes(groups, {"B1": 0}, params)
+    return groups, models, sweep, _trip_records("B1", "calibration", rows)
+
+
 def _a2_choice_bootstrap(groups, trip_moments, sweep, params) -> pd.DataFrame:
     """The ``fuel_model_a2_bootstrap`` frame as the job builds it."""
     resamples = calibration.convex_rule_resamples(
@@ -465,10 +473,8 @@ def test_each_resample_chooses_as_a_fit_on_its_drawn_rows():
     # fit, sweep); the table's tallies must be those of these 200 refits
     params = CalibrationParams()
     rows = _borderline_trips()
-    groups = [_group("B1", "calibration", rows)]
-    models, sweep, *_ = calibration.fit_scopes(groups, {"B1": 0}, params)
-    table = _a2_choice_bootstrap(
-        groups, _trip_records("B1", "calibration", rows), sweep, params)
+    groups, models, sweep, trips = _one_bus_fit(rows, params)
+    table = _a2_choice_bootstrap(groups, trips, sweep, params)
     counts = calibration.trip_resample_counts(params.a2_bootstrap_seed, "diesel", 8,
                                               params.a2_bootstrap_replicates)
     tally: dict[tuple, int] = {}
@@ -511,8 +517,7 @@ def test_each_resample_chooses_as_a_fit_on_its_drawn_rows():
     ls = table[table.source == "least_squares"].iloc[0]
     assert ls.a2_min <= fit.a2 <= ls.a2_max
     # the same seed, the same table
-    again = _a2_choice_bootstrap(
-        groups, _trip_records("B1", "calibration", rows), sweep, params)
+    again = _a2_choice_bootstrap(groups, trips, sweep, params)
     pd.testing.assert_frame_equal(table, again)
 
 
@@ -523,9 +528,7 @@ def test_an_unstable_choice_is_called_so_and_none_is_drawn_without_replicates():
 
     params = CalibrationParams()
     rows = _borderline_trips()
-    groups = [_group("B1", "calibration", rows)]
-    _, sweep, *_ = calibration.fit_scopes(groups, {"B1": 0}, params)
-    trips = _trip_records("B1", "calibration", rows)
+    groups, _, sweep, trips = _one_bus_fit(rows, params)
     table = _a2_choice_bootstrap(groups, trips, sweep, params)
     con = duckdb.connect()
     con.register("t", table)
@@ -543,9 +546,7 @@ def test_an_unstable_choice_is_called_so_and_none_is_drawn_without_replicates():
 def _bootstrap_tables(rows: pd.DataFrame, params: CalibrationParams) -> tuple[list, dict]:
     """One bus's trips fitted and resampled as the calibration does: (its resamples, the
     a2-choice, convex-bootstrap and coefficient-SE frames by table name)."""
-    groups = [_group("B1", "calibration", rows)]
-    models, sweep, *_ = calibration.fit_scopes(groups, {"B1": 0}, params)
-    trips = _trip_records("B1", "calibration", rows)
+    groups, models, sweep, trips = _one_bus_fit(rows, params)
     resamples = calibration.convex_rule_resamples(groups, trips, ["diesel"], params)
     return resamples, {
         "fuel_model_a2_bootstrap": calibration.a2_choice_table(
@@ -563,9 +564,7 @@ def test_the_intervals_wording_where_the_choice_varies_and_with_unfitted_resampl
 
     params = CalibrationParams()
     rows = _borderline_trips()
-    groups = [_group("B1", "calibration", rows)]
-    models, sweep, *_ = calibration.fit_scopes(groups, {"B1": 0}, params)
-    trips = _trip_records("B1", "calibration", rows)
+    groups, models, sweep, trips = _one_bus_fit(rows, params)
     _, tables = _bootstrap_tables(rows, params)
     text = " ".join(_convex_bootstrap_section(_report_con(tables)))
     boot = tables["fuel_model_convex_bootstrap"].set_index("coefficient")
@@ -798,10 +797,8 @@ def test_the_fits_own_grid_choice_is_found_whatever_its_digits():
     params = replace(CalibrationParams(), a2_grid=tuple(1.23456789012345 * 10.0 ** e
                                                         for e in range(-11, -5)))
     rows = _clustered_rows(8, seed=19)
-    groups = [_group("B1", "calibration", rows)]
-    _, sweep, *_ = calibration.fit_scopes(groups, {"B1": 0}, params)
-    table = _a2_choice_bootstrap(
-        groups, _trip_records("B1", "calibration", rows), sweep, params)
+    groups, _, sweep, trips = _one_bus_fit(rows, params)
+    table = _a2_choice_bootstrap(groups, trips, sweep, params)
     fit = sweep[(sweep.scope == "vehicle_type") & sweep.chosen].iloc[0]
     assert fit.source == "grid"
     marked = table[table.fit_choice]
