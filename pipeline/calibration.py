@@ -39,6 +39,7 @@ from pipeline.warehouse import (
     path_literal,
     run_model,
     set_variables,
+    warehouse_file,
     write_frame,
 )
 
@@ -1093,6 +1094,7 @@ def run_calibrate(raw_dir: Path | None, db_path: Path, reports_dir: Path,
         Bad input or a failed check (the previous warehouse stays in place).
     """
     started = time.perf_counter()
+    db_path = warehouse_file(db_path)
     if config_path is None and (CONFIG_DIR / "calibration.toml").exists():
         config_path = CONFIG_DIR / "calibration.toml"
     params = load_params(CalibrationParams, config_path)

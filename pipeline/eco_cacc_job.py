@@ -22,7 +22,14 @@ from pipeline.config import (
     load_params,
     params_as_dict,
 )
-from pipeline.warehouse import PipelineError, atomic_build, comment_table, connect, write_frame
+from pipeline.warehouse import (
+    PipelineError,
+    atomic_build,
+    comment_table,
+    connect,
+    warehouse_file,
+    write_frame,
+)
 
 JOB = "eco-cacc"
 CODE_SOURCES = ("pipeline/eco_cacc.py", "pipeline/eco_cacc_job.py", "pipeline/physics.py",
@@ -204,6 +211,7 @@ def run_eco_cacc(db_path: Path, reports_dir: Path, config_path: Path | None = No
     from pipeline import eco_cacc
 
     started = time.perf_counter()
+    db_path = warehouse_file(db_path)
     if config_path is None and (CONFIG_DIR / "eco_cacc.toml").exists():
         config_path = CONFIG_DIR / "eco_cacc.toml"
     params = load_params(EcoCaccParams, config_path)

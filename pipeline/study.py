@@ -64,6 +64,7 @@ from pipeline.warehouse import (
     quote_literal,
     run_model,
     set_variables,
+    warehouse_file,
 )
 
 JOB = "study-report"
@@ -2207,7 +2208,7 @@ def run_study(raw_dir: Path | None, db_path: Path, reports_dir: Path,
         Bad input or a failed check (the previous warehouse stays in place).
     """
     started = time.perf_counter()
-    db_path, reports_dir = Path(db_path), Path(reports_dir)
+    db_path, reports_dir = warehouse_file(db_path), Path(reports_dir)
     if config_path is None and (CONFIG_DIR / "study.toml").exists():
         config_path = CONFIG_DIR / "study.toml"
     params = load_study_params(config_path)

@@ -81,6 +81,18 @@ DUCKDB_MAGIC = b"DUCK"
 """A DuckDB database file holds these bytes at offset 8 (after its header checksum)."""
 
 
+def warehouse_file(db_path: Path | str) -> Path:
+    """The file a ``--db`` names: its target when ``db_path`` is a symbolic link (followed
+    to the end of a chain, dangling or not), else ``db_path`` itself.
+
+    A job builds, locks, stamps and stores beside this file and swaps the new warehouse
+    into its place, so a symlinked warehouse (``data_clean/warehouse.duckdb`` pointing to
+    a larger disk) stays a link to the rebuilt file instead of being replaced by it.
+    """
+    db_path = Path(db_path)
+    return db_path.resolve() if db_path.is_symlink() else db_path
+
+
 def check_warehouse_path(db_path: Path) -> None:
     """Check that ``db_path`` is free or holds a DuckDB database, before a job builds
     over it: a directory or another kind of file there is bad ``--db`` input, named in

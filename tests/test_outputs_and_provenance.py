@@ -110,6 +110,33 @@ def test_a_db_path_holding_something_else_is_a_one_line_error(tmp_path, kind):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["w.duckdb"]
 
 
+def test_a_symlinked_warehouse_stays_a_link_to_the_rebuilt_file(tmp_path, capsys):
+    # the swap os.replace'd the link itself: data_clean/warehouse.duckdb pointing to a
+    # larger disk became a regular file in data_clean/, and the target went stale
+    raw = tmp_path / "raw"
+    write_vtcpfm_logs(raw, n_trips=2, n_per_trip=200)
+    (tmp_path / "disk").mkdir()
+    (tmp_path / "dc").mkdir()
+    link, target = tmp_path / "dc" / "wh.duckdb", tmp_path / "disk" / "wh.duckdb"
+    link.symlink_to(Path("..") / "disk" / "wh.duckdb")  # relative, and dangling at first
+    cfg = tmp_path / "grid.toml"
+    cfg.write_text(SMALL_GRID)
+    run_calibrate(raw, link, tmp_path / "rep", force=True)
+    run_eco_cacc(link, tmp_path / "rep", cfg, force=True)
+    assert link.is_symlink() and os.readlink(link) == str(Path("..") / "disk" / "wh.duckdb")
+    assert target.is_file() and not target.is_symlink()
+    with duckdb.connect(str(link), read_only=True) as con:  # read through the link
+        assert con.execute("SELECT count(*) FROM fuel_model").fetchone()[0] > 0
+        assert con.execute("SELECT count(*) FROM eco_cacc_summary").fetchone()[0] > 0
+    # stamps, locks and the clean store live beside the file, not beside the link
+    assert sorted(p.name for p in (tmp_path / "dc").iterdir()) == ["wh.duckdb"]
+    assert (target.parent / (target.name + ".calibrate.stamp")).exists()
+    capsys.readouterr()
+    run_calibrate(raw, link, tmp_path / "rep")
+    run_calibrate(raw, target, tmp_path / "rep")  # the same warehouse by either name
+    assert capsys.readouterr().err.count("up to date") == 2
+
+
 def test_a_deleted_report_file_is_a_rerun_not_up_to_date(tmp_path, capsys, monkeypatch):
     raw, db, _ = _calibrated(tmp_path)
     # a reports directory given relative to the working directory: the stamp lists its

@@ -11,7 +11,7 @@ import duckdb
 import numpy as np
 import pytest
 
-from pipeline import study
+from pipeline import study, study_ingest
 from pipeline.fuel_model import PUBLISHED_COEFFICIENTS, vt_cpfm_fuel_rate_lps
 from pipeline.physics import Vehicle, vehicle_power_kw
 from tests.conftest import assert_one_line_error, run_cli
@@ -136,6 +136,20 @@ def test_rerun_is_a_noop_and_a_forced_rebuild_is_identical(built):
     assert db.stat().st_mtime_ns == mtime
     study.run_study(raw, db, rep, force=True)
     assert _snapshot(db, rep) == first
+
+
+def test_study_through_a_symlinked_warehouse_keeps_the_link(tmp_path, built):
+    # the swap replaced the link by a regular file (see the calibration's twin test)
+    target = tmp_path / "disk" / "wh.duckdb"
+    target.parent.mkdir()
+    link = tmp_path / "wh.duckdb"
+    link.symlink_to(target)
+    study.run_study(built["raw"], link, tmp_path / "rep")
+    assert link.is_symlink() and link.resolve() == target.resolve() and target.is_file()
+    with duckdb.connect(str(link), read_only=True) as con:
+        assert con.execute("SELECT count(*) FROM follow_participant_mean").fetchone()[0] > 0
+    assert (target.parent / study_ingest.CACHE_DIRNAME).is_dir()
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["disk", "rep", "wh.duckdb"]
 
 
 def test_study_keeps_the_calibration_tables(tmp_path, built):
