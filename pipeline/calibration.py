@@ -522,7 +522,6 @@ def coefficient_uncertainty(groups: list[dict], trip_moments: list[dict], models
     """
     import numpy as np
     import pandas as pd
-    from scipy import special  # t quantile; scipy.stats would cost ~1 s of import
 
     scale = params.power_scale_kw
     vehicle_type = {g["bus_id"]: g["vehicle_type"] for g in groups}
@@ -549,8 +548,7 @@ def coefficient_uncertainty(groups: list[dict], trip_moments: list[dict], models
                 try:
                     cov = fm.vt_cpfm_covariance(cal, cross, model, a2_fixed, scale)
                     if bus_cross is not None:
-                        by_bus = fm.vt_cpfm_covariance(cal, bus_cross, model, a2_fixed,
-                                                       scale, with_cr2=False).clustered
+                        by_bus = fm.vt_cpfm_covariance(cal, bus_cross, model, a2_fixed, scale)
                 except ValueError as exc:  # as many samples as coefficients (min_fit_samples 0)
                     problem = f"no standard error: {exc}"
             for k, coef in enumerate(("a0", "a1", "a2")):
@@ -559,7 +557,8 @@ def coefficient_uncertainty(groups: list[dict], trip_moments: list[dict], models
                        "n_calibration": int(cal.n), "n_trips": len(mine),
                        "n_buses": len(firsts), "se_iid": None, "se_trip": None,
                        "se_trip_cr2": None, "df_bm": None, "se_bus": None, "ci_low": None,
-                       "ci_high": None}
+                       "ci_high": None, "se_bus_cr2": None, "df_bm_bus": None,
+                       "ci_bus_low": None, "ci_bus_high": None}
                 if a2_fixed and coef == "a2":
                     row["status"] = "fixed"
                     row["note"] = ("fixed at 0" if name == "linear"
@@ -574,22 +573,21 @@ def coefficient_uncertainty(groups: list[dict], trip_moments: list[dict], models
                 else:
                     row["status"] = "estimated"
                     row["se_iid"] = round_sig(float(np.sqrt(cov.iid[k, k])))
-                    if by_bus is not None:
-                        row["se_bus"] = round_sig(float(np.sqrt(by_bus[k, k])))
+                    if by_bus is not None and by_bus.clustered is not None:
+                        row["se_bus"] = round_sig(float(np.sqrt(by_bus.clustered[k, k])))
+                        row.update(_cr2_interval(by_bus, k, float(getattr(r, coef)),
+                                                 ("se_bus_cr2", "df_bm_bus", "ci_bus_low",
+                                                  "ci_bus_high")))
                     if cov.clustered is None:
                         row["note"] = (f"{len(cov.iid) + 1} or more calibration trips needed "
                                        "for trip-clustered errors")
                     else:
                         row["se_trip"] = round_sig(float(np.sqrt(cov.clustered[k, k])))
                         row["note"] = None
-                    if cov.cr2 is not None and np.isfinite(cov.df_bm[k]) and cov.df_bm[k] > 0:
-                        se = float(np.sqrt(cov.cr2[k, k]))
-                        df = float(cov.df_bm[k])
-                        half = float(special.stdtrit(df, 0.5 + COEFFICIENT_SE_CONFIDENCE / 2)
-                                     ) * se
-                        row.update(se_trip_cr2=round_sig(se), df_bm=round_sig(df),
-                                   ci_low=round_sig(float(getattr(r, coef)) - half),
-                                   ci_high=round_sig(float(getattr(r, coef)) + half))
+                    interval = _cr2_interval(cov, k, float(getattr(r, coef)),
+                                             ("se_trip_cr2", "df_bm", "ci_low", "ci_high"))
+                    if interval:
+                        row.update(interval)
                     elif cov.clustered is not None and cov.cr2 is None:
                         row["note"] = ("a trip has leverage (near) 1: it alone fixes a "
                                        "coefficient, so no CR2 error or interval")
@@ -597,6 +595,22 @@ def coefficient_uncertainty(groups: list[dict], trip_moments: list[dict], models
                         row["note"] = ("no Bell-McCaffrey degrees of freedom: no interval")
                 rows.append(row)
     return pd.DataFrame(rows, columns=list(COEFFICIENT_SE_DOC))
+
+
+def _cr2_interval(cov: fm.CoefficientCovariance, k: int, estimate: float,
+                  names: tuple[str, str, str, str]) -> dict[str, float]:
+    """Coefficient ``k``'s CR2 standard error, Bell-McCaffrey df and 95 % interval
+    (estimate +/- t(df) CR2), rounded, under ``names`` (se, df, low, high); empty when
+    ``cov`` has no CR2 (a cluster of leverage 1) or no positive finite df."""
+    import numpy as np
+    from scipy import special  # t quantile; scipy.stats would cost ~1 s of import
+
+    if cov.cr2 is None or not (np.isfinite(cov.df_bm[k]) and cov.df_bm[k] > 0):
+        return {}
+    se, df = float(np.sqrt(cov.cr2[k, k])), float(cov.df_bm[k])
+    half = float(special.stdtrit(df, 0.5 + COEFFICIENT_SE_CONFIDENCE / 2)) * se
+    return dict(zip(names, (round_sig(se), round_sig(df), round_sig(estimate - half),
+                            round_sig(estimate + half)), strict=True))
 
 
 def trip_resample_counts(seed: int, scope_id: str, n_trips: int, replicates: int):
@@ -1001,6 +1015,14 @@ COEFFICIENT_SE_DOC = {
               "bus, or with no more buses than parameters.",
     "ci_low": "Lower end of the 95 % interval: estimate - t(df_bm) se_trip_cr2.",
     "ci_high": "Upper end of the 95 % interval: estimate + t(df_bm) se_trip_cr2.",
+    "se_bus_cr2": "CR2 (Bell-McCaffrey) standard error with the buses as clusters, "
+                  "coefficient units: se_bus bias-reduced, for the few buses a type has; NULL "
+                  "where se_bus is, or when one bus alone fixes a coefficient (leverage 1).",
+    "df_bm_bus": "Bell-McCaffrey degrees of freedom of se_bus_cr2 (at most n_buses - 1).",
+    "ci_bus_low": "Lower end of the 95 % interval with the buses as clusters: estimate - "
+                  "t(df_bm_bus) se_bus_cr2. It counts the variation between the type's buses, "
+                  "which the trip-clustered interval (the buses held fixed) does not.",
+    "ci_bus_high": "Upper end of that interval: estimate + t(df_bm_bus) se_bus_cr2.",
     "n_calibration": "Calibration samples the fit used.",
     "n_trips": "Calibration trips (the clusters) of the scope.",
     "n_buses": "Buses with calibration trips in the scope (the clusters of se_bus).",
@@ -1009,7 +1031,8 @@ COEFFICIENT_SE_DOC = {
 COEFFICIENT_SE_DDL = ("scope VARCHAR, scope_id VARCHAR, model VARCHAR, coefficient VARCHAR, "
                       "estimate DOUBLE, status VARCHAR, se_iid DOUBLE, se_trip DOUBLE, "
                       "se_trip_cr2 DOUBLE, df_bm DOUBLE, se_bus DOUBLE, ci_low DOUBLE, "
-                      "ci_high DOUBLE, n_calibration BIGINT, "
+                      "ci_high DOUBLE, se_bus_cr2 DOUBLE, df_bm_bus DOUBLE, "
+                      "ci_bus_low DOUBLE, ci_bus_high DOUBLE, n_calibration BIGINT, "
                       "n_trips BIGINT, n_buses BIGINT, note VARCHAR")
 
 

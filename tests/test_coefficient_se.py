@@ -437,6 +437,74 @@ def test_a_vehicle_types_buses_as_clusters_equal_statsmodels():
     assert (table[table.scope == "bus"].n_buses == 1).all()
 
 
+def _five_bus_fit() -> tuple[pd.DataFrame, pd.DataFrame, pd.DataFrame]:
+    """Five diesel buses of three short trips each, with a bus-level offset in fuel rate:
+    (their rows with ``bus`` 0-4, the fitted models, the coefficient-SE table)."""
+    params = CalibrationParams()
+    rng = np.random.default_rng(17)
+    parts, groups, trips = [], [], []
+    for b in range(5):
+        rows = _clustered_rows(3, seed=40 + b).iloc[::5]
+        rows = rows.assign(y=rows.y + rng.normal(0, 3e-4))
+        bus = f"B{b}"
+        parts.append(rows.assign(bus=b))
+        groups.append(_group(bus, "calibration", rows))
+        trips += _trip_records(bus, "calibration", rows)
+    models, *_ = calibration.fit_scopes(groups, {f"B{b}": 0 for b in range(5)}, params)
+    table = calibration.coefficient_uncertainty(groups, trips, models, params)
+    return pd.concat(parts, ignore_index=True), models, table
+
+
+def test_a_vehicle_types_bus_clusters_cr2_equals_the_textbook_formulas():
+    # five diesel buses, a bus-level offset: the pooled fit's CR2 error, Bell-McCaffrey df
+    # and interval with the buses as clusters equal the hat-matrix formulas on the rows
+    # (_cr2_by_hand: Bell & McCaffrey 2002; Imbens & Kolesar 2016, eq. 9)
+    import scipy.stats as sps
+
+    rows, models, table = _five_bus_fit()
+    p, g = rows.p.to_numpy(), rows.bus.to_numpy()
+    for name in ("unconstrained", "convex"):
+        m = models[(models.scope == "vehicle_type") & (models.model == name)].iloc[0]
+        if name == "unconstrained":
+            X, y = np.column_stack([np.ones_like(p), p, p * p]), rows.y.to_numpy()
+        else:
+            X, y = np.column_stack([np.ones_like(p), p]), rows.y.to_numpy() - m.a2 * p * p
+        cov, df, _ = _cr2_by_hand(X, y, g)
+        got = table[(table.scope == "vehicle_type") & (table.model == name)
+                    & (table.status == "estimated")].sort_values("coefficient")
+        assert len(got) == X.shape[1]
+        np.testing.assert_allclose(got.se_bus_cr2, np.sqrt(np.diag(cov)), rtol=1e-8)
+        np.testing.assert_allclose(got.df_bm_bus, df, rtol=1e-8)
+        assert (got.df_bm_bus < 5 - 1).all()
+        half = sps.t.ppf(0.975, df) * np.sqrt(np.diag(cov))
+        np.testing.assert_allclose(got.ci_bus_low, got.estimate - half, rtol=1e-9)
+        np.testing.assert_allclose(got.ci_bus_high, got.estimate + half, rtol=1e-9)
+    assert table[table.scope == "bus"][["se_bus_cr2", "df_bm_bus", "ci_bus_low"]
+                                       ].isna().all().all()
+
+
+def test_the_report_shows_the_bus_clustered_intervals_in_their_own_table():
+    from pipeline.report.calibration import _coefficient_se_section
+
+    _, _, table = _five_bus_fit()
+    con = duckdb.connect()
+    con.register("se_df", table)
+    con.execute("CREATE TABLE fuel_model_coefficient_se AS SELECT * FROM se_df")
+    for name in ("fuel_model_a2_bootstrap", "fuel_model_convex_bootstrap"):
+        con.execute(f"CREATE TABLE {name} (scope VARCHAR)")
+    text = "\n".join(_coefficient_se_section(con))
+    a1 = table[(table.scope == "vehicle_type") & (table.model == "unconstrained")
+               & (table.coefficient == "a1")].iloc[0]
+    row = (f"| diesel | unconstrained | a1 | {a1.estimate:.4e} | {a1.se_bus:.3e} | "
+           f"{a1.se_bus_cr2:.3e} | {a1.df_bm_bus:.1f} | "
+           f"[{a1.ci_bus_low:.4e}, {a1.ci_bus_high:.4e}] | 5 |")
+    assert row in text, text
+    assert "the one to read when a type's model is to serve buses that were not logged" in text
+    assert "These types have 5 buses each." in text
+    # the trip-clustered table no longer carries a by-bus column
+    assert "| SE CR2 | df | 95 % interval | trips |" in text
+
+
 # ----------------------------------------------------------------- a2 choice bootstrap --
 
 def _one_bus_fit(rows: pd.DataFrame, params: CalibrationParams):

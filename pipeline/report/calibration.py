@@ -337,7 +337,6 @@ def _coefficient_se_section(con) -> list[str]:
     columns = [("scope_id", "vehicle type"), ("model", "model"), ("coefficient", "coef."),
                ("estimate", "estimate"), ("se_iid", "SE iid"), ("se_trip", "SE CR1"),
                ("se_trip_cr2", "SE CR2"), ("df_bm", "df"),
-               *([("se_bus", "SE by bus")] if by_bus else []),
                ("ci", "95 % interval"), ("n_trips", "trips"), ("published", "published"),
                ("inside", "published inside")]
     out = ["### Coefficient uncertainty", "",
@@ -361,14 +360,12 @@ def _coefficient_se_section(con) -> list[str]:
               if _has_rows(con, "fuel_model_a2_bootstrap") else "."), "",
            md_table(shown, columns,
                     {"scope_id": str, "model": str, "coefficient": str, "estimate": e4,
-                     "se_iid": e3, "se_trip": e3, "se_trip_cr2": e3, "se_bus": e3,
+                     "se_iid": e3, "se_trip": e3, "se_trip_cr2": e3,
                      "df_bm": lambda v: fmt_num(v, 1, "f"), "ci": str, "n_trips": str,
                      "published": e3}), ""]
     buses = [r["n_buses"] for r in rows if r["scope"] == "vehicle_type"]
     if by_bus:
-        out += ["The bus-clustered error takes a type's buses as the clusters: how much the "
-                "pooled coefficients would move with other buses of the type, not only other "
-                "trips.", ""]
+        out += _bus_clustered_part([r for r in shown if r["se_bus"] is not None])
     elif buses:
         out += ["With a type's buses as the clusters instead (how much the pooled "
                 "coefficients would move with other buses, not only other trips), an error "
@@ -413,6 +410,42 @@ def _coefficient_se_section(con) -> list[str]:
                 "least-squares errors "
                 "do not apply: " + ", ".join(bound[:20])
                 + (f" and {len(bound) - 20} more" if len(bound) > 20 else "") + ".", ""]
+    return out
+
+
+def _bus_clustered_part(rows: list[dict]) -> list[str]:
+    """Markdown: the vehicle-type coefficients' errors and intervals with the buses as
+    clusters (``rows``: those with a bus-clustered error)."""
+    e3 = lambda v: fmt_num(v, 3, "e")  # noqa: E731
+    shown = [{**r, "ci_bus": ("—" if r["ci_bus_low"] is None else
+                              f"[{fmt_num(r['ci_bus_low'], 4, 'e')}, "
+                              f"{fmt_num(r['ci_bus_high'], 4, 'e')}]")} for r in rows]
+    buses = [r["n_buses"] for r in rows]
+    out = ["With a type's buses as the clusters instead of its trips: how much the pooled "
+           "coefficients would move with other buses of the type, not only with other trips "
+           "of these buses. The trip-clustered interval above holds the logged buses fixed; "
+           "this one counts the variation between them, so it is the one to read when a "
+           "type's model is to serve buses that were not logged (an interval for the type's "
+           "coefficients, not for one bus's own). It is the estimate ± t(df) "
+           "times the CR2 error with the buses as clusters, with Bell-McCaffrey degrees of "
+           "freedom (at most buses − 1).", "",
+           md_table(shown, [("scope_id", "vehicle type"), ("model", "model"),
+                            ("coefficient", "coef."), ("estimate", "estimate"),
+                            ("se_bus", "SE CR1 by bus"), ("se_bus_cr2", "SE CR2 by bus"),
+                            ("df_bm_bus", "df"), ("ci_bus", "95 % interval by bus"),
+                            ("n_buses", "buses")],
+                    {"scope_id": str, "model": str, "coefficient": str,
+                     "estimate": lambda v: fmt_num(v, 4, "e"), "se_bus": e3,
+                     "se_bus_cr2": e3, "df_bm_bus": lambda v: fmt_num(v, 1, "f"),
+                     "ci_bus": str, "n_buses": str}), ""]
+    if min(buses) < FEW_CLUSTERS:
+        out += [f"These types have {_span(buses)} buses each. With fewer than about "
+                f"{FEW_CLUSTERS} clusters the CR1 error runs small (Cameron & Miller 2015); "
+                "CR2 with its degrees of freedom is built to correct that (Imbens & Kolesár "
+                "2016), and only more buses narrow this interval.", ""]
+    if any(r["ci_bus_low"] is None for r in rows):
+        out += ["A coefficient with no interval by bus has a bus of leverage 1 (one bus "
+                "alone fixes it) or no Bell-McCaffrey degrees of freedom.", ""]
     return out
 
 
