@@ -51,7 +51,7 @@ CONTRACT_TABLES = ("bus_log_clean", "bus_log_rejects", "vehicle", "trip_split", 
                    "calibration_example_trip", "calibration_bus_samples", "fuel_model_unfitted",
                    "fuel_model_trip_metrics", "fuel_model_coefficient_se",
                    "fuel_model_comparison", "fuel_model_a2_bootstrap",
-                   "fuel_model_convex_bootstrap",
+                   "fuel_model_convex_bootstrap", "fuel_model_convex_resamples",
                    "calibration_trip_moments")
 MODELS = ("convex", "unconstrained", "linear", "opmode")
 CODE_SOURCES = ("pipeline/__init__.py", "pipeline/calibration.py", "pipeline/config.py",
@@ -835,6 +835,34 @@ CONVEX_BOOTSTRAP_DDL = ("scope VARCHAR, scope_id VARCHAR, model VARCHAR, coeffic
                         "n_fitted BIGINT, n_replicates BIGINT, n_trips BIGINT, note VARCHAR")
 
 
+CONVEX_RESAMPLES_DOC = {
+    "scope": "vehicle_type.", "scope_id": "Vehicle type.",
+    "replicate": "Resample number, 1 to a2_bootstrap_replicates (the seeded draws of "
+                 "fuel_model_a2_bootstrap and fuel_model_convex_bootstrap).",
+    "source": "grid, least_squares or not_fitted, as in fuel_model_a2_bootstrap.",
+    "a0": "The resample's convex a0, L/s (NULL when not fitted).",
+    "a1": "Its a1, L/(s kW).",
+    "a2": "Its chosen a2, L/(s kW^2).",
+}
+CONVEX_RESAMPLES_DDL = ("scope VARCHAR, scope_id VARCHAR, replicate INTEGER, source VARCHAR, "
+                        "a0 DOUBLE, a1 DOUBLE, a2 DOUBLE")
+
+
+def convex_resample_table(resamples: list[ConvexResamples]) -> pd.DataFrame:
+    """Every resample's convex model, one row each (what the eco-cacc job propagates into
+    its savings), coefficients rounded as stored results are."""
+    import pandas as pd
+
+    rows = [{"scope": "vehicle_type", "scope_id": res.scope_id, "replicate": b + 1,
+             "source": source,
+             **{name: (None if value != value else round_sig(float(value)))
+                for name, value in zip(("a0", "a1", "a2"), coefficients, strict=True)}}
+            for res in resamples
+            for b, ((source, _), coefficients) in enumerate(zip(res.choices, res.coefficients,
+                                                               strict=True))]
+    return pd.DataFrame(rows, columns=list(CONVEX_RESAMPLES_DOC))
+
+
 A2_BOOTSTRAP_DOC = {
     "scope": "vehicle_type.", "scope_id": "Vehicle type.",
     "source": "grid (an order of magnitude of a2_grid), least_squares (the resample's own "
@@ -1272,6 +1300,11 @@ def _calibrate(source: RawSource, paths: list[Path], vehicles_path: Path,
                         "Trip-bootstrap standard errors and 95 % percentile intervals of each "
                         "vehicle type's convex coefficients, the a2 choice included.",
                         CONVEX_BOOTSTRAP_DOC)
+            write_frame(con, "fuel_model_convex_resamples", convex_resample_table(resamples),
+                        CONVEX_RESAMPLES_DDL,
+                        "Each resample's convex model per vehicle type (the resamples of "
+                        "fuel_model_a2_bootstrap): the calibration's uncertainty as models "
+                        "that later steps can propagate.", CONVEX_RESAMPLES_DOC)
             write_frame(con, "fuel_model_comparison",
                         model_comparison(evaluation["trip_sums"], models), COMPARISON_DDL,
                         "Each scope's convex model against its other models on the same "

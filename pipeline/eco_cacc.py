@@ -1431,7 +1431,8 @@ def optimise_approaches(vehicle: Vehicle, fuel_model, initial_speed_kmh, time_to
                         d_down_m=None, speed_limit_kmh: float = 65.0,
                         grid: CandidateGrid = DEFAULT_GRID, *, strategy: str = "eco_cacc",
                         green_remaining_s=None, red_duration_s=None, grade: float = 0.0,
-                        settings: AdvisorSettings = DEFAULT_SETTINGS) -> pd.DataFrame:
+                        settings: AdvisorSettings = DEFAULT_SETTINGS,
+                        fuel_basis: bool = False) -> pd.DataFrame:
     """Evaluate a strategy on many approaches at once (vectorised over approaches and grid).
 
     For Eco-CACC every case-2 approach is simulated for every feasible (a, f_p) of ``grid``,
@@ -1459,12 +1460,15 @@ def optimise_approaches(vehicle: Vehicle, fuel_model, initial_speed_kmh, time_to
         Constant grade, rise/run.
     settings : AdvisorSettings
         Fixed parameters.
+    fuel_basis : bool
+        Add :data:`FUEL_BASIS_COLUMNS`: each decided plan's fuel per unit coefficient
+        (:func:`plan_fuel_basis_ml`).
 
     Returns
     -------
     pandas.DataFrame
         One row per approach, columns :data:`EVAL_COLUMNS` (plus ``green_remaining_s`` and
-        ``red_duration_s`` when given). ``fuel_ml``, ``travel_time_s``, ``decel_mps2`` and
+        ``red_duration_s`` when given, and the fuel basis when asked). ``fuel_ml``, ``travel_time_s``, ``decel_mps2`` and
         ``throttle`` are NaN for infeasible rows.
 
     Raises
@@ -1479,8 +1483,39 @@ def optimise_approaches(vehicle: Vehicle, fuel_model, initial_speed_kmh, time_to
     rows = _prepare_rows(ctx, initial_speed_kmh, time_to_green_s, d_up_m, d_down_m,
                          green_remaining_s, red_duration_s, speed_limit_kmh)
     dec = _evaluate(ctx, rows, strategy, grid)
-    return _frame(rows, dec, strategy,
-                  with_signal=green_remaining_s is not None or red_duration_s is not None)
+    frame = _frame(rows, dec, strategy,
+                   with_signal=green_remaining_s is not None or red_duration_s is not None)
+    if fuel_basis:
+        frame = frame.assign(**plan_fuel_basis_ml(ctx, rows, dec))
+    return frame
+
+
+FUEL_BASIS_COLUMNS = ("fuel_ml_per_a0", "fuel_ml_per_a1", "fuel_ml_per_a2")
+"""A feasible plan's fuel per unit of each coefficient: the plan's fuel under any model
+(a0, a1, a2) is a0 * fuel_ml_per_a0 + a1 * fuel_ml_per_a1 + a2 * fuel_ml_per_a2."""
+
+
+def plan_fuel_basis_ml(ctx: _Ctx, rows: _Rows, dec: dict) -> dict[str, np.ndarray]:
+    """The decided plans rerun under the unit models (1, 0, 0), (0, 1, 0), (0, 0, 1).
+
+    Equation (8) is linear in (a0, a1, a2) for a given trajectory, and a plan's trajectory
+    (the dynamics model at its decided decelerations, cruise speeds and throttles) does not
+    depend on the fuel model. So each plan's fuel is a0 T + a1 sum(P+ dt) + a2 sum(P+^2 dt),
+    and these three sums (in mL per unit coefficient: s, kW s, kW^2 s times 1000) give its
+    fuel under any other model without optimising again. NaN for infeasible rows.
+    """
+    from pipeline.fuel_model import QuadraticFuelModel
+
+    feasible = np.flatnonzero(dec["feasible"])
+    out = {}
+    for name, unit in zip(FUEL_BASIS_COLUMNS, ((1.0, 0.0, 0.0), (0.0, 1.0, 0.0),
+                                               (0.0, 0.0, 1.0)), strict=True):
+        values = np.full(len(dec["feasible"]), np.nan)
+        if feasible.size:
+            unit_ctx = _context(ctx.vehicle, QuadraticFuelModel(*unit), ctx.grade, ctx.settings)
+            values[feasible] = 1000.0 * _run_plans(unit_ctx, rows, dec, feasible)[0].fuel
+        out[name] = values
+    return out
 
 
 def evaluate_approach(vehicle: Vehicle, fuel_model, approach: Approach, strategy: str = "eco_cacc",
@@ -1541,12 +1576,13 @@ def evaluation_grid(vehicle: Vehicle, fuel_model, speeds_kmh=tuple(range(20, 66,
                     speed_limit_kmh: float = 65.0, d_down_m: float | None = None,
                     strategies=STRATEGIES, grid: CandidateGrid = DEFAULT_GRID,
                     grade: float = 0.0,
-                    settings: AdvisorSettings = DEFAULT_SETTINGS) -> pd.DataFrame:
+                    settings: AdvisorSettings = DEFAULT_SETTINGS,
+                    fuel_basis: bool = False) -> pd.DataFrame:
     """All strategies on the full factorial of arrival speeds x times to green x d_up.
 
     Parameters
     ----------
-    vehicle, fuel_model, speed_limit_kmh, grid, grade, settings
+    vehicle, fuel_model, speed_limit_kmh, grid, grade, settings, fuel_basis
         As in :func:`optimise_approaches`.
     speeds_kmh : sequence of float
         Arrival speeds, km/h (default 20, 25, ..., 65).
@@ -1575,7 +1611,8 @@ def evaluation_grid(vehicle: Vehicle, fuel_model, speeds_kmh=tuple(range(20, 66,
     mesh = [m.ravel() for m in np.meshgrid(*axes, indexing="ij")]
     frames = [optimise_approaches(vehicle, fuel_model, mesh[0], mesh[1], mesh[2], d_down_m,
                                   speed_limit_kmh, grid, strategy=name, grade=grade,
-                                  settings=settings) for name in strategies]
+                                  settings=settings, fuel_basis=fuel_basis)
+              for name in strategies]
     return pd.concat(frames, ignore_index=True)
 
 

@@ -36,7 +36,8 @@ CODE_SOURCES = ("pipeline/eco_cacc.py", "pipeline/eco_cacc_job.py", "pipeline/ph
                 "pipeline/fuel_model.py", "pipeline/warehouse.py", "pipeline/provenance.py",
                 "pipeline/config.py", "pipeline/report/__init__.py", "pipeline/report/eco_cacc.py",
                 "sql/macros.sql")
-OUTPUT_TABLES = ("eco_cacc_eval", "eco_cacc_saving", "eco_cacc_summary", "eco_cacc_profile")
+OUTPUT_TABLES = ("eco_cacc_eval", "eco_cacc_saving", "eco_cacc_summary", "eco_cacc_profile",
+                 "eco_cacc_saving_uncertainty")
 """What a build writes: a stamp is only trusted while the warehouse still holds them."""
 
 
@@ -107,7 +108,37 @@ EVAL_DOC = {
     "stops": "Number of stops.",
     "feasible": "False when no valid profile exists; see reason.",
     "reason": "Why the approach is infeasible ('' when feasible).",
+    "fuel_ml_per_a0": "The plan's fuel per unit a0, mL per L/s: its zone time in s, times "
+                      "1000 (NULL if infeasible). The plan's fuel under any model (a0, a1, "
+                      "a2) is a0 fuel_ml_per_a0 + a1 fuel_ml_per_a1 + a2 fuel_ml_per_a2 "
+                      "(equation 8 is linear in them and the trajectory does not depend on "
+                      "them).",
+    "fuel_ml_per_a1": "The plan's fuel per unit a1, mL per L/(s kW): 1000 sum(P+ dt), kW s.",
+    "fuel_ml_per_a2": "The plan's fuel per unit a2, mL per L/(s kW^2): 1000 sum(P+^2 dt), "
+                      "kW^2 s.",
 }
+UNCERTAINTY_DOC = {
+    "vehicle_type": "Vehicle type.", "versus": "base or glosa.",
+    "case": "Eco-CACC case of the approaches summed ('all' = every case), as in "
+            "eco_cacc_summary.",
+    "approaches": "Approaches feasible for both strategies (those of eco_cacc_summary).",
+    "boot_mean": "Mean saving %, 100 (other - eco) / other on the sums, over the resampled "
+                 "models.",
+    "boot_se": "Standard deviation of the saving % over the resampled models.",
+    "ci_low": "Lower end of the percentile interval of the saving % over the resampled "
+              "models (numpy's linear quantiles).",
+    "ci_high": "Upper end of that interval.",
+    "confidence": "Level of the interval.",
+    "n_resamples": "Resampled convex models used (the fitted ones of "
+                   "fuel_model_convex_resamples).",
+    "note": "What the interval holds fixed, or why it is missing.",
+}
+UNCERTAINTY_DDL = ('vehicle_type VARCHAR, versus VARCHAR, "case" VARCHAR, approaches BIGINT, '
+                   "boot_mean DOUBLE, boot_se DOUBLE, ci_low DOUBLE, ci_high DOUBLE, "
+                   "confidence DOUBLE, n_resamples BIGINT, note VARCHAR")
+SAVING_CONFIDENCE = 0.95
+HELD_PLANS_NOTE = ("plans held as optimised for the fitted model; re-optimised per resample, "
+                   "Eco-CACC would use no more fuel (up to the grid refinement)")
 SAVING_DOC = {
     "vehicle_type": "Vehicle type.", "initial_speed_kmh": "Arrival speed, km/h.",
     "time_to_green_s": "Time to green, s.", "d_up_m": "Zone entry to stop line, m.",
@@ -195,6 +226,87 @@ def saving_frame(evaluation):
     return pd.concat(parts, ignore_index=True)
 
 
+def _convex_resamples(db_path: Path, settings: DuckDBSettings) -> dict:
+    """Per vehicle type, the fitted resampled convex models of the calibration
+    (``fuel_model_convex_resamples``: rows (a0, a1, a2) in replicate order), or {} for a
+    warehouse without them (an older calibration, or a2_bootstrap_replicates = 0)."""
+    import numpy as np
+
+    con = connect(db_path, settings, read_only=True)
+    try:
+        if not _has_table(con, "fuel_model_convex_resamples"):
+            return {}
+        rows = con.execute("""
+            SELECT scope_id, a0, a1, a2 FROM fuel_model_convex_resamples
+            WHERE scope = 'vehicle_type' AND source <> 'not_fitted'
+            ORDER BY scope_id, replicate""").fetchall()
+    finally:
+        con.close()
+    out: dict[str, list] = {}
+    for vt, *coefficients in rows:
+        out.setdefault(vt, []).append(coefficients)
+    return {vt: np.array(v, dtype=float) for vt, v in out.items()}
+
+
+def saving_uncertainty(evaluation, resamples: dict, confidence: float = SAVING_CONFIDENCE):
+    """The fuel saving of Eco-CACC on the summary's sums, under every resampled model.
+
+    Each approach's plans stay as optimised for the fitted model; their fuel under a
+    resampled model (a0, a1, a2) is (a0, a1, a2) . (fuel_ml_per_a0, _a1, _a2) (see
+    :func:`pipeline.eco_cacc.plan_fuel_basis_ml`). Base and GLOSA do not depend on the
+    model; a plan re-optimised for a resample would use no more Eco-CACC fuel (up to the
+    grid refinement around that model's best deceleration), so each resample's saving here
+    is at most, to that precision, the re-optimised one.
+
+    Parameters
+    ----------
+    evaluation : ``eco_cacc_eval`` rows with the fuel-basis columns.
+    resamples : vehicle type -> (R, 3) resampled (a0, a1, a2) (:func:`_convex_resamples`).
+    confidence : level of the percentile interval.
+
+    Returns
+    -------
+    The ``eco_cacc_saving_uncertainty`` frame (columns of :data:`UNCERTAINTY_DOC`), one row
+    per vehicle type with resamples, versus and case ('all' first), as eco_cacc_summary.
+    """
+    import numpy as np
+    import pandas as pd
+
+    from pipeline.eco_cacc import FUEL_BASIS_COLUMNS
+
+    keys = ["vehicle_type", "initial_speed_kmh", "time_to_green_s", "d_up_m"]
+    basis = list(FUEL_BASIS_COLUMNS)
+    ok = evaluation[evaluation.feasible]
+    eco = ok[ok.strategy == "eco_cacc"][[*keys, "case", *basis]]
+    rows = []
+    for vt, coefficients in sorted(resamples.items()):
+        for other in ("base", "glosa"):
+            oth = ok[(ok.strategy == other)][keys + basis]
+            both = eco[eco.vehicle_type == vt].merge(oth, on=keys, suffixes=("_eco", "_other"))
+            if both.empty:
+                continue
+            cases = [("all", both)] + [(c, both[both.case == c])
+                                       for c in sorted(both.case.unique())]
+            for case, part in cases:
+                fuel_eco = coefficients @ part[[f"{c}_eco" for c in basis]].to_numpy().sum(0)
+                fuel_other = coefficients @ part[[f"{c}_other" for c in basis]].to_numpy().sum(0)
+                saving = 100.0 * (fuel_other - fuel_eco) / fuel_other
+                enough = len(saving) >= 2
+                tail = (1.0 - confidence) / 2
+                rows.append({
+                    "vehicle_type": vt, "versus": other, "case": case,
+                    "approaches": int(len(part)),
+                    "boot_mean": provenance.round_sig(float(saving.mean())) if len(saving) else None,
+                    "boot_se": provenance.round_sig(float(saving.std(ddof=1))) if enough else None,
+                    "ci_low": provenance.round_sig(float(np.quantile(saving, tail))) if enough else None,
+                    "ci_high": (provenance.round_sig(float(np.quantile(saving, 1.0 - tail)))
+                                if enough else None),
+                    "confidence": confidence, "n_resamples": int(len(saving)),
+                    "note": HELD_PLANS_NOTE if enough else
+                            "fewer than 2 fitted resamples: no interval"})
+    return pd.DataFrame(rows, columns=list(UNCERTAINTY_DOC))
+
+
 def _round_frame(frame, digits: int = 12):
     out = frame.copy()
     for col in out.columns:
@@ -229,7 +341,11 @@ def run_eco_cacc(db_path: Path, reports_dir: Path, config_path: Path | None = No
     if not models:
         raise PipelineError(f"{db_path}: no convex fuel model per vehicle type to evaluate")
     inputs = {vt: repr((v, m)) for vt, (v, m) in sorted(models.items())}
-    key = provenance.build_key(JOB, inputs, params_as_dict(params),
+    resamples = {vt: r for vt, r in _convex_resamples(db_path, params.duckdb).items()
+                 if vt in models}
+    resample_inputs = {f"convex resamples: {vt}": repr(r.tolist())
+                       for vt, r in sorted(resamples.items())}
+    key = provenance.build_key(JOB, {**inputs, **resample_inputs}, params_as_dict(params),
                                {"db": str(Path(db_path).resolve()),
                                 "reports": str(Path(reports_dir).resolve())},
                                sources=CODE_SOURCES)
@@ -251,7 +367,7 @@ def run_eco_cacc(db_path: Path, reports_dir: Path, config_path: Path | None = No
         grid = eco_cacc.evaluation_grid(vehicle, model, params.speeds_kmh,
                                         params.times_to_green_s, params.d_up_m,
                                         params.speed_limit_kmh, params.d_down_m or None,
-                                        grade=params.grade)
+                                        grade=params.grade, fuel_basis=True)
         timings[f"grid_{vt}_s"] = round(time.perf_counter() - t0, 3)
         timings[f"grid_{vt}_approaches"] = int(len(grid))
         frames.append(grid.assign(vehicle_type=vt))
@@ -272,7 +388,7 @@ def run_eco_cacc(db_path: Path, reports_dir: Path, config_path: Path | None = No
                                             case=res.case))
     evaluation = pd.concat(frames, ignore_index=True)
     evaluation = evaluation.assign(grade=float(params.grade))
-    columns = list(eco_cacc.EVAL_COLUMNS)
+    columns = [*eco_cacc.EVAL_COLUMNS, *eco_cacc.FUEL_BASIS_COLUMNS]
     columns.insert(columns.index("d_down_m") + 1, "grade")
     evaluation = evaluation[["vehicle_type", *columns]]
     savings = saving_frame(evaluation)
@@ -288,7 +404,8 @@ def run_eco_cacc(db_path: Path, reports_dir: Path, config_path: Path | None = No
                "vehicle_type VARCHAR, initial_speed_kmh DOUBLE, time_to_green_s DOUBLE, "
                "d_up_m DOUBLE, d_down_m DOUBLE, grade DOUBLE, strategy VARCHAR, \"case\" VARCHAR, "
                "decel_mps2 DOUBLE, throttle DOUBLE, fuel_ml DOUBLE, travel_time_s DOUBLE, "
-               "stops INTEGER, feasible BOOLEAN, reason VARCHAR",
+               "stops INTEGER, feasible BOOLEAN, reason VARCHAR, fuel_ml_per_a0 DOUBLE, "
+               "fuel_ml_per_a1 DOUBLE, fuel_ml_per_a2 DOUBLE",
                "Eco-CACC, base driver and GLOSA over a grid of approaches per vehicle type; "
                "every strategy covers the same zone d_up + d_down.", EVAL_DOC)
         write_frame(con, "eco_cacc_saving", _round_frame(savings),
@@ -311,11 +428,18 @@ def run_eco_cacc(db_path: Path, reports_dir: Path, config_path: Path | None = No
                       "Summed fuel of Eco-CACC against base and GLOSA per vehicle type, overall "
                       "and per Eco-CACC case, over the feasible approaches of eco_cacc_saving.",
                       SUMMARY_DOC)
+        write_frame(con, "eco_cacc_saving_uncertainty",
+                    saving_uncertainty(evaluation, resamples), UNCERTAINTY_DDL,
+                    "The saving of eco_cacc_summary under each resampled convex model of the "
+                    "calibration (fuel_model_convex_resamples), the plans held: how much the "
+                    "fuel model's uncertainty moves it.", UNCERTAINTY_DOC)
         synthetic = con.execute("SELECT any_value(synthetic_sample) FROM calibration_run"
                                 ).fetchall()[0][0] if _has_table(con, "calibration_run") else None
     section = {"job": JOB, "synthetic_sample": bool(synthetic), "models": inputs,
-               "inputs_sha256": {f"fuel model and vehicle: {vt}": provenance.text_sha256(text)
-                                 for vt, text in inputs.items()},
+               "inputs_sha256": {**{f"fuel model and vehicle: {vt}":
+                                    provenance.text_sha256(text) for vt, text in inputs.items()},
+                                 **{name: provenance.text_sha256(text)
+                                    for name, text in resample_inputs.items()}},
                "parameters": params_as_dict(params),
                "code_version": provenance.git_commit(),
                "code_sha256": provenance.code_hash(CODE_SOURCES),

@@ -150,6 +150,51 @@ def test_vectorised_matches_single(results):
                 or row.decel_mps2 == r.decel_mps2
 
 
+def test_fuel_basis_is_the_profiles_time_and_power_sums(results):
+    # hand-computed from each profile: per step, P = equation (9) at its start speed and
+    # acceleration, dt its length; the basis is 1000 sum(dt (1, P+, P+^2)), the zone time
+    # for a0; and any model's fuel is a . basis (equation 8 is linear in a)
+    for strategy in ec.STRATEGIES:
+        plain = [a for a in APPROACHES if a.green_remaining_s is None and a.d_down_m is None
+                 and a.grade == 0.0]
+        frame = ec.optimise_approaches(BUS, DIESEL, [a.initial_speed_kmh for a in plain],
+                                       [a.time_to_green_s for a in plain],
+                                       [a.d_up_m for a in plain], strategy=strategy,
+                                       fuel_basis=True)
+        assert list(frame.columns) == [*ec.EVAL_COLUMNS, *ec.FUEL_BASIS_COLUMNS]
+        for row, a in zip(frame.itertuples(index=False), plain, strict=True):
+            p = _result(results, a, strategy).profile
+            dt = np.diff(p.time_s)
+            power = np.maximum(vehicle_power_kw(BUS, p.speed_kmh, p.accel_mps2, 0.0), 0.0)[:-1]
+            want = 1000.0 * np.array([dt.sum(), (dt * power).sum(), (dt * power ** 2).sum()])
+            got = np.array([row.fuel_ml_per_a0, row.fuel_ml_per_a1, row.fuel_ml_per_a2])
+            np.testing.assert_allclose(got, want, rtol=1e-9)
+            assert row.fuel_ml_per_a0 == pytest.approx(1000.0 * row.travel_time_s, rel=1e-12)
+            coef = np.array([DIESEL.a0, DIESEL.a1, DIESEL.a2])
+            assert coef @ got == pytest.approx(row.fuel_ml, rel=1e-12)
+
+
+def test_fuel_basis_gives_any_models_fuel_for_the_same_plans():
+    # plans decided under the hybrid model on a downhill grade: their fuel under the diesel
+    # model (the basis) equals the plans rerun under it (base and GLOSA do not depend on
+    # the model, so there it is also the diesel run's own fuel)
+    speed, t_r, d_up = np.meshgrid([25.0, 50.0], [0.0, 15.0, 35.0], [150.0, 300.0])
+    args = (speed.ravel(), t_r.ravel(), d_up.ravel())
+    for strategy in ec.STRATEGIES:
+        hyb = ec.optimise_approaches(BUS, HYBRID, *args, strategy=strategy, grade=-0.03,
+                                     fuel_basis=True)
+        assert hyb.feasible.all()
+        basis = hyb[list(ec.FUEL_BASIS_COLUMNS)].to_numpy()
+        np.testing.assert_allclose(basis @ [HYBRID.a0, HYBRID.a1, HYBRID.a2], hyb.fuel_ml,
+                                   rtol=1e-12)
+        if strategy != "eco_cacc":
+            dsl = ec.optimise_approaches(BUS, DIESEL, *args, strategy=strategy, grade=-0.03)
+            np.testing.assert_allclose(basis @ [DIESEL.a0, DIESEL.a1, DIESEL.a2], dsl.fuel_ml,
+                                       rtol=1e-12)
+    bad = ec.optimise_approaches(BUS, DIESEL, [50.0], [10.0], [1.0], fuel_basis=True)
+    assert not bad.feasible.any() and bad[list(ec.FUEL_BASIS_COLUMNS)].isna().all().all()
+
+
 def test_inputs_not_mutated():
     speed = np.array([50.0, 30.0, -1.0])
     t_r = np.array([20.0, 0.0, 10.0])

@@ -134,3 +134,97 @@ def test_a_rebuilt_warehouse_is_never_taken_as_up_to_date(tmp_path):
     tables = {r[0] for r in con.execute("SELECT table_name FROM duckdb_tables()").fetchall()}
     con.close()
     assert {"eco_cacc_eval", "eco_cacc_saving", "eco_cacc_summary", "eco_cacc_profile"} <= tables
+
+
+def _held_plan_fuel_ml(vehicle, decided_under, model, speeds, t_r, d_up, strategy):
+    """Fuel (mL) of the plans decided under ``decided_under``, rerun under ``model``
+    through the optimiser's own plan runner (reference for the fuel basis)."""
+    import numpy as np
+
+    from pipeline import eco_cacc as ec
+
+    ctx = ec._context(vehicle, decided_under, 0.0, ec.DEFAULT_SETTINGS)
+    rows = ec._prepare_rows(ctx, speeds, t_r, d_up, None, None, None, 65.0)
+    dec = ec._evaluate(ctx, rows, strategy, ec.DEFAULT_GRID)
+    sel = np.flatnonzero(dec["feasible"])
+    run = ec._run_plans(ec._context(vehicle, model, 0.0, ec.DEFAULT_SETTINGS), rows, dec, sel)
+    return 1000.0 * run[0].fuel
+
+
+def test_the_saving_interval_equals_the_plans_rerun_under_each_resampled_model():
+    # reference: every resampled model's fuel of the held plans, by rerunning them (not
+    # through the fuel basis), summed per case, saving and percentiles by hand
+    import numpy as np
+    import pandas as pd
+
+    from pipeline import eco_cacc as ec
+    from pipeline.eco_cacc_job import HELD_PLANS_NOTE, saving_uncertainty
+    from pipeline.fuel_model import PUBLISHED_COEFFICIENTS, QuadraticFuelModel
+    from tests.test_eco_cacc import BUS
+
+    point = QuadraticFuelModel(*PUBLISHED_COEFFICIENTS["diesel"])
+    rng = np.random.default_rng(5)
+    draws = np.array([point.a0, point.a1, point.a2]) * rng.normal(1.0, 0.05, (12, 3))
+    speeds, t_r, d_up = (m.ravel() for m in np.meshgrid([30.0, 55.0], [0.0, 10.0, 30.0],
+                                                        [200.0], indexing="ij"))
+    grid = ec.evaluation_grid(BUS, point, [30.0, 55.0], [0.0, 10.0, 30.0], [200.0],
+                              fuel_basis=True).assign(vehicle_type="diesel")
+    table = saving_uncertainty(grid, {"diesel": draws})
+    eco = grid[grid.strategy == "eco_cacc"].reset_index(drop=True)
+    for versus in ("base", "glosa"):
+        held = {s: np.array([_held_plan_fuel_ml(BUS, point, QuadraticFuelModel(*d), speeds,
+                                                t_r, d_up, s) for d in draws])
+                for s in ("eco_cacc", versus)}
+        for case in ["all", *sorted(eco.case.unique())]:
+            mask = np.ones(len(eco), bool) if case == "all" else (eco.case == case).to_numpy()
+            saving = 100 * (held[versus][:, mask].sum(1) - held["eco_cacc"][:, mask].sum(1)) \
+                / held[versus][:, mask].sum(1)
+            row = table[(table.versus == versus) & (table.case == case)].iloc[0]
+            assert row.approaches == mask.sum() and row.n_resamples == 12
+            np.testing.assert_allclose([row.boot_mean, row.boot_se, row.ci_low, row.ci_high],
+                                       [saving.mean(), saving.std(ddof=1),
+                                        *np.quantile(saving, [0.025, 0.975])], rtol=1e-9)
+            assert row.note == HELD_PLANS_NOTE
+    # the resamples' spread is the interval's: none when every resample is the point model
+    same = saving_uncertainty(grid, {"diesel": np.tile([point.a0, point.a1, point.a2], (5, 1))})
+    assert (same.ci_high - same.ci_low).abs().max() < 1e-9
+    one = saving_uncertainty(grid, {"diesel": draws[:1]})
+    assert one.ci_low.isna().all() and one.note.str.contains("fewer than 2").all()
+    assert saving_uncertainty(grid, {}).empty and isinstance(one, pd.DataFrame)
+
+
+def test_the_report_states_the_saving_interval_and_the_job_follows_the_resamples(tmp_path,
+                                                                               capsys):
+    raw = tmp_path / "raw"
+    write_vtcpfm_logs(raw, n_trips=6, n_per_trip=300)
+    db, rep = tmp_path / "wh.duckdb", tmp_path / "rep"
+    cfg = tmp_path / "eco.toml"
+    cfg.write_text(SMALL_GRID)
+    run_calibrate(raw, db, rep)
+    run_eco_cacc(db, rep, cfg)
+    con = duckdb.connect(str(db), read_only=True)
+    row = con.execute("""SELECT ci_low, ci_high, n_resamples FROM eco_cacc_saving_uncertainty
+                         WHERE versus = 'base' AND "case" = 'all'""").fetchone()
+    n_fitted = con.execute("SELECT count(*) FROM fuel_model_convex_resamples WHERE source "
+                           "<> 'not_fitted'").fetchone()[0]
+    con.close()
+    assert row[2] == n_fitted > 100 and row[0] < row[1]
+    text = (rep / "eco_cacc.md").read_text()
+    assert "95 % interval (fuel model)" in text
+    assert f"[{row[0]:.2f}, {row[1]:.2f}]" in text
+    assert f"over the calibration's {n_fitted} resampled convex models" in text
+    # other resamples (the calibration rerun elsewhere) are other inputs: a rebuild
+    con = duckdb.connect(str(db))
+    con.execute("UPDATE fuel_model_convex_resamples SET a0 = a0 * 1.01 WHERE replicate = 1")
+    con.close()
+    capsys.readouterr()
+    run_eco_cacc(db, rep, cfg)
+    assert "up to date" not in capsys.readouterr().err
+    # a calibration without resamples: the table is empty and the report has no interval
+    (tmp_path / "cal.toml").write_text("a2_bootstrap_replicates = 0\n")
+    run_calibrate(raw, db, rep, tmp_path / "cal.toml")
+    run_eco_cacc(db, rep, cfg)
+    con = duckdb.connect(str(db), read_only=True)
+    assert con.execute("SELECT count(*) FROM eco_cacc_saving_uncertainty").fetchone()[0] == 0
+    con.close()
+    assert "interval (fuel model)" not in (rep / "eco_cacc.md").read_text()

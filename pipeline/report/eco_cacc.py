@@ -108,8 +108,37 @@ def _stop_note(summary: list[dict]) -> str:
                else f"; GLOSA stops in {glosa}."))
 
 
+def _uncertainty_note(summary: list[dict]) -> str:
+    """What the saving's interval (``eco_cacc_saving_uncertainty``) holds and leaves out."""
+    n = sorted({r["n_resamples"] for r in summary if r["n_resamples"]})
+    counts = str(n[0]) if len(n) == 1 else f"{n[0]}–{n[-1]}"
+    return ("The interval (fuel model) is the 95 % percentile interval of the saving over "
+            f"the calibration's {counts} resampled convex models per vehicle type "
+            "(`fuel_model_convex_resamples`: the fit, a2 choice included, rerun on resamples "
+            "of the type's calibration trips), so it shows how far the fuel model's "
+            "uncertainty moves the saving. Each approach's plans are held as optimised for "
+            "the fitted model. Base and GLOSA do not depend on the model, and re-optimising "
+            "Eco-CACC for a resampled model would find a plan using no more fuel than the "
+            "held one (up to the grid refinement around each model's best deceleration), "
+            "so under each resample the saving shown is at most, to that precision, the "
+            "re-optimised one. It leaves out what "
+            "the model's form cannot capture (equation 8's fuel rate a0 for every P < 0, "
+            "the vehicle parameters, the driver), and the trip bootstrap's own limits with "
+            "few trips (see the calibration report). Every plan's fuel per unit "
+            "coefficient is in `eco_cacc_eval` (`fuel_ml_per_a0`, `_a1`, `_a2`), to evaluate "
+            "the plans under any other model.")
+
+
 def build_markdown(con, section: dict, figures: dict) -> str:
-    summary = _records(con, "SELECT * FROM eco_cacc_summary")
+    summary = _records(con, """
+        SELECT s.*, u.ci_low, u.ci_high, u.n_resamples FROM eco_cacc_summary AS s
+        LEFT JOIN eco_cacc_saving_uncertainty AS u USING (vehicle_type, versus, "case")
+        ORDER BY s.vehicle_type, s.versus, s."case" = 'all' DESC, s."case"
+        """)
+    with_ci = any(r["ci_low"] is not None for r in summary)
+    for r in summary:
+        r["ci"] = ("—" if r["ci_low"] is None else
+                   f"[{fmt_num(r['ci_low'], 2, 'f')}, {fmt_num(r['ci_high'], 2, 'f')}]")
     infeasible = _records(con, """SELECT vehicle_type, strategy, reason, count(*) AS n
         FROM eco_cacc_eval WHERE NOT feasible GROUP BY ALL ORDER BY ALL""")
     p = section["parameters"]
@@ -139,6 +168,7 @@ def build_markdown(con, section: dict, figures: dict) -> str:
                               ("case", "Eco-CACC case"), ("approaches", "approaches"),
                               ("fuel_ml_eco", "Eco-CACC fuel (mL)"),
                               ("fuel_ml_other", "other (mL)"), ("saving_pct", "saving %"),
+                              *([("ci", "95 % interval (fuel model)")] if with_ci else []),
                               ("mean_time_cost_s", "mean time cost (s)"),
                               ("stopping_eco", "Eco-CACC stops"),
                               ("stopping_other", "other stops")],
@@ -146,9 +176,10 @@ def build_markdown(con, section: dict, figures: dict) -> str:
                      "fuel_ml_eco": lambda v: fmt_num(v, 1, "f"),
                      "fuel_ml_other": lambda v: fmt_num(v, 1, "f"),
                      "saving_pct": lambda v: fmt_num(v, 2, "f"),
-                     "mean_time_cost_s": lambda v: fmt_num(v, 2, "f")}), "",
+                     "mean_time_cost_s": lambda v: fmt_num(v, 2, "f"), "ci": str}), "",
            "A negative time cost means Eco-CACC covers the zone faster. The stop columns "
            "count approaches whose plan comes to a full stop." + _stop_note(summary), "",
+           *([_uncertainty_note(summary), ""] if with_ci else []),
            *(line for key, alt in (("profiles", "speed profiles"),
                                    ("heatmaps", "saving heatmaps"))
              for line in (f"![{alt}]({figures[key]})" if figures[key] else
