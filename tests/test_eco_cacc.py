@@ -39,6 +39,16 @@ APPROACHES = [
     ec.Approach(45.0, 25.0, 200.0, grade=-0.02),           # downhill
 ]
 CASES = [(a, s) for a in APPROACHES for s in ec.STRATEGIES]
+PLAIN = [a for a in APPROACHES if a.green_remaining_s is None and a.d_down_m is None
+         and a.grade == 0.0]
+"""The approaches one vectorised call can take (level road, default zone, red at entry)."""
+
+
+def _plain_frame(strategy: str, **options) -> pd.DataFrame:
+    """:func:`optimise_approaches` of the diesel bus over :data:`PLAIN`."""
+    return ec.optimise_approaches(BUS, DIESEL, [a.initial_speed_kmh for a in PLAIN],
+                                  [a.time_to_green_s for a in PLAIN],
+                                  [a.d_up_m for a in PLAIN], strategy=strategy, **options)
 
 
 def _ids(item):
@@ -134,13 +144,9 @@ def test_never_crosses_on_red(results, item):
 
 def test_vectorised_matches_single(results):
     for strategy in ec.STRATEGIES:
-        plain = [a for a in APPROACHES if a.green_remaining_s is None and a.d_down_m is None
-                 and a.grade == 0.0]
-        frame = ec.optimise_approaches(BUS, DIESEL, [a.initial_speed_kmh for a in plain],
-                                       [a.time_to_green_s for a in plain],
-                                       [a.d_up_m for a in plain], strategy=strategy)
+        frame = _plain_frame(strategy)
         assert list(frame.columns) == list(ec.EVAL_COLUMNS)
-        for row, a in zip(frame.itertuples(index=False), plain, strict=True):
+        for row, a in zip(frame.itertuples(index=False), PLAIN, strict=True):
             r = _result(results, a, strategy)
             assert row.feasible and row.case == r.case and row.stops == r.stops
             assert row.fuel_ml == pytest.approx(r.fuel_ml, rel=1e-12)
@@ -155,14 +161,9 @@ def test_fuel_basis_is_the_profiles_time_and_power_sums(results):
     # acceleration, dt its length; the basis is 1000 sum(dt (1, P+, P+^2)), the zone time
     # for a0; and any model's fuel is a . basis (equation 8 is linear in a)
     for strategy in ec.STRATEGIES:
-        plain = [a for a in APPROACHES if a.green_remaining_s is None and a.d_down_m is None
-                 and a.grade == 0.0]
-        frame = ec.optimise_approaches(BUS, DIESEL, [a.initial_speed_kmh for a in plain],
-                                       [a.time_to_green_s for a in plain],
-                                       [a.d_up_m for a in plain], strategy=strategy,
-                                       fuel_basis=True)
+        frame = _plain_frame(strategy, fuel_basis=True)
         assert list(frame.columns) == [*ec.EVAL_COLUMNS, *ec.FUEL_BASIS_COLUMNS]
-        for row, a in zip(frame.itertuples(index=False), plain, strict=True):
+        for row, a in zip(frame.itertuples(index=False), PLAIN, strict=True):
             p = _result(results, a, strategy).profile
             dt = np.diff(p.time_s)
             power = np.maximum(vehicle_power_kw(BUS, p.speed_kmh, p.accel_mps2, 0.0), 0.0)[:-1]

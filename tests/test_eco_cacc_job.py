@@ -16,13 +16,20 @@ profile_times_to_green_s = [0.0, 25.0]
 """
 
 
-def test_eco_cacc_job_writes_tables_and_report(tmp_path):
+def _calibrated(tmp_path, n_trips: int = 3):
+    """Logs of ``n_trips`` trips calibrated into a fresh warehouse, and the small grid's
+    config: (raw dir, warehouse, reports dir, config)."""
     raw = tmp_path / "raw"
-    write_vtcpfm_logs(raw, n_trips=3, n_per_trip=300)
+    write_vtcpfm_logs(raw, n_trips=n_trips, n_per_trip=300)
     db, rep = tmp_path / "wh.duckdb", tmp_path / "rep"
     run_calibrate(raw, db, rep)
     cfg = tmp_path / "eco.toml"
     cfg.write_text(SMALL_GRID)
+    return raw, db, rep, cfg
+
+
+def test_eco_cacc_job_writes_tables_and_report(tmp_path):
+    _, db, rep, cfg = _calibrated(tmp_path)
     run_eco_cacc(db, rep, cfg)
     con = duckdb.connect(str(db), read_only=True)
     n_eval = con.execute("SELECT count(*) FROM eco_cacc_eval").fetchall()[0][0]
@@ -73,10 +80,7 @@ def _eval_fuel(db) -> dict:
 def test_the_grade_parameter_sets_every_approachs_road(tmp_path):
     # the job evaluated a level road only, without saying so; an uphill grade costs fuel in
     # every strategy (equation 9: m g sin(theta) enters the resistance)
-    raw = tmp_path / "raw"
-    write_vtcpfm_logs(raw, n_trips=3, n_per_trip=300)
-    db, rep = tmp_path / "wh.duckdb", tmp_path / "rep"
-    run_calibrate(raw, db, rep)
+    _, db, rep, _ = _calibrated(tmp_path)
     # a fixed d_down: the default (reach the limit from rest at throttle 0.3) does not
     # exist on a climb the bus cannot take at that throttle
     zone = "d_down_m = 500.0\n"
@@ -120,12 +124,7 @@ def test_the_shipped_config_files_hold_the_defaults():
 def test_a_rebuilt_warehouse_is_never_taken_as_up_to_date(tmp_path):
     # the warehouse deleted after a run and calibrated again: the same models (same key),
     # and the job used to stop at "up to date" with none of its tables written
-    raw = tmp_path / "raw"
-    write_vtcpfm_logs(raw, n_trips=3, n_per_trip=300)
-    db, rep = tmp_path / "wh.duckdb", tmp_path / "rep"
-    cfg = tmp_path / "eco.toml"
-    cfg.write_text(SMALL_GRID)
-    run_calibrate(raw, db, rep)
+    raw, db, rep, cfg = _calibrated(tmp_path)
     run_eco_cacc(db, rep, cfg)
     db.unlink()
     run_calibrate(raw, db, rep)  # a new warehouse file: no eco_cacc tables
@@ -195,12 +194,7 @@ def test_the_saving_interval_equals_the_plans_rerun_under_each_resampled_model()
 
 def test_the_report_states_the_saving_interval_and_the_job_follows_the_resamples(tmp_path,
                                                                                capsys):
-    raw = tmp_path / "raw"
-    write_vtcpfm_logs(raw, n_trips=6, n_per_trip=300)
-    db, rep = tmp_path / "wh.duckdb", tmp_path / "rep"
-    cfg = tmp_path / "eco.toml"
-    cfg.write_text(SMALL_GRID)
-    run_calibrate(raw, db, rep)
+    raw, db, rep, cfg = _calibrated(tmp_path, n_trips=6)
     run_eco_cacc(db, rep, cfg)
     con = duckdb.connect(str(db), read_only=True)
     row = con.execute("""SELECT ci_low, ci_high, n_resamples FROM eco_cacc_saving_uncertainty
