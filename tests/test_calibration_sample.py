@@ -189,6 +189,46 @@ def test_bus_sample_counts_equal_the_clean_rows_counted_in_sql(sample_run):
     assert {r[0]: r[2] for r in table} == used  # what the fits and metrics used
 
 
+def test_the_idle_rate_beside_a0_is_the_calibration_trips_idle_samples(sample_run):
+    # reference: the idle samples (speed below 1 mph, not braking at 2 mph/s or more) of the
+    # calibration trips in the bus_log_clean view, their mean lag-aligned fuel rate
+    from pipeline.report.calibration import _idle_section
+
+    _, db, reports = sample_run
+    con = duckdb.connect(str(db), read_only=True)
+    direct = con.execute("""
+        SELECT vehicle_type, count(fuel_rate_aligned_lps), avg(fuel_rate_aligned_lps) * 1000
+        FROM bus_log_clean WHERE split = 'calibration' AND opmode = 1
+        GROUP BY 1 ORDER BY 1""").fetchall()
+    a0 = dict(con.execute("SELECT scope_id, a0 * 1000 FROM fuel_model WHERE scope = "
+                          "'vehicle_type' AND model = 'convex'").fetchall())
+    lines = _idle_section(con)
+    con.close()
+    text = (reports / "calibration.md").read_text()
+    assert "\n".join(lines) in text
+    for vt, n, idle in direct:
+        assert f"| {vt} | {n} | {idle:.3f} | {a0[vt]:.3f} | {100 * (a0[vt] - idle) / idle:.1f} |" \
+            in text
+    # the sample's hybrid idles far below its a0 (the generator stops its engine at rest)
+    idle = {r[0]: r[2] for r in direct}
+    assert (a0["hybrid"] - idle["hybrid"]) / idle["hybrid"] > 0.5
+    assert "For diesel and hybrid the convex a0 is more than 10 % above" in text
+
+
+def test_no_idle_remark_where_a0_is_the_idle_rate():
+    from pipeline.report.calibration import _idle_section
+
+    con = duckdb.connect()
+    con.execute("CREATE TABLE fuel_model_opmode AS SELECT 'vehicle_type' AS scope, "
+                "'diesel' AS scope_id, 1 AS opmode, 50 AS n_calibration, 1.6e-3 AS fuel_rate_lps")
+    con.execute("CREATE TABLE fuel_model AS SELECT 'vehicle_type' AS scope, 'diesel' AS "
+                "scope_id, 'convex' AS model, 1.7e-3 AS a0")
+    text = "\n".join(_idle_section(con))
+    assert "| diesel | 50 | 1.600 | 1.700 | 6.2 |" in text and "more than 10 %" not in text
+    con.execute("DELETE FROM fuel_model_opmode")
+    assert _idle_section(con) == []
+
+
 def test_a_fleet_with_many_faulty_files_lists_those_with_most_rejects(sample_run,
                                                                       monkeypatch):
     # the report listed every file with a quarantined row: thousands of lines for a fleet;

@@ -213,6 +213,45 @@ def _trip_spread_section(con) -> list[str]:
             *_comparison_section(con)]
 
 
+IDLE_OPMODE = 1
+"""MOVES operating mode 1: idle (below 1 mph, not braking hard)."""
+IDLE_GAP = 0.10
+"""An a0 this much above the measured idle rate (relative) is called out."""
+
+
+def _idle_section(con) -> list[str]:
+    """Markdown: each vehicle type's measured idle fuel rate beside its convex a0, which
+    equation 8 predicts for every sample with P <= 0, a bus at rest included."""
+    rows = _records(con, """
+        SELECT o.scope_id, o.n_calibration, o.fuel_rate_lps * 1000 AS idle_mls,
+               m.a0 * 1000 AS a0_mls, 100 * (m.a0 - o.fuel_rate_lps) / o.fuel_rate_lps AS gap
+        FROM fuel_model_opmode AS o
+        JOIN fuel_model AS m ON m.scope = o.scope AND m.scope_id = o.scope_id
+                            AND m.model = 'convex'
+        WHERE o.scope = 'vehicle_type' AND o.opmode = ? AND o.fuel_rate_lps > 0
+        ORDER BY o.scope_id""", [IDLE_OPMODE])
+    if not rows:
+        return []
+    high = [r["scope_id"] for r in rows if r["gap"] > 100 * IDLE_GAP]
+    out = ["At rest, equation 8 predicts a0, as for every sample with P ≤ 0. The calibration "
+           "trips' own idle samples (operating mode 1: below 1 mph, not braking; "
+           "`fuel_model_opmode`) against the convex a0:", "",
+           md_table(rows, [("scope_id", "vehicle type"), ("n_calibration", "idle samples"),
+                           ("idle_mls", "measured idle (mL/s)"), ("a0_mls", "convex a0 (mL/s)"),
+                           ("gap", "a0 above idle %")],
+                    {"scope_id": str, "idle_mls": lambda v: fmt_num(v, 3, "f"),
+                     "a0_mls": lambda v: fmt_num(v, 3, "f"),
+                     "gap": lambda v: fmt_num(v, 1, "f")}), ""]
+    if high:
+        out += [f"For {_and_list(high)} the convex a0 is more than {100 * IDLE_GAP:.0f} % above "
+                "the measured idle rate: a least-squares a0 also carries the low-power samples "
+                "in motion, and a bus whose engine stops at rest (a hybrid: study.md section 2) "
+                "idles below it. The eco-cacc job charges a0 for every second a plan stands "
+                "still, and the base driver waits at red longest, so for these types part of "
+                "Eco-CACC's saving against base comes from this gap, not from the driving.", ""]
+    return out
+
+
 def _comparison_section(con) -> list[str]:
     """Markdown: the convex vehicle-type models against the others on the same validation
     trips (paired t-test over the trips of their MSE differences)."""
@@ -685,6 +724,7 @@ def build_markdown(con, section: dict, figures: dict[str, str]) -> str:
     out += ["Calibration-trip metrics of the same models (in-sample):", ""]
     cal_type = [m for m in metrics if m["scope"] == "vehicle_type" and m["split"] == "calibration"]
     out += [md_table(cal_type, cols, fmts), ""]
+    out += _idle_section(con)
     # coefficients beside published
     out += ["## Fitted coefficients beside the published ones", "",
             "Published values: study.md section 2 (diesel series 19XX, hybrid series 601X). The "
