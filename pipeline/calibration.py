@@ -503,7 +503,7 @@ def coefficient_uncertainty(groups: list[dict], trip_moments: list[dict], models
     cluster-robust ones with the calibration trips as clusters, which allow any
     correlation among one trip's 1 Hz samples: CR1 (as Stata and statsmodels compute it)
     and CR2 with Bell-McCaffrey degrees of freedom (:func:`fuel_model.cr2_covariance`);
-    for a vehicle type, CR1 with its buses as clusters. The interval is estimate +/-
+    for a vehicle type, CR1 and CR2 with its buses as clusters. The interval is estimate +/-
     t(df_BM) times the CR2 error. A coefficient fixed before the fit (the convex model's
     a2, chosen by the sweep; the linear model's a2 = 0) has no error, and the others' are
     conditional on it. A fixed-a2 fit whose a0 or a1 sits at its bound 0 has none either
@@ -855,7 +855,7 @@ def convex_resample_table(resamples: list[ConvexResamples]) -> pd.DataFrame:
 
     rows = [{"scope": "vehicle_type", "scope_id": res.scope_id, "replicate": b + 1,
              "source": source,
-             **{name: (None if value != value else round_sig(float(value)))
+             **{name: (None if math.isnan(value) else round_sig(float(value)))
                 for name, value in zip(("a0", "a1", "a2"), coefficients, strict=True)}}
             for res in resamples
             for b, ((source, _), coefficients) in enumerate(zip(res.choices, res.coefficients,
@@ -1045,8 +1045,9 @@ COEFFICIENT_SE_DOC = {
     "ci_high": "Upper end of the 95 % interval: estimate + t(df_bm) se_trip_cr2.",
     "se_bus_cr2": "CR2 (Bell-McCaffrey) standard error with the buses as clusters, "
                   "coefficient units: se_bus bias-reduced, for the few buses a type has; NULL "
-                  "where se_bus is, or when one bus alone fixes a coefficient (leverage 1).",
-    "df_bm_bus": "Bell-McCaffrey degrees of freedom of se_bus_cr2 (at most n_buses - 1).",
+                  "where se_bus is, when one bus alone fixes a coefficient (leverage 1), or "
+                  "with no positive Bell-McCaffrey df.",
+    "df_bm_bus": "Bell-McCaffrey degrees of freedom of se_bus_cr2 (usually below n_buses - 1).",
     "ci_bus_low": "Lower end of the 95 % interval with the buses as clusters: estimate - "
                   "t(df_bm_bus) se_bus_cr2. It counts the variation between the type's buses, "
                   "which the trip-clustered interval (the buses held fixed) does not.",

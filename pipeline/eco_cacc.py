@@ -1468,8 +1468,8 @@ def optimise_approaches(vehicle: Vehicle, fuel_model, initial_speed_kmh, time_to
     -------
     pandas.DataFrame
         One row per approach, columns :data:`EVAL_COLUMNS` (plus ``green_remaining_s`` and
-        ``red_duration_s`` when given, and the fuel basis when asked). ``fuel_ml``, ``travel_time_s``, ``decel_mps2`` and
-        ``throttle`` are NaN for infeasible rows.
+        ``red_duration_s`` when given, and the fuel basis when asked). ``fuel_ml``,
+        ``travel_time_s``, ``decel_mps2`` and ``throttle`` are NaN for infeasible rows.
 
     Raises
     ------
@@ -1502,7 +1502,23 @@ def plan_fuel_basis_ml(ctx: _Ctx, rows: _Rows, dec: dict) -> dict[str, np.ndarra
     (the dynamics model at its decided decelerations, cruise speeds and throttles) does not
     depend on the fuel model. So each plan's fuel is a0 T + a1 sum(P+ dt) + a2 sum(P+^2 dt),
     and these three sums (in mL per unit coefficient: s, kW s, kW^2 s times 1000) give its
-    fuel under any other model without optimising again. NaN for infeasible rows.
+    fuel under any other model without optimising again.
+
+    Parameters
+    ----------
+    ctx : _Ctx
+        The context the plans were decided in (vehicle, grade, settings; its fuel model is
+        not used).
+    rows : _Rows
+        The approaches.
+    dec : dict
+        Their decisions (:func:`_evaluate`), ``feasible`` among them.
+
+    Returns
+    -------
+    dict of str to numpy.ndarray
+        :data:`FUEL_BASIS_COLUMNS` -> per row, mL per unit a0 (L/s), a1 (L/(s kW)) and a2
+        (L/(s kW^2)); NaN for infeasible rows.
     """
     from pipeline.fuel_model import QuadraticFuelModel
 

@@ -248,6 +248,46 @@ def _convex_resamples(db_path: Path, settings: DuckDBSettings) -> dict:
     return {vt: np.array(v, dtype=float) for vt, v in out.items()}
 
 
+def paired_plan_basis(evaluation, vehicle_type: str, versus: str):
+    """The approaches where Eco-CACC and ``versus`` are both feasible for one vehicle
+    type (those ``eco_cacc_saving`` and ``eco_cacc_summary`` count), with Eco-CACC's case
+    and both plans' fuel basis (``fuel_ml_per_a*_eco``, ``fuel_ml_per_a*_other``)."""
+    from pipeline.eco_cacc import FUEL_BASIS_COLUMNS
+
+    keys = ["vehicle_type", "initial_speed_kmh", "time_to_green_s", "d_up_m"]
+    ok = evaluation[evaluation.feasible & (evaluation.vehicle_type == vehicle_type)]
+    eco = ok[ok.strategy == "eco_cacc"][[*keys, "case", *FUEL_BASIS_COLUMNS]]
+    other = ok[ok.strategy == versus][[*keys, *FUEL_BASIS_COLUMNS]]
+    return eco.merge(other, on=keys, suffixes=("_eco", "_other"))
+
+
+def resampled_savings_pct(pairs, coefficients):
+    """Saving % of Eco-CACC, 100 (other - eco) / other on the sums over ``pairs``
+    (:func:`paired_plan_basis` rows), under each model of ``coefficients`` ((R, 3):
+    a0 L/s, a1 L/(s kW), a2 L/(s kW^2)); (R,) array."""
+    from pipeline.eco_cacc import FUEL_BASIS_COLUMNS
+
+    sums = {side: pairs[[f"{c}_{side}" for c in FUEL_BASIS_COLUMNS]].to_numpy().sum(axis=0)
+            for side in ("eco", "other")}
+    fuel_eco, fuel_other = coefficients @ sums["eco"], coefficients @ sums["other"]
+    return 100.0 * (fuel_other - fuel_eco) / fuel_other
+
+
+def _interval_row(saving, confidence: float) -> dict:
+    """Mean, SD (ddof 1) and percentile interval of resampled savings, rounded; no SD or
+    interval from fewer than 2."""
+    import numpy as np
+
+    rnd = provenance.round_sig
+    if len(saving) < 2:
+        return {"boot_mean": rnd(float(saving.mean())) if len(saving) else None,
+                "boot_se": None, "ci_low": None, "ci_high": None,
+                "note": "fewer than 2 fitted resamples: no interval"}
+    low, high = np.quantile(saving, [(1.0 - confidence) / 2, (1.0 + confidence) / 2])
+    return {"boot_mean": rnd(float(saving.mean())), "boot_se": rnd(float(saving.std(ddof=1))),
+            "ci_low": rnd(float(low)), "ci_high": rnd(float(high)), "note": HELD_PLANS_NOTE}
+
+
 def saving_uncertainty(evaluation, resamples: dict, confidence: float = SAVING_CONFIDENCE):
     """The fuel saving of Eco-CACC on the summary's sums, under every resampled model.
 
@@ -260,50 +300,37 @@ def saving_uncertainty(evaluation, resamples: dict, confidence: float = SAVING_C
 
     Parameters
     ----------
-    evaluation : ``eco_cacc_eval`` rows with the fuel-basis columns.
-    resamples : vehicle type -> (R, 3) resampled (a0, a1, a2) (:func:`_convex_resamples`).
-    confidence : level of the percentile interval.
+    evaluation : pandas.DataFrame
+        ``eco_cacc_eval`` rows with the fuel-basis columns.
+    resamples : dict of str to numpy.ndarray
+        Vehicle type -> (R, 3) resampled (a0, a1, a2) in L/s, L/(s kW), L/(s kW^2)
+        (:func:`_convex_resamples`).
+    confidence : float
+        Level of the percentile interval.
 
     Returns
     -------
-    The ``eco_cacc_saving_uncertainty`` frame (columns of :data:`UNCERTAINTY_DOC`), one row
-    per vehicle type with resamples, versus and case ('all' first), as eco_cacc_summary.
+    pandas.DataFrame
+        The ``eco_cacc_saving_uncertainty`` frame (columns of :data:`UNCERTAINTY_DOC`), one
+        row per vehicle type with resamples, versus and case ('all' first), as
+        eco_cacc_summary.
     """
-    import numpy as np
     import pandas as pd
 
-    from pipeline.eco_cacc import FUEL_BASIS_COLUMNS
-
-    keys = ["vehicle_type", "initial_speed_kmh", "time_to_green_s", "d_up_m"]
-    basis = list(FUEL_BASIS_COLUMNS)
-    ok = evaluation[evaluation.feasible]
-    eco = ok[ok.strategy == "eco_cacc"][[*keys, "case", *basis]]
     rows = []
     for vt, coefficients in sorted(resamples.items()):
-        for other in ("base", "glosa"):
-            oth = ok[(ok.strategy == other)][keys + basis]
-            both = eco[eco.vehicle_type == vt].merge(oth, on=keys, suffixes=("_eco", "_other"))
-            if both.empty:
+        for versus in ("base", "glosa"):
+            pairs = paired_plan_basis(evaluation, vt, versus)
+            if pairs.empty:
                 continue
-            cases = [("all", both)] + [(c, both[both.case == c])
-                                       for c in sorted(both.case.unique())]
+            cases = [("all", pairs)] + [(c, pairs[pairs.case == c])
+                                        for c in sorted(pairs.case.unique())]
             for case, part in cases:
-                fuel_eco = coefficients @ part[[f"{c}_eco" for c in basis]].to_numpy().sum(0)
-                fuel_other = coefficients @ part[[f"{c}_other" for c in basis]].to_numpy().sum(0)
-                saving = 100.0 * (fuel_other - fuel_eco) / fuel_other
-                enough = len(saving) >= 2
-                tail = (1.0 - confidence) / 2
-                rows.append({
-                    "vehicle_type": vt, "versus": other, "case": case,
-                    "approaches": int(len(part)),
-                    "boot_mean": provenance.round_sig(float(saving.mean())) if len(saving) else None,
-                    "boot_se": provenance.round_sig(float(saving.std(ddof=1))) if enough else None,
-                    "ci_low": provenance.round_sig(float(np.quantile(saving, tail))) if enough else None,
-                    "ci_high": (provenance.round_sig(float(np.quantile(saving, 1.0 - tail)))
-                                if enough else None),
-                    "confidence": confidence, "n_resamples": int(len(saving)),
-                    "note": HELD_PLANS_NOTE if enough else
-                            "fewer than 2 fitted resamples: no interval"})
+                saving = resampled_savings_pct(part, coefficients)
+                rows.append({"vehicle_type": vt, "versus": versus, "case": case,
+                             "approaches": int(len(part)), "confidence": confidence,
+                             "n_resamples": int(len(saving)),
+                             **_interval_row(saving, confidence)})
     return pd.DataFrame(rows, columns=list(UNCERTAINTY_DOC))
 
 

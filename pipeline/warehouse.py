@@ -88,9 +88,28 @@ def warehouse_file(db_path: Path | str) -> Path:
     A job builds, locks, stamps and stores beside this file and swaps the new warehouse
     into its place, so a symlinked warehouse (``data_clean/warehouse.duckdb`` pointing to
     a larger disk) stays a link to the rebuilt file instead of being replaced by it.
+
+    Raises
+    ------
+    PipelineError
+        The link loops, points to a directory or special file, or into a directory that
+        does not exist (the job would create it, on whatever disk is mounted there).
     """
     db_path = Path(db_path)
-    return db_path.resolve() if db_path.is_symlink() else db_path
+    if not db_path.is_symlink():
+        return db_path
+    try:
+        target = db_path.resolve(strict=False)
+    except (RuntimeError, OSError) as exc:  # a loop of links
+        raise PipelineError(f"{db_path}: symbolic link cannot be followed ({exc})") from exc
+    if target.exists() and not target.is_file():
+        raise PipelineError(f"{db_path}: a symbolic link to {target}, which is not a "
+                            "warehouse file (a directory or special file)")
+    if not target.parent.is_dir():
+        # building there would create it, e.g. on the root disk under an unmounted one
+        raise PipelineError(f"{db_path}: a symbolic link to {target}, whose directory does "
+                            "not exist (is its disk mounted?)")
+    return target
 
 
 def check_warehouse_path(db_path: Path) -> None:

@@ -164,10 +164,9 @@ def test_the_saving_interval_equals_the_plans_rerun_under_each_resampled_model()
     point = QuadraticFuelModel(*PUBLISHED_COEFFICIENTS["diesel"])
     rng = np.random.default_rng(5)
     draws = np.array([point.a0, point.a1, point.a2]) * rng.normal(1.0, 0.05, (12, 3))
-    speeds, t_r, d_up = (m.ravel() for m in np.meshgrid([30.0, 55.0], [0.0, 10.0, 30.0],
-                                                        [200.0], indexing="ij"))
-    grid = ec.evaluation_grid(BUS, point, [30.0, 55.0], [0.0, 10.0, 30.0], [200.0],
-                              fuel_basis=True).assign(vehicle_type="diesel")
+    axes = ([30.0, 55.0], [0.0, 10.0, 30.0], [150.0, 250.0])
+    speeds, t_r, d_up = (m.ravel() for m in np.meshgrid(*axes, indexing="ij"))
+    grid = ec.evaluation_grid(BUS, point, *axes, fuel_basis=True).assign(vehicle_type="diesel")
     table = saving_uncertainty(grid, {"diesel": draws})
     eco = grid[grid.strategy == "eco_cacc"].reset_index(drop=True)
     for versus in ("base", "glosa"):
@@ -194,18 +193,46 @@ def test_the_saving_interval_equals_the_plans_rerun_under_each_resampled_model()
 
 def test_the_report_states_the_saving_interval_and_the_job_follows_the_resamples(tmp_path,
                                                                                capsys):
+    import numpy as np
+
     raw, db, rep, cfg = _calibrated(tmp_path, n_trips=6)
-    run_eco_cacc(db, rep, cfg)
-    con = duckdb.connect(str(db), read_only=True)
-    row = con.execute("""SELECT ci_low, ci_high, n_resamples FROM eco_cacc_saving_uncertainty
-                         WHERE versus = 'base' AND "case" = 'all'""").fetchone()
+    con = duckdb.connect(str(db))
+    # the stored resamples are the bootstrap's: their spread is fuel_model_convex_bootstrap's
+    draws = con.execute("SELECT a0, a1 FROM fuel_model_convex_resamples WHERE source <> "
+                        "'not_fitted' ORDER BY replicate").fetchnumpy()
+    boot = dict(con.execute("SELECT coefficient, [boot_mean, boot_se, ci_low, ci_high] FROM "
+                            "fuel_model_convex_bootstrap WHERE coefficient <> 'a2'").fetchall())
+    for name in ("a0", "a1"):
+        x = draws[name]
+        np.testing.assert_allclose(boot[name], [x.mean(), x.std(ddof=1),
+                                                *np.quantile(x, [0.025, 0.975])], rtol=1e-9)
+    # an unfitted resample (NULL coefficients) is left out, not propagated as NaN
+    con.execute("UPDATE fuel_model_convex_resamples SET source = 'not_fitted', a0 = NULL, "
+                "a1 = NULL, a2 = NULL WHERE replicate = 2")
     n_fitted = con.execute("SELECT count(*) FROM fuel_model_convex_resamples WHERE source "
                            "<> 'not_fitted'").fetchone()[0]
     con.close()
-    assert row[2] == n_fitted > 100 and row[0] < row[1]
+    run_eco_cacc(db, rep, cfg)
+    con = duckdb.connect(str(db), read_only=True)
+    rows = con.execute("""
+        SELECT u.approaches, s.approaches, u.boot_mean, s.saving_pct, u.boot_se, u.ci_low,
+               u.ci_high, u.n_resamples, u.vehicle_type, u.versus, u."case"
+        FROM eco_cacc_summary AS s
+        LEFT JOIN eco_cacc_saving_uncertainty AS u USING (vehicle_type, versus, "case")
+        ORDER BY s.vehicle_type, s.versus, s."case" = 'all' DESC, s."case"
+        """).fetchall()
+    con.close()
+    # one row per summary row, over the same approaches, near the summary's saving
+    for n_u, n_s, mean, point, se, low, high, n, *_ in rows:
+        assert n_u == n_s and n == n_fitted > 100 and low < high
+        assert abs(mean - point) < 3 * se
     text = (rep / "eco_cacc.md").read_text()
+    lines = [line for line in text.splitlines() if line.startswith("| diesel |")]
+    assert len(lines) == len(rows) >= 4  # the small grid: 2 comparisons x (all, cases)
+    for line, (*_, low, high, _, vt, versus, case) in zip(lines, rows, strict=True):
+        assert line.startswith(f"| {vt} | {versus} | {case} |")
+        assert f"| [{low:.2f}, {high:.2f}] |" in line
     assert "95 % interval (fuel model)" in text
-    assert f"[{row[0]:.2f}, {row[1]:.2f}]" in text
     assert f"over the calibration's {n_fitted} resampled convex models" in text
     # other resamples (the calibration rerun elsewhere) are other inputs: a rebuild
     con = duckdb.connect(str(db))

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import hashlib
 import os
+import re
 import subprocess
 from pathlib import Path
 
@@ -118,12 +119,15 @@ def test_a_symlinked_warehouse_stays_a_link_to_the_rebuilt_file(tmp_path, capsys
     (tmp_path / "disk").mkdir()
     (tmp_path / "dc").mkdir()
     link, target = tmp_path / "dc" / "wh.duckdb", tmp_path / "disk" / "wh.duckdb"
-    link.symlink_to(Path("..") / "disk" / "wh.duckdb")  # relative, and dangling at first
+    # relative, dangling at first, and through a second link (a chain)
+    (tmp_path / "disk" / "current.duckdb").symlink_to("wh.duckdb")
+    link.symlink_to(Path("..") / "disk" / "current.duckdb")
     cfg = tmp_path / "grid.toml"
     cfg.write_text(SMALL_GRID)
     run_calibrate(raw, link, tmp_path / "rep", force=True)
     run_eco_cacc(link, tmp_path / "rep", cfg, force=True)
-    assert link.is_symlink() and os.readlink(link) == str(Path("..") / "disk" / "wh.duckdb")
+    assert link.is_symlink() and os.readlink(link) == str(Path("..") / "disk" / "current.duckdb")
+    assert (tmp_path / "disk" / "current.duckdb").is_symlink()
     assert target.is_file() and not target.is_symlink()
     with duckdb.connect(str(link), read_only=True) as con:  # read through the link
         assert con.execute("SELECT count(*) FROM fuel_model").fetchone()[0] > 0
@@ -135,6 +139,36 @@ def test_a_symlinked_warehouse_stays_a_link_to_the_rebuilt_file(tmp_path, capsys
     run_calibrate(raw, link, tmp_path / "rep")
     run_calibrate(raw, target, tmp_path / "rep")  # the same warehouse by either name
     assert capsys.readouterr().err.count("up to date") == 2
+
+
+@pytest.mark.parametrize("kind", ["loop", "directory", "missing_directory"])
+def test_a_symlinked_db_that_cannot_hold_a_warehouse_is_a_one_line_error(tmp_path, kind):
+    # a link into a directory that does not exist (a disk not mounted) was followed and
+    # the directory created; a loop was an internal error
+    from pipeline.study import run_study
+    from pipeline.warehouse import PipelineError
+
+    link = tmp_path / "wh.duckdb"
+    if kind == "loop":
+        (tmp_path / "other.duckdb").symlink_to(link)
+        link.symlink_to(tmp_path / "other.duckdb")
+        expect = "symbolic link cannot be followed"
+    elif kind == "directory":
+        (tmp_path / "adir").mkdir()
+        link.symlink_to(tmp_path / "adir")
+        expect = "which is not a warehouse file"
+    else:
+        link.symlink_to(tmp_path / "unmounted" / "deep" / "wh.duckdb")
+        expect = "whose directory does not exist (is its disk mounted?)"
+    before = sorted(p.name for p in tmp_path.iterdir())
+    proc = run_cli("calibrate", "--raw-dir", str(tmp_path / "none"), "--db", str(link),
+                   "--reports-dir", str(tmp_path / "rep"))
+    assert_one_line_error(proc, str(link), expect)
+    for job in (lambda: run_study(None, link, tmp_path / "rep"),
+                lambda: run_eco_cacc(link, tmp_path / "rep")):
+        with pytest.raises(PipelineError, match=re.escape(expect)):
+            job()
+    assert sorted(p.name for p in tmp_path.iterdir()) == before
 
 
 def test_a_deleted_report_file_is_a_rerun_not_up_to_date(tmp_path, capsys, monkeypatch):

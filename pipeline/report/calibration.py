@@ -467,7 +467,7 @@ def _bus_clustered_part(rows: list[dict]) -> list[str]:
            "type's model is to serve buses that were not logged (an interval for the type's "
            "coefficients, not for one bus's own). It is the estimate ± t(df) "
            "times the CR2 error with the buses as clusters, with Bell-McCaffrey degrees of "
-           "freedom (at most buses − 1).", "",
+           "freedom (usually below buses − 1).", "",
            md_table(shown, [("scope_id", "vehicle type"), ("model", "model"),
                             ("coefficient", "coef."), ("estimate", "estimate"),
                             ("se_bus", "SE CR1 by bus"), ("se_bus_cr2", "SE CR2 by bus"),

@@ -110,7 +110,7 @@ def _stop_note(summary: list[dict]) -> str:
 
 def _uncertainty_note(summary: list[dict]) -> str:
     """What the saving's interval (``eco_cacc_saving_uncertainty``) holds and leaves out."""
-    n = sorted({r["n_resamples"] for r in summary if r["n_resamples"]})
+    n = sorted({r["n_resamples"] for r in summary if r["ci_low"] is not None})
     counts = str(n[0]) if len(n) == 1 else f"{n[0]}–{n[-1]}"
     return ("The interval (fuel model) is the 95 % percentile interval of the saving over "
             f"the calibration's {counts} resampled convex models per vehicle type "
@@ -123,8 +123,9 @@ def _uncertainty_note(summary: list[dict]) -> str:
             "so under each resample the saving shown is at most, to that precision, the "
             "re-optimised one. It leaves out what "
             "the model's form cannot capture (equation 8's fuel rate a0 for every P < 0, "
-            "the vehicle parameters, the driver), and the trip bootstrap's own limits with "
-            "few trips (see the calibration report). Every plan's fuel per unit "
+            "the vehicle parameters, the driver), the variation between buses (the resamples "
+            "redraw a type's trips, so the logged buses are held fixed), and the trip "
+            "bootstrap's own limits with few trips (see the calibration report). Every plan's fuel per unit "
             "coefficient is in `eco_cacc_eval` (`fuel_ml_per_a0`, `_a1`, `_a2`), to evaluate "
             "the plans under any other model.")
 
