@@ -1081,6 +1081,17 @@ def main(argv: list[str] | None = None) -> int:
     if cold.ok:
         stage_accuracy(results, run, inc_fmt, None, log_dir)
 
+    # b. the full run on the other format(s), right after the first: the machine's speed
+    # drifts over minutes, and this pair is the one compared in seconds
+    for fmt in formats[1:]:
+        name = f"calibrate --force, {fmt}"
+        basis = f"the {inc_fmt} run"
+        if not over_budget(name, rows, cold.wall_s if cold.ok else None, basis):
+            r = stage_calibrate(results, name, trees[fmt], run / f"calib-{fmt}", rows, fmt,
+                                log_dir, force=True)
+            if r.ok:
+                stage_accuracy(results, run, fmt, inc_fmt if cold.ok else None, log_dir)
+
     # d. incremental reruns on the same warehouse (the new file first, the edit later)
     inc_db = run / f"calib-{inc_fmt}"
     rows_added = rows + fleet["extra_rows"]
@@ -1175,16 +1186,6 @@ def main(argv: list[str] | None = None) -> int:
                 os.replace(tmp, target)  # a new inode: the cached original stays intact
                 stage_study(results, f"study-report rerun, 1 file modified ({target.name})",
                             tree, db_dir, len(lines) - 2, log_dir)
-
-    # b. the full run on the other format(s)
-    for fmt in formats[1:]:
-        name = f"calibrate --force, {fmt}"
-        basis = f"the {inc_fmt} run"
-        if not over_budget(name, rows, cold.wall_s if cold.ok else None, basis):
-            r = stage_calibrate(results, name, trees[fmt], run / f"calib-{fmt}", rows, fmt,
-                                log_dir, force=True)
-            if r.ok:
-                stage_accuracy(results, run, fmt, inc_fmt if cold.ok else None, log_dir)
 
     # d. an existing file modified
     if not args.skip_incremental and cold.ok:
