@@ -207,19 +207,31 @@ def _vehicles_and_models(db_path: Path, settings: DuckDBSettings):
     return out
 
 
+PAIR_KEYS = ("vehicle_type", "initial_speed_kmh", "time_to_green_s", "d_up_m")
+"""What identifies an approach across strategies."""
+
+
+def paired_plans(evaluation, versus: str, columns, eco_columns=()):
+    """The approaches where Eco-CACC and ``versus`` are both feasible (those
+    ``eco_cacc_saving`` and ``eco_cacc_summary`` count), in Eco-CACC's row order, with
+    ``columns`` of both plans (suffixes ``_eco``, ``_other``) and ``eco_columns`` of
+    Eco-CACC's alone."""
+    keys = list(PAIR_KEYS)
+    ok = evaluation[evaluation.feasible]
+    eco = ok[ok.strategy == "eco_cacc"][[*keys, *eco_columns, *columns]]
+    other = ok[ok.strategy == versus][[*keys, *columns]]
+    return eco.merge(other, on=keys, suffixes=("_eco", "_other"))
+
+
 def saving_frame(evaluation):
     """Eco-CACC against each other strategy per approach (feasible pairs only)."""
     import pandas as pd
 
-    keys = ["vehicle_type", "initial_speed_kmh", "time_to_green_s", "d_up_m"]
-    ok = evaluation[evaluation.feasible]
-    eco = ok[ok.strategy == "eco_cacc"][keys + ["fuel_ml", "travel_time_s"]]
     parts = []
     for other in ("base", "glosa"):
-        oth = ok[ok.strategy == other][keys + ["fuel_ml", "travel_time_s"]]
-        both = eco.merge(oth, on=keys, suffixes=("_eco", "_other"))
+        both = paired_plans(evaluation, other, ["fuel_ml", "travel_time_s"])
         parts.append(pd.DataFrame({
-            **{k: both[k] for k in keys}, "versus": other,
+            **{k: both[k] for k in PAIR_KEYS}, "versus": other,
             "fuel_ml_eco": both.fuel_ml_eco, "fuel_ml_other": both.fuel_ml_other,
             "saving_pct": 100.0 * (both.fuel_ml_other - both.fuel_ml_eco) / both.fuel_ml_other,
             "time_cost_s": both.travel_time_s_eco - both.travel_time_s_other}))
@@ -248,22 +260,9 @@ def _convex_resamples(db_path: Path, settings: DuckDBSettings) -> dict:
     return {vt: np.array(v, dtype=float) for vt, v in out.items()}
 
 
-def paired_plan_basis(evaluation, vehicle_type: str, versus: str):
-    """The approaches where Eco-CACC and ``versus`` are both feasible for one vehicle
-    type (those ``eco_cacc_saving`` and ``eco_cacc_summary`` count), with Eco-CACC's case
-    and both plans' fuel basis (``fuel_ml_per_a*_eco``, ``fuel_ml_per_a*_other``)."""
-    from pipeline.eco_cacc import FUEL_BASIS_COLUMNS
-
-    keys = ["vehicle_type", "initial_speed_kmh", "time_to_green_s", "d_up_m"]
-    ok = evaluation[evaluation.feasible & (evaluation.vehicle_type == vehicle_type)]
-    eco = ok[ok.strategy == "eco_cacc"][[*keys, "case", *FUEL_BASIS_COLUMNS]]
-    other = ok[ok.strategy == versus][[*keys, *FUEL_BASIS_COLUMNS]]
-    return eco.merge(other, on=keys, suffixes=("_eco", "_other"))
-
-
 def resampled_savings_pct(pairs, coefficients):
     """Saving % of Eco-CACC, 100 (other - eco) / other on the sums over ``pairs``
-    (:func:`paired_plan_basis` rows), under each model of ``coefficients`` ((R, 3):
+    (:func:`paired_plans` rows with the fuel basis), under each model of ``coefficients`` ((R, 3):
     a0 L/s, a1 L/(s kW), a2 L/(s kW^2)); (R,) array."""
     from pipeline.eco_cacc import FUEL_BASIS_COLUMNS
 
@@ -317,10 +316,14 @@ def saving_uncertainty(evaluation, resamples: dict, confidence: float = SAVING_C
     """
     import pandas as pd
 
+    from pipeline.eco_cacc import FUEL_BASIS_COLUMNS
+
+    paired = {versus: paired_plans(evaluation, versus, FUEL_BASIS_COLUMNS, ["case"])
+              for versus in ("base", "glosa")}
     rows = []
     for vt, coefficients in sorted(resamples.items()):
-        for versus in ("base", "glosa"):
-            pairs = paired_plan_basis(evaluation, vt, versus)
+        for versus, every in paired.items():
+            pairs = every[every.vehicle_type == vt]
             if pairs.empty:
                 continue
             cases = [("all", pairs)] + [(c, pairs[pairs.case == c])
