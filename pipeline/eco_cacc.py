@@ -1461,8 +1461,8 @@ def optimise_approaches(vehicle: Vehicle, fuel_model, initial_speed_kmh, time_to
     settings : AdvisorSettings
         Fixed parameters.
     fuel_basis : bool
-        Add :data:`FUEL_BASIS_COLUMNS`: each decided plan's fuel per unit coefficient
-        (:func:`plan_fuel_basis_ml`).
+        Add :data:`FUEL_BASIS_COLUMNS` and :data:`REST_COLUMN`: each decided plan's fuel per
+        unit coefficient and its time at rest (:func:`plan_fuel_basis_ml`).
 
     Returns
     -------
@@ -1493,16 +1493,32 @@ def optimise_approaches(vehicle: Vehicle, fuel_model, initial_speed_kmh, time_to
 FUEL_BASIS_COLUMNS = ("fuel_ml_per_a0", "fuel_ml_per_a1", "fuel_ml_per_a2")
 """A feasible plan's fuel per unit of each coefficient: the plan's fuel under any model
 (a0, a1, a2) is a0 * fuel_ml_per_a0 + a1 * fuel_ml_per_a1 + a2 * fuel_ml_per_a2."""
+REST_COLUMN = "rest_s"
+"""A feasible plan's time charged at rest: the steps starting at speed 0, where equation 9
+gives P = 0 and equation 8 a0 (part of fuel_ml_per_a0 / 1000)."""
+REST_POWER_KW = 1e-9
+"""|P| below this is a step at rest (P = X * u is exactly 0 at u = 0; a moving bus's power
+crosses it only in passing)."""
+
+
+@dataclass(frozen=True)
+class _AtRest:
+    """A 'fuel model' of 1 L/s at rest and 0 elsewhere: its fuel is the time at rest."""
+
+    def fuel_rate_lps(self, power_kw):
+        return (np.abs(np.asarray(power_kw, dtype=float)) < REST_POWER_KW).astype(float)
 
 
 def plan_fuel_basis_ml(ctx: _Ctx, rows: _Rows, dec: dict) -> dict[str, np.ndarray]:
-    """The decided plans rerun under the unit models (1, 0, 0), (0, 1, 0), (0, 0, 1).
+    """The decided plans rerun under the unit models (1, 0, 0), (0, 1, 0), (0, 0, 1), and
+    under :class:`_AtRest` for their time at rest.
 
     Equation (8) is linear in (a0, a1, a2) for a given trajectory, and a plan's trajectory
     (the dynamics model at its decided decelerations, cruise speeds and throttles) does not
     depend on the fuel model. So each plan's fuel is a0 T + a1 sum(P+ dt) + a2 sum(P+^2 dt),
     and these three sums (in mL per unit coefficient: s, kW s, kW^2 s times 1000) give its
-    fuel under any other model without optimising again.
+    fuel under any other model without optimising again. The time at rest (s) prices the
+    plan with another rate at rest than a0 (a measured idle rate, an engine that stops).
 
     Parameters
     ----------
@@ -1518,18 +1534,19 @@ def plan_fuel_basis_ml(ctx: _Ctx, rows: _Rows, dec: dict) -> dict[str, np.ndarra
     -------
     dict of str to numpy.ndarray
         :data:`FUEL_BASIS_COLUMNS` -> per row, mL per unit a0 (L/s), a1 (L/(s kW)) and a2
-        (L/(s kW^2)); NaN for infeasible rows.
+        (L/(s kW^2)); :data:`REST_COLUMN` -> time at rest, s; NaN for infeasible rows.
     """
     from pipeline.fuel_model import QuadraticFuelModel
 
     feasible = np.flatnonzero(dec["feasible"])
     out = {}
-    for name, unit in zip(FUEL_BASIS_COLUMNS, ((1.0, 0.0, 0.0), (0.0, 1.0, 0.0),
-                                               (0.0, 0.0, 1.0)), strict=True):
+    units = [QuadraticFuelModel(*u) for u in ((1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 1.0))]
+    for name, unit, scale in zip((*FUEL_BASIS_COLUMNS, REST_COLUMN), (*units, _AtRest()),
+                                 (1000.0, 1000.0, 1000.0, 1.0), strict=True):
         values = np.full(len(dec["feasible"]), np.nan)
         if feasible.size:
-            unit_ctx = _context(ctx.vehicle, QuadraticFuelModel(*unit), ctx.grade, ctx.settings)
-            values[feasible] = 1000.0 * _run_plans(unit_ctx, rows, dec, feasible)[0].fuel
+            unit_ctx = _context(ctx.vehicle, unit, ctx.grade, ctx.settings)
+            values[feasible] = scale * _run_plans(unit_ctx, rows, dec, feasible)[0].fuel
         out[name] = values
     return out
 

@@ -37,7 +37,7 @@ CODE_SOURCES = ("pipeline/eco_cacc.py", "pipeline/eco_cacc_job.py", "pipeline/ph
                 "pipeline/config.py", "pipeline/report/__init__.py", "pipeline/report/eco_cacc.py",
                 "sql/macros.sql")
 OUTPUT_TABLES = ("eco_cacc_eval", "eco_cacc_saving", "eco_cacc_summary", "eco_cacc_profile",
-                 "eco_cacc_saving_uncertainty")
+                 "eco_cacc_saving_uncertainty", "eco_cacc_idle_sensitivity")
 """What a build writes: a stamp is only trusted while the warehouse still holds them."""
 
 
@@ -116,7 +116,29 @@ EVAL_DOC = {
     "fuel_ml_per_a1": "The plan's fuel per unit a1, mL per L/(s kW): 1000 sum(P+ dt), kW s.",
     "fuel_ml_per_a2": "The plan's fuel per unit a2, mL per L/(s kW^2): 1000 sum(P+^2 dt), "
                       "kW^2 s.",
+    "rest_s": "The plan's time at rest, s (steps starting at speed 0, charged a0 in "
+              "fuel_ml; NULL if infeasible): fuel_ml - 1000 (a0 - r) rest_s prices it with "
+              "a rate r at rest instead.",
 }
+IDLE_DOC = {
+    "vehicle_type": "Vehicle type.", "versus": "base or glosa.",
+    "case": "Eco-CACC case of the approaches summed ('all' = every case), as in "
+            "eco_cacc_summary.",
+    "approaches": "Approaches feasible for both strategies (those of eco_cacc_summary).",
+    "rest_s_eco": "Eco-CACC's summed time at rest over them, s.",
+    "rest_s_other": "The other strategy's summed time at rest, s.",
+    "a0_lps": "The convex model's a0, L/s: what fuel_ml charges at rest.",
+    "idle_lps": "The measured idle rate, L/s: the type's mean fuel rate in operating mode 1 "
+                "(below 1 mph) over its calibration trips (fuel_model_opmode).",
+    "saving_pct": "The saving of eco_cacc_summary (rest charged a0), %.",
+    "saving_pct_idle": "The same saving with the time at rest charged the measured idle rate, "
+                       "%.",
+}
+IDLE_DDL = ('vehicle_type VARCHAR, versus VARCHAR, "case" VARCHAR, approaches BIGINT, '
+            "rest_s_eco DOUBLE, rest_s_other DOUBLE, a0_lps DOUBLE, idle_lps DOUBLE, "
+            "saving_pct DOUBLE, saving_pct_idle DOUBLE")
+IDLE_OPMODE = 1
+"""MOVES operating mode 1: idle (below 1 mph)."""
 UNCERTAINTY_DOC = {
     "vehicle_type": "Vehicle type.", "versus": "base or glosa.",
     "case": "Eco-CACC case of the approaches summed ('all' = every case), as in "
@@ -260,6 +282,72 @@ def _convex_resamples(db_path: Path, settings: DuckDBSettings) -> dict:
     return {vt: np.array(v, dtype=float) for vt, v in out.items()}
 
 
+def _idle_rates(db_path: Path, settings: DuckDBSettings) -> dict[str, float]:
+    """Per vehicle type, the measured idle fuel rate (L/s): ``fuel_model_opmode``'s mean of
+    operating mode 1 over the type's calibration trips; {} without that table."""
+    con = connect(db_path, settings, read_only=True)
+    try:
+        if not _has_table(con, "fuel_model_opmode"):
+            return {}
+        return dict(con.execute(
+            "SELECT scope_id, fuel_rate_lps FROM fuel_model_opmode WHERE scope = "
+            "'vehicle_type' AND opmode = ? ORDER BY scope_id", [IDLE_OPMODE]).fetchall())
+    finally:
+        con.close()
+
+
+def idle_sensitivity(evaluation, models: dict, idle: dict[str, float]):
+    """Eco-CACC's saving with the time at rest charged the measured idle rate instead of
+    a0, per vehicle type with an idle rate, versus and case ('all' first).
+
+    Each plan's fuel becomes fuel_ml - 1000 (a0 - idle) rest_s; both strategies are summed
+    over the approaches of ``eco_cacc_summary`` and the saving taken on the sums.
+
+    Parameters
+    ----------
+    evaluation : pandas.DataFrame
+        ``eco_cacc_eval`` rows with ``rest_s``.
+    models : dict
+        Vehicle type -> (vehicle, convex model) (:func:`_vehicles_and_models`).
+    idle : dict of str to float
+        Vehicle type -> measured idle rate, L/s (:func:`_idle_rates`).
+
+    Returns
+    -------
+    pandas.DataFrame
+        The ``eco_cacc_idle_sensitivity`` frame (columns of :data:`IDLE_DOC`).
+    """
+    import pandas as pd
+
+    from pipeline.eco_cacc import REST_COLUMN
+
+    rnd = provenance.round_sig
+    rows = []
+    paired = {versus: paired_plans(evaluation, versus, ["fuel_ml", REST_COLUMN], ["case"])
+              for versus in ("base", "glosa")}
+    for vt in sorted(set(models) & set(idle)):
+        a0 = float(models[vt][1].a0)
+        for versus, every in paired.items():
+            pairs = every[every.vehicle_type == vt]
+            if pairs.empty:
+                continue
+            for case, part in [("all", pairs)] + [(c, pairs[pairs.case == c])
+                                                  for c in sorted(pairs.case.unique())]:
+                sums = part[["fuel_ml_eco", "fuel_ml_other", f"{REST_COLUMN}_eco",
+                             f"{REST_COLUMN}_other"]].to_numpy().sum(axis=0)
+                fuel_eco, fuel_other, rest_eco, rest_other = (float(x) for x in sums)
+                shift = 1000.0 * (a0 - idle[vt])
+                eco_idle, other_idle = fuel_eco - shift * rest_eco, fuel_other - shift * rest_other
+                rows.append({"vehicle_type": vt, "versus": versus, "case": case,
+                             "approaches": int(len(part)), "rest_s_eco": rnd(rest_eco),
+                             "rest_s_other": rnd(rest_other), "a0_lps": rnd(a0),
+                             "idle_lps": rnd(float(idle[vt])),
+                             "saving_pct": rnd(100.0 * (fuel_other - fuel_eco) / fuel_other),
+                             "saving_pct_idle": rnd(100.0 * (other_idle - eco_idle)
+                                                    / other_idle)})
+    return pd.DataFrame(rows, columns=list(IDLE_DOC))
+
+
 def resampled_savings_pct(pairs, coefficients):
     """Saving % of Eco-CACC, 100 (other - eco) / other on the sums over ``pairs``
     (:func:`paired_plans` rows with the fuel basis), under each model of ``coefficients`` ((R, 3):
@@ -373,9 +461,11 @@ def run_eco_cacc(db_path: Path, reports_dir: Path, config_path: Path | None = No
     inputs = {vt: repr((v, m)) for vt, (v, m) in sorted(models.items())}
     resamples = {vt: r for vt, r in _convex_resamples(db_path, params.duckdb).items()
                  if vt in models}
-    resample_inputs = {f"convex resamples: {vt}": repr(r.tolist())
+    derived_inputs = {f"convex resamples: {vt}": repr(r.tolist())
                        for vt, r in sorted(resamples.items())}
-    key = provenance.build_key(JOB, {**inputs, **resample_inputs}, params_as_dict(params),
+    idle = {vt: r for vt, r in _idle_rates(db_path, params.duckdb).items() if vt in models}
+    derived_inputs.update({f"idle rate: {vt}": repr(r) for vt, r in sorted(idle.items())})
+    key = provenance.build_key(JOB, {**inputs, **derived_inputs}, params_as_dict(params),
                                {"db": str(Path(db_path).resolve()),
                                 "reports": str(Path(reports_dir).resolve())},
                                sources=CODE_SOURCES)
@@ -418,7 +508,7 @@ def run_eco_cacc(db_path: Path, reports_dir: Path, config_path: Path | None = No
                                             case=res.case))
     evaluation = pd.concat(frames, ignore_index=True)
     evaluation = evaluation.assign(grade=float(params.grade))
-    columns = [*eco_cacc.EVAL_COLUMNS, *eco_cacc.FUEL_BASIS_COLUMNS]
+    columns = [*eco_cacc.EVAL_COLUMNS, *eco_cacc.FUEL_BASIS_COLUMNS, eco_cacc.REST_COLUMN]
     columns.insert(columns.index("d_down_m") + 1, "grade")
     evaluation = evaluation[["vehicle_type", *columns]]
     savings = saving_frame(evaluation)
@@ -435,7 +525,7 @@ def run_eco_cacc(db_path: Path, reports_dir: Path, config_path: Path | None = No
                "d_up_m DOUBLE, d_down_m DOUBLE, grade DOUBLE, strategy VARCHAR, \"case\" VARCHAR, "
                "decel_mps2 DOUBLE, throttle DOUBLE, fuel_ml DOUBLE, travel_time_s DOUBLE, "
                "stops INTEGER, feasible BOOLEAN, reason VARCHAR, fuel_ml_per_a0 DOUBLE, "
-               "fuel_ml_per_a1 DOUBLE, fuel_ml_per_a2 DOUBLE",
+               "fuel_ml_per_a1 DOUBLE, fuel_ml_per_a2 DOUBLE, rest_s DOUBLE",
                "Eco-CACC, base driver and GLOSA over a grid of approaches per vehicle type; "
                "every strategy covers the same zone d_up + d_down.", EVAL_DOC)
         write_frame(con, "eco_cacc_saving", _round_frame(savings),
@@ -463,13 +553,17 @@ def run_eco_cacc(db_path: Path, reports_dir: Path, config_path: Path | None = No
                     "The saving of eco_cacc_summary under each resampled convex model of the "
                     "calibration (fuel_model_convex_resamples), the plans held: how much the "
                     "fuel model's uncertainty moves it.", UNCERTAINTY_DOC)
+        write_frame(con, "eco_cacc_idle_sensitivity",
+                    idle_sensitivity(evaluation, models, idle), IDLE_DDL,
+                    "The saving of eco_cacc_summary with each plan's time at rest charged the "
+                    "measured idle rate instead of the model's a0.", IDLE_DOC)
         synthetic = con.execute("SELECT any_value(synthetic_sample) FROM calibration_run"
                                 ).fetchall()[0][0] if _has_table(con, "calibration_run") else None
     section = {"job": JOB, "synthetic_sample": bool(synthetic), "models": inputs,
                "inputs_sha256": {**{f"fuel model and vehicle: {vt}":
                                     provenance.text_sha256(text) for vt, text in inputs.items()},
                                  **{name: provenance.text_sha256(text)
-                                    for name, text in resample_inputs.items()}},
+                                    for name, text in derived_inputs.items()}},
                "parameters": params_as_dict(params),
                "code_version": provenance.git_commit(),
                "code_sha256": provenance.code_hash(CODE_SOURCES),

@@ -162,7 +162,7 @@ def test_fuel_basis_is_the_profiles_time_and_power_sums(results):
     # for a0; and any model's fuel is a . basis (equation 8 is linear in a)
     for strategy in ec.STRATEGIES:
         frame = _plain_frame(strategy, fuel_basis=True)
-        assert list(frame.columns) == [*ec.EVAL_COLUMNS, *ec.FUEL_BASIS_COLUMNS]
+        assert list(frame.columns) == [*ec.EVAL_COLUMNS, *ec.FUEL_BASIS_COLUMNS, ec.REST_COLUMN]
         for row, a in zip(frame.itertuples(index=False), PLAIN, strict=True):
             p = _result(results, a, strategy).profile
             dt = np.diff(p.time_s)
@@ -171,6 +171,8 @@ def test_fuel_basis_is_the_profiles_time_and_power_sums(results):
             got = np.array([row.fuel_ml_per_a0, row.fuel_ml_per_a1, row.fuel_ml_per_a2])
             np.testing.assert_allclose(got, want, rtol=1e-9)
             assert row.fuel_ml_per_a0 == pytest.approx(1000.0 * row.travel_time_s, rel=1e-12)
+            # time at rest: the steps that start at speed 0
+            assert row.rest_s == pytest.approx(dt[p.speed_kmh[:-1] == 0.0].sum(), abs=1e-9)
             coef = np.array([DIESEL.a0, DIESEL.a1, DIESEL.a2])
             assert coef @ got == pytest.approx(row.fuel_ml, rel=1e-12)
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import duckdb
+import pytest
 
 from pipeline.calibration import run_calibrate
 from pipeline.eco_cacc_job import run_eco_cacc
@@ -184,6 +185,12 @@ def test_the_saving_interval_equals_the_plans_rerun_under_each_resampled_model()
                                         *np.quantile(saving, [0.025, 0.975])], rtol=1e-9)
             assert row.note == HELD_PLANS_NOTE
     # the resamples' spread is the interval's: none when every resample is the point model
+    # the idle-rate pricing at a0 itself changes nothing
+    from pipeline.eco_cacc_job import idle_sensitivity
+
+    at_a0 = idle_sensitivity(grid, {"diesel": (BUS, point)}, {"diesel": point.a0})
+    np.testing.assert_allclose(at_a0.saving_pct_idle, at_a0.saving_pct, rtol=1e-12)
+    assert list(at_a0.case[:1]) == ["all"] and set(at_a0.versus) == {"base", "glosa"}
     same = saving_uncertainty(grid, {"diesel": np.tile([point.a0, point.a1, point.a2], (5, 1))})
     assert (same.ci_high - same.ci_low).abs().max() < 1e-9
     one = saving_uncertainty(grid, {"diesel": draws[:1]})
@@ -234,6 +241,35 @@ def test_the_report_states_the_saving_interval_and_the_job_follows_the_resamples
         assert f"| [{low:.2f}, {high:.2f}] |" in line
     assert "95 % interval (fuel model)" in text
     assert f"over the calibration's {n_fitted} resampled convex models" in text
+    # the idle-at-rest saving, recomputed from the plans' fuel and time at rest
+    con = duckdb.connect(str(db), read_only=True)
+    idle = con.execute("""
+        WITH rates AS (
+            SELECT o.scope_id AS vehicle_type, o.fuel_rate_lps AS idle, m.a0
+            FROM fuel_model_opmode AS o JOIN fuel_model AS m USING (scope, scope_id)
+            WHERE o.scope = 'vehicle_type' AND o.opmode = 1 AND m.model = 'convex'),
+        priced AS (
+            SELECT e.*, e.fuel_ml - 1000 * (r.a0 - r.idle) * e.rest_s AS fuel_idle
+            FROM eco_cacc_eval AS e JOIN rates AS r USING (vehicle_type) WHERE e.feasible),
+        pairs AS (
+            SELECT x.vehicle_type, y.strategy AS versus, x.fuel_idle AS eco, y.fuel_idle AS other
+            FROM priced AS x JOIN priced AS y
+              USING (vehicle_type, initial_speed_kmh, time_to_green_s, d_up_m)
+            WHERE x.strategy = 'eco_cacc' AND y.strategy <> 'eco_cacc')
+        SELECT p.vehicle_type, p.versus, 100 * (sum(other) - sum(eco)) / sum(other),
+               any_value(i.saving_pct_idle), any_value(i.saving_pct), any_value(s.saving_pct),
+               sum(i.rest_s_other) > 0
+        FROM pairs AS p JOIN eco_cacc_idle_sensitivity AS i
+          ON i.vehicle_type = p.vehicle_type AND i.versus = p.versus AND i."case" = 'all'
+        JOIN eco_cacc_summary AS s
+          ON s.vehicle_type = p.vehicle_type AND s.versus = p.versus AND s."case" = 'all'
+        GROUP BY ALL ORDER BY ALL""").fetchall()
+    con.close()
+    assert len(idle) == 2  # base and GLOSA, one vehicle type
+    for _, _, want, got, point, summary, _ in idle:
+        assert got == pytest.approx(want, rel=1e-9) and point == pytest.approx(summary, rel=1e-9)
+    assert idle[0][1] == "base" and idle[0][6]  # base waits at red in this grid
+    assert "saving % (idle at rest)" in text and "Against base, all approaches:" in text
     # other resamples (the calibration rerun elsewhere) are other inputs: a rebuild
     con = duckdb.connect(str(db))
     con.execute("UPDATE fuel_model_convex_resamples SET a0 = a0 * 1.01 WHERE replicate = 1")

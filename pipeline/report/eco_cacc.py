@@ -130,13 +130,34 @@ def _uncertainty_note(summary: list[dict]) -> str:
             "the plans under any other model.")
 
 
+def _idle_note(summary: list[dict]) -> str:
+    """What the idle-at-rest column (``eco_cacc_idle_sensitivity``) changes."""
+    rates = {r["vehicle_type"]: (r["idle_lps"], r["a0_lps"]) for r in summary
+             if r["idle_lps"] is not None}
+    rest = [r for r in summary if r["case"] == "all" and r["versus"] == "base"
+            and r["saving_pct_idle"] is not None]
+    said = "; ".join(f"{r['vehicle_type']} {fmt_num(r['saving_pct'], 2, 'f')} % → "
+                     f"{fmt_num(r['saving_pct_idle'], 2, 'f')} %" for r in rest)
+    return ("Saving % (idle at rest) prices each plan's time at rest (`rest_s` in "
+            "`eco_cacc_eval`) at the type's measured idle rate instead of the model's a0 ("
+            + ", ".join(f"{vt}: {fmt_num(1000 * i, 3, 'f')} against {fmt_num(1000 * a, 3, 'f')} "
+                        "mL/s" for vt, (i, a) in sorted(rates.items()))
+            + "; see the calibration report), all else equal: equation 8 charges a0 at rest, "
+            "and a bus that idles below it (a hybrid whose engine stops: study.md section 2) "
+            "burns less while waiting at red."
+            + (f" Against base, all approaches: {said}." if said else ""))
+
+
 def build_markdown(con, section: dict, figures: dict) -> str:
     summary = _records(con, """
-        SELECT s.*, u.ci_low, u.ci_high, u.n_resamples FROM eco_cacc_summary AS s
+        SELECT s.*, u.ci_low, u.ci_high, u.n_resamples, i.saving_pct_idle, i.idle_lps, i.a0_lps
+        FROM eco_cacc_summary AS s
         LEFT JOIN eco_cacc_saving_uncertainty AS u USING (vehicle_type, versus, "case")
+        LEFT JOIN eco_cacc_idle_sensitivity AS i USING (vehicle_type, versus, "case")
         ORDER BY s.vehicle_type, s.versus, s."case" = 'all' DESC, s."case"
         """)
     with_ci = any(r["ci_low"] is not None for r in summary)
+    with_idle = any(r["saving_pct_idle"] is not None for r in summary)
     for r in summary:
         r["ci"] = ("—" if r["ci_low"] is None else
                    f"[{fmt_num(r['ci_low'], 2, 'f')}, {fmt_num(r['ci_high'], 2, 'f')}]")
@@ -170,6 +191,8 @@ def build_markdown(con, section: dict, figures: dict) -> str:
                               ("fuel_ml_eco", "Eco-CACC fuel (mL)"),
                               ("fuel_ml_other", "other (mL)"), ("saving_pct", "saving %"),
                               *([("ci", "95 % interval (fuel model)")] if with_ci else []),
+                              *([("saving_pct_idle", "saving % (idle at rest)")]
+                                if with_idle else []),
                               ("mean_time_cost_s", "mean time cost (s)"),
                               ("stopping_eco", "Eco-CACC stops"),
                               ("stopping_other", "other stops")],
@@ -177,10 +200,12 @@ def build_markdown(con, section: dict, figures: dict) -> str:
                      "fuel_ml_eco": lambda v: fmt_num(v, 1, "f"),
                      "fuel_ml_other": lambda v: fmt_num(v, 1, "f"),
                      "saving_pct": lambda v: fmt_num(v, 2, "f"),
-                     "mean_time_cost_s": lambda v: fmt_num(v, 2, "f"), "ci": str}), "",
+                     "mean_time_cost_s": lambda v: fmt_num(v, 2, "f"), "ci": str,
+                     "saving_pct_idle": lambda v: fmt_num(v, 2, "f")}), "",
            "A negative time cost means Eco-CACC covers the zone faster. The stop columns "
            "count approaches whose plan comes to a full stop." + _stop_note(summary), "",
            *([_uncertainty_note(summary), ""] if with_ci else []),
+           *([_idle_note(summary), ""] if with_idle else []),
            *(line for key, alt in (("profiles", "speed profiles"),
                                    ("heatmaps", "saving heatmaps"))
              for line in (f"![{alt}]({figures[key]})" if figures[key] else
