@@ -617,12 +617,22 @@ class _Recorder:
         self._parts.extend(other._parts)
 
     def profile(self, ctx: _Ctx, final: _State) -> Profile:
-        rate_end = ctx.fuel_model.fuel_rate_lps(
-            vehicle_power_kw(ctx.vehicle, final.v * KMH_PER_MPS, 0.0, ctx.grade))
+        rate_end = _rate_lps(ctx, final.v * KMH_PER_MPS, 0.0)
         self.add(final.t, final.s, final.v, np.zeros(1), rate_end)
         cols = [np.concatenate([p[i] for p in self._parts]) for i in range(5)]
         return Profile(time_s=cols[0], distance_m=cols[1], speed_kmh=cols[2] * KMH_PER_MPS,
                        accel_mps2=cols[3], fuel_rate_lps=cols[4])
+
+
+def _rate_lps(ctx: _Ctx, speed_kmh, accel_mps2):
+    """Fuel rate (L/s) of steps starting at these speeds (km/h) and accelerations (m/s^2):
+    equation 8 of equation 9's power, or, for a model rated by speed (:class:`_AtRest`),
+    its own rate."""
+    by_speed = getattr(ctx.fuel_model, "rate_by_speed_lps", None)
+    if by_speed is not None:
+        return by_speed(speed_kmh)
+    return ctx.fuel_model.fuel_rate_lps(vehicle_power_kw(ctx.vehicle, speed_kmh, accel_mps2,
+                                                         ctx.grade))
 
 
 def _as_batch(n, *values):
@@ -690,9 +700,7 @@ def _decelerate(ctx, t, s, v, vt, decel, tl, sl, rec):
     last = k_steps[grp] - 1
     hk = np.where(k < last, dt, dur[grp] - last * dt)
     acc = -a_g
-    rate = ctx.fuel_model.fuel_rate_lps(vehicle_power_kw(ctx.vehicle, vk * KMH_PER_MPS, acc,
-                                                         ctx.grade))
-    rate = np.broadcast_to(rate, vk.shape)
+    rate = np.broadcast_to(_rate_lps(ctx, vk * KMH_PER_MPS, acc), vk.shape)
     fuel = np.bincount(grp, weights=rate * hk, minlength=v.size)
     if rec is not None and grp.size:
         rec.add(t[grp] + tk, s[grp] + v[grp] * tk - 0.5 * a_g * tk * tk, vk, acc, rate)
@@ -760,8 +768,7 @@ def _orbit(ctx: _Ctx, throttle: float, top: float) -> _Orbit:
     if hit is not None and hit.u.size == u.size:
         return hit
     dt = ctx.dt
-    rate = np.broadcast_to(ctx.fuel_model.fuel_rate_lps(
-        vehicle_power_kw(ctx.vehicle, u * KMH_PER_MPS, a, ctx.grade)), u.shape)
+    rate = np.broadcast_to(_rate_lps(ctx, u * KMH_PER_MPS, a), u.shape)
     step_s = u[:-1] * dt + 0.5 * a[:-1] * dt * dt
     S = np.concatenate(([0.0], np.cumsum(step_s)))
     F = np.concatenate(([0.0], np.cumsum(rate[:-1] * dt)))
@@ -792,9 +799,7 @@ def _accelerate(ctx, t, s, v, vt, thr, tl, sl, rec):
 
 def _step_rate(ctx, v, acc):
     """Fuel rate (L/s) of a step starting at v (m/s) with acceleration acc (equations 9, 8)."""
-    rate = ctx.fuel_model.fuel_rate_lps(vehicle_power_kw(ctx.vehicle, v * KMH_PER_MPS, acc,
-                                                         ctx.grade))
-    return np.broadcast_to(rate, np.shape(v))
+    return np.broadcast_to(_rate_lps(ctx, v * KMH_PER_MPS, acc), np.shape(v))
 
 
 def _along_orbit(ctx, orb: _Orbit, throttle, t, s, v, vt, tl, sl, rec):
@@ -914,8 +919,7 @@ def _cruise(ctx: _Ctx, st: _State, t_limit=np.inf, s_limit=np.inf,
     stuck = st.ok & ~np.isfinite(h_end)
     ok = st.ok & ~stuck
     h = np.where(ok, np.maximum(h_end, 0.0), 0.0)
-    rate = ctx.fuel_model.fuel_rate_lps(vehicle_power_kw(ctx.vehicle, v * KMH_PER_MPS, 0.0,
-                                                         ctx.grade))
+    rate = _rate_lps(ctx, v * KMH_PER_MPS, 0.0)
     if rec is not None and h[0] > 0.0:
         k = np.arange(max(1, int(np.ceil(h[0] / ctx.dt - 1e-9))))
         rec.add(st.t[0] + k * ctx.dt, st.s[0] + v[0] * k * ctx.dt, np.full(k.size, v[0]),
@@ -1494,19 +1498,25 @@ FUEL_BASIS_COLUMNS = ("fuel_ml_per_a0", "fuel_ml_per_a1", "fuel_ml_per_a2")
 """A feasible plan's fuel per unit of each coefficient: the plan's fuel under any model
 (a0, a1, a2) is a0 * fuel_ml_per_a0 + a1 * fuel_ml_per_a1 + a2 * fuel_ml_per_a2."""
 REST_COLUMN = "rest_s"
-"""A feasible plan's time charged at rest: the steps starting at speed 0, where equation 9
-gives P = 0 and equation 8 a0 (part of fuel_ml_per_a0 / 1000)."""
-REST_POWER_KW = 1e-9
-"""|P| below this is a step at rest (P = X * u is exactly 0 at u = 0; a moving bus's power
-crosses it only in passing)."""
+"""A feasible plan's time at rest: its steps starting below :data:`REST_SPEED_KMH`, which
+equation 8 charges (nearly) a0 (part of fuel_ml_per_a0 / 1000)."""
+REST_SPEED_KMH = 1e-3
+"""A step starting below this speed (0.28 mm/s) is at rest. A plan that waits for green at
+the line holds a closed-form cruise speed that comes out at 1e-8 km/h rather than exactly
+0; a bus in motion, sampled every 0.1 s, starts no step this slowly but its very last
+braking one."""
 
 
 @dataclass(frozen=True)
 class _AtRest:
-    """A 'fuel model' of 1 L/s at rest and 0 elsewhere: its fuel is the time at rest."""
+    """A 'fuel model' of 1 L/s at rest and 0 elsewhere, rated by speed: its fuel is the
+    time at rest."""
+
+    def rate_by_speed_lps(self, speed_kmh):
+        return (np.asarray(speed_kmh, dtype=float) < REST_SPEED_KMH).astype(float)
 
     def fuel_rate_lps(self, power_kw):
-        return (np.abs(np.asarray(power_kw, dtype=float)) < REST_POWER_KW).astype(float)
+        raise NotImplementedError("_AtRest is rated by speed (rate_by_speed_lps)")
 
 
 def plan_fuel_basis_ml(ctx: _Ctx, rows: _Rows, dec: dict) -> dict[str, np.ndarray]:

@@ -116,9 +116,9 @@ EVAL_DOC = {
     "fuel_ml_per_a1": "The plan's fuel per unit a1, mL per L/(s kW): 1000 sum(P+ dt), kW s.",
     "fuel_ml_per_a2": "The plan's fuel per unit a2, mL per L/(s kW^2): 1000 sum(P+^2 dt), "
                       "kW^2 s.",
-    "rest_s": "The plan's time at rest, s (steps starting at speed 0, charged a0 in "
-              "fuel_ml; NULL if infeasible): fuel_ml - 1000 (a0 - r) rest_s prices it with "
-              "a rate r at rest instead.",
+    "rest_s": "The plan's time at rest, s: its steps starting below 0.001 km/h (a wait at "
+              "the line holds about 1e-8 km/h), charged a0 in fuel_ml (NULL if infeasible): "
+              "fuel_ml - 1000 (a0 - r) rest_s prices it with a rate r at rest instead.",
 }
 IDLE_DOC = {
     "vehicle_type": "Vehicle type.", "versus": "base or glosa.",
@@ -474,7 +474,8 @@ def run_eco_cacc(db_path: Path, reports_dir: Path, config_path: Path | None = No
                                         Path(reports_dir) / "manifest.json", JOB)
     # a warehouse rebuilt (or replaced) since the stamp no longer holds this job's tables
     if not force and stamp and not calibrated_now and _holds_outputs(db_path, params.duckdb):
-        print("eco-cacc: up to date (models, parameters and code unchanged)", file=sys.stderr)
+        print("eco-cacc: up to date (models, resamples, idle rates, parameters and code "
+              "unchanged)", file=sys.stderr)
         return stamp
     # no stamp while rebuilding (as calibrate): a run killed after the swap is a rebuild,
     # never "up to date" over the tables of a different grid

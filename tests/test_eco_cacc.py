@@ -171,10 +171,39 @@ def test_fuel_basis_is_the_profiles_time_and_power_sums(results):
             got = np.array([row.fuel_ml_per_a0, row.fuel_ml_per_a1, row.fuel_ml_per_a2])
             np.testing.assert_allclose(got, want, rtol=1e-9)
             assert row.fuel_ml_per_a0 == pytest.approx(1000.0 * row.travel_time_s, rel=1e-12)
-            # time at rest: the steps that start at speed 0
-            assert row.rest_s == pytest.approx(dt[p.speed_kmh[:-1] == 0.0].sum(), abs=1e-9)
+            # time at rest: the steps that start (nearly) at speed 0
+            rest = dt[p.speed_kmh[:-1] < ec.REST_SPEED_KMH].sum()
+            assert row.rest_s == pytest.approx(rest, abs=1e-9)
             coef = np.array([DIESEL.a0, DIESEL.a1, DIESEL.a2])
             assert coef @ got == pytest.approx(row.fuel_ml, rel=1e-12)
+
+
+@pytest.mark.parametrize("grade", [-0.03, 0.0, 0.02])
+def test_time_at_rest_counts_the_waits_at_the_line_of_every_strategy(grade):
+    # a short zone and a long red: Eco-CACC's case 2 and GLOSA come to (a closed-form
+    # cruise speed of about 1e-8 km/h, not exactly 0, at) the line and wait there, which
+    # a test on P = 0 missed; the base driver stops and waits too
+    limit = 40.0 if grade > 0 else 65.0
+    approaches = [ec.Approach(20.0, 35.0, 50.0, d_down_m=400.0, speed_limit_kmh=limit,
+                              grade=grade),
+                  ec.Approach(55.0, 60.0, 50.0, d_down_m=400.0, speed_limit_kmh=limit,
+                              grade=grade)]
+    for strategy in ec.STRATEGIES:
+        frame = ec.optimise_approaches(BUS, DIESEL, [a.initial_speed_kmh for a in approaches],
+                                       [a.time_to_green_s for a in approaches],
+                                       [a.d_up_m for a in approaches], 400.0, limit,
+                                       strategy=strategy, grade=grade, fuel_basis=True)
+        for row, a in zip(frame.itertuples(index=False), approaches, strict=True):
+            assert row.feasible
+            p = ec.evaluate_approach(BUS, DIESEL, a, strategy).profile
+            dt = np.diff(p.time_s)
+            assert row.rest_s == pytest.approx(dt[p.speed_kmh[:-1] < ec.REST_SPEED_KMH].sum(),
+                                               abs=1e-9)
+            # a plan that stops waits a good part of the red (over 10 s); one that does not,
+            # never rests
+            assert (row.rest_s > 10.0) == (row.stops > 0) and (row.rest_s == 0) == (row.stops == 0)
+            if grade == 0.0 and strategy == "eco_cacc":
+                assert row.case == "2" and row.stops == 1  # case 2 waits at the line
 
 
 def test_fuel_basis_gives_any_models_fuel_for_the_same_plans():

@@ -198,6 +198,32 @@ def test_the_saving_interval_equals_the_plans_rerun_under_each_resampled_model()
     assert saving_uncertainty(grid, {}).empty and isinstance(one, pd.DataFrame)
 
 
+def test_idle_pricing_moves_both_strategies_rest_by_hand():
+    # two approaches, both strategies resting: by hand, a0 = 2 mL/s, idle 0.5 mL/s, so each
+    # second at rest costs 1.5 mL less
+    import pandas as pd
+
+    from pipeline.eco_cacc_job import idle_sensitivity
+    from pipeline.fuel_model import QuadraticFuelModel
+
+    rows = [("eco_cacc", 50.0, 100.0, 4.0, "2"), ("eco_cacc", 30.0, 60.0, 0.0, "1"),
+            ("base", 50.0, 110.0, 20.0, "2"), ("base", 30.0, 70.0, 10.0, "2")]
+    frame = pd.DataFrame([{"vehicle_type": "diesel", "initial_speed_kmh": v,
+                           "time_to_green_s": 10.0, "d_up_m": 200.0, "strategy": st,
+                           "case": case, "fuel_ml": fuel, "rest_s": rest, "feasible": True}
+                          for st, v, fuel, rest, case in rows])
+    out = idle_sensitivity(frame, {"diesel": (None, QuadraticFuelModel(2e-3, 0.0, 0.0))},
+                           {"diesel": 0.5e-3})
+    every = out[(out.versus == "base") & (out.case == "all")].iloc[0]
+    eco, other = 160.0 - 1.5 * 4.0, 180.0 - 1.5 * 30.0
+    assert every.saving_pct == pytest.approx(100 * 20 / 180, rel=1e-10)  # stored: 12 digits
+    assert every.saving_pct_idle == pytest.approx(100 * (other - eco) / other, rel=1e-10)
+    assert (every.rest_s_eco, every.rest_s_other, every.approaches) == (4.0, 30.0, 2)
+    case2 = out[(out.versus == "base") & (out.case == "2")].iloc[0]
+    assert case2.saving_pct_idle == pytest.approx(100 * ((110 - 30) - (100 - 6)) / (110 - 30))
+    assert out[out.versus == "glosa"].empty
+
+
 def test_the_report_states_the_saving_interval_and_the_job_follows_the_resamples(tmp_path,
                                                                                capsys):
     import numpy as np
@@ -269,7 +295,17 @@ def test_the_report_states_the_saving_interval_and_the_job_follows_the_resamples
     for _, _, want, got, point, summary, _ in idle:
         assert got == pytest.approx(want, rel=1e-9) and point == pytest.approx(summary, rel=1e-9)
     assert idle[0][1] == "base" and idle[0][6]  # base waits at red in this grid
-    assert "saving % (idle at rest)" in text and "Against base, all approaches:" in text
+    assert "saving % (idle at rest)" in text and "All approaches: against base, diesel" in text
+    # another idle rate (the calibration rerun on other data) is another input: a rebuild
+    con = duckdb.connect(str(db))
+    con.execute("UPDATE fuel_model_opmode SET fuel_rate_lps = fuel_rate_lps * 0.9 "
+                "WHERE scope = 'vehicle_type' AND opmode = 1")
+    con.close()
+    capsys.readouterr()
+    run_eco_cacc(db, rep, cfg)
+    assert "up to date" not in capsys.readouterr().err
+    run_eco_cacc(db, rep, cfg)
+    assert "up to date" in capsys.readouterr().err
     # other resamples (the calibration rerun elsewhere) are other inputs: a rebuild
     con = duckdb.connect(str(db))
     con.execute("UPDATE fuel_model_convex_resamples SET a0 = a0 * 1.01 WHERE replicate = 1")

@@ -134,18 +134,20 @@ def _idle_note(summary: list[dict]) -> str:
     """What the idle-at-rest column (``eco_cacc_idle_sensitivity``) changes."""
     rates = {r["vehicle_type"]: (r["idle_lps"], r["a0_lps"]) for r in summary
              if r["idle_lps"] is not None}
-    rest = [r for r in summary if r["case"] == "all" and r["versus"] == "base"
-            and r["saving_pct_idle"] is not None]
-    said = "; ".join(f"{r['vehicle_type']} {fmt_num(r['saving_pct'], 2, 'f')} % → "
-                     f"{fmt_num(r['saving_pct_idle'], 2, 'f')} %" for r in rest)
+    said = "; ".join(f"against {r['versus']}, {r['vehicle_type']} "
+                     f"{fmt_num(r['saving_pct'], 2, 'f')} % → "
+                     f"{fmt_num(r['saving_pct_idle'], 2, 'f')} %"
+                     for r in sorted(summary, key=lambda r: (r["versus"], r["vehicle_type"]))
+                     if r["case"] == "all" and r["saving_pct_idle"] is not None)
     return ("Saving % (idle at rest) prices each plan's time at rest (`rest_s` in "
             "`eco_cacc_eval`) at the type's measured idle rate instead of the model's a0 ("
             + ", ".join(f"{vt}: {fmt_num(1000 * i, 3, 'f')} against {fmt_num(1000 * a, 3, 'f')} "
                         "mL/s" for vt, (i, a) in sorted(rates.items()))
             + "; see the calibration report), all else equal: equation 8 charges a0 at rest, "
             "and a bus that idles below it (a hybrid whose engine stops: study.md section 2) "
-            "burns less while waiting at red."
-            + (f" Against base, all approaches: {said}." if said else ""))
+            "burns less while waiting at red (base waits longest; Eco-CACC's case 2 waits "
+            "where green is far off for a short zone)."
+            + (f" All approaches: {said}." if said else ""))
 
 
 def build_markdown(con, section: dict, figures: dict) -> str:
