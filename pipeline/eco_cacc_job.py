@@ -137,8 +137,7 @@ IDLE_DOC = {
 IDLE_DDL = ('vehicle_type VARCHAR, versus VARCHAR, "case" VARCHAR, approaches BIGINT, '
             "rest_s_eco DOUBLE, rest_s_other DOUBLE, a0_lps DOUBLE, idle_lps DOUBLE, "
             "saving_pct DOUBLE, saving_pct_idle DOUBLE")
-IDLE_OPMODE = 1
-"""MOVES operating mode 1: idle (below 1 mph)."""
+
 UNCERTAINTY_DOC = {
     "vehicle_type": "Vehicle type.", "versus": "base or glosa.",
     "case": "Eco-CACC case of the approaches summed ('all' = every case), as in "
@@ -260,22 +259,27 @@ def saving_frame(evaluation):
     return pd.concat(parts, ignore_index=True)
 
 
+def _calibration_rows(db_path: Path, settings: DuckDBSettings, table: str, sql: str,
+                      params: list | None = None) -> list[tuple]:
+    """Rows of ``sql`` over a calibration table of the warehouse (read-only); none when the
+    warehouse has no ``table`` (an older calibration)."""
+    con = connect(db_path, settings, read_only=True)
+    try:
+        return con.execute(sql, params or []).fetchall() if _has_table(con, table) else []
+    finally:
+        con.close()
+
+
 def _convex_resamples(db_path: Path, settings: DuckDBSettings) -> dict:
     """Per vehicle type, the fitted resampled convex models of the calibration
     (``fuel_model_convex_resamples``: rows (a0, a1, a2) in replicate order), or {} for a
     warehouse without them (an older calibration, or a2_bootstrap_replicates = 0)."""
     import numpy as np
 
-    con = connect(db_path, settings, read_only=True)
-    try:
-        if not _has_table(con, "fuel_model_convex_resamples"):
-            return {}
-        rows = con.execute("""
-            SELECT scope_id, a0, a1, a2 FROM fuel_model_convex_resamples
-            WHERE scope = 'vehicle_type' AND source <> 'not_fitted'
-            ORDER BY scope_id, replicate""").fetchall()
-    finally:
-        con.close()
+    rows = _calibration_rows(db_path, settings, "fuel_model_convex_resamples", """
+        SELECT scope_id, a0, a1, a2 FROM fuel_model_convex_resamples
+        WHERE scope = 'vehicle_type' AND source <> 'not_fitted'
+        ORDER BY scope_id, replicate""")
     out: dict[str, list] = {}
     for vt, *coefficients in rows:
         out.setdefault(vt, []).append(coefficients)
@@ -285,15 +289,29 @@ def _convex_resamples(db_path: Path, settings: DuckDBSettings) -> dict:
 def _idle_rates(db_path: Path, settings: DuckDBSettings) -> dict[str, float]:
     """Per vehicle type, the measured idle fuel rate (L/s): ``fuel_model_opmode``'s mean of
     operating mode 1 over the type's calibration trips; {} without that table."""
-    con = connect(db_path, settings, read_only=True)
-    try:
-        if not _has_table(con, "fuel_model_opmode"):
-            return {}
-        return dict(con.execute(
-            "SELECT scope_id, fuel_rate_lps FROM fuel_model_opmode WHERE scope = "
-            "'vehicle_type' AND opmode = ? ORDER BY scope_id", [IDLE_OPMODE]).fetchall())
-    finally:
-        con.close()
+    from pipeline.fuel_model import IDLE_OPMODE
+
+    return dict(_calibration_rows(
+        db_path, settings, "fuel_model_opmode",
+        "SELECT scope_id, fuel_rate_lps FROM fuel_model_opmode WHERE scope = "
+        "'vehicle_type' AND opmode = ? ORDER BY scope_id", [IDLE_OPMODE]))
+
+
+def summary_parts(evaluation, vehicle_types, columns):
+    """The approaches ``eco_cacc_summary`` sums, in its groups: (vehicle type, versus,
+    case, rows) for each of ``vehicle_types`` that has any, versus base then GLOSA, case
+    'all' then each Eco-CACC case; the rows are :func:`paired_plans` rows with ``columns``
+    of both plans and Eco-CACC's case."""
+    paired = {versus: paired_plans(evaluation, versus, columns, ["case"])
+              for versus in ("base", "glosa")}
+    for vt in vehicle_types:
+        for versus, every in paired.items():
+            pairs = every[every.vehicle_type == vt]
+            if pairs.empty:
+                continue
+            yield vt, versus, "all", pairs
+            for case in sorted(pairs.case.unique()):
+                yield vt, versus, case, pairs[pairs.case == case]
 
 
 def idle_sensitivity(evaluation, models: dict, idle: dict[str, float]):
@@ -323,28 +341,20 @@ def idle_sensitivity(evaluation, models: dict, idle: dict[str, float]):
 
     rnd = provenance.round_sig
     rows = []
-    paired = {versus: paired_plans(evaluation, versus, ["fuel_ml", REST_COLUMN], ["case"])
-              for versus in ("base", "glosa")}
-    for vt in sorted(set(models) & set(idle)):
+    for vt, versus, case, part in summary_parts(evaluation, sorted(set(models) & set(idle)),
+                                                ["fuel_ml", REST_COLUMN]):
         a0 = float(models[vt][1].a0)
-        for versus, every in paired.items():
-            pairs = every[every.vehicle_type == vt]
-            if pairs.empty:
-                continue
-            for case, part in [("all", pairs)] + [(c, pairs[pairs.case == c])
-                                                  for c in sorted(pairs.case.unique())]:
-                sums = part[["fuel_ml_eco", "fuel_ml_other", f"{REST_COLUMN}_eco",
-                             f"{REST_COLUMN}_other"]].to_numpy().sum(axis=0)
-                fuel_eco, fuel_other, rest_eco, rest_other = (float(x) for x in sums)
-                shift = 1000.0 * (a0 - idle[vt])
-                eco_idle, other_idle = fuel_eco - shift * rest_eco, fuel_other - shift * rest_other
-                rows.append({"vehicle_type": vt, "versus": versus, "case": case,
-                             "approaches": int(len(part)), "rest_s_eco": rnd(rest_eco),
-                             "rest_s_other": rnd(rest_other), "a0_lps": rnd(a0),
-                             "idle_lps": rnd(float(idle[vt])),
-                             "saving_pct": rnd(100.0 * (fuel_other - fuel_eco) / fuel_other),
-                             "saving_pct_idle": rnd(100.0 * (other_idle - eco_idle)
-                                                    / other_idle)})
+        sums = part[["fuel_ml_eco", "fuel_ml_other", f"{REST_COLUMN}_eco",
+                     f"{REST_COLUMN}_other"]].to_numpy().sum(axis=0)
+        fuel_eco, fuel_other, rest_eco, rest_other = (float(x) for x in sums)
+        shift = 1000.0 * (a0 - idle[vt])
+        eco_idle, other_idle = fuel_eco - shift * rest_eco, fuel_other - shift * rest_other
+        rows.append({"vehicle_type": vt, "versus": versus, "case": case,
+                     "approaches": int(len(part)), "rest_s_eco": rnd(rest_eco),
+                     "rest_s_other": rnd(rest_other), "a0_lps": rnd(a0),
+                     "idle_lps": rnd(float(idle[vt])),
+                     "saving_pct": rnd(100.0 * (fuel_other - fuel_eco) / fuel_other),
+                     "saving_pct_idle": rnd(100.0 * (other_idle - eco_idle) / other_idle)})
     return pd.DataFrame(rows, columns=list(IDLE_DOC))
 
 
@@ -406,22 +416,13 @@ def saving_uncertainty(evaluation, resamples: dict, confidence: float = SAVING_C
 
     from pipeline.eco_cacc import FUEL_BASIS_COLUMNS
 
-    paired = {versus: paired_plans(evaluation, versus, FUEL_BASIS_COLUMNS, ["case"])
-              for versus in ("base", "glosa")}
     rows = []
-    for vt, coefficients in sorted(resamples.items()):
-        for versus, every in paired.items():
-            pairs = every[every.vehicle_type == vt]
-            if pairs.empty:
-                continue
-            cases = [("all", pairs)] + [(c, pairs[pairs.case == c])
-                                        for c in sorted(pairs.case.unique())]
-            for case, part in cases:
-                saving = resampled_savings_pct(part, coefficients)
-                rows.append({"vehicle_type": vt, "versus": versus, "case": case,
-                             "approaches": int(len(part)), "confidence": confidence,
-                             "n_resamples": int(len(saving)),
-                             **_interval_row(saving, confidence)})
+    for vt, versus, case, part in summary_parts(evaluation, sorted(resamples),
+                                                FUEL_BASIS_COLUMNS):
+        saving = resampled_savings_pct(part, resamples[vt])
+        rows.append({"vehicle_type": vt, "versus": versus, "case": case,
+                     "approaches": int(len(part)), "confidence": confidence,
+                     "n_resamples": int(len(saving)), **_interval_row(saving, confidence)})
     return pd.DataFrame(rows, columns=list(UNCERTAINTY_DOC))
 
 

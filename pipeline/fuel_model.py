@@ -634,6 +634,9 @@ OPMODE_BRAKING_MPS2 = -2.0 * MPH_TO_KMH / 3.6
 """Braking: deceleration of 2 mph/s or more (MOVES operating mode 0)."""
 OPMODE_IDLE_KMH = 1.0 * MPH_TO_KMH
 """Idle: speed below 1 mph (operating mode 1)."""
+IDLE_OPMODE = 1
+"""The idle operating mode (below :data:`OPMODE_IDLE_KMH`, not braking): its mean fuel rate
+in ``fuel_model_opmode`` is a type's measured idle rate."""
 OPMODE_SPEED_BANDS = (
     # (upper speed km/h, [(upper STP kW/t, opmode), ...]) as in MOVES (bands 1-25, 25-50, 50+ mph)
     (25 * MPH_TO_KMH, [(0, 11), (3, 12), (6, 13), (9, 14), (12, 15), (None, 16)]),

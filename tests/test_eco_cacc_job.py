@@ -155,7 +155,6 @@ def test_the_saving_interval_equals_the_plans_rerun_under_each_resampled_model()
     # reference: every resampled model's fuel of the held plans, by rerunning them (not
     # through the fuel basis), summed per case, saving and percentiles by hand
     import numpy as np
-    import pandas as pd
 
     from pipeline import eco_cacc as ec
     from pipeline.eco_cacc_job import HELD_PLANS_NOTE, saving_uncertainty
@@ -195,7 +194,7 @@ def test_the_saving_interval_equals_the_plans_rerun_under_each_resampled_model()
     assert (same.ci_high - same.ci_low).abs().max() < 1e-9
     one = saving_uncertainty(grid, {"diesel": draws[:1]})
     assert one.ci_low.isna().all() and one.note.str.contains("fewer than 2").all()
-    assert saving_uncertainty(grid, {}).empty and isinstance(one, pd.DataFrame)
+    assert saving_uncertainty(grid, {}).empty
 
 
 def test_idle_pricing_moves_both_strategies_rest_by_hand():

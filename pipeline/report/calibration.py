@@ -9,7 +9,7 @@ import matplotlib.pyplot as plt
 import numpy as np
 
 from pipeline.config import DuckDBSettings
-from pipeline.fuel_model import PUBLISHED_COEFFICIENTS, vt_cpfm_fuel_rate_lps
+from pipeline.fuel_model import IDLE_OPMODE, PUBLISHED_COEFFICIENTS, vt_cpfm_fuel_rate_lps
 from pipeline.provenance import update_manifest
 from pipeline.report import (
     SYNTHETIC_BANNER,
@@ -213,8 +213,6 @@ def _trip_spread_section(con) -> list[str]:
             *_comparison_section(con)]
 
 
-IDLE_OPMODE = 1
-"""MOVES operating mode 1: idle (below 1 mph, not braking hard)."""
 IDLE_GAP = 0.10
 """An a0 this much above the measured idle rate (relative) is called out."""
 
