@@ -627,12 +627,17 @@ class _Recorder:
 def _rate_lps(ctx: _Ctx, speed_kmh, accel_mps2):
     """Fuel rate (L/s) of steps starting at these speeds (km/h) and accelerations (m/s^2):
     equation 8 of equation 9's power, or, for a model rated by speed (:class:`_AtRest`),
-    its own rate."""
+    its own rate; a model with a rate at rest (:class:`RestRateFuelModel`) charges that
+    rate to the steps starting below :data:`REST_SPEED_KMH`."""
     by_speed = getattr(ctx.fuel_model, "rate_by_speed_lps", None)
     if by_speed is not None:
         return by_speed(speed_kmh)
-    return ctx.fuel_model.fuel_rate_lps(vehicle_power_kw(ctx.vehicle, speed_kmh, accel_mps2,
+    rate = ctx.fuel_model.fuel_rate_lps(vehicle_power_kw(ctx.vehicle, speed_kmh, accel_mps2,
                                                          ctx.grade))
+    at_rest = getattr(ctx.fuel_model, "rest_lps", None)
+    if at_rest is None:
+        return rate
+    return np.where(np.asarray(speed_kmh, dtype=float) < REST_SPEED_KMH, at_rest, rate)
 
 
 def _as_batch(n, *values):
@@ -1517,6 +1522,40 @@ class _AtRest:
 
     def fuel_rate_lps(self, power_kw):
         raise NotImplementedError("_AtRest is rated by speed (rate_by_speed_lps)")
+
+
+@dataclass(frozen=True)
+class RestRateFuelModel:
+    """Equation 8 in motion, another rate at rest: ``model``'s fuel rate for every step
+    but those starting below :data:`REST_SPEED_KMH`, which burn ``rest_lps``.
+
+    Equation 8 charges a0 at rest, as for any P <= 0. A bus's measured idle rate may be
+    lower (a least-squares a0 also carries the low-power samples in motion; a hybrid's
+    engine may stop at rest), and an optimiser that knows it prices waiting at the line
+    accordingly: Eco-CACC's case 2 may then choose another deceleration and throttle.
+
+    Parameters
+    ----------
+    model : QuadraticFuelModel
+        Any object with ``fuel_rate_lps(power_kw)``, L/s (equation 8).
+    rest_lps : float
+        Fuel rate at rest, L/s (finite, >= 0; 0 for an engine that stops).
+    """
+
+    model: object
+    rest_lps: float
+
+    def __post_init__(self) -> None:
+        if not callable(getattr(self.model, "fuel_rate_lps", None)):
+            raise ValueError("model must provide fuel_rate_lps(power_kw)")
+        if not (isinstance(self.rest_lps, (int, float)) and np.isfinite(self.rest_lps)
+                and self.rest_lps >= 0):
+            raise ValueError(f"rest_lps must be a finite rate >= 0 L/s (got {self.rest_lps!r})")
+
+    def fuel_rate_lps(self, power_kw):
+        """The model's rate in motion, L/s (the rate at rest needs the speed: the advisor
+        applies it)."""
+        return self.model.fuel_rate_lps(power_kw)
 
 
 def plan_fuel_basis_ml(ctx: _Ctx, rows: _Rows, dec: dict) -> dict[str, np.ndarray]:

@@ -37,7 +37,8 @@ CODE_SOURCES = ("pipeline/eco_cacc.py", "pipeline/eco_cacc_job.py", "pipeline/ph
                 "pipeline/config.py", "pipeline/report/__init__.py", "pipeline/report/eco_cacc.py",
                 "sql/macros.sql")
 OUTPUT_TABLES = ("eco_cacc_eval", "eco_cacc_saving", "eco_cacc_summary", "eco_cacc_profile",
-                 "eco_cacc_saving_uncertainty", "eco_cacc_idle_sensitivity")
+                 "eco_cacc_saving_uncertainty", "eco_cacc_idle_sensitivity",
+                 "eco_cacc_eval_idle")
 """What a build writes: a stamp is only trusted while the warehouse still holds them."""
 
 
@@ -120,6 +121,24 @@ EVAL_DOC = {
               "the line holds about 1e-8 km/h), charged a0 in fuel_ml (NULL if infeasible): "
               "fuel_ml - 1000 (a0 - r) rest_s prices it with a rate r at rest instead.",
 }
+EVAL_DDL = ("vehicle_type VARCHAR, initial_speed_kmh DOUBLE, time_to_green_s DOUBLE, "
+            "d_up_m DOUBLE, d_down_m DOUBLE, grade DOUBLE, strategy VARCHAR, \"case\" VARCHAR, "
+            "decel_mps2 DOUBLE, throttle DOUBLE, fuel_ml DOUBLE, travel_time_s DOUBLE, "
+            "stops INTEGER, feasible BOOLEAN, reason VARCHAR, fuel_ml_per_a0 DOUBLE, "
+            "fuel_ml_per_a1 DOUBLE, fuel_ml_per_a2 DOUBLE, rest_s DOUBLE")
+EVAL_IDLE_DOC = {
+    **EVAL_DOC,
+    "strategy": "eco_cacc (base and GLOSA do not depend on the fuel model: their plans are "
+                "eco_cacc_eval's).",
+    "decel_mps2": "Deceleration the re-optimised plan uses, m/s^2 (NULL if none or "
+                  "infeasible).",
+    "fuel_ml": "Fuel over the zone with the idle rate at rest, mL: fuel_ml_per_a0 a0 + "
+               "fuel_ml_per_a1 a1 + fuel_ml_per_a2 a2 - 1000 (a0 - idle_lps) rest_s.",
+    "rest_s": "The re-optimised plan's time at rest, s (steps starting below 0.001 km/h), "
+              "charged idle_lps in fuel_ml.",
+    "idle_lps": "The measured idle rate charged at rest, L/s (as in "
+                "eco_cacc_idle_sensitivity).",
+}
 IDLE_DOC = {
     "vehicle_type": "Vehicle type.", "versus": "base or glosa.",
     "case": "Eco-CACC case of the approaches summed ('all' = every case), as in "
@@ -132,11 +151,28 @@ IDLE_DOC = {
                 "(below 1 mph) over its calibration trips (fuel_model_opmode).",
     "saving_pct": "The saving of eco_cacc_summary (rest charged a0), %.",
     "saving_pct_idle": "The same saving with the time at rest charged the measured idle rate, "
-                       "%.",
+                       "%: the plans held as optimised for a0 at rest.",
+    "fuel_ml_eco_idle": "Eco-CACC's summed fuel with its held plans' time at rest charged the "
+                        "idle rate, mL.",
+    "fuel_ml_other_idle": "The other strategy's, likewise, mL (its plans do not depend on the "
+                          "fuel model).",
+    "fuel_ml_eco_reoptimised": "Eco-CACC's summed fuel with its plans re-optimised for the "
+                               "idle rate at rest (eco_cacc_eval_idle), mL; NULL unless every "
+                               "approach summed has a feasible re-optimised plan.",
+    "plans_changed": "Approaches whose re-optimised Eco-CACC plan has another deceleration "
+                     "or throttle than the held one.",
+    "rest_s_eco_reoptimised": "The re-optimised plans' summed time at rest, s.",
+    "stopping_eco_reoptimised": "Approaches whose re-optimised plan comes to a full stop "
+                                "(eco_cacc_summary's stopping_eco for the held plans).",
+    "saving_pct_idle_reoptimised": "The saving with the idle rate at rest and Eco-CACC "
+                                   "re-optimised for it, %.",
 }
 IDLE_DDL = ('vehicle_type VARCHAR, versus VARCHAR, "case" VARCHAR, approaches BIGINT, '
             "rest_s_eco DOUBLE, rest_s_other DOUBLE, a0_lps DOUBLE, idle_lps DOUBLE, "
-            "saving_pct DOUBLE, saving_pct_idle DOUBLE")
+            "saving_pct DOUBLE, saving_pct_idle DOUBLE, fuel_ml_eco_idle DOUBLE, "
+            "fuel_ml_other_idle DOUBLE, fuel_ml_eco_reoptimised DOUBLE, plans_changed BIGINT, "
+            "rest_s_eco_reoptimised DOUBLE, stopping_eco_reoptimised BIGINT, "
+            "saving_pct_idle_reoptimised DOUBLE")
 
 UNCERTAINTY_DOC = {
     "vehicle_type": "Vehicle type.", "versus": "base or glosa.",
@@ -232,6 +268,17 @@ PAIR_KEYS = ("vehicle_type", "initial_speed_kmh", "time_to_green_s", "d_up_m")
 """What identifies an approach across strategies."""
 
 
+def eval_table_columns() -> list[str]:
+    """The columns of ``eco_cacc_eval`` (and ``eco_cacc_eval_idle`` before its
+    ``idle_lps``), in order: the vehicle type, the advisor's evaluation columns with the
+    grade after d_down, the fuel basis and the time at rest."""
+    from pipeline import eco_cacc
+
+    columns = [*eco_cacc.EVAL_COLUMNS, *eco_cacc.FUEL_BASIS_COLUMNS, eco_cacc.REST_COLUMN]
+    columns.insert(columns.index("d_down_m") + 1, "grade")
+    return ["vehicle_type", *columns]
+
+
 def paired_plans(evaluation, versus: str, columns, eco_columns=()):
     """The approaches where Eco-CACC and ``versus`` are both feasible (those
     ``eco_cacc_saving`` and ``eco_cacc_summary`` count), in Eco-CACC's row order, with
@@ -297,12 +344,12 @@ def _idle_rates(db_path: Path, settings: DuckDBSettings) -> dict[str, float]:
         "'vehicle_type' AND opmode = ? ORDER BY scope_id", [IDLE_OPMODE]))
 
 
-def summary_parts(evaluation, vehicle_types, columns):
+def summary_parts(evaluation, vehicle_types, columns, eco_columns=()):
     """The approaches ``eco_cacc_summary`` sums, in its groups: (vehicle type, versus,
     case, rows) for each of ``vehicle_types`` that has any, versus base then GLOSA, case
     'all' then each Eco-CACC case; the rows are :func:`paired_plans` rows with ``columns``
-    of both plans and Eco-CACC's case."""
-    paired = {versus: paired_plans(evaluation, versus, columns, ["case"])
+    of both plans and Eco-CACC's case and ``eco_columns``."""
+    paired = {versus: paired_plans(evaluation, versus, columns, ["case", *eco_columns])
               for versus in ("base", "glosa")}
     for vt in vehicle_types:
         for versus, every in paired.items():
@@ -314,12 +361,69 @@ def summary_parts(evaluation, vehicle_types, columns):
                 yield vt, versus, case, pairs[pairs.case == case]
 
 
-def idle_sensitivity(evaluation, models: dict, idle: dict[str, float]):
+def _grid(params: EcoCaccParams, vehicle, fuel_model, strategies=None):
+    """The job's evaluation grid (``params``) of ``strategies`` (all by default) for one
+    vehicle and fuel model, with the fuel basis and the time at rest."""
+    from pipeline import eco_cacc
+
+    return eco_cacc.evaluation_grid(vehicle, fuel_model, params.speeds_kmh,
+                                    params.times_to_green_s, params.d_up_m,
+                                    params.speed_limit_kmh, params.d_down_m or None,
+                                    strategies=strategies or eco_cacc.STRATEGIES,
+                                    grade=params.grade, fuel_basis=True)
+
+
+def reoptimised_at_idle(models: dict, idle: dict[str, float], params: EcoCaccParams):
+    """Eco-CACC re-optimised with the measured idle rate at rest, per vehicle type with one.
+
+    Each type's convex model is wrapped in :class:`pipeline.eco_cacc.RestRateFuelModel`
+    (equation 8 in motion, the idle rate for the steps at rest) and the job's grid
+    optimised again: case 2 may choose another deceleration and throttle when waiting at
+    the line costs less. Base and GLOSA do not depend on the fuel model, so their plans
+    are the job's (priced in :func:`idle_sensitivity`).
+
+    Returns
+    -------
+    pandas.DataFrame
+        The ``eco_cacc_eval_idle`` rows: ``eco_cacc_eval``'s columns, Eco-CACC only,
+        ``fuel_ml`` with the idle rate at rest, plus ``idle_lps``.
+    """
+    import pandas as pd
+
+    from pipeline import eco_cacc
+
+    frames = [_grid(params, models[vt][0], eco_cacc.RestRateFuelModel(models[vt][1], idle[vt]),
+                    ("eco_cacc",)).assign(vehicle_type=vt, idle_lps=float(idle[vt]))
+              for vt in sorted(set(models) & set(idle))]
+    columns = [*eval_table_columns(), "idle_lps"]
+    if not frames:
+        return pd.DataFrame({c: pd.Series(dtype=object if c in ("vehicle_type", "strategy",
+                                                                  "case", "reason") else float)
+                             for c in columns})
+    return pd.concat(frames, ignore_index=True).assign(grade=float(params.grade))[columns]
+
+
+def _plans_differ(held, other):
+    """Per row, whether two plans' deceleration or throttle differ (NaN equal to NaN): a
+    boolean numpy array."""
+    import numpy as np
+
+    def differ(a, b):
+        a, b = np.asarray(a, dtype=float), np.asarray(b, dtype=float)
+        return ~((a == b) | (np.isnan(a) & np.isnan(b)))
+
+    return differ(held.decel_mps2, other.decel_mps2) | differ(held.throttle, other.throttle)
+
+
+def idle_sensitivity(evaluation, models: dict, idle: dict[str, float], reoptimised=None):
     """Eco-CACC's saving with the time at rest charged the measured idle rate instead of
     a0, per vehicle type with an idle rate, versus and case ('all' first).
 
     Each plan's fuel becomes fuel_ml - 1000 (a0 - idle) rest_s; both strategies are summed
-    over the approaches of ``eco_cacc_summary`` and the saving taken on the sums.
+    over the approaches of ``eco_cacc_summary`` and the saving taken on the sums. With
+    ``reoptimised``, Eco-CACC's plans re-optimised for that idle rate are summed over the
+    same approaches (grouped by the held plan's case, as the summary) against the other
+    strategy's priced plans.
 
     Parameters
     ----------
@@ -329,6 +433,9 @@ def idle_sensitivity(evaluation, models: dict, idle: dict[str, float]):
         Vehicle type -> (vehicle, convex model) (:func:`_vehicles_and_models`).
     idle : dict of str to float
         Vehicle type -> measured idle rate, L/s (:func:`_idle_rates`).
+    reoptimised : pandas.DataFrame or None
+        ``eco_cacc_eval_idle`` rows (:func:`reoptimised_at_idle`); None: the re-optimised
+        columns are NULL.
 
     Returns
     -------
@@ -340,21 +447,41 @@ def idle_sensitivity(evaluation, models: dict, idle: dict[str, float]):
     from pipeline.eco_cacc import REST_COLUMN
 
     rnd = provenance.round_sig
+    keys = list(PAIR_KEYS)
     rows = []
+    plan = ["decel_mps2", "throttle"] if reoptimised is not None else []
     for vt, versus, case, part in summary_parts(evaluation, sorted(set(models) & set(idle)),
-                                                ["fuel_ml", REST_COLUMN]):
+                                                ["fuel_ml", REST_COLUMN], plan):
         a0 = float(models[vt][1].a0)
         sums = part[["fuel_ml_eco", "fuel_ml_other", f"{REST_COLUMN}_eco",
                      f"{REST_COLUMN}_other"]].to_numpy().sum(axis=0)
         fuel_eco, fuel_other, rest_eco, rest_other = (float(x) for x in sums)
         shift = 1000.0 * (a0 - idle[vt])
         eco_idle, other_idle = fuel_eco - shift * rest_eco, fuel_other - shift * rest_other
-        rows.append({"vehicle_type": vt, "versus": versus, "case": case,
-                     "approaches": int(len(part)), "rest_s_eco": rnd(rest_eco),
-                     "rest_s_other": rnd(rest_other), "a0_lps": rnd(a0),
-                     "idle_lps": rnd(float(idle[vt])),
-                     "saving_pct": rnd(100.0 * (fuel_other - fuel_eco) / fuel_other),
-                     "saving_pct_idle": rnd(100.0 * (other_idle - eco_idle) / other_idle)})
+        row = {"vehicle_type": vt, "versus": versus, "case": case,
+               "approaches": int(len(part)), "rest_s_eco": rnd(rest_eco),
+               "rest_s_other": rnd(rest_other), "a0_lps": rnd(a0),
+               "idle_lps": rnd(float(idle[vt])),
+               "saving_pct": rnd(100.0 * (fuel_other - fuel_eco) / fuel_other),
+               "saving_pct_idle": rnd(100.0 * (other_idle - eco_idle) / other_idle),
+               "fuel_ml_eco_idle": rnd(eco_idle), "fuel_ml_other_idle": rnd(other_idle),
+               "fuel_ml_eco_reoptimised": None, "plans_changed": None,
+               "rest_s_eco_reoptimised": None, "stopping_eco_reoptimised": None,
+               "saving_pct_idle_reoptimised": None}
+        if reoptimised is not None:
+            again = part[keys].merge(
+                reoptimised[reoptimised.feasible][[*keys, "fuel_ml", "decel_mps2", "throttle",
+                                                   REST_COLUMN, "stops"]],
+                on=keys, how="left")
+            if len(again) == len(part) and again.fuel_ml.notna().all():
+                eco_again = float(again.fuel_ml.to_numpy().sum())
+                row.update({"fuel_ml_eco_reoptimised": rnd(eco_again),
+                            "plans_changed": int(_plans_differ(part, again).sum()),
+                            "rest_s_eco_reoptimised": rnd(float(again[REST_COLUMN].sum())),
+                            "stopping_eco_reoptimised": int((again.stops > 0).sum()),
+                            "saving_pct_idle_reoptimised":
+                                rnd(100.0 * (other_idle - eco_again) / other_idle)})
+        rows.append(row)
     return pd.DataFrame(rows, columns=list(IDLE_DOC))
 
 
@@ -486,10 +613,7 @@ def run_eco_cacc(db_path: Path, reports_dir: Path, config_path: Path | None = No
     timings = {}
     for vt, (vehicle, model) in sorted(models.items()):
         t0 = time.perf_counter()
-        grid = eco_cacc.evaluation_grid(vehicle, model, params.speeds_kmh,
-                                        params.times_to_green_s, params.d_up_m,
-                                        params.speed_limit_kmh, params.d_down_m or None,
-                                        grade=params.grade, fuel_basis=True)
+        grid = _grid(params, vehicle, model)
         timings[f"grid_{vt}_s"] = round(time.perf_counter() - t0, 3)
         timings[f"grid_{vt}_approaches"] = int(len(grid))
         frames.append(grid.assign(vehicle_type=vt))
@@ -509,10 +633,10 @@ def run_eco_cacc(db_path: Path, reports_dir: Path, config_path: Path | None = No
                                             time_to_green_s=ttg, d_up_m=params.profile_d_up_m,
                                             case=res.case))
     evaluation = pd.concat(frames, ignore_index=True)
-    evaluation = evaluation.assign(grade=float(params.grade))
-    columns = [*eco_cacc.EVAL_COLUMNS, *eco_cacc.FUEL_BASIS_COLUMNS, eco_cacc.REST_COLUMN]
-    columns.insert(columns.index("d_down_m") + 1, "grade")
-    evaluation = evaluation[["vehicle_type", *columns]]
+    evaluation = evaluation.assign(grade=float(params.grade))[eval_table_columns()]
+    t0 = time.perf_counter()
+    at_idle = reoptimised_at_idle(models, idle, params)
+    timings["reoptimised_at_idle_s"] = round(time.perf_counter() - t0, 3)
     savings = saving_frame(evaluation)
     # (none when every profile approach is infeasible, e.g. a grade the exit cannot climb)
     profile = (pd.concat(profiles, ignore_index=True)[list(PROFILE_DOC)] if profiles
@@ -522,14 +646,14 @@ def run_eco_cacc(db_path: Path, reports_dir: Path, config_path: Path | None = No
     with atomic_build(Path(db_path), params.duckdb, keep_existing=True) as build:
         con = build.con
         con.execute((SQL_DIR / "macros.sql").read_text())
-        write_frame(con, "eco_cacc_eval", _round_frame(evaluation),
-               "vehicle_type VARCHAR, initial_speed_kmh DOUBLE, time_to_green_s DOUBLE, "
-               "d_up_m DOUBLE, d_down_m DOUBLE, grade DOUBLE, strategy VARCHAR, \"case\" VARCHAR, "
-               "decel_mps2 DOUBLE, throttle DOUBLE, fuel_ml DOUBLE, travel_time_s DOUBLE, "
-               "stops INTEGER, feasible BOOLEAN, reason VARCHAR, fuel_ml_per_a0 DOUBLE, "
-               "fuel_ml_per_a1 DOUBLE, fuel_ml_per_a2 DOUBLE, rest_s DOUBLE",
+        write_frame(con, "eco_cacc_eval", _round_frame(evaluation), EVAL_DDL,
                "Eco-CACC, base driver and GLOSA over a grid of approaches per vehicle type; "
                "every strategy covers the same zone d_up + d_down.", EVAL_DOC)
+        write_frame(con, "eco_cacc_eval_idle", _round_frame(at_idle),
+                    EVAL_DDL + ", idle_lps DOUBLE",
+                    "Eco-CACC re-optimised on eco_cacc_eval's grid with each type's measured "
+                    "idle rate charged at rest instead of a0 (equation 8 in motion).",
+                    EVAL_IDLE_DOC)
         write_frame(con, "eco_cacc_saving", _round_frame(savings),
                "vehicle_type VARCHAR, initial_speed_kmh DOUBLE, time_to_green_s DOUBLE, "
                "d_up_m DOUBLE, versus VARCHAR, fuel_ml_eco DOUBLE, fuel_ml_other DOUBLE, "
@@ -556,7 +680,7 @@ def run_eco_cacc(db_path: Path, reports_dir: Path, config_path: Path | None = No
                     "calibration (fuel_model_convex_resamples), the plans held: how much the "
                     "fuel model's uncertainty moves it.", UNCERTAINTY_DOC)
         write_frame(con, "eco_cacc_idle_sensitivity",
-                    idle_sensitivity(evaluation, models, idle), IDLE_DDL,
+                    idle_sensitivity(evaluation, models, idle, at_idle), IDLE_DDL,
                     "The saving of eco_cacc_summary with each plan's time at rest charged the "
                     "measured idle rate instead of the model's a0.", IDLE_DOC)
         synthetic = con.execute("SELECT any_value(synthetic_sample) FROM calibration_run"

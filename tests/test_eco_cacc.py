@@ -558,3 +558,83 @@ def test_an_upgrade_without_a_default_zone_exit_fails_only_the_rows_that_need_it
     assert out.feasible.tolist() == [False, True]
     assert out.reason.iloc[0].startswith("no default d_down_m (throttle 0.3 cannot reach")
     assert np.isfinite(out.fuel_ml.iloc[1])
+
+
+# ------------------------------------------------------------------ a rate at rest
+
+IDLE_GRID = [np.ravel(x) for x in np.meshgrid([25.0, 45.0, 60.0], [10.0, 35.0, 45.0],
+                                              [150.0, 250.0], indexing="ij")]
+"""Approaches with long reds on short zones (the ones whose plans wait at the line)."""
+
+
+def test_a_rest_rate_charges_exactly_the_steps_at_rest():
+    # hand-computed from the profile: each step's rate is equation 8 of equation 9's power
+    # at its start, except the steps starting below REST_SPEED_KMH, which burn the rate at
+    # rest (here an engine that stops: 0 L/s)
+    model = ec.RestRateFuelModel(DIESEL, 0.0)
+    approach = ec.Approach(20.0, 35.0, 50.0, d_down_m=400.0)  # short zone, long red
+    for strategy in ec.STRATEGIES:
+        r = ec.evaluate_approach(BUS, model, approach, strategy)
+        p = r.profile
+        rest = p.speed_kmh < ec.REST_SPEED_KMH
+        want = np.where(rest, 0.0, DIESEL.fuel_rate_lps(
+            vehicle_power_kw(BUS, p.speed_kmh, p.accel_mps2, 0.0)))
+        np.testing.assert_allclose(p.fuel_rate_lps, want, rtol=1e-12, atol=0.0)
+        # Eco-CACC and base wait for green at the line here, GLOSA creeps (~4.5 km/h)
+        assert rest[:-1].any() == (strategy != "glosa")
+        assert r.fuel_ml == pytest.approx(p.fuel_ml(), rel=FUEL_REL_TOL)
+
+
+def test_a_rest_rate_of_a0_changes_nothing_but_the_tiny_power_at_rest():
+    # equation 8 charges a0 + a1 P at rest, P being the ~1e-8 km/h cruise's power (about
+    # 1e-8 kW): a rest rate of exactly a0 moves no plan and the fuel by < 1e-9 relative
+    for strategy in ec.STRATEGIES:
+        plain = ec.optimise_approaches(BUS, DIESEL, *IDLE_GRID, strategy=strategy)
+        at_a0 = ec.optimise_approaches(BUS, ec.RestRateFuelModel(DIESEL, DIESEL.a0),
+                                       *IDLE_GRID, strategy=strategy)
+        pd.testing.assert_frame_equal(plain.drop(columns="fuel_ml"),
+                                      at_a0.drop(columns="fuel_ml"))
+        np.testing.assert_allclose(at_a0.fuel_ml, plain.fuel_ml, rtol=1e-9)
+
+
+def test_plans_optimised_for_an_idle_rate_are_the_held_plans_priced_or_cheaper():
+    # idle at half of a0: base and GLOSA keep their plans (they do not depend on the
+    # model) and their fuel is the held plans' fuel_ml - 1000 (a0 - idle) rest_s; the
+    # re-optimised Eco-CACC plan costs that way no more than the held one (the grid
+    # refinement's precision, FINE_GRID_TOL_ML), and its own fuel is its basis priced so
+    idle = 0.5 * HYBRID.a0
+    model = ec.RestRateFuelModel(HYBRID, idle)
+    coef = np.array([HYBRID.a0, HYBRID.a1, HYBRID.a2])
+    changed = 0
+    for strategy in ec.STRATEGIES:
+        held = ec.optimise_approaches(BUS, HYBRID, *IDLE_GRID, strategy=strategy,
+                                      fuel_basis=True)
+        again = ec.optimise_approaches(BUS, model, *IDLE_GRID, strategy=strategy,
+                                       fuel_basis=True)
+        assert held.feasible.all() and again.feasible.all()
+        priced = held.fuel_ml - 1000.0 * (HYBRID.a0 - idle) * held.rest_s
+        basis = again[list(ec.FUEL_BASIS_COLUMNS)].to_numpy() @ coef
+        np.testing.assert_allclose(again.fuel_ml,
+                                   basis - 1000.0 * (HYBRID.a0 - idle) * again.rest_s,
+                                   rtol=1e-9)
+        if strategy == "eco_cacc":
+            assert (again.fuel_ml <= priced + FINE_GRID_TOL_ML).all()
+            a_new, a_held = again.decel_mps2.to_numpy(), held.decel_mps2.to_numpy()
+            moved = (a_new != a_held) & ~(np.isnan(a_new) & np.isnan(a_held))
+            changed = int(moved.sum())
+            # where it moved, the new plan is cheaper at the idle rate and waits longer
+            assert (again.fuel_ml[moved] < priced[moved]).all()
+            assert (again.rest_s[moved] > held.rest_s[moved]).all()
+        else:
+            pd.testing.assert_frame_equal(
+                held.drop(columns=["fuel_ml"]), again.drop(columns=["fuel_ml"]))
+            np.testing.assert_allclose(again.fuel_ml, priced, rtol=1e-9)
+    assert changed >= 1  # on these approaches a cheaper wait changes some plans
+
+
+@pytest.mark.parametrize("rest", [-1e-4, math.nan, math.inf, "0.001"])
+def test_a_rest_rate_must_be_a_finite_rate(rest):
+    with pytest.raises(ValueError, match="rest_lps"):
+        ec.RestRateFuelModel(DIESEL, rest)
+    with pytest.raises(ValueError, match="fuel_rate_lps"):
+        ec.RestRateFuelModel(object(), 0.001)

@@ -223,6 +223,57 @@ def test_idle_pricing_moves_both_strategies_rest_by_hand():
     assert out[out.versus == "glosa"].empty
 
 
+def test_reoptimised_idle_plans_are_summed_over_the_summarys_approaches_by_hand():
+    # the hand-made plans above, and Eco-CACC re-optimised for the idle rate: the 50 km/h
+    # approach changes its deceleration (stops, rests 8 s, 90 mL), the 30 km/h one keeps
+    # its plan (60 mL); the groups are the held plans' cases, as in eco_cacc_summary
+    import math
+
+    import pandas as pd
+
+    from pipeline.eco_cacc_job import idle_sensitivity
+    from pipeline.fuel_model import QuadraticFuelModel
+
+    keys = {"vehicle_type": "diesel", "time_to_green_s": 10.0, "d_up_m": 200.0}
+    held = [("eco_cacc", 50.0, 100.0, 4.0, "2", 1.2, 0.4), ("eco_cacc", 30.0, 60.0, 0.0, "1",
+                                                             math.nan, 0.6),
+            ("base", 50.0, 110.0, 20.0, "2", 1.5, 0.5), ("base", 30.0, 70.0, 10.0, "2", 1.5,
+                                                          0.5)]
+    frame = pd.DataFrame([{**keys, "initial_speed_kmh": v, "strategy": st, "case": case,
+                           "fuel_ml": fuel, "rest_s": rest, "feasible": True,
+                           "decel_mps2": a, "throttle": f}
+                          for st, v, fuel, rest, case, a, f in held])
+    again = pd.DataFrame([{**keys, "initial_speed_kmh": v, "strategy": "eco_cacc",
+                           "fuel_ml": fuel, "rest_s": rest, "stops": stops, "feasible": True,
+                           "decel_mps2": a, "throttle": f}
+                          for v, fuel, rest, stops, a, f in ((50.0, 90.0, 8.0, 1, 0.6, 0.4),
+                                                             (30.0, 60.0, 0.0, 0, math.nan,
+                                                              0.6))])
+    models = {"diesel": (None, QuadraticFuelModel(2e-3, 0.0, 0.0))}
+    out = idle_sensitivity(frame, models, {"diesel": 0.5e-3}, again)
+    every = out[(out.versus == "base") & (out.case == "all")].iloc[0]
+    other = 180.0 - 1.5 * 30.0  # each second at rest 1.5 mL cheaper, as above
+    assert (every.fuel_ml_eco_idle, every.fuel_ml_other_idle) == (160.0 - 1.5 * 4.0, other)
+    assert (every.fuel_ml_eco_reoptimised, every.plans_changed, every.rest_s_eco_reoptimised,
+            every.stopping_eco_reoptimised) == (150.0, 1, 8.0, 1)
+    assert every.saving_pct_idle_reoptimised == pytest.approx(100 * (other - 150) / other,
+                                                              rel=1e-10)
+    case2 = out[(out.versus == "base") & (out.case == "2")].iloc[0]
+    assert case2.fuel_ml_eco_reoptimised == 90.0 and case2.plans_changed == 1
+    assert case2.saving_pct_idle_reoptimised == pytest.approx(100 * (80 - 90) / 80)
+    case1 = out[(out.versus == "base") & (out.case == "1")].iloc[0]
+    assert case1.plans_changed == 0  # NaN deceleration equals NaN: the same plan
+    # a re-optimised plan missing (or infeasible) for an approach summed: no sum, no saving
+    gap = idle_sensitivity(frame, models, {"diesel": 0.5e-3}, again.iloc[:1])
+    row = gap[(gap.versus == "base") & (gap.case == "all")].iloc[0]
+    assert pd.isna(row.fuel_ml_eco_reoptimised) and pd.isna(row.saving_pct_idle_reoptimised)
+    assert gap[gap.case == "2"].iloc[0].fuel_ml_eco_reoptimised == 90.0
+    # without re-optimised plans the columns are NULL and the priced ones unchanged
+    plain = idle_sensitivity(frame, models, {"diesel": 0.5e-3})
+    assert plain.saving_pct_idle_reoptimised.isna().all()
+    pd.testing.assert_series_equal(plain.saving_pct_idle, out.saving_pct_idle)
+
+
 def test_the_report_states_the_saving_interval_and_the_job_follows_the_resamples(tmp_path,
                                                                                capsys):
     import numpy as np
@@ -295,6 +346,32 @@ def test_the_report_states_the_saving_interval_and_the_job_follows_the_resamples
         assert got == pytest.approx(want, rel=1e-9) and point == pytest.approx(summary, rel=1e-9)
     assert idle[0][1] == "base" and idle[0][6]  # base waits at red in this grid
     assert "saving % (idle at rest)" in text and "All approaches: against base, diesel" in text
+    # Eco-CACC re-optimised for the idle rate: its stored plans price to their fuel, cost
+    # no more than the held plans priced the same way, and sum to the sensitivity's columns
+    con = duckdb.connect(str(db), read_only=True)
+    check = con.execute("""
+        WITH m AS (SELECT scope_id AS vehicle_type, a0, a1, a2 FROM fuel_model
+                   WHERE scope = 'vehicle_type' AND model = 'convex'),
+        j AS (SELECT i.*, e.fuel_ml AS fuel_held, e.rest_s AS rest_held, m.a0, m.a1, m.a2
+              FROM eco_cacc_eval_idle AS i
+              JOIN eco_cacc_eval AS e USING (vehicle_type, initial_speed_kmh, time_to_green_s,
+                                             d_up_m, strategy)
+              JOIN m USING (vehicle_type) WHERE i.feasible)
+        SELECT count(*), max(abs(fuel_ml - (a0 * fuel_ml_per_a0 + a1 * fuel_ml_per_a1
+                                            + a2 * fuel_ml_per_a2
+                                            - 1000 * (a0 - idle_lps) * rest_s)) / fuel_ml),
+               max(fuel_ml - (fuel_held - 1000 * (a0 - idle_lps) * rest_held)),
+               sum(fuel_ml), any_value(idle_lps)
+        FROM j""").fetchone()
+    sens = con.execute("""SELECT fuel_ml_eco_reoptimised, idle_lps, approaches
+        FROM eco_cacc_idle_sensitivity WHERE versus = 'base' AND "case" = 'all'""").fetchone()
+    n_eco = con.execute("SELECT count(*) FROM eco_cacc_eval WHERE strategy = 'eco_cacc'"
+                        ).fetchone()[0]
+    con.close()
+    assert check[0] == sens[2] == n_eco  # every approach feasible in this grid
+    assert check[1] < 1e-9 and check[2] < 0.05  # the basis; the grid refinement's precision
+    assert sens[0] == pytest.approx(check[3], rel=1e-11) and sens[1] == check[4]
+    assert "saving % (idle at rest, re-optimised)" in text
     # another idle rate (the calibration rerun on other data) is another input: a rebuild
     con = duckdb.connect(str(db))
     con.execute("UPDATE fuel_model_opmode SET fuel_rate_lps = fuel_rate_lps * 0.9 "

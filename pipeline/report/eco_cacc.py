@@ -150,9 +150,34 @@ def _idle_note(summary: list[dict]) -> str:
             + (f" All approaches: {said}." if said else ""))
 
 
+def _reoptimised_note(summary: list[dict]) -> str:
+    """What re-optimising Eco-CACC for the idle rate at rest changes
+    (``eco_cacc_eval_idle``, ``eco_cacc_idle_sensitivity``)."""
+    every = sorted((r for r in summary if r["case"] == "all"
+                    and r["saving_pct_idle_reoptimised"] is not None),
+                   key=lambda r: (r["versus"], r["vehicle_type"]))
+    said = "; ".join(f"against {r['versus']}, {r['vehicle_type']} "
+                     f"{fmt_num(r['saving_pct_idle'], 2, 'f')} % → "
+                     f"{fmt_num(r['saving_pct_idle_reoptimised'], 2, 'f')} %" for r in every)
+    plans = "; ".join(f"{r['vehicle_type']}: {r['plans_changed']} of {r['approaches']} "
+                      f"plans changed, {r['stopping_eco']} → {r['stopping_eco_reoptimised']} "
+                      "stopping" for r in every if r["versus"] == "base")
+    return ("Saving % (idle at rest, re-optimised) also lets Eco-CACC plan with that idle "
+            "rate (`eco_cacc_eval_idle`: equation 8 in motion, the idle rate for every step "
+            "at rest), against the other strategy priced as in the previous column (its "
+            "plans do not depend on the fuel model). Where waiting costs less than creeping "
+            "towards the line, case 2 may choose a plan that stops there and waits for "
+            "green; a re-optimised plan uses no more fuel than the held one priced the same "
+            "way (up to the grid refinement around each model's best deceleration), and "
+            "may stop more often"
+            + (f" ({plans})" if plans else "") + "."
+            + (f" All approaches: {said}." if said else ""))
+
+
 def build_markdown(con, section: dict, figures: dict) -> str:
     summary = _records(con, """
-        SELECT s.*, u.ci_low, u.ci_high, u.n_resamples, i.saving_pct_idle, i.idle_lps, i.a0_lps
+        SELECT s.*, u.ci_low, u.ci_high, u.n_resamples, i.saving_pct_idle, i.idle_lps, i.a0_lps,
+               i.saving_pct_idle_reoptimised, i.plans_changed, i.stopping_eco_reoptimised
         FROM eco_cacc_summary AS s
         LEFT JOIN eco_cacc_saving_uncertainty AS u USING (vehicle_type, versus, "case")
         LEFT JOIN eco_cacc_idle_sensitivity AS i USING (vehicle_type, versus, "case")
@@ -160,6 +185,7 @@ def build_markdown(con, section: dict, figures: dict) -> str:
         """)
     with_ci = any(r["ci_low"] is not None for r in summary)
     with_idle = any(r["saving_pct_idle"] is not None for r in summary)
+    with_reopt = any(r["saving_pct_idle_reoptimised"] is not None for r in summary)
     for r in summary:
         r["ci"] = ("—" if r["ci_low"] is None else
                    f"[{fmt_num(r['ci_low'], 2, 'f')}, {fmt_num(r['ci_high'], 2, 'f')}]")
@@ -195,6 +221,9 @@ def build_markdown(con, section: dict, figures: dict) -> str:
                               *([("ci", "95 % interval (fuel model)")] if with_ci else []),
                               *([("saving_pct_idle", "saving % (idle at rest)")]
                                 if with_idle else []),
+                              *([("saving_pct_idle_reoptimised",
+                                  "saving % (idle at rest, re-optimised)")]
+                                if with_reopt else []),
                               ("mean_time_cost_s", "mean time cost (s)"),
                               ("stopping_eco", "Eco-CACC stops"),
                               ("stopping_other", "other stops")],
@@ -203,11 +232,13 @@ def build_markdown(con, section: dict, figures: dict) -> str:
                      "fuel_ml_other": lambda v: fmt_num(v, 1, "f"),
                      "saving_pct": lambda v: fmt_num(v, 2, "f"),
                      "mean_time_cost_s": lambda v: fmt_num(v, 2, "f"), "ci": str,
-                     "saving_pct_idle": lambda v: fmt_num(v, 2, "f")}), "",
+                     "saving_pct_idle": lambda v: fmt_num(v, 2, "f"),
+                     "saving_pct_idle_reoptimised": lambda v: fmt_num(v, 2, "f")}), "",
            "A negative time cost means Eco-CACC covers the zone faster. The stop columns "
            "count approaches whose plan comes to a full stop." + _stop_note(summary), "",
            *([_uncertainty_note(summary), ""] if with_ci else []),
            *([_idle_note(summary), ""] if with_idle else []),
+           *([_reoptimised_note(summary), ""] if with_reopt else []),
            *(line for key, alt in (("profiles", "speed profiles"),
                                    ("heatmaps", "saving heatmaps"))
              for line in (f"![{alt}]({figures[key]})" if figures[key] else
