@@ -144,6 +144,7 @@ Comparison conventions
 
 from __future__ import annotations
 
+import numbers
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -1548,9 +1549,11 @@ class RestRateFuelModel:
     def __post_init__(self) -> None:
         if not callable(getattr(self.model, "fuel_rate_lps", None)):
             raise ValueError("model must provide fuel_rate_lps(power_kw)")
-        if not (isinstance(self.rest_lps, (int, float)) and np.isfinite(self.rest_lps)
-                and self.rest_lps >= 0):
-            raise ValueError(f"rest_lps must be a finite rate >= 0 L/s (got {self.rest_lps!r})")
+        rate = self.rest_lps
+        if not (isinstance(rate, numbers.Real) and not isinstance(rate, (bool, np.bool_))
+                and np.isfinite(rate) and rate >= 0):
+            raise ValueError(f"rest_lps must be a finite rate >= 0 L/s (got {rate!r})")
+        object.__setattr__(self, "rest_lps", float(rate))
 
     def fuel_rate_lps(self, power_kw):
         """The model's rate in motion, L/s (the rate at rest needs the speed: the advisor

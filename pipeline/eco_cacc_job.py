@@ -64,6 +64,11 @@ class EcoCaccParams:
     """... these times to green ..."""
     profile_d_up_m: float = 250.0
     """... and this d_up, for every vehicle type and strategy (0.1 s steps)."""
+    max_decel_mps2: float = 5.9
+    """Largest deceleration any strategy may use, m/s^2: the study's 5.9 (its upper bound
+    of a), at least the base driver's and GLOSA's 1.5. Eco-CACC's case 2 searches up to it;
+    an approach that needs more is infeasible (with that reason). A comfort bound for
+    standing passengers is far lower."""
     duckdb: DuckDBSettings = DuckDBSettings()
 
     def __post_init__(self) -> None:
@@ -84,11 +89,29 @@ class EcoCaccParams:
         for name in ("d_up_m", "speed_limit_kmh", "heatmap_d_up_m", "profile_d_up_m"):
             check(name, 0.0, strict=True)
         check("d_down_m", 0.0, strict=False)
+        check("max_decel_mps2", 0.0, strict=True)
+        for name in ("speeds_kmh", "times_to_green_s", "d_up_m", "profile_times_to_green_s"):
+            values = getattr(self, name)
+            repeated = sorted({v for v in values if values.count(v) > 1})
+            if repeated:  # a repeated approach would be paired with itself twice over
+                raise ConfigError(f"{name} lists {', '.join(f'{v:g}' for v in repeated)} more "
+                                  "than once")
+        try:
+            self.advisor_settings()
+        except ValueError as exc:
+            raise ConfigError(f"max_decel_mps2 ({self.max_decel_mps2:g}): {exc}") from exc
         if not (isinstance(self.grade, (int, float)) and math.isfinite(self.grade)
                 and abs(self.grade) <= 0.15):
             raise ConfigError(f"grade must be a number within +/- 0.15 (got {self.grade!r})")
         if self.heatmap_d_up_m not in self.d_up_m:
             raise ConfigError(f"heatmap_d_up_m ({self.heatmap_d_up_m:g}) must be one of d_up_m")
+
+    def advisor_settings(self):
+        """The advisor's fixed parameters with this job's deceleration bound
+        (:class:`pipeline.eco_cacc.AdvisorSettings`; ValueError outside its range)."""
+        from pipeline.eco_cacc import AdvisorSettings
+
+        return AdvisorSettings(max_decel_mps2=float(self.max_decel_mps2))
 
 
 EVAL_DOC = {
@@ -164,6 +187,9 @@ IDLE_DOC = {
     "rest_s_eco_reoptimised": "The re-optimised plans' summed time at rest, s.",
     "stopping_eco_reoptimised": "Approaches whose re-optimised plan comes to a full stop "
                                 "(eco_cacc_summary's stopping_eco for the held plans).",
+    "mean_time_cost_s_reoptimised": "Mean re-optimised Eco-CACC travel time minus the other "
+                                    "strategy's, s (eco_cacc_summary's mean_time_cost_s for "
+                                    "the held plans).",
     "saving_pct_idle_reoptimised": "The saving with the idle rate at rest and Eco-CACC "
                                    "re-optimised for it, %.",
 }
@@ -172,7 +198,7 @@ IDLE_DDL = ('vehicle_type VARCHAR, versus VARCHAR, "case" VARCHAR, approaches BI
             "saving_pct DOUBLE, saving_pct_idle DOUBLE, fuel_ml_eco_idle DOUBLE, "
             "fuel_ml_other_idle DOUBLE, fuel_ml_eco_reoptimised DOUBLE, plans_changed BIGINT, "
             "rest_s_eco_reoptimised DOUBLE, stopping_eco_reoptimised BIGINT, "
-            "saving_pct_idle_reoptimised DOUBLE")
+            "mean_time_cost_s_reoptimised DOUBLE, saving_pct_idle_reoptimised DOUBLE")
 
 UNCERTAINTY_DOC = {
     "vehicle_type": "Vehicle type.", "versus": "base or glosa.",
@@ -370,7 +396,8 @@ def _grid(params: EcoCaccParams, vehicle, fuel_model, strategies=None):
                                     params.times_to_green_s, params.d_up_m,
                                     params.speed_limit_kmh, params.d_down_m or None,
                                     strategies=strategies or eco_cacc.STRATEGIES,
-                                    grade=params.grade, fuel_basis=True)
+                                    grade=params.grade, settings=params.advisor_settings(),
+                                    fuel_basis=True)
 
 
 def reoptimised_at_idle(models: dict, idle: dict[str, float], params: EcoCaccParams):
@@ -442,6 +469,7 @@ def idle_sensitivity(evaluation, models: dict, idle: dict[str, float], reoptimis
     pandas.DataFrame
         The ``eco_cacc_idle_sensitivity`` frame (columns of :data:`IDLE_DOC`).
     """
+    import numpy as np
     import pandas as pd
 
     from pipeline.eco_cacc import REST_COLUMN
@@ -449,9 +477,13 @@ def idle_sensitivity(evaluation, models: dict, idle: dict[str, float], reoptimis
     rnd = provenance.round_sig
     keys = list(PAIR_KEYS)
     rows = []
-    plan = ["decel_mps2", "throttle"] if reoptimised is not None else []
+    both, plan = ["fuel_ml", REST_COLUMN], []
+    if reoptimised is not None:
+        both, plan = [*both, "travel_time_s"], ["decel_mps2", "throttle"]
+        if reoptimised.duplicated(keys).any():
+            raise ValueError("reoptimised holds an approach more than once")
     for vt, versus, case, part in summary_parts(evaluation, sorted(set(models) & set(idle)),
-                                                ["fuel_ml", REST_COLUMN], plan):
+                                                both, plan):
         a0 = float(models[vt][1].a0)
         sums = part[["fuel_ml_eco", "fuel_ml_other", f"{REST_COLUMN}_eco",
                      f"{REST_COLUMN}_other"]].to_numpy().sum(axis=0)
@@ -467,11 +499,11 @@ def idle_sensitivity(evaluation, models: dict, idle: dict[str, float], reoptimis
                "fuel_ml_eco_idle": rnd(eco_idle), "fuel_ml_other_idle": rnd(other_idle),
                "fuel_ml_eco_reoptimised": None, "plans_changed": None,
                "rest_s_eco_reoptimised": None, "stopping_eco_reoptimised": None,
-               "saving_pct_idle_reoptimised": None}
+               "mean_time_cost_s_reoptimised": None, "saving_pct_idle_reoptimised": None}
         if reoptimised is not None:
             again = part[keys].merge(
                 reoptimised[reoptimised.feasible][[*keys, "fuel_ml", "decel_mps2", "throttle",
-                                                   REST_COLUMN, "stops"]],
+                                                   REST_COLUMN, "stops", "travel_time_s"]],
                 on=keys, how="left")
             if len(again) == len(part) and again.fuel_ml.notna().all():
                 eco_again = float(again.fuel_ml.to_numpy().sum())
@@ -479,6 +511,9 @@ def idle_sensitivity(evaluation, models: dict, idle: dict[str, float], reoptimis
                             "plans_changed": int(_plans_differ(part, again).sum()),
                             "rest_s_eco_reoptimised": rnd(float(again[REST_COLUMN].sum())),
                             "stopping_eco_reoptimised": int((again.stops > 0).sum()),
+                            "mean_time_cost_s_reoptimised": rnd(float(np.mean(
+                                again.travel_time_s.to_numpy()
+                                - part.travel_time_s_other.to_numpy()))),
                             "saving_pct_idle_reoptimised":
                                 rnd(100.0 * (other_idle - eco_again) / other_idle)})
         rows.append(row)
@@ -623,7 +658,8 @@ def run_eco_cacc(db_path: Path, reports_dir: Path, config_path: Path | None = No
                                              d_down_m=params.d_down_m or None,
                                              speed_limit_kmh=params.speed_limit_kmh,
                                              grade=params.grade)
-                res = eco_cacc.evaluate_approach(vehicle, model, approach, strategy)
+                res = eco_cacc.evaluate_approach(vehicle, model, approach, strategy,
+                                                 settings=params.advisor_settings())
                 if not res.feasible:
                     continue
                 prof = res.profile.to_frame()

@@ -632,9 +632,15 @@ def test_plans_optimised_for_an_idle_rate_are_the_held_plans_priced_or_cheaper()
     assert changed >= 1  # on these approaches a cheaper wait changes some plans
 
 
-@pytest.mark.parametrize("rest", [-1e-4, math.nan, math.inf, "0.001"])
+@pytest.mark.parametrize("rest", [-1e-4, math.nan, math.inf, "0.001", True, np.True_])
 def test_a_rest_rate_must_be_a_finite_rate(rest):
     with pytest.raises(ValueError, match="rest_lps"):
         ec.RestRateFuelModel(DIESEL, rest)
     with pytest.raises(ValueError, match="fuel_rate_lps"):
         ec.RestRateFuelModel(object(), 0.001)
+
+
+def test_a_rest_rate_takes_any_real_number():
+    for rate in (0, 1e-3, np.float32(1e-3), np.int64(0)):
+        model = ec.RestRateFuelModel(DIESEL, rate)
+        assert type(model.rest_lps) is float and model.rest_lps == float(rate)

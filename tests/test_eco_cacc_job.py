@@ -108,6 +108,49 @@ def test_the_grade_parameter_sets_every_approachs_road(tmp_path):
     assert "case 2 stops" not in text
 
 
+def test_the_deceleration_bound_holds_every_strategy_of_the_job(tmp_path):
+    # a comfort bound of 2 m/s^2: no plan brakes harder, the slow approach that needs a
+    # hard stop becomes infeasible with the bound in its reason, and the report says it
+    _, db, rep, _ = _calibrated(tmp_path)
+    grid = ("speeds_kmh = [30.0, 60.0]\ntimes_to_green_s = [10.0, 25.0]\n"
+            "d_up_m = [60.0, 250.0]\nprofile_times_to_green_s = [25.0]\n")
+    (tmp_path / "soft.toml").write_text(grid + "max_decel_mps2 = 2.0\n")
+    (tmp_path / "study.toml").write_text(grid)
+    found = {}
+    for name in ("study", "soft"):
+        run_eco_cacc(db, rep, tmp_path / f"{name}.toml")
+        con = duckdb.connect(str(db), read_only=True)
+        found[name] = con.execute("""SELECT max(decel_mps2) FILTER (WHERE feasible),
+                count(*) FILTER (WHERE NOT feasible),
+                string_agg(DISTINCT reason, ' | ') FILTER (WHERE NOT feasible)
+            FROM eco_cacc_eval""").fetchone()
+        stored = con.execute("SELECT max(decel_mps2) FROM eco_cacc_eval_idle").fetchone()[0]
+        con.close()
+        assert stored is None or stored <= found[name][0] + 1e-12
+    # 60 km/h, 60 m from the line: stopping takes (60/3.6)^2 / 120 = 2.31 m/s^2
+    assert found["study"][0] > 2.0 and found["study"][1] == 0
+    assert found["soft"][0] <= 2.0 + 1e-12 and found["soft"][1] > 0
+    assert "2" in found["soft"][2]
+    assert "(a ≤ 2 m/s², the `max_decel_mps2` parameter" in (rep / "eco_cacc.md").read_text()
+
+
+@pytest.mark.parametrize(("line", "message"), [
+    ("max_decel_mps2 = 1.0", "comfort_decel_mps2 must be in"),
+    ("max_decel_mps2 = 6.5", r"max_decel_mps2 must be in \(0, 5.9\]"),
+    ("max_decel_mps2 = -1.0", "max_decel_mps2 must be a number > 0"),
+    ("speeds_kmh = [20.0, 30.0, 20.0]", "speeds_kmh lists 20 more than once"),
+    ("d_up_m = [150.0, 150.0]", "d_up_m lists 150 more than once"),
+])
+def test_bad_eco_cacc_parameters_are_config_errors(tmp_path, line, message):
+    from pipeline.config import ConfigError, load_params
+    from pipeline.eco_cacc_job import EcoCaccParams
+
+    cfg = tmp_path / "bad.toml"
+    cfg.write_text(line + "\n" + ("heatmap_d_up_m = 150.0\n" if "d_up_m" in line else ""))
+    with pytest.raises(ConfigError, match=message):
+        load_params(EcoCaccParams, cfg)
+
+
 def test_the_shipped_config_files_hold_the_defaults():
     # config/calibration.toml and config/eco_cacc.toml list every parameter at its default
     # (the README pointed at a calibration.toml that did not exist)
@@ -235,20 +278,20 @@ def test_reoptimised_idle_plans_are_summed_over_the_summarys_approaches_by_hand(
     from pipeline.fuel_model import QuadraticFuelModel
 
     keys = {"vehicle_type": "diesel", "time_to_green_s": 10.0, "d_up_m": 200.0}
-    held = [("eco_cacc", 50.0, 100.0, 4.0, "2", 1.2, 0.4), ("eco_cacc", 30.0, 60.0, 0.0, "1",
-                                                             math.nan, 0.6),
-            ("base", 50.0, 110.0, 20.0, "2", 1.5, 0.5), ("base", 30.0, 70.0, 10.0, "2", 1.5,
-                                                          0.5)]
+    held = [("eco_cacc", 50.0, 100.0, 4.0, "2", 1.2, 0.4, 30.0),
+            ("eco_cacc", 30.0, 60.0, 0.0, "1", math.nan, 0.6, 40.0),
+            ("base", 50.0, 110.0, 20.0, "2", 1.5, 0.5, 33.0),
+            ("base", 30.0, 70.0, 10.0, "2", 1.5, 0.5, 41.0)]
     frame = pd.DataFrame([{**keys, "initial_speed_kmh": v, "strategy": st, "case": case,
                            "fuel_ml": fuel, "rest_s": rest, "feasible": True,
-                           "decel_mps2": a, "throttle": f}
-                          for st, v, fuel, rest, case, a, f in held])
+                           "decel_mps2": a, "throttle": f, "travel_time_s": tt}
+                          for st, v, fuel, rest, case, a, f, tt in held])
     again = pd.DataFrame([{**keys, "initial_speed_kmh": v, "strategy": "eco_cacc",
                            "fuel_ml": fuel, "rest_s": rest, "stops": stops, "feasible": True,
-                           "decel_mps2": a, "throttle": f}
-                          for v, fuel, rest, stops, a, f in ((50.0, 90.0, 8.0, 1, 0.6, 0.4),
-                                                             (30.0, 60.0, 0.0, 0, math.nan,
-                                                              0.6))])
+                           "decel_mps2": a, "throttle": f, "travel_time_s": tt}
+                          for v, fuel, rest, stops, a, f, tt in (
+                              (50.0, 90.0, 8.0, 1, 0.6, 0.4, 34.0),
+                              (30.0, 60.0, 0.0, 0, math.nan, 0.6, 40.0))])
     models = {"diesel": (None, QuadraticFuelModel(2e-3, 0.0, 0.0))}
     out = idle_sensitivity(frame, models, {"diesel": 0.5e-3}, again)
     every = out[(out.versus == "base") & (out.case == "all")].iloc[0]
@@ -258,8 +301,10 @@ def test_reoptimised_idle_plans_are_summed_over_the_summarys_approaches_by_hand(
             every.stopping_eco_reoptimised) == (150.0, 1, 8.0, 1)
     assert every.saving_pct_idle_reoptimised == pytest.approx(100 * (other - 150) / other,
                                                               rel=1e-10)
+    assert every.mean_time_cost_s_reoptimised == pytest.approx(((34 - 33) + (40 - 41)) / 2)
     case2 = out[(out.versus == "base") & (out.case == "2")].iloc[0]
     assert case2.fuel_ml_eco_reoptimised == 90.0 and case2.plans_changed == 1
+    assert case2.mean_time_cost_s_reoptimised == pytest.approx(1.0)
     assert case2.saving_pct_idle_reoptimised == pytest.approx(100 * (80 - 90) / 80)
     case1 = out[(out.versus == "base") & (out.case == "1")].iloc[0]
     assert case1.plans_changed == 0  # NaN deceleration equals NaN: the same plan
@@ -272,6 +317,8 @@ def test_reoptimised_idle_plans_are_summed_over_the_summarys_approaches_by_hand(
     plain = idle_sensitivity(frame, models, {"diesel": 0.5e-3})
     assert plain.saving_pct_idle_reoptimised.isna().all()
     pd.testing.assert_series_equal(plain.saving_pct_idle, out.saving_pct_idle)
+    with pytest.raises(ValueError, match="more than once"):
+        idle_sensitivity(frame, models, {"diesel": 0.5e-3}, pd.concat([again, again]))
 
 
 def test_the_report_states_the_saving_interval_and_the_job_follows_the_resamples(tmp_path,
@@ -346,31 +393,6 @@ def test_the_report_states_the_saving_interval_and_the_job_follows_the_resamples
         assert got == pytest.approx(want, rel=1e-9) and point == pytest.approx(summary, rel=1e-9)
     assert idle[0][1] == "base" and idle[0][6]  # base waits at red in this grid
     assert "saving % (idle at rest)" in text and "All approaches: against base, diesel" in text
-    # Eco-CACC re-optimised for the idle rate: its stored plans price to their fuel, cost
-    # no more than the held plans priced the same way, and sum to the sensitivity's columns
-    con = duckdb.connect(str(db), read_only=True)
-    check = con.execute("""
-        WITH m AS (SELECT scope_id AS vehicle_type, a0, a1, a2 FROM fuel_model
-                   WHERE scope = 'vehicle_type' AND model = 'convex'),
-        j AS (SELECT i.*, e.fuel_ml AS fuel_held, e.rest_s AS rest_held, m.a0, m.a1, m.a2
-              FROM eco_cacc_eval_idle AS i
-              JOIN eco_cacc_eval AS e USING (vehicle_type, initial_speed_kmh, time_to_green_s,
-                                             d_up_m, strategy)
-              JOIN m USING (vehicle_type) WHERE i.feasible)
-        SELECT count(*), max(abs(fuel_ml - (a0 * fuel_ml_per_a0 + a1 * fuel_ml_per_a1
-                                            + a2 * fuel_ml_per_a2
-                                            - 1000 * (a0 - idle_lps) * rest_s)) / fuel_ml),
-               max(fuel_ml - (fuel_held - 1000 * (a0 - idle_lps) * rest_held)),
-               sum(fuel_ml), any_value(idle_lps)
-        FROM j""").fetchone()
-    sens = con.execute("""SELECT fuel_ml_eco_reoptimised, idle_lps, approaches
-        FROM eco_cacc_idle_sensitivity WHERE versus = 'base' AND "case" = 'all'""").fetchone()
-    n_eco = con.execute("SELECT count(*) FROM eco_cacc_eval WHERE strategy = 'eco_cacc'"
-                        ).fetchone()[0]
-    con.close()
-    assert check[0] == sens[2] == n_eco  # every approach feasible in this grid
-    assert check[1] < 1e-9 and check[2] < 0.05  # the basis; the grid refinement's precision
-    assert sens[0] == pytest.approx(check[3], rel=1e-11) and sens[1] == check[4]
     assert "saving % (idle at rest, re-optimised)" in text
     # another idle rate (the calibration rerun on other data) is another input: a rebuild
     con = duckdb.connect(str(db))
@@ -397,3 +419,44 @@ def test_the_report_states_the_saving_interval_and_the_job_follows_the_resamples
     assert con.execute("SELECT count(*) FROM eco_cacc_saving_uncertainty").fetchone()[0] == 0
     con.close()
     assert "interval (fuel model)" not in (rep / "eco_cacc.md").read_text()
+    # long reds on short zones, where waiting at the line pays, and an idle rate of half
+    # a0: Eco-CACC re-optimised for it changes plans; its stored plans price to their fuel,
+    # cost no more than the held plans priced the same way, and sum to the sensitivity's
+    resting = tmp_path / "resting.toml"
+    resting.write_text("speeds_kmh = [45.0, 55.0, 65.0]\ntimes_to_green_s = [35.0, 45.0]\n"
+                       "d_up_m = [150.0, 200.0]\nheatmap_d_up_m = 150.0\n"
+                       "profile_d_up_m = 150.0\nprofile_times_to_green_s = [35.0]\n")
+    con = duckdb.connect(str(db))
+    con.execute("""UPDATE fuel_model_opmode AS o SET fuel_rate_lps = 0.5 * m.a0
+        FROM fuel_model AS m WHERE o.scope = 'vehicle_type' AND o.opmode = 1
+        AND m.scope = o.scope AND m.scope_id = o.scope_id AND m.model = 'convex'""")
+    con.close()
+    run_eco_cacc(db, rep, resting)
+    con = duckdb.connect(str(db), read_only=True)
+    check = con.execute("""
+        WITH m AS (SELECT scope_id AS vehicle_type, a0, a1, a2 FROM fuel_model
+                   WHERE scope = 'vehicle_type' AND model = 'convex'),
+        j AS (SELECT i.*, e.fuel_ml AS fuel_held, e.rest_s AS rest_held, m.a0, m.a1, m.a2
+              FROM eco_cacc_eval_idle AS i
+              JOIN eco_cacc_eval AS e USING (vehicle_type, initial_speed_kmh, time_to_green_s,
+                                             d_up_m, strategy)
+              JOIN m USING (vehicle_type) WHERE i.feasible)
+        SELECT count(*), max(abs(fuel_ml - (a0 * fuel_ml_per_a0 + a1 * fuel_ml_per_a1
+                                            + a2 * fuel_ml_per_a2
+                                            - 1000 * (a0 - idle_lps) * rest_s)) / fuel_ml),
+               max(fuel_ml - (fuel_held - 1000 * (a0 - idle_lps) * rest_held)),
+               sum(fuel_ml), any_value(idle_lps), any_value(a0)
+        FROM j""").fetchone()
+    sens = con.execute("""SELECT fuel_ml_eco_reoptimised, idle_lps, approaches, plans_changed,
+               rest_s_eco_reoptimised, rest_s_eco, stopping_eco_reoptimised,
+               saving_pct_idle_reoptimised, saving_pct_idle
+        FROM eco_cacc_idle_sensitivity WHERE versus = 'base' AND "case" = 'all'""").fetchone()
+    n_eco = con.execute("SELECT count(*) FROM eco_cacc_eval WHERE strategy = 'eco_cacc'"
+                        ).fetchone()[0]
+    con.close()
+    assert check[0] == sens[2] == n_eco == 12  # every approach feasible in this grid
+    assert check[1] < 1e-9 and check[2] < 0.05  # the basis; the grid refinement's precision
+    assert sens[0] == pytest.approx(check[3], rel=1e-11) and sens[1] == check[4]
+    assert check[4] == pytest.approx(0.5 * check[5], rel=1e-11)
+    # cheaper waits: some plans change, rest longer and stop, and the saving grows
+    assert sens[3] >= 1 and sens[4] > sens[5] and sens[6] >= 1 and sens[7] > sens[8]

@@ -108,6 +108,16 @@ def _stop_note(summary: list[dict]) -> str:
                else f"; GLOSA stops in {glosa}."))
 
 
+def _bound_note(at_bound: list[dict], bound: float) -> str:
+    """How many of Eco-CACC's feasible case-2 plans brake at the deceleration bound."""
+    counts = ", ".join(f"{r['n_bound']} of {r['n']} ({r['vehicle_type']})" for r in at_bound)
+    return (f"Eco-CACC's case 2 brakes at the bound, a = {bound:g} m/s², in {counts} feasible "
+            "case-2 plans: there the fuel optimum lies at the edge of the deceleration grid "
+            "(brake as hard as allowed, then cruise to the line), a deceleration standing "
+            "passengers feel. A lower `max_decel_mps2` (a comfort bound, applied to every "
+            "strategy) moves these plans.")
+
+
 def _uncertainty_note(summary: list[dict]) -> str:
     """What the saving's interval (``eco_cacc_saving_uncertainty``) holds and leaves out."""
     n = sorted({r["n_resamples"] for r in summary if r["ci_low"] is not None})
@@ -161,15 +171,19 @@ def _reoptimised_note(summary: list[dict]) -> str:
                      f"{fmt_num(r['saving_pct_idle_reoptimised'], 2, 'f')} %" for r in every)
     plans = "; ".join(f"{r['vehicle_type']}: {r['plans_changed']} of {r['approaches']} "
                       f"plans changed, {r['stopping_eco']} → {r['stopping_eco_reoptimised']} "
-                      "stopping" for r in every if r["versus"] == "base")
+                      "stopping, mean time cost against base "
+                      f"{fmt_num(r['mean_time_cost_s'], 2, 'f')} → "
+                      f"{fmt_num(r['mean_time_cost_s_reoptimised'], 2, 'f')} s"
+                      for r in every if r["versus"] == "base")
     return ("Saving % (idle at rest, re-optimised) also lets Eco-CACC plan with that idle "
             "rate (`eco_cacc_eval_idle`: equation 8 in motion, the idle rate for every step "
             "at rest), against the other strategy priced as in the previous column (its "
-            "plans do not depend on the fuel model). Where waiting costs less than creeping "
-            "towards the line, case 2 may choose a plan that stops there and waits for "
-            "green; a re-optimised plan uses no more fuel than the held one priced the same "
-            "way (up to the grid refinement around each model's best deceleration), and "
-            "may stop more often"
+            "plans do not depend on the fuel model; the other columns describe the plans "
+            "optimised for a0). Where waiting costs less than rolling slowly to the line, "
+            "case 2 may choose to decelerate to a stop at the line (a = v0²/(2 d_up)) and "
+            "wait for green; a re-optimised plan uses no more fuel than the held one priced "
+            "the same way (up to the grid refinement around each model's best "
+            "deceleration), and may stop more often and take longer"
             + (f" ({plans})" if plans else "") + "."
             + (f" All approaches: {said}." if said else ""))
 
@@ -177,7 +191,8 @@ def _reoptimised_note(summary: list[dict]) -> str:
 def build_markdown(con, section: dict, figures: dict) -> str:
     summary = _records(con, """
         SELECT s.*, u.ci_low, u.ci_high, u.n_resamples, i.saving_pct_idle, i.idle_lps, i.a0_lps,
-               i.saving_pct_idle_reoptimised, i.plans_changed, i.stopping_eco_reoptimised
+               i.saving_pct_idle_reoptimised, i.plans_changed, i.stopping_eco_reoptimised,
+               i.mean_time_cost_s_reoptimised
         FROM eco_cacc_summary AS s
         LEFT JOIN eco_cacc_saving_uncertainty AS u USING (vehicle_type, versus, "case")
         LEFT JOIN eco_cacc_idle_sensitivity AS i USING (vehicle_type, versus, "case")
@@ -192,6 +207,10 @@ def build_markdown(con, section: dict, figures: dict) -> str:
     infeasible = _records(con, """SELECT vehicle_type, strategy, reason, count(*) AS n
         FROM eco_cacc_eval WHERE NOT feasible GROUP BY ALL ORDER BY ALL""")
     p = section["parameters"]
+    at_bound = _records(con, """SELECT vehicle_type, count(*) AS n,
+            count(*) FILTER (WHERE decel_mps2 >= ? - 1e-9) AS n_bound
+        FROM eco_cacc_eval WHERE strategy = 'eco_cacc' AND "case" = '2' AND feasible
+        GROUP BY ALL ORDER BY ALL""", [p["max_decel_mps2"]])
     out = ["# Eco-CACC speed advice for buses", "",
            *([SYNTHETIC_BANNER, ""] if section.get("synthetic_sample") else []),
            "Computed from the convex VT-CPFM models in the warehouse (`fuel_model`, scope "
@@ -202,7 +221,8 @@ def build_markdown(con, section: dict, figures: dict) -> str:
            "- **eco_cacc**: case 1 cruises at u_c = min(d_up/t_r, u_f) reached at throttle "
            "0.6; case 2 decelerates at a, cruises to reach the line exactly at green, then "
            "accelerates at throttle f_p; (a, f_p) minimise the zone's fuel over a grid "
-           "(a ≤ 5.9 m/s², f_p 0.4–0.8) refined around the best a.",
+           f"(a ≤ {p['max_decel_mps2']:g} m/s², the `max_decel_mps2` parameter, f_p 0.4–0.8) "
+           "refined around the best a.",
            "- **base**: holds speed, brakes at 1.5 m/s² to stop at the line on red, pulls "
            "away at throttle 0.5.",
            "- **glosa**: matches arrival to green at 1.5 m/s² deceleration, no fuel "
@@ -236,6 +256,8 @@ def build_markdown(con, section: dict, figures: dict) -> str:
                      "saving_pct_idle_reoptimised": lambda v: fmt_num(v, 2, "f")}), "",
            "A negative time cost means Eco-CACC covers the zone faster. The stop columns "
            "count approaches whose plan comes to a full stop." + _stop_note(summary), "",
+           *([_bound_note(at_bound, p["max_decel_mps2"]), ""]
+             if any(r["n_bound"] for r in at_bound) else []),
            *([_uncertainty_note(summary), ""] if with_ci else []),
            *([_idle_note(summary), ""] if with_idle else []),
            *([_reoptimised_note(summary), ""] if with_reopt else []),
