@@ -73,6 +73,9 @@ __all__ = [
     "wilcoxon_signed_rank",
     "friedman_test",
     "mixed_model_random_intercept",
+    "FractionalLogitEffect",
+    "FractionalLogitResult",
+    "fractional_logit",
     "format_p_apa",
     "strip_leading_zero",
     "apa_t",
@@ -456,6 +459,93 @@ class MixedModelResult:
     warnings: tuple[str, ...]
     lrt_chi2: float = math.nan
     lrt_p: float = math.nan
+
+
+@dataclass(frozen=True)
+class FractionalLogitEffect:
+    """One level of a fractional logit (:func:`fractional_logit`).
+
+    Attributes
+    ----------
+    term : str
+        ``"Intercept"`` (the reference level) or ``"<factor>[T.<level>]"``.
+    level : Hashable
+        The level.
+    n : int
+        Its observations.
+    mean : float
+        Its observed mean proportion (the saturated model's fitted mean).
+    log_odds : float
+        The intercept's logit(mean) for the reference, else the level's log odds ratio
+        against the reference.
+    std_error, z, p : float
+        Cluster-robust standard error, ``log_odds / std_error``, two-sided normal p.
+    ci_low, ci_high : float
+        Wald interval of ``log_odds`` (exponentiate for odds ratios).
+    """
+
+    term: str
+    level: Hashable
+    n: int
+    mean: float
+    log_odds: float
+    std_error: float
+    z: float
+    p: float
+    ci_low: float
+    ci_high: float
+
+
+@dataclass(frozen=True)
+class FractionalLogitResult:
+    """Fractional logit of a proportion on one factor, errors clustered by subject.
+
+    Attributes
+    ----------
+    outcome, factor, subject : str
+        Columns used.
+    reference_level : Hashable
+        First level in sorted order.
+    n_obs, n_clusters : int
+        Observations and clusters (subjects).
+    n_at_0, n_at_1 : int
+        Observations exactly at the bounds (a linear model's normal errors cannot
+        produce them; the fractional logit takes them as they are).
+    wald_df, f_df2 : int
+        k - 1, and G - 1 for the F form.
+    effects : tuple of FractionalLogitEffect
+        The reference level (intercept) first, then one contrast per other level.
+    wald_chi2, wald_p : float
+        Joint cluster-robust Wald chi-square of the contrasts and its p.
+    f, f_p : float
+        ``wald_chi2 / wald_df`` on (wald_df, G - 1) df, the small-cluster reading (as
+        Stata's cluster-robust tests).
+    converged : bool
+        IRLS converged (False, with estimates NaN, when a level's mean is 0 or 1).
+    confidence : float
+        Level of the intervals.
+    note : str or None
+        Why the estimates are missing, or the fit's warnings.
+    """
+
+    outcome: str
+    factor: str
+    subject: str
+    reference_level: Hashable
+    n_obs: int
+    n_clusters: int
+    n_at_0: int
+    n_at_1: int
+    wald_df: int
+    f_df2: int
+    effects: tuple[FractionalLogitEffect, ...]
+    wald_chi2: float
+    wald_p: float
+    f: float
+    f_p: float
+    converged: bool
+    confidence: float
+    note: str | None
 
 
 @dataclass(frozen=True)
@@ -1642,6 +1732,51 @@ _BOUNDARY_MESSAGE = "on the boundary"
 _RETRY_MESSAGE = "Retrying MixedLM"
 
 
+@dataclass(frozen=True)
+class _FactorDesign:
+    """The long data of a one-factor model with a subject (cluster) column."""
+
+    y: np.ndarray
+    exog: np.ndarray
+    """Intercept plus treatment dummies against the first sorted level."""
+    codes: np.ndarray
+    levels: list
+    terms: list[str]
+    subject_codes: np.ndarray
+    subjects: list
+
+
+def _factor_design(frame: pd.DataFrame, outcome: str, factor: str, subject: str
+                   ) -> _FactorDesign:
+    """``outcome ~ C(factor)``'s design (treatment coding, levels sorted) with the subjects;
+    ValueError for a missing column or value, fewer than 2 levels or 2 subjects."""
+    if not isinstance(frame, pd.DataFrame):
+        raise ValueError("frame must be a pandas DataFrame")
+    for col in (outcome, factor, subject):
+        if col not in frame.columns:
+            raise ValueError(f"column {col!r} not in frame")
+    if len({outcome, factor, subject}) != 3:
+        raise ValueError("outcome, factor and subject must be three different columns")
+    data = frame[[outcome, factor, subject]]
+    if data.isna().to_numpy().any():
+        raise ValueError("outcome, factor and subject must not contain missing values")
+    y = _finite_vector(data[outcome].to_numpy(), outcome)
+    codes, levels = pd.factorize(data[factor], sort=True)
+    levels = list(levels.tolist() if hasattr(levels, "tolist") else levels)
+    if len(levels) < 2:
+        raise ValueError(f"factor {factor!r} needs at least 2 levels")
+    subj_codes, subjects = pd.factorize(data[subject], sort=True)
+    if len(subjects) < 2:
+        raise ValueError(f"subject {subject!r} needs at least 2 distinct values")
+    exog = np.zeros((y.size, len(levels)))
+    exog[:, 0] = 1.0
+    for j in range(1, len(levels)):
+        exog[codes == j, j] = 1.0
+    terms = ["Intercept"] + [f"{factor}[T.{lev}]" for lev in levels[1:]]
+    return _FactorDesign(y, exog, np.asarray(codes), levels, terms, np.asarray(subj_codes),
+                         list(subjects))
+
+
 def mixed_model_random_intercept(frame: pd.DataFrame, outcome: str, factor: str, subject: str,
                                  *, reml: bool = True, confidence: float = 0.95,
                                  methods: Sequence[str] = ("lbfgs", "powell", "nm", "bfgs"),
@@ -1684,33 +1819,12 @@ def mixed_model_random_intercept(frame: pd.DataFrame, outcome: str, factor: str,
     from statsmodels.tools.sm_exceptions import ConvergenceWarning
 
     confidence = _check_confidence(confidence)
-    if not isinstance(frame, pd.DataFrame):
-        raise ValueError("frame must be a pandas DataFrame")
-    for col in (outcome, factor, subject):
-        if col not in frame.columns:
-            raise ValueError(f"column {col!r} not in frame")
-    if len({outcome, factor, subject}) != 3:
-        raise ValueError("outcome, factor and subject must be three different columns")
-    data = frame[[outcome, factor, subject]]
-    if data.isna().to_numpy().any():
-        raise ValueError("outcome, factor and subject must not contain missing values")
-    y = _finite_vector(data[outcome].to_numpy(), outcome)
-    codes, levels = pd.factorize(data[factor], sort=True)
-    levels = list(levels.tolist() if hasattr(levels, "tolist") else levels)
-    if len(levels) < 2:
-        raise ValueError(f"factor {factor!r} needs at least 2 levels")
-    subj_codes, subjects = pd.factorize(data[subject], sort=True)
-    if len(subjects) < 2:
-        raise ValueError(f"subject {subject!r} needs at least 2 distinct values")
+    design = _factor_design(frame, outcome, factor, subject)
     if not methods:
         raise ValueError("methods must name at least one optimizer")
-
+    y, exog, levels, terms = design.y, design.exog, design.levels, design.terms
+    subj_codes, subjects = design.subject_codes, design.subjects
     n_fe = len(levels)
-    exog = np.zeros((y.size, n_fe))
-    exog[:, 0] = 1.0
-    for j in range(1, n_fe):
-        exog[codes == j, j] = 1.0
-    terms = ["Intercept"] + [f"{factor}[T.{lev}]" for lev in levels[1:]]
 
     start = _moment_start(y, exog, subj_codes)
     fits = []
@@ -1819,6 +1933,102 @@ def random_intercept_lrt(y: np.ndarray, exog: np.ndarray, groups: np.ndarray,
         return math.nan, math.nan
     lr = max(0.0, lr)
     return lr, (0.5 * float(sps.chi2.sf(lr, 1)) if lr > 0 else 1.0)
+
+
+# ---------------------------------------------------------------------------
+# Fractional logit (a bounded outcome)
+# ---------------------------------------------------------------------------
+
+
+def fractional_logit(frame: pd.DataFrame, outcome: str, factor: str, subject: str, *,
+                     confidence: float = 0.95) -> FractionalLogitResult:
+    """Fractional logit ``E[outcome | factor] = expit(b0 + b_level)`` with errors clustered
+    by ``subject`` (Papke & Wooldridge 1996, J. Appl. Econometrics 11, 619-632).
+
+    A Bernoulli quasi-likelihood GLM with the logit link (statsmodels ``GLM``, family
+    ``Binomial``) for an outcome in [0, 1], cells at exactly 0 or 1 included: its mean
+    stays inside the bounds, the variance shrinks towards them, and nothing about the
+    distribution is assumed beyond the mean (the quasi-likelihood is consistent whenever
+    the mean model is right). With treatment dummies of one factor the model is
+    saturated in the means: each level's fitted mean is its observed mean, so
+    b0 = logit(mean of the reference level) and b_level = logit(mean of the level) -
+    b0. The covariance is the cluster-robust sandwich over subjects (CRV1, statsmodels'
+    ``cov_type="cluster"``, with its small-sample factor G/(G-1) (N-1)/(N-K), as Stata),
+    so a subject's correlated cells count as one cluster.
+
+    Parameters
+    ----------
+    frame : pandas.DataFrame
+        Long data, one row per observation; the three columns without missing values.
+    outcome, factor, subject : str
+        The proportion (0 to 1), the factor and the cluster (subject) columns.
+    confidence : float
+        Level of the Wald intervals.
+
+    Returns
+    -------
+    FractionalLogitResult
+        Per level its n, observed mean and log-odds contrast with the reference (odds
+        ratio, robust SE, z, p, interval); the joint Wald test of the factor as
+        chi-square (k - 1 df) and as F on (k - 1, G - 1) df. When a level's mean is 0
+        or 1 its log-odds are infinite: estimates NaN, with a note.
+
+    Raises
+    ------
+    ValueError
+        Bad columns or values (outcome outside [0, 1]), fewer than 2 levels or subjects.
+    """
+    import statsmodels.api as sm
+
+    confidence = _check_confidence(confidence)
+    d = _factor_design(frame, outcome, factor, subject)
+    if np.any((d.y < 0.0) | (d.y > 1.0)):
+        raise ValueError(f"{outcome} must lie in [0, 1] for a fractional logit")
+    k, n, n_clusters = len(d.levels), int(d.y.size), len(d.subjects)
+    ns = np.bincount(d.codes, minlength=k)
+    means = np.bincount(d.codes, weights=d.y, minlength=k) / ns
+    nan = math.nan
+    base = {"outcome": outcome, "factor": factor, "subject": subject,
+            "reference_level": d.levels[0], "n_obs": n, "n_clusters": n_clusters,
+            "n_at_0": int(np.sum(d.y == 0.0)), "n_at_1": int(np.sum(d.y == 1.0)),
+            "wald_df": k - 1, "f_df2": n_clusters - 1}
+
+    def result(beta, se, wald, converged, note):
+        z_crit = float(sps.norm.ppf(0.5 + confidence / 2.0))
+        rows = []
+        for j, (term, b, s) in enumerate(zip(d.terms, beta, se, strict=True)):
+            z = b / s if s > 0 else nan
+            rows.append(FractionalLogitEffect(
+                term=term, level=d.levels[j], n=int(ns[j]), mean=float(means[j]),
+                log_odds=float(b), std_error=float(s), z=float(z),
+                p=float(2.0 * sps.norm.sf(abs(z))) if math.isfinite(z) else nan,
+                ci_low=float(b - z_crit * s), ci_high=float(b + z_crit * s)))
+        f = wald / (k - 1)
+        return FractionalLogitResult(
+            **base, effects=tuple(rows), wald_chi2=float(wald),
+            wald_p=float(sps.chi2.sf(wald, k - 1)) if math.isfinite(wald) else nan,
+            f=float(f), f_p=float(sps.f.sf(f, k - 1, n_clusters - 1))
+            if math.isfinite(f) and n_clusters > 1 else nan,
+            converged=converged, confidence=confidence, note=note)
+
+    if np.any((means <= 0.0) | (means >= 1.0)):
+        bounded = ", ".join(f"{lev} ({m:g})" for lev, m in zip(d.levels, means, strict=True)
+                            if m <= 0.0 or m >= 1.0)
+        return result([nan] * k, [nan] * k, nan, False,
+                      f"a level's mean is 0 or 1 (infinite log-odds): {bounded}")
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        res = sm.GLM(d.y, d.exog, family=sm.families.Binomial()).fit(
+            cov_type="cluster", cov_kwds={"groups": d.subject_codes})
+    beta = np.asarray(res.params, dtype=float)
+    cov = np.asarray(res.cov_params(), dtype=float)
+    contrast = beta[1:]
+    try:
+        wald = float(contrast @ np.linalg.solve(cov[1:, 1:], contrast))
+    except np.linalg.LinAlgError:
+        wald = nan
+    messages = "; ".join(sorted({str(w.message) for w in caught})) or None
+    return result(beta, np.sqrt(np.diag(cov)), wald, bool(res.converged), messages)
 
 
 # ---------------------------------------------------------------------------

@@ -1128,6 +1128,41 @@ TABLES = {t.name: t for t in (
           ("z", D, "estimate / std_error."), ("p", D, "Two-sided normal p."),
           ("ci_low", D, "Lower Wald confidence limit."),
           ("ci_high", D, "Upper Wald confidence limit.")),
+    _spec("fractional_logit_result",
+          "Bounded-outcome check: fractional logit of follow_pct (a proportion, cells at 0 "
+          "and 1 included) on C(factor) per analysis, Bernoulli quasi-likelihood with the "
+          "logit link (Papke & Wooldridge 1996; statsmodels GLM), errors clustered by "
+          "participant (CRV1), with the joint Wald test of the factor.",
+          AN, ("outcome", V, "Outcome column."), ("factor", V, "Factor."),
+          ("subject", V, "Cluster column."),
+          ("reference_level", V, "Level absorbed in the intercept."),
+          ("n_obs", N, "Cells."), ("n_clusters", N, "Participants (clusters)."),
+          ("n_at_0", N, "Cells with follow_pct exactly 0."),
+          ("n_at_1", N, "Cells with follow_pct exactly 1."),
+          ("wald_chi2", D, "Joint cluster-robust Wald chi-square of the factor's contrasts."),
+          ("wald_df", N, "Its df (levels - 1)."), ("wald_p", D, "Its p."),
+          ("f", D, "wald_chi2 / wald_df, read on (wald_df, n_clusters - 1) df."),
+          ("f_df1", N, "wald_df."), ("f_df2", N, "n_clusters - 1."),
+          ("f_p", D, "Its p: the small-cluster reading the report uses."),
+          ("agrees_with_mixed", B, "f_p and the linear mixed model's (unadjusted) Wald p are "
+                                   "on the same side of alpha."),
+          ("converged", B, "IRLS converged (false, estimates NULL, when a level's mean is 0 "
+                           "or 1)."),
+          ("note", V, "Why estimates are missing, or the fit's warnings (NULL when none).")),
+    _spec("fractional_logit_effect",
+          "Levels of the fractional logits: the reference level's log-odds (intercept) and "
+          "every other level's log odds ratio against it, cluster-robust Wald z tests.",
+          AN, ("term", V, "Intercept or factor[T.level] (treatment coding)."),
+          ("level", V, "Level."), ("n", N, "Its cells."),
+          ("mean", D, "Its mean follow_pct (the saturated model's fitted mean)."),
+          ("log_odds", D, "Intercept: logit(mean of the reference); else log odds ratio "
+                          "against the reference."),
+          ("std_error", D, "Cluster-robust standard error."), ("z", D, "log_odds / std_error."),
+          ("p", D, "Two-sided normal p."),
+          ("ci_low", D, "Lower Wald confidence limit of log_odds."),
+          ("ci_high", D, "Upper Wald confidence limit."),
+          ("odds_ratio", D, "exp(log_odds) (for the intercept: the reference level's odds)."),
+          ("or_ci_low", D, "exp(ci_low)."), ("or_ci_high", D, "exp(ci_high).")),
     _spec("paired_test_result",
           "Within-subject paired t-tests: observations matched on pair_on (values sharing a "
           "key and level are averaged first, over the cells the key has at both levels); "
@@ -1670,11 +1705,44 @@ def _sensitivity_row(a: Analysis, test: str, ns: tuple[int, ...], observed: floa
     return row
 
 
+def _fractional(a: Analysis, data: pd.DataFrame, params: StudyParams,
+                mixed_wald_p: float | None) -> tuple[dict, list[dict]]:
+    """The ``fractional_logit_result`` row and ``fractional_logit_effect`` rows of an
+    analysis (:func:`pipeline.stats.fractional_logit`, participants as clusters)."""
+    frame = data[["follow_pct", a.factor, "participant_id"]].reset_index(drop=True)
+    res = st.fractional_logit(frame, "follow_pct", a.factor, "participant_id",
+                              confidence=params.confidence)
+    f_p, m_p = _finite(res.f_p), _finite(mixed_wald_p)
+    model = {"analysis": a.name, "outcome": res.outcome, "factor": res.factor,
+             "subject": res.subject, "reference_level": _label(res.reference_level),
+             "n_obs": res.n_obs, "n_clusters": res.n_clusters, "n_at_0": res.n_at_0,
+             "n_at_1": res.n_at_1, "wald_chi2": _finite(res.wald_chi2),
+             "wald_df": res.wald_df, "wald_p": _finite(res.wald_p), "f": _finite(res.f),
+             "f_df1": res.wald_df, "f_df2": res.f_df2, "f_p": f_p,
+             "agrees_with_mixed": None if f_p is None or m_p is None
+             else bool((f_p < params.alpha) == (m_p < params.alpha)),
+             "converged": res.converged, "note": res.note}
+    effects = []
+    for e in res.effects:
+        effects.append({"analysis": a.name, "term": e.term, "level": _label(e.level),
+                        "n": e.n, "mean": e.mean, "log_odds": _finite(e.log_odds),
+                        "std_error": _finite(e.std_error), "z": _finite(e.z),
+                        "p": _finite(e.p), "ci_low": _finite(e.ci_low),
+                        "ci_high": _finite(e.ci_high),
+                        **{k: _finite(np.exp(v))
+                           for k, v in (("odds_ratio", e.log_odds), ("or_ci_low", e.ci_low),
+                                        ("or_ci_high", e.ci_high))}})
+    return model, effects
+
+
 def _within(a: Analysis, data: pd.DataFrame, levels: list, params: StudyParams,
             out: dict) -> None:
     model, effects = _mixed(a, data, params)
     out["mixed_model_result"].append(model)
     out["mixed_model_effect"] += effects
+    bounded, level_rows = _fractional(a, data, params, model["wald_p"])
+    out["fractional_logit_result"].append(bounded)
+    out["fractional_logit_effect"] += level_rows
     pairs = matched_pairs(a, data, levels)
     out["paired_test_result"] += _paired(a, pairs, params)
     out["rank_test_result"] += _within_rank_rows(a, data, levels, pairs)

@@ -1317,3 +1317,89 @@ def test_sensitivity_rejects_what_it_cannot_compute():
         st.anova_sensitivity(3, 3)
     with pytest.raises(ValueError, match="alpha must be in"):
         st.anova_sensitivity(30, 3, alpha=0.0)
+
+
+# ----------------------------------------------------------------- fractional logit
+
+
+def _bounded_cells(seed: int = 7, n_subjects: int = 25, levels=("a", "b", "c")):
+    """Proportions per subject and level (a subject effect, cells at 0 and 1 included)."""
+    rng = np.random.default_rng(seed)
+    rows = []
+    for s in range(n_subjects):
+        u = rng.normal(0.0, 0.6)
+        for j, lev in enumerate(levels):
+            for _ in range(rng.integers(1, 4)):
+                p = 1.0 / (1.0 + math.exp(-(0.4 + 0.5 * j + u + rng.normal(0, 0.8))))
+                y = 1.0 if p > 0.9 else (0.0 if p < 0.25 else p)
+                rows.append({"y": y, "level": lev, "subject": f"s{s:02d}"})
+    return pd.DataFrame(rows)
+
+
+def test_fractional_logit_is_the_level_means_log_odds_with_a_hand_sandwich():
+    # hand-computed: with treatment dummies of one factor the quasi-likelihood is
+    # saturated in the means (score equations X'(y - mu) = 0), so b0 = logit(mean_ref)
+    # and b_j = logit(mean_j) - b0; the cluster-robust covariance is the sandwich
+    # (X'WX)^-1 (sum_g s_g s_g') (X'WX)^-1, W = mu (1 - mu), s_g = X_g'(y_g - mu_g), times
+    # CRV1's G/(G-1) (N-1)/(N-K) (Stata's; Cameron & Miller 2015, eq. 11)
+    frame = _bounded_cells()
+    before = frame.copy()
+    res = st.fractional_logit(frame, "y", "level", "subject", confidence=0.9)
+    pd.testing.assert_frame_equal(frame, before)
+    y = frame.y.to_numpy()
+    levels = sorted(frame.level.unique())
+    means = np.array([y[frame.level == lv].mean() for lv in levels])
+    logit = np.log(means / (1 - means))
+    want = np.r_[logit[0], logit[1:] - logit[0]]
+    got = np.array([e.log_odds for e in res.effects])
+    np.testing.assert_allclose(got, want, rtol=1e-9, atol=1e-12)
+    assert [e.mean for e in res.effects] == pytest.approx(means, rel=1e-12)
+    assert [e.level for e in res.effects] == levels and res.reference_level == "a"
+    X = np.column_stack([np.ones(len(y))] + [(frame.level == lv).to_numpy(float)
+                                             for lv in levels[1:]])
+    mu = means[[levels.index(lv) for lv in frame.level]]
+    bread = np.linalg.inv(X.T @ (X * (mu * (1 - mu))[:, None]))
+    meat = np.zeros((3, 3))
+    for _, idx in frame.groupby("subject").indices.items():
+        s_g = X[idx].T @ (y[idx] - mu[idx])
+        meat += np.outer(s_g, s_g)
+    G, N, K = frame.subject.nunique(), len(y), 3
+    cov = bread @ meat @ bread * G / (G - 1) * (N - 1) / (N - K)
+    se = np.sqrt(np.diag(cov))
+    np.testing.assert_allclose([e.std_error for e in res.effects], se, rtol=1e-8)
+    wald = want[1:] @ np.linalg.solve(cov[1:, 1:], want[1:])
+    assert res.wald_chi2 == pytest.approx(wald, rel=1e-7) and res.wald_df == 2
+    assert res.wald_p == pytest.approx(sps.chi2.sf(wald, 2), rel=1e-6)
+    assert res.f == pytest.approx(wald / 2, rel=1e-7) and res.f_df2 == G - 1
+    assert res.f_p == pytest.approx(sps.f.sf(wald / 2, 2, G - 1), rel=1e-6)
+    z90 = sps.norm.ppf(0.95)
+    e = res.effects[1]
+    assert (e.ci_low, e.ci_high) == pytest.approx((want[1] - z90 * se[1], want[1] + z90 * se[1]),
+                                                 rel=1e-8)
+    assert e.p == pytest.approx(2 * sps.norm.sf(abs(want[1] / se[1])), rel=1e-6)
+    assert res.n_at_0 == int((y == 0).sum()) > 0 and res.n_at_1 == int((y == 1).sum()) > 0
+    assert res.converged and res.n_clusters == G and res.n_obs == N
+    # the subjects' labels do not matter, only who shares a cluster
+    relabelled = frame.assign(subject=frame.subject.map(lambda s: s[::-1] + "x"))
+    again = st.fractional_logit(relabelled, "y", "level", "subject", confidence=0.9)
+    assert again.wald_chi2 == pytest.approx(res.wald_chi2, rel=1e-10)
+
+
+def test_fractional_logit_of_a_level_at_a_bound_is_not_estimated():
+    frame = _bounded_cells()
+    frame.loc[frame.level == "c", "y"] = 1.0  # every 'c' cell at 1: infinite log-odds
+    res = st.fractional_logit(frame, "y", "level", "subject")
+    assert not res.converged and "c (1)" in res.note
+    assert all(math.isnan(e.log_odds) for e in res.effects) and math.isnan(res.f_p)
+    assert res.effects[2].mean == 1.0
+
+
+@pytest.mark.parametrize(("change", "message"), [
+    (lambda f: f.assign(y=f.y * 1.5), r"must lie in \[0, 1\]"),
+    (lambda f: f.assign(y=f.y.where(f.index != 3)), "missing values"),
+    (lambda f: f.assign(level="a"), "at least 2 levels"),
+    (lambda f: f.assign(subject="one"), "at least 2 distinct"),
+])
+def test_fractional_logit_validation(change, message):
+    with pytest.raises(ValueError, match=message):
+        st.fractional_logit(change(_bounded_cells()), "y", "level", "subject")

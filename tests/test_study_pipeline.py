@@ -524,3 +524,40 @@ def test_line_reads_keep_control_bytes_and_refuse_the_delimiter(tmp_path):
     with pytest.raises(ingest.InputError,
                        match=r"^surveys/post_survey\.csv line 3: holds the bytes 01 02 03 04"):
         study.create_line_tables(con, [inp])
+
+
+def test_the_fractional_logits_use_the_tests_cells_and_the_report_reads_them(built):
+    # the saturated fractional logit's level means and counts are those the t-test and the
+    # ANOVAs report for the same cells (their own tables); the odds ratios are exp(log
+    # odds); the agreement flag compares with the mixed model's Wald p at alpha
+    con = duckdb.connect(str(built["db"]), read_only=True)
+    levels = {(r["analysis"], r["level"]): r for r in con.execute(
+        "SELECT * FROM fractional_logit_effect").df().to_dict("records")}
+    fits = con.execute("SELECT f.*, m.wald_p AS mixed_p, m.n_groups FROM "
+                       "fractional_logit_result AS f JOIN mixed_model_result AS m "
+                       "USING (analysis)").df().to_dict("records")
+    groups = con.execute("SELECT analysis, grp, n, mean FROM anova_group").fetchall()
+    tt = con.execute("SELECT analysis, group_a, n_a, mean_a, group_b, n_b, mean_b "
+                     "FROM ttest_result").fetchall()
+    con.close()
+    cells = [(a, g, n, m) for a, g, n, m in groups]
+    cells += [x for a, ga, na, ma, gb, nb, mb in tt for x in ((a, ga, na, ma), (a, gb, nb, mb))]
+    assert len(cells) == len(levels) == 8  # one t-test (2 levels), two ANOVAs (3 each)
+    for analysis, grp, n, mean in cells:
+        row = levels[(analysis, grp)]
+        assert row["n"] == n and row["mean"] == pytest.approx(mean, rel=1e-11)
+        if row["log_odds"] is not None:
+            assert row["odds_ratio"] == pytest.approx(math.exp(row["log_odds"]), rel=1e-11)
+            assert row["or_ci_low"] < row["odds_ratio"] < row["or_ci_high"]
+    assert len(fits) == 3
+    for f in fits:
+        assert f["n_clusters"] == f["n_groups"] and f["f_df2"] == f["n_clusters"] - 1
+        assert f["n_obs"] == sum(r["n"] for k, r in levels.items() if k[0] == f["analysis"])
+        if f["converged"]:
+            assert f["agrees_with_mixed"] == ((f["f_p"] < 0.05) == (f["mixed_p"] < 0.05))
+            assert f["f"] == pytest.approx(f["wald_chi2"] / f["wald_df"], rel=1e-11)
+    text = (built["rep"] / "study.md").read_text()
+    section = text.split("## Bounded outcome: fractional logit", 1)[1].split("\n## ", 1)[0]
+    for f in fits:
+        assert f"| {f['analysis']} | {f['n_obs']} | {f['n_at_0']} | {f['n_at_1']} |" in section
+    assert "the fractional logit (Bounded outcome)" in text  # the normality verdicts

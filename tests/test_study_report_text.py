@@ -148,7 +148,7 @@ def test_paired_differences_that_do_not_vary_leave_t_undefined(offset):
     # guidance comparison. 0.125 is exact in binary (SD 0); 0.3 is not, and these computed
     # differences spread by 5e-17 (t ~ 1e16 before rounding-level spreads counted as none)
     rng = np.random.default_rng(9)
-    base = rng.uniform(0.2, 0.8, len(PIDS))
+    base = rng.uniform(0.1, 0.65, len(PIDS))  # + 0.3 stays a proportion
     rows = [{"participant_id": p, "scenario": s, "intersection": 1,
              "follow_pct": float(b + (offset if s == 9 else 0.0))}
             for s in (5, 9) for p, b in zip(PIDS, base, strict=True)]

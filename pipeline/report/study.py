@@ -623,13 +623,15 @@ def _checks_text(con, analysis: str, alpha: float, min_group_n: int | None,
                     f"{min_group_n}) the t and F tests are robust to it (central limit "
                     "theorem), and the mixed model and paired tests below are a check, but "
                     "bounded proportions (many cells at 0 or 1) mean p-values are approximate; "
-                    "the rank-based twins (Rank-based checks) assume no normality.")
+                    "the rank-based twins (Rank-based checks) assume no normality, and the "
+                    "fractional logit (Bounded outcome) models the bounds.")
         else:
             tail = (" — **normality fails** and the smallest group has n = "
                     f"{min_group_n if min_group_n is not None else '?'}, too few to rely on the "
                     "central limit theorem: treat the t and F p-values as approximate and "
-                    "check them against the within-subject re-analysis and the rank-based "
-                    "twins (Rank-based checks) below.")
+                    "check them against the within-subject re-analysis, the rank-based "
+                    "twins (Rank-based checks) and the fractional logit (Bounded outcome) "
+                    "below.")
         parts.append(f"Shapiro-Wilk on the residuals: W = {_bounded(sw['statistic'], 3)}, "
                      f"{_apa_p(sw['p'])}, n = {sw['n']}"
                      + (" (SciPy's p-value is an approximation above n = 5,000)"
@@ -1153,6 +1155,75 @@ def section_guidance(con, section, alpha: float, figure: str | None) -> list[str
     return out
 
 
+def section_bounded(con, alpha: float, section) -> list[str]:
+    """The fractional logits (``fractional_logit_result``, ``fractional_logit_effect``)."""
+    titles = {a["name"]: _title(a) for a in _analyses(section)}
+    fits = _records(con, """SELECT f.*, m.wald_p AS mixed_p FROM fractional_logit_result AS f
+        LEFT JOIN mixed_model_result AS m USING (analysis) ORDER BY analysis""")
+    if not fits:
+        return []
+    levels = _records(con, "SELECT * FROM fractional_logit_effect ORDER BY analysis, "
+                           "term <> 'Intercept', term")
+    for f in fits:
+        f["test"] = _apa_f(f["f"], f["f_df1"], f["f_df2"], f["f_p"])
+        f["agree"] = "—" if f["agrees_with_mixed"] is None else (
+            "yes" if f["agrees_with_mixed"] else "**no**")
+    for r in levels:
+        r["contrast"] = ("reference" if r["term"] == "Intercept" else
+                         f"{_m(r['odds_ratio'])} {_interval(r['or_ci_low'], r['or_ci_high'])}")
+        r["p_shown"] = "—" if r["term"] == "Intercept" else fmt_p(r["p"])
+    at_bounds = sum(f["n_at_0"] + f["n_at_1"] for f in fits)
+    cells = sum(f["n_obs"] for f in fits)
+    level_pct = f"{float(_params(con)['confidence']) * 100:g} %"
+    out = ["## Bounded outcome: fractional logit", "",
+           "A follow percentage is a proportion: it cannot leave [0, 1], its spread shrinks "
+           f"near the bounds, and {at_bounds} of the {cells} cells these analyses use sit "
+           "exactly on one (a cell two analyses use counted twice), which the normal errors of "
+           "the t-tests, ANOVAs and the linear mixed model cannot produce. The fractional "
+           "logit (Papke & Wooldridge, 1996) models the mean on the logit scale with a "
+           "Bernoulli quasi-likelihood, which assumes nothing about the distribution beyond "
+           "the mean and takes the cells at 0 and 1 as they are; its errors are clustered by "
+           "participant (cluster-robust, CRV1), so a participant's correlated cells count as "
+           "one cluster, and its joint Wald test of the factor is read as F on (levels − 1, "
+           "participants − 1) df. With one factor the model is saturated: each level's "
+           "fitted mean is its observed mean, so the check changes the error model and the "
+           "scale of the comparison (odds ratios), not the means. A check like the rank "
+           "twins, it is not Holm-adjusted.", "",
+           md_table(fits, [("analysis", "analysis"), ("n_obs", "cells"),
+                           ("n_at_0", "at 0"), ("n_at_1", "at 1"),
+                           ("n_clusters", "participants"), ("test", "fractional logit"),
+                           ("mixed_p", "mixed model p (unadjusted)"),
+                           ("agree", "same conclusion")],
+                    {"analysis": str, "test": str, "mixed_p": fmt_p, "agree": str}), "",
+           f"Odds ratios against each analysis's reference level, with {level_pct} "
+           "cluster-robust intervals (the intercept row's mean is the reference level's):", "",
+           md_table(levels, [("analysis", "analysis"), ("level", "level"), ("n", "n"),
+                             ("mean", "mean"), ("contrast", "odds ratio [CI]"),
+                             ("p_shown", "p")],
+                    {"analysis": str, "level": str, "mean": _bounded, "contrast": str,
+                     "p_shown": str}), ""]
+    words = []
+    for f in fits:
+        name = titles.get(f["analysis"], f["analysis"])
+        if f["note"] and not f["converged"]:
+            words.append(f"*{name}*: not estimated ({f['note']}).")
+        elif f["agrees_with_mixed"] is None:
+            words.append(f"*{name}*: {f['test']}.")
+        else:
+            finds = "a difference" if f["f_p"] < alpha else "no difference"
+            words.append(f"*{name}*: {f['test']}, {finds} at α = {_level(alpha)}, "
+                         + ("as the linear mixed model finds."
+                            if f["agrees_with_mixed"] else
+                            "**where the linear mixed model finds the opposite** "
+                            f"({_apa_p(f['mixed_p'])})."))
+    notes = [f for f in fits if f["note"] and f["converged"]]
+    out += ["In plain words: " + " ".join(words), ""]
+    if notes:
+        out += ["Fit warnings: " + "; ".join(f"`{f['analysis']}`: {f['note']}" for f in notes)
+                + ".", ""]
+    return out
+
+
 def section_reproduction(con) -> list[str]:
     rows = _records(con, "SELECT * FROM paper_reproduction ORDER BY table_name, sort_order")
     if not rows:
@@ -1264,6 +1335,7 @@ def build_markdown(con, section: dict, figures: dict[str, str | None]) -> str:
         out += [f"![per-participant change across intersections]({figures['spaghetti']})", ""]
     out += section_guidance(con, section, alpha, figures.get("passes"))
     out += section_ranks(con, alpha, section)
+    out += section_bounded(con, alpha, section)
     out += section_reproduction(con)
     out += section_checks(con)
     out += [provenance_section(_provenance_view(section))]
