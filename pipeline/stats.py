@@ -478,10 +478,11 @@ class FractionalLogitEffect:
     log_odds : float
         The intercept's logit(mean) for the reference, else the level's log odds ratio
         against the reference.
-    std_error, z, p : float
-        Cluster-robust standard error, ``log_odds / std_error``, two-sided normal p.
+    std_error, t, p : float
+        Cluster-robust standard error, ``log_odds / std_error`` and its two-sided p on
+        G - 1 df (the clusters, as the joint F test).
     ci_low, ci_high : float
-        Wald interval of ``log_odds`` (exponentiate for odds ratios).
+        Interval of ``log_odds`` on t(G - 1) (exponentiate for odds ratios).
     """
 
     term: str
@@ -490,7 +491,7 @@ class FractionalLogitEffect:
     mean: float
     log_odds: float
     std_error: float
-    z: float
+    t: float
     p: float
     ci_low: float
     ci_high: float
@@ -1947,14 +1948,15 @@ def fractional_logit(frame: pd.DataFrame, outcome: str, factor: str, subject: st
 
     A Bernoulli quasi-likelihood GLM with the logit link (statsmodels ``GLM``, family
     ``Binomial``) for an outcome in [0, 1], cells at exactly 0 or 1 included: its mean
-    stays inside the bounds, the variance shrinks towards them, and nothing about the
-    distribution is assumed beyond the mean (the quasi-likelihood is consistent whenever
-    the mean model is right). With treatment dummies of one factor the model is
-    saturated in the means: each level's fitted mean is its observed mean, so
-    b0 = logit(mean of the reference level) and b_level = logit(mean of the level) -
-    b0. The covariance is the cluster-robust sandwich over subjects (CRV1, statsmodels'
-    ``cov_type="cluster"``, with its small-sample factor G/(G-1) (N-1)/(N-K), as Stata),
-    so a subject's correlated cells count as one cluster.
+    stays inside the bounds, and the estimates are consistent whenever the mean model is
+    right, whatever the distribution (its variance mu (1 - mu) is a working one; the
+    cluster-robust errors do not rely on it), given independent subjects and enough of
+    them. With treatment dummies of one factor the model is saturated in the means: each
+    level's fitted mean is its observed mean, so b0 = logit(mean of the reference level)
+    and b_level = logit(mean of the level) - b0. The covariance is the cluster-robust
+    sandwich over subjects (CRV1: statsmodels' ``cov_type="cluster"`` with its default
+    small-sample factor G/(G-1) (N-1)/(N-K)), so a subject's correlated cells count as
+    one cluster; every test and interval is read on G - 1 df.
 
     Parameters
     ----------
@@ -1968,10 +1970,13 @@ def fractional_logit(frame: pd.DataFrame, outcome: str, factor: str, subject: st
     Returns
     -------
     FractionalLogitResult
-        Per level its n, observed mean and log-odds contrast with the reference (odds
-        ratio, robust SE, z, p, interval); the joint Wald test of the factor as
-        chi-square (k - 1 df) and as F on (k - 1, G - 1) df. When a level's mean is 0
-        or 1 its log-odds are infinite: estimates NaN, with a note.
+        Per level its n, observed mean and log-odds contrast with the reference (robust
+        SE, t and p on G - 1 df, interval); the joint Wald test of the factor as
+        chi-square (k - 1 df) and as F on (k - 1, G - 1) df. Estimates NaN, with a note
+        and ``converged`` False, when the errors cannot be estimated: no more clusters
+        than parameters, a level's mean at 0 or 1 (infinite log-odds), a level in one
+        cluster or with cells that do not vary (:func:`_fractional_logit_problem`); the
+        test NaN, with a note, when the covariance comes out singular.
 
     Raises
     ------
@@ -1994,41 +1999,70 @@ def fractional_logit(frame: pd.DataFrame, outcome: str, factor: str, subject: st
             "wald_df": k - 1, "f_df2": n_clusters - 1}
 
     def result(beta, se, wald, converged, note):
-        z_crit = float(sps.norm.ppf(0.5 + confidence / 2.0))
+        df = n_clusters - 1
+        t_crit = float(sps.t.ppf(0.5 + confidence / 2.0, df))
         rows = []
         for j, (term, b, s) in enumerate(zip(d.terms, beta, se, strict=True)):
-            z = b / s if s > 0 else nan
+            t = b / s if s > 0 else nan
             rows.append(FractionalLogitEffect(
                 term=term, level=d.levels[j], n=int(ns[j]), mean=float(means[j]),
-                log_odds=float(b), std_error=float(s), z=float(z),
-                p=float(2.0 * sps.norm.sf(abs(z))) if math.isfinite(z) else nan,
-                ci_low=float(b - z_crit * s), ci_high=float(b + z_crit * s)))
+                log_odds=float(b), std_error=float(s), t=float(t),
+                p=float(2.0 * sps.t.sf(abs(t), df)) if math.isfinite(t) else nan,
+                ci_low=float(b - t_crit * s), ci_high=float(b + t_crit * s)))
         f = wald / (k - 1)
         return FractionalLogitResult(
             **base, effects=tuple(rows), wald_chi2=float(wald),
             wald_p=float(sps.chi2.sf(wald, k - 1)) if math.isfinite(wald) else nan,
-            f=float(f), f_p=float(sps.f.sf(f, k - 1, n_clusters - 1))
-            if math.isfinite(f) and n_clusters > 1 else nan,
+            f=float(f), f_p=float(sps.f.sf(f, k - 1, df)) if math.isfinite(f) else nan,
             converged=converged, confidence=confidence, note=note)
 
-    if np.any((means <= 0.0) | (means >= 1.0)):
-        bounded = ", ".join(f"{lev} ({m:g})" for lev, m in zip(d.levels, means, strict=True)
-                            if m <= 0.0 or m >= 1.0)
-        return result([nan] * k, [nan] * k, nan, False,
-                      f"a level's mean is 0 or 1 (infinite log-odds): {bounded}")
+    problem = _fractional_logit_problem(d, means, n_clusters)
+    if problem:
+        return result([nan] * k, [nan] * k, nan, False, problem)
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         res = sm.GLM(d.y, d.exog, family=sm.families.Binomial()).fit(
             cov_type="cluster", cov_kwds={"groups": d.subject_codes})
     beta = np.asarray(res.params, dtype=float)
     cov = np.asarray(res.cov_params(), dtype=float)
-    contrast = beta[1:]
-    try:
+    messages = sorted({str(w.message) for w in caught})
+    wald = nan
+    if np.all(np.isfinite(cov)) and np.linalg.matrix_rank(cov) == k:
+        contrast = beta[1:]
         wald = float(contrast @ np.linalg.solve(cov[1:, 1:], contrast))
-    except np.linalg.LinAlgError:
-        wald = nan
-    messages = "; ".join(sorted({str(w.message) for w in caught})) or None
-    return result(beta, np.sqrt(np.diag(cov)), wald, bool(res.converged), messages)
+    else:
+        messages.append("the cluster-robust covariance is singular: no test")
+    if not res.converged:
+        messages.append("IRLS did not converge")
+    return result(beta, np.sqrt(np.diag(cov)), wald, bool(res.converged),
+                  "; ".join(messages) or None)
+
+
+def _fractional_logit_problem(d: _FactorDesign, means: np.ndarray, n_clusters: int
+                              ) -> str | None:
+    """Why a one-factor fractional logit cannot be estimated with cluster-robust errors,
+    or None: too few clusters for the parameters (the clusters' scores sum to 0, so the
+    sandwich's rank is at most G - 1), a level mean at a bound (infinite log-odds), or a
+    level whose own error has nothing to come from (one cluster, or cells that do not
+    vary: its residuals sum, or are, 0 there)."""
+    k = len(d.levels)
+    if n_clusters <= k:
+        return (f"{n_clusters} clusters for {k} parameters: the cluster-robust covariance "
+                "needs more clusters than parameters")
+    at_bound = [f"{lev} ({m:g})" for lev, m in zip(d.levels, means, strict=True)
+                if m <= 0.0 or m >= 1.0]
+    if at_bound:
+        return f"a level's mean is 0 or 1 (infinite log-odds): {', '.join(at_bound)}"
+    for j, lev in enumerate(d.levels):
+        cells = d.y[d.codes == j]
+        clusters = np.unique(d.subject_codes[d.codes == j]).size
+        if clusters < 2:
+            return (f"level {lev} is observed in {clusters} cluster: its error cannot be "
+                    "estimated from the clusters")
+        if np.ptp(cells) == 0.0:
+            return (f"level {lev}: every cell is {cells[0]:g}, so its residuals are 0 and "
+                    "its error cannot be estimated")
+    return None
 
 
 # ---------------------------------------------------------------------------

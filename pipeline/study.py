@@ -1146,21 +1146,22 @@ TABLES = {t.name: t for t in (
           ("f_p", D, "Its p: the small-cluster reading the report uses."),
           ("agrees_with_mixed", B, "f_p and the linear mixed model's (unadjusted) Wald p are "
                                    "on the same side of alpha."),
-          ("converged", B, "IRLS converged (false, estimates NULL, when a level's mean is 0 "
-                           "or 1)."),
+          ("converged", B, "Estimated and IRLS converged (false, estimates NULL, when the "
+                           "errors cannot be estimated: see note)."),
           ("note", V, "Why estimates are missing, or the fit's warnings (NULL when none).")),
     _spec("fractional_logit_effect",
           "Levels of the fractional logits: the reference level's log-odds (intercept) and "
-          "every other level's log odds ratio against it, cluster-robust Wald z tests.",
+          "every other level's log odds ratio against it, cluster-robust t tests.",
           AN, ("term", V, "Intercept or factor[T.level] (treatment coding)."),
           ("level", V, "Level."), ("n", N, "Its cells."),
           ("mean", D, "Its mean follow_pct (the saturated model's fitted mean)."),
           ("log_odds", D, "Intercept: logit(mean of the reference); else log odds ratio "
                           "against the reference."),
-          ("std_error", D, "Cluster-robust standard error."), ("z", D, "log_odds / std_error."),
-          ("p", D, "Two-sided normal p."),
-          ("ci_low", D, "Lower Wald confidence limit of log_odds."),
-          ("ci_high", D, "Upper Wald confidence limit."),
+          ("std_error", D, "Cluster-robust standard error."),
+          ("t", D, "log_odds / std_error, on n_clusters - 1 df."),
+          ("p", D, "Two-sided p on n_clusters - 1 df."),
+          ("ci_low", D, "Lower confidence limit of log_odds (t on n_clusters - 1 df)."),
+          ("ci_high", D, "Upper confidence limit."),
           ("odds_ratio", D, "exp(log_odds) (for the intercept: the reference level's odds)."),
           ("or_ci_low", D, "exp(ci_low)."), ("or_ci_high", D, "exp(ci_high).")),
     _spec("paired_test_result",
@@ -1726,7 +1727,7 @@ def _fractional(a: Analysis, data: pd.DataFrame, params: StudyParams,
     for e in res.effects:
         effects.append({"analysis": a.name, "term": e.term, "level": _label(e.level),
                         "n": e.n, "mean": e.mean, "log_odds": _finite(e.log_odds),
-                        "std_error": _finite(e.std_error), "z": _finite(e.z),
+                        "std_error": _finite(e.std_error), "t": _finite(e.t),
                         "p": _finite(e.p), "ci_low": _finite(e.ci_low),
                         "ci_high": _finite(e.ci_high),
                         **{k: _finite(np.exp(v))

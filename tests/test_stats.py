@@ -1372,11 +1372,12 @@ def test_fractional_logit_is_the_level_means_log_odds_with_a_hand_sandwich():
     assert res.wald_p == pytest.approx(sps.chi2.sf(wald, 2), rel=1e-6)
     assert res.f == pytest.approx(wald / 2, rel=1e-7) and res.f_df2 == G - 1
     assert res.f_p == pytest.approx(sps.f.sf(wald / 2, 2, G - 1), rel=1e-6)
-    z90 = sps.norm.ppf(0.95)
+    t90 = sps.t.ppf(0.95, G - 1)  # every test on the clusters' df, as the joint F
     e = res.effects[1]
-    assert (e.ci_low, e.ci_high) == pytest.approx((want[1] - z90 * se[1], want[1] + z90 * se[1]),
+    assert (e.ci_low, e.ci_high) == pytest.approx((want[1] - t90 * se[1], want[1] + t90 * se[1]),
                                                  rel=1e-8)
-    assert e.p == pytest.approx(2 * sps.norm.sf(abs(want[1] / se[1])), rel=1e-6)
+    assert e.t == pytest.approx(want[1] / se[1], rel=1e-8)
+    assert e.p == pytest.approx(2 * sps.t.sf(abs(want[1] / se[1]), G - 1), rel=1e-6)
     assert res.n_at_0 == int((y == 0).sum()) > 0 and res.n_at_1 == int((y == 1).sum()) > 0
     assert res.converged and res.n_clusters == G and res.n_obs == N
     # the subjects' labels do not matter, only who shares a cluster
@@ -1385,13 +1386,27 @@ def test_fractional_logit_is_the_level_means_log_odds_with_a_hand_sandwich():
     assert again.wald_chi2 == pytest.approx(res.wald_chi2, rel=1e-10)
 
 
-def test_fractional_logit_of_a_level_at_a_bound_is_not_estimated():
-    frame = _bounded_cells()
-    frame.loc[frame.level == "c", "y"] = 1.0  # every 'c' cell at 1: infinite log-odds
-    res = st.fractional_logit(frame, "y", "level", "subject")
-    assert not res.converged and "c (1)" in res.note
-    assert all(math.isnan(e.log_odds) for e in res.effects) and math.isnan(res.f_p)
-    assert res.effects[2].mean == 1.0
+def _set_level(frame, level, value):
+    return frame.assign(y=frame.y.where(frame.level != level, value))
+
+
+@pytest.mark.parametrize(("change", "note"), [
+    # every 'c' cell at 1: infinite log-odds
+    (lambda f: _set_level(f, "c", 1.0), "mean is 0 or 1 (infinite log-odds): c (1)"),
+    # the clusters' scores sum to 0 (X'(y - mu) = 0), so G clusters give a sandwich of rank
+    # at most G - 1: with 3 parameters and 3 subjects the Wald statistic came out -1e15
+    (lambda f: f[f.subject.isin(["s00", "s01", "s02"])], "3 clusters for 3 parameters"),
+    # level 'c' in one subject: its residuals there sum to 0, so its own error was 0 and
+    # its contrast's SE that of the intercept alone
+    (lambda f: f[(f.level != "c") | (f.subject == "s00")], "level c is observed in 1 cluster"),
+    # cells that do not vary: residuals 0, SE 0, chi-square 1e33
+    (lambda f: _set_level(f, "b", 0.4), "level b: every cell is 0.4"),
+])
+def test_fractional_logit_without_an_error_to_estimate_is_not_estimated(change, note):
+    res = st.fractional_logit(change(_bounded_cells()), "y", "level", "subject")
+    assert not res.converged and note in res.note
+    assert all(math.isnan(e.log_odds) and math.isnan(e.p) for e in res.effects)
+    assert math.isnan(res.wald_chi2) and math.isnan(res.f_p)
 
 
 @pytest.mark.parametrize(("change", "message"), [

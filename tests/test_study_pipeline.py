@@ -559,5 +559,8 @@ def test_the_fractional_logits_use_the_tests_cells_and_the_report_reads_them(bui
     text = (built["rep"] / "study.md").read_text()
     section = text.split("## Bounded outcome: fractional logit", 1)[1].split("\n## ", 1)[0]
     for f in fits:
-        assert f"| {f['analysis']} | {f['n_obs']} | {f['n_at_0']} | {f['n_at_1']} |" in section
+        test = (f"F({f['f_df1']}, {f['f_df2']}) = {f['f']:.2f}" if f["converged"]
+                else "F not computable")  # the F reading, not the chi-square
+        assert (f"| {f['analysis']} | {f['n_obs']} | {f['n_at_0']} | {f['n_at_1']} | "
+                f"{f['n_clusters']} | {test}") in section
     assert "the fractional logit (Bounded outcome)" in text  # the normality verdicts

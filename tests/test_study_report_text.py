@@ -62,6 +62,44 @@ def test_anova_with_a_zero_variance_group_does_not_cite_a_welch_test_that_does_n
     assert "Tukey HSD comparisons:" in text
 
 
+def test_a_fractional_logit_that_cannot_be_estimated_says_why():
+    # intersection 3 at 100 % for everyone: its log-odds are infinite. The tables hold
+    # NULL estimates and the note; the report says "not estimated" with the reason and
+    # still gives the other analysis its F test
+    rng = np.random.default_rng(3)
+    rows = []
+    for p in PIDS:
+        rows += [{"participant_id": p, "scenario": 9, "intersection": i,
+                  "follow_pct": 1.0 if i == 3 else float(rng.uniform(0.2, 0.95))}
+                 for i in (1, 2, 3)]
+        rows += [{"participant_id": p, "scenario": 5, "intersection": i,
+                  "follow_pct": float(rng.uniform(0.2, 0.95))} for i in (1, 2, 3)]
+    capped = study.Analysis("capped", "anova", "capped", factor="intersection",
+                            scenarios=(9,), pair_on=("participant_id",))
+    fine = study.Analysis("fine", "anova", "fine", factor="intersection", scenarios=(5,),
+                          pair_on=("participant_id",))
+    params = study.StudyParams(analyses=(capped, fine))
+    out = {name: [] for name in study.TABLES}
+    for a in (capped, fine):
+        study.run_anova(a, pd.DataFrame(rows), params, out)
+    bad = next(r for r in out["fractional_logit_result"] if r["analysis"] == "capped")
+    assert not bad["converged"] and "mean is 0 or 1" in bad["note"] and bad["f_p"] is None
+    assert all(r["log_odds"] is None for r in out["fractional_logit_effect"]
+               if r["analysis"] == "capped")
+    con = duckdb.connect()
+    register_macros(con)
+    for name in ("fractional_logit_result", "fractional_logit_effect", "mixed_model_result"):
+        study.write_table(con, study.TABLES[name], out[name])
+    con.execute("CREATE TABLE study_parameter AS SELECT 'confidence' AS name, '0.95' AS value")
+    section = {"parameters": {"analyses": [{"name": a.name, "title": a.title}
+                                           for a in (capped, fine)]}}
+    text = "\n".join(rep.section_bounded(con, 0.05, section))
+    assert "*capped*: not estimated (a level's mean is 0 or 1 (infinite log-odds): 3 (1))" \
+        in text
+    good = next(r for r in out["fractional_logit_result"] if r["analysis"] == "fine")
+    assert f"*fine*: F(2, {len(PIDS) - 1}) = {good['f']:.2f}" in text
+
+
 def test_levene_not_computable_is_said_so_not_called_a_difference():
     # the absolute deviations from the group means are all 0.3 in both groups: Levene's
     # F is 0/0; the text must not say the variances differ while assuming they do not

@@ -1181,11 +1181,14 @@ def section_bounded(con, alpha: float, section) -> list[str]:
            "exactly on one (a cell two analyses use counted twice), which the normal errors of "
            "the t-tests, ANOVAs and the linear mixed model cannot produce. The fractional "
            "logit (Papke & Wooldridge, 1996) models the mean on the logit scale with a "
-           "Bernoulli quasi-likelihood, which assumes nothing about the distribution beyond "
-           "the mean and takes the cells at 0 and 1 as they are; its errors are clustered by "
-           "participant (cluster-robust, CRV1), so a participant's correlated cells count as "
-           "one cluster, and its joint Wald test of the factor is read as F on (levels − 1, "
-           "participants − 1) df. With one factor the model is saturated: each level's "
+           "Bernoulli quasi-likelihood and takes the cells at 0 and 1 as they are: its "
+           "estimates are consistent whenever the mean model is right, whatever the "
+           "distribution (its variance μ(1 − μ) is a working one, which the cluster-robust "
+           "errors do not rely on), given independent participants and enough of them. Its "
+           "errors are clustered by participant (CRV1), so a participant's correlated cells "
+           "count as one cluster, and its tests are read on participants − 1 df: the joint "
+           "Wald test of the factor as F(levels − 1, participants − 1), each odds ratio's "
+           "as t. With one factor the model is saturated: each level's "
            "fitted mean is its observed mean, so the check changes the error model and the "
            "scale of the comparison (odds ratios), not the means. A check like the rank "
            "twins, it is not Holm-adjusted.", "",
@@ -1202,25 +1205,26 @@ def section_bounded(con, alpha: float, section) -> list[str]:
                              ("p_shown", "p")],
                     {"analysis": str, "level": str, "mean": _bounded, "contrast": str,
                      "p_shown": str}), ""]
+    estimated = {r["analysis"] for r in levels if _finite(r["log_odds"])}
     words = []
     for f in fits:
         name = titles.get(f["analysis"], f["analysis"])
-        if f["note"] and not f["converged"]:
+        if f["analysis"] not in estimated:
             words.append(f"*{name}*: not estimated ({f['note']}).")
         elif f["agrees_with_mixed"] is None:
             words.append(f"*{name}*: {f['test']}.")
         else:
             finds = "a difference" if f["f_p"] < alpha else "no difference"
             words.append(f"*{name}*: {f['test']}, {finds} at α = {_level(alpha)}, "
-                         + ("as the linear mixed model finds."
+                         + ("as the linear mixed model's unadjusted Wald test does."
                             if f["agrees_with_mixed"] else
-                            "**where the linear mixed model finds the opposite** "
-                            f"({_apa_p(f['mixed_p'])})."))
-    notes = [f for f in fits if f["note"] and f["converged"]]
+                            "**where the linear mixed model's unadjusted Wald test finds the "
+                            f"opposite** ({_apa_p(f['mixed_p'])})."))
+    notes = [f for f in fits if f["note"] and f["analysis"] in estimated]
     out += ["In plain words: " + " ".join(words), ""]
     if notes:
-        out += ["Fit warnings: " + "; ".join(f"`{f['analysis']}`: {f['note']}" for f in notes)
-                + ".", ""]
+        out += ["Fit notes (read these fits with caution): " + "; ".join(
+            f"`{f['analysis']}`: {f['note']}" for f in notes) + ".", ""]
     return out
 
 
