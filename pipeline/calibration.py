@@ -52,7 +52,7 @@ CONTRACT_TABLES = ("bus_log_clean", "bus_log_rejects", "vehicle", "trip_split", 
                    "fuel_model_trip_metrics", "fuel_model_coefficient_se",
                    "fuel_model_comparison", "fuel_model_a2_bootstrap",
                    "fuel_model_convex_bootstrap", "fuel_model_convex_resamples",
-                   "calibration_trip_moments")
+                   "calibration_trip_moments", "trip_operations")
 MODELS = ("convex", "unconstrained", "linear", "opmode")
 CODE_SOURCES = ("pipeline/__init__.py", "pipeline/calibration.py", "pipeline/config.py",
                 "pipeline/fuel_model.py", "pipeline/ingest.py", "pipeline/physics.py",
@@ -1313,6 +1313,7 @@ def _calibrate(source: RawSource, paths: list[Path], vehicles_path: Path,
                         "difference in mean squared error.", COMPARISON_DOC)
             _run(con, "marts/02_fuel_model_metrics.sql")
             _run(con, "marts/04_fuel_model_trip_metrics.sql")
+            _run(con, "marts/05_trip_operations.sql")
             t = lap("metrics", t)
             rejects_by_reason = con.execute(
                 "SELECT regexp_replace(reason, ' \\(.*\\)', '') AS reason, count(*) AS n "
@@ -1465,6 +1466,10 @@ def sample_every(con) -> dict[str, int]:
 TRIP_SUMS_DDL = ("scope VARCHAR, scope_id VARCHAR, model VARCHAR, split VARCHAR, "
                  "bus_id VARCHAR, trip_id VARCHAR, n BIGINT, sy DOUBLE, sh DOUBLE, syy DOUBLE, "
                  "shh DOUBLE, syh DOUBLE, sse DOUBLE, sae DOUBLE")
+TRIP_OPERATIONS_DDL = ("bus_id VARCHAR, trip_id VARCHAR, split VARCHAR, n BIGINT, "
+                       "time_s DOUBLE, distance_km DOUBLE, fuel_l DOUBLE, idle_s DOUBLE, "
+                       "idle_fuel_l DOUBLE")
+"""The evaluation pass's per-trip operation sums (``fit_pass.TRIP_OPERATION_COLUMNS``)."""
 EVALUATION_TABLES = {
     "calibration_figure_bins": (
         "bins", "vehicle_type VARCHAR, split VARCHAR, power_bin_kw DOUBLE, n BIGINT, "
@@ -1533,6 +1538,12 @@ def write_evaluation(con, evaluation: dict[str, list[dict]]) -> None:
     con.execute(f"CREATE OR REPLACE TABLE build.metric_trip_sums ({TRIP_SUMS_DDL})")
     con.execute("INSERT INTO build.metric_trip_sums SELECT * FROM trip_sums_df")
     con.unregister("trip_sums_df")
+    con.register("trip_operations_df", pd.DataFrame(
+        evaluation["trip_operations"],
+        columns=[c.split()[0] for c in TRIP_OPERATIONS_DDL.split(", ")]))
+    con.execute(f"CREATE OR REPLACE TABLE build.trip_operation_sums ({TRIP_OPERATIONS_DDL})")
+    con.execute("INSERT INTO build.trip_operation_sums SELECT * FROM trip_operations_df")
+    con.unregister("trip_operations_df")
     for table, (key, ddl, description, docs) in EVALUATION_TABLES.items():
         frame = pd.DataFrame(evaluation[key], columns=[c.split()[0] for c in ddl.split(", ")])
         write_frame(con, table, frame, ddl, description, docs)

@@ -72,6 +72,11 @@ class Batch:
     """Code of the component per row."""
     component_keys: list
     """Store key per component code."""
+    speed_kmh: np.ndarray | None = None
+    """None unless read (see :func:`read_batch`)."""
+    dt_s: np.ndarray | None = None
+    """Per row, the time to the next sample of its segment (0 for a segment's last), s;
+    None unless the speed is read."""
 
 
 COLUMNS = ("component", "bus_id", "trip_id", "segment", "t_s", "fuel_rate_lps", "power_kw",
@@ -102,12 +107,13 @@ def live_rows(path: Path, live: frozenset, columns: list[str]):
     return table, comp_code, comp_keys
 
 
-def read_batch(path: Path, live: frozenset, ctx: FleetContext, with_lines: bool = False
-               ) -> Batch:
+def read_batch(path: Path, live: frozenset, ctx: FleetContext, with_lines: bool = False,
+               with_speed: bool = False) -> Batch:
     """The live clean rows of one stored batch file, with lag-aligned fuel
-    (``source_line`` too when ``with_lines``)."""
-    table, comp_code, comp_keys = live_rows(path, live,
-                                 list(COLUMNS) + (["source_line"] if with_lines else []))
+    (``source_line`` too when ``with_lines``; ``speed_kmh`` and each row's step to the
+    next sample of its segment when ``with_speed``)."""
+    extra = (["source_line"] if with_lines else []) + (["speed_kmh"] if with_speed else [])
+    table, comp_code, comp_keys = live_rows(path, live, list(COLUMNS) + extra)
     bus, bus_ids = store.name_codes(table.column("bus_id"))
     trip_name, trip_ids = store.name_codes(table.column("trip_id"))
     # rows are stored by component, bus, trip and time: a trip is one run of rows
@@ -125,13 +131,20 @@ def read_batch(path: Path, live: frozenset, ctx: FleetContext, with_lines: bool 
     seg_last = np.repeat(ends - 1, ends - starts)
     lag = np.array([ctx.lag_s[b] for b in bus_ids], dtype=np.int64)[bus]
     split_of_trip = np.array([SPLITS.index(ctx.split[k]) for k in trip_keys], dtype=np.int8)
+    speed = dt = None
+    if with_speed:
+        speed = table.column("speed_kmh").to_numpy()
+        dt = np.zeros(len(t_s))
+        inner = np.flatnonzero(np.arange(len(t_s)) < seg_last)
+        dt[inner] = t_s[inner + 1] - t_s[inner]
     return Batch(bus=bus, bus_ids=bus_ids, trip=trip, trip_keys=trip_keys, t_s=t_s,
                  fuel_lps=fuel, aligned_lps=clean.lead_values(fuel, t_s, seg_last, lag),
                  power_kw=table.column("power_kw").to_numpy(),
                  opmode=table.column("opmode").to_numpy().astype(np.int64),
                  source_line=(table.column("source_line").to_numpy() if with_lines else None),
                  split_code=split_of_trip[trip], trip_split=split_of_trip,
-                 component=comp_code, component_keys=list(comp_keys))
+                 component=comp_code, component_keys=list(comp_keys), speed_kmh=speed,
+                 dt_s=dt)
 
 
 def batch_fit_moments(path: Path, live: frozenset, ctx: FleetContext, power_scale_kw: float
@@ -234,19 +247,21 @@ def evaluate(cache_dir: Path, entries: list[store.ComponentEntry], ctx: FleetCon
     ``trip_sums`` (columns: per scope, model, split and trip, n and sums of y, yhat, y^2,
     yhat^2, y yhat, squared and absolute errors), ``bins`` (per vehicle type, split and 10 kW
     power bin: n, mean y and mean y - convex yhat, from per-component sums added exactly),
-    ``sample`` and ``example`` rows, and ``bus_samples`` (per bus: clean samples, those
-    with aligned fuel, those with power above ``ctx.max_power_kw``, the highest power).
+    ``sample`` and ``example`` rows, ``bus_samples`` (per bus: clean samples, those
+    with aligned fuel, those with power above ``ctx.max_power_kw``, the highest power),
+    ``trip_moments`` and ``trip_operations`` (per trip; :func:`trip_operation_records`).
     """
     jobs = live_batches(cache_dir, entries)
     n = len(jobs)
     trip_sums: list[dict] = []
-    bins, sample, example, per_bus, trip_moments = {}, [], [], {}, []
+    bins, sample, example, per_bus, trip_moments, operations = {}, [], [], {}, [], []
     for part in map_fn(batch_evaluation, [p for p, _ in jobs], [k for _, k in jobs],
                        [ctx] * n, [predictors] * n, [example_trips] * n, [sample_every] * n):
         trip_sums.append(part["trip_sums"])
         sample.extend(part["sample"])
         example.extend(part["example"])
         trip_moments.extend(part["trip_moments"])
+        operations.extend(part["trip_operations"])
         for key, per_component in part["bins"].items():
             bins.setdefault(key, []).extend(per_component)
         for bus, counts in part["bus_samples"].items():
@@ -265,7 +280,8 @@ def evaluate(cache_dir: Path, entries: list[store.ComponentEntry], ctx: FleetCon
                  "power_max_kw": max(c[3] for c in v)} for bus, v in sorted(per_bus.items())]
     return {"trip_sums": sums, "bins": bin_rows, "sample": sample, "example": example,
             "bus_samples": bus_rows,
-            "trip_moments": sorted(trip_moments, key=lambda r: (r["bus_id"], r["trip_id"]))}
+            "trip_moments": sorted(trip_moments, key=lambda r: (r["bus_id"], r["trip_id"])),
+            "trip_operations": sorted(operations, key=lambda r: (r["bus_id"], r["trip_id"]))}
 
 
 def bus_sample_counts(b: Batch, ok: np.ndarray, max_power_kw: dict[str, float]
@@ -297,7 +313,7 @@ def batch_evaluation(path: Path, live: frozenset, ctx: FleetContext,
     convex_type = {p.scope_id: p for p in predictors
                    if p.scope == "vehicle_type" and p.model == "convex"}
     bins, sample, example = {}, [], []
-    b = read_batch(path, live, ctx, with_lines=True)
+    b = read_batch(path, live, ctx, with_lines=True, with_speed=True)
     ok = ~np.isnan(b.aligned_lps)
     type_of_bus = [ctx.vehicle_type[x] for x in b.bus_ids]
     power_sums = trip_power_sums(b, ok)
@@ -356,7 +372,8 @@ def batch_evaluation(path: Path, live: frozenset, ctx: FleetContext,
                             "power_kw": float(b.power_kw[j]), "grade": float(grade[j])})
     return {"trip_sums": trip_sums, "bins": bins, "sample": sample, "example": example,
             "bus_samples": bus_sample_counts(b, ok, ctx.max_power_kw),
-            "trip_moments": trip_moment_records(b, power_sums)}
+            "trip_moments": trip_moment_records(b, power_sums),
+            "trip_operations": trip_operation_records(b)}
 
 
 @dataclass(frozen=True)
@@ -405,6 +422,39 @@ def trip_power_sums(b: Batch, ok: np.ndarray) -> TripPowerSums:
         sp3=np.add.reduceat(p2 * p, starts), sp4=np.add.reduceat(p2 * p2, starts),
         sy=np.add.reduceat(y, starts), syy=np.add.reduceat(y * y, starts),
         syp=np.add.reduceat(yp, starts), syp2=np.add.reduceat(yp * p, starts))
+
+
+TRIP_OPERATION_COLUMNS = ("bus_id", "trip_id", "split", "n", "time_s", "distance_km",
+                          "fuel_l", "idle_s", "idle_fuel_l")
+
+
+def trip_operation_records(b: Batch) -> list[dict]:
+    """Per trip of a batch, what it did as logged (every clean row, the fuel rate as
+    logged): samples, time, distance, fuel, and the time and fuel in the idle operating mode
+    (:data:`pipeline.fuel_model.IDLE_OPMODE`: below 1 mph, not braking).
+
+    Left rectangles over each segment: a sample stands for the time to the next sample
+    of its segment (``Batch.dt_s``; a segment's last sample, and the gaps between
+    segments, count nothing), so time = moving + idle and fuel = moving + idle fuel
+    exactly. Distance: speed x that time (km/h x s / 3600). Sums run over each trip's
+    rows in stored order (np.bincount), so they do not depend on the batch holding it.
+    """
+    k = len(b.trip_keys)
+    if b.speed_kmh is None or b.dt_s is None:
+        raise ValueError("trip_operation_records needs a batch read with_speed")
+    idle = (b.opmode == fm.IDLE_OPMODE).astype(float)
+    fuel_dt = b.fuel_lps * b.dt_s
+
+    def per_trip(weights):
+        return np.bincount(b.trip, weights=weights, minlength=k).tolist()
+
+    columns = (np.bincount(b.trip, minlength=k).tolist(), per_trip(b.dt_s),
+               per_trip(b.speed_kmh * b.dt_s / 3600.0), per_trip(fuel_dt),
+               per_trip(b.dt_s * idle), per_trip(fuel_dt * idle))
+    return [dict(zip(TRIP_OPERATION_COLUMNS,
+                     (*b.trip_keys[code], SPLITS[int(b.trip_split[code])],
+                      *(c[code] for c in columns)), strict=True))
+            for code in range(k)]
 
 
 TRIP_MOMENT_COLUMNS = ("bus_id", "trip_id", "split", "n", "sum_p", "sum_p2", "sum_p3",

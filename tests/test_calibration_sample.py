@@ -189,6 +189,56 @@ def test_bus_sample_counts_equal_the_clean_rows_counted_in_sql(sample_run):
     assert {r[0]: r[2] for r in table} == used  # what the fits and metrics used
 
 
+def test_trip_operations_equal_the_clean_rows_summed_in_sql(sample_run):
+    # trip_operations (summed per trip in the evaluation pass) against the same left
+    # rectangles over the bus_log_clean view: each sample counts the time to the next
+    # sample of its segment (lead(ts) within the segment), idle = operating mode 1
+    import numpy as np
+    _, db, reports = sample_run
+    con = duckdb.connect(str(db), read_only=True)
+    rows = con.execute("""
+        WITH r AS (
+            SELECT bus_id, trip_id, segment, speed_kmh, fuel_rate_lps, opmode,
+                   coalesce(epoch(lead(ts) OVER w) - epoch(ts), 0) AS dt
+            FROM bus_log_clean
+            WINDOW w AS (PARTITION BY bus_id, trip_id, segment ORDER BY ts)),
+        direct AS (
+            SELECT bus_id, trip_id, count(*) AS n, sum(dt) AS t,
+                   sum(speed_kmh * dt) / 3600 AS km, sum(fuel_rate_lps * dt) AS fuel,
+                   coalesce(sum(dt) FILTER (WHERE opmode = 1), 0) AS idle,
+                   coalesce(sum(fuel_rate_lps * dt) FILTER (WHERE opmode = 1), 0) AS idle_fuel
+            FROM r GROUP BY ALL),
+        segments AS (  -- each segment's trapezoid distance from its start (distance_m)
+            SELECT bus_id, trip_id, sum(m) / 1000 AS km_trapezoid FROM (
+                SELECT bus_id, trip_id, segment, max(distance_m) AS m FROM bus_log_clean
+                GROUP BY ALL) GROUP BY ALL)
+        SELECT d.n, o.n_samples, d.t, o.time_s, d.km, o.distance_km, d.fuel, o.fuel_l,
+               d.idle, o.idle_s, d.idle_fuel, o.idle_fuel_l, g.km_trapezoid, o.l_per_100km,
+               o.idle_time_pct, o.vehicle_type, s.split, o.split
+        FROM direct AS d JOIN trip_operations AS o USING (bus_id, trip_id)
+        JOIN segments AS g USING (bus_id, trip_id)
+        JOIN trip_split AS s USING (bus_id, trip_id)""").fetchall()
+    n_trips = con.execute("SELECT count(*) FROM trip_split").fetchone()[0]
+    con.close()
+    assert len(rows) == n_trips == 24
+    for r in rows:
+        assert r[0] == r[1] and r[16] == r[17]
+        np.testing.assert_allclose(r[2:12:2], r[3:12:2], rtol=1e-11, atol=1e-12)
+        # the left rectangles against the trapezoid distance: within 0.5 % at 1 Hz
+        assert r[5] == pytest.approx(r[12], rel=5e-3)
+        assert r[13] == pytest.approx(100 * r[7] / r[5], rel=1e-11)
+        assert r[14] == pytest.approx(100 * r[9] / r[3], rel=1e-11) and 0 < r[9] < r[3]
+    # the report's per-type totals are the trips' sums
+    text = (reports / "calibration.md").read_text()
+    section = text.split("## Fleet operations as logged", 1)[1].split("\n## ", 1)[0]
+    for vt in ("diesel", "hybrid"):
+        km = sum(r[5] for r in rows if r[15] == vt)
+        fuel = sum(r[7] for r in rows if r[15] == vt)
+        line = next(ln for ln in section.splitlines() if ln.startswith(f"| {vt} | 12 |"))
+        cells = [c.strip() for c in line.split("|")]
+        assert cells[3] == f"{km:.1f}" and cells[6] == f"{100 * fuel / km:.1f}"
+
+
 def test_the_idle_rate_beside_a0_is_the_calibration_trips_idle_samples(sample_run):
     # reference: the idle samples (speed below 1 mph, not braking at 2 mph/s or more) of the
     # calibration trips in the bus_log_clean view, their mean lag-aligned fuel rate

@@ -461,3 +461,23 @@ def test_name_codes_are_dense_sorted_and_skip_unused_dictionary_entries():
     assert codes.tolist() == [1, 1, 0]
     codes, names = name_codes(pa.chunked_array([pa.array(["q", "p", "q"])]))
     assert (codes.tolist(), names) == ([1, 0, 1], ["p", "q"])
+
+
+def test_trip_operations_of_a_hand_made_batch():
+    # hand-computed: one trip in two segments, t = 0, 1, 2 | 10, 11 s; each sample counts
+    # the time to the next sample of its segment (1, 1, 0 | 1, 0 s); idle = opmode 1
+    batch = fit_pass.Batch(
+        bus=np.zeros(5, dtype=np.int64), bus_ids=["B1"], trip=np.zeros(5, dtype=np.int64),
+        trip_keys=[("B1", "T1")], t_s=np.array([0.0, 1, 2, 10, 11]),
+        fuel_lps=np.array([1e-3, 2e-3, 3e-3, 4e-3, 5e-3]), aligned_lps=np.full(5, np.nan),
+        power_kw=np.zeros(5), opmode=np.array([21, 21, 1, 1, 21]), source_line=None,
+        split_code=np.zeros(5, dtype=np.int8), trip_split=np.zeros(1, dtype=np.int8),
+        component=np.zeros(5, dtype=np.int64), component_keys=["c"],
+        speed_kmh=np.array([36.0, 36.0, 0.0, 0.0, 72.0]), dt_s=np.array([1.0, 1, 0, 1, 0]))
+    (row,) = fit_pass.trip_operation_records(batch)
+    assert (row["bus_id"], row["trip_id"], row["split"], row["n"]) == ("B1", "T1",
+                                                                     "calibration", 5)
+    assert [row[k] for k in ("time_s", "distance_km", "fuel_l", "idle_s", "idle_fuel_l")] \
+        == pytest.approx([3.0, (36 + 36) / 3600, 1e-3 + 2e-3 + 4e-3, 1.0, 4e-3], rel=1e-15)
+    with pytest.raises(ValueError, match="with_speed"):
+        fit_pass.trip_operation_records(fit_pass.Batch(**{**batch.__dict__, "dt_s": None}))

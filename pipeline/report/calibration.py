@@ -213,6 +213,58 @@ def _trip_spread_section(con) -> list[str]:
             *_comparison_section(con)]
 
 
+OPERATIONS_BUS_ROWS = 40
+"""Up to this many buses the report lists every bus's operations; more, only the types."""
+
+
+def _operations_section(con) -> list[str]:
+    """Markdown: what the fleet did as logged (``trip_operations``): distance, time, fuel,
+    fuel economy and idling per vehicle type and bus."""
+    if not _has_rows(con, "trip_operations"):
+        return []
+    def total(column: str) -> str:
+        # in trip order (an ordered aggregate): the bits do not depend on thread order
+        return f"sum({column} ORDER BY bus_id, trip_id)"
+
+    km, hours, fuel = total("distance_km"), total("time_s") + " / 3600", total("fuel_l")
+    sums = (f"count(*) AS trips, {km} AS km, {hours} AS hours, {fuel} AS fuel_l, "
+            f"100 * {fuel} / nullif({km}, 0) AS l_100km, {fuel} / nullif({hours}, 0) AS l_h, "
+            f"{km} / nullif({hours}, 0) AS kmh, "
+            f"100 * {total('idle_s')} / nullif({total('time_s')}, 0) AS idle_pct, "
+            f"100 * {total('idle_fuel_l')} / nullif({fuel}, 0) AS idle_fuel_pct, "
+            "min(l_per_100km) AS trip_min, median(l_per_100km) AS trip_median, "
+            "max(l_per_100km) AS trip_max")
+    by_type = _records(con, f"SELECT vehicle_type, {sums} FROM trip_operations "
+                            "GROUP BY vehicle_type ORDER BY 1")
+    by_bus = _records(con, f"SELECT bus_id, vehicle_type, {sums} FROM trip_operations "
+                           "GROUP BY ALL ORDER BY 1")
+    f1, f2 = (lambda v: fmt_num(v, 1, "f")), (lambda v: fmt_num(v, 2, "f"))
+    cols = [("trips", "trips"), ("km", "km"), ("hours", "hours"), ("fuel_l", "fuel (L)"),
+            ("l_100km", "L/100 km"), ("trip_range", "trips' L/100 km min–median–max"),
+            ("l_h", "L/h"), ("kmh", "mean km/h"), ("idle_pct", "idle time %"),
+            ("idle_fuel_pct", "idle fuel %")]
+    fmts = {"vehicle_type": str, "bus_id": str, "trip_range": str, "km": f1, "hours": f1,
+            "fuel_l": f1, "l_100km": f1, "l_h": f2, "kmh": f1, "idle_pct": f1,
+            "idle_fuel_pct": f1}
+    for r in (*by_type, *by_bus):
+        r["trip_range"] = ("—" if r["trip_min"] is None else
+                           f"{f1(r['trip_min'])}–{f1(r['trip_median'])}–{f1(r['trip_max'])}")
+    out = ["## Fleet operations as logged", "",
+           "What the buses did over every clean sample, calibration and validation trips "
+           "alike, with the fuel rate as logged (`trip_operations`, one row per trip): each "
+           "sample stands for the time to the next sample of its segment (gaps between "
+           "segments count nothing), distance is speed times that time, and idle is "
+           "operating mode 1 (below 1 mph, not braking): standing at signals, stops and "
+           "layovers alike. Measured, not modelled.", "",
+           md_table(by_type, [("vehicle_type", "vehicle type"), *cols], fmts), ""]
+    if len(by_bus) <= OPERATIONS_BUS_ROWS:
+        out += [md_table(by_bus, [("bus_id", "bus"), ("vehicle_type", "type"), *cols], fmts),
+                ""]
+    else:
+        out += [f"Per bus ({len(by_bus):,} buses) and per trip: `trip_operations`.", ""]
+    return out
+
+
 IDLE_GAP = 0.10
 """An a0 this much above the measured idle rate (relative) is called out."""
 
@@ -706,6 +758,7 @@ def build_markdown(con, section: dict, figures: dict[str, str]) -> str:
                    + ", ".join(f"{r['bus_id']} {r['share'] * 100:.1f} % of {r['trips']} trip"
                                + ("s" if r["trips"] != 1 else "") for r in outside) + "."
                    if outside else ""), ""]
+    out += _operations_section(con)
     # model comparison (Table 1 role)
     out += ["## Model comparison (validation trips, pooled per vehicle type)", ""]
     cols = [("scope_id", "vehicle type"), ("model", "model"), ("n", "n"), ("r2", "R²"),

@@ -1,0 +1,59 @@
+-- model: trip_operations
+-- schema: main
+-- description: Per trip, what the bus did as logged (every clean sample, the fuel rate as logged, not lag-aligned): time, distance, fuel, fuel economy and the time and fuel spent idling (operating mode 1: below 1 mph, not braking). From the evaluation pass's per-trip sums (pipeline/fit_pass.py): left rectangles within segments, each sample standing for the time to the next sample of its segment, so gaps between segments count nothing and time = moving + idle, fuel = moving + idle fuel.
+-- column bus_id: Bus.
+-- column trip_id: Trip.
+-- column vehicle_type: Vehicle type of the bus.
+-- column split: calibration or validation (the trip's split; both are measured operations).
+-- column start_ts: First clean sample of the trip (UTC).
+-- column n_samples: Clean samples.
+-- column time_s: Logged time within the trip's segments, s.
+-- column distance_km: Distance, km: speed times each sample's time.
+-- column fuel_l: Fuel used as logged, L.
+-- column l_per_100km: Fuel economy, L/100 km (NULL under 0.1 km).
+-- column l_per_h: Fuel per hour of logged time, L/h.
+-- column mean_speed_kmh: distance_km / time (NULL without time), km/h.
+-- column idle_s: Time in operating mode 1 (below 1 mph, not braking), s.
+-- column idle_time_pct: idle_s, % of time_s.
+-- column idle_fuel_l: Fuel used in operating mode 1, L.
+-- column idle_fuel_pct: idle_fuel_l, % of fuel_l.
+-- check: not_null(bus_id, trip_id, vehicle_type, split, n_samples, time_s, distance_km, fuel_l, idle_s, idle_fuel_l)
+-- check: unique(bus_id, trip_id)
+-- check: accepted_values(split: 'calibration', 'validation')
+with sums as (
+    -- per trip from the evaluation pass
+    select * from build.trip_operation_sums
+),
+
+trips as (
+    select bus_id, trip_id, start_ts from main.trip_split
+),
+
+final as (
+    select
+        s.bus_id,
+        s.trip_id,
+        v.vehicle_type,
+        s.split,
+        t.start_ts,
+        cast(s.n as bigint) as n_samples,
+        round_sig(s.time_s, 12) as time_s,
+        round_sig(s.distance_km, 12) as distance_km,
+        round_sig(s.fuel_l, 12) as fuel_l,
+        round_sig(case when s.distance_km >= 0.1 then 100.0 * s.fuel_l / s.distance_km end, 12)
+            as l_per_100km,
+        round_sig(case when s.time_s > 0 then 3600.0 * s.fuel_l / s.time_s end, 12) as l_per_h,
+        round_sig(case when s.time_s > 0 then 3600.0 * s.distance_km / s.time_s end, 12)
+            as mean_speed_kmh,
+        round_sig(s.idle_s, 12) as idle_s,
+        round_sig(case when s.time_s > 0 then 100.0 * s.idle_s / s.time_s end, 12)
+            as idle_time_pct,
+        round_sig(s.idle_fuel_l, 12) as idle_fuel_l,
+        round_sig(case when s.fuel_l > 0 then 100.0 * s.idle_fuel_l / s.fuel_l end, 12)
+            as idle_fuel_pct
+    from sums as s
+    join main.vehicle as v using (bus_id)
+    left join trips as t using (bus_id, trip_id)
+)
+
+select * from final order by bus_id, trip_id
