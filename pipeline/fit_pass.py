@@ -72,11 +72,13 @@ class Batch:
     """Code of the component per row."""
     component_keys: list
     """Store key per component code."""
-    speed_kmh: np.ndarray | None = None
-    """None unless read (see :func:`read_batch`)."""
+    segment_km: np.ndarray | None = None
+    """Per row, its segment's distance (``distance_m``, the trapezoid of speed from the
+    segment start) on the segment's last row, km, and 0 elsewhere; None unless read (see
+    :func:`read_batch`)."""
     dt_s: np.ndarray | None = None
     """Per row, the time to the next sample of its segment (0 for a segment's last), s;
-    None unless the speed is read."""
+    None unless the distances are read."""
 
 
 COLUMNS = ("component", "bus_id", "trip_id", "segment", "t_s", "fuel_rate_lps", "power_kw",
@@ -108,11 +110,11 @@ def live_rows(path: Path, live: frozenset, columns: list[str]):
 
 
 def read_batch(path: Path, live: frozenset, ctx: FleetContext, with_lines: bool = False,
-               with_speed: bool = False) -> Batch:
+               with_distance: bool = False) -> Batch:
     """The live clean rows of one stored batch file, with lag-aligned fuel
-    (``source_line`` too when ``with_lines``; ``speed_kmh`` and each row's step to the
-    next sample of its segment when ``with_speed``)."""
-    extra = (["source_line"] if with_lines else []) + (["speed_kmh"] if with_speed else [])
+    (``source_line`` too when ``with_lines``; each segment's distance and each row's step
+    to the next sample of its segment when ``with_distance``)."""
+    extra = (["source_line"] if with_lines else []) + (["distance_m"] if with_distance else [])
     table, comp_code, comp_keys = live_rows(path, live, list(COLUMNS) + extra)
     bus, bus_ids = store.name_codes(table.column("bus_id"))
     trip_name, trip_ids = store.name_codes(table.column("trip_id"))
@@ -131,11 +133,13 @@ def read_batch(path: Path, live: frozenset, ctx: FleetContext, with_lines: bool 
     seg_last = np.repeat(ends - 1, ends - starts)
     lag = np.array([ctx.lag_s[b] for b in bus_ids], dtype=np.int64)[bus]
     split_of_trip = np.array([SPLITS.index(ctx.split[k]) for k in trip_keys], dtype=np.int8)
-    speed = dt = None
-    if with_speed:
-        speed = table.column("speed_kmh").to_numpy()
+    segment_km = dt = None
+    if with_distance:
+        rows = np.arange(len(t_s))
+        last = rows == seg_last
+        segment_km = np.where(last, table.column("distance_m").to_numpy() / 1000.0, 0.0)
         dt = np.zeros(len(t_s))
-        inner = np.flatnonzero(np.arange(len(t_s)) < seg_last)
+        inner = rows[~last]
         dt[inner] = t_s[inner + 1] - t_s[inner]
     return Batch(bus=bus, bus_ids=bus_ids, trip=trip, trip_keys=trip_keys, t_s=t_s,
                  fuel_lps=fuel, aligned_lps=clean.lead_values(fuel, t_s, seg_last, lag),
@@ -143,7 +147,7 @@ def read_batch(path: Path, live: frozenset, ctx: FleetContext, with_lines: bool 
                  opmode=table.column("opmode").to_numpy().astype(np.int64),
                  source_line=(table.column("source_line").to_numpy() if with_lines else None),
                  split_code=split_of_trip[trip], trip_split=split_of_trip,
-                 component=comp_code, component_keys=list(comp_keys), speed_kmh=speed,
+                 component=comp_code, component_keys=list(comp_keys), segment_km=segment_km,
                  dt_s=dt)
 
 
@@ -313,7 +317,7 @@ def batch_evaluation(path: Path, live: frozenset, ctx: FleetContext,
     convex_type = {p.scope_id: p for p in predictors
                    if p.scope == "vehicle_type" and p.model == "convex"}
     bins, sample, example = {}, [], []
-    b = read_batch(path, live, ctx, with_lines=True, with_speed=True)
+    b = read_batch(path, live, ctx, with_lines=True, with_distance=True)
     ok = ~np.isnan(b.aligned_lps)
     type_of_bus = [ctx.vehicle_type[x] for x in b.bus_ids]
     power_sums = trip_power_sums(b, ok)
@@ -433,15 +437,16 @@ def trip_operation_records(b: Batch) -> list[dict]:
     logged): samples, time, distance, fuel, and the time and fuel in the idle operating mode
     (:data:`pipeline.fuel_model.IDLE_OPMODE`: below 1 mph, not braking).
 
-    Left rectangles over each segment: a sample stands for the time to the next sample
-    of its segment (``Batch.dt_s``; a segment's last sample, and the gaps between
-    segments, count nothing), so time = moving + idle and fuel = moving + idle fuel
-    exactly. Distance: speed x that time (km/h x s / 3600). Sums run over each trip's
-    rows in stored order (np.bincount), so they do not depend on the batch holding it.
+    Time and fuel: left rectangles over each segment, a sample standing for the time to
+    the next sample of its segment (``Batch.dt_s``; a segment's last sample, and the gaps
+    between segments, count nothing), so time and fuel split exactly into idle and the
+    rest. Distance: each segment's ``distance_m`` (the trapezoid of speed the clean rows
+    carry), summed, over the same span. Sums run over each trip's rows in stored order
+    (np.bincount), so they do not depend on the batch holding it.
     """
     k = len(b.trip_keys)
-    if b.speed_kmh is None or b.dt_s is None:
-        raise ValueError("trip_operation_records needs a batch read with_speed")
+    if b.segment_km is None or b.dt_s is None:
+        raise ValueError("trip_operation_records needs a batch read with_distance")
     idle = (b.opmode == fm.IDLE_OPMODE).astype(float)
     fuel_dt = b.fuel_lps * b.dt_s
 
@@ -449,7 +454,7 @@ def trip_operation_records(b: Batch) -> list[dict]:
         return np.bincount(b.trip, weights=weights, minlength=k).tolist()
 
     columns = (np.bincount(b.trip, minlength=k).tolist(), per_trip(b.dt_s),
-               per_trip(b.speed_kmh * b.dt_s / 3600.0), per_trip(fuel_dt),
+               per_trip(b.segment_km), per_trip(fuel_dt),
                per_trip(b.dt_s * idle), per_trip(fuel_dt * idle))
     return [dict(zip(TRIP_OPERATION_COLUMNS,
                      (*b.trip_keys[code], SPLITS[int(b.trip_split[code])],

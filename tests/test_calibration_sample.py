@@ -204,7 +204,7 @@ def test_trip_operations_equal_the_clean_rows_summed_in_sql(sample_run):
             WINDOW w AS (PARTITION BY bus_id, trip_id, segment ORDER BY ts)),
         direct AS (
             SELECT bus_id, trip_id, count(*) AS n, sum(dt) AS t,
-                   sum(speed_kmh * dt) / 3600 AS km, sum(fuel_rate_lps * dt) AS fuel,
+                   sum(speed_kmh * dt) / 3600 AS km_rectangles, sum(fuel_rate_lps * dt) AS fuel,
                    coalesce(sum(dt) FILTER (WHERE opmode = 1), 0) AS idle,
                    coalesce(sum(fuel_rate_lps * dt) FILTER (WHERE opmode = 1), 0) AS idle_fuel
             FROM r GROUP BY ALL),
@@ -212,9 +212,9 @@ def test_trip_operations_equal_the_clean_rows_summed_in_sql(sample_run):
             SELECT bus_id, trip_id, sum(m) / 1000 AS km_trapezoid FROM (
                 SELECT bus_id, trip_id, segment, max(distance_m) AS m FROM bus_log_clean
                 GROUP BY ALL) GROUP BY ALL)
-        SELECT d.n, o.n_samples, d.t, o.time_s, d.km, o.distance_km, d.fuel, o.fuel_l,
+        SELECT d.n, o.n_samples, d.t, o.time_s, g.km_trapezoid, o.distance_km, d.fuel, o.fuel_l,
                d.idle, o.idle_s, d.idle_fuel, o.idle_fuel_l, g.km_trapezoid, o.l_per_100km,
-               o.idle_time_pct, o.vehicle_type, s.split, o.split
+               o.idle_time_pct, o.vehicle_type, s.split, o.split, o.mpg_us, d.km_rectangles
         FROM direct AS d JOIN trip_operations AS o USING (bus_id, trip_id)
         JOIN segments AS g USING (bus_id, trip_id)
         JOIN trip_split AS s USING (bus_id, trip_id)""").fetchall()
@@ -224,9 +224,11 @@ def test_trip_operations_equal_the_clean_rows_summed_in_sql(sample_run):
     for r in rows:
         assert r[0] == r[1] and r[16] == r[17]
         np.testing.assert_allclose(r[2:12:2], r[3:12:2], rtol=1e-11, atol=1e-12)
-        # the left rectangles against the trapezoid distance: within 0.5 % at 1 Hz
-        assert r[5] == pytest.approx(r[12], rel=5e-3)
+        # the segments' trapezoid distances (distance_m), summed
+        assert r[5] == pytest.approx(r[12], rel=1e-11)
         assert r[13] == pytest.approx(100 * r[7] / r[5], rel=1e-11)
+        assert r[18] == pytest.approx(r[5] / 1.609344 / (r[7] / 3.785411784), rel=1e-11)
+        assert r[4] == pytest.approx(r[19], rel=5e-3)  # rectangles of speed: close
         assert r[14] == pytest.approx(100 * r[9] / r[3], rel=1e-11) and 0 < r[9] < r[3]
     # the report's per-type totals are the trips' sums
     text = (reports / "calibration.md").read_text()

@@ -463,21 +463,34 @@ def test_name_codes_are_dense_sorted_and_skip_unused_dictionary_entries():
     assert (codes.tolist(), names) == ([1, 0, 1], ["p", "q"])
 
 
-def test_trip_operations_of_a_hand_made_batch():
-    # hand-computed: one trip in two segments, t = 0, 1, 2 | 10, 11 s; each sample counts
-    # the time to the next sample of its segment (1, 1, 0 | 1, 0 s); idle = opmode 1
-    batch = fit_pass.Batch(
-        bus=np.zeros(5, dtype=np.int64), bus_ids=["B1"], trip=np.zeros(5, dtype=np.int64),
-        trip_keys=[("B1", "T1")], t_s=np.array([0.0, 1, 2, 10, 11]),
-        fuel_lps=np.array([1e-3, 2e-3, 3e-3, 4e-3, 5e-3]), aligned_lps=np.full(5, np.nan),
-        power_kw=np.zeros(5), opmode=np.array([21, 21, 1, 1, 21]), source_line=None,
-        split_code=np.zeros(5, dtype=np.int8), trip_split=np.zeros(1, dtype=np.int8),
-        component=np.zeros(5, dtype=np.int64), component_keys=["c"],
-        speed_kmh=np.array([36.0, 36.0, 0.0, 0.0, 72.0]), dt_s=np.array([1.0, 1, 0, 1, 0]))
-    (row,) = fit_pass.trip_operation_records(batch)
-    assert (row["bus_id"], row["trip_id"], row["split"], row["n"]) == ("B1", "T1",
-                                                                     "calibration", 5)
-    assert [row[k] for k in ("time_s", "distance_km", "fuel_l", "idle_s", "idle_fuel_l")] \
-        == pytest.approx([3.0, (36 + 36) / 3600, 1e-3 + 2e-3 + 4e-3, 1.0, 4e-3], rel=1e-15)
-    with pytest.raises(ValueError, match="with_speed"):
-        fit_pass.trip_operation_records(fit_pass.Batch(**{**batch.__dict__, "dt_s": None}))
+def test_trip_operations_of_a_stored_batch_by_hand(tmp_path):
+    # hand-computed, through read_batch on a stored batch file: trip T1 in two segments,
+    # t = 0, 1, 2 | 10, 11 s, then trip T2 at t = 0, 1 s; each sample counts the time to
+    # the next sample of its segment (1, 1, 0 | 1, 0 | 1, 0 s: never across a segment or
+    # a trip), distance is each segment's last distance_m, idle = opmode 1
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    path = tmp_path / "batch.parquet"
+    pq.write_table(pa.table({
+        "component": ["c"] * 7, "bus_id": ["B1"] * 7,
+        "trip_id": ["T1"] * 5 + ["T2"] * 2, "segment": [0, 0, 0, 1, 1, 0, 0],
+        "t_s": [0.0, 1, 2, 10, 11, 0, 1],
+        "fuel_rate_lps": [1e-3, 2e-3, 3e-3, 4e-3, 5e-3, 6e-3, 7e-3],
+        "power_kw": [0.0] * 7, "opmode": [21, 21, 1, 1, 21, 1, 21],
+        "distance_m": [0.0, 10.0, 15.0, 0.0, 20.0, 0.0, 8.0]}), path)
+    ctx = fit_pass.FleetContext(lag_s={"B1": 0},
+                                split={("B1", "T1"): "calibration", ("B1", "T2"): "validation"},
+                                vehicle_type={"B1": "diesel"})
+    batch = fit_pass.read_batch(path, frozenset({"c"}), ctx, with_distance=True)
+    np.testing.assert_array_equal(batch.dt_s, [1, 1, 0, 1, 0, 1, 0])
+    t1, t2 = fit_pass.trip_operation_records(batch)
+    assert (t1["trip_id"], t1["split"], t1["n"], t2["trip_id"], t2["split"], t2["n"]) == (
+        "T1", "calibration", 5, "T2", "validation", 2)
+    keys = ("time_s", "distance_km", "fuel_l", "idle_s", "idle_fuel_l")
+    assert [t1[k] for k in keys] == pytest.approx(
+        [3.0, (15 + 20) / 1000, 1e-3 + 2e-3 + 4e-3, 1.0, 4e-3], rel=1e-15)
+    assert [t2[k] for k in keys] == pytest.approx([1.0, 8 / 1000, 6e-3, 1.0, 6e-3], rel=1e-15)
+    plain = fit_pass.read_batch(path, frozenset({"c"}), ctx)
+    with pytest.raises(ValueError, match="with_distance"):
+        fit_pass.trip_operation_records(plain)

@@ -228,7 +228,9 @@ def _operations_section(con) -> list[str]:
 
     km, hours, fuel = total("distance_km"), total("time_s") + " / 3600", total("fuel_l")
     sums = (f"count(*) AS trips, {km} AS km, {hours} AS hours, {fuel} AS fuel_l, "
-            f"100 * {fuel} / nullif({km}, 0) AS l_100km, {fuel} / nullif({hours}, 0) AS l_h, "
+            f"100 * {fuel} / nullif({km}, 0) AS l_100km, "
+            f"({km} / 1.609344) / nullif({fuel} / 3.785411784, 0) AS mpg, "
+            f"{fuel} / nullif({hours}, 0) AS l_h, "
             f"{km} / nullif({hours}, 0) AS kmh, "
             f"100 * {total('idle_s')} / nullif({total('time_s')}, 0) AS idle_pct, "
             f"100 * {total('idle_fuel_l')} / nullif({fuel}, 0) AS idle_fuel_pct, "
@@ -240,22 +242,26 @@ def _operations_section(con) -> list[str]:
                            "GROUP BY ALL ORDER BY 1")
     f1, f2 = (lambda v: fmt_num(v, 1, "f")), (lambda v: fmt_num(v, 2, "f"))
     cols = [("trips", "trips"), ("km", "km"), ("hours", "hours"), ("fuel_l", "fuel (L)"),
-            ("l_100km", "L/100 km"), ("trip_range", "trips' L/100 km min–median–max"),
+            ("l_100km", "L/100 km"), ("mpg", "mpg (US)"),
+            ("trip_range", "trips' L/100 km min–median–max"),
             ("l_h", "L/h"), ("kmh", "mean km/h"), ("idle_pct", "idle time %"),
             ("idle_fuel_pct", "idle fuel %")]
     fmts = {"vehicle_type": str, "bus_id": str, "trip_range": str, "km": f1, "hours": f1,
-            "fuel_l": f1, "l_100km": f1, "l_h": f2, "kmh": f1, "idle_pct": f1,
+            "fuel_l": f1, "l_100km": f1, "mpg": f2, "l_h": f2, "kmh": f1, "idle_pct": f1,
             "idle_fuel_pct": f1}
     for r in (*by_type, *by_bus):
         r["trip_range"] = ("—" if r["trip_min"] is None else
                            f"{f1(r['trip_min'])}–{f1(r['trip_median'])}–{f1(r['trip_max'])}")
     out = ["## Fleet operations as logged", "",
-           "What the buses did over every clean sample, calibration and validation trips "
-           "alike, with the fuel rate as logged (`trip_operations`, one row per trip): each "
-           "sample stands for the time to the next sample of its segment (gaps between "
-           "segments count nothing), distance is speed times that time, and idle is "
-           "operating mode 1 (below 1 mph, not braking): standing at signals, stops and "
-           "layovers alike. Measured, not modelled.", "",
+           "From the logs, no fuel model: every clean sample, calibration and validation "
+           "trips alike, with the fuel rate as logged (`trip_operations`, one row per "
+           "trip). Time and fuel count each sample for the time to the next sample of its "
+           "segment, so gaps between segments (logging dropouts longer than `gap_s`) count "
+           "nothing and the totals are of the logged time (ratios such as L/100 km feel "
+           "that much less); distance is the trapezoid of the logged speed (not an "
+           "odometer). Idle is operating mode 1, below 1 mph and not braking: standing at "
+           "signals, stops and layovers within trips alike, a hybrid's engine-off time at "
+           "rest included.", "",
            md_table(by_type, [("vehicle_type", "vehicle type"), *cols], fmts), ""]
     if len(by_bus) <= OPERATIONS_BUS_ROWS:
         out += [md_table(by_bus, [("bus_id", "bus"), ("vehicle_type", "type"), *cols], fmts),

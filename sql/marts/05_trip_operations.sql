@@ -1,6 +1,6 @@
 -- model: trip_operations
 -- schema: main
--- description: Per trip, what the bus did as logged (every clean sample, the fuel rate as logged, not lag-aligned): time, distance, fuel, fuel economy and the time and fuel spent idling (operating mode 1: below 1 mph, not braking). From the evaluation pass's per-trip sums (pipeline/fit_pass.py): left rectangles within segments, each sample standing for the time to the next sample of its segment, so gaps between segments count nothing and time = moving + idle, fuel = moving + idle fuel.
+-- description: Per trip, from the logs and no fuel model (every clean sample, the fuel rate as logged, not lag-aligned): time, distance, fuel, fuel economy and the time and fuel spent idling (operating mode 1: below 1 mph, not braking). From the evaluation pass's per-trip sums (pipeline/fit_pass.py) over the trip's segments: time and fuel as left rectangles (each sample stands for the time to the next sample of its segment, so idle and the rest add up to the whole), distance as each segment's distance_m (the trapezoid of the logged speed, not an odometer). Gaps between segments (longer than gap_s) count nothing: totals are of the logged time, which ratios such as L/100 km feel much less.
 -- column bus_id: Bus.
 -- column trip_id: Trip.
 -- column vehicle_type: Vehicle type of the bus.
@@ -8,12 +8,13 @@
 -- column start_ts: First clean sample of the trip (UTC).
 -- column n_samples: Clean samples.
 -- column time_s: Logged time within the trip's segments, s.
--- column distance_km: Distance, km: speed times each sample's time.
+-- column distance_km: Distance, km: the segments' distance_m (trapezoid of speed), summed.
 -- column fuel_l: Fuel used as logged, L.
 -- column l_per_100km: Fuel economy, L/100 km (NULL under 0.1 km).
+-- column mpg_us: The same in miles per US gallon: 235.2146 / l_per_100km (NULL under 0.1 km or without fuel).
 -- column l_per_h: Fuel per hour of logged time, L/h.
 -- column mean_speed_kmh: distance_km / time (NULL without time), km/h.
--- column idle_s: Time in operating mode 1 (below 1 mph, not braking), s.
+-- column idle_s: Time in operating mode 1 (below 1 mph, not braking; a hybrid's engine-off time at rest included), s.
 -- column idle_time_pct: idle_s, % of time_s.
 -- column idle_fuel_l: Fuel used in operating mode 1, L.
 -- column idle_fuel_pct: idle_fuel_l, % of fuel_l.
@@ -42,6 +43,10 @@ final as (
         round_sig(s.fuel_l, 12) as fuel_l,
         round_sig(case when s.distance_km >= 0.1 then 100.0 * s.fuel_l / s.distance_km end, 12)
             as l_per_100km,
+        round_sig(case when s.distance_km >= 0.1 and s.fuel_l > 0
+                       -- miles per US gallon: 1.609344 km a mile, 3.785411784 L a gallon
+                       then (s.distance_km / 1.609344) / (s.fuel_l / 3.785411784)
+                  end, 12) as mpg_us,
         round_sig(case when s.time_s > 0 then 3600.0 * s.fuel_l / s.time_s end, 12) as l_per_h,
         round_sig(case when s.time_s > 0 then 3600.0 * s.distance_km / s.time_s end, 12)
             as mean_speed_kmh,
