@@ -135,12 +135,12 @@ def read_batch(path: Path, live: frozenset, ctx: FleetContext, with_lines: bool 
     split_of_trip = np.array([SPLITS.index(ctx.split[k]) for k in trip_keys], dtype=np.int8)
     segment_km = dt = None
     if with_distance:
-        rows = np.arange(len(t_s))
-        last = rows == seg_last
-        segment_km = np.where(last, table.column("distance_m").to_numpy() / 1000.0, 0.0)
+        last = ends - 1  # each segment's last row
+        segment_km = np.zeros(len(t_s))
+        segment_km[last] = table.column("distance_m").to_numpy()[last] / 1000.0
         dt = np.zeros(len(t_s))
-        inner = rows[~last]
-        dt[inner] = t_s[inner + 1] - t_s[inner]
+        dt[:-1] = np.diff(t_s)
+        dt[last] = 0.0
     return Batch(bus=bus, bus_ids=bus_ids, trip=trip, trip_keys=trip_keys, t_s=t_s,
                  fuel_lps=fuel, aligned_lps=clean.lead_values(fuel, t_s, seg_last, lag),
                  power_kw=table.column("power_kw").to_numpy(),
@@ -441,25 +441,28 @@ def trip_operation_records(b: Batch) -> list[dict]:
     the next sample of its segment (``Batch.dt_s``; a segment's last sample, and the gaps
     between segments, count nothing), so time and fuel split exactly into idle and the
     rest. Distance: each segment's ``distance_m`` (the trapezoid of speed the clean rows
-    carry), summed, over the same span. Sums run over each trip's rows in stored order
-    (np.bincount), so they do not depend on the batch holding it.
+    carry), summed, over the same span. Sums run over each trip's own contiguous rows in
+    stored order (np.add.reduceat), so they do not depend on the batch holding it.
     """
-    k = len(b.trip_keys)
     if b.segment_km is None or b.dt_s is None:
         raise ValueError("trip_operation_records needs a batch read with_distance")
-    idle = (b.opmode == fm.IDLE_OPMODE).astype(float)
+    if len(b.trip) == 0:
+        return []
+    # trip codes run 0, 1, ... in row order, one run each (rows are stored trip by trip)
+    starts = np.flatnonzero(np.append(True, b.trip[1:] != b.trip[:-1]))
+    idle = b.opmode == fm.IDLE_OPMODE
     fuel_dt = b.fuel_lps * b.dt_s
 
-    def per_trip(weights):
-        return np.bincount(b.trip, weights=weights, minlength=k).tolist()
+    def per_trip(values):
+        return np.add.reduceat(values, starts).tolist()
 
-    columns = (np.bincount(b.trip, minlength=k).tolist(), per_trip(b.dt_s),
+    columns = (np.diff(np.append(starts, len(b.trip))).tolist(), per_trip(b.dt_s),
                per_trip(b.segment_km), per_trip(fuel_dt),
-               per_trip(b.dt_s * idle), per_trip(fuel_dt * idle))
+               per_trip(np.where(idle, b.dt_s, 0.0)), per_trip(np.where(idle, fuel_dt, 0.0)))
     return [dict(zip(TRIP_OPERATION_COLUMNS,
                      (*b.trip_keys[code], SPLITS[int(b.trip_split[code])],
-                      *(c[code] for c in columns)), strict=True))
-            for code in range(k)]
+                      *(c[i] for c in columns)), strict=True))
+            for i, code in enumerate(b.trip[starts].tolist())]
 
 
 TRIP_MOMENT_COLUMNS = ("bus_id", "trip_id", "split", "n", "sum_p", "sum_p2", "sum_p3",
