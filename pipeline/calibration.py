@@ -1468,7 +1468,7 @@ TRIP_SUMS_DDL = ("scope VARCHAR, scope_id VARCHAR, model VARCHAR, split VARCHAR,
                  "shh DOUBLE, syh DOUBLE, sse DOUBLE, sae DOUBLE")
 TRIP_OPERATIONS_DDL = ("bus_id VARCHAR, trip_id VARCHAR, split VARCHAR, n BIGINT, "
                        "time_s DOUBLE, distance_km DOUBLE, fuel_l DOUBLE, idle_s DOUBLE, "
-                       "idle_fuel_l DOUBLE")
+                       "idle_fuel_l DOUBLE, stops BIGINT")
 """The evaluation pass's per-trip operation sums (``fit_pass.TRIP_OPERATION_COLUMNS``)."""
 EVALUATION_TABLES = {
     "calibration_figure_bins": (

@@ -79,6 +79,8 @@ class Batch:
     dt_s: np.ndarray | None = None
     """Per row, the time to the next sample of its segment (0 for a segment's last), s;
     None unless the distances are read."""
+    segment_first: np.ndarray | None = None
+    """Per row, whether it starts its segment; None unless the distances are read."""
 
 
 COLUMNS = ("component", "bus_id", "trip_id", "segment", "t_s", "fuel_rate_lps", "power_kw",
@@ -133,8 +135,9 @@ def read_batch(path: Path, live: frozenset, ctx: FleetContext, with_lines: bool 
     seg_last = np.repeat(ends - 1, ends - starts)
     lag = np.array([ctx.lag_s[b] for b in bus_ids], dtype=np.int64)[bus]
     split_of_trip = np.array([SPLITS.index(ctx.split[k]) for k in trip_keys], dtype=np.int8)
-    segment_km = dt = None
+    segment_km = dt = segment_first = None
     if with_distance:
+        segment_first = start
         last = ends - 1  # each segment's last row
         segment_km = np.zeros(len(t_s))
         segment_km[last] = table.column("distance_m").to_numpy()[last] / 1000.0
@@ -148,7 +151,7 @@ def read_batch(path: Path, live: frozenset, ctx: FleetContext, with_lines: bool 
                  source_line=(table.column("source_line").to_numpy() if with_lines else None),
                  split_code=split_of_trip[trip], trip_split=split_of_trip,
                  component=comp_code, component_keys=list(comp_keys), segment_km=segment_km,
-                 dt_s=dt)
+                 dt_s=dt, segment_first=segment_first)
 
 
 def batch_fit_moments(path: Path, live: frozenset, ctx: FleetContext, power_scale_kw: float
@@ -429,7 +432,7 @@ def trip_power_sums(b: Batch, ok: np.ndarray) -> TripPowerSums:
 
 
 TRIP_OPERATION_COLUMNS = ("bus_id", "trip_id", "split", "n", "time_s", "distance_km",
-                          "fuel_l", "idle_s", "idle_fuel_l")
+                          "fuel_l", "idle_s", "idle_fuel_l", "stops")
 
 
 def trip_operation_records(b: Batch) -> list[dict]:
@@ -441,10 +444,12 @@ def trip_operation_records(b: Batch) -> list[dict]:
     the next sample of its segment (``Batch.dt_s``; a segment's last sample, and the gaps
     between segments, count nothing), so time and fuel split exactly into idle and the
     rest. Distance: each segment's ``distance_m`` (the trapezoid of speed the clean rows
-    carry), summed, over the same span. Sums run over each trip's own contiguous rows in
-    stored order (np.add.reduceat), so they do not depend on the batch holding it.
+    carry), summed, over the same span. Stops: the samples that enter the idle mode from
+    another one within a segment (a trip or segment that starts at rest is no stop). Sums
+    run over each trip's own contiguous rows in stored order (np.add.reduceat), so they do
+    not depend on the batch holding it.
     """
-    if b.segment_km is None or b.dt_s is None:
+    if b.segment_km is None or b.dt_s is None or b.segment_first is None:
         raise ValueError("trip_operation_records needs a batch read with_distance")
     if len(b.trip) == 0:
         return []
@@ -452,13 +457,16 @@ def trip_operation_records(b: Batch) -> list[dict]:
     starts = np.flatnonzero(np.append(True, b.trip[1:] != b.trip[:-1]))
     idle = b.opmode == fm.IDLE_OPMODE
     fuel_dt = b.fuel_lps * b.dt_s
+    stops = idle & ~b.segment_first
+    stops[1:] &= ~idle[:-1]
 
     def per_trip(values):
         return np.add.reduceat(values, starts).tolist()
 
     columns = (np.diff(np.append(starts, len(b.trip))).tolist(), per_trip(b.dt_s),
                per_trip(b.segment_km), per_trip(fuel_dt),
-               per_trip(np.where(idle, b.dt_s, 0.0)), per_trip(np.where(idle, fuel_dt, 0.0)))
+               per_trip(np.where(idle, b.dt_s, 0.0)), per_trip(np.where(idle, fuel_dt, 0.0)),
+               np.add.reduceat(stops.astype(np.int64), starts).tolist())
     return [dict(zip(TRIP_OPERATION_COLUMNS,
                      (*b.trip_keys[code], SPLITS[int(b.trip_split[code])],
                       *(c[i] for c in columns)), strict=True))

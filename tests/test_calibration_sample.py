@@ -202,6 +202,12 @@ def test_trip_operations_equal_the_clean_rows_summed_in_sql(sample_run):
                    coalesce(epoch(lead(ts) OVER w) - epoch(ts), 0) AS dt
             FROM bus_log_clean
             WINDOW w AS (PARTITION BY bus_id, trip_id, segment ORDER BY ts)),
+        entering AS (  -- a stop: a sample entering mode 1 from another within a segment
+            SELECT bus_id, trip_id, count(*) FILTER (WHERE opmode = 1 AND previous <> 1) AS stops
+            FROM (SELECT bus_id, trip_id, opmode, lag(opmode) OVER w AS previous
+                  FROM bus_log_clean
+                  WINDOW w AS (PARTITION BY bus_id, trip_id, segment ORDER BY ts))
+            GROUP BY ALL),
         direct AS (
             SELECT bus_id, trip_id, count(*) AS n, sum(dt) AS t,
                    sum(speed_kmh * dt) / 3600 AS km_rectangles, sum(fuel_rate_lps * dt) AS fuel,
@@ -214,8 +220,10 @@ def test_trip_operations_equal_the_clean_rows_summed_in_sql(sample_run):
                 GROUP BY ALL) GROUP BY ALL)
         SELECT d.n, o.n_samples, d.t, o.time_s, g.km_trapezoid, o.distance_km, d.fuel, o.fuel_l,
                d.idle, o.idle_s, d.idle_fuel, o.idle_fuel_l, g.km_trapezoid, o.l_per_100km,
-               o.idle_time_pct, o.vehicle_type, s.split, o.split, o.mpg_us, d.km_rectangles
+               o.idle_time_pct, o.vehicle_type, s.split, o.split, o.mpg_us, d.km_rectangles,
+               e.stops, o.stops, o.stops_per_km
         FROM direct AS d JOIN trip_operations AS o USING (bus_id, trip_id)
+        JOIN entering AS e USING (bus_id, trip_id)
         JOIN segments AS g USING (bus_id, trip_id)
         JOIN trip_split AS s USING (bus_id, trip_id)""").fetchall()
     n_trips = con.execute("SELECT count(*) FROM trip_split").fetchone()[0]
@@ -229,6 +237,7 @@ def test_trip_operations_equal_the_clean_rows_summed_in_sql(sample_run):
         assert r[13] == pytest.approx(100 * r[7] / r[5], rel=1e-11)
         assert r[18] == pytest.approx(r[5] / 1.609344 / (r[7] / 3.785411784), rel=1e-11)
         assert r[4] == pytest.approx(r[19], rel=5e-3)  # rectangles of speed: close
+        assert r[20] == r[21] > 0 and r[22] == pytest.approx(r[21] / r[5], rel=1e-11)
         assert r[14] == pytest.approx(100 * r[9] / r[3], rel=1e-11) and 0 < r[9] < r[3]
     # the report's per-type totals are the trips' sums
     text = (reports / "calibration.md").read_text()

@@ -491,6 +491,9 @@ def test_trip_operations_of_a_stored_batch_by_hand(tmp_path):
     assert [t1[k] for k in keys] == pytest.approx(
         [3.0, (15 + 20) / 1000, 1e-3 + 2e-3 + 4e-3, 1.0, 4e-3], rel=1e-15)
     assert [t2[k] for k in keys] == pytest.approx([1.0, 8 / 1000, 6e-3, 1.0, 6e-3], rel=1e-15)
+    # stops: T1 enters idle at t = 2 (from mode 21); its second segment starts idle (no
+    # stop: the bus was already at rest, or the log resumed there); T2 starts idle
+    assert (t1["stops"], t2["stops"]) == (1, 0)
     plain = fit_pass.read_batch(path, frozenset({"c"}), ctx)
     with pytest.raises(ValueError, match="with_distance"):
         fit_pass.trip_operation_records(plain)

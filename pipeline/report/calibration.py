@@ -182,6 +182,26 @@ def figure_residuals(con, types, fig_dir: Path) -> Path:
     return save_figure(fig, fig_dir / "residuals.png")
 
 
+def figure_fuel_economy(con, types, fig_dir: Path) -> Path | None:
+    """Each trip's fuel economy against its stops per km (``trip_operations``), per type."""
+    d = con.execute("""SELECT vehicle_type, stops_per_km, l_per_100km FROM trip_operations
+        WHERE l_per_100km IS NOT NULL ORDER BY bus_id, trip_id""").df()
+    if d.empty:
+        return None
+    fig, ax = plt.subplots(figsize=(6, 4))
+    for vt in types:
+        mine = d[d.vehicle_type == vt]
+        if len(mine):
+            ax.scatter(mine.stops_per_km, mine.l_per_100km, s=8, alpha=0.6,
+                       color=COLORS.get(vt, "C0"), label=vt)
+    ax.set_xlabel("stops per km (entering idle, below 1 mph)")
+    ax.set_ylabel("fuel economy (L/100 km, as logged)")
+    ax.set_title("Trips: fuel economy against stops")
+    ax.legend()
+    fig.tight_layout()
+    return save_figure(fig, fig_dir / "fuel_economy_stops.png")
+
+
 def _pct(v) -> str:
     return fmt_num(v, 2, "f")
 
@@ -217,9 +237,10 @@ OPERATIONS_BUS_ROWS = 40
 """Up to this many buses the report lists every bus's operations; more, only the types."""
 
 
-def _operations_section(con) -> list[str]:
+def _operations_section(con, figure: str | None = None) -> list[str]:
     """Markdown: what the fleet did as logged (``trip_operations``): distance, time, fuel,
-    fuel economy and idling per vehicle type and bus."""
+    fuel economy, idling and stops per vehicle type and bus, and the trips' fuel economy
+    against their stops (``figure``)."""
     if not _has_rows(con, "trip_operations"):
         return []
     def total(column: str) -> str:
@@ -234,6 +255,7 @@ def _operations_section(con) -> list[str]:
             f"{km} / nullif({hours}, 0) AS kmh, "
             f"100 * {total('idle_s')} / nullif({total('time_s')}, 0) AS idle_pct, "
             f"100 * {total('idle_fuel_l')} / nullif({fuel}, 0) AS idle_fuel_pct, "
+            f"sum(stops) / nullif({km}, 0) AS stops_km, "
             "min(l_per_100km) AS trip_min, median(l_per_100km) AS trip_median, "
             "max(l_per_100km) AS trip_max")
     by_type = _records(con, f"SELECT vehicle_type, {sums} FROM trip_operations "
@@ -244,10 +266,11 @@ def _operations_section(con) -> list[str]:
     cols = [("trips", "trips"), ("km", "km"), ("hours", "hours"), ("fuel_l", "fuel (L)"),
             ("l_100km", "L/100 km"), ("mpg", "mpg (US)"),
             ("trip_range", "trips' L/100 km min–median–max"),
-            ("l_h", "L/h"), ("kmh", "mean km/h"), ("idle_pct", "idle time %"),
-            ("idle_fuel_pct", "idle fuel %")]
+            ("l_h", "L/h"), ("kmh", "mean km/h"), ("stops_km", "stops/km"),
+            ("idle_pct", "idle time %"), ("idle_fuel_pct", "idle fuel %")]
     fmts = {"vehicle_type": str, "bus_id": str, "trip_range": str, "km": f1, "hours": f1,
-            "fuel_l": f1, "l_100km": f1, "mpg": f2, "l_h": f2, "kmh": f1, "idle_pct": f1,
+            "fuel_l": f1, "l_100km": f1, "mpg": f2, "l_h": f2, "kmh": f1, "stops_km": f2,
+            "idle_pct": f1,
             "idle_fuel_pct": f1}
     for r in (*by_type, *by_bus):
         r["trip_range"] = ("—" if r["trip_min"] is None else
@@ -261,13 +284,16 @@ def _operations_section(con) -> list[str]:
            "that much less); distance is the trapezoid of the logged speed (not an "
            "odometer). Idle is operating mode 1, below 1 mph and not braking: standing at "
            "signals, stops and layovers within trips alike, a hybrid's engine-off time at "
-           "rest included.", "",
+           "rest included; a stop is a sample entering it from another mode within a "
+           "segment.", "",
            md_table(by_type, [("vehicle_type", "vehicle type"), *cols], fmts), ""]
     if len(by_bus) <= OPERATIONS_BUS_ROWS:
         out += [md_table(by_bus, [("bus_id", "bus"), ("vehicle_type", "type"), *cols], fmts),
                 ""]
     else:
         out += [f"Per bus ({len(by_bus):,} buses) and per trip: `trip_operations`.", ""]
+    if figure:
+        out += [f"![trips' fuel economy against their stops per km]({figure})", ""]
     return out
 
 
@@ -764,7 +790,7 @@ def build_markdown(con, section: dict, figures: dict[str, str]) -> str:
                    + ", ".join(f"{r['bus_id']} {r['share'] * 100:.1f} % of {r['trips']} trip"
                                + ("s" if r["trips"] != 1 else "") for r in outside) + "."
                    if outside else ""), ""]
-    out += _operations_section(con)
+    out += _operations_section(con, figures.get("economy"))
     # model comparison (Table 1 role)
     out += ["## Model comparison (validation trips, pooled per vehicle type)", ""]
     cols = [("scope_id", "vehicle type"), ("model", "model"), ("n", "n"), ("r2", "R²"),
@@ -900,8 +926,10 @@ def write_calibration_report(db_path: Path, reports_dir: Path, section: dict) ->
                                                 "'vehicle_type' ORDER BY scope_id, a2"),
                                   types, fig_dir),
             "residuals": figure_residuals(con, types, fig_dir),
+            "economy": figure_fuel_economy(con, types, fig_dir),
         }
-        figures = {k: str(v.relative_to(reports_dir)) for k, v in figures.items()}
+        figures = {k: str(v.relative_to(reports_dir)) if v else None
+                   for k, v in figures.items()}
         text = build_markdown(con, section, figures)
     finally:
         con.close()

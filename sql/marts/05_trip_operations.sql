@@ -18,7 +18,9 @@
 -- column idle_time_pct: idle_s, % of time_s.
 -- column idle_fuel_l: Fuel used in operating mode 1, L.
 -- column idle_fuel_pct: idle_fuel_l, % of fuel_l.
--- check: not_null(bus_id, trip_id, vehicle_type, split, n_samples, time_s, distance_km, fuel_l, idle_s, idle_fuel_l)
+-- column stops: Stops: samples entering operating mode 1 from another mode within a segment (a trip or segment starting at rest is no stop).
+-- column stops_per_km: stops / distance_km (NULL under 0.1 km).
+-- check: not_null(bus_id, trip_id, vehicle_type, split, n_samples, time_s, distance_km, fuel_l, idle_s, idle_fuel_l, stops)
 -- check: unique(bus_id, trip_id)
 -- check: accepted_values(split: 'calibration', 'validation')
 with sums as (
@@ -55,7 +57,10 @@ final as (
             as idle_time_pct,
         round_sig(s.idle_fuel_l, 12) as idle_fuel_l,
         round_sig(case when s.fuel_l > 0 then 100.0 * s.idle_fuel_l / s.fuel_l end, 12)
-            as idle_fuel_pct
+            as idle_fuel_pct,
+        cast(s.stops as bigint) as stops,
+        round_sig(case when s.distance_km >= 0.1 then s.stops / s.distance_km end, 12)
+            as stops_per_km
     from sums as s
     join main.vehicle as v using (bus_id)
     left join trips as t using (bus_id, trip_id)
