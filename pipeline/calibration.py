@@ -1533,17 +1533,17 @@ def write_evaluation(con, evaluation: dict[str, list[dict]]) -> None:
     """Store the evaluation pass: per-trip sums (build) and the report's figure data."""
     import pandas as pd
 
-    cols = [c.split()[0] for c in TRIP_SUMS_DDL.split(", ")]
-    con.register("trip_sums_df", pd.DataFrame({c: evaluation["trip_sums"][c] for c in cols}))
-    con.execute(f"CREATE OR REPLACE TABLE build.metric_trip_sums ({TRIP_SUMS_DDL})")
-    con.execute("INSERT INTO build.metric_trip_sums SELECT * FROM trip_sums_df")
-    con.unregister("trip_sums_df")
-    con.register("trip_operations_df", pd.DataFrame(
-        evaluation["trip_operations"],
-        columns=[c.split()[0] for c in TRIP_OPERATIONS_DDL.split(", ")]))
-    con.execute(f"CREATE OR REPLACE TABLE build.trip_operation_sums ({TRIP_OPERATIONS_DDL})")
-    con.execute("INSERT INTO build.trip_operation_sums SELECT * FROM trip_operations_df")
-    con.unregister("trip_operations_df")
+    def build_table(name: str, ddl: str, data) -> None:
+        # typed by ddl, in the build schema the marts read
+        cols = [c.split()[0] for c in ddl.split(", ")]
+        con.register(f"{name}_df", pd.DataFrame(data, columns=cols) if isinstance(data, list)
+                     else pd.DataFrame({c: data[c] for c in cols}))
+        con.execute(f"CREATE OR REPLACE TABLE build.{name} ({ddl})")
+        con.execute(f"INSERT INTO build.{name} SELECT * FROM {name}_df")
+        con.unregister(f"{name}_df")
+
+    build_table("metric_trip_sums", TRIP_SUMS_DDL, evaluation["trip_sums"])
+    build_table("trip_operation_sums", TRIP_OPERATIONS_DDL, evaluation["trip_operations"])
     for table, (key, ddl, description, docs) in EVALUATION_TABLES.items():
         frame = pd.DataFrame(evaluation[key], columns=[c.split()[0] for c in ddl.split(", ")])
         write_frame(con, table, frame, ddl, description, docs)

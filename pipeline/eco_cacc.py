@@ -1550,7 +1550,7 @@ class RestRateFuelModel:
         if not callable(getattr(self.model, "fuel_rate_lps", None)):
             raise ValueError("model must provide fuel_rate_lps(power_kw)")
         rate = self.rest_lps
-        if not (isinstance(rate, numbers.Real) and not isinstance(rate, (bool, np.bool_))
+        if not (isinstance(rate, numbers.Real) and not isinstance(rate, bool)
                 and np.isfinite(rate) and rate >= 0):
             raise ValueError(f"rest_lps must be a finite rate >= 0 L/s (got {rate!r})")
         object.__setattr__(self, "rest_lps", float(rate))

@@ -469,8 +469,8 @@ def trip_operation_records(b: Batch) -> list[dict]:
                np.add.reduceat(stops.astype(np.int64), starts).tolist())
     return [dict(zip(TRIP_OPERATION_COLUMNS,
                      (*b.trip_keys[code], SPLITS[int(b.trip_split[code])],
-                      *(c[i] for c in columns)), strict=True))
-            for i, code in enumerate(b.trip[starts].tolist())]
+                      *(c[code] for c in columns)), strict=True))
+            for code in range(len(starts))]
 
 
 TRIP_MOMENT_COLUMNS = ("bus_id", "trip_id", "split", "n", "sum_p", "sum_p2", "sum_p3",

@@ -1713,15 +1713,15 @@ def _fractional(a: Analysis, data: pd.DataFrame, params: StudyParams,
     frame = data[["follow_pct", a.factor, "participant_id"]].reset_index(drop=True)
     res = st.fractional_logit(frame, "follow_pct", a.factor, "participant_id",
                               confidence=params.confidence)
-    f_p, m_p = _finite(res.f_p), _finite(mixed_wald_p)
+    f_p = _finite(res.f_p)
     model = {"analysis": a.name, "outcome": res.outcome, "factor": res.factor,
              "subject": res.subject, "reference_level": _label(res.reference_level),
              "n_obs": res.n_obs, "n_clusters": res.n_clusters, "n_at_0": res.n_at_0,
              "n_at_1": res.n_at_1, "wald_chi2": _finite(res.wald_chi2),
              "wald_df": res.wald_df, "wald_p": _finite(res.wald_p), "f": _finite(res.f),
              "f_df1": res.wald_df, "f_df2": res.f_df2, "f_p": f_p,
-             "agrees_with_mixed": None if f_p is None or m_p is None
-             else bool((f_p < params.alpha) == (m_p < params.alpha)),
+             "agrees_with_mixed": _same_conclusion(f_p, None, mixed_wald_p, None,
+                                                   params.alpha),
              "converged": res.converged, "note": res.note}
     effects = []
     for e in res.effects:

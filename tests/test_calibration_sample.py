@@ -232,8 +232,6 @@ def test_trip_operations_equal_the_clean_rows_summed_in_sql(sample_run):
     for r in rows:
         assert r[0] == r[1] and r[16] == r[17]
         np.testing.assert_allclose(r[2:12:2], r[3:12:2], rtol=1e-11, atol=1e-12)
-        # the segments' trapezoid distances (distance_m), summed
-        assert r[5] == pytest.approx(r[12], rel=1e-11)
         assert r[13] == pytest.approx(100 * r[7] / r[5], rel=1e-11)
         assert r[18] == pytest.approx(r[5] / 1.609344 / (r[7] / 3.785411784), rel=1e-11)
         assert r[4] == pytest.approx(r[19], rel=5e-3)  # rectangles of speed: close

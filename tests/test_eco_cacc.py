@@ -619,8 +619,9 @@ def test_plans_optimised_for_an_idle_rate_are_the_held_plans_priced_or_cheaper()
                                    rtol=1e-9)
         if strategy == "eco_cacc":
             assert (again.fuel_ml <= priced + FINE_GRID_TOL_ML).all()
-            a_new, a_held = again.decel_mps2.to_numpy(), held.decel_mps2.to_numpy()
-            moved = (a_new != a_held) & ~(np.isnan(a_new) & np.isnan(a_held))
+            from pipeline.eco_cacc_job import _plans_differ
+
+            moved = _plans_differ(held, again)  # deceleration or throttle, NaN equal to NaN
             changed = int(moved.sum())
             # where it moved, the new plan is cheaper at the idle rate and waits longer
             assert (again.fuel_ml[moved] < priced[moved]).all()

@@ -126,11 +126,11 @@ def test_the_deceleration_bound_holds_every_strategy_of_the_job(tmp_path):
             FROM eco_cacc_eval""").fetchone()
         stored = con.execute("SELECT max(decel_mps2) FROM eco_cacc_eval_idle").fetchone()[0]
         con.close()
-        assert stored is None or stored <= found[name][0] + 1e-12
+        assert stored <= (2.0 if name == "soft" else 5.9) + 1e-12  # re-optimised: bound too
     # 60 km/h, 60 m from the line: stopping takes (60/3.6)^2 / 120 = 2.31 m/s^2
     assert found["study"][0] > 2.0 and found["study"][1] == 0
     assert found["soft"][0] <= 2.0 + 1e-12 and found["soft"][1] > 0
-    assert "2" in found["soft"][2]
+    assert "(needs 2.31 m/s^2 > 2)" in found["soft"][2]  # base cannot stop in 60 m
     assert "(a ≤ 2 m/s², the `max_decel_mps2` parameter" in (rep / "eco_cacc.md").read_text()
 
 

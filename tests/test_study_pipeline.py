@@ -540,7 +540,7 @@ def test_the_fractional_logits_use_the_tests_cells_and_the_report_reads_them(bui
     tt = con.execute("SELECT analysis, group_a, n_a, mean_a, group_b, n_b, mean_b "
                      "FROM ttest_result").fetchall()
     con.close()
-    cells = [(a, g, n, m) for a, g, n, m in groups]
+    cells = list(groups)
     cells += [x for a, ga, na, ma, gb, nb, mb in tt for x in ((a, ga, na, ma), (a, gb, nb, mb))]
     assert len(cells) == len(levels) == 8  # one t-test (2 levels), two ANOVAs (3 each)
     for analysis, grp, n, mean in cells:
