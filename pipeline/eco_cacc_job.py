@@ -424,10 +424,17 @@ def reoptimised_at_idle(models: dict, idle: dict[str, float], params: EcoCaccPar
               for vt in sorted(set(models) & set(idle))]
     columns = [*eval_table_columns(), "idle_lps"]
     if not frames:
-        return pd.DataFrame({c: pd.Series(dtype=object if c in ("vehicle_type", "strategy",
-                                                                  "case", "reason") else float)
-                             for c in columns})
+        return empty_frame(columns, ("vehicle_type", "strategy", "case", "reason"))
     return pd.concat(frames, ignore_index=True).assign(grade=float(params.grade))[columns]
+
+
+def empty_frame(columns, text_columns=()):
+    """A frame with no rows and ``columns``: ``text_columns`` of dtype object, the others
+    float (written with their table's DDL all the same)."""
+    import pandas as pd
+
+    return pd.DataFrame({c: pd.Series(dtype=object if c in text_columns else float)
+                         for c in columns})
 
 
 def _plans_differ(held, other):
@@ -676,9 +683,7 @@ def run_eco_cacc(db_path: Path, reports_dir: Path, config_path: Path | None = No
     savings = saving_frame(evaluation)
     # (none when every profile approach is infeasible, e.g. a grade the exit cannot climb)
     profile = (pd.concat(profiles, ignore_index=True)[list(PROFILE_DOC)] if profiles
-               else pd.DataFrame({c: pd.Series(dtype=float if c not in
-                                               ("vehicle_type", "strategy", "case") else object)
-                                  for c in PROFILE_DOC}))
+               else empty_frame(PROFILE_DOC, ("vehicle_type", "strategy", "case")))
     with atomic_build(Path(db_path), params.duckdb, keep_existing=True) as build:
         con = build.con
         con.execute((SQL_DIR / "macros.sql").read_text())
