@@ -3,11 +3,16 @@
 Reads ``vehicle`` and ``fuel_model`` from the warehouse (running the calibration first
 when the warehouse has no convex models), evaluates a grid of approaches for every vehicle
 type against a base driver and a plain green-light speed advisory (GLOSA), and writes
-``eco_cacc_eval``, ``eco_cacc_saving`` and ``eco_cacc_profile`` plus the report.
+``eco_cacc_eval``, ``eco_cacc_saving``, ``eco_cacc_summary`` and ``eco_cacc_profile``, the
+saving's sensitivity to the fuel model (``eco_cacc_saving_uncertainty``) and to the idle
+rate (``eco_cacc_idle_sensitivity``, ``eco_cacc_eval_idle``), the grade sweep on the
+simulator study's roads (``eco_cacc_eval_grade``, ``eco_cacc_grade_summary``), and the
+report.
 """
 
 from __future__ import annotations
 
+import math
 import sys
 import time
 from dataclasses import dataclass
@@ -38,8 +43,80 @@ CODE_SOURCES = ("pipeline/eco_cacc.py", "pipeline/eco_cacc_job.py", "pipeline/ph
                 "sql/macros.sql")
 OUTPUT_TABLES = ("eco_cacc_eval", "eco_cacc_saving", "eco_cacc_summary", "eco_cacc_profile",
                  "eco_cacc_saving_uncertainty", "eco_cacc_idle_sensitivity",
-                 "eco_cacc_eval_idle")
+                 "eco_cacc_eval_idle", "eco_cacc_eval_grade", "eco_cacc_grade_summary")
 """What a build writes: a stamp is only trusted while the warehouse still holds them."""
+
+
+def _check_numbers(params, name: str, lowest: float, strict: bool) -> None:
+    """ConfigError unless ``params.name`` is a finite number (or a non-empty tuple of them)
+    above ``lowest`` (``strict``) or at least it."""
+    value = getattr(params, name)
+    values = value if isinstance(value, tuple) else (value,)
+    if not values or not all(math.isfinite(v) and (v > lowest if strict else v >= lowest)
+                             for v in values):
+        what = "a non-empty list of numbers" if isinstance(value, tuple) else "a number"
+        raise ConfigError(f"{name} must be {what} {'>' if strict else '>='} {lowest:g} "
+                          f"(got {list(values) if isinstance(value, tuple) else value!r})")
+
+
+def _check_unique(params, name: str) -> None:
+    """ConfigError when the tuple ``params.name`` repeats a value (a repeated approach
+    would be paired with itself twice over)."""
+    values = getattr(params, name)
+    repeated = sorted({v for v in values if values.count(v) > 1})
+    if repeated:
+        raise ConfigError(f"{name} lists {', '.join(f'{v:g}' for v in repeated)} more than once")
+
+
+def _check_grade(name: str, grade) -> None:
+    """ConfigError unless ``grade`` is a number within +/- MAX_GRADE (the calibration's
+    grade clip)."""
+    if not (isinstance(grade, (int, float)) and math.isfinite(grade)
+            and abs(grade) <= MAX_GRADE):
+        raise ConfigError(f"{name} must be a number within +/- {MAX_GRADE:g} (got {grade!r})")
+
+
+MAX_GRADE = 0.15
+"""Largest road grade (rise/run) an approach may have: the calibration's grade clip."""
+STUDY_SPEED_KMH = 30.0 * 1.609344
+"""The driving-simulator study's instructed speed, 30 mph (study.md section 5), km/h."""
+
+
+@dataclass(frozen=True)
+class GradeSweepParams:
+    """Eco-CACC on the driving-simulator study's roads: its grades at its speed.
+
+    The simulator scenarios climb or descend 3 % (study.md section 5, table of scenarios)
+    with drivers asked to hold 30 mph, and log 200 m before to 200 m after each signal.
+    The sweep evaluates every strategy on ``speeds_kmh`` x the job's ``times_to_green_s``
+    x ``d_up_m`` at each of ``grades``, with the limit ``speed_limit_kmh`` and one zone
+    exit per vehicle type for every grade (:func:`sweep_d_down_m`), so the grades are
+    compared over the same zone.
+    """
+
+    grades: tuple[float, ...] = (-0.03, 0.0, 0.03)
+    """Road grades, rise/run (each within +/- 0.15; empty: no sweep)."""
+    speed_limit_kmh: float = STUDY_SPEED_KMH
+    """u_f of the sweep, km/h: 30 mph, the simulator study's instructed speed."""
+    speeds_kmh: tuple[float, ...] = (20.0, 25.0, 30.0, 35.0, 40.0, 45.0)
+    """Arrival speeds, km/h."""
+    d_up_m: tuple[float, ...] = (200.0,)
+    """Zone entry to stop line, m: the study logs from 200 m before each signal."""
+    d_down_m: float = 0.0
+    """Stop line to zone exit, m; 0: per vehicle type, the longer of the job's rule on a
+    level road (from rest to the limit at throttle 0.3) and the distance the base driver
+    (throttle 0.5 from rest) needs to regain the limit on the steepest climb of
+    ``grades``."""
+
+    def __post_init__(self) -> None:
+        _check_numbers(self, "speeds_kmh", 0.0, strict=False)
+        for name in ("speed_limit_kmh", "d_up_m"):
+            _check_numbers(self, name, 0.0, strict=True)
+        _check_numbers(self, "d_down_m", 0.0, strict=False)
+        for name in ("grades", "speeds_kmh", "d_up_m"):
+            _check_unique(self, name)
+        for grade in self.grades:
+            _check_grade("grade_sweep grades", grade)
 
 
 @dataclass(frozen=True)
@@ -69,40 +146,26 @@ class EcoCaccParams:
     of a), at least the base driver's and GLOSA's 1.5. Eco-CACC's case 2 searches up to it;
     an approach that needs more is infeasible (with that reason). A comfort bound for
     standing passengers is far lower."""
+    grade_sweep: GradeSweepParams = GradeSweepParams()
+    """Eco-CACC on the simulator study's grades and speed (``eco_cacc_eval_grade``,
+    ``eco_cacc_grade_summary``)."""
     duckdb: DuckDBSettings = DuckDBSettings()
 
     def __post_init__(self) -> None:
-        import math
-
-        def check(name: str, lowest: float, strict: bool) -> None:
-            value = getattr(self, name)
-            values = value if isinstance(value, tuple) else (value,)
-            if not values or not all(math.isfinite(v) and (v > lowest if strict else v >= lowest)
-                                     for v in values):
-                what = "a non-empty list of numbers" if isinstance(value, tuple) else "a number"
-                raise ConfigError(f"{name} must be {what} {'>' if strict else '>='} {lowest:g} "
-                                  f"(got {list(values) if isinstance(value, tuple) else value!r})")
-
         for name in ("speeds_kmh", "times_to_green_s", "profile_speed_kmh",
                      "profile_times_to_green_s"):
-            check(name, 0.0, strict=False)
+            _check_numbers(self, name, 0.0, strict=False)
         for name in ("d_up_m", "speed_limit_kmh", "heatmap_d_up_m", "profile_d_up_m"):
-            check(name, 0.0, strict=True)
-        check("d_down_m", 0.0, strict=False)
-        check("max_decel_mps2", 0.0, strict=True)
+            _check_numbers(self, name, 0.0, strict=True)
+        _check_numbers(self, "d_down_m", 0.0, strict=False)
+        _check_numbers(self, "max_decel_mps2", 0.0, strict=True)
         for name in ("speeds_kmh", "times_to_green_s", "d_up_m", "profile_times_to_green_s"):
-            values = getattr(self, name)
-            repeated = sorted({v for v in values if values.count(v) > 1})
-            if repeated:  # a repeated approach would be paired with itself twice over
-                raise ConfigError(f"{name} lists {', '.join(f'{v:g}' for v in repeated)} more "
-                                  "than once")
+            _check_unique(self, name)
         try:
             self.advisor_settings()
         except ValueError as exc:
             raise ConfigError(f"max_decel_mps2 ({self.max_decel_mps2:g}): {exc}") from exc
-        if not (isinstance(self.grade, (int, float)) and math.isfinite(self.grade)
-                and abs(self.grade) <= 0.15):
-            raise ConfigError(f"grade must be a number within +/- 0.15 (got {self.grade!r})")
+        _check_grade("grade", self.grade)
         if self.heatmap_d_up_m not in self.d_up_m:
             raise ConfigError(f"heatmap_d_up_m ({self.heatmap_d_up_m:g}) must be one of d_up_m")
 
@@ -149,6 +212,13 @@ EVAL_DDL = ("vehicle_type VARCHAR, initial_speed_kmh DOUBLE, time_to_green_s DOU
             "decel_mps2 DOUBLE, throttle DOUBLE, fuel_ml DOUBLE, travel_time_s DOUBLE, "
             "stops INTEGER, feasible BOOLEAN, reason VARCHAR, fuel_ml_per_a0 DOUBLE, "
             "fuel_ml_per_a1 DOUBLE, fuel_ml_per_a2 DOUBLE, rest_s DOUBLE")
+EVAL_GRADE_DOC = {**EVAL_DOC,
+                  "grade": "Road grade of the approach, rise/run (one of grade_sweep grades).",
+                  "d_down_m": "Stop line to zone exit, m: grade_sweep d_down_m, or per "
+                              "vehicle type the longer of the level-road rule (rest to the "
+                              "limit at throttle 0.3) and the base driver's distance from "
+                              "rest to the limit at throttle 0.5 on the steepest climb "
+                              "(the same on every grade)."}
 EVAL_IDLE_DOC = {
     **EVAL_DOC,
     "strategy": "eco_cacc (base and GLOSA do not depend on the fuel model: their plans are "
@@ -387,17 +457,86 @@ def summary_parts(evaluation, vehicle_types, columns, eco_columns=()):
                 yield vt, versus, case, pairs[pairs.case == case]
 
 
-def _grid(params: EcoCaccParams, vehicle, fuel_model, strategies=None):
+def _grid(params: EcoCaccParams, vehicle, fuel_model, strategies=None, **roads):
     """The job's evaluation grid (``params``) of ``strategies`` (all by default) for one
-    vehicle and fuel model, with the fuel basis and the time at rest."""
+    vehicle and fuel model, with the fuel basis and the time at rest.
+
+    ``roads`` replaces the grid's ``speeds_kmh``, ``d_up_m``, ``speed_limit_kmh``,
+    ``d_down_m`` (0 or None: the default) or ``grade`` (the grade sweep's)."""
     from pipeline import eco_cacc
 
-    return eco_cacc.evaluation_grid(vehicle, fuel_model, params.speeds_kmh,
-                                    params.times_to_green_s, params.d_up_m,
-                                    params.speed_limit_kmh, params.d_down_m or None,
+    unknown = set(roads) - {"speeds_kmh", "d_up_m", "speed_limit_kmh", "d_down_m", "grade"}
+    if unknown:
+        raise TypeError(f"_grid got unknown road settings {sorted(unknown)}")
+    road = {name: roads.get(name, getattr(params, name))
+            for name in ("speeds_kmh", "d_up_m", "speed_limit_kmh", "d_down_m", "grade")}
+    return eco_cacc.evaluation_grid(vehicle, fuel_model, road["speeds_kmh"],
+                                    params.times_to_green_s, road["d_up_m"],
+                                    road["speed_limit_kmh"], road["d_down_m"] or None,
                                     strategies=strategies or eco_cacc.STRATEGIES,
-                                    grade=params.grade, settings=params.advisor_settings(),
-                                    fuel_basis=True)
+                                    grade=road["grade"], settings=params.advisor_settings(),
+                                    fuel_basis=True).assign(grade=float(road["grade"]))
+
+
+def sweep_d_down_m(vehicle, sweep: GradeSweepParams, settings) -> float | None:
+    """The grade sweep's zone exit for one vehicle, m (the same on every grade).
+
+    ``sweep.d_down_m`` when given; else the longer of the job's level-road rule (from rest
+    to ``sweep.speed_limit_kmh`` at ``settings.d_down_throttle``, 0.3) and, over the
+    sweep's ``grades``, the distance from rest to the limit at the base driver's and
+    GLOSA's pull-away throttle (``settings.typical_throttle``, 0.5): the shortest exit in
+    which the base driver, stopped at the line, regains the limit on every grade where
+    that throttle can (on the others its plans are infeasible, with the reason). None
+    when neither exists (every approach then infeasible, with the reason).
+    """
+    from pipeline.eco_cacc import default_d_down_m
+
+    if sweep.d_down_m:
+        return float(sweep.d_down_m)
+    rules = [(settings.d_down_throttle, 0.0),
+             *((settings.typical_throttle, grade) for grade in sweep.grades)]
+    lengths = []
+    for throttle, grade in rules:
+        try:
+            lengths.append(default_d_down_m(vehicle, sweep.speed_limit_kmh, throttle, grade,
+                                            settings.dt_s))
+        except ValueError:
+            continue  # that throttle cannot reach the limit there
+    return max(lengths) if lengths else None
+
+
+def grade_sweep_evaluation(models: dict, params: EcoCaccParams):
+    """Every strategy on the grade sweep's grid (``params.grade_sweep``), per vehicle type
+    and grade.
+
+    Parameters
+    ----------
+    models : dict
+        Vehicle type -> (vehicle, convex model) (:func:`_vehicles_and_models`).
+    params : EcoCaccParams
+        The job's parameters: the sweep's grades, limit, arrival speeds and d_up, the job's
+        times to green and deceleration bound.
+
+    Returns
+    -------
+    pandas.DataFrame
+        The ``eco_cacc_eval_grade`` rows (``eco_cacc_eval``'s columns), grades in the
+        sweep's order within each vehicle type; no rows when the sweep has no grades.
+    """
+    import pandas as pd
+
+    sweep = params.grade_sweep
+    settings = params.advisor_settings()
+    frames = []
+    for vt, (vehicle, model) in sorted(models.items()):
+        d_down = sweep_d_down_m(vehicle, sweep, settings)
+        frames += [_grid(params, vehicle, model, speeds_kmh=sweep.speeds_kmh,
+                         d_up_m=sweep.d_up_m, speed_limit_kmh=sweep.speed_limit_kmh,
+                         d_down_m=d_down, grade=grade).assign(vehicle_type=vt)
+                   for grade in sweep.grades]
+    if not frames:
+        return empty_frame(eval_table_columns(), ("vehicle_type", "strategy", "case", "reason"))
+    return pd.concat(frames, ignore_index=True)[eval_table_columns()]
 
 
 def reoptimised_at_idle(models: dict, idle: dict[str, float], params: EcoCaccParams):
@@ -425,7 +564,7 @@ def reoptimised_at_idle(models: dict, idle: dict[str, float], params: EcoCaccPar
     columns = [*eval_table_columns(), "idle_lps"]
     if not frames:
         return empty_frame(columns, ("vehicle_type", "strategy", "case", "reason"))
-    return pd.concat(frames, ignore_index=True).assign(grade=float(params.grade))[columns]
+    return pd.concat(frames, ignore_index=True)[columns]
 
 
 def empty_frame(columns, text_columns=()):
@@ -676,10 +815,13 @@ def run_eco_cacc(db_path: Path, reports_dir: Path, config_path: Path | None = No
                                             time_to_green_s=ttg, d_up_m=params.profile_d_up_m,
                                             case=res.case))
     evaluation = pd.concat(frames, ignore_index=True)
-    evaluation = evaluation.assign(grade=float(params.grade))[eval_table_columns()]
+    evaluation = evaluation[eval_table_columns()]
     t0 = time.perf_counter()
     at_idle = reoptimised_at_idle(models, idle, params)
     timings["reoptimised_at_idle_s"] = round(time.perf_counter() - t0, 3)
+    t0 = time.perf_counter()
+    by_grade = grade_sweep_evaluation(models, params)
+    timings["grade_sweep_s"] = round(time.perf_counter() - t0, 3)
     savings = saving_frame(evaluation)
     # (none when every profile approach is infeasible, e.g. a grade the exit cannot climb)
     profile = (pd.concat(profiles, ignore_index=True)[list(PROFILE_DOC)] if profiles
@@ -710,11 +852,21 @@ def run_eco_cacc(db_path: Path, reports_dir: Path, config_path: Path | None = No
                f"d_up {params.profile_d_up_m:g} m and times to green "
                f"{', '.join(f'{t:g}' for t in params.profile_times_to_green_s)} s, every "
                "strategy and vehicle type.", PROFILE_DOC)
-        con.execute(SUMMARY_SQL)
+        con.execute(summary_sql("eco_cacc_summary", "eco_cacc_eval"))
         comment_table(con, "main.eco_cacc_summary",
                       "Summed fuel of Eco-CACC against base and GLOSA per vehicle type, overall "
                       "and per Eco-CACC case, over the feasible approaches of eco_cacc_saving.",
                       SUMMARY_DOC)
+        sweep = params.grade_sweep
+        write_frame(con, "eco_cacc_eval_grade", _round_frame(by_grade), EVAL_DDL,
+                    "Every strategy on the simulator study's roads: grades "
+                    f"{', '.join(f'{g:g}' for g in sweep.grades) or '(none)'} at a "
+                    f"{sweep.speed_limit_kmh:g} km/h limit (the grade_sweep parameters), one "
+                    "zone per vehicle type on every grade.", EVAL_GRADE_DOC)
+        con.execute(summary_sql("eco_cacc_grade_summary", "eco_cacc_eval_grade", by_grade=True))
+        comment_table(con, "main.eco_cacc_grade_summary",
+                      "eco_cacc_summary of the grade sweep (eco_cacc_eval_grade), per vehicle "
+                      "type and grade.", GRADE_SUMMARY_DOC)
         write_frame(con, "eco_cacc_saving_uncertainty",
                     saving_uncertainty(evaluation, resamples), UNCERTAINTY_DDL,
                     "The saving of eco_cacc_summary under each resampled convex model of the "
@@ -748,22 +900,31 @@ def run_eco_cacc(db_path: Path, reports_dir: Path, config_path: Path | None = No
     return section
 
 
-SUMMARY_SQL = """
-CREATE OR REPLACE TABLE main.eco_cacc_summary AS
-WITH joined AS (
-    SELECT s.*, e."case", e.stops AS stops_eco, o.stops AS stops_other
-    FROM main.eco_cacc_saving AS s
-    JOIN main.eco_cacc_eval AS e
-      ON e.vehicle_type = s.vehicle_type AND e.strategy = 'eco_cacc'
-     AND e.initial_speed_kmh = s.initial_speed_kmh AND e.time_to_green_s = s.time_to_green_s
-     AND e.d_up_m = s.d_up_m
-    JOIN main.eco_cacc_eval AS o
-      ON o.vehicle_type = s.vehicle_type AND o.strategy = s.versus
-     AND o.initial_speed_kmh = s.initial_speed_kmh AND o.time_to_green_s = s.time_to_green_s
-     AND o.d_up_m = s.d_up_m
+def summary_sql(table: str, source: str, by_grade: bool = False) -> str:
+    """SQL creating ``main.table``: the summed fuel of Eco-CACC against base and GLOSA over
+    the approaches of the evaluation table ``main.source`` feasible for both, per vehicle
+    type (and grade, ``by_grade``) and versus, overall ('all') and per Eco-CACC case."""
+    grade = "grade, " if by_grade else ""
+    same_grade = "\n     AND o.grade = e.grade" if by_grade else ""
+    return f"""
+CREATE OR REPLACE TABLE main.{table} AS
+WITH plans AS (
+    SELECT * FROM main.{source} WHERE feasible
+),
+paired AS (
+    SELECT e.vehicle_type, {'e.grade, ' if by_grade else ''}o.strategy AS versus, e."case",
+           e.fuel_ml AS fuel_ml_eco, o.fuel_ml AS fuel_ml_other,
+           e.travel_time_s - o.travel_time_s AS time_cost_s,
+           e.stops AS stops_eco, o.stops AS stops_other
+    FROM plans AS e
+    JOIN plans AS o
+      ON o.vehicle_type = e.vehicle_type AND o.strategy IN ('base', 'glosa')
+     AND o.initial_speed_kmh = e.initial_speed_kmh AND o.time_to_green_s = e.time_to_green_s
+     AND o.d_up_m = e.d_up_m{same_grade}
+    WHERE e.strategy = 'eco_cacc'
 ),
 final AS (
-    SELECT vehicle_type, versus, coalesce("case", 'all') AS "case",
+    SELECT vehicle_type, {grade}versus, coalesce("case", 'all') AS "case",
            count(*) AS approaches,
            round_sig(sum(fuel_ml_eco), 12) AS fuel_ml_eco,
            round_sig(sum(fuel_ml_other), 12) AS fuel_ml_other,
@@ -772,11 +933,13 @@ final AS (
            round_sig(avg(time_cost_s), 12) AS mean_time_cost_s,
            count(*) FILTER (WHERE stops_eco > 0) AS stopping_eco,
            count(*) FILTER (WHERE stops_other > 0) AS stopping_other
-    FROM joined
-    GROUP BY GROUPING SETS ((vehicle_type, versus, "case"), (vehicle_type, versus))
+    FROM paired
+    GROUP BY GROUPING SETS ((vehicle_type, {grade}versus, "case"), (vehicle_type, {grade}versus))
 )
-SELECT * FROM final ORDER BY vehicle_type, versus, "case" = 'all' DESC, "case"
+SELECT * FROM final ORDER BY vehicle_type, {grade}versus, "case" = 'all' DESC, "case"
 """
+
+
 SUMMARY_DOC = {
     "vehicle_type": "Vehicle type.", "versus": "base or glosa.",
     '"case"': "Eco-CACC case of the approaches summed ('all' = every case).",
@@ -788,6 +951,10 @@ SUMMARY_DOC = {
                     "choose a stop when it costs least fuel).",
     "stopping_other": "Approaches where the other strategy stops.",
 }
+
+GRADE_SUMMARY_DOC = {**{k: v for k, v in SUMMARY_DOC.items() if k == "vehicle_type"},
+                     "grade": "Road grade of the approaches, rise/run (grade_sweep grades).",
+                     **{k: v for k, v in SUMMARY_DOC.items() if k != "vehicle_type"}}
 
 
 def _has_table(con, name: str) -> bool:

@@ -96,7 +96,8 @@ def test_the_grade_parameter_sets_every_approachs_road(tmp_path):
     assert all(uphill[k][1] > level[k][1] for k in level)
     text = (rep / "eco_cacc.md").read_text()
     assert "road grade 0.01, d_down 500 m." in text
-    assert "(d_down: 500 m, the `d_down_m` parameter)" in text and "throttle 0.3)" not in text
+    assert "(d_down: 500 m, the `d_down_m` parameter)" in text
+    assert "(d_down: the distance to reach the limit from rest at throttle 0.3)" not in text
     # too steep for the default d_down: every row infeasible with the reason, and the
     # report says there is nothing to draw (the job crashed on the empty profiles)
     (tmp_path / "steep.toml").write_text(SMALL_GRID + "grade = 0.08\n")
@@ -140,6 +141,9 @@ def test_the_deceleration_bound_holds_every_strategy_of_the_job(tmp_path):
     ("max_decel_mps2 = -1.0", "max_decel_mps2 must be a number > 0"),
     ("speeds_kmh = [20.0, 30.0, 20.0]", "speeds_kmh lists 20 more than once"),
     ("d_up_m = [150.0, 150.0]", "d_up_m lists 150 more than once"),
+    ("[grade_sweep]\ngrades = [0.03, 0.0, 0.03]", r"\[grade_sweep\]: grades lists 0.03 more"),
+    ("[grade_sweep]\ngrades = [-0.2]", r"grade_sweep grades must be a number within \+/- 0.15"),
+    ("[grade_sweep]\nspeed_limit_kmh = 0.0", "speed_limit_kmh must be a number > 0"),
 ])
 def test_bad_eco_cacc_parameters_are_config_errors(tmp_path, line, message):
     from pipeline.config import ConfigError, load_params
@@ -357,7 +361,8 @@ def test_the_report_states_the_saving_interval_and_the_job_follows_the_resamples
         assert n_u == n_s and n == n_fitted > 100 and low < high
         assert abs(mean - point) < 3 * se
     text = (rep / "eco_cacc.md").read_text()
-    lines = [line for line in text.splitlines() if line.startswith("| diesel |")]
+    main = text.split("## Eco-CACC on the simulator study's roads")[0]  # not the grade sweep
+    lines = [line for line in main.splitlines() if line.startswith("| diesel |")]
     assert len(lines) == len(rows) >= 4  # the small grid: 2 comparisons x (all, cases)
     for line, (*_, low, high, _, vt, versus, case) in zip(lines, rows, strict=True):
         assert line.startswith(f"| {vt} | {versus} | {case} |")
@@ -460,3 +465,89 @@ def test_the_report_states_the_saving_interval_and_the_job_follows_the_resamples
     assert check[4] == pytest.approx(0.5 * check[5], rel=1e-11)
     # cheaper waits: some plans change, rest longer and stop, and the saving grows
     assert sens[3] >= 1 and sens[4] > sens[5] and sens[6] >= 1 and sens[7] > sens[8]
+
+
+def test_the_grade_sweep_on_the_jobs_own_road_reproduces_its_tables(tmp_path):
+    # a sweep of the job's grid at the job's level road: the same plans (the sweep's zone
+    # rule is the job's on a level road: throttle 0.5 needs less room than 0.3) and the
+    # same summary, through the one summary SQL
+    _, db, rep, _ = _calibrated(tmp_path)
+    cfg = tmp_path / "same.toml"
+    cfg.write_text(SMALL_GRID + "\n[grade_sweep]\ngrades = [0.0]\nspeed_limit_kmh = 65.0\n"
+                   "speeds_kmh = [30.0, 50.0]\nd_up_m = [250.0]\n")
+    run_eco_cacc(db, rep, cfg)
+    con = duckdb.connect(str(db), read_only=True)
+    try:
+        plans = con.execute("SELECT * EXCLUDE (reason) FROM eco_cacc_eval ORDER BY ALL").fetchall()
+        swept = con.execute("SELECT * EXCLUDE (reason) FROM eco_cacc_eval_grade "
+                            "ORDER BY ALL").fetchall()
+        summary = con.execute('SELECT * FROM eco_cacc_summary ORDER BY ALL').fetchall()
+        by_grade = con.execute('SELECT * EXCLUDE (grade) FROM eco_cacc_grade_summary '
+                               'ORDER BY ALL').fetchall()
+        grades = con.execute("SELECT DISTINCT grade FROM eco_cacc_grade_summary").fetchall()
+    finally:
+        con.close()
+    assert len(plans) == 18 and swept == plans
+    assert len(summary) >= 4 and by_grade == summary and grades == [(0.0,)]
+    text = (rep / "eco_cacc.md").read_text()
+    assert "## Eco-CACC on the simulator study's roads (grade sweep)" in text
+    assert "| 0 | base | 6 of 6 |" in text
+
+
+def test_the_sweeps_zone_lets_the_base_driver_regain_the_limit_on_the_steepest_climb():
+    # hand check of the zone rule with the test bus: the exit is the distance from rest to
+    # the limit at throttle 0.5 on the steepest climb (when longer than the level rule at
+    # 0.3), so the base driver stopped at the line on red just makes it; a metre less and
+    # it cannot
+    from pipeline import eco_cacc as ec
+    from pipeline.eco_cacc_job import GradeSweepParams, sweep_d_down_m
+    from tests.test_eco_cacc import BUS, DIESEL
+
+    settings = ec.DEFAULT_SETTINGS
+    limit = 30 * 1.609344
+    level = ec.default_d_down_m(BUS, limit, 0.3, 0.0)
+    climb = ec.default_d_down_m(BUS, limit, 0.5, 0.03)
+    assert climb > level  # on this bus the climb sets the zone
+    sweep = GradeSweepParams(grades=(-0.03, 0.0, 0.03))
+    assert sweep_d_down_m(BUS, sweep, settings) == climb
+    assert sweep_d_down_m(BUS, GradeSweepParams(grades=(-0.03, 0.0)), settings) == level
+    assert sweep_d_down_m(BUS, GradeSweepParams(d_down_m=333.0), settings) == 333.0
+
+    def base_stopped_at_the_line(d_down_m):  # 200 m at 30 km/h takes 24 s: waits for green
+        res = ec.evaluate_approach(BUS, DIESEL, ec.Approach(30.0, 45.0, 200.0, d_down_m=d_down_m,
+                                                            speed_limit_kmh=limit, grade=0.03),
+                                   "base")
+        return res
+    made_it = base_stopped_at_the_line(climb)
+    assert made_it.feasible and made_it.stops == 1
+    short = base_stopped_at_the_line(climb - 1.0)
+    assert not short.feasible and "does not reach the speed limit" in short.reason
+    # 65 km/h: throttle 0.5 cannot hold it up a 3 % climb (F <= R), so the climb sets no
+    # zone and its plans are infeasible, with the reason
+    high = GradeSweepParams(grades=(0.0, 0.03), speed_limit_kmh=65.0)
+    with pytest.raises(ValueError, match="cannot reach"):
+        ec.default_d_down_m(BUS, 65.0, 0.5, 0.03)
+    assert sweep_d_down_m(BUS, high, settings) == ec.default_d_down_m(BUS, 65.0, 0.3, 0.0)
+
+
+def test_the_grade_sweep_table_spans_its_grades_and_an_empty_sweep_writes_none(tmp_path):
+    _, db, rep, cfg = _calibrated(tmp_path)
+    run_eco_cacc(db, rep, cfg)  # the default sweep: the study's -3 %, level, +3 % at 30 mph
+    con = duckdb.connect(str(db), read_only=True)
+    rows = con.execute("""SELECT grade, count(*), count(DISTINCT d_down_m)
+        FROM eco_cacc_eval_grade GROUP BY grade ORDER BY grade""").fetchall()
+    fuel = dict(con.execute("""SELECT grade, sum(fuel_ml) FROM eco_cacc_eval_grade
+        WHERE strategy = 'base' AND feasible GROUP BY grade""").fetchall())
+    con.close()
+    # 6 speeds x 3 times to green x 1 d_up x 3 strategies per grade, one zone for all
+    assert rows == [(-0.03, 54, 1), (0.0, 54, 1), (0.03, 54, 1)]
+    assert fuel[-0.03] < fuel[0.0] < fuel[0.03]  # m g sin(theta) in the resistance
+    assert "grades -0.03, 0, +0.03" in (rep / "eco_cacc.md").read_text()
+    cfg.write_text(SMALL_GRID + "\n[grade_sweep]\ngrades = []\n")
+    run_eco_cacc(db, rep, cfg)
+    con = duckdb.connect(str(db), read_only=True)
+    n = con.execute("SELECT (SELECT count(*) FROM eco_cacc_eval_grade), "
+                    "(SELECT count(*) FROM eco_cacc_grade_summary)").fetchone()
+    con.close()
+    assert n == (0, 0)
+    assert "grade sweep" not in (rep / "eco_cacc.md").read_text()

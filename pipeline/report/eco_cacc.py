@@ -188,6 +188,66 @@ def _reoptimised_note(summary: list[dict]) -> str:
             + (f" All approaches: {said}." if said else ""))
 
 
+def _grade_section(con, p: dict) -> list[str]:
+    """The grade sweep (``eco_cacc_grade_summary``, ``eco_cacc_eval_grade``): Eco-CACC on
+    the simulator study's roads; nothing when the sweep has no grades."""
+    sweep = p["grade_sweep"]
+    if not sweep["grades"]:
+        return []
+    rows = _records(con, """SELECT * FROM eco_cacc_grade_summary WHERE "case" = 'all'
+        ORDER BY vehicle_type, versus, grade""")
+    zones = _records(con, """SELECT vehicle_type, min(d_down_m) AS d_down_m,
+            count(DISTINCT d_down_m) AS n_zones, count(*) FILTER (WHERE d_down_m IS NULL) AS no_zone
+        FROM eco_cacc_eval_grade GROUP BY ALL ORDER BY ALL""")
+    infeasible = _records(con, """SELECT vehicle_type, grade, strategy, reason, count(*) AS n
+        FROM eco_cacc_eval_grade WHERE NOT feasible GROUP BY ALL ORDER BY ALL""")
+    grid = len(sweep["speeds_kmh"]) * len(p["times_to_green_s"]) * len(sweep["d_up_m"])
+    for r in rows:
+        r["paired"] = f"{r['approaches']} of {grid}"
+    exits = "; ".join(
+        f"{z['vehicle_type']}: "
+        + (f"{fmt_num(z['d_down_m'], 1, 'f')} m" if z["d_down_m"] is not None else "none")
+        for z in zones)
+    how = (f"{sweep['d_down_m']:g} m, the `grade_sweep.d_down_m` parameter" if sweep["d_down_m"]
+           else "per vehicle type, the longer of the level-road rule (rest to the limit at "
+                "throttle 0.3) and the distance the base driver needs from rest to the limit "
+                "at throttle 0.5 on the steepest climb")
+    grades = ", ".join(f"{g:+g}" if g else "0" for g in sweep["grades"])
+    out = ["## Eco-CACC on the simulator study's roads (grade sweep)", "",
+           "The driving-simulator scenarios climb or descend 3 % and ask drivers to hold "
+           "30 mph, logging from 200 m before each signal (study.md section 5). The same "
+           f"three strategies on grades {grades} (`eco_cacc_eval_grade`, "
+           "`eco_cacc_grade_summary`; the `[grade_sweep]` parameters): arrival speeds "
+           f"{', '.join(f'{v:g}' for v in sweep['speeds_kmh'])} km/h, the times to green "
+           f"above, d_up {', '.join(f'{d:g}' for d in sweep['d_up_m'])} m, limit "
+           f"{fmt_num(sweep['speed_limit_kmh'], 2, 'f')} km/h, and a zone exit d_down ("
+           f"{how}: {exits}). A type's zone and grid are the same on every grade, so its "
+           "rows differ by the grade and by which approaches are feasible on it. These are "
+           "the calibrated bus models' predictions for the advisor's plans, not what the "
+           "simulator's drivers did (see the study report).", "",
+           md_table(rows, [("vehicle_type", "vehicle type"), ("grade", "grade"),
+                           ("versus", "versus"), ("paired", "approaches"),
+                           ("fuel_ml_eco", "Eco-CACC fuel (mL)"), ("fuel_ml_other", "other (mL)"),
+                           ("saving_pct", "saving %"), ("mean_time_cost_s", "mean time cost (s)"),
+                           ("stopping_eco", "Eco-CACC stops"), ("stopping_other", "other stops")],
+                    {"vehicle_type": str, "versus": str, "paired": str,
+                     "grade": lambda g: f"{g:+g}" if g else "0",
+                     "fuel_ml_eco": lambda v: fmt_num(v, 1, "f"),
+                     "fuel_ml_other": lambda v: fmt_num(v, 1, "f"),
+                     "saving_pct": lambda v: fmt_num(v, 2, "f"),
+                     "mean_time_cost_s": lambda v: fmt_num(v, 2, "f")}), "",
+           "Approaches counts those feasible for both strategies, of the grid's "
+           f"{grid} per grade; the per-case sums are in `eco_cacc_grade_summary`."]
+    if infeasible:
+        out += ["", "Infeasible on the sweep's roads:", "",
+                md_table(infeasible, [("vehicle_type", "vehicle type"), ("grade", "grade"),
+                                      ("strategy", "strategy"), ("reason", "reason"),
+                                      ("n", "approaches")],
+                         {"vehicle_type": str, "strategy": str, "reason": str,
+                          "grade": lambda g: f"{g:+g}" if g else "0"})]
+    return [*out, ""]
+
+
 def build_markdown(con, section: dict, figures: dict) -> str:
     summary = _records(con, """
         SELECT s.*, u.ci_low, u.ci_high, u.n_resamples, i.saving_pct_idle, i.idle_lps, i.a0_lps,
@@ -265,6 +325,7 @@ def build_markdown(con, section: dict, figures: dict) -> str:
                                    ("heatmaps", "saving heatmaps"))
              for line in (f"![{alt}]({figures[key]})" if figures[key] else
                           f"No {alt}: no approach they draw is feasible (see below).", ""))]
+    out += _grade_section(con, p)
     if infeasible:
         out += ["## Infeasible approaches", "",
                 md_table(infeasible, [("vehicle_type", "vehicle type"), ("strategy", "strategy"),
