@@ -90,23 +90,23 @@ class GradeSweepParams:
     with drivers asked to hold 30 mph, and log 200 m before to 200 m after each signal.
     The sweep evaluates every strategy on ``speeds_kmh`` x the job's ``times_to_green_s``
     x ``d_up_m`` at each of ``grades``, with the limit ``speed_limit_kmh`` and one zone
-    exit per vehicle type for every grade (:func:`sweep_d_down_m`), so the grades are
-    compared over the same zone.
+    exit for every vehicle type and grade (:func:`sweep_d_down_m`), so grades and types
+    are compared over the same zone.
     """
 
     grades: tuple[float, ...] = (-0.03, 0.0, 0.03)
     """Road grades, rise/run (each within +/- 0.15; empty: no sweep)."""
     speed_limit_kmh: float = STUDY_SPEED_KMH
     """u_f of the sweep, km/h: 30 mph, the simulator study's instructed speed."""
-    speeds_kmh: tuple[float, ...] = (20.0, 25.0, 30.0, 35.0, 40.0, 45.0)
-    """Arrival speeds, km/h."""
+    speeds_kmh: tuple[float, ...] = (20.0, 25.0, 30.0, 35.0, 40.0, 45.0, STUDY_SPEED_KMH)
+    """Arrival speeds, km/h (up to the instructed 30 mph)."""
     d_up_m: tuple[float, ...] = (200.0,)
     """Zone entry to stop line, m: the study logs from 200 m before each signal."""
     d_down_m: float = 0.0
-    """Stop line to zone exit, m; 0: per vehicle type, the longer of the job's rule on a
-    level road (from rest to the limit at throttle 0.3) and the distance the base driver
-    (throttle 0.5 from rest) needs to regain the limit on the steepest climb of
-    ``grades``."""
+    """Stop line to zone exit, m (one for every type and grade); 0: the longest, over the
+    vehicle types, of the job's rule on a level road (from rest to the limit at throttle
+    0.3) and the distance the base driver (throttle 0.5 from rest) needs to regain the
+    limit on the steepest climb of ``grades`` (:func:`sweep_d_down_m`)."""
 
     def __post_init__(self) -> None:
         _check_numbers(self, "speeds_kmh", 0.0, strict=False)
@@ -116,7 +116,7 @@ class GradeSweepParams:
         for name in ("grades", "speeds_kmh", "d_up_m"):
             _check_unique(self, name)
         for grade in self.grades:
-            _check_grade("grade_sweep grades", grade)
+            _check_grade("grades", grade)
 
 
 @dataclass(frozen=True)
@@ -214,11 +214,11 @@ EVAL_DDL = ("vehicle_type VARCHAR, initial_speed_kmh DOUBLE, time_to_green_s DOU
             "fuel_ml_per_a1 DOUBLE, fuel_ml_per_a2 DOUBLE, rest_s DOUBLE")
 EVAL_GRADE_DOC = {**EVAL_DOC,
                   "grade": "Road grade of the approach, rise/run (one of grade_sweep grades).",
-                  "d_down_m": "Stop line to zone exit, m: grade_sweep d_down_m, or per "
-                              "vehicle type the longer of the level-road rule (rest to the "
-                              "limit at throttle 0.3) and the base driver's distance from "
-                              "rest to the limit at throttle 0.5 on the steepest climb "
-                              "(the same on every grade)."}
+                  "d_down_m": "Stop line to zone exit, m, the same on every row: "
+                              "grade_sweep d_down_m, or the longest over the vehicle types "
+                              "of the level-road rule (rest to the limit at throttle 0.3) "
+                              "and the base driver's distance from rest to the limit at "
+                              "throttle 0.5 on the steepest climb (NULL: no such distance)."}
 EVAL_IDLE_DOC = {
     **EVAL_DOC,
     "strategy": "eco_cacc (base and GLOSA do not depend on the fuel model: their plans are "
@@ -478,16 +478,19 @@ def _grid(params: EcoCaccParams, vehicle, fuel_model, strategies=None, **roads):
                                     fuel_basis=True).assign(grade=float(road["grade"]))
 
 
-def sweep_d_down_m(vehicle, sweep: GradeSweepParams, settings) -> float | None:
-    """The grade sweep's zone exit for one vehicle, m (the same on every grade).
+def sweep_d_down_m(vehicles, sweep: GradeSweepParams, settings) -> float | None:
+    """The grade sweep's zone exit, m: one for every vehicle and grade, so all its rows
+    cover the same zone.
 
-    ``sweep.d_down_m`` when given; else the longer of the job's level-road rule (from rest
-    to ``sweep.speed_limit_kmh`` at ``settings.d_down_throttle``, 0.3) and, over the
-    sweep's ``grades``, the distance from rest to the limit at the base driver's and
-    GLOSA's pull-away throttle (``settings.typical_throttle``, 0.5): the shortest exit in
-    which the base driver, stopped at the line, regains the limit on every grade where
-    that throttle can (on the others its plans are infeasible, with the reason). None
-    when neither exists (every approach then infeasible, with the reason).
+    ``sweep.d_down_m`` when given; else the longest, over ``vehicles``, of the job's
+    level-road rule (from rest to ``sweep.speed_limit_kmh`` at ``settings.d_down_throttle``,
+    0.3) and, on each of the sweep's ``grades``, the distance from rest to the limit at the
+    base driver's and GLOSA's pull-away throttle (``settings.typical_throttle``, 0.5; the
+    lowest any strategy must leave the line with: case 2 takes an f_p below it only where
+    that is feasible): the
+    shortest exit in which the base driver, stopped at the line, regains the limit on every
+    grade where that throttle can. On a grade where it cannot, base's and GLOSA's plans
+    are infeasible, with the reason. None when no vehicle has any of these distances.
     """
     from pipeline.eco_cacc import default_d_down_m
 
@@ -496,18 +499,23 @@ def sweep_d_down_m(vehicle, sweep: GradeSweepParams, settings) -> float | None:
     rules = [(settings.d_down_throttle, 0.0),
              *((settings.typical_throttle, grade) for grade in sweep.grades)]
     lengths = []
-    for throttle, grade in rules:
-        try:
-            lengths.append(default_d_down_m(vehicle, sweep.speed_limit_kmh, throttle, grade,
-                                            settings.dt_s))
-        except ValueError:
-            continue  # that throttle cannot reach the limit there
+    for vehicle in vehicles:
+        for throttle, grade in rules:
+            try:
+                lengths.append(default_d_down_m(vehicle, sweep.speed_limit_kmh, throttle, grade,
+                                                settings.dt_s))
+            except ValueError:
+                continue  # that throttle cannot reach the limit there
     return max(lengths) if lengths else None
+
+
+NO_SWEEP_EXIT = ("no zone exit for the grade sweep (neither throttle 0.3 on a level road "
+                 "nor 0.5 on any of its grades reaches its limit): give grade_sweep.d_down_m")
 
 
 def grade_sweep_evaluation(models: dict, params: EcoCaccParams):
     """Every strategy on the grade sweep's grid (``params.grade_sweep``), per vehicle type
-    and grade.
+    and grade, over one zone (:func:`sweep_d_down_m`).
 
     Parameters
     ----------
@@ -527,16 +535,22 @@ def grade_sweep_evaluation(models: dict, params: EcoCaccParams):
 
     sweep = params.grade_sweep
     settings = params.advisor_settings()
-    frames = []
-    for vt, (vehicle, model) in sorted(models.items()):
-        d_down = sweep_d_down_m(vehicle, sweep, settings)
-        frames += [_grid(params, vehicle, model, speeds_kmh=sweep.speeds_kmh,
-                         d_up_m=sweep.d_up_m, speed_limit_kmh=sweep.speed_limit_kmh,
-                         d_down_m=d_down, grade=grade).assign(vehicle_type=vt)
-                   for grade in sweep.grades]
+    d_down = sweep_d_down_m([v for v, _ in models.values()], sweep, settings)
+    frames = [_grid(params, vehicle, model, speeds_kmh=sweep.speeds_kmh, d_up_m=sweep.d_up_m,
+                    speed_limit_kmh=sweep.speed_limit_kmh, d_down_m=d_down,
+                    grade=grade).assign(vehicle_type=vt)
+              for vt, (vehicle, model) in sorted(models.items()) for grade in sweep.grades]
     if not frames:
         return empty_frame(eval_table_columns(), ("vehicle_type", "strategy", "case", "reason"))
-    return pd.concat(frames, ignore_index=True)[eval_table_columns()]
+    out = pd.concat(frames, ignore_index=True)[eval_table_columns()]
+    if d_down is None:
+        # with no exit, _grid's per-grade default (throttle 0.3) fails on every grade too,
+        # since 0.5 does (a higher throttle reaches whatever a lower one does): every row
+        # is already infeasible; its reason names the sweep's own parameter
+        if out.feasible.any():
+            raise PipelineError("grade sweep: a plan was feasible without a zone exit")
+        out = out.assign(reason=NO_SWEEP_EXIT)
+    return out
 
 
 def reoptimised_at_idle(models: dict, idle: dict[str, float], params: EcoCaccParams):
@@ -855,14 +869,15 @@ def run_eco_cacc(db_path: Path, reports_dir: Path, config_path: Path | None = No
         con.execute(summary_sql("eco_cacc_summary", "eco_cacc_eval"))
         comment_table(con, "main.eco_cacc_summary",
                       "Summed fuel of Eco-CACC against base and GLOSA per vehicle type, overall "
-                      "and per Eco-CACC case, over the feasible approaches of eco_cacc_saving.",
+                      "and per Eco-CACC case, over the approaches of eco_cacc_eval feasible for "
+                      "both (those of eco_cacc_saving).",
                       SUMMARY_DOC)
         sweep = params.grade_sweep
         write_frame(con, "eco_cacc_eval_grade", _round_frame(by_grade), EVAL_DDL,
                     "Every strategy on the simulator study's roads: grades "
                     f"{', '.join(f'{g:g}' for g in sweep.grades) or '(none)'} at a "
                     f"{sweep.speed_limit_kmh:g} km/h limit (the grade_sweep parameters), one "
-                    "zone per vehicle type on every grade.", EVAL_GRADE_DOC)
+                    "zone for every vehicle type and grade.", EVAL_GRADE_DOC)
         con.execute(summary_sql("eco_cacc_grade_summary", "eco_cacc_eval_grade", by_grade=True))
         comment_table(con, "main.eco_cacc_grade_summary",
                       "eco_cacc_summary of the grade sweep (eco_cacc_eval_grade), per vehicle "
@@ -920,11 +935,12 @@ paired AS (
     JOIN plans AS o
       ON o.vehicle_type = e.vehicle_type AND o.strategy IN ('base', 'glosa')
      AND o.initial_speed_kmh = e.initial_speed_kmh AND o.time_to_green_s = e.time_to_green_s
-     AND o.d_up_m = e.d_up_m{same_grade}
+     AND o.d_up_m = e.d_up_m AND o.d_down_m = e.d_down_m{same_grade}
     WHERE e.strategy = 'eco_cacc'
 ),
 final AS (
-    SELECT vehicle_type, {grade}versus, coalesce("case", 'all') AS "case",
+    SELECT vehicle_type, {grade}versus,
+           CASE WHEN GROUPING("case") = 1 THEN 'all' ELSE "case" END AS "case",
            count(*) AS approaches,
            round_sig(sum(fuel_ml_eco), 12) AS fuel_ml_eco,
            round_sig(sum(fuel_ml_other), 12) AS fuel_ml_other,

@@ -142,7 +142,7 @@ def test_the_deceleration_bound_holds_every_strategy_of_the_job(tmp_path):
     ("speeds_kmh = [20.0, 30.0, 20.0]", "speeds_kmh lists 20 more than once"),
     ("d_up_m = [150.0, 150.0]", "d_up_m lists 150 more than once"),
     ("[grade_sweep]\ngrades = [0.03, 0.0, 0.03]", r"\[grade_sweep\]: grades lists 0.03 more"),
-    ("[grade_sweep]\ngrades = [-0.2]", r"grade_sweep grades must be a number within \+/- 0.15"),
+    ("[grade_sweep]\ngrades = [-0.2]", r"\[grade_sweep\]: grades must be a number within \+/- 0.15"),
     ("[grade_sweep]\nspeed_limit_kmh = 0.0", "speed_limit_kmh must be a number > 0"),
 ])
 def test_bad_eco_cacc_parameters_are_config_errors(tmp_path, line, message):
@@ -498,7 +498,9 @@ def test_the_sweeps_zone_lets_the_base_driver_regain_the_limit_on_the_steepest_c
     # hand check of the zone rule with the test bus: the exit is the distance from rest to
     # the limit at throttle 0.5 on the steepest climb (when longer than the level rule at
     # 0.3), so the base driver stopped at the line on red just makes it; a metre less and
-    # it cannot
+    # it cannot. One exit serves every vehicle: the longest.
+    import dataclasses
+
     from pipeline import eco_cacc as ec
     from pipeline.eco_cacc_job import GradeSweepParams, sweep_d_down_m
     from tests.test_eco_cacc import BUS, DIESEL
@@ -509,45 +511,99 @@ def test_the_sweeps_zone_lets_the_base_driver_regain_the_limit_on_the_steepest_c
     climb = ec.default_d_down_m(BUS, limit, 0.5, 0.03)
     assert climb > level  # on this bus the climb sets the zone
     sweep = GradeSweepParams(grades=(-0.03, 0.0, 0.03))
-    assert sweep_d_down_m(BUS, sweep, settings) == climb
-    assert sweep_d_down_m(BUS, GradeSweepParams(grades=(-0.03, 0.0)), settings) == level
-    assert sweep_d_down_m(BUS, GradeSweepParams(d_down_m=333.0), settings) == 333.0
+    assert sweep_d_down_m([BUS], sweep, settings) == climb
+    assert sweep_d_down_m([BUS], GradeSweepParams(grades=(-0.03, 0.0)), settings) == level
+    assert sweep_d_down_m([BUS], GradeSweepParams(d_down_m=333.0), settings) == 333.0
+    heavy = dataclasses.replace(BUS, mass_kg=1.3 * BUS.mass_kg)
+    heavy_climb = ec.default_d_down_m(heavy, limit, 0.5, 0.03)
+    assert heavy_climb > climb and sweep_d_down_m([BUS, heavy], sweep, settings) == heavy_climb
 
     def base_stopped_at_the_line(d_down_m):  # 200 m at 30 km/h takes 24 s: waits for green
-        res = ec.evaluate_approach(BUS, DIESEL, ec.Approach(30.0, 45.0, 200.0, d_down_m=d_down_m,
-                                                            speed_limit_kmh=limit, grade=0.03),
-                                   "base")
-        return res
+        return ec.evaluate_approach(BUS, DIESEL, ec.Approach(30.0, 45.0, 200.0, d_down_m=d_down_m,
+                                                             speed_limit_kmh=limit, grade=0.03),
+                                    "base")
     made_it = base_stopped_at_the_line(climb)
     assert made_it.feasible and made_it.stops == 1
     short = base_stopped_at_the_line(climb - 1.0)
     assert not short.feasible and "does not reach the speed limit" in short.reason
     # 65 km/h: throttle 0.5 cannot hold it up a 3 % climb (F <= R), so the climb sets no
-    # zone and its plans are infeasible, with the reason
+    # zone (its base and GLOSA plans are infeasible, with the reason)
     high = GradeSweepParams(grades=(0.0, 0.03), speed_limit_kmh=65.0)
     with pytest.raises(ValueError, match="cannot reach"):
         ec.default_d_down_m(BUS, 65.0, 0.5, 0.03)
-    assert sweep_d_down_m(BUS, high, settings) == ec.default_d_down_m(BUS, 65.0, 0.3, 0.0)
+    assert sweep_d_down_m([BUS], high, settings) == ec.default_d_down_m(BUS, 65.0, 0.3, 0.0)
+    # no exit at all: None, and every row of the sweep infeasible naming its parameter
+    from pipeline.eco_cacc_job import EcoCaccParams, grade_sweep_evaluation
+    unreachable = GradeSweepParams(grades=(0.0,), speed_limit_kmh=400.0, speeds_kmh=(30.0,))
+    assert sweep_d_down_m([BUS], unreachable, settings) is None
+    rows = grade_sweep_evaluation({"diesel": (BUS, DIESEL)},
+                                  EcoCaccParams(times_to_green_s=(10.0,), grade_sweep=unreachable))
+    assert len(rows) == 3 and not rows.feasible.any() and rows.d_down_m.isna().all()
+    assert set(rows.reason) == {"no zone exit for the grade sweep (neither throttle 0.3 on a "
+                                "level road nor 0.5 on any of its grades reaches its limit): "
+                                "give grade_sweep.d_down_m"}
+
+
+def _sweep_rows(db):
+    con = duckdb.connect(str(db), read_only=True)
+    try:
+        plans = con.execute("SELECT * FROM eco_cacc_eval_grade").df()
+        summary = con.execute("""SELECT grade, versus, approaches, fuel_ml_eco, fuel_ml_other,
+                saving_pct FROM eco_cacc_grade_summary WHERE "case" = 'all'""").fetchall()
+    finally:
+        con.close()
+    return plans, summary
 
 
 def test_the_grade_sweep_table_spans_its_grades_and_an_empty_sweep_writes_none(tmp_path):
+    from pipeline.eco_cacc import DEFAULT_SETTINGS
+    from pipeline.eco_cacc_job import (
+        PAIR_KEYS,
+        EcoCaccParams,
+        _vehicles_and_models,
+        sweep_d_down_m,
+    )
+
     _, db, rep, cfg = _calibrated(tmp_path)
     run_eco_cacc(db, rep, cfg)  # the default sweep: the study's -3 %, level, +3 % at 30 mph
-    con = duckdb.connect(str(db), read_only=True)
-    rows = con.execute("""SELECT grade, count(*), count(DISTINCT d_down_m)
-        FROM eco_cacc_eval_grade GROUP BY grade ORDER BY grade""").fetchall()
-    fuel = dict(con.execute("""SELECT grade, sum(fuel_ml) FROM eco_cacc_eval_grade
-        WHERE strategy = 'base' AND feasible GROUP BY grade""").fetchall())
-    con.close()
-    # 6 speeds x 3 times to green x 1 d_up x 3 strategies per grade, one zone for all
-    assert rows == [(-0.03, 54, 1), (0.0, 54, 1), (0.03, 54, 1)]
-    assert fuel[-0.03] < fuel[0.0] < fuel[0.03]  # m g sin(theta) in the resistance
-    assert "grades -0.03, 0, +0.03" in (rep / "eco_cacc.md").read_text()
+    plans, summary = _sweep_rows(db)
+    (vehicle, _), = _vehicles_and_models(db, EcoCaccParams().duckdb).values()
+    # 7 speeds x 3 times to green x 1 d_up (the sweep's 200 m) x 3 strategies per grade,
+    # one zone for every grade: the rule's, at the sweep's limit
+    assert plans.groupby("grade").size().to_dict() == {-0.03: 63, 0.0: 63, 0.03: 63}
+    assert set(plans.d_up_m) == {200.0} and plans.feasible.all()
+    exit_m = sweep_d_down_m([vehicle], EcoCaccParams().grade_sweep, DEFAULT_SETTINGS)
+    assert plans.d_down_m.nunique() == 1 and plans.d_down_m.iloc[0] == pytest.approx(exit_m,
+                                                                                    rel=1e-11)
+    # the summary pairs plans within a grade: its sums, by hand from the plans
+    keys = [*PAIR_KEYS, "grade"]
+    eco = plans[plans.strategy == "eco_cacc"]
+    text = (rep / "eco_cacc.md").read_text()
+    assert len(summary) == 6
+    for grade, versus, n, fuel_eco, fuel_other, saving in summary:
+        both = eco.merge(plans[plans.strategy == versus], on=keys, suffixes=("_e", "_o"))
+        both = both[both.grade == grade]
+        assert n == len(both) == 21
+        assert fuel_eco == pytest.approx(both.fuel_ml_e.sum(), rel=1e-11)
+        assert fuel_other == pytest.approx(both.fuel_ml_o.sum(), rel=1e-11)
+        label = f"{grade:+g}" if grade else "0"
+        assert f"| diesel | {label} | {versus} | 21 of 21 | " in text
+        assert f"| {saving:.2f} |" in text
+    # at 65 km/h throttle 0.5 cannot regain the limit up 3 %: those base and GLOSA plans
+    # are infeasible, the report shows the grade with no approach and says why
+    cfg.write_text(SMALL_GRID + "\n[grade_sweep]\ngrades = [0.0, 0.03]\n"
+                   "speed_limit_kmh = 65.0\nspeeds_kmh = [30.0, 50.0]\n")
+    run_eco_cacc(db, rep, cfg)
+    plans, summary = _sweep_rows(db)
+    up = plans[plans.grade == 0.03]
+    assert up[up.strategy == "eco_cacc"].feasible.all() and not up[up.strategy != "eco_cacc"
+                                                                   ].feasible.any()
+    assert {g for g, *_ in summary} == {0.0}
+    text = (rep / "eco_cacc.md").read_text()
+    assert "| diesel | +0.03 | base | 0 of 6 | — |" in text
+    assert "| diesel | +0.03 | glosa | does not reach the speed limit (65 km/h)" in text
     cfg.write_text(SMALL_GRID + "\n[grade_sweep]\ngrades = []\n")
     run_eco_cacc(db, rep, cfg)
-    con = duckdb.connect(str(db), read_only=True)
-    n = con.execute("SELECT (SELECT count(*) FROM eco_cacc_eval_grade), "
-                    "(SELECT count(*) FROM eco_cacc_grade_summary)").fetchone()
-    con.close()
-    assert n == (0, 0)
+    plans, summary = _sweep_rows(db)
+    assert plans.empty and summary == []
     assert "grade sweep" not in (rep / "eco_cacc.md").read_text()

@@ -188,63 +188,86 @@ def _reoptimised_note(summary: list[dict]) -> str:
             + (f" All approaches: {said}." if said else ""))
 
 
+def _grade_label(grade: float) -> str:
+    return f"{grade:+g}" if grade else "0"
+
+
 def _grade_section(con, p: dict) -> list[str]:
     """The grade sweep (``eco_cacc_grade_summary``, ``eco_cacc_eval_grade``): Eco-CACC on
     the simulator study's roads; nothing when the sweep has no grades."""
     sweep = p["grade_sweep"]
     if not sweep["grades"]:
         return []
-    rows = _records(con, """SELECT * FROM eco_cacc_grade_summary WHERE "case" = 'all'
-        ORDER BY vehicle_type, versus, grade""")
-    zones = _records(con, """SELECT vehicle_type, min(d_down_m) AS d_down_m,
-            count(DISTINCT d_down_m) AS n_zones, count(*) FILTER (WHERE d_down_m IS NULL) AS no_zone
-        FROM eco_cacc_eval_grade GROUP BY ALL ORDER BY ALL""")
+    # every (type, grade, versus) of the sweep, those with no approach feasible for both too
+    rows = _records(con, """
+        WITH cells AS (
+            SELECT DISTINCT vehicle_type, grade, versus
+            FROM eco_cacc_eval_grade, (VALUES ('base'), ('glosa')) AS v(versus)
+        )
+        SELECT c.vehicle_type, c.grade, c.versus, coalesce(s.approaches, 0) AS approaches,
+               s.fuel_ml_eco, s.fuel_ml_other, s.saving_pct, s.mean_time_cost_s,
+               s.stopping_eco, s.stopping_other
+        FROM cells AS c
+        LEFT JOIN eco_cacc_grade_summary AS s
+          ON s.vehicle_type = c.vehicle_type AND s.grade = c.grade AND s.versus = c.versus
+         AND s."case" = 'all'
+        ORDER BY c.vehicle_type, c.versus, c.grade""")
+    exits = [r["d_down_m"] for r in _records(
+        con, "SELECT DISTINCT d_down_m FROM eco_cacc_eval_grade ORDER BY 1 NULLS LAST")]
     infeasible = _records(con, """SELECT vehicle_type, grade, strategy, reason, count(*) AS n
         FROM eco_cacc_eval_grade WHERE NOT feasible GROUP BY ALL ORDER BY ALL""")
     grid = len(sweep["speeds_kmh"]) * len(p["times_to_green_s"]) * len(sweep["d_up_m"])
     for r in rows:
         r["paired"] = f"{r['approaches']} of {grid}"
-    exits = "; ".join(
-        f"{z['vehicle_type']}: "
-        + (f"{fmt_num(z['d_down_m'], 1, 'f')} m" if z["d_down_m"] is not None else "none")
-        for z in zones)
-    how = (f"{sweep['d_down_m']:g} m, the `grade_sweep.d_down_m` parameter" if sweep["d_down_m"]
-           else "per vehicle type, the longer of the level-road rule (rest to the limit at "
-                "throttle 0.3) and the distance the base driver needs from rest to the limit "
-                "at throttle 0.5 on the steepest climb")
-    grades = ", ".join(f"{g:+g}" if g else "0" for g in sweep["grades"])
+    zone = ", ".join("none" if d is None else f"{fmt_num(d, 1, 'f')} m" for d in exits)
+    how = ("the `grade_sweep.d_down_m` parameter" if sweep["d_down_m"] else
+           "the longest, over the vehicle types, of the level-road rule (rest to the limit at "
+           "throttle 0.3) and the base driver's distance from rest to the limit at throttle "
+           "0.5 on each grade, so that a base bus stopped at the line on red regains the "
+           "limit by the zone's end wherever that throttle can")
+    grades = ", ".join(_grade_label(g) for g in sweep["grades"])
     out = ["## Eco-CACC on the simulator study's roads (grade sweep)", "",
            "The driving-simulator scenarios climb or descend 3 % and ask drivers to hold "
            "30 mph, logging from 200 m before each signal (study.md section 5). The same "
            f"three strategies on grades {grades} (`eco_cacc_eval_grade`, "
            "`eco_cacc_grade_summary`; the `[grade_sweep]` parameters): arrival speeds "
-           f"{', '.join(f'{v:g}' for v in sweep['speeds_kmh'])} km/h, the times to green "
-           f"above, d_up {', '.join(f'{d:g}' for d in sweep['d_up_m'])} m, limit "
-           f"{fmt_num(sweep['speed_limit_kmh'], 2, 'f')} km/h, and a zone exit d_down ("
-           f"{how}: {exits}). A type's zone and grid are the same on every grade, so its "
-           "rows differ by the grade and by which approaches are feasible on it. These are "
-           "the calibrated bus models' predictions for the advisor's plans, not what the "
-           "simulator's drivers did (see the study report).", "",
-           md_table(rows, [("vehicle_type", "vehicle type"), ("grade", "grade"),
-                           ("versus", "versus"), ("paired", "approaches"),
-                           ("fuel_ml_eco", "Eco-CACC fuel (mL)"), ("fuel_ml_other", "other (mL)"),
-                           ("saving_pct", "saving %"), ("mean_time_cost_s", "mean time cost (s)"),
-                           ("stopping_eco", "Eco-CACC stops"), ("stopping_other", "other stops")],
-                    {"vehicle_type": str, "versus": str, "paired": str,
-                     "grade": lambda g: f"{g:+g}" if g else "0",
-                     "fuel_ml_eco": lambda v: fmt_num(v, 1, "f"),
-                     "fuel_ml_other": lambda v: fmt_num(v, 1, "f"),
-                     "saving_pct": lambda v: fmt_num(v, 2, "f"),
-                     "mean_time_cost_s": lambda v: fmt_num(v, 2, "f")}), "",
-           "Approaches counts those feasible for both strategies, of the grid's "
-           f"{grid} per grade; the per-case sums are in `eco_cacc_grade_summary`."]
+           f"{', '.join(fmt_num(v, 2, 'f').rstrip('0').rstrip('.') for v in sweep['speeds_kmh'])}"
+           f" km/h, the times to green above, d_up {', '.join(f'{d:g}' for d in sweep['d_up_m'])}"
+           f" m, limit {fmt_num(sweep['speed_limit_kmh'], 2, 'f')} km/h, and a zone exit "
+           f"d_down of {zone}: {how}. Every type and grade covers "
+           + ("this one zone" if len(exits) == 1 else "these zones")
+           + ", so the rows differ by the vehicle, the grade and which approaches are "
+           "feasible; the saving depends on the zone's length (a shorter exit, such as the "
+           "200 m the study logs after a signal, leaves plans that have not regained the "
+           "limit, which are then infeasible). These are the calibrated bus models' "
+           "predictions for the advisor's plans, not what the simulator's drivers did (see "
+           "the study report).", ""]
+    if any(r["approaches"] for r in rows):
+        out += [md_table(rows, [("vehicle_type", "vehicle type"), ("grade", "grade"),
+                                ("versus", "versus"), ("paired", "approaches"),
+                                ("fuel_ml_eco", "Eco-CACC fuel (mL)"),
+                                ("fuel_ml_other", "other (mL)"), ("saving_pct", "saving %"),
+                                ("mean_time_cost_s", "mean time cost (s)"),
+                                ("stopping_eco", "Eco-CACC stops"),
+                                ("stopping_other", "other stops")],
+                         {"vehicle_type": str, "versus": str, "paired": str,
+                          "grade": _grade_label,
+                          "fuel_ml_eco": lambda v: fmt_num(v, 1, "f"),
+                          "fuel_ml_other": lambda v: fmt_num(v, 1, "f"),
+                          "saving_pct": lambda v: fmt_num(v, 2, "f"),
+                          "mean_time_cost_s": lambda v: fmt_num(v, 2, "f")}), "",
+                "Approaches counts those feasible for both strategies, of the grid's "
+                f"{grid} per grade; the per-case sums are in `eco_cacc_grade_summary`."]
+    else:
+        out += ["No approach of the sweep is feasible for Eco-CACC and another strategy "
+                "(reasons below)."]
     if infeasible:
         out += ["", "Infeasible on the sweep's roads:", "",
                 md_table(infeasible, [("vehicle_type", "vehicle type"), ("grade", "grade"),
                                       ("strategy", "strategy"), ("reason", "reason"),
                                       ("n", "approaches")],
                          {"vehicle_type": str, "strategy": str, "reason": str,
-                          "grade": lambda g: f"{g:+g}" if g else "0"})]
+                          "grade": _grade_label})]
     return [*out, ""]
 
 
@@ -325,12 +348,12 @@ def build_markdown(con, section: dict, figures: dict) -> str:
                                    ("heatmaps", "saving heatmaps"))
              for line in (f"![{alt}]({figures[key]})" if figures[key] else
                           f"No {alt}: no approach they draw is feasible (see below).", ""))]
-    out += _grade_section(con, p)
     if infeasible:
         out += ["## Infeasible approaches", "",
                 md_table(infeasible, [("vehicle_type", "vehicle type"), ("strategy", "strategy"),
                                       ("reason", "reason"), ("n", "approaches")],
                          {"vehicle_type": str, "strategy": str, "reason": str}), ""]
+    out += _grade_section(con, p)
     out += [provenance_section(section),
             "Models used (the inputs above: sha256 of these texts): " + "; ".join(
                 f"{k}: `{v}`" for k, v in section["models"].items()), ""]
