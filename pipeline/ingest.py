@@ -130,19 +130,21 @@ def cached_file_facts(paths: list[Path], cache_path: Path | None, map_fn=map
     for path in paths:
         st = path.stat()
         keys[path] = f"{path.resolve()}|{st.st_size}|{st.st_mtime_ns}"
+    # (an entry without "cr_only" predates counting CR-only lines: its count may be 0)
     missing = [p for p in paths if not isinstance(cache.get(keys[p]), dict)
-               or "mixed" not in cache[keys[p]]]
+               or "cr_only" not in cache[keys[p]]]
     for path, (digest, lines) in zip(missing, map_fn(digest_and_lines, missing), strict=True):
         cache[keys[path]] = {"sha256": digest, "data_lines": lines.data_lines,
                              "blank": lines.has_blank_line,
-                             "mixed": lines.mixed_line_endings}
+                             "mixed": lines.mixed_line_endings,
+                             "cr_only": lines.cr_only}
     for path in paths:
         key = keys[path]
         entry = cache[key]
         fresh[key] = entry
         hashes[str(path)] = entry["sha256"]
         stats[str(path)] = LineStats(int(entry["data_lines"]), bool(entry["blank"]),
-                                     bool(entry["mixed"]))
+                                     bool(entry["mixed"]), bool(entry["cr_only"]))
     if cache_path:
         cache_path.parent.mkdir(parents=True, exist_ok=True)
         cache_path.write_text(json.dumps(fresh, sort_keys=True))
@@ -569,6 +571,8 @@ class LineStats:
     mixed_line_endings: bool = False
     """Some lines end in CRLF and others in LF alone: DuckDB's readers take the first
     ending they see for the whole file, so the others would split or join lines."""
+    cr_only: bool = False
+    """No LF, and lines end in CR alone (classic Mac text): counted by their CR."""
 
 
 def digest_and_lines(path: Path, chunk_bytes: int = 1 << 23) -> tuple[str, LineStats]:
@@ -576,12 +580,15 @@ def digest_and_lines(path: Path, chunk_bytes: int = 1 << 23) -> tuple[str, LineS
 
     Newlines are counted and blank lines (``\\n\\n`` or ``\\n\\r\\n``) found with NumPy on
     each chunk and the two bytes before it (bytes.count and ``in`` ran at 0.4 GB/s
-    together, slower than the hash).
+    together, slower than the hash). A file with no LF whose lines end in CR alone
+    (classic Mac text, which DuckDB's readers take as such) has its lines counted by
+    their CR, and ``\\r\\r`` is its blank line.
     """
     import numpy as np
 
     digest = hashlib.sha256()
     newlines, crlf, blank, tail, last = 0, 0, False, b"", b""
+    returns, blank_cr = 0, False  # CRs and "\r\r" while no LF has been seen
     try:
         fh = open(path, "rb")
     except OSError as exc:  # every input is hashed first: an unreadable one is bad input
@@ -595,11 +602,18 @@ def digest_and_lines(path: Path, chunk_bytes: int = 1 << 23) -> tuple[str, LineS
             if b"\r" in chunk or tail.endswith(b"\r"):  # (memchr: LF-only files skip this)
                 new = pos[pos >= len(tail)]  # this chunk's newlines (the tail's were counted)
                 crlf += int(np.count_nonzero(both[new[new > 0] - 1] == 13))
+                if not newlines:
+                    returns += chunk.count(b"\r")
+                    blank_cr = blank_cr or b"\r\r" in tail[-1:] + chunk
             if not blank and len(pos) > 1:
                 gap = np.diff(pos)
                 blank = bool(np.any(gap == 1)) or bool(np.any(
                     (gap == 2) & (both[pos[:-1] + 1] == 13)))
             tail, last = (tail + chunk)[-2:], chunk[-1:]
+    if not newlines and returns:  # lines end in CR alone
+        lines = returns + (1 if last != b"\r" else 0)
+        return digest.hexdigest(), LineStats(data_lines=max(lines - 1, 0),
+                                             has_blank_line=blank_cr, cr_only=True)
     lines = newlines + (1 if last not in (b"\n", b"") else 0)
     # bare LFs, not counting one that only ends the file with an empty line ("\r\n\n"),
     # which DuckDB's readers take as a blank last line whatever the file's ending

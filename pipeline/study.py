@@ -442,12 +442,6 @@ def map_csv(path: Path, display: str, kind: str, required: tuple[str, ...],
         raise ingest.InputError(f"{display}: file not found")
     if path.stat().st_size == 0:
         raise ingest.InputError(f"{display}: empty file")
-    with open(path, "rb") as fh:
-        start = fh.read(1 << 16)
-    if b"\r" in start and b"\n" not in start:
-        # lines are counted by their LF (the row accounting would call every row lost)
-        raise ingest.InputError(f"{display}: lines end in CR only (classic Mac text); save "
-                                "it with LF or CRLF line endings")
     header = list(ingest._csv_header(path, display))
     if header:
         header[0] = header[0].lstrip("\ufeff")

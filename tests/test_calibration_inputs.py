@@ -737,22 +737,31 @@ def test_digest_and_lines_match_their_definition_across_chunk_edges(tmp_path, ch
     # definition: sha256 of the bytes; data lines = newlines + (last line without one)
     # - header; blank = the bytes contain "\n\n" or "\n\r\n" (a chunk edge anywhere);
     # mixed = some newlines follow a CR and some do not (a last "\n" that only adds an
-    # empty line after CRLF lines not counted)
+    # empty line after CRLF lines not counted). With no LF but a CR the lines end in CR
+    # alone (classic Mac; DuckDB's readers take it so): counted by CR, blank = "\r\r"
+    # (CR-only files had 0 lines, and the study refused them)
     from pipeline.ingest import digest_and_lines
 
     rng = np.random.default_rng(chunk)
     cases = [b"", b"h\n", b"h\na", b"h\n\n", b"h\r\n\r\n", b"h\na\r\n\r\nb", b"h\n\r",
-             b"h\r\na\nb\r\n", b"\nh\r\n", b"h\r\na\r\n\n"]
+             b"h\r\na\nb\r\n", b"\nh\r\n", b"h\r\na\r\n\n", b"a,b\r1,2\r3,4\r",
+             b"a,b\r1,2\r3,4", b"a,b\r1,2\r\r3,4\r", b"a,b\r", b"a,b"]
     for _ in range(40):
         cases.append(bytes(rng.choice(list(b"ab,\n\r"), size=int(rng.integers(1, 40)))))
+    for _ in range(20):
+        cases.append(bytes(rng.choice(list(b"ab,\r"), size=int(rng.integers(1, 40)))))
     for k, data in enumerate(cases):
         path = tmp_path / f"f{k}.csv"
         path.write_bytes(data)
         digest, stats = digest_and_lines(path, chunk_bytes=chunk)
-        lines = data.count(b"\n") + (1 if data and not data.endswith(b"\n") else 0)
+        cr_only = b"\r" in data and b"\n" not in data
+        end = b"\r" if cr_only else b"\n"
+        lines = data.count(end) + (1 if data and not data.endswith(end) else 0)
         assert digest == hashlib.sha256(data).hexdigest()
         assert stats.data_lines == max(lines - 1, 0), data
-        assert stats.has_blank_line == (b"\n\n" in data or b"\n\r\n" in data), data
+        assert stats.cr_only == cr_only, data
+        assert stats.has_blank_line == (b"\r\r" in data if cr_only else
+                                        b"\n\n" in data or b"\n\r\n" in data), data
         crlf = data.count(b"\r\n")
         bare = data.count(b"\n") - crlf - (1 if data.endswith(b"\n\n") else 0)
         assert stats.mixed_line_endings == (crlf > 0 and bare > 0), data
@@ -836,6 +845,24 @@ def test_control_bytes_in_a_line_read_the_same_on_both_paths(tmp_path):
     proc = run_cli("calibrate", "--raw-dir", str(raw), "--db", str(tmp_path / "x.duckdb"),
                    "--reports-dir", str(tmp_path / "rep"))
     assert_one_line_error(proc, "bus/B1.csv line 8: holds the bytes 01 02 03 04")
+
+
+def test_a_file_facts_cache_from_before_cr_counting_is_refreshed(tmp_path):
+    # an entry written before CR-only lines were counted holds 0 lines and no "cr_only":
+    # it is recomputed, not trusted
+    import json
+
+    path = tmp_path / "x.csv"
+    path.write_bytes(b"a,b\r1,2\r3,4\r")
+    cache = tmp_path / "facts.json"
+    st = path.stat()
+    key = f"{path.resolve()}|{st.st_size}|{st.st_mtime_ns}"
+    cache.write_text(json.dumps({key: {"sha256": "0" * 64, "data_lines": 0, "blank": False,
+                                       "mixed": False}}))
+    hashes, stats = ingest.cached_file_facts([path], cache)
+    assert stats[str(path)].data_lines == 2 and stats[str(path)].cr_only
+    assert hashes[str(path)] == hashlib.sha256(path.read_bytes()).hexdigest()
+    assert json.loads(cache.read_text())[key]["cr_only"] is True
 
 
 @pytest.mark.parametrize("ending", [b"\n", b"\r\n", b"\r"])

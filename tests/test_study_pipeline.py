@@ -329,6 +329,48 @@ def test_impossible_logged_acceleration_is_quarantined(tmp_path, odd_lines, with
     assert [k[0] for k in kept] == [0.1, 0.2, -9.5] + ([] if with_inf else [0.3]) + [0.0]
 
 
+def test_cr_only_files_read_as_their_lf_twins(built, tmp_path):
+    # CR-only (classic Mac) simulator files used to stop the run, since their lines were
+    # counted by LF ('0 raw rows but 952 clean', then a refusal): they are now counted by
+    # their CR, so they read as the LF files do, a bad line named with its own number
+    raw = tmp_path / "raw"
+    shutil.copytree(built["raw"], raw)
+    files = sorted((raw / "simulator").glob("*.csv"))
+    for path in files[::2]:
+        path.write_bytes(path.read_bytes().replace(b"\n", b"\r"))
+    bad = files[2]
+    lines = bad.read_bytes().split(b"\r")
+    header = lines[0].decode().split(",")
+    fields = lines[11].decode().split(",")  # line 12 of the file
+    fields[header.index("speed_mph")] = "fast"
+    lines[11] = ",".join(fields).encode()
+    bad.write_bytes(b"\r".join(lines))
+    db = tmp_path / "wh.duckdb"
+    study.run_study(raw, db, tmp_path / "rep")
+    query = "SELECT * FROM sim_log_clean ORDER BY source_file, source_line"
+    with duckdb.connect(str(built["db"]), read_only=True) as con:
+        expected = con.execute(query).fetchall()
+        cols = [c[0] for c in con.execute(f"DESCRIBE ({query})").fetchall()]
+    with duckdb.connect(str(db), read_only=True) as con:
+        got = con.execute(query).fetchall()
+        rejects = con.execute("SELECT source_file, source_line, reason FROM sim_log_rejects"
+                              ).fetchall()
+    file_at = cols.index("source_file")
+    name = f"simulator/{bad.name}"
+    assert rejects == [(name, 12, "unparseable speed")]
+    # every other file's rows exactly; the bad file's logged values but for line 12 (its
+    # neighbours' steps, dt and acceleration, span the gap it leaves)
+    assert [r for r in got if r[file_at] != name] == [r for r in expected if r[file_at] != name]
+    logged = [cols.index(c) for c in ("participant_id", "scenario", "intersection", "time_s",
+                                      "distance_to_stopbar_m", "speed_mph", "signal_color",
+                                      "throttle", "advice", "source_line")]
+
+    def values(rows):
+        return [tuple(r[i] for i in logged) for r in rows if r[file_at] == name]
+    assert values(got) == [v for v in values(expected) if v[-1] != 12]
+    assert len(got) == len(expected) - 1
+
+
 # ------------------------------------------------------------------------ bad input --
 
 def _edit(path: Path, line_no: int, column: str, value: str) -> None:
@@ -342,7 +384,7 @@ def _edit(path: Path, line_no: int, column: str, value: str) -> None:
 
 @pytest.mark.parametrize("case", ["unknown_scenario", "missing_column", "unknown_participant",
                                   "time_backwards", "bad_advice", "duplicated_run",
-                                  "cr_only_lines", "late_non_utf8"])
+                                  "late_non_utf8"])
 def test_bad_input_fails_cleanly_and_keeps_previous_warehouse(built, tmp_path, case):
     raw = tmp_path / "raw"
     shutil.copytree(built["raw"], raw)
@@ -373,11 +415,6 @@ def test_bad_input_fails_cleanly_and_keeps_previous_warehouse(built, tmp_path, c
         (sim / "P05_S9.csv").write_text("\n".join(lines) + "\n")
         expect = ("simulator/P05_S9.csv", f"line {k + 1}",
                   "advice 'speed up' is not one of increase, decrease, no change")
-    elif case == "cr_only_lines":
-        # was '0 raw rows but 952 clean + 0 rejected (rows lost: internal error)'
-        path = sorted(sim.glob("*.csv"))[0]
-        path.write_bytes(path.read_bytes().replace(b"\n", b"\r"))
-        expect = (f"simulator/{path.name}", "lines end in CR only")
     elif case == "late_non_utf8":
         # past what the header check decodes: DuckDB's reader finds it (was exit 3)
         path = max(sim.glob("*.csv"), key=lambda p: (p.stat().st_size, p.name))
