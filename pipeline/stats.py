@@ -25,7 +25,7 @@ from __future__ import annotations
 import math
 import warnings
 from collections.abc import Hashable, Sequence
-from dataclasses import dataclass, fields
+from dataclasses import dataclass, field, fields
 from functools import lru_cache
 from itertools import combinations
 
@@ -437,6 +437,10 @@ class MixedModelResult:
     lrt_chi2, lrt_p : float
         Likelihood-ratio test of the random intercept (:func:`random_intercept_lrt`); NaN
         when not computed.
+    covariate_tests : tuple of WaldTest
+        With covariates (``outcome ~ C(factor) + C(covariate) ...``), the joint Wald test
+        of each covariate's contrasts; ``wald_chi2`` is then the factor's, adjusted for
+        them. Empty without covariates.
     """
 
     outcome: str
@@ -459,6 +463,29 @@ class MixedModelResult:
     warnings: tuple[str, ...]
     lrt_chi2: float = math.nan
     lrt_p: float = math.nan
+    covariate_tests: tuple[WaldTest, ...] = ()
+
+
+@dataclass(frozen=True)
+class WaldTest:
+    """Joint Wald chi-square test of one term's contrasts (a mixed model's covariate).
+
+    Attributes
+    ----------
+    term : str
+        Column name of the covariate.
+    chi2 : float
+        ``b' V^-1 b`` over its treatment contrasts (NaN for a singular V).
+    df : int
+        Its contrasts (levels - 1).
+    p : float
+        Upper-tail chi-square p.
+    """
+
+    term: str
+    chi2: float
+    df: int
+    p: float
 
 
 @dataclass(frozen=True)
@@ -1739,53 +1766,90 @@ class _FactorDesign:
 
     y: np.ndarray
     exog: np.ndarray
-    """Intercept plus treatment dummies against the first sorted level."""
+    """Intercept plus treatment dummies against the first sorted level (the factor's,
+    then each covariate's)."""
     codes: np.ndarray
     levels: list
     terms: list[str]
     subject_codes: np.ndarray
     subjects: list
+    covariate_columns: dict = field(default_factory=dict)
+    """Covariate -> the ``exog`` column indices of its contrasts."""
 
 
-def _factor_design(frame: pd.DataFrame, outcome: str, factor: str, subject: str
-                   ) -> _FactorDesign:
-    """``outcome ~ C(factor)``'s design (treatment coding, levels sorted) with the subjects;
-    ValueError for a missing column or value, fewer than 2 levels or 2 subjects."""
+def _sorted_levels(values: pd.Series) -> tuple[np.ndarray, list]:
+    codes, levels = pd.factorize(values, sort=True)
+    return np.asarray(codes), list(levels.tolist() if hasattr(levels, "tolist") else levels)
+
+
+def _factor_design(frame: pd.DataFrame, outcome: str, factor: str, subject: str,
+                   covariates: Sequence[str] = ()) -> _FactorDesign:
+    """``outcome ~ C(factor) + C(covariate) + ...``'s design (treatment coding, levels
+    sorted) with the subjects; ValueError for a missing column or value, fewer than 2
+    levels or 2 subjects, a covariate with one level, or a rank-deficient design (a
+    covariate confounded with the factor)."""
     if not isinstance(frame, pd.DataFrame):
         raise ValueError("frame must be a pandas DataFrame")
-    for col in (outcome, factor, subject):
+    covariates = list(covariates)
+    columns = [outcome, factor, subject, *covariates]
+    for col in columns:
         if col not in frame.columns:
             raise ValueError(f"column {col!r} not in frame")
-    if len({outcome, factor, subject}) != 3:
-        raise ValueError("outcome, factor and subject must be three different columns")
-    data = frame[[outcome, factor, subject]]
+    if len(set(columns)) != len(columns):
+        raise ValueError("outcome, factor, subject and covariates must be different columns")
+    data = frame[columns]
     if data.isna().to_numpy().any():
-        raise ValueError("outcome, factor and subject must not contain missing values")
+        raise ValueError(f"{', '.join(columns)} must not contain missing values")
     y = _finite_vector(data[outcome].to_numpy(), outcome)
-    codes, levels = pd.factorize(data[factor], sort=True)
-    levels = list(levels.tolist() if hasattr(levels, "tolist") else levels)
+    codes, levels = _sorted_levels(data[factor])
     if len(levels) < 2:
         raise ValueError(f"factor {factor!r} needs at least 2 levels")
-    subj_codes, subjects = pd.factorize(data[subject], sort=True)
+    subj_codes, subjects = _sorted_levels(data[subject])
     if len(subjects) < 2:
         raise ValueError(f"subject {subject!r} needs at least 2 distinct values")
-    exog = np.zeros((y.size, len(levels)))
-    exog[:, 0] = 1.0
-    for j in range(1, len(levels)):
-        exog[codes == j, j] = 1.0
-    terms = ["Intercept"] + [f"{factor}[T.{lev}]" for lev in levels[1:]]
-    return _FactorDesign(y, exog, np.asarray(codes), levels, terms, np.asarray(subj_codes),
-                         list(subjects))
+    blocks = [np.ones((y.size, 1))]
+    terms = ["Intercept"]
+    covariate_columns = {}
+    for name, (cc, cl) in [(factor, (codes, levels)),
+                           *((c, _sorted_levels(data[c])) for c in covariates)]:
+        if len(cl) < 2:
+            raise ValueError(f"covariate {name!r} needs at least 2 levels")
+        start = sum(b.shape[1] for b in blocks)
+        blocks.append((cc[:, None] == np.arange(1, len(cl))[None, :]).astype(float))
+        terms += [f"{name}[T.{lev}]" for lev in cl[1:]]
+        if name != factor:
+            covariate_columns[name] = list(range(start, start + len(cl) - 1))
+    exog = np.hstack(blocks)
+    if covariates and np.linalg.matrix_rank(exog) < exog.shape[1]:
+        raise ValueError(f"the design of {factor!r} with {', '.join(map(repr, covariates))} "
+                         "is rank deficient (a covariate's levels confounded with the "
+                         "factor's or each other's)")
+    return _FactorDesign(y, exog, codes, levels, terms, subj_codes, list(subjects),
+                         covariate_columns)
+
+
+def _wald_chi2(beta: np.ndarray, cov: np.ndarray, columns: Sequence[int]) -> float:
+    """``b' V^-1 b`` over ``columns`` of ``beta`` (NaN for a singular ``V``)."""
+    idx = list(columns)
+    try:
+        return float(beta[idx] @ np.linalg.solve(cov[np.ix_(idx, idx)], beta[idx]))
+    except np.linalg.LinAlgError:
+        return math.nan
 
 
 def mixed_model_random_intercept(frame: pd.DataFrame, outcome: str, factor: str, subject: str,
                                  *, reml: bool = True, confidence: float = 0.95,
                                  methods: Sequence[str] = ("lbfgs", "powell", "nm", "bfgs"),
+                                 covariates: Sequence[str] = (), lrt: bool = True,
                                  ) -> MixedModelResult:
-    """Random-intercept model ``outcome ~ C(factor)`` with ``groups=subject`` (statsmodels).
+    """Random-intercept model ``outcome ~ C(factor)`` with ``groups=subject`` (statsmodels),
+    or with ``covariates`` ``outcome ~ C(factor) + C(covariate) + ...``.
 
     The design is built explicitly (intercept plus treatment dummies against the first
-    sorted level), which is the model of the formula ``outcome ~ C(factor)``. The fit
+    sorted level of the factor, then of each covariate), which is the model of that
+    formula. With covariates the factor's Wald test is adjusted for them (its contrasts
+    compare levels within a covariate level, under the additive model), and each
+    covariate gets its own joint Wald test (``covariate_tests``). The fit
     is deterministic: it starts from the OLS fixed effects and the one-way ANOVA (moment)
     estimate of the variance ratio (:func:`_moment_start`; statsmodels' default start,
     a ratio of 1, sends L-BFGS to the singular boundary when the ICC is small and left
@@ -1801,6 +1865,11 @@ def mixed_model_random_intercept(frame: pd.DataFrame, outcome: str, factor: str,
         values (drop them beforehand, explicitly).
     outcome, factor, subject : str
         Column names of the response, the fixed factor and the subject identifier.
+    covariates : sequence of str
+        Further fixed factors (treatment-coded), no missing values either.
+    lrt : bool, default True
+        Also test the random intercept (:func:`random_intercept_lrt`, one more ML fit);
+        False leaves ``lrt_chi2`` and ``lrt_p`` NaN.
     reml : bool, default True
         Restricted maximum likelihood (True) or ML.
     confidence : float, default 0.95
@@ -1820,12 +1889,13 @@ def mixed_model_random_intercept(frame: pd.DataFrame, outcome: str, factor: str,
     from statsmodels.tools.sm_exceptions import ConvergenceWarning
 
     confidence = _check_confidence(confidence)
-    design = _factor_design(frame, outcome, factor, subject)
+    design = _factor_design(frame, outcome, factor, subject, covariates)
     if not methods:
         raise ValueError("methods must name at least one optimizer")
     y, exog, levels, terms = design.y, design.exog, design.levels, design.terms
     subj_codes, subjects = design.subject_codes, design.subjects
-    n_fe = len(levels)
+    n_fe = exog.shape[1]
+    factor_columns = range(1, len(levels))
 
     start = _moment_start(y, exog, subj_codes)
     fits = []
@@ -1861,7 +1931,10 @@ def mixed_model_random_intercept(frame: pd.DataFrame, outcome: str, factor: str,
                                 random_intercept_variance=nan, residual_variance=nan, icc=nan,
                                 n_obs=n_obs, n_groups=n_groups, converged=False,
                                 method=",".join(methods), reml=reml, log_likelihood=nan,
-                                wald_chi2=nan, wald_df=n_fe - 1, wald_p=nan, warnings=all_msgs)
+                                wald_chi2=nan, wald_df=len(levels) - 1, wald_p=nan,
+                                warnings=all_msgs, covariate_tests=tuple(
+                                    WaldTest(c, nan, len(cols), nan)
+                                    for c, cols in design.covariate_columns.items()))
 
     method, res, _, clean = chosen
     messages = tuple(f"{m}: {msg}" for m, _, msgs, _ in fits for msg in msgs)
@@ -1875,15 +1948,17 @@ def mixed_model_random_intercept(frame: pd.DataFrame, outcome: str, factor: str,
         effects.append(FixedEffect(term=term, estimate=float(b), std_error=float(s),
                                    z=float(z), p=float(2.0 * sps.norm.sf(abs(z))),
                                    ci_low=float(b - z_crit * s), ci_high=float(b + z_crit * s)))
-    contrast = beta[1:]
-    try:
-        wald = float(contrast @ np.linalg.solve(cov[1:, 1:], contrast))
-    except np.linalg.LinAlgError:
-        wald = math.nan
-    wald_df = n_fe - 1
+    wald = _wald_chi2(beta, cov, factor_columns)
+    wald_df = len(levels) - 1
+    covariate_tests = []
+    for name, cols in design.covariate_columns.items():
+        chi2 = _wald_chi2(beta, cov, cols)
+        covariate_tests.append(WaldTest(name, chi2, len(cols), float(sps.chi2.sf(chi2, len(cols)))
+                                        if math.isfinite(chi2) else math.nan))
     var_re = float(np.asarray(res.cov_re)[0, 0])
     scale = float(res.scale)
-    lrt_chi2, lrt_p = random_intercept_lrt(y, exog, subj_codes, method, start)
+    lrt_chi2, lrt_p = (random_intercept_lrt(y, exog, subj_codes, method, start) if lrt
+                       else (math.nan, math.nan))
     return MixedModelResult(outcome=outcome, factor=factor, subject=subject,
                             reference_level=level_ref, fixed_effects=tuple(effects),
                             random_intercept_variance=var_re, residual_variance=scale,
@@ -1892,7 +1967,8 @@ def mixed_model_random_intercept(frame: pd.DataFrame, outcome: str, factor: str,
                             log_likelihood=float(res.llf), wald_chi2=wald, wald_df=wald_df,
                             wald_p=float(sps.chi2.sf(wald, wald_df)) if math.isfinite(wald)
                             else math.nan,
-                            warnings=messages, lrt_chi2=lrt_chi2, lrt_p=lrt_p)
+                            warnings=messages, lrt_chi2=lrt_chi2, lrt_p=lrt_p,
+                            covariate_tests=tuple(covariate_tests))
 
 
 def random_intercept_lrt(y: np.ndarray, exog: np.ndarray, groups: np.ndarray,

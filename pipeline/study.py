@@ -1122,6 +1122,38 @@ TABLES = {t.name: t for t in (
           ("z", D, "estimate / std_error."), ("p", D, "Two-sided normal p."),
           ("ci_low", D, "Lower Wald confidence limit."),
           ("ci_high", D, "Upper Wald confidence limit.")),
+    _spec("mixed_model_adjusted_result",
+          "The mixed models with the other design factor as a fixed covariate: "
+          "follow_pct ~ C(factor) + C(covariate) + (1 | participant) (REML), where an "
+          "analysis's cells span several scenarios (factor intersection) or intersections "
+          "(factor scenario): the factor's Wald test adjusted for it, and the covariate's "
+          "own. A check beside mixed_model_result, not in its Holm family.",
+          AN, ("factor", V, "Fixed factor."),
+          ("covariate", V, "The other design factor (scenario or intersection)."),
+          ("n_obs", N, "Observations."), ("n_groups", N, "Participants."),
+          ("random_intercept_variance", D, "Between-participant variance."),
+          ("residual_variance", D, "Within-participant variance."),
+          ("icc", D, "Intra-class correlation."),
+          ("wald_chi2", D, "Joint Wald chi-square of the factor, adjusted for the covariate."),
+          ("wald_df", N, "Its df."), ("wald_p", D, "Its p."),
+          ("covariate_wald_chi2", D, "Joint Wald chi-square of the covariate, adjusted for "
+                                     "the factor."),
+          ("covariate_wald_df", N, "Its df."), ("covariate_wald_p", D, "Its p."),
+          ("unadjusted_wald_p", D, "The factor's Wald p without the covariate "
+                                   "(mixed_model_result.wald_p, not Holm-adjusted)."),
+          ("agrees_with_unadjusted", B, "wald_p and unadjusted_wald_p are on the same side "
+                                        "of alpha."),
+          ("converged", B, "An optimizer converged cleanly."),
+          ("method", V, "Optimizer reported."),
+          ("warnings", V, "Optimizer warnings, '; '-joined (NULL when none).")),
+    _spec("mixed_model_adjusted_effect",
+          "Fixed effects of the covariate-adjusted mixed models (Wald z tests).",
+          AN, ("term", V, "Intercept, factor[T.level] or covariate[T.level] (treatment "
+                          "coding)."),
+          ("estimate", D, "Estimate."), ("std_error", D, "Standard error."),
+          ("z", D, "estimate / std_error."), ("p", D, "Two-sided normal p."),
+          ("ci_low", D, "Lower Wald confidence limit."),
+          ("ci_high", D, "Upper Wald confidence limit.")),
     _spec("fractional_logit_result",
           "Bounded-outcome check: fractional logit of follow_pct (a proportion, cells at 0 "
           "and 1 included) on C(factor) per analysis, Bernoulli quasi-likelihood with the "
@@ -1730,11 +1762,55 @@ def _fractional(a: Analysis, data: pd.DataFrame, params: StudyParams,
     return model, effects
 
 
+def _adjusting_covariate(a: Analysis, data: pd.DataFrame) -> str | None:
+    """The other design factor (scenario or intersection, not the analysis's factor) when
+    the analysis's cells span more than one of its levels, else None."""
+    others = [c for c in ("scenario", "intersection") if c != a.factor
+              and data[c].nunique() > 1]
+    return others[0] if len(others) == 1 else None
+
+
+def _mixed_adjusted(a: Analysis, data: pd.DataFrame, params: StudyParams,
+                    unadjusted_wald_p: float | None) -> tuple[dict | None, list[dict]]:
+    """The ``mixed_model_adjusted_result`` row and ``mixed_model_adjusted_effect`` rows of
+    an analysis: its mixed model with the other design factor as a fixed covariate
+    (:func:`_adjusting_covariate`; none when its cells hold one level of it)."""
+    covariate = _adjusting_covariate(a, data)
+    if covariate is None:
+        return None, []
+    frame = data[["follow_pct", a.factor, covariate, "participant_id"]].reset_index(drop=True)
+    res = st.mixed_model_random_intercept(frame, "follow_pct", a.factor, "participant_id",
+                                          confidence=params.confidence,
+                                          covariates=(covariate,), lrt=False)
+    (test,) = res.covariate_tests
+    wald_p = _finite(res.wald_p)
+    model = {"analysis": a.name, "factor": res.factor, "covariate": covariate,
+             "n_obs": res.n_obs, "n_groups": res.n_groups,
+             "random_intercept_variance": _finite(res.random_intercept_variance),
+             "residual_variance": _finite(res.residual_variance), "icc": _finite(res.icc),
+             "wald_chi2": _finite(res.wald_chi2), "wald_df": res.wald_df, "wald_p": wald_p,
+             "covariate_wald_chi2": _finite(test.chi2), "covariate_wald_df": test.df,
+             "covariate_wald_p": _finite(test.p), "unadjusted_wald_p": unadjusted_wald_p,
+             "agrees_with_unadjusted": _same_conclusion(wald_p, None, unadjusted_wald_p, None,
+                                                        params.alpha),
+             "converged": res.converged, "method": res.method,
+             "warnings": "; ".join(sorted(set(res.warnings))) or None}
+    effects = [{"analysis": a.name, "term": e.term, "estimate": _finite(e.estimate),
+                "std_error": _finite(e.std_error), "z": _finite(e.z), "p": _finite(e.p),
+                "ci_low": _finite(e.ci_low), "ci_high": _finite(e.ci_high)}
+               for e in res.fixed_effects]
+    return model, effects
+
+
 def _within(a: Analysis, data: pd.DataFrame, levels: list, params: StudyParams,
             out: dict) -> None:
     model, effects = _mixed(a, data, params)
     out["mixed_model_result"].append(model)
     out["mixed_model_effect"] += effects
+    adjusted, adjusted_effects = _mixed_adjusted(a, data, params, model["wald_p"])
+    if adjusted is not None:
+        out["mixed_model_adjusted_result"].append(adjusted)
+        out["mixed_model_adjusted_effect"] += adjusted_effects
     bounded, level_rows = _fractional(a, data, params, model["wald_p"])
     out["fractional_logit_result"].append(bounded)
     out["fractional_logit_effect"] += level_rows

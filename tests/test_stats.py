@@ -791,6 +791,57 @@ def test_mixed_model_matches_statsmodels_formula_fit(simulated_fit):
     assert res.random_intercept_variance == pytest.approx(float(ref.cov_re.iloc[0, 0]), rel=1e-4)
 
 
+def test_mixed_model_with_a_covariate_matches_statsmodels_formula_fit():
+    # statsmodels smf.mixedlm("follow ~ C(intersection) + C(scenario)", groups=participant),
+    # REML, and its wald_test_terms: the explicit design (factor dummies, then the
+    # covariate's) is the same model; the factor's Wald test is the adjusted one
+    import statsmodels.formula.api as smf
+
+    rng = np.random.default_rng(5)
+    rows = []
+    for s in range(30):
+        u = rng.normal(0.0, 0.1)
+        for scenario, shift in ((5, 0.0), (6, 0.03), (7, -0.02), (8, -0.06)):
+            for level, effect in zip("ABC", (0.0, 0.05, 0.1), strict=True):
+                rows.append((f"S{s:02d}", level, scenario,
+                             0.6 + effect + shift + u + rng.normal(0.0, 0.1)))
+    frame = pd.DataFrame(rows, columns=["participant", "intersection", "scenario", "follow"])
+    res = st.mixed_model_random_intercept(frame, "follow", "intersection", "participant",
+                                          covariates=("scenario",))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        ref = smf.mixedlm("follow ~ C(intersection) + C(scenario)", frame,
+                          groups=frame["participant"]).fit(reml=True)
+        terms = ref.wald_test_terms(scalar=True).table
+    assert [e.term for e in res.fixed_effects] == [
+        "Intercept", "intersection[T.B]", "intersection[T.C]", "scenario[T.6]",
+        "scenario[T.7]", "scenario[T.8]"]
+    np.testing.assert_allclose([e.estimate for e in res.fixed_effects], ref.fe_params,
+                               rtol=1e-6, atol=1e-8)
+    np.testing.assert_allclose([e.std_error for e in res.fixed_effects], ref.bse_fe, rtol=1e-4)
+    assert (res.wald_df, res.covariate_tests[0].term, res.covariate_tests[0].df) == (
+        2, "scenario", 3)
+    assert res.wald_chi2 == pytest.approx(terms.loc["C(intersection)", "statistic"], rel=1e-4)
+    assert res.covariate_tests[0].chi2 == pytest.approx(terms.loc["C(scenario)", "statistic"],
+                                                        rel=1e-4)
+    assert res.covariate_tests[0].p == pytest.approx(
+        float(terms.loc["C(scenario)", "pvalue"]), rel=1e-3)
+    # without covariates: no covariate tests, and the factor's test is the unadjusted one
+    plain = st.mixed_model_random_intercept(frame, "follow", "intersection", "participant")
+    assert plain.covariate_tests == () and plain.wald_chi2 != pytest.approx(res.wald_chi2)
+    assert math.isfinite(res.lrt_chi2)  # the random intercept's test, unless asked not to
+    quick = st.mixed_model_random_intercept(frame, "follow", "intersection", "participant",
+                                            covariates=("scenario",), lrt=False)
+    assert math.isnan(quick.lrt_chi2) and quick.wald_chi2 == res.wald_chi2
+    # a covariate confounded with the factor (the same groups) cannot be estimated
+    with pytest.raises(ValueError, match="rank deficient"):
+        st.mixed_model_random_intercept(frame.assign(twin=frame["intersection"]), "follow",
+                                        "intersection", "participant", covariates=("twin",))
+    with pytest.raises(ValueError, match="needs at least 2 levels"):
+        st.mixed_model_random_intercept(frame.assign(one=1), "follow", "intersection",
+                                        "participant", covariates=("one",))
+
+
 def test_mixed_model_without_subject_variance_does_not_raise():
     # Degenerate case (no between-subject variance, truth ICC = 0): statsmodels warns
     # (boundary / singular covariance); the function must return, not raise, and record

@@ -601,3 +601,43 @@ def test_the_fractional_logits_use_the_tests_cells_and_the_report_reads_them(bui
         assert (f"| {f['analysis']} | {f['n_obs']} | {f['n_at_0']} | {f['n_at_1']} | "
                 f"{f['n_clusters']} | {test}") in section
     assert "the fractional logit (Bounded outcome)" in text  # the normality verdicts
+
+
+def test_pooled_analyses_are_refitted_with_the_other_design_factor(built):
+    # an analysis pooling scenarios (factor intersection) or intersections (factor
+    # scenario) gets its mixed model again with that factor as a fixed covariate; the
+    # table holds the stats function's result on the analysis's own cells, and the report
+    # shows it
+    from pipeline import stats as st
+
+    with duckdb.connect(str(built["db"]), read_only=True) as con:
+        rows = {r[0]: r for r in con.execute(
+            "SELECT analysis, factor, covariate, n_obs, wald_chi2, wald_df, covariate_wald_chi2,"
+            " covariate_wald_df, unadjusted_wald_p FROM mixed_model_adjusted_result").fetchall()}
+        unadjusted = dict(con.execute(
+            "SELECT analysis, wald_p FROM mixed_model_result").fetchall())
+        follow = con.execute("SELECT participant_id, scenario, intersection, follow_pct "
+                             "FROM follow_pct WHERE follow_pct IS NOT NULL").df()
+        n_effects = con.execute("SELECT count(*) FROM mixed_model_adjusted_effect WHERE "
+                                "analysis = 'follow_by_intersection_recommended_speed'"
+                                ).fetchone()[0]
+    # scenario 9 alone has one scenario: nothing to adjust for
+    assert set(rows) == {"follow_by_guidance", "follow_by_intersection_recommended_speed"}
+    cells = {"follow_by_guidance": follow[follow.scenario.isin([5, 9])],
+             "follow_by_intersection_recommended_speed": follow[follow.scenario.isin([5, 6, 7, 8])]}
+    for name, (_, factor, covariate, n, chi2, df, cov_chi2, cov_df, raw_p) in rows.items():
+        assert (factor, covariate) == {"follow_by_guidance": ("scenario", "intersection")}.get(
+            name, ("intersection", "scenario"))
+        res = st.mixed_model_random_intercept(cells[name].reset_index(drop=True), "follow_pct",
+                                              factor, "participant_id",
+                                              covariates=(covariate,), lrt=False)
+        assert n == res.n_obs == len(cells[name])
+        assert chi2 == pytest.approx(res.wald_chi2, rel=1e-9) and df == res.wald_df
+        assert cov_chi2 == pytest.approx(res.covariate_tests[0].chi2, rel=1e-9)
+        assert cov_df == res.covariate_tests[0].df == cells[name][covariate].nunique() - 1
+        assert raw_p == unadjusted[name]
+    assert n_effects == 1 + 2 + 3  # intercept, two intersections, three scenarios
+    text = (built["rep"] / "study.md").read_text()
+    assert "Adjusted for the other design factor (`mixed_model_adjusted_result`" in text
+    assert "| follow_by_intersection_recommended_speed | scenario |" in text
+    assert "Not refitted (`follow_by_intersection_speed_change`)" in text

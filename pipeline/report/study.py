@@ -864,6 +864,39 @@ def section_anovas(con, section, alpha: float) -> list[str]:
     return out
 
 
+def _adjusted_lines(con, mixed: list[dict], alpha: float) -> list[str]:
+    """The covariate-adjusted mixed models (``mixed_model_adjusted_result``)."""
+    adjusted = _records(con, "SELECT * FROM mixed_model_adjusted_result ORDER BY analysis")
+    if not adjusted:
+        return []
+    for r in adjusted:
+        r["same"] = {True: "yes", False: "no", None: "—"}[r["agrees_with_unadjusted"]]
+    done = {r["analysis"] for r in adjusted}
+    alone = [m["analysis"] for m in mixed if m["analysis"] not in done]
+    return ["Adjusted for the other design factor (`mixed_model_adjusted_result`, "
+            "`mixed_model_adjusted_effect`): an analysis whose cells span several scenarios "
+            "(factor intersection) or intersections (factor scenario) pools them, so its "
+            "model is refitted with that factor as a fixed covariate, follow_pct ~ C(factor) "
+            "+ C(covariate) + (1 | participant). The factor's test then compares its levels "
+            "within a level of the covariate (under the additive model, no interaction), and "
+            "the covariate's test says whether road, traffic or intersection moves following "
+            "by itself. A check, not in the Holm family: the unadjusted p beside it is "
+            "`mixed_model_result`'s raw Wald p.", "",
+            md_table(adjusted, [("analysis", "analysis"), ("covariate", "covariate"),
+                                ("n_obs", "obs"), ("wald_chi2", "factor Wald χ²"),
+                                ("wald_df", "df"), ("wald_p", "p"),
+                                ("covariate_wald_chi2", "covariate Wald χ²"),
+                                ("covariate_wald_df", "df"), ("covariate_wald_p", "p"),
+                                ("unadjusted_wald_p", "unadjusted p"),
+                                ("same", f"same conclusion (α = {alpha:g})"),
+                                ("converged", "converged")],
+                     {"analysis": str, "covariate": str, "same": str, "wald_chi2": _f(2),
+                      "wald_p": fmt_p, "covariate_wald_chi2": _f(2),
+                      "covariate_wald_p": fmt_p, "unadjusted_wald_p": fmt_p}), "",
+            *([f"Not refitted ({', '.join(f'`{a}`' for a in alone)}): the cells hold one "
+               "level of the other design factor.", ""] if alone else [])]
+
+
 def section_within(con, alpha: float, section) -> list[str]:
     titles = {a["name"]: _title(a) for a in _analyses(section)}
     mixed = _records(con, "SELECT * FROM mixed_model_result ORDER BY analysis")
@@ -920,6 +953,7 @@ def section_within(con, alpha: float, section) -> list[str]:
                                ("p", "p"), ("ci_low", "CI lower"), ("ci_high", "CI upper")],
                      {"analysis": str, "term": str, "estimate": _f(4), "std_error": _f(4),
                       "z": _f(2), "p": fmt_p, "ci_low": _f(4), "ci_high": _f(4)}), ""]
+    out += _adjusted_lines(con, mixed, alpha)
     paired = _records(con, "SELECT * FROM paired_test_result ORDER BY analysis, group_a, group_b")
     power = f"{float(_params(con)['power']) * 100:g} %"
     for r in paired:
