@@ -569,8 +569,9 @@ class LineStats:
     """Lines after the header (a last line without a newline counts)."""
     has_blank_line: bool
     mixed_line_endings: bool = False
-    """Some lines end in CRLF and others in LF alone: DuckDB's readers take the first
-    ending they see for the whole file, so the others would split or join lines."""
+    """Some lines end in CRLF and others in LF alone, or a file with LFs has a CR that no
+    LF follows: DuckDB's readers take the first ending they see for the whole file (and
+    end a line at any bare CR), so the others would split or join lines."""
     cr_only: bool = False
     """No LF, and lines end in CR alone (classic Mac text): counted by their CR."""
 
@@ -580,15 +581,16 @@ def digest_and_lines(path: Path, chunk_bytes: int = 1 << 23) -> tuple[str, LineS
 
     Newlines are counted and blank lines (``\\n\\n`` or ``\\n\\r\\n``) found with NumPy on
     each chunk and the two bytes before it (bytes.count and ``in`` ran at 0.4 GB/s
-    together, slower than the hash). A file with no LF whose lines end in CR alone
-    (classic Mac text, which DuckDB's readers take as such) has its lines counted by
-    their CR, and ``\\r\\r`` is its blank line.
+    together, slower than the hash). DuckDB's readers also end a line at a CR that no LF
+    follows (a bare CR): a file with no LF whose lines end in CR alone (classic Mac text)
+    has its lines counted by their CR (``\\r\\r`` its blank line); a bare CR in a file with
+    LFs makes its line endings mixed (its lines would not be the ones counted).
     """
     import numpy as np
 
     digest = hashlib.sha256()
     newlines, crlf, blank, tail, last = 0, 0, False, b"", b""
-    returns, blank_cr = 0, False  # CRs and "\r\r" while no LF has been seen
+    bare_cr, blank_cr = 0, False
     try:
         fh = open(path, "rb")
     except OSError as exc:  # every input is hashed first: an unreadable one is bad input
@@ -602,16 +604,20 @@ def digest_and_lines(path: Path, chunk_bytes: int = 1 << 23) -> tuple[str, LineS
             if b"\r" in chunk or tail.endswith(b"\r"):  # (memchr: LF-only files skip this)
                 new = pos[pos >= len(tail)]  # this chunk's newlines (the tail's were counted)
                 crlf += int(np.count_nonzero(both[new[new > 0] - 1] == 13))
-                if not newlines:
-                    returns += chunk.count(b"\r")
-                    blank_cr = blank_cr or b"\r\r" in tail[-1:] + chunk
+                cr = np.flatnonzero(both == 13)
+                # a CR is judged once, when the byte after it is read: from the previous
+                # chunk's last byte to this chunk's last but one
+                judged = cr[(cr >= len(tail) - 1) & (cr < len(both) - 1)]
+                bare_cr += int(np.count_nonzero(both[judged + 1] != 10))
+                blank_cr = blank_cr or bool(np.any(np.diff(cr) == 1))
             if not blank and len(pos) > 1:
                 gap = np.diff(pos)
                 blank = bool(np.any(gap == 1)) or bool(np.any(
                     (gap == 2) & (both[pos[:-1] + 1] == 13)))
             tail, last = (tail + chunk)[-2:], chunk[-1:]
-    if not newlines and returns:  # lines end in CR alone
-        lines = returns + (1 if last != b"\r" else 0)
+    bare_cr += 1 if last == b"\r" else 0  # the file's last byte: no LF follows it
+    if not newlines and bare_cr:  # lines end in CR alone
+        lines = bare_cr + (1 if last != b"\r" else 0)
         return digest.hexdigest(), LineStats(data_lines=max(lines - 1, 0),
                                              has_blank_line=blank_cr, cr_only=True)
     lines = newlines + (1 if last not in (b"\n", b"") else 0)
@@ -619,12 +625,13 @@ def digest_and_lines(path: Path, chunk_bytes: int = 1 << 23) -> tuple[str, LineS
     # which DuckDB's readers take as a blank last line whatever the file's ending
     bare = newlines - crlf - (1 if tail == b"\n\n" else 0)
     return digest.hexdigest(), LineStats(data_lines=max(lines - 1, 0), has_blank_line=blank,
-                                         mixed_line_endings=crlf > 0 and bare > 0)
+                                         mixed_line_endings=(crlf > 0 and bare > 0)
+                                         or bare_cr > 0)
 
 
 def check_line_endings(stats: dict[str, LineStats], display) -> None:
     """Raise when a CSV input (``*.csv`` of ``stats``; the bytes of a Parquet file mean
-    nothing here) mixes CRLF and LF line endings (see :attr:`LineStats.mixed_line_endings`);
+    nothing here) mixes line endings (see :attr:`LineStats.mixed_line_endings`);
     ``display`` maps a path to its name.
 
     Raises
@@ -634,8 +641,8 @@ def check_line_endings(stats: dict[str, LineStats], display) -> None:
     """
     for path in sorted(stats):
         if Path(path).suffix.lower() == ".csv" and stats[path].mixed_line_endings:
-            raise InputError(f"{display(path)}: mixed line endings (some lines end in CRLF, "
-                             "others in LF): save it with one kind")
+            raise InputError(f"{display(path)}: mixed line endings (lines end in more than "
+                             "one of LF, CRLF and CR alone): save it with one kind")
 
 
 def _first_data_value(bf: BusFile, column: str) -> str:

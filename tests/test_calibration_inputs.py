@@ -228,6 +228,7 @@ def _good_then(tmp_path) -> tuple[Path, Path, Path, str]:
                                   "unreadable_parquet", "header_only", "late_non_utf8",
                                   "copied_file", "catalog_nan", "catalog_column_twice",
                                   "catalog_short_row", "mixed_line_endings",
+                                  "bare_cr_in_crlf",
                                   "catalog_some_trailing_commas"])
 def test_bad_input_fails_cleanly_and_keeps_previous_warehouse(tmp_path, case):
     raw, db, rep, before = _good_then(tmp_path)
@@ -290,6 +291,14 @@ def test_bad_input_fails_cleanly_and_keeps_previous_warehouse(tmp_path, case):
         (bus / "B1.csv").write_bytes(b"\n".join(lines[:10]) + b"\n"
                                      + b"\r\n".join(lines[10:]))
         expect = ("bus/B1.csv", "mixed line endings")
+    elif case == "bare_cr_in_crlf":
+        # one line of a CRLF file ending in CR alone: DuckDB's line reader ended the line
+        # there and dropped the next line's first byte (a timestamp lost its first digit,
+        # kept as clean, no reject: review)
+        lines = (bus / "B1.csv").read_bytes().split(b"\n")
+        (bus / "B1.csv").write_bytes(b"\r\n".join(lines[:10]) + b"\r"
+                                     + b"\r\n".join(lines[10:]))
+        expect = ("bus/B1.csv", "mixed line endings", "CR alone")
     elif case == "catalog_short_row":
         # was DuckDB's dialect-detection message for the whole file, without a line number
         lines = (raw / "vehicles.csv").read_text().splitlines()
@@ -764,7 +773,9 @@ def test_digest_and_lines_match_their_definition_across_chunk_edges(tmp_path, ch
                                         b"\n\n" in data or b"\n\r\n" in data), data
         crlf = data.count(b"\r\n")
         bare = data.count(b"\n") - crlf - (1 if data.endswith(b"\n\n") else 0)
-        assert stats.mixed_line_endings == (crlf > 0 and bare > 0), data
+        bare_cr = data.count(b"\r") - crlf  # a CR no LF follows ends a line for DuckDB too
+        assert stats.mixed_line_endings == ((crlf > 0 and bare > 0)
+                                            or (bare_cr > 0 and b"\n" in data)), data
 
 
 def test_out_of_disk_space_is_exit_3_not_bad_input(monkeypatch, capsys):

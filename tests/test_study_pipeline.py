@@ -384,7 +384,7 @@ def _edit(path: Path, line_no: int, column: str, value: str) -> None:
 
 @pytest.mark.parametrize("case", ["unknown_scenario", "missing_column", "unknown_participant",
                                   "time_backwards", "bad_advice", "duplicated_run",
-                                  "late_non_utf8"])
+                                  "cr_lines_and_a_late_lf", "late_non_utf8"])
 def test_bad_input_fails_cleanly_and_keeps_previous_warehouse(built, tmp_path, case):
     raw = tmp_path / "raw"
     shutil.copytree(built["raw"], raw)
@@ -415,6 +415,14 @@ def test_bad_input_fails_cleanly_and_keeps_previous_warehouse(built, tmp_path, c
         (sim / "P05_S9.csv").write_text("\n".join(lines) + "\n")
         expect = ("simulator/P05_S9.csv", f"line {k + 1}",
                   "advice 'speed up' is not one of increase, decrease, no change")
+    elif case == "cr_lines_and_a_late_lf":
+        # CR-only lines read, but one LF late in the file made DuckDB's strict read fail
+        # (exit 3, 'CSV Parser state machine reached an invalid state': review)
+        path = sorted(sim.glob("*.csv"))[0]
+        data = path.read_bytes().replace(b"\n", b"\r")
+        cut = len(data) * 3 // 4
+        path.write_bytes(data[:cut] + data[cut:].replace(b"\r", b"\n", 1))
+        expect = (f"simulator/{path.name}", "mixed line endings", "CR alone")
     elif case == "late_non_utf8":
         # past what the header check decodes: DuckDB's reader finds it (was exit 3)
         path = max(sim.glob("*.csv"), key=lambda p: (p.stat().st_size, p.name))
