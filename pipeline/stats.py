@@ -1775,6 +1775,8 @@ class _FactorDesign:
     subjects: list
     covariate_columns: dict = field(default_factory=dict)
     """Covariate -> the ``exog`` column indices of its contrasts."""
+    covariate_codes: dict = field(default_factory=dict)
+    """Covariate -> its level codes per row (0 = the reference level)."""
 
 
 def _sorted_levels(values: pd.Series) -> tuple[np.ndarray, list]:
@@ -1809,23 +1811,99 @@ def _factor_design(frame: pd.DataFrame, outcome: str, factor: str, subject: str,
         raise ValueError(f"subject {subject!r} needs at least 2 distinct values")
     blocks = [np.ones((y.size, 1))]
     terms = ["Intercept"]
-    covariate_columns = {}
+    covariate_columns, covariate_codes = {}, {}
     for name, (cc, cl) in [(factor, (codes, levels)),
                            *((c, _sorted_levels(data[c])) for c in covariates)]:
-        if len(cl) < 2:
+        if len(cl) < 2:  # (the factor's own levels were checked above)
             raise ValueError(f"covariate {name!r} needs at least 2 levels")
         start = sum(b.shape[1] for b in blocks)
         blocks.append((cc[:, None] == np.arange(1, len(cl))[None, :]).astype(float))
         terms += [f"{name}[T.{lev}]" for lev in cl[1:]]
         if name != factor:
             covariate_columns[name] = list(range(start, start + len(cl) - 1))
+            covariate_codes[name] = cc
     exog = np.hstack(blocks)
     if covariates and np.linalg.matrix_rank(exog) < exog.shape[1]:
         raise ValueError(f"the design of {factor!r} with {', '.join(map(repr, covariates))} "
                          "is rank deficient (a covariate's levels confounded with the "
                          "factor's or each other's)")
     return _FactorDesign(y, exog, codes, levels, terms, subj_codes, list(subjects),
-                         covariate_columns)
+                         covariate_columns, covariate_codes)
+
+
+def _ml_log_likelihood(y: np.ndarray, exog: np.ndarray, groups: np.ndarray,
+                       methods: Sequence[str]) -> float:
+    """Maximum-likelihood log-likelihood of the random-intercept model ``y = X b +
+    u_group + e`` (the first of ``methods`` that converges; NaN when none does)."""
+    from statsmodels.regression.mixed_linear_model import MixedLM
+
+    start = _moment_start(y, exog, groups)
+    for method in methods:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            try:
+                res = MixedLM(y, exog, groups=groups, exog_re=np.ones((y.size, 1))).fit(
+                    start_params=start, reml=False, method=method)
+            except (np.linalg.LinAlgError, ValueError, FloatingPointError):
+                continue
+        if res.converged and np.isfinite(res.llf):
+            return float(res.llf)
+    return math.nan
+
+
+def mixed_model_interaction_lrt(frame: pd.DataFrame, outcome: str, factor: str,
+                                covariate: str, subject: str, *,
+                                methods: Sequence[str] = ("lbfgs", "powell", "nm", "bfgs"),
+                                ) -> WaldTest:
+    """Likelihood-ratio test of the factor x covariate interaction in the random-intercept
+    model: ``outcome ~ C(factor) * C(covariate)`` against ``outcome ~ C(factor) +
+    C(covariate)``, both ``+ (1 | subject)`` and fitted by maximum likelihood (REML
+    likelihoods of models with different fixed effects are not comparable).
+
+    The interaction's columns are the products of the two factors' treatment dummies,
+    those of cells no row holds left out; its df is the rank the interaction adds. A small
+    p says the factor's effect differs between the covariate's levels, so the additive
+    model's factor test averages effects that differ.
+
+    Returns
+    -------
+    WaldTest
+        ``term`` = ``"factor:covariate"``, ``chi2`` = 2 (l_full - l_additive) (clipped at
+        0), ``df``, ``p`` (upper-tail chi-square); chi2 and p NaN when a fit fails, the
+        full fit ends clearly below the additive one, or df is 0 (no cell adds
+        information).
+
+    Raises
+    ------
+    ValueError
+        As :func:`mixed_model_random_intercept` with ``covariates=(covariate,)``.
+    """
+    design = _factor_design(frame, outcome, factor, subject, (covariate,))
+    codes, cov_codes = design.codes, design.covariate_codes[covariate]
+    n_cov = int(cov_codes.max()) + 1
+    products = [((codes == i) & (cov_codes == j)).astype(float)
+                for i in range(1, len(design.levels)) for j in range(1, n_cov)]
+    products = [c for c in products if c.any()]
+    full = np.column_stack([design.exog, *products]) if products else design.exog
+    df = int(np.linalg.matrix_rank(full) - np.linalg.matrix_rank(design.exog))
+    term = f"{factor}:{covariate}"
+    if df == 0:
+        return WaldTest(term, math.nan, 0, math.nan)
+    if np.linalg.matrix_rank(full) < full.shape[1]:  # drop columns the others span
+        keep = []
+        for j in range(full.shape[1]):
+            if np.linalg.matrix_rank(full[:, [*keep, j]]) == len(keep) + 1:
+                keep.append(j)
+        full = full[:, keep]
+    additive = _ml_log_likelihood(design.y, design.exog, design.subject_codes, methods)
+    interacting = _ml_log_likelihood(design.y, full, design.subject_codes, methods)
+    lr = 2.0 * (interacting - additive)
+    # the additive model is the full one with the interaction at 0: a full fit clearly
+    # below it did not reach the maximum (a tiny negative LR is the optimizer's tolerance)
+    if not math.isfinite(lr) or lr < -1e-6 * max(1.0, abs(additive)):
+        return WaldTest(term, math.nan, df, math.nan)
+    chi2 = max(0.0, lr)
+    return WaldTest(term, chi2, df, float(sps.chi2.sf(chi2, df)))
 
 
 def _wald_chi2(beta: np.ndarray, cov: np.ndarray, columns: Sequence[int]) -> float:

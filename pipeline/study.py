@@ -1126,8 +1126,9 @@ TABLES = {t.name: t for t in (
           "The mixed models with the other design factor as a fixed covariate: "
           "follow_pct ~ C(factor) + C(covariate) + (1 | participant) (REML), where an "
           "analysis's cells span several scenarios (factor intersection) or intersections "
-          "(factor scenario): the factor's Wald test adjusted for it, and the covariate's "
-          "own. A check beside mixed_model_result, not in its Holm family.",
+          "(factor scenario): the factor's Wald test adjusted for it, the covariate's own, "
+          "and the likelihood-ratio test of their interaction. A check beside "
+          "mixed_model_result, not in its Holm family.",
           AN, ("factor", V, "Fixed factor."),
           ("covariate", V, "The other design factor (scenario or intersection)."),
           ("n_obs", N, "Observations."), ("n_groups", N, "Participants."),
@@ -1139,13 +1140,19 @@ TABLES = {t.name: t for t in (
           ("covariate_wald_chi2", D, "Joint Wald chi-square of the covariate, adjusted for "
                                      "the factor."),
           ("covariate_wald_df", N, "Its df."), ("covariate_wald_p", D, "Its p."),
+          ("interaction_chi2", D, "Likelihood-ratio chi-square of the factor x covariate "
+                                  "interaction (ML fits of the models with and without it)."),
+          ("interaction_df", N, "Its df (the rank the interaction adds)."),
+          ("interaction_p", D, "Its p: small when the factor's effect differs between the "
+                               "covariate's levels."),
           ("unadjusted_wald_p", D, "The factor's Wald p without the covariate "
                                    "(mixed_model_result.wald_p, not Holm-adjusted)."),
           ("agrees_with_unadjusted", B, "wald_p and unadjusted_wald_p are on the same side "
                                         "of alpha."),
           ("converged", B, "An optimizer converged cleanly."),
           ("method", V, "Optimizer reported."),
-          ("warnings", V, "Optimizer warnings, '; '-joined (NULL when none).")),
+          ("warnings", V, "Optimizer warnings, '; '-joined (NULL when none)."),
+          ("note", V, "Why the model was not estimated (NULL when it was).")),
     _spec("mixed_model_adjusted_effect",
           "Fixed effects of the covariate-adjusted mixed models (Wald z tests).",
           AN, ("term", V, "Intercept, factor[T.level] or covariate[T.level] (treatment "
@@ -1779,9 +1786,18 @@ def _mixed_adjusted(a: Analysis, data: pd.DataFrame, params: StudyParams,
     if covariate is None:
         return None, []
     frame = data[["follow_pct", a.factor, covariate, "participant_id"]].reset_index(drop=True)
-    res = st.mixed_model_random_intercept(frame, "follow_pct", a.factor, "participant_id",
-                                          confidence=params.confidence,
-                                          covariates=(covariate,), lrt=False)
+    try:
+        res = st.mixed_model_random_intercept(frame, "follow_pct", a.factor, "participant_id",
+                                              confidence=params.confidence,
+                                              covariates=(covariate,), lrt=False)
+        interaction = st.mixed_model_interaction_lrt(frame, "follow_pct", a.factor, covariate,
+                                                     "participant_id")
+    except ValueError as exc:  # e.g. the covariate confounded with the factor: a check,
+        # not a reason to stop the run
+        return {"analysis": a.name, "factor": a.factor, "covariate": covariate,
+                "n_obs": len(frame), "n_groups": int(frame.participant_id.nunique()),
+                "unadjusted_wald_p": unadjusted_wald_p, "converged": False,
+                "note": f"not estimated: {exc}"}, []
     (test,) = res.covariate_tests
     wald_p = _finite(res.wald_p)
     model = {"analysis": a.name, "factor": res.factor, "covariate": covariate,
@@ -1790,11 +1806,13 @@ def _mixed_adjusted(a: Analysis, data: pd.DataFrame, params: StudyParams,
              "residual_variance": _finite(res.residual_variance), "icc": _finite(res.icc),
              "wald_chi2": _finite(res.wald_chi2), "wald_df": res.wald_df, "wald_p": wald_p,
              "covariate_wald_chi2": _finite(test.chi2), "covariate_wald_df": test.df,
-             "covariate_wald_p": _finite(test.p), "unadjusted_wald_p": unadjusted_wald_p,
+             "covariate_wald_p": _finite(test.p),
+             "interaction_chi2": _finite(interaction.chi2), "interaction_df": interaction.df,
+             "interaction_p": _finite(interaction.p), "unadjusted_wald_p": unadjusted_wald_p,
              "agrees_with_unadjusted": _same_conclusion(wald_p, None, unadjusted_wald_p, None,
                                                         params.alpha),
              "converged": res.converged, "method": res.method,
-             "warnings": "; ".join(sorted(set(res.warnings))) or None}
+             "warnings": "; ".join(sorted(set(res.warnings))) or None, "note": None}
     effects = [{"analysis": a.name, "term": e.term, "estimate": _finite(e.estimate),
                 "std_error": _finite(e.std_error), "z": _finite(e.z), "p": _finite(e.p),
                 "ci_low": _finite(e.ci_low), "ci_high": _finite(e.ci_high)}

@@ -840,6 +840,55 @@ def test_mixed_model_with_a_covariate_matches_statsmodels_formula_fit():
     with pytest.raises(ValueError, match="needs at least 2 levels"):
         st.mixed_model_random_intercept(frame.assign(one=1), "follow", "intersection",
                                         "participant", covariates=("one",))
+    # no optimizer: NaN estimates, and still one (NaN) test per covariate
+    none = st.mixed_model_random_intercept(frame, "follow", "intersection", "participant",
+                                           covariates=("scenario",), methods=("nonexistent",))
+    assert not none.converged and math.isnan(none.wald_chi2)
+    assert [(t.term, t.df) for t in none.covariate_tests] == [("scenario", 3)]
+    assert math.isnan(none.covariate_tests[0].chi2)
+
+
+def _two_factor_frame(interaction: float, seed: int = 9) -> pd.DataFrame:
+    """Participants x scenario (2) x intersection (3) cells; the scenario effect is 0.1 at
+    intersection A and 0.1 - interaction at B and C."""
+    rng = np.random.default_rng(seed)
+    rows = []
+    for s in range(40):
+        u = rng.normal(0.0, 0.05)
+        for scenario in (5, 9):
+            for level in "ABC":
+                effect = 0.1 - (interaction if level != "A" and scenario == 9 else 0.0)
+                rows.append((f"S{s:02d}", scenario, level,
+                             0.7 + (effect if scenario == 9 else 0.0) + u
+                             + rng.normal(0.0, 0.08)))
+    return pd.DataFrame(rows, columns=["participant", "scenario", "intersection", "follow"])
+
+
+def test_interaction_lrt_matches_statsmodels_ml_fits_and_finds_a_built_in_interaction():
+    # LR = 2 (l(y ~ C(s) * C(i)) - l(y ~ C(s) + C(i))), both ML, random intercept: the
+    # statsmodels formula fits' likelihoods (where they converge), on (a - 1)(b - 1) df;
+    # a built-in interaction is found, none is found where there is none
+    import statsmodels.formula.api as smf
+
+    for size, significant in ((0.09, True), (0.0, False)):
+        frame = _two_factor_frame(size)
+        res = st.mixed_model_interaction_lrt(frame, "follow", "scenario", "intersection",
+                                             "participant")
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            fits = [smf.mixedlm(f, frame, groups=frame["participant"]).fit(reml=False,
+                                                                         method="bfgs")
+                    for f in ("follow ~ C(scenario) + C(intersection)",
+                              "follow ~ C(scenario) * C(intersection)")]
+        assert all(f.converged for f in fits)
+        assert (res.term, res.df) == ("scenario:intersection", 2)
+        assert res.chi2 == pytest.approx(2 * (fits[1].llf - fits[0].llf), rel=1e-5, abs=1e-6)
+        assert (res.p < 0.01) is significant
+    # a cell no row holds: the interaction's df is the rank it adds
+    frame = _two_factor_frame(0.09)
+    gap = frame[~((frame.scenario == 9) & (frame.intersection == "C"))]
+    assert st.mixed_model_interaction_lrt(gap, "follow", "scenario", "intersection",
+                                          "participant").df == 1
 
 
 def test_mixed_model_without_subject_variance_does_not_raise():

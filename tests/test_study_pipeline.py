@@ -9,6 +9,7 @@ from pathlib import Path
 
 import duckdb
 import numpy as np
+import pandas as pd
 import pytest
 
 from pipeline import study, study_ingest
@@ -621,7 +622,9 @@ def test_pooled_analyses_are_refitted_with_the_other_design_factor(built):
     with duckdb.connect(str(built["db"]), read_only=True) as con:
         rows = {r[0]: r for r in con.execute(
             "SELECT analysis, factor, covariate, n_obs, wald_chi2, wald_df, covariate_wald_chi2,"
-            " covariate_wald_df, unadjusted_wald_p FROM mixed_model_adjusted_result").fetchall()}
+            " covariate_wald_df, unadjusted_wald_p, covariate_wald_p, interaction_chi2, "
+            "interaction_df, agrees_with_unadjusted, wald_p FROM mixed_model_adjusted_result"
+            ).fetchall()}
         unadjusted = dict(con.execute(
             "SELECT analysis, wald_p FROM mixed_model_result").fetchall())
         follow = con.execute("SELECT participant_id, scenario, intersection, follow_pct "
@@ -633,7 +636,8 @@ def test_pooled_analyses_are_refitted_with_the_other_design_factor(built):
     assert set(rows) == {"follow_by_guidance", "follow_by_intersection_recommended_speed"}
     cells = {"follow_by_guidance": follow[follow.scenario.isin([5, 9])],
              "follow_by_intersection_recommended_speed": follow[follow.scenario.isin([5, 6, 7, 8])]}
-    for name, (_, factor, covariate, n, chi2, df, cov_chi2, cov_df, raw_p) in rows.items():
+    for name, (_, factor, covariate, n, chi2, df, cov_chi2, cov_df, raw_p, cov_p, ia_chi2,
+               ia_df, agrees, p) in rows.items():
         assert (factor, covariate) == {"follow_by_guidance": ("scenario", "intersection")}.get(
             name, ("intersection", "scenario"))
         res = st.mixed_model_random_intercept(cells[name].reset_index(drop=True), "follow_pct",
@@ -643,9 +647,32 @@ def test_pooled_analyses_are_refitted_with_the_other_design_factor(built):
         assert chi2 == pytest.approx(res.wald_chi2, rel=1e-9) and df == res.wald_df
         assert cov_chi2 == pytest.approx(res.covariate_tests[0].chi2, rel=1e-9)
         assert cov_df == res.covariate_tests[0].df == cells[name][covariate].nunique() - 1
-        assert raw_p == unadjusted[name]
+        assert cov_p == pytest.approx(res.covariate_tests[0].p, rel=1e-9) and cov_p != p
+        assert raw_p == unadjusted[name] and agrees == ((p < 0.05) == (raw_p < 0.05))
+        inter = st.mixed_model_interaction_lrt(cells[name].reset_index(drop=True), "follow_pct",
+                                               factor, covariate, "participant_id")
+        assert ia_chi2 == pytest.approx(inter.chi2, rel=1e-9)
+        assert ia_df == (cells[name][factor].nunique() - 1) * cov_df
     assert n_effects == 1 + 2 + 3  # intercept, two intersections, three scenarios
     text = (built["rep"] / "study.md").read_text()
     assert "Adjusted for the other design factor (`mixed_model_adjusted_result`" in text
-    assert "| follow_by_intersection_recommended_speed | scenario |" in text
     assert "Not refitted (`follow_by_intersection_speed_change`)" in text
+    rec = rows["follow_by_intersection_recommended_speed"]
+    assert (f"| follow_by_intersection_recommended_speed | scenario | {rec[3]} | {rec[4]:.2f} | "
+            f"2 | ") in text
+    assert f"| {rec[6]:.2f} | 3 | " in text and f"| {rec[10]:.2f} | 6 | " in text
+
+
+def test_a_covariate_the_model_cannot_separate_is_a_note_not_a_stop():
+    # a design where scenario 5 is seen only at intersection 1 and 9 only at 2 and 3: the
+    # additive model cannot separate them (rank deficient); the optional check says so
+    # instead of stopping the run (review)
+    rows = [(f"P{p}", 5, 1, 0.5 + 0.01 * p) for p in range(6)]
+    rows += [(f"P{p}", 9, i, 0.6 + 0.01 * p + 0.02 * i) for p in range(6) for i in (2, 3)]
+    data = pd.DataFrame(rows, columns=["participant_id", "scenario", "intersection",
+                                       "follow_pct"])
+    a = study.Analysis(name="x", kind="ttest", factor="scenario", groups=(5, 9))
+    model, effects = study._mixed_adjusted(a, data, study.StudyParams(), 0.01)
+    assert effects == [] and model["converged"] is False and model["covariate"] == "intersection"
+    assert model["note"].startswith("not estimated: the design of 'scenario' with "
+                                    "'intersection' is rank deficient")

@@ -866,35 +866,64 @@ def section_anovas(con, section, alpha: float) -> list[str]:
 
 def _adjusted_lines(con, mixed: list[dict], alpha: float) -> list[str]:
     """The covariate-adjusted mixed models (``mixed_model_adjusted_result``)."""
-    adjusted = _records(con, "SELECT * FROM mixed_model_adjusted_result ORDER BY analysis")
-    if not adjusted:
+    rows = _records(con, "SELECT * FROM mixed_model_adjusted_result ORDER BY analysis")
+    if not mixed:
         return []
-    for r in adjusted:
-        r["same"] = {True: "yes", False: "no", None: "—"}[r["agrees_with_unadjusted"]]
-    done = {r["analysis"] for r in adjusted}
+    fitted = [r for r in rows if r["note"] is None]
+    failed = [r for r in rows if r["note"] is not None]
+    done = {r["analysis"] for r in rows}
     alone = [m["analysis"] for m in mixed if m["analysis"] not in done]
-    return ["Adjusted for the other design factor (`mixed_model_adjusted_result`, "
-            "`mixed_model_adjusted_effect`): an analysis whose cells span several scenarios "
-            "(factor intersection) or intersections (factor scenario) pools them, so its "
-            "model is refitted with that factor as a fixed covariate, follow_pct ~ C(factor) "
-            "+ C(covariate) + (1 | participant). The factor's test then compares its levels "
-            "within a level of the covariate (under the additive model, no interaction), and "
-            "the covariate's test says whether road, traffic or intersection moves following "
-            "by itself. A check, not in the Holm family: the unadjusted p beside it is "
-            "`mixed_model_result`'s raw Wald p.", "",
-            md_table(adjusted, [("analysis", "analysis"), ("covariate", "covariate"),
-                                ("n_obs", "obs"), ("wald_chi2", "factor Wald χ²"),
-                                ("wald_df", "df"), ("wald_p", "p"),
-                                ("covariate_wald_chi2", "covariate Wald χ²"),
-                                ("covariate_wald_df", "df"), ("covariate_wald_p", "p"),
-                                ("unadjusted_wald_p", "unadjusted p"),
-                                ("same", f"same conclusion (α = {alpha:g})"),
-                                ("converged", "converged")],
-                     {"analysis": str, "covariate": str, "same": str, "wald_chi2": _f(2),
-                      "wald_p": fmt_p, "covariate_wald_chi2": _f(2),
-                      "covariate_wald_p": fmt_p, "unadjusted_wald_p": fmt_p}), "",
-            *([f"Not refitted ({', '.join(f'`{a}`' for a in alone)}): the cells hold one "
-               "level of the other design factor.", ""] if alone else [])]
+    if not rows:
+        return ["No analysis pools several scenarios or intersections, so no model is "
+                "refitted with the other design factor as a covariate.", ""]
+    for r in fitted:
+        r["same"] = {True: "yes", False: "no", None: "—"}[r["agrees_with_unadjusted"]]
+    out = ["Adjusted for the other design factor (`mixed_model_adjusted_result`, "
+           "`mixed_model_adjusted_effect`): an analysis whose cells span several scenarios "
+           "(factor intersection) or intersections (factor scenario) pools them, so its "
+           "model is refitted with that factor as a fixed covariate, follow_pct ~ C(factor) "
+           "+ C(covariate) + (1 | participant). This additive model's factor test is the "
+           "factor's effect averaged over the covariate's levels, and the covariate's test "
+           "is its effect adjusted for the factor (a scenario carries its road, traffic and "
+           "lanes together, traffic and lanes confounded in the design). Where nearly every "
+           "participant has every cell, adjusting moves the estimates little and buys "
+           "precision (the covariate's variance leaves the residual), not protection from "
+           "confounding. The interaction test (likelihood ratio of maximum-likelihood fits "
+           "with and without factor × covariate) asks whether the factor's effect differs "
+           "between the covariate's levels, which the additive model assumes it does not. "
+           "Neither model has a participant × scenario effect (a drive's intersections "
+           "share it). A check, not in the Holm family: the unadjusted p beside it is "
+           "`mixed_model_result`'s raw Wald p, and \"same conclusion\" compares the two raw "
+           f"p at α = {alpha:g}, not the Holm-adjusted verdicts above.", ""]
+    if fitted:
+        out += [md_table(fitted, [("analysis", "analysis"), ("covariate", "covariate"),
+                                  ("n_obs", "obs"), ("wald_chi2", "factor Wald χ²"),
+                                  ("wald_df", "df"), ("wald_p", "p"),
+                                  ("covariate_wald_chi2", "covariate Wald χ²"),
+                                  ("covariate_wald_df", "df"), ("covariate_wald_p", "p"),
+                                  ("interaction_chi2", "interaction LR χ²"),
+                                  ("interaction_df", "df"), ("interaction_p", "p"),
+                                  ("unadjusted_wald_p", "unadjusted p"),
+                                  ("same", "same conclusion"), ("converged", "converged")],
+                         {"analysis": str, "covariate": str, "same": str, "wald_chi2": _f(2),
+                          "wald_p": fmt_p, "covariate_wald_chi2": _f(2),
+                          "covariate_wald_p": fmt_p, "interaction_chi2": _f(2),
+                          "interaction_p": fmt_p, "unadjusted_wald_p": fmt_p}), ""]
+    differs = [r for r in fitted if r["interaction_p"] is not None
+               and r["interaction_p"] < alpha]
+    if differs:
+        out += ["The interaction is significant for " + "; ".join(
+            f"`{r['analysis']}` (χ²({r['interaction_df']}) = {r['interaction_chi2']:.2f}, "
+            f"{_apa_p(r['interaction_p'])}): its {r['factor']} effect differs "
+            f"between {r['covariate']}s, so its additive test averages effects that differ"
+            for r in differs) + " (the cell means are in `descriptives`).", ""]
+    out += [f"- `{r['analysis']}`: {r['note']}" for r in failed]
+    if failed:
+        out += [""]
+    if alone:
+        out += [f"Not refitted ({', '.join(f'`{a}`' for a in alone)}): the cells hold one "
+                "level of the other design factor.", ""]
+    return out
 
 
 def section_within(con, alpha: float, section) -> list[str]:
