@@ -106,7 +106,7 @@ class GradeSweepParams:
     """Stop line to zone exit, m (one for every type and grade); 0: the longest, over the
     vehicle types, of the job's rule on a level road (from rest to the limit at throttle
     0.3) and the distance the base driver (throttle 0.5 from rest) needs to regain the
-    limit on the steepest climb of ``grades`` (:func:`sweep_d_down_m`)."""
+    limit on each of ``grades`` where that throttle can (:func:`sweep_d_down_m`)."""
 
     def __post_init__(self) -> None:
         _check_numbers(self, "speeds_kmh", 0.0, strict=False)
@@ -218,7 +218,8 @@ EVAL_GRADE_DOC = {**EVAL_DOC,
                               "grade_sweep d_down_m, or the longest over the vehicle types "
                               "of the level-road rule (rest to the limit at throttle 0.3) "
                               "and the base driver's distance from rest to the limit at "
-                              "throttle 0.5 on the steepest climb (NULL: no such distance)."}
+                              "throttle 0.5 on each grade where that throttle reaches it "
+                              "(NULL: no such distance)."}
 EVAL_IDLE_DOC = {
     **EVAL_DOC,
     "strategy": "eco_cacc (base and GLOSA do not depend on the fuel model: their plans are "
@@ -457,25 +458,26 @@ def summary_parts(evaluation, vehicle_types, columns, eco_columns=()):
                 yield vt, versus, case, pairs[pairs.case == case]
 
 
-def _grid(params: EcoCaccParams, vehicle, fuel_model, strategies=None, **roads):
+def _grid(params: EcoCaccParams, vehicle, fuel_model, strategies=None, *,
+          speeds_kmh=None, d_up_m=None, speed_limit_kmh=None, d_down_m=None, grade=None):
     """The job's evaluation grid (``params``) of ``strategies`` (all by default) for one
     vehicle and fuel model, with the fuel basis and the time at rest.
 
-    ``roads`` replaces the grid's ``speeds_kmh``, ``d_up_m``, ``speed_limit_kmh``,
-    ``d_down_m`` (0 or None: the default) or ``grade`` (the grade sweep's)."""
+    ``speeds_kmh``, ``d_up_m``, ``speed_limit_kmh``, ``d_down_m`` (0: the default exit)
+    and ``grade``, when not None, replace the job's (the grade sweep's road)."""
     from pipeline import eco_cacc
 
-    unknown = set(roads) - {"speeds_kmh", "d_up_m", "speed_limit_kmh", "d_down_m", "grade"}
-    if unknown:
-        raise TypeError(f"_grid got unknown road settings {sorted(unknown)}")
-    road = {name: roads.get(name, getattr(params, name))
-            for name in ("speeds_kmh", "d_up_m", "speed_limit_kmh", "d_down_m", "grade")}
-    return eco_cacc.evaluation_grid(vehicle, fuel_model, road["speeds_kmh"],
-                                    params.times_to_green_s, road["d_up_m"],
-                                    road["speed_limit_kmh"], road["d_down_m"] or None,
+    def given(value, name):
+        return getattr(params, name) if value is None else value
+
+    road_grade = float(given(grade, "grade"))
+    return eco_cacc.evaluation_grid(vehicle, fuel_model, given(speeds_kmh, "speeds_kmh"),
+                                    params.times_to_green_s, given(d_up_m, "d_up_m"),
+                                    given(speed_limit_kmh, "speed_limit_kmh"),
+                                    given(d_down_m, "d_down_m") or None,
                                     strategies=strategies or eco_cacc.STRATEGIES,
-                                    grade=road["grade"], settings=params.advisor_settings(),
-                                    fuel_basis=True).assign(grade=float(road["grade"]))
+                                    grade=road_grade, settings=params.advisor_settings(),
+                                    fuel_basis=True).assign(grade=road_grade)
 
 
 def sweep_d_down_m(vehicles, sweep: GradeSweepParams, settings) -> float | None:
@@ -537,7 +539,7 @@ def grade_sweep_evaluation(models: dict, params: EcoCaccParams):
     settings = params.advisor_settings()
     d_down = sweep_d_down_m([v for v, _ in models.values()], sweep, settings)
     frames = [_grid(params, vehicle, model, speeds_kmh=sweep.speeds_kmh, d_up_m=sweep.d_up_m,
-                    speed_limit_kmh=sweep.speed_limit_kmh, d_down_m=d_down,
+                    speed_limit_kmh=sweep.speed_limit_kmh, d_down_m=d_down or 0.0,
                     grade=grade).assign(vehicle_type=vt)
               for vt, (vehicle, model) in sorted(models.items()) for grade in sweep.grades]
     if not frames:
@@ -968,9 +970,9 @@ SUMMARY_DOC = {
     "stopping_other": "Approaches where the other strategy stops.",
 }
 
-GRADE_SUMMARY_DOC = {**{k: v for k, v in SUMMARY_DOC.items() if k == "vehicle_type"},
+GRADE_SUMMARY_DOC = {"vehicle_type": SUMMARY_DOC["vehicle_type"],
                      "grade": "Road grade of the approaches, rise/run (grade_sweep grades).",
-                     **{k: v for k, v in SUMMARY_DOC.items() if k != "vehicle_type"}}
+                     **SUMMARY_DOC}
 
 
 def _has_table(con, name: str) -> bool:

@@ -437,7 +437,7 @@ class MixedModelResult:
     lrt_chi2, lrt_p : float
         Likelihood-ratio test of the random intercept (:func:`random_intercept_lrt`); NaN
         when not computed.
-    covariate_tests : tuple of WaldTest
+    covariate_tests : tuple of ChiSquareTest
         With covariates (``outcome ~ C(factor) + C(covariate) ...``), the joint Wald test
         of each covariate's contrasts; ``wald_chi2`` is then the factor's, adjusted for
         them. Empty without covariates.
@@ -463,21 +463,23 @@ class MixedModelResult:
     warnings: tuple[str, ...]
     lrt_chi2: float = math.nan
     lrt_p: float = math.nan
-    covariate_tests: tuple[WaldTest, ...] = ()
+    covariate_tests: tuple[ChiSquareTest, ...] = ()
 
 
 @dataclass(frozen=True)
-class WaldTest:
-    """Joint Wald chi-square test of one term's contrasts (a mixed model's covariate).
+class ChiSquareTest:
+    """A chi-square test of one term: a mixed model's covariate (joint Wald test of its
+    contrasts) or an interaction (likelihood ratio, :func:`mixed_model_interaction_lrt`).
 
     Attributes
     ----------
     term : str
-        Column name of the covariate.
+        Column name of the covariate, or ``"factor:covariate"``.
     chi2 : float
-        ``b' V^-1 b`` over its treatment contrasts (NaN for a singular V).
+        The statistic: ``b' V^-1 b`` over the covariate's treatment contrasts, or the
+        likelihood ratio (NaN when it cannot be computed).
     df : int
-        Its contrasts (levels - 1).
+        Its df.
     p : float
         Upper-tail chi-square p.
     """
@@ -1775,8 +1777,6 @@ class _FactorDesign:
     subjects: list
     covariate_columns: dict = field(default_factory=dict)
     """Covariate -> the ``exog`` column indices of its contrasts."""
-    covariate_codes: dict = field(default_factory=dict)
-    """Covariate -> its level codes per row (0 = the reference level)."""
 
 
 def _sorted_levels(values: pd.Series) -> tuple[np.ndarray, list]:
@@ -1811,7 +1811,7 @@ def _factor_design(frame: pd.DataFrame, outcome: str, factor: str, subject: str,
         raise ValueError(f"subject {subject!r} needs at least 2 distinct values")
     blocks = [np.ones((y.size, 1))]
     terms = ["Intercept"]
-    covariate_columns, covariate_codes = {}, {}
+    covariate_columns = {}
     for name, (cc, cl) in [(factor, (codes, levels)),
                            *((c, _sorted_levels(data[c])) for c in covariates)]:
         if len(cl) < 2:  # (the factor's own levels were checked above)
@@ -1821,14 +1821,13 @@ def _factor_design(frame: pd.DataFrame, outcome: str, factor: str, subject: str,
         terms += [f"{name}[T.{lev}]" for lev in cl[1:]]
         if name != factor:
             covariate_columns[name] = list(range(start, start + len(cl) - 1))
-            covariate_codes[name] = cc
     exog = np.hstack(blocks)
     if covariates and np.linalg.matrix_rank(exog) < exog.shape[1]:
         raise ValueError(f"the design of {factor!r} with {', '.join(map(repr, covariates))} "
                          "is rank deficient (a covariate's levels confounded with the "
                          "factor's or each other's)")
     return _FactorDesign(y, exog, codes, levels, terms, subj_codes, list(subjects),
-                         covariate_columns, covariate_codes)
+                         covariate_columns)
 
 
 def _ml_log_likelihood(y: np.ndarray, exog: np.ndarray, groups: np.ndarray,
@@ -1854,20 +1853,20 @@ def _ml_log_likelihood(y: np.ndarray, exog: np.ndarray, groups: np.ndarray,
 def mixed_model_interaction_lrt(frame: pd.DataFrame, outcome: str, factor: str,
                                 covariate: str, subject: str, *,
                                 methods: Sequence[str] = ("lbfgs", "powell", "nm", "bfgs"),
-                                ) -> WaldTest:
+                                ) -> ChiSquareTest:
     """Likelihood-ratio test of the factor x covariate interaction in the random-intercept
     model: ``outcome ~ C(factor) * C(covariate)`` against ``outcome ~ C(factor) +
     C(covariate)``, both ``+ (1 | subject)`` and fitted by maximum likelihood (REML
     likelihoods of models with different fixed effects are not comparable).
 
-    The interaction's columns are the products of the two factors' treatment dummies,
-    those of cells no row holds left out; its df is the rank the interaction adds. A small
+    The model with the interaction has one mean per (factor, covariate) cell the rows
+    hold; its df is the number of those cells minus the additive model's parameters. A small
     p says the factor's effect differs between the covariate's levels, so the additive
     model's factor test averages effects that differ.
 
     Returns
     -------
-    WaldTest
+    ChiSquareTest
         ``term`` = ``"factor:covariate"``, ``chi2`` = 2 (l_full - l_additive) (clipped at
         0), ``df``, ``p`` (upper-tail chi-square); chi2 and p NaN when a fit fails, the
         full fit ends clearly below the additive one, or df is 0 (no cell adds
@@ -1879,31 +1878,24 @@ def mixed_model_interaction_lrt(frame: pd.DataFrame, outcome: str, factor: str,
         As :func:`mixed_model_random_intercept` with ``covariates=(covariate,)``.
     """
     design = _factor_design(frame, outcome, factor, subject, (covariate,))
-    codes, cov_codes = design.codes, design.covariate_codes[covariate]
-    n_cov = int(cov_codes.max()) + 1
-    products = [((codes == i) & (cov_codes == j)).astype(float)
-                for i in range(1, len(design.levels)) for j in range(1, n_cov)]
-    products = [c for c in products if c.any()]
-    full = np.column_stack([design.exog, *products]) if products else design.exog
-    df = int(np.linalg.matrix_rank(full) - np.linalg.matrix_rank(design.exog))
+    # with the interaction the model holds one mean per observed (factor, covariate) cell:
+    # cell-mean dummies span it (rows of the additive design are equal within a cell)
+    _, cell = np.unique(design.exog, axis=0, return_inverse=True)
+    cell = np.asarray(cell).ravel()
+    full = np.eye(int(cell.max()) + 1)[cell]
+    df = full.shape[1] - design.exog.shape[1]  # (the additive design has full rank)
     term = f"{factor}:{covariate}"
     if df == 0:
-        return WaldTest(term, math.nan, 0, math.nan)
-    if np.linalg.matrix_rank(full) < full.shape[1]:  # drop columns the others span
-        keep = []
-        for j in range(full.shape[1]):
-            if np.linalg.matrix_rank(full[:, [*keep, j]]) == len(keep) + 1:
-                keep.append(j)
-        full = full[:, keep]
+        return ChiSquareTest(term, math.nan, 0, math.nan)
     additive = _ml_log_likelihood(design.y, design.exog, design.subject_codes, methods)
     interacting = _ml_log_likelihood(design.y, full, design.subject_codes, methods)
     lr = 2.0 * (interacting - additive)
     # the additive model is the full one with the interaction at 0: a full fit clearly
     # below it did not reach the maximum (a tiny negative LR is the optimizer's tolerance)
     if not math.isfinite(lr) or lr < -1e-6 * max(1.0, abs(additive)):
-        return WaldTest(term, math.nan, df, math.nan)
+        return ChiSquareTest(term, math.nan, df, math.nan)
     chi2 = max(0.0, lr)
-    return WaldTest(term, chi2, df, float(sps.chi2.sf(chi2, df)))
+    return ChiSquareTest(term, chi2, df, float(sps.chi2.sf(chi2, df)))
 
 
 def _wald_chi2(beta: np.ndarray, cov: np.ndarray, columns: Sequence[int]) -> float:
@@ -2011,7 +2003,7 @@ def mixed_model_random_intercept(frame: pd.DataFrame, outcome: str, factor: str,
                                 method=",".join(methods), reml=reml, log_likelihood=nan,
                                 wald_chi2=nan, wald_df=len(levels) - 1, wald_p=nan,
                                 warnings=all_msgs, covariate_tests=tuple(
-                                    WaldTest(c, nan, len(cols), nan)
+                                    ChiSquareTest(c, nan, len(cols), nan)
                                     for c, cols in design.covariate_columns.items()))
 
     method, res, _, clean = chosen
@@ -2031,7 +2023,7 @@ def mixed_model_random_intercept(frame: pd.DataFrame, outcome: str, factor: str,
     covariate_tests = []
     for name, cols in design.covariate_columns.items():
         chi2 = _wald_chi2(beta, cov, cols)
-        covariate_tests.append(WaldTest(name, chi2, len(cols), float(sps.chi2.sf(chi2, len(cols)))
+        covariate_tests.append(ChiSquareTest(name, chi2, len(cols), float(sps.chi2.sf(chi2, len(cols)))
                                         if math.isfinite(chi2) else math.nan))
     var_re = float(np.asarray(res.cov_re)[0, 0])
     scale = float(res.scale)

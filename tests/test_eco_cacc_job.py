@@ -496,8 +496,8 @@ def test_the_grade_sweep_on_the_jobs_own_road_reproduces_its_tables(tmp_path):
 
 def test_the_sweeps_zone_lets_the_base_driver_regain_the_limit_on_the_steepest_climb():
     # hand check of the zone rule with the test bus: the exit is the distance from rest to
-    # the limit at throttle 0.5 on the steepest climb (when longer than the level rule at
-    # 0.3), so the base driver stopped at the line on red just makes it; a metre less and
+    # the limit at throttle 0.5 on each grade where it reaches it (when longer than the
+    # level rule at 0.3), so the base driver stopped at the line on red just makes it; a metre less and
     # it cannot. One exit serves every vehicle: the longest.
     import dataclasses
 
@@ -533,15 +533,13 @@ def test_the_sweeps_zone_lets_the_base_driver_regain_the_limit_on_the_steepest_c
         ec.default_d_down_m(BUS, 65.0, 0.5, 0.03)
     assert sweep_d_down_m([BUS], high, settings) == ec.default_d_down_m(BUS, 65.0, 0.3, 0.0)
     # no exit at all: None, and every row of the sweep infeasible naming its parameter
-    from pipeline.eco_cacc_job import EcoCaccParams, grade_sweep_evaluation
+    from pipeline.eco_cacc_job import NO_SWEEP_EXIT, EcoCaccParams, grade_sweep_evaluation
     unreachable = GradeSweepParams(grades=(0.0,), speed_limit_kmh=400.0, speeds_kmh=(30.0,))
     assert sweep_d_down_m([BUS], unreachable, settings) is None
     rows = grade_sweep_evaluation({"diesel": (BUS, DIESEL)},
                                   EcoCaccParams(times_to_green_s=(10.0,), grade_sweep=unreachable))
     assert len(rows) == 3 and not rows.feasible.any() and rows.d_down_m.isna().all()
-    assert set(rows.reason) == {"no zone exit for the grade sweep (neither throttle 0.3 on a "
-                                "level road nor 0.5 on any of its grades reaches its limit): "
-                                "give grade_sweep.d_down_m"}
+    assert set(rows.reason) == {NO_SWEEP_EXIT} and "give grade_sweep.d_down_m" in NO_SWEEP_EXIT
 
 
 def _sweep_rows(db):
@@ -563,6 +561,7 @@ def test_the_grade_sweep_table_spans_its_grades_and_an_empty_sweep_writes_none(t
         _vehicles_and_models,
         sweep_d_down_m,
     )
+    from pipeline.report.eco_cacc import _grade_label
 
     _, db, rep, cfg = _calibrated(tmp_path)
     run_eco_cacc(db, rep, cfg)  # the default sweep: the study's -3 %, level, +3 % at 30 mph
@@ -586,9 +585,9 @@ def test_the_grade_sweep_table_spans_its_grades_and_an_empty_sweep_writes_none(t
         assert n == len(both) == 21
         assert fuel_eco == pytest.approx(both.fuel_ml_e.sum(), rel=1e-11)
         assert fuel_other == pytest.approx(both.fuel_ml_o.sum(), rel=1e-11)
-        label = f"{grade:+g}" if grade else "0"
-        assert f"| diesel | {label} | {versus} | 21 of 21 | " in text
-        assert f"| {saving:.2f} |" in text
+        row = next(line for line in text.splitlines()
+                   if line.startswith(f"| diesel | {_grade_label(grade)} | {versus} | 21 of 21 | "))
+        assert f"| {saving:.2f} |" in row
     # at 65 km/h throttle 0.5 cannot regain the limit up 3 %: those base and GLOSA plans
     # are infeasible, the report shows the grade with no approach and says why
     cfg.write_text(SMALL_GRID + "\n[grade_sweep]\ngrades = [0.0, 0.03]\n"

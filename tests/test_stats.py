@@ -889,6 +889,11 @@ def test_interaction_lrt_matches_statsmodels_ml_fits_and_finds_a_built_in_intera
     gap = frame[~((frame.scenario == 9) & (frame.intersection == "C"))]
     assert st.mixed_model_interaction_lrt(gap, "follow", "scenario", "intersection",
                                           "participant").df == 1
+    # ... also at the reference level (9, A): 5 cells against 4 additive parameters
+    gap = frame[~((frame.scenario == 9) & (frame.intersection == "A"))]
+    res = st.mixed_model_interaction_lrt(gap, "follow", "scenario", "intersection",
+                                         "participant")
+    assert res.df == 1 and math.isfinite(res.chi2)
 
 
 def test_mixed_model_without_subject_variance_does_not_raise():

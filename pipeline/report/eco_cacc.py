@@ -212,14 +212,14 @@ def _grade_section(con, p: dict) -> list[str]:
           ON s.vehicle_type = c.vehicle_type AND s.grade = c.grade AND s.versus = c.versus
          AND s."case" = 'all'
         ORDER BY c.vehicle_type, c.versus, c.grade""")
-    exits = [r["d_down_m"] for r in _records(
-        con, "SELECT DISTINCT d_down_m FROM eco_cacc_eval_grade ORDER BY 1 NULLS LAST")]
+    # one exit for every row (grade_sweep_evaluation), or NULL on every row
+    (exit_m,) = con.execute("SELECT any_value(d_down_m) FROM eco_cacc_eval_grade").fetchone()
     infeasible = _records(con, """SELECT vehicle_type, grade, strategy, reason, count(*) AS n
         FROM eco_cacc_eval_grade WHERE NOT feasible GROUP BY ALL ORDER BY ALL""")
     grid = len(sweep["speeds_kmh"]) * len(p["times_to_green_s"]) * len(sweep["d_up_m"])
     for r in rows:
         r["paired"] = f"{r['approaches']} of {grid}"
-    zone = ", ".join("none" if d is None else f"{fmt_num(d, 1, 'f')} m" for d in exits)
+    zone = "none" if exit_m is None else f"{fmt_num(exit_m, 1, 'f')} m"
     how = ("the `grade_sweep.d_down_m` parameter" if sweep["d_down_m"] else
            "the longest, over the vehicle types, of the level-road rule (rest to the limit at "
            "throttle 0.3) and the base driver's distance from rest to the limit at throttle "
@@ -234,9 +234,8 @@ def _grade_section(con, p: dict) -> list[str]:
            f"{', '.join(fmt_num(v, 2, 'f').rstrip('0').rstrip('.') for v in sweep['speeds_kmh'])}"
            f" km/h, the times to green above, d_up {', '.join(f'{d:g}' for d in sweep['d_up_m'])}"
            f" m, limit {fmt_num(sweep['speed_limit_kmh'], 2, 'f')} km/h, and a zone exit "
-           f"d_down of {zone}: {how}. Every type and grade covers "
-           + ("this one zone" if len(exits) == 1 else "these zones")
-           + ", so the rows differ by the vehicle, the grade and which approaches are "
+           f"d_down of {zone}: {how}. Every type and grade covers this one zone, so the "
+           "rows differ by the vehicle, the grade and which approaches are "
            "feasible; the saving depends on the zone's length (a shorter exit, such as the "
            "200 m the study logs after a signal, leaves plans that have not regained the "
            "limit, which are then infeasible). These are the calibrated bus models' "

@@ -867,8 +867,6 @@ def section_anovas(con, section, alpha: float) -> list[str]:
 def _adjusted_lines(con, mixed: list[dict], alpha: float) -> list[str]:
     """The covariate-adjusted mixed models (``mixed_model_adjusted_result``)."""
     rows = _records(con, "SELECT * FROM mixed_model_adjusted_result ORDER BY analysis")
-    if not mixed:
-        return []
     fitted = [r for r in rows if r["note"] is None]
     failed = [r for r in rows if r["note"] is not None]
     done = {r["analysis"] for r in rows}
