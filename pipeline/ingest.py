@@ -609,12 +609,13 @@ def digest_and_lines(path: Path, chunk_bytes: int = 1 << 23) -> tuple[str, LineS
                 # chunk's last byte to this chunk's last but one
                 judged = cr[(cr >= len(tail) - 1) & (cr < len(both) - 1)]
                 bare_cr += int(np.count_nonzero(both[judged + 1] != 10))
-                blank_cr = blank_cr or bool(np.any(np.diff(cr) == 1))
+                if not newlines and not blank_cr:  # (only a file with no LF needs it)
+                    blank_cr = bool(np.any(np.diff(cr) == 1))
             if not blank and len(pos) > 1:
                 gap = np.diff(pos)
                 blank = bool(np.any(gap == 1)) or bool(np.any(
                     (gap == 2) & (both[pos[:-1] + 1] == 13)))
-            tail, last = (tail + chunk)[-2:], chunk[-1:]
+            tail, last = (tail + chunk[-2:])[-2:], chunk[-1:]  # (not a copy of the chunk)
     bare_cr += 1 if last == b"\r" else 0  # the file's last byte: no LF follows it
     if not newlines and bare_cr:  # lines end in CR alone
         lines = bare_cr + (1 if last != b"\r" else 0)
