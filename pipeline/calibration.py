@@ -264,24 +264,24 @@ def lag_scan(entries: list[clean_store.ComponentEntry], max_lag_s: int,
     import numpy as np
     import pandas as pd
 
-    pooled: dict[str, list[list]] = {}
+    pooled: dict[str, list[np.ndarray]] = {}
     for e in entries:
         for bus, per_trip in e.lag_moments.items():
-            acc = pooled.setdefault(bus, [[] for _ in range(max_lag_s + 1)])
-            for trip, per_lag in per_trip.items():
-                if (bus, trip) not in calibration_trips:
-                    continue
-                for lag, m in enumerate(per_lag[:max_lag_s + 1]):
-                    if m is not None:
-                        acc[lag].append(m)
+            pooled.setdefault(bus, []).extend(
+                table[:max_lag_s + 1] for trip, table in per_trip.items()
+                if (bus, trip) in calibration_trips)
     rows = []
     for bus in sorted(pooled):
+        # (trips, lags, LAG_MOMENT_FIELDS): [n, mean_p, mean_f, c_pp, c_pf, c_ff]
+        tables = (np.stack(pooled[bus]) if pooled[bus]
+                  else np.full((0, max_lag_s + 1, clean_store.LAG_MOMENT_WIDTH), np.nan))
         scan = []
-        for lag, parts in enumerate(pooled[bus]):
+        for lag in range(max_lag_s + 1):
+            a = tables[:, lag, :]
+            a = a[~np.isnan(a[:, 0])]
             m = None
-            if parts:
-                # the stored form [n, mean_p, mean_f, c_pp, c_pf, c_ff] per trip, pooled at once
-                a = np.array(parts, dtype=float)
+            if len(a):
+                # every trip's pairs at this lag, pooled at once
                 com = np.stack([a[:, 3], a[:, 4], a[:, 4], a[:, 5]], axis=1).reshape(-1, 2, 2)
                 m = fm.pool_moments(a[:, 0], a[:, 1:3], com)
             corr = None
@@ -1356,7 +1356,7 @@ def _calibrate(source: RawSource, paths: list[Path], vehicles_path: Path,
                           "raw_rows": "Raw bus-log rows read."})
             _export_rejects(con, Path(db_path).parent)
         t = lap("warehouse_swap", t)
-        clean_store.prune(cache_dir, {e.key for e in entries}, previous_batches(db_path, entries))
+        clean_store.prune(cache_dir, entries, previous_batches(db_path, entries))
     from pipeline.report import staged_reports
     from pipeline.report.calibration import write_calibration_report
     with staged_reports(Path(reports_dir)) as staged:

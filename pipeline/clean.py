@@ -105,9 +105,8 @@ class CleanResult:
     reasons : list of str
         Reason per rejected row.
     lag_moments : dict
-        trip code (``rows.trip``) -> list (per lag 0..max_lag) of
-        :class:`pipeline.fuel_model.Moments` of (max(P, 0), fuel rate lag s later), or None
-        where no pair exists.
+        trip code (``rows.trip``) -> moments of (max(P, 0), fuel rate lag s later) per lag
+        0..max_lag (:func:`lag_scan_moments`).
     """
 
     rows: StagedRows
@@ -421,18 +420,25 @@ def segmented_cumsum(values: np.ndarray, start: np.ndarray) -> np.ndarray:
     return out
 
 
+LAG_MOMENT_FIELDS = ("n", "mean_p", "mean_f", "c_pp", "c_pf", "c_ff")
+"""What :func:`lag_scan_moments` gives per trip and lag: the pairs' count, the means of
+max(P, 0) (kW) and of the fuel rate (L/s), and their centred co-moments."""
+
+
 def lag_scan_moments(trip: np.ndarray, power_pos_kw: np.ndarray, fuel_lps: np.ndarray,
                      t_s: np.ndarray, seg_last: np.ndarray, max_lag_s: int
-                     ) -> dict[int, list[fm.Moments | None]]:
-    """Per trip code, the moments of (max(P,0), fuel rate L s later) for L = 0..max_lag_s
-    (None where the trip has no pair at that lag).
+                     ) -> dict[int, np.ndarray]:
+    """Per trip code, the moments of (max(P,0), fuel rate L s later) for L = 0..max_lag_s,
+    as an array (max_lag_s + 1, 6) of :data:`LAG_MOMENT_FIELDS` per lag (a row of NaN
+    where the trip has no pair at that lag).
 
     Kept per trip so that the lag can be chosen on the calibration trips alone (the split
     is drawn after every file is cleaned). Pairs are row i and row i + L of one segment
     (segments lie within trips), exactly L s apart: the pairs :func:`lead_values` finds.
     """
     n = len(trip)
-    out: dict[int, list] = {int(code): [None] * (max_lag_s + 1) for code in np.unique(trip)}
+    codes = np.unique(trip)
+    table = np.full((len(codes), max_lag_s + 1, len(LAG_MOMENT_FIELDS)), np.nan)
     index = np.arange(n)
     for lag in range(max_lag_s + 1):
         m = max(n - lag, 0)
@@ -448,13 +454,10 @@ def lag_scan_moments(trip: np.ndarray, power_pos_kw: np.ndarray, fuel_lps: np.nd
         mp = np.add.reduceat(p, starts) / count
         mf = np.add.reduceat(f, starts) / count
         dp, df = p - np.repeat(mp, count), f - np.repeat(mf, count)
-        cpp = np.add.reduceat(dp * dp, starts)
-        cpf = np.add.reduceat(dp * df, starts)
-        cff = np.add.reduceat(df * df, starts)
-        for k, c in enumerate(code[starts].tolist()):
-            out[c][lag] = fm.Moments(n=int(count[k]), mean=np.array([mp[k], mf[k]]),
-                                     comoment=np.array([[cpp[k], cpf[k]], [cpf[k], cff[k]]]))
-    return out
+        table[np.searchsorted(codes, code[starts]), lag] = np.column_stack([
+            count, mp, mf, np.add.reduceat(dp * dp, starts), np.add.reduceat(dp * df, starts),
+            np.add.reduceat(df * df, starts)])
+    return {c: table[i] for i, c in enumerate(codes.tolist())}
 
 
 def check_clean(result: CleanResult, n_input: int) -> None:

@@ -22,6 +22,8 @@ warehouse may still be reading uses.
 
 from __future__ import annotations
 
+import base64
+import binascii
 import fcntl
 import hashlib
 import json
@@ -32,9 +34,9 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline import fuel_model as fm
-
 CACHE_DIRNAME = "calibration_cache"
+LAG_MOMENT_WIDTH = 6
+"""Values per lag in a trip's lag moments (:data:`pipeline.clean.LAG_MOMENT_FIELDS`)."""
 
 
 @dataclass(frozen=True)
@@ -50,8 +52,9 @@ class ComponentEntry:
     trips: tuple[tuple, ...]
     """(bus_id, trip_id, n_samples, t0_s, t1_s) per trip."""
     lag_moments: dict
-    """bus_id -> trip_id -> per lag 0..max_lag: [n, mean_p, mean_f, c_pp, c_pf, c_ff] or
-    None (per trip, so the lag scan can use the calibration trips alone)."""
+    """bus_id -> trip_id -> array (max_lag + 1, 6): per lag 0..max_lag, the moments of
+    :func:`pipeline.clean.lag_scan_moments` (NaN where the trip has no pair at the lag; per
+    trip, so the lag scan can use the calibration trips alone)."""
     catalog: dict
     """bus_id -> digest of the catalog row the cleaning used (the entry is stale when the
     catalog row of one of its buses changes)."""
@@ -69,31 +72,54 @@ def batch_name(prefix: str, parts: list[str]) -> str:
     return f"{prefix}-{digest}.parquet"
 
 
-def moments_to_list(m: fm.Moments | None) -> list | None:
-    """JSON form of two-variable moments (floats round-trip exactly through JSON)."""
-    if m is None:
-        return None
-    return [int(m.n), float(m.mean[0]), float(m.mean[1]), float(m.comoment[0, 0]),
-            float(m.comoment[0, 1]), float(m.comoment[1, 1])]
+def encode_moments(table: np.ndarray) -> str:
+    """JSON form of a trip's lag moments: base64 of the float64 values, little-endian (exact;
+    decimal floats made reading a 100M-row fleet's entries take seconds)."""
+    return base64.b64encode(np.ascontiguousarray(table, dtype="<f8").tobytes()).decode("ascii")
 
 
-def moments_from_list(v: list | None) -> fm.Moments | None:
-    """Inverse of :func:`moments_to_list`."""
-    if v is None:
-        return None
-    n, m0, m1, c00, c01, c11 = v
-    return fm.Moments(n=int(n), mean=np.array([m0, m1]),
-                      comoment=np.array([[c00, c01], [c01, c11]]))
+def decode_moments(text: str) -> np.ndarray:
+    """Inverse of :func:`encode_moments` (the lag moments, one row per lag)."""
+    values = np.frombuffer(base64.b64decode(text, validate=True), dtype="<f8")
+    return values.reshape(-1, LAG_MOMENT_WIDTH).astype(float)
 
 
 def write_entry(cache_dir: Path, entry: ComponentEntry) -> None:
     """Store an entry (written to a temporary name, then renamed)."""
     payload = {"key": entry.key, "files": list(entry.files), "clean_batch": entry.clean_batch,
                "rejects_batch": entry.rejects_batch, "trips": [list(t) for t in entry.trips],
-               "lag_moments": entry.lag_moments, "catalog": entry.catalog}
+               "lag_moments": {bus: {trip: encode_moments(m) for trip, m in per_trip.items()}
+                               for bus, per_trip in entry.lag_moments.items()},
+               "catalog": entry.catalog}
     tmp = cache_dir / f".{entry.key}.json.tmp"
     tmp.write_text(json.dumps(payload, sort_keys=True))
     tmp.replace(cache_dir / f"{entry.key}.json")
+
+
+def read_entry(path: Path) -> ComponentEntry | None:
+    """The entry stored at ``path``, or None when it cannot be read or one of its batch
+    files is gone."""
+    try:
+        raw = json.loads(path.read_text())
+        entry = ComponentEntry(key=raw["key"], files=tuple(raw["files"]),
+                               clean_batch=raw["clean_batch"],
+                               rejects_batch=raw["rejects_batch"],
+                               trips=tuple(tuple(t) for t in raw["trips"]),
+                               lag_moments={bus: {trip: decode_moments(m)
+                                                  for trip, m in per_trip.items()}
+                                            for bus, per_trip in raw["lag_moments"].items()},
+                               catalog=raw["catalog"])
+    except (OSError, ValueError, KeyError, TypeError, AttributeError, binascii.Error):
+        return None
+    if not ((path.parent / entry.clean_batch).exists()
+            and (path.parent / entry.rejects_batch).exists()):
+        return None
+    return entry
+
+
+def entry_paths(cache_dir: Path) -> list[Path]:
+    """The store's entry files (``<component key>.json``; not the build records)."""
+    return [p for p in cache_dir.glob("*.json") if not p.name.startswith("build-")]
 
 
 def load_entries(cache_dir: Path, catalog: dict[str, str] | None = None
@@ -103,22 +129,13 @@ def load_entries(cache_dir: Path, catalog: dict[str, str] | None = None
     out = {}
     if not cache_dir.is_dir():
         return out
-    for path in cache_dir.glob("*.json"):
-        if path.name.startswith("build-"):
-            continue
-        try:
-            raw = json.loads(path.read_text())
-            entry = ComponentEntry(key=raw["key"], files=tuple(raw["files"]),
-                                   clean_batch=raw["clean_batch"],
-                                   rejects_batch=raw["rejects_batch"],
-                                   trips=tuple(tuple(t) for t in raw["trips"]),
-                                   lag_moments=raw["lag_moments"], catalog=raw["catalog"])
-        except (OSError, ValueError, KeyError, TypeError):
+    for path in entry_paths(cache_dir):
+        entry = read_entry(path)
+        if entry is None:
             continue
         if catalog is not None and any(catalog.get(b) != d for b, d in entry.catalog.items()):
             continue
-        if (cache_dir / entry.clean_batch).exists() and (cache_dir / entry.rejects_batch).exists():
-            out[entry.key] = entry
+        out[entry.key] = entry
     return out
 
 
@@ -218,25 +235,25 @@ def store_lock(store_dir: Path) -> Iterator[None]:
         yield
 
 
-def prune(cache_dir: Path, keep: set[str], keep_batches: set[str] = frozenset()) -> int:
-    """Delete the batch files neither the entries ``keep`` nor ``keep_batches`` (see
-    :func:`keep_previous_build`) use, and the entries whose batch files go.
+def prune(cache_dir: Path, keep: list[ComponentEntry],
+          keep_batches: set[str] = frozenset()) -> int:
+    """Delete the batch files neither the entries ``keep`` (the build's, already in
+    memory) nor ``keep_batches`` (see :func:`keep_previous_build`) use, and the other
+    entries whose batch files go (only those are read: at fleet scale reading every entry
+    again took seconds).
 
     Returns the number of batch files removed.
     """
     if not cache_dir.is_dir():
         return 0
+    kept = {e.key for e in keep}
     live = set(keep_batches)
-    entries = load_entries(cache_dir)
-    for key, entry in entries.items():
-        if key in keep:
-            live.update((entry.clean_batch, entry.rejects_batch))
-    for meta in cache_dir.glob("*.json"):
-        if meta.name.startswith("build-"):
+    live.update(b for e in keep for b in (e.clean_batch, e.rejects_batch))
+    for meta in entry_paths(cache_dir):
+        if meta.stem in kept:
             continue
-        entry = entries.get(meta.stem)
-        if meta.stem not in keep and (entry is None or entry.clean_batch not in live
-                                      or entry.rejects_batch not in live):
+        entry = read_entry(meta)
+        if entry is None or entry.clean_batch not in live or entry.rejects_batch not in live:
             meta.unlink(missing_ok=True)
     removed = 0
     for batch in list(cache_dir.glob("clean-*.parquet")) + list(cache_dir.glob("rejects-*.parquet")):

@@ -281,7 +281,7 @@ def clean_batch(con, batch: list[list[tuple]], stats: dict[str, ingest.LineStats
         for code, per_lag in sorted(result.lag_moments.items()):
             pair = int(pairs[code])
             lag.setdefault(str(bus_names[pair // n_trip_ids]), {})[
-                str(trip_names[pair % n_trip_ids])] = [store.moments_to_list(m) for m in per_lag]
+                str(trip_names[pair % n_trip_ids])] = per_lag
         buses = sorted({bus_ids[b] for b in np.flatnonzero(np.bincount(
             bus_code[idx_all], minlength=len(bus_ids)))} - {""})
         entries.append(store.ComponentEntry(key=ckey, files=tuple(file_rows), clean_batch="",

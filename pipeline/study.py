@@ -2493,7 +2493,7 @@ def _run_study(source: StudySource, paths: list[Path], params: StudyParams,
         t = lap("warehouse_swap", t)
         # the previous build's batches stay one more build (readers of its warehouse)
         kept = keep_previous_build(store_dir, db_path, {e["batch"] for e in entries})
-        study_ingest.prune(store_dir, {e["key"] for e in entries}, kept)
+        study_ingest.prune(store_dir, kept)
     from pipeline.report import staged_reports
     from pipeline.report.study import write_study_report
     with staged_reports(reports_dir) as staged:

@@ -690,18 +690,17 @@ def load_entries(store_dir: Path) -> dict[str, dict]:
     return out
 
 
-def prune(store_dir: Path, keep: set[str], keep_batches: set[str] = frozenset()) -> int:
-    """Delete the batches none of the entries ``keep`` nor ``keep_batches`` (the previous
-    build's, which read-only connections may still be reading) use; return how many."""
+def prune(store_dir: Path, keep_batches: set[str]) -> int:
+    """Delete the batches not in ``keep_batches`` (this build's and those
+    :func:`pipeline.clean_store.keep_previous_build` keeps for other readers); return how
+    many."""
     if not store_dir.is_dir():
         return 0
-    live = set(keep_batches)
-    live.update(e["batch"] for key, e in load_entries(store_dir).items() if key in keep)
     dead = set()
     for kind, suffix in [(k, "parquet") for k in KINDS] + [("entries", "json")]:
         for path in store_dir.glob(f"{kind}-*.{suffix}"):
             batch = path.stem.split("-", 1)[1]
-            if batch not in live:  # also a crashed build's batch without its entries
+            if batch not in keep_batches:  # also a crashed build's batch without its entries
                 path.unlink(missing_ok=True)
                 dead.add(batch)
     return len(dead)

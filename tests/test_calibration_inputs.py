@@ -680,6 +680,63 @@ def test_a_build_holds_the_store_lock_while_it_writes_and_prunes_batches(tmp_pat
     assert not store_lock_held(store)  # released when the job ends
 
 
+def _stored_entry(store: Path, key: str, batch: str, lag_moments: dict | None = None):
+    """A component entry with its batch files (empty) in ``store``."""
+    from pipeline import clean_store
+
+    for prefix in ("clean", "rejects"):
+        (store / f"{prefix}-{batch}.parquet").touch()
+    entry = clean_store.ComponentEntry(
+        key=key, files=({"key": f"f-{key}", "source_file": f"bus/{key}.csv", "raw_rows": 3,
+                         "clean_rows": 3, "rejected_rows": 0, "trip_keys": [["B1", "T1"]]},),
+        clean_batch=f"clean-{batch}.parquet", rejects_batch=f"rejects-{batch}.parquet",
+        trips=(("B1", "T1", 3, 0.0, 2.0),), lag_moments=lag_moments or {}, catalog={"B1": "d"})
+    clean_store.write_entry(store, entry)
+    return entry
+
+
+def test_a_stored_entry_reads_back_with_its_lag_moments_bit_for_bit(tmp_path):
+    # definition: the entry JSON holds each trip's lag moments as base64 of float64, so
+    # they read back exactly (NaN rows, signed zero, subnormals, thirds); a damaged table
+    # makes the entry unreadable (its files are cleaned again), never wrong numbers
+    import json
+
+    from pipeline import clean_store
+
+    table = np.array([[3, 1 / 3, 0.1, 2.5e-320, -0.0, 7e300], [np.nan] * 6])
+    entry = _stored_entry(tmp_path, "k1", "b1", {"B1": {"T1": table}})
+    back = clean_store.read_entry(tmp_path / "k1.json")
+    assert back is not None and back.files == entry.files and back.trips == entry.trips
+    assert back.lag_moments["B1"]["T1"].tobytes() == table.tobytes()
+    assert clean_store.load_entries(tmp_path)["k1"].lag_moments["B1"]["T1"].shape == (2, 6)
+    raw = json.loads((tmp_path / "k1.json").read_text())
+    for damaged in (raw["lag_moments"]["B1"]["T1"][:-4], "not base64!"):
+        raw["lag_moments"]["B1"]["T1"] = damaged
+        (tmp_path / "k1.json").write_text(json.dumps(raw))
+        assert clean_store.read_entry(tmp_path / "k1.json") is None
+        assert clean_store.load_entries(tmp_path) == {}
+
+
+def test_prune_keeps_the_builds_entries_and_whatever_shares_their_batches(tmp_path):
+    # definition (clean_store.prune): batch files neither the build's entries nor
+    # keep_batches use go, with the entries on them; an entry on a kept batch stays; an
+    # unreadable entry goes; the build's own entries are not read again
+    from pipeline import clean_store
+
+    kept = _stored_entry(tmp_path, "a", "x")
+    _stored_entry(tmp_path, "c", "x")  # another component in the build's batch
+    _stored_entry(tmp_path, "b", "y")  # a changed file's old component
+    _stored_entry(tmp_path, "p", "z")  # the previous build's (a reader may be on it)
+    (tmp_path / "d.json").write_text("{not json")
+    (tmp_path / "clean-orphan.parquet").touch()
+    (tmp_path / "build-0123.json").write_text("{}")
+    removed = clean_store.prune(tmp_path, [kept], {"clean-z.parquet", "rejects-z.parquet"})
+    assert removed == 3  # clean-y, rejects-y, clean-orphan
+    assert sorted(p.name for p in tmp_path.iterdir()) == [
+        "a.json", "build-0123.json", "c.json", "clean-x.parquet", "clean-z.parquet",
+        "p.json", "rejects-x.parquet", "rejects-z.parquet"]
+
+
 def test_the_store_lock_outlives_a_deleted_store(tmp_path):
     # Review: the lock file lay inside the store, so deleting the store during a run gave
     # the next job a fresh, unheld lock; it lies beside the store now

@@ -104,22 +104,24 @@ def test_lag_scan_moments_pair_each_row_with_the_sample_lag_seconds_later():
     fuel = RNG.normal(0.004, 0.001, n)
     got = clean.lag_scan_moments(trip, power, fuel, t, last, 12)
     assert sorted(got) == [0, 1, 2]
+    assert {v.shape for v in got.values()} == {(13, len(clean.LAG_MOMENT_FIELDS))}
     for code in range(3):
         rows = np.flatnonzero(trip == code)
         for lag in range(13):
             pairs = [(i, j) for i in rows for j in rows
                      if j - i == lag and j <= last[i] and t[j] - t[i] == lag]
-            m = got[code][lag]
+            n_pairs, mean_p, mean_f, c_pp, c_pf, c_ff = got[code][lag]
             if not pairs:
-                assert m is None
+                assert np.isnan(got[code][lag]).all()
                 continue
             i, j = np.array(pairs).T
-            assert m.n == len(pairs)
+            assert n_pairs == len(pairs)
             data = np.vstack([power[i], fuel[j]])
             mean = data.mean(axis=1)
             centred = data - mean[:, None]
-            np.testing.assert_allclose(m.mean, mean, rtol=1e-14)  # summation order
-            np.testing.assert_allclose(m.comoment, centred @ centred.T, rtol=1e-13)
+            np.testing.assert_allclose([mean_p, mean_f], mean, rtol=1e-14)  # summation order
+            np.testing.assert_allclose([[c_pp, c_pf], [c_pf, c_ff]], centred @ centred.T,
+                                       rtol=1e-13)
 
 
 def test_consecutive_haversine_is_the_pairwise_formula_bit_for_bit():

@@ -135,8 +135,7 @@ def test_the_lag_is_chosen_on_the_calibration_trips_alone():
     names = {0: "T0", 1: "T1", 2: "T2"}
     entry = clean_store.ComponentEntry(
         key="c", files=(), clean_batch="", rejects_batch="", trips=(), catalog={},
-        lag_moments={"B1": {names[k]: [clean_store.moments_to_list(m) for m in v]
-                            for k, v in per_trip.items()}})
+        lag_moments={"B1": {names[k]: v for k, v in per_trip.items()}})
     scan = calibration.lag_scan([entry], 6, {("B1", "T0"), ("B1", "T1")})
     chosen = scan[scan.chosen]
     assert chosen.lag_s.tolist() == [1]
