@@ -264,6 +264,8 @@ def lag_scan(entries: list[clean_store.ComponentEntry], max_lag_s: int,
     import numpy as np
     import pandas as pd
 
+    from pipeline import clean
+
     pooled: dict[str, list[np.ndarray]] = {}
     for e in entries:
         for bus, per_trip in e.lag_moments.items():
@@ -272,9 +274,9 @@ def lag_scan(entries: list[clean_store.ComponentEntry], max_lag_s: int,
                 if (bus, trip) in calibration_trips)
     rows = []
     for bus in sorted(pooled):
-        # (trips, lags, LAG_MOMENT_FIELDS): [n, mean_p, mean_f, c_pp, c_pf, c_ff]
+        # (trips, lags, clean.LAG_MOMENT_FIELDS): [n, mean_p, mean_f, c_pp, c_pf, c_ff]
         tables = (np.stack(pooled[bus]) if pooled[bus]
-                  else np.full((0, max_lag_s + 1, clean_store.LAG_MOMENT_WIDTH), np.nan))
+                  else np.full((0, max_lag_s + 1, len(clean.LAG_MOMENT_FIELDS)), np.nan))
         scan = []
         for lag in range(max_lag_s + 1):
             a = tables[:, lag, :]
@@ -1270,7 +1272,7 @@ def _calibrate(source: RawSource, paths: list[Path], vehicles_path: Path,
             ctx = fleet_context(con, lags)
             t = lap("lags_split", t)
             groups = fit_pass.fit_moment_groups(cache_dir, entries, ctx, params.power_scale_kw,
-                                                map_fn)
+                                                map_fn, stats=timings)
             models, sweep, opmodes, unfitted = fit_scopes(groups, lags, params)
             write_fit_tables(con, models, sweep, opmodes, unfitted)
             for r in unfitted.itertuples():

@@ -23,7 +23,6 @@ warehouse may still be reading uses.
 from __future__ import annotations
 
 import base64
-import binascii
 import fcntl
 import hashlib
 import json
@@ -34,9 +33,9 @@ from pathlib import Path
 
 import numpy as np
 
+from pipeline import clean
+
 CACHE_DIRNAME = "calibration_cache"
-LAG_MOMENT_WIDTH = 6
-"""Values per lag in a trip's lag moments (:data:`pipeline.clean.LAG_MOMENT_FIELDS`)."""
 
 
 @dataclass(frozen=True)
@@ -81,7 +80,7 @@ def encode_moments(table: np.ndarray) -> str:
 def decode_moments(text: str) -> np.ndarray:
     """Inverse of :func:`encode_moments` (the lag moments, one row per lag)."""
     values = np.frombuffer(base64.b64decode(text, validate=True), dtype="<f8")
-    return values.reshape(-1, LAG_MOMENT_WIDTH).astype(float)
+    return values.reshape(-1, len(clean.LAG_MOMENT_FIELDS)).astype(float)
 
 
 def write_entry(cache_dir: Path, entry: ComponentEntry) -> None:
@@ -96,9 +95,11 @@ def write_entry(cache_dir: Path, entry: ComponentEntry) -> None:
     tmp.replace(cache_dir / f"{entry.key}.json")
 
 
-def read_entry(path: Path) -> ComponentEntry | None:
-    """The entry stored at ``path``, or None when it cannot be read or one of its batch
-    files is gone."""
+def read_entry(path: Path, lag_rows: int | None = None) -> ComponentEntry | None:
+    """The entry stored at ``path``, or None when it cannot be read, is not the entry of
+    its file name, one of its batch files is gone, or its trips' lag moments do not all
+    have ``lag_rows`` rows (given; else one common number of rows, at least one): a damaged
+    entry makes its files be cleaned again, never a wrong or failing lag scan."""
     try:
         raw = json.loads(path.read_text())
         entry = ComponentEntry(key=raw["key"], files=tuple(raw["files"]),
@@ -108,11 +109,15 @@ def read_entry(path: Path) -> ComponentEntry | None:
                                lag_moments={bus: {trip: decode_moments(m)
                                                   for trip, m in per_trip.items()}
                                             for bus, per_trip in raw["lag_moments"].items()},
-                               catalog=raw["catalog"])
-    except (OSError, ValueError, KeyError, TypeError, AttributeError, binascii.Error):
-        return None
-    if not ((path.parent / entry.clean_batch).exists()
-            and (path.parent / entry.rejects_batch).exists()):
+                               catalog=dict(raw["catalog"]))
+        shapes = {m.shape for per_trip in entry.lag_moments.values() for m in per_trip.values()}
+        if (entry.key != path.stem
+                or (lag_rows is not None and shapes - {(lag_rows, len(clean.LAG_MOMENT_FIELDS))})
+                or len(shapes) > 1 or any(rows < 1 for rows, _ in shapes)
+                or not ((path.parent / entry.clean_batch).exists()
+                        and (path.parent / entry.rejects_batch).exists())):
+            return None
+    except (OSError, ValueError, KeyError, TypeError, AttributeError):
         return None
     return entry
 
@@ -122,15 +127,16 @@ def entry_paths(cache_dir: Path) -> list[Path]:
     return [p for p in cache_dir.glob("*.json") if not p.name.startswith("build-")]
 
 
-def load_entries(cache_dir: Path, catalog: dict[str, str] | None = None
-                 ) -> dict[str, ComponentEntry]:
+def load_entries(cache_dir: Path, catalog: dict[str, str] | None = None,
+                 lag_rows: int | None = None) -> dict[str, ComponentEntry]:
     """Every readable entry whose batch files exist (and, given ``catalog`` (bus_id ->
-    row digest), whose buses' catalog rows are unchanged), by component key."""
+    row digest), whose buses' catalog rows are unchanged; given ``lag_rows``, whose lag
+    moments have that many rows: see :func:`read_entry`), by component key."""
     out = {}
     if not cache_dir.is_dir():
         return out
     for path in entry_paths(cache_dir):
-        entry = read_entry(path)
+        entry = read_entry(path, lag_rows)
         if entry is None:
             continue
         if catalog is not None and any(catalog.get(b) != d for b, d in entry.catalog.items()):

@@ -173,8 +173,76 @@ def batch_fit_moments(path: Path, live: frozenset, ctx: FleetContext, power_scal
     return {"keys": keys, "n": n, "mean": mean, "comoment": com}
 
 
+FIT_CACHE_PREFIX = "fitmoments-"
+"""Store files holding one batch file's fit moments (:func:`batch_fit_moments`), named by
+:func:`fit_cache_key`."""
+FIT_CODE = ("pipeline/fit_pass.py", "pipeline/fuel_model.py", "pipeline/clean.py",
+            "pipeline/clean_store.py")
+"""The code :func:`batch_fit_moments` runs (part of every fit cache key)."""
+
+
+def fit_cache_key(batch_name: str, entries: list[store.ComponentEntry], ctx: FleetContext,
+                  power_scale_kw: float, code: str) -> str:
+    """Digest of everything :func:`batch_fit_moments` of one batch file depends on: the
+    file (its name is a digest of its content), the live components read from it, the lag
+    of each of their buses, the split of each of their trips, the power scale, the code
+    and NumPy's version (its sums' rounding). A cached result is used only under the same key, so it is the one a fresh pass
+    would compute, bit for bit."""
+    import hashlib
+    import json
+
+    trips = sorted({(t[0], t[1]) for e in entries for t in e.trips})
+    buses = sorted({bus for bus, _ in trips})
+    text = json.dumps({"batch": batch_name, "live": sorted(e.key for e in entries),
+                       "lags": [[b, int(ctx.lag_s[b])] for b in buses],
+                       "splits": [[b, t, ctx.split[(b, t)]] for b, t in trips],
+                       "power_scale_kw": float(power_scale_kw).hex(), "code": code,
+                       "numpy": np.__version__})
+    return hashlib.sha256(text.encode()).hexdigest()[:32]
+
+
+def save_fit_moments(path: Path, part: dict) -> None:
+    """Write a batch's fit moments (:func:`batch_fit_moments`) to ``path`` atomically."""
+    bus, split, mode, comp = (zip(*part["keys"], strict=True) if part["keys"]
+                              else ((), (), (), ()))
+    tmp = path.with_name(f".{path.name}.tmp")
+    with open(tmp, "wb") as fh:
+        np.savez(fh, bus=np.array(bus, dtype=str), split=np.array(split, dtype=str),
+                 mode=np.array(mode, dtype=np.int64), comp=np.array(comp, dtype=str),
+                 n=part["n"], mean=part["mean"], comoment=part["comoment"])
+    tmp.replace(path)
+
+
+def load_fit_moments(path: Path) -> dict | None:
+    """A batch's fit moments saved by :func:`save_fit_moments`, or None when the file is
+    missing or unreadable (the batch is then read again)."""
+    import zipfile
+
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            keys = list(zip(z["bus"].tolist(), z["split"].tolist(), z["mode"].tolist(),
+                            z["comp"].tolist(), strict=True))
+            part = {"keys": keys, "n": z["n"], "mean": z["mean"], "comoment": z["comoment"]}
+    except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile):
+        return None
+    k = len(keys)
+    if (part["n"].shape != (k,) or part["mean"].shape != (k, 3)
+            or part["comoment"].shape != (k, 3, 3)):
+        return None
+    return part
+
+
+def batch_fit_moments_saved(path: Path, live: frozenset, ctx: FleetContext,
+                            power_scale_kw: float, cache_file: Path) -> dict:
+    """:func:`batch_fit_moments`, saved to ``cache_file`` for the next run."""
+    part = batch_fit_moments(path, live, ctx, power_scale_kw)
+    save_fit_moments(cache_file, part)
+    return part
+
+
 def fit_moment_groups(cache_dir: Path, entries: list[store.ComponentEntry], ctx: FleetContext,
-                      power_scale_kw: float, map_fn=map) -> list[dict]:
+                      power_scale_kw: float, map_fn=map, stats: dict | None = None
+                      ) -> list[dict]:
     """Moments of (z, z^2, y) per bus, split and operating mode, pooled over the fleet.
 
     z = max(P, 0) / power_scale_kw; y = lag-aligned fuel rate (L/s), rows where it exists.
@@ -182,14 +250,44 @@ def fit_moment_groups(cache_dir: Path, entries: list[store.ComponentEntry], ctx:
     each group's per-component moments are pooled in component-key order, so neither the
     batching nor the order batches finish in changes a bit.
 
+    Each batch file's moments are kept in the store (``fitmoments-<key>.npz``,
+    :func:`fit_cache_key`) and reused while the batch, its live components, their buses'
+    lags and their trips' splits are unchanged: a run that adds a day of logs reads only
+    the batches whose trips it moved across the split (and the new ones). Files of other
+    keys are removed. ``stats``, when given, gets ``fit_batches_read`` and
+    ``fit_batches_cached``.
+
     Returns
     -------
     Records with bus_id, vehicle_type, split, opmode and ``moments``, sorted.
     """
+    from pipeline import provenance
+
+    code = provenance.code_hash(FIT_CODE)
+    by_batch: dict[str, list[store.ComponentEntry]] = {}
+    for e in entries:
+        by_batch.setdefault(e.clean_batch, []).append(e)
     jobs = live_batches(cache_dir, entries)
+    files = [cache_dir / (FIT_CACHE_PREFIX + fit_cache_key(path.name, by_batch[path.name], ctx,
+                                                           power_scale_kw, code) + ".npz")
+             for path, _ in jobs]
+    batch_parts = [load_fit_moments(f) for f in files]
+    todo = [i for i, part in enumerate(batch_parts) if part is None]
+    computed = map_fn(batch_fit_moments_saved, [jobs[i][0] for i in todo],
+                      [jobs[i][1] for i in todo], [ctx] * len(todo),
+                      [power_scale_kw] * len(todo), [files[i] for i in todo])
+    for i, part in zip(todo, computed, strict=True):
+        batch_parts[i] = part
+    keep = {f.name for f in files}
+    for stale in [*cache_dir.glob(f"{FIT_CACHE_PREFIX}*.npz"),
+                  *cache_dir.glob(f".{FIT_CACHE_PREFIX}*.tmp")]:  # (a killed run's)
+        if stale.name not in keep:
+            stale.unlink(missing_ok=True)
+    if stats is not None:
+        stats["fit_batches_read"] = len(todo)
+        stats["fit_batches_cached"] = len(jobs) - len(todo)
     pooled: dict[tuple, list[tuple]] = {}
-    for part in map_fn(batch_fit_moments, [p for p, _ in jobs], [k for _, k in jobs],
-                       [ctx] * len(jobs), [power_scale_kw] * len(jobs)):
+    for part in batch_parts:
         for i, (bus, split, mode, comp) in enumerate(part["keys"]):
             pooled.setdefault((bus, split, mode), []).append(
                 (comp, part["n"][i], part["mean"][i], part["comoment"][i]))

@@ -277,11 +277,11 @@ def clean_batch(con, batch: list[list[tuple]], stats: dict[str, ingest.LineStats
         trips = tuple((str(bus_names[c.bus[s]]), str(trip_names[trip_code_clean[s]]), int(e - s),
                        float(c.t_s[s]), float(c.t_s[e - 1])) for s, e in zip(starts, ends,
                                                                            strict=True))
-        lag: dict[str, dict[str, list]] = {}
-        for code, per_lag in sorted(result.lag_moments.items()):
+        lag: dict[str, dict[str, np.ndarray]] = {}
+        for code, table in sorted(result.lag_moments.items()):
             pair = int(pairs[code])
             lag.setdefault(str(bus_names[pair // n_trip_ids]), {})[
-                str(trip_names[pair % n_trip_ids])] = per_lag
+                str(trip_names[pair % n_trip_ids])] = table
         buses = sorted({bus_ids[b] for b in np.flatnonzero(np.bincount(
             bus_code[idx_all], minlength=len(bus_ids)))} - {""})
         entries.append(store.ComponentEntry(key=ckey, files=tuple(file_rows), clean_batch="",
@@ -409,7 +409,7 @@ def ingest_and_clean(con, files: list[tuple[Path, str, str]],
     """
     cache_dir.mkdir(parents=True, exist_ok=True)
     catalog = catalog_digests(con)
-    entries = store.load_entries(cache_dir, catalog)
+    entries = store.load_entries(cache_dir, catalog, settings.max_lag_s + 1)
     known: dict[str, list] = {}
     for e in entries.values():
         for f in e.files:

@@ -634,6 +634,64 @@ def test_only_new_or_changed_files_are_parsed(tmp_path):
     assert len(entries()) == 2
 
 
+def test_fit_moments_are_reused_only_while_their_batch_lags_and_splits_hold(tmp_path):
+    # definition (fit_pass.fit_moment_groups): a batch file's fit moments are kept in the
+    # store under a key of the batch, its live components, their buses' lags and their
+    # trips' splits; a run reuses them under the same key only, so its models are a fresh
+    # build's bit for bit; another split, or a damaged file, reads the batch again
+    import json
+
+    raw = tmp_path / "raw"
+    write_vtcpfm_logs(raw, n_trips=3, n_per_trip=200, bus_id="B1")
+    write_vtcpfm_logs(tmp_path / "other", n_trips=3, n_per_trip=200, bus_id="B2", seed=9)
+    db, rep = tmp_path / "wh.duckdb", tmp_path / "rep"
+    store = tmp_path / "calibration_cache"
+    models = "SELECT * FROM fuel_model ORDER BY ALL"
+
+    def fit_counts() -> tuple[int, int]:
+        t = json.loads((tmp_path / "calibrate_timings.json").read_text())
+        return t["fit_batches_read"], t["fit_batches_cached"]
+
+    run_calibrate(raw, db, rep)
+    assert fit_counts() == (1, 0)
+    # a new bus's day of logs: B1's batch keeps its lag and splits, only B2's is read
+    shutil.copy(tmp_path / "other" / "bus" / "B2.csv", raw / "bus" / "B2.csv")
+    (raw / "vehicles.csv").write_text((raw / "vehicles.csv").read_text()
+                                      + (tmp_path / "other" / "vehicles.csv").read_text()
+                                      .splitlines()[1] + "\n")
+    run_calibrate(raw, db, rep)
+    assert fit_counts() == (1, 1)
+    stepwise = _query(db, models)
+    run_calibrate(raw, db, rep, force=True)
+    assert fit_counts() == (0, 2)
+    pd.testing.assert_frame_equal(_query(db, models), stepwise)
+    fresh = tmp_path / "fresh"
+    fresh.mkdir()
+    run_calibrate(raw, fresh / "wh.duckdb", fresh / "rep")
+    pd.testing.assert_frame_equal(_query(fresh / "wh.duckdb", models), stepwise)
+    # another split salt moves trips between the splits: the batch (here: the bus) whose
+    # trips moved is read again, the other's moments reused; the other key's files are gone
+    splits = "SELECT bus_id, trip_id, split FROM trip_split ORDER BY ALL"
+    before = _query(db, splits)
+    config = tmp_path / "salt.toml"
+    config.write_text('split_salt = "another"\n')
+    run_calibrate(raw, db, rep, config_path=config)
+    after = _query(db, splits)
+    moved = set(before.bus_id[before.split != after.split])
+    assert moved  # the salt moves some bus's trips (else this checks nothing)
+    assert fit_counts() == (len(moved), 2 - len(moved))
+    assert len(list(store.glob("fitmoments-*.npz"))) == 2
+    salted = _query(db, models)
+    run_calibrate(raw, fresh / "wh.duckdb", fresh / "rep", config_path=config, force=True)
+    pd.testing.assert_frame_equal(_query(fresh / "wh.duckdb", models), salted)
+    # a damaged file is read again, not trusted
+    damaged = sorted(store.glob("fitmoments-*.npz"))[0]
+    damaged.write_bytes(damaged.read_bytes()[:100])
+    run_calibrate(raw, db, rep, config_path=config, force=True)
+    assert fit_counts() == (1, 1)
+    pd.testing.assert_frame_equal(_query(db, models), salted)
+
+
 def test_two_warehouses_in_one_directory_keep_each_others_batches(tmp_path):
     # Regression: warehouses side by side share the store; one's build used to prune the
     # batch files the other's view bus_log_clean reads.
@@ -709,12 +767,24 @@ def test_a_stored_entry_reads_back_with_its_lag_moments_bit_for_bit(tmp_path):
     assert back is not None and back.files == entry.files and back.trips == entry.trips
     assert back.lag_moments["B1"]["T1"].tobytes() == table.tobytes()
     assert clean_store.load_entries(tmp_path)["k1"].lag_moments["B1"]["T1"].shape == (2, 6)
-    raw = json.loads((tmp_path / "k1.json").read_text())
-    for damaged in (raw["lag_moments"]["B1"]["T1"][:-4], "not base64!"):
-        raw["lag_moments"]["B1"]["T1"] = damaged
-        (tmp_path / "k1.json").write_text(json.dumps(raw))
-        assert clean_store.read_entry(tmp_path / "k1.json") is None
-        assert clean_store.load_entries(tmp_path) == {}
+    assert clean_store.read_entry(tmp_path / "k1.json", lag_rows=2) is not None
+    assert clean_store.read_entry(tmp_path / "k1.json", lag_rows=3) is None  # another max lag
+    good = json.loads((tmp_path / "k1.json").read_text())
+    one_row = clean_store.encode_moments(table[:1])
+    for name, damaged in [
+            ("truncated", {"B1": {"T1": good["lag_moments"]["B1"]["T1"][:-4]}}),
+            ("not base64", {"B1": {"T1": "not base64!"}}),
+            ("empty table", {"B1": {"T1": ""}}),
+            ("a row short of another trip's", {"B1": {"T1": good["lag_moments"]["B1"]["T1"],
+                                                      "T2": one_row}}),
+            ("the old format", {"B1": {"T1": [[3, 0.1, 0.2, 1.0, 0.5, 1.0], None]}})]:
+        (tmp_path / "k1.json").write_text(json.dumps({**good, "lag_moments": damaged}))
+        assert clean_store.read_entry(tmp_path / "k1.json") is None, name
+        assert clean_store.load_entries(tmp_path) == {}, name
+    # an entry under another component's file name is not that component's
+    (tmp_path / "k1.json").write_text(json.dumps(good))
+    (tmp_path / "k1.json").rename(tmp_path / "k2.json")
+    assert clean_store.read_entry(tmp_path / "k2.json") is None
 
 
 def test_prune_keeps_the_builds_entries_and_whatever_shares_their_batches(tmp_path):
@@ -727,14 +797,17 @@ def test_prune_keeps_the_builds_entries_and_whatever_shares_their_batches(tmp_pa
     _stored_entry(tmp_path, "c", "x")  # another component in the build's batch
     _stored_entry(tmp_path, "b", "y")  # a changed file's old component
     _stored_entry(tmp_path, "p", "z")  # the previous build's (a reader may be on it)
+    lost = _stored_entry(tmp_path, "l", "w")  # the build's, its JSON lost meanwhile
+    (tmp_path / "l.json").unlink()
     (tmp_path / "d.json").write_text("{not json")
     (tmp_path / "clean-orphan.parquet").touch()
     (tmp_path / "build-0123.json").write_text("{}")
-    removed = clean_store.prune(tmp_path, [kept], {"clean-z.parquet", "rejects-z.parquet"})
+    removed = clean_store.prune(tmp_path, [kept, lost], {"clean-z.parquet", "rejects-z.parquet"})
     assert removed == 3  # clean-y, rejects-y, clean-orphan
     assert sorted(p.name for p in tmp_path.iterdir()) == [
-        "a.json", "build-0123.json", "c.json", "clean-x.parquet", "clean-z.parquet",
-        "p.json", "rejects-x.parquet", "rejects-z.parquet"]
+        "a.json", "build-0123.json", "c.json", "clean-w.parquet", "clean-x.parquet",
+        "clean-z.parquet", "p.json", "rejects-w.parquet", "rejects-x.parquet",
+        "rejects-z.parquet"]
 
 
 def test_the_store_lock_outlives_a_deleted_store(tmp_path):
