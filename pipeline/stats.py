@@ -1830,34 +1830,89 @@ def _factor_design(frame: pd.DataFrame, outcome: str, factor: str, subject: str,
                          covariate_columns)
 
 
-def _ml_log_likelihood(y: np.ndarray, exog: np.ndarray, groups: np.ndarray,
-                       methods: Sequence[str]) -> float:
-    """Maximum-likelihood log-likelihood of the random-intercept model ``y = X b +
-    u_group + e`` (the first of ``methods`` that converges; NaN when none does)."""
-    from statsmodels.regression.mixed_linear_model import MixedLM
+def random_intercept_ml(y: np.ndarray, exog: np.ndarray, groups: np.ndarray
+                        ) -> tuple[float, float]:
+    """Maximum-likelihood fit of the random-intercept model ``y = X b + u_group + e``
+    (u ~ N(0, tau^2), e ~ N(0, sigma^2)) by its exact profile likelihood in the variance
+    ratio gamma = tau^2 / sigma^2 >= 0; returns (maximum log-likelihood, gamma at it).
 
-    start = _moment_start(y, exog, groups)
-    for method in methods:
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")
-            try:
-                res = MixedLM(y, exog, groups=groups, exog_re=np.ones((y.size, 1))).fit(
-                    start_params=start, reml=False, method=method)
-            except (np.linalg.LinAlgError, ValueError, FloatingPointError):
-                continue
-        if res.converged and np.isfinite(res.llf):
-            return float(res.llf)
-    return math.nan
+    For each gamma, b and sigma^2 have closed forms: with V_i = I + gamma J per group of
+    n_i rows, V_i^-1 = I - gamma / (1 + gamma n_i) J and log det V_i = log(1 + gamma n_i),
+    so X'V^-1 X = W_xx + sum_i n_i / (1 + gamma n_i) xbar_i xbar_i' (W the within-group
+    scatter: no cancellation), b = (X'V^-1 X)^-1 X'V^-1 y, sigma^2 = r'V^-1 r / N and
+    l(gamma) = -(N log(2 pi sigma^2) + sum_i log(1 + gamma n_i) + N) / 2, the
+    likelihood statsmodels' ``MixedLM(reml=False)`` maximises (the same constants). l is
+    evaluated on a grid of gamma over 16 decades and at 0 (where it is the OLS
+    log-likelihood), then maximised by bounded Brent around the best grid point (a
+    deterministic search, no start values; statsmodels' optimizers stop short of the
+    maximum on some of the study's cells). Each evaluation costs O(N p) after one pass
+    over the rows, against statsmodels' loop over the groups per iteration.
+
+    Returns
+    -------
+    (log-likelihood, gamma); NaN (both) when X has not full column rank (X'V^-1 X is then
+    singular) or the data are not finite.
+
+    References
+    ----------
+    Searle, Casella & McCulloch (1992), *Variance Components*, ch. 3 and 6 (the balanced
+    and unbalanced one-way model); Bates et al. (2015), *J. Stat. Softw.* 67(1) (the
+    profiled likelihood).
+    """
+    from scipy.optimize import minimize_scalar
+
+    y = np.asarray(y, dtype=np.float64)
+    x = np.asarray(exog, dtype=np.float64)
+    g = np.asarray(groups).ravel()
+    n = y.size
+    if (n == 0 or not (np.all(np.isfinite(y)) and np.all(np.isfinite(x)))
+            or np.linalg.matrix_rank(x) < x.shape[1]):
+        return math.nan, math.nan
+    _, g = np.unique(g, return_inverse=True)
+    n_i = np.bincount(g).astype(np.float64)
+    x_bar = np.stack([np.bincount(g, weights=c) for c in x.T], axis=1) / n_i[:, None]
+    y_bar = np.bincount(g, weights=y) / n_i
+    xc = x - x_bar[g]
+    w_xx, w_xy = xc.T @ xc, xc.T @ (y - y_bar[g])
+
+    def llf(gamma: float) -> float:
+        c = n_i / (1.0 + gamma * n_i)
+        a = w_xx + (x_bar * c[:, None]).T @ x_bar
+        b = w_xy + (x_bar * c[:, None]).T @ y_bar
+        try:
+            beta = np.linalg.solve(a, b)
+        except np.linalg.LinAlgError:
+            return math.nan
+        r = y - x @ beta
+        r_bar = np.bincount(g, weights=r) / n_i
+        q = float(np.sum((r - r_bar[g]) ** 2) + np.sum(c * r_bar ** 2))
+        if not q > 0:
+            return math.nan
+        return -0.5 * (n * math.log(2.0 * math.pi * q / n) + float(np.sum(np.log1p(gamma * n_i)))
+                       + n)
+
+    log_grid = np.linspace(-10.0, 6.0, 161)  # gamma from 1e-10 to 1e6
+    values = np.array([llf(10.0 ** t) for t in log_grid])
+    at_zero = llf(0.0)
+    if not np.isfinite(values).any():
+        return at_zero, 0.0 if math.isfinite(at_zero) else math.nan
+    k = int(np.nanargmax(values))
+    lo, hi = log_grid[max(k - 1, 0)], log_grid[min(k + 1, len(log_grid) - 1)]
+    best = minimize_scalar(lambda t: -llf(10.0 ** t), bounds=(lo, hi), method="bounded",
+                           options={"xatol": 1e-10})
+    candidates = [(at_zero, 0.0), (float(values[k]), 10.0 ** log_grid[k])]
+    if np.isfinite(best.fun):
+        candidates.append((-float(best.fun), 10.0 ** float(best.x)))
+    return max((c for c in candidates if math.isfinite(c[0])), default=(math.nan, math.nan))
 
 
 def mixed_model_interaction_lrt(frame: pd.DataFrame, outcome: str, factor: str,
-                                covariate: str, subject: str, *,
-                                methods: Sequence[str] = ("lbfgs", "powell", "nm", "bfgs"),
-                                ) -> ChiSquareTest:
+                                covariate: str, subject: str) -> ChiSquareTest:
     """Likelihood-ratio test of the factor x covariate interaction in the random-intercept
     model: ``outcome ~ C(factor) * C(covariate)`` against ``outcome ~ C(factor) +
-    C(covariate)``, both ``+ (1 | subject)`` and fitted by maximum likelihood (REML
-    likelihoods of models with different fixed effects are not comparable).
+    C(covariate)``, both ``+ (1 | subject)`` and fitted by maximum likelihood
+    (:func:`random_intercept_ml`; REML likelihoods of models with different fixed effects
+    are not comparable).
 
     The model with the interaction has one mean per (factor, covariate) cell the rows
     hold; its df is the number of those cells minus the additive model's parameters. A small
@@ -1887,8 +1942,8 @@ def mixed_model_interaction_lrt(frame: pd.DataFrame, outcome: str, factor: str,
     term = f"{factor}:{covariate}"
     if df == 0:
         return ChiSquareTest(term, math.nan, 0, math.nan)
-    additive = _ml_log_likelihood(design.y, design.exog, design.subject_codes, methods)
-    interacting = _ml_log_likelihood(design.y, full, design.subject_codes, methods)
+    additive, _ = random_intercept_ml(design.y, design.exog, design.subject_codes)
+    interacting, _ = random_intercept_ml(design.y, full, design.subject_codes)
     lr = 2.0 * (interacting - additive)
     # the additive model is the full one with the interaction at 0: a full fit clearly
     # below it did not reach the maximum (a tiny negative LR is the optimizer's tolerance)
@@ -1938,7 +1993,7 @@ def mixed_model_random_intercept(frame: pd.DataFrame, outcome: str, factor: str,
     covariates : sequence of str
         Further fixed factors (treatment-coded), no missing values either.
     lrt : bool, default True
-        Also test the random intercept (:func:`random_intercept_lrt`, one more ML fit);
+        Also test the random intercept (:func:`random_intercept_lrt`, an ML profile fit);
         False leaves ``lrt_chi2`` and ``lrt_p`` NaN.
     reml : bool, default True
         Restricted maximum likelihood (True) or ML.
@@ -2027,7 +2082,7 @@ def mixed_model_random_intercept(frame: pd.DataFrame, outcome: str, factor: str,
                                         if math.isfinite(chi2) else math.nan))
     var_re = float(np.asarray(res.cov_re)[0, 0])
     scale = float(res.scale)
-    lrt_chi2, lrt_p = (random_intercept_lrt(y, exog, subj_codes, method, start) if lrt
+    lrt_chi2, lrt_p = (random_intercept_lrt(y, exog, subj_codes) if lrt
                        else (math.nan, math.nan))
     return MixedModelResult(outcome=outcome, factor=factor, subject=subject,
                             reference_level=level_ref, fixed_effects=tuple(effects),
@@ -2041,11 +2096,11 @@ def mixed_model_random_intercept(frame: pd.DataFrame, outcome: str, factor: str,
                             covariate_tests=tuple(covariate_tests))
 
 
-def random_intercept_lrt(y: np.ndarray, exog: np.ndarray, groups: np.ndarray,
-                         method: str = "lbfgs", start=None) -> tuple[float, float]:
+def random_intercept_lrt(y: np.ndarray, exog: np.ndarray, groups: np.ndarray
+                         ) -> tuple[float, float]:
     """Likelihood-ratio test of a random intercept: the mixed model ``y = X b + u_group +
     e`` against the linear model ``y = X b + e`` (same fixed effects), both by maximum
-    likelihood.
+    likelihood (the mixed one by :func:`random_intercept_ml`).
 
     LR = 2 (l_mixed - l_OLS), clipped at 0. Under H0 the variance sits on the boundary of
     its space, so LR follows the 50:50 mixture of chi-square(0) and chi-square(1) (Self &
@@ -2054,28 +2109,20 @@ def random_intercept_lrt(y: np.ndarray, exog: np.ndarray, groups: np.ndarray,
 
     Returns
     -------
-    (LR, p); NaN when the mixed model's ML fit fails or ends clearly below the linear
-    model's likelihood (which it contains at variance 0).
+    (LR, p); NaN when the mixed model's likelihood cannot be computed (a singular design)
+    or ends clearly below the linear model's (which it contains at variance 0).
     """
-    from statsmodels.regression.mixed_linear_model import MixedLM
-
     y = np.asarray(y, dtype=float)
     beta, *_ = np.linalg.lstsq(exog, y, rcond=None)
     rss = float(np.sum((y - exog @ beta) ** 2))
     n = y.size
     llf_ols = -0.5 * n * (math.log(2.0 * math.pi * rss / n) + 1.0)
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        try:
-            res = MixedLM(y, exog, groups=groups, exog_re=np.ones((n, 1))).fit(
-                start_params=start, reml=False, method=method)
-        except (np.linalg.LinAlgError, ValueError, FloatingPointError):
-            return math.nan, math.nan
-    if not np.isfinite(res.llf):
+    llf, _ = random_intercept_ml(y, exog, groups)
+    if not math.isfinite(llf):
         return math.nan, math.nan
-    lr = 2.0 * (float(res.llf) - llf_ols)
-    # the linear model is the mixed one at variance 0: a fit clearly below it did not
-    # reach the maximum (a tiny negative LR is the optimizer's tolerance)
+    lr = 2.0 * (llf - llf_ols)
+    # the linear model is the mixed one at variance 0 (among the profile's candidates): a
+    # value clearly below it is a failure (a tiny negative LR is rounding)
     if lr < -1e-6 * max(1.0, abs(llf_ols)):
         return math.nan, math.nan
     lr = max(0.0, lr)

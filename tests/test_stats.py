@@ -1063,6 +1063,53 @@ def test_random_intercept_lrt_against_statsmodels_ml_fits(simulated_fit):
                                        abs=1e-5)
 
 
+def test_random_intercept_ml_is_the_dense_likelihood_maximised():
+    # definition: the log-likelihood of y ~ N(X b, s2 (I + gamma Z Z')) maximised over b,
+    # s2 and gamma >= 0, with the N x N covariance written out (scipy's multivariate normal
+    # logpdf at the GLS b and s2 = r'V^-1 r / N, maximised over gamma by bounded Brent);
+    # unbalanced groups of 1 to 8 rows; also against statsmodels' ML fit
+    from scipy.optimize import minimize_scalar
+    from statsmodels.regression.mixed_linear_model import MixedLM
+
+    rng = np.random.default_rng(11)
+    sizes = rng.integers(1, 9, 15)
+    groups = np.repeat(np.arange(15), sizes)
+    n = groups.size
+    x = np.column_stack([np.ones(n), rng.integers(0, 2, n), rng.normal(0, 1, n)])
+    y = x @ [0.5, 0.2, -0.1] + rng.normal(0, 0.7, 15)[groups] + rng.normal(0, 1.0, n)
+    z = (groups[:, None] == np.arange(15)).astype(float)
+
+    def dense(gamma: float) -> float:
+        v = np.eye(n) + gamma * z @ z.T
+        vi = np.linalg.inv(v)
+        b = np.linalg.solve(x.T @ vi @ x, x.T @ vi @ y)
+        r = y - x @ b
+        return float(sps.multivariate_normal(x @ b, (r @ vi @ r / n) * v).logpdf(y))
+
+    best = minimize_scalar(lambda g: -dense(g), bounds=(0.0, 20.0), method="bounded",
+                           options={"xatol": 1e-10})
+    llf, gamma = st.random_intercept_ml(y, x, groups)
+    assert llf == pytest.approx(-best.fun, rel=1e-10)
+    assert gamma == pytest.approx(best.x, rel=1e-5)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        ref = MixedLM(y, x, groups=groups, exog_re=np.ones((n, 1))).fit(reml=False,
+                                                                       method="bfgs")
+    assert ref.converged and llf == pytest.approx(float(ref.llf), rel=1e-7)
+    assert llf >= float(ref.llf) - 1e-9
+    # no between-group variance: the maximum is on the boundary, the linear model's
+    # likelihood (gamma = 0)
+    flat = x @ [0.5, 0.2, -0.1] + rng.normal(0, 1.0, n)
+    flat = flat - np.bincount(groups, flat)[groups] / sizes[groups] + flat.mean()
+    llf0, gamma0 = st.random_intercept_ml(flat, x, groups)
+    b, *_ = np.linalg.lstsq(x, flat, rcond=None)
+    rss = float(np.sum((flat - x @ b) ** 2))
+    assert gamma0 == 0.0
+    assert llf0 == pytest.approx(-0.5 * n * (np.log(2 * np.pi * rss / n) + 1), rel=1e-12)
+    # a singular design has no likelihood maximum to report
+    assert math.isnan(st.random_intercept_ml(y, np.column_stack([x, x[:, 1]]), groups)[0])
+
+
 def _profile_ml_llf(frame: pd.DataFrame) -> float:
     """Maximum log-likelihood of follow ~ C(intersection) + (1 | participant), profiled
     over gamma = var_u / var_e >= 0 (closed forms per subject: V_i = I + gamma J, its
