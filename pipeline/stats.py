@@ -1830,6 +1830,11 @@ def _factor_design(frame: pd.DataFrame, outcome: str, factor: str, subject: str,
                          covariate_columns)
 
 
+RANDOM_INTERCEPT_ML_TOL = 1e-10
+"""Relative gain in log-likelihood below which :func:`random_intercept_ml` keeps the
+boundary gamma = 0 (the linear model): rounding, not a random intercept."""
+
+
 def random_intercept_ml(y: np.ndarray, exog: np.ndarray, groups: np.ndarray
                         ) -> tuple[float, float]:
     """Maximum-likelihood fit of the random-intercept model ``y = X b + u_group + e``
@@ -1842,16 +1847,22 @@ def random_intercept_ml(y: np.ndarray, exog: np.ndarray, groups: np.ndarray
     scatter: no cancellation), b = (X'V^-1 X)^-1 X'V^-1 y, sigma^2 = r'V^-1 r / N and
     l(gamma) = -(N log(2 pi sigma^2) + sum_i log(1 + gamma n_i) + N) / 2, the
     likelihood statsmodels' ``MixedLM(reml=False)`` maximises (the same constants). l is
-    evaluated on a grid of gamma over 16 decades and at 0 (where it is the OLS
-    log-likelihood), then maximised by bounded Brent around the best grid point (a
-    deterministic search, no start values; statsmodels' optimizers stop short of the
-    maximum on some of the study's cells). Each evaluation costs O(N p) after one pass
-    over the rows, against statsmodels' loop over the groups per iteration.
+    evaluated at 0 (the OLS log-likelihood) and on a grid of log10 gamma from -10 in steps
+    of 0.1, to 6 and on while l still rises (to 16 at most), and bounded Brent refines
+    every local maximum of the grid (the profile can have two peaks, e.g. a covariate
+    whose within- and between-group slopes differ); the best is kept, and gamma = 0 unless
+    it gains more than :data:`RANDOM_INTERCEPT_ML_TOL` relatively. A deterministic search
+    with no start values (statsmodels' optimizers stop short of the maximum on some of the
+    study's cells). Each evaluation costs O(N p) after one pass over the rows, against
+    statsmodels' loop over the groups per iteration.
 
     Returns
     -------
-    (log-likelihood, gamma); NaN (both) when X has not full column rank (X'V^-1 X is then
-    singular) or the data are not finite.
+    (log-likelihood, gamma). NaN (both) when the data are not finite, X has not full column
+    rank (X'V^-1 X is then singular), X fits y exactly, or the likelihood has no maximum:
+    y is constant within groups beyond X (the within-group residuals vanish, l grows
+    without bound as gamma -> infinity). gamma NaN, with the OLS likelihood, when every
+    group has one row or there is one group (gamma is not identified).
 
     References
     ----------
@@ -1861,19 +1872,24 @@ def random_intercept_ml(y: np.ndarray, exog: np.ndarray, groups: np.ndarray
     """
     from scipy.optimize import minimize_scalar
 
+    nan = (math.nan, math.nan)
     y = np.asarray(y, dtype=np.float64)
     x = np.asarray(exog, dtype=np.float64)
-    g = np.asarray(groups).ravel()
+    if x.ndim != 2 or x.shape[0] != y.size:
+        raise ValueError("exog must be a 2-D array with one row per observation")
     n = y.size
     if (n == 0 or not (np.all(np.isfinite(y)) and np.all(np.isfinite(x)))
             or np.linalg.matrix_rank(x) < x.shape[1]):
-        return math.nan, math.nan
-    _, g = np.unique(g, return_inverse=True)
+        return nan
+    _, g = np.unique(np.asarray(groups).ravel(), return_inverse=True)
     n_i = np.bincount(g).astype(np.float64)
     x_bar = np.stack([np.bincount(g, weights=c) for c in x.T], axis=1) / n_i[:, None]
     y_bar = np.bincount(g, weights=y) / n_i
-    xc = x - x_bar[g]
-    w_xx, w_xy = xc.T @ xc, xc.T @ (y - y_bar[g])
+    xc, yc = x - x_bar[g], y - y_bar[g]
+    w_xx, w_xy = xc.T @ xc, xc.T @ yc
+    total = float(np.sum((y - y.mean()) ** 2))
+    # below this, a residual quadratic form is rounding: X (or X and the groups) fit y
+    floor = 1e-12 * total
 
     def llf(gamma: float) -> float:
         c = n_i / (1.0 + gamma * n_i)
@@ -1886,24 +1902,43 @@ def random_intercept_ml(y: np.ndarray, exog: np.ndarray, groups: np.ndarray
         r = y - x @ beta
         r_bar = np.bincount(g, weights=r) / n_i
         q = float(np.sum((r - r_bar[g]) ** 2) + np.sum(c * r_bar ** 2))
-        if not q > 0:
+        if not q > floor:
             return math.nan
         return -0.5 * (n * math.log(2.0 * math.pi * q / n) + float(np.sum(np.log1p(gamma * n_i)))
                        + n)
 
-    log_grid = np.linspace(-10.0, 6.0, 161)  # gamma from 1e-10 to 1e6
-    values = np.array([llf(10.0 ** t) for t in log_grid])
     at_zero = llf(0.0)
-    if not np.isfinite(values).any():
-        return at_zero, 0.0 if math.isfinite(at_zero) else math.nan
-    k = int(np.nanargmax(values))
-    lo, hi = log_grid[max(k - 1, 0)], log_grid[min(k + 1, len(log_grid) - 1)]
-    best = minimize_scalar(lambda t: -llf(10.0 ** t), bounds=(lo, hi), method="bounded",
-                           options={"xatol": 1e-10})
-    candidates = [(at_zero, 0.0), (float(values[k]), 10.0 ** log_grid[k])]
-    if np.isfinite(best.fun):
-        candidates.append((-float(best.fun), 10.0 ** float(best.x)))
-    return max((c for c in candidates if math.isfinite(c[0])), default=(math.nan, math.nan))
+    if not math.isfinite(at_zero):
+        return nan
+    if np.all(n_i == 1) or n_i.size == 1:
+        return at_zero, math.nan
+    # the gamma -> infinity limit of r'V^-1 r is the within-group residual sum of squares
+    within = yc - xc @ np.linalg.lstsq(xc, yc, rcond=None)[0]
+    if not float(within @ within) > floor:
+        return nan
+    log_grid = list(np.round(np.arange(-100, 61) / 10.0, 1))
+    values = [llf(10.0 ** t) for t in log_grid]
+    while log_grid[-1] < 16.0 and math.isfinite(values[-1]) and values[-1] >= values[-2]:
+        log_grid.append(round(log_grid[-1] + 0.1, 1))
+        values.append(llf(10.0 ** log_grid[-1]))
+    v = np.array(values)
+    finite = np.isfinite(v)
+    last = len(v) - 1
+    peaks = [k for k in np.flatnonzero(finite)
+             if (k == 0 or not finite[k - 1] or v[k] >= v[k - 1])
+             and (k == last or not finite[k + 1] or v[k] >= v[k + 1])]
+    best = (at_zero, 0.0)
+    for k in peaks:
+        candidates = [(float(v[k]), 10.0 ** log_grid[k])]
+        fit = minimize_scalar(lambda t: -llf(10.0 ** t),
+                              bounds=(log_grid[max(k - 1, 0)], log_grid[min(k + 1, last)]),
+                              method="bounded", options={"xatol": 1e-10})
+        if np.isfinite(fit.fun):
+            candidates.append((-float(fit.fun), 10.0 ** float(fit.x)))
+        best = max([best, *candidates])
+    if best[0] - at_zero <= RANDOM_INTERCEPT_ML_TOL * max(1.0, abs(at_zero)):
+        return at_zero, 0.0
+    return best
 
 
 def mixed_model_interaction_lrt(frame: pd.DataFrame, outcome: str, factor: str,
@@ -1923,8 +1958,9 @@ def mixed_model_interaction_lrt(frame: pd.DataFrame, outcome: str, factor: str,
     -------
     ChiSquareTest
         ``term`` = ``"factor:covariate"``, ``chi2`` = 2 (l_full - l_additive) (clipped at
-        0), ``df``, ``p`` (upper-tail chi-square); chi2 and p NaN when a fit fails, the
-        full fit ends clearly below the additive one, or df is 0 (no cell adds
+        0), ``df``, ``p`` (upper-tail chi-square); chi2 and p NaN when a likelihood has no
+        maximum (:func:`random_intercept_ml`), the full maximum ends clearly below the
+        additive one (rounding in a nearly singular design), or df is 0 (no cell adds
         information).
 
     Raises
@@ -1945,8 +1981,8 @@ def mixed_model_interaction_lrt(frame: pd.DataFrame, outcome: str, factor: str,
     additive, _ = random_intercept_ml(design.y, design.exog, design.subject_codes)
     interacting, _ = random_intercept_ml(design.y, full, design.subject_codes)
     lr = 2.0 * (interacting - additive)
-    # the additive model is the full one with the interaction at 0: a full fit clearly
-    # below it did not reach the maximum (a tiny negative LR is the optimizer's tolerance)
+    # the additive model is the full one with the interaction at 0: a full maximum clearly
+    # below it is a failure (a tiny negative LR is rounding)
     if not math.isfinite(lr) or lr < -1e-6 * max(1.0, abs(additive)):
         return ChiSquareTest(term, math.nan, df, math.nan)
     chi2 = max(0.0, lr)
@@ -2109,17 +2145,21 @@ def random_intercept_lrt(y: np.ndarray, exog: np.ndarray, groups: np.ndarray
 
     Returns
     -------
-    (LR, p); NaN when the mixed model's likelihood cannot be computed (a singular design)
-    or ends clearly below the linear model's (which it contains at variance 0).
+    (LR, p): (0, 1) when the maximum is on the boundary gamma = 0 or gamma is not identified
+    (one row per group); NaN when the mixed model's likelihood has no maximum or cannot be
+    computed (see :func:`random_intercept_ml`) or, by rounding in a nearly singular design,
+    ends clearly below the linear model's (which it contains at variance 0).
     """
     y = np.asarray(y, dtype=float)
     beta, *_ = np.linalg.lstsq(exog, y, rcond=None)
     rss = float(np.sum((y - exog @ beta) ** 2))
     n = y.size
     llf_ols = -0.5 * n * (math.log(2.0 * math.pi * rss / n) + 1.0)
-    llf, _ = random_intercept_ml(y, exog, groups)
+    llf, gamma = random_intercept_ml(y, exog, groups)
     if not math.isfinite(llf):
         return math.nan, math.nan
+    if not gamma > 0:  # the boundary (or gamma not identified): the linear model itself
+        return 0.0, 1.0
     lr = 2.0 * (llf - llf_ols)
     # the linear model is the mixed one at variance 0 (among the profile's candidates): a
     # value clearly below it is a failure (a tiny negative LR is rounding)

@@ -1110,12 +1110,15 @@ TABLES = {t.name: t for t in (
           ("wald_df", N, "Its df."), ("wald_p", D, "Its p."),
           ("wald_p_holm", D, "Holm-adjusted over the within-subject family."),
           ("lrt_chi2", D, "Likelihood-ratio statistic of the random intercept (ML fits "
-                          "with and without it, same fixed effects)."),
+                          "with and without it, same fixed effects; the mixed one by the "
+                          "exact profile likelihood, stats.random_intercept_ml: 0 when its "
+                          "maximum is on the boundary)."),
           ("lrt_p", D, "Its p from the 50:50 mixture of chi-square(0) and chi-square(1) "
                        "(the variance tested on its boundary; Self & Liang 1987)."),
-          ("converged", B, "An optimizer converged cleanly."),
-          ("method", V, "Optimizer reported."),
-          ("warnings", V, "Optimizer warnings, '; '-joined (NULL when none).")),
+          ("converged", B, "An optimizer of the REML fit (statsmodels MixedLM) converged "
+                           "cleanly."),
+          ("method", V, "The REML fit's optimizer."),
+          ("warnings", V, "The REML fit's warnings, '; '-joined (NULL when none).")),
     _spec("mixed_model_effect", "Fixed effects of the mixed models (Wald z tests).",
           AN, ("term", V, "Intercept or factor[T.level] (treatment coding)."),
           ("estimate", D, "Estimate."), ("std_error", D, "Standard error."),
@@ -1149,8 +1152,8 @@ TABLES = {t.name: t for t in (
                                    "(mixed_model_result.wald_p, not Holm-adjusted)."),
           ("agrees_with_unadjusted", B, "wald_p and unadjusted_wald_p are on the same side "
                                         "of alpha."),
-          ("converged", B, "An optimizer converged cleanly."),
-          ("method", V, "Optimizer reported."),
+          ("converged", B, "An optimizer of the REML fit converged cleanly."),
+          ("method", V, "The REML fit's optimizer."),
           ("warnings", V, "Optimizer warnings, '; '-joined (NULL when none)."),
           ("note", V, "Why the model was not estimated (NULL when it was).")),
     _spec("mixed_model_adjusted_effect",

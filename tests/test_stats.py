@@ -1110,6 +1110,97 @@ def test_random_intercept_ml_is_the_dense_likelihood_maximised():
     assert math.isnan(st.random_intercept_ml(y, np.column_stack([x, x[:, 1]]), groups)[0])
 
 
+def _group_loop_ml_profile(y: np.ndarray, x: np.ndarray, groups: np.ndarray):
+    """The ML profile log-likelihood in gamma, group by group (V_i = I + gamma J written
+    out per group; an independent reference for random_intercept_ml)."""
+    members = [np.flatnonzero(groups == k) for k in np.unique(groups)]
+    n = y.size
+
+    def llf(gamma: float) -> float:
+        a, b, logdet = np.zeros((x.shape[1],) * 2), np.zeros(x.shape[1]), 0.0
+        vis = []
+        for rows in members:
+            vi = np.linalg.inv(np.eye(len(rows)) + gamma)
+            vis.append(vi)
+            a += x[rows].T @ vi @ x[rows]
+            b += x[rows].T @ vi @ y[rows]
+            logdet += np.log1p(gamma * len(rows))
+        beta = np.linalg.solve(a, b)
+        q = sum(float((y[r] - x[r] @ beta) @ vi @ (y[r] - x[r] @ beta))
+                for r, vi in zip(members, vis, strict=True))
+        return -0.5 * (n * np.log(2 * np.pi * q / n) + logdet + n)
+
+    return llf
+
+
+def test_random_intercept_ml_finds_the_higher_of_two_peaks_and_peaks_past_1e6():
+    # Review: a covariate whose within- and between-group slopes differ gives the profile
+    # two peaks (here log10 gamma -0.81 and 0.67, the second higher and narrow); the search
+    # refined only the best grid point and returned the lower one (0.34 short). And a
+    # tiny within-group variance puts the maximum past gamma = 1e6, where the grid ended.
+    # Reference: the group-by-group profile, maximised by bounded Brent near each peak
+    from scipy.optimize import minimize_scalar
+
+    rng = np.random.default_rng(277)
+    sizes = rng.integers(1, 9, 2000)
+    groups = np.repeat(np.arange(2000), sizes)
+    n = groups.size
+    x_between, x_within = rng.normal(0, 3.0, 2000), rng.normal(0, 1.0, n)
+    x = np.column_stack([np.ones(n), x_between[groups] + x_within])
+    e = rng.normal(0, 1, n)
+    y = 1.38 * x_within + 0.19717 * x_between[groups] + rng.normal(0, 0.01, 2000)[groups] + e
+    profile = _group_loop_ml_profile(y, x, groups)
+    peaks = [minimize_scalar(lambda t: -profile(10 ** t), bounds=(c - 0.1, c + 0.1),
+                             method="bounded", options={"xatol": 1e-9}) for c in (-0.8, 0.7)]
+    assert -peaks[1].fun > -peaks[0].fun + 0.3  # two peaks, the second the higher
+    llf, gamma = st.random_intercept_ml(y, x, groups)
+    assert llf == pytest.approx(-peaks[1].fun, rel=1e-10)
+    assert np.log10(gamma) == pytest.approx(peaks[1].x, abs=1e-4)
+    # the maximum near gamma = 1.4e8 (within-group SD 1e-4 against a subject SD of 1)
+    rng = np.random.default_rng(3)
+    sizes = rng.integers(2, 6, 40)
+    groups = np.repeat(np.arange(40), sizes)
+    x = np.column_stack([np.ones(groups.size), rng.integers(0, 2, groups.size)]).astype(float)
+    u = rng.normal(0, 1, 40)[groups]
+    y = x @ [1.0, 0.5] + u + rng.normal(0, 1e-4, groups.size)
+    profile = _group_loop_ml_profile(y, x, groups)
+    ref = minimize_scalar(lambda t: -profile(10 ** t), bounds=(6, 11), method="bounded",
+                          options={"xatol": 1e-9})
+    llf, gamma = st.random_intercept_ml(y, x, groups)
+    assert np.log10(gamma) == pytest.approx(ref.x, abs=1e-4) and ref.x > 8
+    # (the reference inverts I + gamma J, condition ~ gamma n_i: about 1e-9 of rounding)
+    assert llf == pytest.approx(-ref.fun, rel=1e-8) and llf >= -ref.fun - 1e-6
+
+
+def test_random_intercept_ml_says_when_there_is_no_maximum_or_no_variance_ratio():
+    # Review: degenerate data gave a huge "significant" LR (statsmodels' fits had failed
+    # with NaN): y constant within groups beyond X has no maximum (l grows without bound
+    # as gamma grows), y fitted by X exactly has no residual; one row per group leaves
+    # gamma unidentified (LR 0, p 1); a maximum on the boundary is p = 1 exactly, not
+    # rounding's 0.4999999
+    rng = np.random.default_rng(5)
+    groups = np.repeat(np.arange(30), 4)
+    x = np.column_stack([np.ones(120), np.tile([0.0, 1.0], 60)])
+    u = rng.normal(0, 1, 30)[groups]
+    assert all(math.isnan(v) for v in st.random_intercept_ml(x @ [1.0, 0.5] + u, x, groups))
+    assert all(math.isnan(v) for v in st.random_intercept_lrt(x @ [1.0, 0.5] + u, x, groups))
+    assert all(math.isnan(v) for v in st.random_intercept_ml(x @ [1.0, 0.5], x, groups))
+    y = x @ [1.0, 0.5] + rng.normal(0, 1, 120)
+    llf, gamma = st.random_intercept_ml(y, x, np.arange(120))
+    assert math.isnan(gamma) and math.isfinite(llf)
+    assert st.random_intercept_lrt(y, x, np.arange(120)) == (0.0, 1.0)
+    boundary = 0
+    for seed in range(40):  # no group variance: about half the maxima are at gamma = 0
+        y = x @ [1.0, 0.5] + np.random.default_rng(seed).normal(0, 1, 120)
+        lr, p = st.random_intercept_lrt(y, x, groups)
+        if st.random_intercept_ml(y, x, groups)[1] == 0.0:
+            boundary += 1
+            assert (lr, p) == (0.0, 1.0)
+        else:
+            assert lr > 0 and p < 0.5
+    assert 5 < boundary < 35
+
+
 def _profile_ml_llf(frame: pd.DataFrame) -> float:
     """Maximum log-likelihood of follow ~ C(intersection) + (1 | participant), profiled
     over gamma = var_u / var_e >= 0 (closed forms per subject: V_i = I + gamma J, its
