@@ -588,6 +588,15 @@ def test_rerun_is_byte_identical_and_unchanged_rerun_does_nothing(tmp_path):
 
 # ------------------------------------------------------------- incremental ingest --
 
+def _add_bus(source: Path, raw: Path, bus_id: str) -> None:
+    """Add the bus ``bus_id`` of the raw tree ``source`` (its log and catalog row) to
+    ``raw``: a new day of logs from another bus."""
+    shutil.copy(source / "bus" / f"{bus_id}.csv", raw / "bus" / f"{bus_id}.csv")
+    (raw / "vehicles.csv").write_text((raw / "vehicles.csv").read_text()
+                                      + (source / "vehicles.csv").read_text().splitlines()[1]
+                                      + "\n")
+
+
 def test_only_new_or_changed_files_are_parsed(tmp_path):
     import json
 
@@ -604,10 +613,7 @@ def test_only_new_or_changed_files_are_parsed(tmp_path):
     assert set(steps) == {f"batches_{s}_s" for s in ("read", "stage", "clean", "write")}
     assert all(v > 0 for v in steps.values()) and sum(steps.values()) <= t["ingest_clean"]
     # a new day of logs: only the new file is parsed
-    shutil.copy(tmp_path / "other" / "bus" / "B2.csv", raw / "bus" / "B2.csv")
-    (raw / "vehicles.csv").write_text((raw / "vehicles.csv").read_text()
-                                      + (tmp_path / "other" / "vehicles.csv").read_text()
-                                      .splitlines()[1] + "\n")
+    _add_bus(tmp_path / "other", raw, "B2")
     run_calibrate(raw, db, rep)
     t = json.loads(timings.read_text())
     assert (t["files_parsed"], t["files_from_cache"]) == (1, 1)
@@ -655,10 +661,7 @@ def test_fit_moments_are_reused_only_while_their_batch_lags_and_splits_hold(tmp_
     run_calibrate(raw, db, rep)
     assert fit_counts() == (1, 0)
     # a new bus's day of logs: B1's batch keeps its lag and splits, only B2's is read
-    shutil.copy(tmp_path / "other" / "bus" / "B2.csv", raw / "bus" / "B2.csv")
-    (raw / "vehicles.csv").write_text((raw / "vehicles.csv").read_text()
-                                      + (tmp_path / "other" / "vehicles.csv").read_text()
-                                      .splitlines()[1] + "\n")
+    _add_bus(tmp_path / "other", raw, "B2")
     run_calibrate(raw, db, rep)
     assert fit_counts() == (1, 1)
     stepwise = _query(db, models)
