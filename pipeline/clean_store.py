@@ -14,6 +14,9 @@ Layout:
 
 - ``build-<hash of a warehouse's path>.json``: the batches the last two builds of that
   warehouse read (:func:`keep_previous_build`; the study store has the same records).
+- ``fitmoments-<key>.npz``: a batch file's fit moments under the lags and splits of the
+  last build (:func:`pipeline.fit_pass.fit_moment_groups`, which also removes those of
+  other keys).
 
 Readers take a component's rows by its key, so rows of a changed file are simply never
 read again; :func:`prune` removes the batch files (and their entries) that no build a
@@ -111,7 +114,8 @@ def read_entry(path: Path, lag_rows: int | None = None) -> ComponentEntry | None
                                             for bus, per_trip in raw["lag_moments"].items()},
                                catalog=dict(raw["catalog"]))
         shapes = {m.shape for per_trip in entry.lag_moments.values() for m in per_trip.values()}
-        if (entry.key != path.stem
+        if (entry.key != path.stem or not entry.clean_batch.startswith("clean-")
+                or not entry.rejects_batch.startswith("rejects-")
                 or (lag_rows is not None and shapes - {(lag_rows, len(clean.LAG_MOMENT_FIELDS))})
                 or len(shapes) > 1 or any(rows < 1 for rows, _ in shapes)
                 or not ((path.parent / entry.clean_batch).exists()

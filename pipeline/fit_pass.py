@@ -253,9 +253,10 @@ def fit_moment_groups(cache_dir: Path, entries: list[store.ComponentEntry], ctx:
     Each batch file's moments are kept in the store (``fitmoments-<key>.npz``,
     :func:`fit_cache_key`) and reused while the batch, its live components, their buses'
     lags and their trips' splits are unchanged: a run that adds a day of logs reads only
-    the batches whose trips it moved across the split (and the new ones). Files of other
-    keys are removed. ``stats``, when given, gets ``fit_batches_read`` and
-    ``fit_batches_cached``.
+    the new batches and those whose trips it moved across the split (or whose bus's lag it
+    changed). Files of other keys are removed (under the store lock the job holds: a
+    warehouse sharing the store loses its cache hits, never its results). ``stats``, when
+    given, gets ``fit_batches_read`` and ``fit_batches_cached``.
 
     Returns
     -------
@@ -279,10 +280,11 @@ def fit_moment_groups(cache_dir: Path, entries: list[store.ComponentEntry], ctx:
     for i, part in zip(todo, computed, strict=True):
         batch_parts[i] = part
     keep = {f.name for f in files}
-    for stale in [*cache_dir.glob(f"{FIT_CACHE_PREFIX}*.npz"),
-                  *cache_dir.glob(f".{FIT_CACHE_PREFIX}*.tmp")]:  # (a killed run's)
+    for stale in cache_dir.glob(f"{FIT_CACHE_PREFIX}*.npz"):
         if stale.name not in keep:
             stale.unlink(missing_ok=True)
+    for leftover in cache_dir.glob(f".{FIT_CACHE_PREFIX}*.tmp"):  # a killed run's
+        leftover.unlink(missing_ok=True)
     if stats is not None:
         stats["fit_batches_read"] = len(todo)
         stats["fit_batches_cached"] = len(jobs) - len(todo)

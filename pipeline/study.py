@@ -1154,7 +1154,7 @@ TABLES = {t.name: t for t in (
                                         "of alpha."),
           ("converged", B, "An optimizer of the REML fit converged cleanly."),
           ("method", V, "The REML fit's optimizer."),
-          ("warnings", V, "Optimizer warnings, '; '-joined (NULL when none)."),
+          ("warnings", V, "The REML fit's warnings, '; '-joined (NULL when none)."),
           ("note", V, "Why the model was not estimated (NULL when it was).")),
     _spec("mixed_model_adjusted_effect",
           "Fixed effects of the covariate-adjusted mixed models (Wald z tests).",

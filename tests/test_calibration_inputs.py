@@ -695,6 +695,77 @@ def test_fit_moments_are_reused_only_while_their_batch_lags_and_splits_hold(tmp_
     pd.testing.assert_frame_equal(_query(db, models), salted)
 
 
+def test_a_changed_file_rereads_the_batch_it_left(tmp_path):
+    # Review: a batch whose live components change was untested (each batch held one
+    # file). Two files cleaned in one batch, then one of them changes: the old batch now
+    # serves the other file alone, so its key (its live components and their trips'
+    # lags and splits) changes and it is read again (under a key of the batch name alone
+    # the changed file's old rows would enter the fit: checked by mutation); the models
+    # equal a fresh build's
+    import json
+
+    raw = tmp_path / "raw"
+    write_vtcpfm_logs(raw, n_trips=3, n_per_trip=200, bus_id="B1")
+    write_vtcpfm_logs(tmp_path / "other", n_trips=3, n_per_trip=200, bus_id="B2", seed=9)
+    _add_bus(tmp_path / "other", raw, "B2")
+    db, rep = tmp_path / "wh.duckdb", tmp_path / "rep"
+    timings = tmp_path / "calibrate_timings.json"
+    run_calibrate(raw, db, rep)
+    t = json.loads(timings.read_text())
+    assert (t["fit_batches_read"], t["fit_batches_cached"]) == (1, 0)  # one batch, two files
+    lines = (raw / "bus" / "B1.csv").read_text().splitlines()
+    (raw / "bus" / "B1.csv").write_text("\n".join(lines[:-50]) + "\n")
+    run_calibrate(raw, db, rep)
+    t = json.loads(timings.read_text())
+    assert (t["fit_batches_read"], t["fit_batches_cached"]) == (2, 0)
+    fresh = tmp_path / "fresh"
+    fresh.mkdir()
+    run_calibrate(raw, fresh / "wh.duckdb", fresh / "rep")
+    models = "SELECT * FROM fuel_model ORDER BY ALL"
+    pd.testing.assert_frame_equal(_query(db, models), _query(fresh / "wh.duckdb", models))
+
+
+def test_the_fit_moment_key_follows_everything_the_batch_moments_read():
+    # definition (fit_pass.fit_cache_key): the key changes with the batch, its live
+    # components, a bus's lag, a trip's split, the power scale and the code, and with
+    # nothing else (the vehicle types and engine powers are not read by the fit pass);
+    # FIT_CODE lists every pipeline module fit_pass imports
+    import ast
+    from dataclasses import replace
+
+    from pipeline import clean_store, fit_pass
+    from pipeline.config import PROJECT_ROOT
+
+    def entry(key, trips):
+        return clean_store.ComponentEntry(key=key, files=(), clean_batch="clean-x.parquet",
+                                          rejects_batch="", trips=trips, lag_moments={},
+                                          catalog={})
+
+    entries = [entry("a", (("B1", "T1", 5, 0.0, 4.0),)), entry("b", (("B2", "T2", 5, 0.0, 4.0),))]
+    ctx = fit_pass.FleetContext(lag_s={"B1": 2, "B2": 3},
+                                split={("B1", "T1"): "calibration", ("B2", "T2"): "validation"},
+                                vehicle_type={"B1": "diesel", "B2": "hybrid"})
+    base = fit_pass.fit_cache_key("clean-x.parquet", entries, ctx, 100.0, "code")
+    assert fit_pass.fit_cache_key("clean-x.parquet", entries[::-1], ctx, 100.0, "code") == base
+    same = replace(ctx, vehicle_type={"B1": "hybrid", "B2": "hybrid"}, max_power_kw={"B1": 1.0})
+    assert fit_pass.fit_cache_key("clean-x.parquet", entries, same, 100.0, "code") == base
+    changed = [
+        fit_pass.fit_cache_key("clean-y.parquet", entries, ctx, 100.0, "code"),
+        fit_pass.fit_cache_key("clean-x.parquet", entries[:1], ctx, 100.0, "code"),
+        fit_pass.fit_cache_key("clean-x.parquet", entries, replace(ctx, lag_s={"B1": 2, "B2": 4}),
+                               100.0, "code"),
+        fit_pass.fit_cache_key("clean-x.parquet", entries, replace(
+            ctx, split={("B1", "T1"): "validation", ("B2", "T2"): "validation"}), 100.0, "code"),
+        fit_pass.fit_cache_key("clean-x.parquet", entries, ctx, 100.0 + 1e-12, "code"),
+        fit_pass.fit_cache_key("clean-x.parquet", entries, ctx, 100.0, "other code")]
+    assert len({base, *changed}) == 1 + len(changed)
+    tree = ast.parse((PROJECT_ROOT / "pipeline" / "fit_pass.py").read_text())
+    imported = {f"pipeline/{alias.name}.py" for node in ast.walk(tree)
+                if isinstance(node, ast.ImportFrom) and node.module == "pipeline"
+                for alias in node.names} - {"pipeline/provenance.py"}
+    assert imported and imported <= set(fit_pass.FIT_CODE)
+
+
 def test_two_warehouses_in_one_directory_keep_each_others_batches(tmp_path):
     # Regression: warehouses side by side share the store; one's build used to prune the
     # batch files the other's view bus_log_clean reads.

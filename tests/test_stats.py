@@ -1203,34 +1203,18 @@ def test_random_intercept_ml_says_when_there_is_no_maximum_or_no_variance_ratio(
 
 def _profile_ml_llf(frame: pd.DataFrame) -> float:
     """Maximum log-likelihood of follow ~ C(intersection) + (1 | participant), profiled
-    over gamma = var_u / var_e >= 0 (closed forms per subject: V_i = I + gamma J, its
-    inverse I - gamma / (1 + gamma n_i) J, log det = log(1 + gamma n_i)); an independent
-    reference for the ML fit."""
+    over gamma = var_u / var_e in [0, 10] by bounded Brent on the group-by-group profile
+    (:func:`_group_loop_ml_profile`); an independent reference for the ML fit."""
     from scipy.optimize import minimize_scalar
 
     y = frame["follow"].to_numpy()
     levels = sorted(frame["intersection"].unique())
     x = np.column_stack([np.ones(len(y))] + [(frame["intersection"] == lv).to_numpy(float)
                                              for lv in levels[1:]])
-    groups = [np.flatnonzero(frame["participant"].to_numpy() == g)
-              for g in sorted(frame["participant"].unique())]
-    n = len(y)
-
-    def neg_llf(gamma: float) -> float:
-        xtv, xtvy, logdet = np.zeros((x.shape[1], x.shape[1])), np.zeros(x.shape[1]), 0.0
-        for rows in groups:
-            xi, yi, k = x[rows], y[rows], gamma / (1 + gamma * len(rows))
-            xtv += xi.T @ xi - k * np.outer(xi.sum(0), xi.sum(0))
-            xtvy += xi.T @ yi - k * xi.sum(0) * yi.sum()
-            logdet += np.log1p(gamma * len(rows))
-        beta = np.linalg.solve(xtv, xtvy)
-        q = sum(float(r @ r) - gamma / (1 + gamma * len(rows)) * float(r.sum()) ** 2
-                for rows in groups for r in [y[rows] - x[rows] @ beta])
-        return 0.5 * n * (np.log(2 * np.pi * q / n) + 1) + 0.5 * logdet
-
-    best = minimize_scalar(neg_llf, bounds=(0.0, 10.0), method="bounded",
+    llf = _group_loop_ml_profile(y, x, frame["participant"].to_numpy())
+    best = minimize_scalar(lambda g: -llf(g), bounds=(0.0, 10.0), method="bounded",
                            options={"xatol": 1e-12})
-    return -min(best.fun, neg_llf(0.0))
+    return max(-best.fun, llf(0.0))
 
 
 # ---------------------------------------------------------------------------
