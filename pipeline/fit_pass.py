@@ -186,19 +186,20 @@ def fit_cache_key(batch_name: str, entries: list[store.ComponentEntry], ctx: Fle
     """Digest of everything :func:`batch_fit_moments` of one batch file depends on: the
     file (its name is a digest of its content), the live components read from it, the lag
     of each of their buses, the split of each of their trips, the power scale, the code
-    and NumPy's version (its sums' rounding). A cached result is used only under the same key, so it is the one a fresh pass
-    would compute, bit for bit."""
-    import hashlib
+    and NumPy's version (its sums' rounding). A cached result is used only under the same
+    key, so it is the one a fresh pass would compute, bit for bit."""
     import json
+
+    from pipeline.provenance import text_sha256
 
     trips = sorted({(t[0], t[1]) for e in entries for t in e.trips})
     buses = sorted({bus for bus, _ in trips})
-    text = json.dumps({"batch": batch_name, "live": sorted(e.key for e in entries),
-                       "lags": [[b, int(ctx.lag_s[b])] for b in buses],
-                       "splits": [[b, t, ctx.split[(b, t)]] for b, t in trips],
-                       "power_scale_kw": float(power_scale_kw).hex(), "code": code,
-                       "numpy": np.__version__})
-    return hashlib.sha256(text.encode()).hexdigest()[:32]
+    return text_sha256(json.dumps({
+        "batch": batch_name, "live": sorted(e.key for e in entries),
+        "lags": [[b, int(ctx.lag_s[b])] for b in buses],
+        "splits": [[b, t, ctx.split[(b, t)]] for b, t in trips],
+        "power_scale_kw": float(power_scale_kw).hex(), "code": code,
+        "numpy": np.__version__}))[:32]
 
 
 def save_fit_moments(path: Path, part: dict) -> None:
