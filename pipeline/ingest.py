@@ -579,12 +579,14 @@ class LineStats:
 def digest_and_lines(path: Path, chunk_bytes: int = 1 << 23) -> tuple[str, LineStats]:
     """SHA-256 of a file and its :class:`LineStats`, in one read.
 
-    Newlines are counted and blank lines (``\\n\\n`` or ``\\n\\r\\n``) found with NumPy on
-    each chunk and the two bytes before it (bytes.count and ``in`` ran at 0.4 GB/s
-    together, slower than the hash). DuckDB's readers also end a line at a CR that no LF
-    follows (a bare CR): a file with no LF whose lines end in CR alone (classic Mac text)
-    has its lines counted by their CR (``\\r\\r`` its blank line); a bare CR in a file with
-    LFs makes its line endings mixed (its lines would not be the ones counted).
+    Newlines are counted and blank lines (``\\n\\n`` or ``\\n\\r\\n``) found with NumPy
+    boolean masks on each chunk and the two bytes before it (masks, counts and ``any``
+    run at SIMD speed: the hash is the slower half; positions from ``flatnonzero``
+    made the whole read 0.67 GB/s against 1.46 for the hash alone, and ``bytes.count``
+    with ``in`` ran at 0.4 GB/s). DuckDB's readers also end a line at a CR that no LF
+    follows (a bare CR): a file with no LF whose lines end in CR alone (classic Mac
+    text) has its lines counted by their CR (``\\r\\r`` its blank line); a bare CR in a
+    file with LFs makes its line endings mixed (its lines would not be the ones counted).
     """
     import numpy as np
 
@@ -599,22 +601,23 @@ def digest_and_lines(path: Path, chunk_bytes: int = 1 << 23) -> tuple[str, LineS
         for chunk in iter(lambda: fh.read(chunk_bytes), b""):
             digest.update(chunk)
             both = np.frombuffer(tail + chunk, dtype=np.uint8)
-            pos = np.flatnonzero(both == 10)
-            newlines += len(pos) - tail.count(b"\n")
-            if b"\r" in chunk or tail.endswith(b"\r"):  # (memchr: LF-only files skip this)
-                new = pos[pos >= len(tail)]  # this chunk's newlines (the tail's were counted)
-                crlf += int(np.count_nonzero(both[new[new > 0] - 1] == 13))
-                cr = np.flatnonzero(both == 13)
+            lf = both == 10
+            newlines += int(np.count_nonzero(lf)) - tail.count(b"\n")
+            has_cr = b"\r" in chunk or tail.endswith(b"\r")  # (memchr: LF-only files skip)
+            cr = both == 13 if has_cr else None
+            if has_cr:
                 # a CR is judged once, when the byte after it is read: from the previous
-                # chunk's last byte to this chunk's last but one
-                judged = cr[(cr >= len(tail) - 1) & (cr < len(both) - 1)]
-                bare_cr += int(np.count_nonzero(both[judged + 1] != 10))
+                # chunk's last byte to this chunk's last but one; a CRLF is counted by
+                # its LF, which is this chunk's when the CR is judged here
+                s = max(len(tail) - 1, 0)
+                cr_then_lf = cr[s:-1] & lf[s + 1:]
+                crlf += int(np.count_nonzero(cr_then_lf))
+                bare_cr += int(np.count_nonzero(cr[s:-1])) - int(np.count_nonzero(cr_then_lf))
                 if not newlines and not blank_cr:  # (only a file with no LF needs it)
-                    blank_cr = bool(np.any(np.diff(cr) == 1))
-            if not blank and len(pos) > 1:
-                gap = np.diff(pos)
-                blank = bool(np.any(gap == 1)) or bool(np.any(
-                    (gap == 2) & (both[pos[:-1] + 1] == 13)))
+                    blank_cr = bool(np.any(cr[1:] & cr[:-1]))
+            if not blank and len(both) > 1:
+                blank = bool(np.any(lf[1:] & lf[:-1])) or (
+                    has_cr and len(both) > 2 and bool(np.any(lf[:-2] & cr[1:-1] & lf[2:])))
             tail, last = (tail + chunk[-2:])[-2:], chunk[-1:]  # (not a copy of the chunk)
     bare_cr += 1 if last == b"\r" else 0  # the file's last byte: no LF follows it
     if not newlines and bare_cr:  # lines end in CR alone
