@@ -1835,6 +1835,123 @@ RANDOM_INTERCEPT_ML_TOL = 1e-10
 boundary gamma = 0 (the linear model): rounding, not a random intercept."""
 
 
+@dataclass(frozen=True)
+class _GroupSums:
+    """One pass over the rows of a random-intercept model: per-group sizes and means, the
+    within-group scatter (no cancellation) and the inputs again."""
+
+    y: np.ndarray
+    x: np.ndarray
+    g: np.ndarray
+    n_i: np.ndarray
+    x_bar: np.ndarray
+    y_bar: np.ndarray
+    w_xx: np.ndarray
+    w_xy: np.ndarray
+    floor: float
+    """Below this, a residual quadratic form is rounding: X (or X and the groups) fit y."""
+
+    def gls(self, gamma: float):
+        """(X'V^-1 X, b, r, the group sums of r, r'V^-1 r) at ``gamma``; None when X'V^-1 X
+        is singular."""
+        c = self.n_i / (1.0 + gamma * self.n_i)
+        a = self.w_xx + (self.x_bar * c[:, None]).T @ self.x_bar
+        b = self.w_xy + (self.x_bar * c[:, None]).T @ self.y_bar
+        try:
+            beta = np.linalg.solve(a, b)
+        except np.linalg.LinAlgError:
+            return None
+        r = self.y - self.x @ beta
+        r_bar = np.bincount(self.g, weights=r) / self.n_i
+        q = float(np.sum((r - r_bar[self.g]) ** 2) + np.sum(c * r_bar ** 2))
+        return a, beta, r, r_bar, q
+
+    def llf(self, gamma: float, reml: bool) -> float:
+        """The profile log-likelihood (ML or REML) at ``gamma``; NaN where it is not
+        defined (a singular X'V^-1 X, or a residual form that is rounding)."""
+        fit = self.gls(gamma)
+        if fit is None or not fit[4] > self.floor:
+            return math.nan
+        a, _, _, _, q = fit
+        n, p = self.y.size, self.x.shape[1]
+        dof = n - p if reml else n
+        out = dof * math.log(2.0 * math.pi * q / dof) + float(np.sum(np.log1p(gamma * self.n_i)))
+        if reml:
+            sign, logdet = np.linalg.slogdet(a)
+            if not sign > 0:
+                return math.nan
+            out += logdet
+        return -0.5 * (out + dof)
+
+
+def _group_sums(y: np.ndarray, exog: np.ndarray, groups: np.ndarray) -> _GroupSums | None:
+    """:class:`_GroupSums` of the data; None when the data are not finite or X has not
+    full column rank."""
+    y = np.asarray(y, dtype=np.float64)
+    x = np.asarray(exog, dtype=np.float64)
+    if x.ndim != 2 or x.shape[0] != y.size:
+        raise ValueError("exog must be a 2-D array with one row per observation")
+    if (y.size == 0 or not (np.all(np.isfinite(y)) and np.all(np.isfinite(x)))
+            or np.linalg.matrix_rank(x) < x.shape[1]):
+        return None
+    _, g = np.unique(np.asarray(groups).ravel(), return_inverse=True)
+    g = np.asarray(g).ravel()
+    n_i = np.bincount(g).astype(np.float64)
+    x_bar = np.stack([np.bincount(g, weights=c) for c in x.T], axis=1) / n_i[:, None]
+    y_bar = np.bincount(g, weights=y) / n_i
+    xc, yc = x - x_bar[g], y - y_bar[g]
+    total = float(np.sum((y - y.mean()) ** 2))
+    return _GroupSums(y, x, g, n_i, x_bar, y_bar, xc.T @ xc, xc.T @ yc, 1e-12 * total)
+
+
+def _profile_maximum(sums: _GroupSums, reml: bool) -> tuple[float, float]:
+    """(maximum of the profile log-likelihood, gamma at it) by the search
+    :func:`random_intercept_ml` describes; NaN (both) when there is none, gamma NaN when
+    gamma is not identified."""
+    from scipy.optimize import minimize_scalar
+
+    nan = (math.nan, math.nan)
+
+    def llf(gamma: float) -> float:
+        return sums.llf(gamma, reml)
+
+    at_zero = llf(0.0)
+    if not math.isfinite(at_zero):
+        return nan
+    n_i = sums.n_i
+    if np.all(n_i == 1) or n_i.size == 1:
+        return at_zero, math.nan
+    # the gamma -> infinity limit of r'V^-1 r is the within-group residual sum of squares
+    xc = sums.x - sums.x_bar[sums.g]
+    yc = sums.y - sums.y_bar[sums.g]
+    within = yc - xc @ np.linalg.lstsq(xc, yc, rcond=None)[0]
+    if not float(within @ within) > sums.floor:
+        return nan
+    log_grid = list(np.round(np.arange(-100, 61) / 10.0, 1))
+    values = [llf(10.0 ** t) for t in log_grid]
+    while log_grid[-1] < 16.0 and math.isfinite(values[-1]) and values[-1] >= values[-2]:
+        log_grid.append(round(log_grid[-1] + 0.1, 1))
+        values.append(llf(10.0 ** log_grid[-1]))
+    v = np.array(values)
+    finite = np.isfinite(v)
+    last = len(v) - 1
+    peaks = [k for k in np.flatnonzero(finite)
+             if (k == 0 or not finite[k - 1] or v[k] >= v[k - 1])
+             and (k == last or not finite[k + 1] or v[k] >= v[k + 1])]
+    best = (at_zero, 0.0)
+    for k in peaks:
+        candidates = [(float(v[k]), 10.0 ** log_grid[k])]
+        fit = minimize_scalar(lambda t: -llf(10.0 ** t),
+                              bounds=(log_grid[max(k - 1, 0)], log_grid[min(k + 1, last)]),
+                              method="bounded", options={"xatol": 1e-10})
+        if np.isfinite(fit.fun):
+            candidates.append((-float(fit.fun), 10.0 ** float(fit.x)))
+        best = max([best, *candidates])
+    if best[0] - at_zero <= RANDOM_INTERCEPT_ML_TOL * max(1.0, abs(at_zero)):
+        return at_zero, 0.0
+    return best
+
+
 def random_intercept_ml(y: np.ndarray, exog: np.ndarray, groups: np.ndarray
                         ) -> tuple[float, float]:
     """Maximum-likelihood fit of the random-intercept model ``y = X b + u_group + e``
@@ -1870,75 +1987,118 @@ def random_intercept_ml(y: np.ndarray, exog: np.ndarray, groups: np.ndarray
     and unbalanced one-way model); Bates et al. (2015), *J. Stat. Softw.* 67(1) (the
     profiled likelihood).
     """
-    from scipy.optimize import minimize_scalar
+    sums = _group_sums(y, exog, groups)
+    return (math.nan, math.nan) if sums is None else _profile_maximum(sums, reml=False)
 
-    nan = (math.nan, math.nan)
-    y = np.asarray(y, dtype=np.float64)
-    x = np.asarray(exog, dtype=np.float64)
-    if x.ndim != 2 or x.shape[0] != y.size:
-        raise ValueError("exog must be a 2-D array with one row per observation")
-    n = y.size
-    if (n == 0 or not (np.all(np.isfinite(y)) and np.all(np.isfinite(x)))
-            or np.linalg.matrix_rank(x) < x.shape[1]):
-        return nan
-    _, g = np.unique(np.asarray(groups).ravel(), return_inverse=True)
-    n_i = np.bincount(g).astype(np.float64)
-    x_bar = np.stack([np.bincount(g, weights=c) for c in x.T], axis=1) / n_i[:, None]
-    y_bar = np.bincount(g, weights=y) / n_i
-    xc, yc = x - x_bar[g], y - y_bar[g]
-    w_xx, w_xy = xc.T @ xc, xc.T @ yc
-    total = float(np.sum((y - y.mean()) ** 2))
-    # below this, a residual quadratic form is rounding: X (or X and the groups) fit y
-    floor = 1e-12 * total
 
-    def llf(gamma: float) -> float:
-        c = n_i / (1.0 + gamma * n_i)
-        a = w_xx + (x_bar * c[:, None]).T @ x_bar
-        b = w_xy + (x_bar * c[:, None]).T @ y_bar
-        try:
-            beta = np.linalg.solve(a, b)
-        except np.linalg.LinAlgError:
-            return math.nan
-        r = y - x @ beta
-        r_bar = np.bincount(g, weights=r) / n_i
-        q = float(np.sum((r - r_bar[g]) ** 2) + np.sum(c * r_bar ** 2))
-        if not q > floor:
-            return math.nan
-        return -0.5 * (n * math.log(2.0 * math.pi * q / n) + float(np.sum(np.log1p(gamma * n_i)))
-                       + n)
+@dataclass(frozen=True)
+class RandomInterceptFit:
+    """An exact profile fit of the random-intercept model (:func:`random_intercept_fit`).
 
-    at_zero = llf(0.0)
-    if not math.isfinite(at_zero):
-        return nan
-    if np.all(n_i == 1) or n_i.size == 1:
-        return at_zero, math.nan
-    # the gamma -> infinity limit of r'V^-1 r is the within-group residual sum of squares
-    within = yc - xc @ np.linalg.lstsq(xc, yc, rcond=None)[0]
-    if not float(within @ within) > floor:
-        return nan
-    log_grid = list(np.round(np.arange(-100, 61) / 10.0, 1))
-    values = [llf(10.0 ** t) for t in log_grid]
-    while log_grid[-1] < 16.0 and math.isfinite(values[-1]) and values[-1] >= values[-2]:
-        log_grid.append(round(log_grid[-1] + 0.1, 1))
-        values.append(llf(10.0 ** log_grid[-1]))
-    v = np.array(values)
-    finite = np.isfinite(v)
-    last = len(v) - 1
-    peaks = [k for k in np.flatnonzero(finite)
-             if (k == 0 or not finite[k - 1] or v[k] >= v[k - 1])
-             and (k == last or not finite[k + 1] or v[k] >= v[k + 1])]
-    best = (at_zero, 0.0)
-    for k in peaks:
-        candidates = [(float(v[k]), 10.0 ** log_grid[k])]
-        fit = minimize_scalar(lambda t: -llf(10.0 ** t),
-                              bounds=(log_grid[max(k - 1, 0)], log_grid[min(k + 1, last)]),
-                              method="bounded", options={"xatol": 1e-10})
-        if np.isfinite(fit.fun):
-            candidates.append((-float(fit.fun), 10.0 ** float(fit.x)))
-        best = max([best, *candidates])
-    if best[0] - at_zero <= RANDOM_INTERCEPT_ML_TOL * max(1.0, abs(at_zero)):
-        return at_zero, 0.0
-    return best
+    Attributes
+    ----------
+    log_likelihood : float
+        The maximised (restricted) log-likelihood.
+    gamma : float
+        Variance ratio tau^2 / sigma^2 at the maximum (0 on the boundary).
+    fe_params : numpy.ndarray
+        GLS fixed effects at gamma.
+    scale : float
+        sigma^2 = r'V^-1 r / (N - p) (REML) or / N (ML).
+    cov_fe : numpy.ndarray
+        Covariance of the fixed effects: their block of the inverse of minus the
+        Hessian of the profile log-likelihood in (b, gamma), as statsmodels'
+        ``MixedLMResults.cov_params()`` (cross terms with gamma included).
+    hessian : numpy.ndarray
+        That Hessian, (p + 1) x (p + 1), gamma last.
+    """
+
+    log_likelihood: float
+    gamma: float
+    fe_params: np.ndarray
+    scale: float
+    cov_fe: np.ndarray
+    hessian: np.ndarray
+
+    @property
+    def random_intercept_variance(self) -> float:
+        """tau^2 = gamma sigma^2."""
+        return self.gamma * self.scale
+
+
+def _profile_hessian(sums: _GroupSums, gamma: float, beta: np.ndarray, reml: bool
+                     ) -> np.ndarray:
+    """Hessian of the profile log-likelihood (sigma^2 profiled out) in (b, gamma) at
+    (``beta``, ``gamma``): statsmodels' ``MixedLM.hessian`` for a random intercept (one
+    random effect, no variance components) in closed form. With V_i^-1 1 = s_i 1, s_i =
+    1 / (1 + gamma n_i), and the group sums S_x,i = X_i'1, S_r,i = r_i'1, every term of
+    its loop over the groups is a sum over the groups of powers of s_i times these."""
+    x, n_i = sums.x, sums.n_i
+    n, p = x.shape
+    s = 1.0 / (1.0 + gamma * n_i)
+    c = n_i * s  # n_i / (1 + gamma n_i)
+    xtvix = sums.w_xx + (sums.x_bar * c[:, None]).T @ sums.x_bar
+    r = sums.y - x @ beta
+    r_bar = np.bincount(sums.g, weights=r) / n_i
+    rvir = float(np.sum((r - r_bar[sums.g]) ** 2) + np.sum(c * r_bar ** 2))
+    s_x = sums.x_bar * n_i[:, None]
+    s_r = r_bar * n_i
+    fac = n - p if reml else n
+    hess_fe = -fac * xtvix / rvir
+    hess_fere = -fac * ((s ** 2 * s_r) @ s_x) / rvir
+    b = float(np.sum((s * s_r) ** 2))
+    d = float(np.sum(2.0 * n_i * s ** 3 * s_r ** 2))
+    hess_re = float(np.sum((s * n_i) ** 2)) / 2.0 - 0.5 * fac * (d / rvir - b * b / rvir ** 2)
+    if reml:
+        xtax = (s_x * (s ** 2)[:, None]).T @ s_x
+        f = 2.0 * (s_x * (n_i * s ** 3)[:, None]).T @ s_x
+        ql = np.linalg.solve(xtvix, xtax)
+        hess_re += 0.5 * (float(np.sum(ql.T * ql)) - float(np.trace(np.linalg.solve(xtvix, f))))
+    hess = np.empty((p + 1, p + 1))
+    hess[:p, :p] = hess_fe
+    hess[:p, p] = hess_fere
+    hess[p, :p] = hess_fere
+    hess[p, p] = hess_re
+    return hess
+
+
+def random_intercept_fit(y: np.ndarray, exog: np.ndarray, groups: np.ndarray, *,
+                         reml: bool = True) -> RandomInterceptFit | None:
+    """Exact (REML or ML) fit of the random-intercept model ``y = X b + u_group + e``.
+
+    gamma maximises the profile likelihood by the deterministic search of
+    :func:`random_intercept_ml` (REML adds ``log det X'V^-1 X`` and uses N - p for N, the
+    restricted likelihood statsmodels' ``MixedLM(reml=True)`` reports); b, sigma^2 and
+    tau^2 = gamma sigma^2 follow in closed form, and the fixed effects' covariance is
+    statsmodels' (the inverse of minus the Hessian in (b, gamma), :func:`_profile_hessian`),
+    so the estimates are statsmodels' at the exact maximum instead of at an optimizer's
+    stopping point, at O(N p) per evaluation instead of a Python loop over the groups.
+
+    Returns
+    -------
+    RandomInterceptFit, or None when there is no interior answer to give: the data are
+    not finite, X is rank deficient, the likelihood has no maximum, gamma is not
+    identified, or the Hessian is singular (the caller falls back to an optimizer).
+    """
+    sums = _group_sums(y, exog, groups)
+    if sums is None:
+        return None
+    llf, gamma = _profile_maximum(sums, reml)
+    if not (math.isfinite(llf) and math.isfinite(gamma)):
+        return None
+    fit = sums.gls(gamma)
+    if fit is None:
+        return None
+    _, beta, _, _, q = fit
+    n, p = sums.x.shape
+    hess = _profile_hessian(sums, gamma, beta, reml)
+    try:
+        pcov = np.linalg.inv(-hess)
+    except np.linalg.LinAlgError:
+        return None
+    return RandomInterceptFit(log_likelihood=llf, gamma=gamma, fe_params=beta,
+                              scale=q / (n - p if reml else n), cov_fe=pcov[:p, :p],
+                              hessian=hess)
 
 
 def mixed_model_interaction_lrt(frame: pd.DataFrame, outcome: str, factor: str,
@@ -1998,9 +2158,74 @@ def _wald_chi2(beta: np.ndarray, cov: np.ndarray, columns: Sequence[int]) -> flo
         return math.nan
 
 
+@dataclass(frozen=True)
+class _MixedEstimates:
+    """What a random-intercept fit reports, whichever method made it."""
+
+    fe_params: np.ndarray
+    cov_fe: np.ndarray
+    random_intercept_variance: float
+    scale: float
+    log_likelihood: float
+
+
+PROFILE_BOUNDARY_MESSAGE = ("the random-intercept variance is estimated at 0, on the boundary "
+                            "of the parameter space: the fixed effects' covariance is the "
+                            "linear model's")
+PROFILE_NO_FIT_MESSAGE = ("no interior maximum of the profile likelihood (the variance ratio "
+                          "is not identified, or the likelihood has no maximum)")
+HESSIAN_MESSAGE = ("The Hessian matrix at the estimated parameter values is not positive "
+                   "definite.")
+
+
+def _mixed_fit(method: str, y: np.ndarray, exog: np.ndarray, groups: np.ndarray, reml: bool
+               ) -> tuple[str, _MixedEstimates | None, tuple[str, ...], bool]:
+    """One method's random-intercept fit: (method, estimates or None, messages, clean)."""
+    n_fe = exog.shape[1]
+    if method == "profile":
+        fit = random_intercept_fit(y, exog, groups, reml=reml)
+        if fit is None:
+            return method, None, (PROFILE_NO_FIT_MESSAGE,), False
+        messages = []
+        if fit.gamma == 0:  # gamma held at its bound: the fixed effects' own block
+            messages.append(PROFILE_BOUNDARY_MESSAGE)
+            cov = np.linalg.inv(-fit.hessian[:n_fe, :n_fe])
+            diag = np.diag(fit.hessian)[:n_fe]
+        else:
+            cov, diag = fit.cov_fe, np.diag(fit.hessian)
+        if np.any(diag >= 0):
+            messages.append(HESSIAN_MESSAGE)
+        est = _MixedEstimates(fit.fe_params, cov, fit.random_intercept_variance, fit.scale,
+                              fit.log_likelihood)
+        clean = not np.any(diag >= 0) and bool(np.all(np.diag(cov) > 0))
+        return method, est, tuple(messages), clean
+    from statsmodels.regression.mixed_linear_model import MixedLM
+    from statsmodels.tools.sm_exceptions import ConvergenceWarning
+
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        try:
+            model = MixedLM(y, exog, groups=groups, exog_re=np.ones((y.size, 1)))
+            res = model.fit(start_params=_moment_start(y, exog, groups), reml=reml,
+                            method=method)
+        except (np.linalg.LinAlgError, ValueError, FloatingPointError) as exc:
+            return method, None, (f"{type(exc).__name__}: {exc}",), False
+    messages = tuple(str(w.message) for w in caught)
+    bad = [str(w.message) for w in caught
+           if issubclass(w.category, ConvergenceWarning)
+           and _BOUNDARY_MESSAGE not in str(w.message)
+           and _RETRY_MESSAGE not in str(w.message)]
+    clean = bool(res.converged) and not bad and bool(np.all(np.isfinite(res.bse_fe)))
+    est = _MixedEstimates(np.asarray(res.fe_params, dtype=np.float64),
+                          np.asarray(res.cov_params(), dtype=np.float64)[:n_fe, :n_fe],
+                          float(np.asarray(res.cov_re)[0, 0]), float(res.scale), float(res.llf))
+    return method, est, messages, clean
+
+
 def mixed_model_random_intercept(frame: pd.DataFrame, outcome: str, factor: str, subject: str,
                                  *, reml: bool = True, confidence: float = 0.95,
-                                 methods: Sequence[str] = ("lbfgs", "powell", "nm", "bfgs"),
+                                 methods: Sequence[str] = ("profile", "lbfgs", "powell", "nm",
+                                                           "bfgs"),
                                  covariates: Sequence[str] = (), lrt: bool = True,
                                  ) -> MixedModelResult:
     """Random-intercept model ``outcome ~ C(factor)`` with ``groups=subject`` (statsmodels),
@@ -2010,14 +2235,24 @@ def mixed_model_random_intercept(frame: pd.DataFrame, outcome: str, factor: str,
     sorted level of the factor, then of each covariate), which is the model of that
     formula. With covariates the factor's Wald test is adjusted for them (its contrasts
     compare levels within a covariate level, under the additive model), and each
-    covariate gets its own joint Wald test (``covariate_tests``). The fit
-    is deterministic: it starts from the OLS fixed effects and the one-way ANOVA (moment)
-    estimate of the variance ratio (:func:`_moment_start`; statsmodels' default start,
-    a ratio of 1, sends L-BFGS to the singular boundary when the ICC is small and left
-    the slow Powell fallback to do the work); each optimizer in ``methods`` is tried in
-    turn until one converges with a positive-definite Hessian. Warnings are captured,
-    never raised; the "MLE may be on the boundary" warning (statsmodels emits it for
-    any variance below 0.01) is reported but does not by itself mean non-convergence.
+    covariate gets its own joint Wald test (``covariate_tests``).
+
+    The fit is deterministic. Each method in ``methods`` is tried in turn until one
+    converges with a negative-definite Hessian diagonal:
+
+    - ``"profile"`` (first by default): :func:`random_intercept_fit`, the exact maximum of
+      the profile likelihood, with statsmodels' estimates and covariance in closed form
+      (they agree with ``MixedLM``'s at the same parameters to rounding). At the boundary
+      (variance 0) the fixed effects' covariance is the linear model's, sigma^2 (X'X)^-1
+      (gamma is fixed there, not estimated), and a message says so. It gives no fit when
+      the variance ratio is not identified or the likelihood has no maximum, and the
+      next method is tried.
+    - statsmodels ``MixedLM.fit(method=...)`` optimizers, started from the OLS fixed effects
+      and the one-way ANOVA (moment) estimate of the variance ratio
+      (:func:`_moment_start`; statsmodels' default start, a ratio of 1, sends L-BFGS to the
+      singular boundary when the ICC is small). Their warnings are captured, never
+      raised; the "MLE may be on the boundary" warning (statsmodels emits it for any
+      variance below 0.01) is reported but does not by itself mean non-convergence.
 
     Parameters
     ----------
@@ -2036,7 +2271,7 @@ def mixed_model_random_intercept(frame: pd.DataFrame, outcome: str, factor: str,
     confidence : float, default 0.95
         Level of the Wald confidence intervals.
     methods : sequence of str
-        Optimizers passed to ``MixedLM.fit(method=...)``, tried in order.
+        ``"profile"`` and optimizers passed to ``MixedLM.fit(method=...)``, tried in order.
 
     Returns
     -------
@@ -2046,37 +2281,18 @@ def mixed_model_random_intercept(frame: pd.DataFrame, outcome: str, factor: str,
         first successful fit is returned with ``converged=False``; if every
         optimizer raised, estimates are NaN and ``converged=False``.
     """
-    from statsmodels.regression.mixed_linear_model import MixedLM
-    from statsmodels.tools.sm_exceptions import ConvergenceWarning
-
     confidence = _check_confidence(confidence)
     design = _factor_design(frame, outcome, factor, subject, covariates)
     if not methods:
-        raise ValueError("methods must name at least one optimizer")
+        raise ValueError("methods must name at least one method")
     y, exog, levels, terms = design.y, design.exog, design.levels, design.terms
     subj_codes, subjects = design.subject_codes, design.subjects
-    n_fe = exog.shape[1]
     factor_columns = range(1, len(levels))
 
-    start = _moment_start(y, exog, subj_codes)
     fits = []
     for method in methods:
-        with warnings.catch_warnings(record=True) as caught:
-            warnings.simplefilter("always")
-            try:
-                model = MixedLM(y, exog, groups=subj_codes, exog_re=np.ones((y.size, 1)))
-                res = model.fit(start_params=start, reml=reml, method=method)
-            except (np.linalg.LinAlgError, ValueError, FloatingPointError) as exc:
-                fits.append((method, None, (f"{type(exc).__name__}: {exc}",), False))
-                continue
-        messages = tuple(str(w.message) for w in caught)
-        bad = [str(w.message) for w in caught
-               if issubclass(w.category, ConvergenceWarning)
-               and _BOUNDARY_MESSAGE not in str(w.message)
-               and _RETRY_MESSAGE not in str(w.message)]
-        clean = bool(res.converged) and not bad and bool(np.all(np.isfinite(res.bse_fe)))
-        fits.append((method, res, messages, clean))
-        if clean:
+        fits.append(_mixed_fit(method, y, exog, subj_codes, reml))
+        if fits[-1][3]:  # converged cleanly
             break
 
     chosen = next((f for f in fits if f[3]), None) or next((f for f in fits if f[1] is not None),
@@ -2099,8 +2315,7 @@ def mixed_model_random_intercept(frame: pd.DataFrame, outcome: str, factor: str,
 
     method, res, _, clean = chosen
     messages = tuple(f"{m}: {msg}" for m, _, msgs, _ in fits for msg in msgs)
-    beta = np.asarray(res.fe_params, dtype=np.float64)
-    cov = np.asarray(res.cov_params(), dtype=np.float64)[:n_fe, :n_fe]
+    beta, cov = res.fe_params, res.cov_fe
     se = np.sqrt(np.diag(cov))
     z_crit = float(sps.norm.ppf(0.5 + confidence / 2.0))
     effects = []
@@ -2116,8 +2331,7 @@ def mixed_model_random_intercept(frame: pd.DataFrame, outcome: str, factor: str,
         chi2 = _wald_chi2(beta, cov, cols)
         covariate_tests.append(ChiSquareTest(name, chi2, len(cols), float(sps.chi2.sf(chi2, len(cols)))
                                         if math.isfinite(chi2) else math.nan))
-    var_re = float(np.asarray(res.cov_re)[0, 0])
-    scale = float(res.scale)
+    var_re, scale = res.random_intercept_variance, res.scale
     lrt_chi2, lrt_p = (random_intercept_lrt(y, exog, subj_codes) if lrt
                        else (math.nan, math.nan))
     return MixedModelResult(outcome=outcome, factor=factor, subject=subject,
@@ -2125,7 +2339,7 @@ def mixed_model_random_intercept(frame: pd.DataFrame, outcome: str, factor: str,
                             random_intercept_variance=var_re, residual_variance=scale,
                             icc=var_re / (var_re + scale), n_obs=n_obs, n_groups=n_groups,
                             converged=clean, method=method, reml=reml,
-                            log_likelihood=float(res.llf), wald_chi2=wald, wald_df=wald_df,
+                            log_likelihood=res.log_likelihood, wald_chi2=wald, wald_df=wald_df,
                             wald_p=float(sps.chi2.sf(wald, wald_df)) if math.isfinite(wald)
                             else math.nan,
                             warnings=messages, lrt_chi2=lrt_chi2, lrt_p=lrt_p,

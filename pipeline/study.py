@@ -1097,7 +1097,9 @@ TABLES = {t.name: t for t in (
                    "variances differ).")),
     _spec("mixed_model_result",
           "Within-subject re-analysis: random-intercept linear mixed model follow_pct ~ "
-          "C(factor) + (1 | participant) per analysis (REML, statsmodels), with the joint "
+          "C(factor) + (1 | participant) per analysis (REML: the exact profile fit, "
+          "stats.random_intercept_fit, or statsmodels MixedLM where it gives none), with the "
+          "joint "
           "Wald test of the factor and its Holm-adjusted p over the within-subject family.",
           AN, ("outcome", V, "Outcome column."), ("factor", V, "Fixed factor."),
           ("subject", V, "Random-intercept grouping."),
@@ -1115,9 +1117,11 @@ TABLES = {t.name: t for t in (
                           "maximum is on the boundary)."),
           ("lrt_p", D, "Its p from the 50:50 mixture of chi-square(0) and chi-square(1) "
                        "(the variance tested on its boundary; Self & Liang 1987)."),
-          ("converged", B, "An optimizer of the REML fit (statsmodels MixedLM) converged "
-                           "cleanly."),
-          ("method", V, "The REML fit's optimizer."),
+          ("converged", B, "The REML fit converged cleanly (a negative-definite Hessian "
+                           "diagonal; for a statsmodels optimizer also no convergence "
+                           "warning)."),
+          ("method", V, "How the REML fit was made: 'profile' (the exact profile "
+                        "likelihood) or the statsmodels optimizer."),
           ("warnings", V, "The REML fit's warnings, '; '-joined (NULL when none).")),
     _spec("mixed_model_effect", "Fixed effects of the mixed models (Wald z tests).",
           AN, ("term", V, "Intercept or factor[T.level] (treatment coding)."),
@@ -1152,8 +1156,8 @@ TABLES = {t.name: t for t in (
                                    "(mixed_model_result.wald_p, not Holm-adjusted)."),
           ("agrees_with_unadjusted", B, "wald_p and unadjusted_wald_p are on the same side "
                                         "of alpha."),
-          ("converged", B, "An optimizer of the REML fit converged cleanly."),
-          ("method", V, "The REML fit's optimizer."),
+          ("converged", B, "The REML fit converged cleanly (as in mixed_model_result)."),
+          ("method", V, "How the REML fit was made (as in mixed_model_result)."),
           ("warnings", V, "The REML fit's warnings, '; '-joined (NULL when none)."),
           ("note", V, "Why the model was not estimated (NULL when it was).")),
     _spec("mixed_model_adjusted_effect",

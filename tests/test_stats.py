@@ -897,12 +897,31 @@ def test_interaction_lrt_matches_statsmodels_ml_fits_and_finds_a_built_in_intera
 
 
 def test_mixed_model_without_subject_variance_does_not_raise():
-    # Degenerate case (no between-subject variance, truth ICC = 0): statsmodels warns
-    # (boundary / singular covariance); the function must return, not raise, and record
-    # the warnings. Null factor effect: the Wald test must not be significant here.
-    frame = _simulated_repeated_measures(effects=(0.0, 0.0, 0.0), sd_subject=0.0, seed=3)
+    # Degenerate case (no between-subject variance, truth ICC = 0): the function returns,
+    # never raises. Null factor effect: the Wald test must not be significant here.
+    # - seed 0: the REML maximum is at variance 0. The profile fit says so, and the fixed
+    #   effects' covariance is then the linear model's: OLS's SEs (statsmodels OLS, whose
+    #   sigma^2 = RSS / (N - p) is the REML scale at gamma = 0), to 1e-12 relative.
+    # - seed 3: an interior maximum just above 0. statsmodels' optimizer (asked for alone)
+    #   warns (boundary / singular covariance) and the warnings are recorded.
+    import statsmodels.formula.api as smf
+
+    frame = _simulated_repeated_measures(effects=(0.0, 0.0, 0.0), sd_subject=0.0, seed=0)
     res = st.mixed_model_random_intercept(frame, "follow", "intersection", "participant")
-    assert isinstance(res.converged, bool)
+    assert res.converged and res.method == "profile"
+    assert res.random_intercept_variance == 0.0 and res.icc == 0.0
+    assert res.warnings == (f"profile: {st.PROFILE_BOUNDARY_MESSAGE}",)
+    assert "on the boundary" in st.PROFILE_BOUNDARY_MESSAGE  # (not by itself a failure)
+    ols = smf.ols("follow ~ C(intersection)", frame).fit()
+    np.testing.assert_allclose([e.estimate for e in res.fixed_effects], ols.params,
+                               rtol=1e-12)
+    np.testing.assert_allclose([e.std_error for e in res.fixed_effects], ols.bse, rtol=1e-12)
+    assert res.residual_variance == pytest.approx(ols.scale, rel=1e-12)
+    assert res.wald_p > 0.01 and res.lrt_p == 1.0
+    frame = _simulated_repeated_measures(effects=(0.0, 0.0, 0.0), sd_subject=0.0, seed=3)
+    res = st.mixed_model_random_intercept(frame, "follow", "intersection", "participant",
+                                          methods=("lbfgs",))
+    assert isinstance(res.converged, bool) and res.method == "lbfgs"
     assert res.warnings
     assert res.random_intercept_variance < 0.01
     assert res.wald_p > 0.01
@@ -1015,13 +1034,19 @@ def test_mixed_model_small_icc_converges_first_try_at_the_powell_optimum():
     # benchmark's study: from statsmodels' default start (ratio 1) L-BFGS ends on the
     # singular boundary and only the Powell fallback converged. From the moment start
     # L-BFGS converges first, to the same REML optimum as Powell from its default start
-    # (log-likelihood equal to 1e-9 relative, variances to Powell's own tolerance).
+    # (log-likelihood equal to 1e-9 relative, variances to Powell's own tolerance). The
+    # default, exact profile fit reaches it too, never below L-BFGS's.
     from statsmodels.regression.mixed_linear_model import MixedLM
 
     frame = _simulated_repeated_measures(effects=(0.0, 0.05, 0.08), sd_subject=0.06,
                                          sd_resid=0.29, n_subjects=300, reps=1, seed=5)
-    res = st.mixed_model_random_intercept(frame, "follow", "intersection", "participant")
+    res = st.mixed_model_random_intercept(frame, "follow", "intersection", "participant",
+                                          methods=("lbfgs",))
     assert res.converged and res.method == "lbfgs"
+    exact = st.mixed_model_random_intercept(frame, "follow", "intersection", "participant")
+    assert exact.converged and exact.method == "profile" and exact.warnings == ()
+    assert exact.log_likelihood >= res.log_likelihood
+    assert exact.log_likelihood == pytest.approx(res.log_likelihood, rel=1e-9)
     codes, _ = pd.factorize(frame["intersection"], sort=True)
     groups, _ = pd.factorize(frame["participant"], sort=True)
     exog = np.column_stack([np.ones(len(frame)), codes == 1, codes == 2]).astype(float)
@@ -1029,10 +1054,98 @@ def test_mixed_model_small_icc_converges_first_try_at_the_powell_optimum():
         warnings.simplefilter("ignore")
         ref = MixedLM(frame["follow"].to_numpy(), exog, groups=groups,
                       exog_re=np.ones((len(frame), 1))).fit(reml=True, method="powell")
-    assert res.log_likelihood == pytest.approx(float(ref.llf), rel=1e-9)
-    assert res.log_likelihood >= float(ref.llf) - 1e-9
-    assert res.random_intercept_variance == pytest.approx(float(ref.cov_re[0, 0]), rel=1e-3)
-    assert res.residual_variance == pytest.approx(float(ref.scale), rel=1e-6)
+    for fit in (res, exact):
+        assert fit.log_likelihood == pytest.approx(float(ref.llf), rel=1e-9)
+        assert fit.log_likelihood >= float(ref.llf) - 1e-9
+        assert fit.random_intercept_variance == pytest.approx(float(ref.cov_re[0, 0]), rel=1e-3)
+        assert fit.residual_variance == pytest.approx(float(ref.scale), rel=1e-6)
+
+
+def _unbalanced_design(seed: int, n_groups: int, sd_u: float):
+    """y, X (intercept, a dummy, a continuous and a group-level covariate) and groups of
+    1 to 8 rows."""
+    rng = np.random.default_rng(seed)
+    sizes = rng.integers(1, 9, n_groups)
+    groups = np.repeat(np.arange(n_groups), sizes)
+    n = groups.size
+    x = np.column_stack([np.ones(n), rng.integers(0, 2, n), rng.normal(0, 1, n),
+                         rng.integers(0, 2, n_groups)[groups]])
+    y = (x @ [0.5, 0.2, -0.1, 0.3] + rng.normal(0, sd_u, n_groups)[groups]
+         + rng.normal(0, 1.0, n))
+    return y, x, groups
+
+
+@pytest.mark.parametrize("reml", [True, False])
+def test_random_intercept_fit_is_statsmodels_at_the_exact_maximum(reml):
+    # statsmodels MixedLM at the same parameters (b, gamma): its Hessian
+    # (MixedLM.hessian, the loop over the groups this fit writes in closed form) to
+    # 1e-12 relative, its profile log-likelihood to 1e-12; its fit started there stays
+    # there (llf, SEs from cov_params, scale, random-intercept variance to 1e-9); and
+    # the exact maximum is never below statsmodels' own fit from the moment start.
+    # Unbalanced groups of 1-8 rows, a group-level covariate, balanced and not.
+    from statsmodels.regression.mixed_linear_model import MixedLM, MixedLMParams
+
+    for seed, n_groups, sd_u in ((1, 15, 0.7), (2, 200, 0.3), (3, 7, 1.0), (4, 300, 0.1)):
+        y, x, groups = _unbalanced_design(seed, n_groups, sd_u)
+        fit = st.random_intercept_fit(y, x, groups, reml=reml)
+        assert fit is not None and fit.gamma > 0
+        params = MixedLMParams.from_components(fe_params=fit.fe_params,
+                                               cov_re=np.array([[fit.gamma]]))
+        model = MixedLM(y, x, groups=groups, exog_re=np.ones((y.size, 1)))
+        model.reml, model.cov_pen, model.fe_pen = reml, None, None  # (as fit() sets them)
+        hess, _ = model.hessian(params)
+        np.testing.assert_allclose(fit.hessian, hess, rtol=1e-12, atol=1e-12 * np.abs(hess).max())
+        assert fit.log_likelihood == pytest.approx(model.loglike(params, profile_fe=False),
+                                                   rel=1e-12)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            there = model.fit(start_params=params, reml=reml, method="lbfgs")
+            own = model.fit(start_params=st._moment_start(y, x, groups), reml=reml,
+                            method="lbfgs")
+        assert fit.log_likelihood == pytest.approx(float(there.llf), rel=1e-12)
+        np.testing.assert_allclose(np.sqrt(np.diag(fit.cov_fe)), there.bse_fe, rtol=1e-9)
+        assert fit.scale == pytest.approx(float(there.scale), rel=1e-9)
+        assert fit.random_intercept_variance == pytest.approx(float(there.cov_re[0, 0]),
+                                                              rel=1e-9)
+        assert fit.log_likelihood >= float(own.llf) - 1e-9 * abs(float(own.llf))
+
+
+def test_random_intercept_reml_is_the_dense_restricted_likelihood_maximised():
+    # definition (Harville 1977; Searle et al. 1992, 6.6): the REML log-likelihood
+    # -(N-p) log(2 pi s2) / 2 - log|V| / 2 - log|X'V^-1 X| / 2 - r'V^-1 r / (2 s2) with the
+    # N x N V = I + gamma Z Z' written out, s2 = r'V^-1 r / (N - p) at the GLS b, maximised
+    # over gamma by bounded Brent; the fit's maximum, gamma and b agree to 1e-10 / 1e-6
+    from scipy.optimize import minimize_scalar
+
+    y, x, groups = _unbalanced_design(11, 15, 0.7)
+    n, p = x.shape
+    z = (groups[:, None] == np.arange(groups.max() + 1)).astype(float)
+
+    def dense(gamma: float):
+        v = np.eye(n) + gamma * z @ z.T
+        vi = np.linalg.inv(v)
+        a = x.T @ vi @ x
+        beta = np.linalg.solve(a, x.T @ vi @ y)
+        r = y - x @ beta
+        s2 = float(r @ vi @ r) / (n - p)
+        llf = -0.5 * ((n - p) * np.log(2 * np.pi * s2) + np.linalg.slogdet(v)[1]
+                      + np.linalg.slogdet(a)[1] + (n - p))
+        return llf, beta
+
+    ref = minimize_scalar(lambda t: -dense(10.0 ** t)[0], bounds=(-4, 2), method="bounded",
+                          options={"xatol": 1e-12})
+    fit = st.random_intercept_fit(y, x, groups, reml=True)
+    assert fit.log_likelihood == pytest.approx(-ref.fun, rel=1e-10)
+    assert fit.log_likelihood >= -ref.fun - 1e-10 * abs(ref.fun)
+    assert fit.gamma == pytest.approx(10.0 ** ref.x, rel=1e-6)
+    np.testing.assert_allclose(fit.fe_params, dense(fit.gamma)[1], rtol=1e-12)
+    # no interior answer: the variance ratio is not identified with one row per group
+    one = np.arange(y.size)
+    assert st.random_intercept_fit(y, x, one) is None
+    res = st.mixed_model_random_intercept(
+        pd.DataFrame({"y": y, "f": x[:, 1], "s": one}), "y", "f", "s")
+    assert res.method in ("lbfgs", "powell", "nm", "bfgs")  # the next methods were tried
+    assert res.warnings[0] == f"profile: {st.PROFILE_NO_FIT_MESSAGE}"
 
 
 def test_random_intercept_lrt_against_statsmodels_ml_fits(simulated_fit):

@@ -961,13 +961,17 @@ def section_within(con, alpha: float, section) -> list[str]:
         own = sorted({n.split(": ", 1)[1] for n in notes if n.startswith(f"{m['method']}: ")})
         failed = sorted({n.split(": ", 1)[0] for n in notes if ": " in n
                          and not n.startswith(f"{m['method']}: ")})
-        out += [f"- `{m['analysis']}`: fit by the {m['method']} optimizer"
+        how = ("the exact profile likelihood" if m["method"] == "profile"
+               else f"the {m['method']} optimizer")
+        out += [f"- `{m['analysis']}`: fit by {how}"
                 + (" (converged)" if m["converged"] else " — **did not converge cleanly**")
-                + (f"; earlier optimizers that failed: {', '.join(failed)}" if failed else "")
+                + (f"; earlier methods that failed: {', '.join(failed)}" if failed else "")
                 + (f"; its warnings: {' '.join(own)}" if own else "")
                 + " (all messages in `mixed_model_result.warnings`)."]
     if warn:
-        out += ["", "statsmodels warns \"MLE may be on the boundary\" whenever a "
+        out.append("")
+    if any("MLE may be on the boundary" in (m["warnings"] or "") for m in warn):
+        out += ["statsmodels warns \"MLE may be on the boundary\" whenever a "
                 "random-effect variance is below 0.01 in the outcome's squared units (a fixed "
                 "threshold in its MixedLM). Follow percentages are proportions, so a "
                 "participant variance below 0.01 is common and the warning alone is no "
