@@ -72,9 +72,14 @@ def md_table(rows: Sequence[dict], columns: Sequence[tuple[str, str]],
 
 
 def save_figure(fig, path: Path) -> Path:
-    """Save a matplotlib figure as a byte-reproducible PNG and close it."""
+    """Save a matplotlib figure as a byte-reproducible PNG and close it.
+
+    The layout is the figure's own (every figure calls ``tight_layout``); no
+    ``bbox_inches="tight"``, which drew each figure once more to crop its margin (the
+    study report's five figures at 100M rows: 3.24 and 3.50 s with it, 2.94 and 2.83
+    s without, two rounds each)."""
     path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, format="png", metadata={"Software": None}, bbox_inches="tight")
+    fig.savefig(path, format="png", metadata={"Software": None})
     plt.close(fig)
     return path
 
