@@ -1830,15 +1830,23 @@ def _factor_design(frame: pd.DataFrame, outcome: str, factor: str, subject: str,
                          covariate_columns)
 
 
-RANDOM_INTERCEPT_ML_TOL = 1e-10
-"""Relative gain in log-likelihood below which :func:`random_intercept_ml` keeps the
-boundary gamma = 0 (the linear model): rounding, not a random intercept."""
+RANDOM_INTERCEPT_GAIN_TOL = 1e-12
+"""Gain in log-likelihood per observation below which the random-intercept fits
+(:func:`random_intercept_ml`, :func:`random_intercept_fit`) keep the boundary gamma = 0,
+the linear model: rounding, not a random intercept (a gain, unlike the log-likelihood
+itself, does not depend on the units of y; the tolerance is at least 1e-10 in all)."""
+
+RESIDUAL_FLOOR = 1e-20
+"""A residual quadratic form below this fraction of y's total sum of squares is rounding:
+X (or X and the groups) fit y exactly. (Rounding leaves about eps^2 cond(X)^2 of it; a
+model that explains all but 1e-12 of y's variance is still a model.)"""
 
 
 @dataclass(frozen=True)
 class _GroupSums:
     """One pass over the rows of a random-intercept model: per-group sizes and means, the
-    within-group scatter (no cancellation) and the inputs again."""
+    within-group scatter (no cancellation), the within-group residual sum of squares,
+    and the inputs again."""
 
     y: np.ndarray
     x: np.ndarray
@@ -1848,12 +1856,16 @@ class _GroupSums:
     y_bar: np.ndarray
     w_xx: np.ndarray
     w_xy: np.ndarray
+    within_rss: float
+    """The gamma -> infinity limit of r'V^-1 r (y and X centred within groups)."""
+    between_rank: int
+    """Columns of X that vary between groups only: p - rank(W_xx)."""
     floor: float
-    """Below this, a residual quadratic form is rounding: X (or X and the groups) fit y."""
+    """Below this, a residual quadratic form is rounding (:data:`RESIDUAL_FLOOR`)."""
 
     def gls(self, gamma: float):
-        """(X'V^-1 X, b, r, the group sums of r, r'V^-1 r) at ``gamma``; None when X'V^-1 X
-        is singular."""
+        """(X'V^-1 X, b, the group means of r = y - X b, r'V^-1 r) at ``gamma``; None when
+        X'V^-1 X is singular."""
         c = self.n_i / (1.0 + gamma * self.n_i)
         a = self.w_xx + (self.x_bar * c[:, None]).T @ self.x_bar
         b = self.w_xy + (self.x_bar * c[:, None]).T @ self.y_bar
@@ -1864,15 +1876,15 @@ class _GroupSums:
         r = self.y - self.x @ beta
         r_bar = np.bincount(self.g, weights=r) / self.n_i
         q = float(np.sum((r - r_bar[self.g]) ** 2) + np.sum(c * r_bar ** 2))
-        return a, beta, r, r_bar, q
+        return a, beta, r_bar, q
 
     def llf(self, gamma: float, reml: bool) -> float:
         """The profile log-likelihood (ML or REML) at ``gamma``; NaN where it is not
         defined (a singular X'V^-1 X, or a residual form that is rounding)."""
         fit = self.gls(gamma)
-        if fit is None or not fit[4] > self.floor:
+        if fit is None or not fit[3] > self.floor:
             return math.nan
-        a, _, _, _, q = fit
+        a, _, _, q = fit
         n, p = self.y.size, self.x.shape[1]
         dof = n - p if reml else n
         out = dof * math.log(2.0 * math.pi * q / dof) + float(np.sum(np.log1p(gamma * self.n_i)))
@@ -1900,8 +1912,11 @@ def _group_sums(y: np.ndarray, exog: np.ndarray, groups: np.ndarray) -> _GroupSu
     x_bar = np.stack([np.bincount(g, weights=c) for c in x.T], axis=1) / n_i[:, None]
     y_bar = np.bincount(g, weights=y) / n_i
     xc, yc = x - x_bar[g], y - y_bar[g]
+    within = yc - xc @ np.linalg.lstsq(xc, yc, rcond=None)[0]
+    w_xx = xc.T @ xc
     total = float(np.sum((y - y.mean()) ** 2))
-    return _GroupSums(y, x, g, n_i, x_bar, y_bar, xc.T @ xc, xc.T @ yc, 1e-12 * total)
+    return _GroupSums(y, x, g, n_i, x_bar, y_bar, w_xx, xc.T @ yc, float(within @ within),
+                      x.shape[1] - int(np.linalg.matrix_rank(w_xx)), RESIDUAL_FLOOR * total)
 
 
 def _profile_maximum(sums: _GroupSums, reml: bool) -> tuple[float, float]:
@@ -1919,14 +1934,13 @@ def _profile_maximum(sums: _GroupSums, reml: bool) -> tuple[float, float]:
     if not math.isfinite(at_zero):
         return nan
     n_i = sums.n_i
-    if np.all(n_i == 1) or n_i.size == 1:
+    # REML spends one between-group degree of freedom per column that varies between
+    # groups only: with no group left over, its profile is flat (gamma not identified)
+    if (np.all(n_i == 1) or n_i.size == 1
+            or (reml and n_i.size - sums.between_rank <= 0)):
         return at_zero, math.nan
-    # the gamma -> infinity limit of r'V^-1 r is the within-group residual sum of squares
-    xc = sums.x - sums.x_bar[sums.g]
-    yc = sums.y - sums.y_bar[sums.g]
-    within = yc - xc @ np.linalg.lstsq(xc, yc, rcond=None)[0]
-    if not float(within @ within) > sums.floor:
-        return nan
+    if not sums.within_rss > sums.floor:
+        return nan  # y constant within groups beyond X: l grows as gamma -> infinity
     log_grid = list(np.round(np.arange(-100, 61) / 10.0, 1))
     values = [llf(10.0 ** t) for t in log_grid]
     while log_grid[-1] < 16.0 and math.isfinite(values[-1]) and values[-1] >= values[-2]:
@@ -1947,7 +1961,7 @@ def _profile_maximum(sums: _GroupSums, reml: bool) -> tuple[float, float]:
         if np.isfinite(fit.fun):
             candidates.append((-float(fit.fun), 10.0 ** float(fit.x)))
         best = max([best, *candidates])
-    if best[0] - at_zero <= RANDOM_INTERCEPT_ML_TOL * max(1.0, abs(at_zero)):
+    if best[0] - at_zero <= RANDOM_INTERCEPT_GAIN_TOL * max(sums.y.size, 100):
         return at_zero, 0.0
     return best
 
@@ -1968,10 +1982,10 @@ def random_intercept_ml(y: np.ndarray, exog: np.ndarray, groups: np.ndarray
     of 0.1, to 6 and on while l still rises (to 16 at most), and bounded Brent refines
     every local maximum of the grid (the profile can have two peaks, e.g. a covariate
     whose within- and between-group slopes differ); the best is kept, and gamma = 0 unless
-    it gains more than :data:`RANDOM_INTERCEPT_ML_TOL` relatively. A deterministic search
-    with no start values (statsmodels' optimizers stop short of the maximum on some of the
-    study's cells). Each evaluation costs O(N p) after one pass over the rows, against
-    statsmodels' loop over the groups per iteration.
+    it gains more than :data:`RANDOM_INTERCEPT_GAIN_TOL` per observation. A deterministic
+    search with no start values (statsmodels' optimizers stop short of the maximum on some
+    of the study's cells). Each evaluation costs O(N p) after one pass over the rows,
+    against statsmodels' loop over the groups per iteration.
 
     Returns
     -------
@@ -2006,9 +2020,12 @@ class RandomInterceptFit:
     scale : float
         sigma^2 = r'V^-1 r / (N - p) (REML) or / N (ML).
     cov_fe : numpy.ndarray
-        Covariance of the fixed effects: their block of the inverse of minus the
-        Hessian of the profile log-likelihood in (b, gamma), as statsmodels'
-        ``MixedLMResults.cov_params()`` (cross terms with gamma included).
+        Covariance of the fixed effects. Inside (gamma > 0): their block of the inverse of
+        minus the Hessian of the profile log-likelihood in (b, gamma), as statsmodels'
+        ``MixedLMResults.cov_params()`` (its observed b-gamma cross terms included). On the
+        boundary (gamma = 0, held there, not estimated): the inverse of minus the b block
+        alone, sigma^2 (X'X)^-1, the linear model's. (So the SEs jump as gamma leaves 0,
+        by the cross terms: 5 % on one of the review's examples.)
     hessian : numpy.ndarray
         That Hessian, (p + 1) x (p + 1), gamma last.
     """
@@ -2026,21 +2043,18 @@ class RandomInterceptFit:
         return self.gamma * self.scale
 
 
-def _profile_hessian(sums: _GroupSums, gamma: float, beta: np.ndarray, reml: bool
-                     ) -> np.ndarray:
-    """Hessian of the profile log-likelihood (sigma^2 profiled out) in (b, gamma) at
-    (``beta``, ``gamma``): statsmodels' ``MixedLM.hessian`` for a random intercept (one
-    random effect, no variance components) in closed form. With V_i^-1 1 = s_i 1, s_i =
-    1 / (1 + gamma n_i), and the group sums S_x,i = X_i'1, S_r,i = r_i'1, every term of
-    its loop over the groups is a sum over the groups of powers of s_i times these."""
-    x, n_i = sums.x, sums.n_i
-    n, p = x.shape
+def _profile_hessian(sums: _GroupSums, gamma: float, reml: bool, xtvix: np.ndarray,
+                     r_bar: np.ndarray, rvir: float) -> np.ndarray:
+    """Hessian of the profile log-likelihood (sigma^2 profiled out) in (b, gamma) at the
+    GLS b for ``gamma`` (``xtvix`` = X'V^-1 X, ``r_bar`` the group means of the residuals,
+    ``rvir`` = r'V^-1 r there: :meth:`_GroupSums.gls`): statsmodels' ``MixedLM.hessian``
+    for a random intercept (one random effect, no variance components) in closed form.
+    With V_i^-1 1 = s_i 1, s_i = 1 / (1 + gamma n_i), and the group sums S_x,i = X_i'1,
+    S_r,i = r_i'1, every term of its loop over the groups is a sum over the groups of
+    powers of s_i times these."""
+    n_i = sums.n_i
+    n, p = sums.x.shape
     s = 1.0 / (1.0 + gamma * n_i)
-    c = n_i * s  # n_i / (1 + gamma n_i)
-    xtvix = sums.w_xx + (sums.x_bar * c[:, None]).T @ sums.x_bar
-    r = sums.y - x @ beta
-    r_bar = np.bincount(sums.g, weights=r) / n_i
-    rvir = float(np.sum((r - r_bar[sums.g]) ** 2) + np.sum(c * r_bar ** 2))
     s_x = sums.x_bar * n_i[:, None]
     s_r = r_bar * n_i
     fac = n - p if reml else n
@@ -2070,15 +2084,18 @@ def random_intercept_fit(y: np.ndarray, exog: np.ndarray, groups: np.ndarray, *,
     :func:`random_intercept_ml` (REML adds ``log det X'V^-1 X`` and uses N - p for N, the
     restricted likelihood statsmodels' ``MixedLM(reml=True)`` reports); b, sigma^2 and
     tau^2 = gamma sigma^2 follow in closed form, and the fixed effects' covariance is
-    statsmodels' (the inverse of minus the Hessian in (b, gamma), :func:`_profile_hessian`),
-    so the estimates are statsmodels' at the exact maximum instead of at an optimizer's
-    stopping point, at O(N p) per evaluation instead of a Python loop over the groups.
+    statsmodels' (the inverse of minus the Hessian in (b, gamma), :func:`_profile_hessian`;
+    see :class:`RandomInterceptFit` for the boundary), so the estimates are statsmodels' at
+    the exact maximum instead of at an optimizer's stopping point, at O(N p) per
+    evaluation instead of a Python loop over the groups.
 
     Returns
     -------
-    RandomInterceptFit, or None when there is no interior answer to give: the data are
-    not finite, X is rank deficient, the likelihood has no maximum, gamma is not
-    identified, or the Hessian is singular (the caller falls back to an optimizer).
+    RandomInterceptFit, or None when the model has no estimate to give: the data are not
+    finite, X is rank deficient, X (with the groups) fits y exactly, the likelihood has no
+    maximum (y constant within groups beyond X), gamma is not identified (one row per
+    group, one group, or, for REML, no more groups than columns varying between groups
+    only), or the Hessian is singular.
     """
     sums = _group_sums(y, exog, groups)
     if sums is None:
@@ -2086,19 +2103,16 @@ def random_intercept_fit(y: np.ndarray, exog: np.ndarray, groups: np.ndarray, *,
     llf, gamma = _profile_maximum(sums, reml)
     if not (math.isfinite(llf) and math.isfinite(gamma)):
         return None
-    fit = sums.gls(gamma)
-    if fit is None:
-        return None
-    _, beta, _, _, q = fit
+    xtvix, beta, r_bar, q = sums.gls(gamma)  # (solved at this gamma in the search)
     n, p = sums.x.shape
-    hess = _profile_hessian(sums, gamma, beta, reml)
+    hess = _profile_hessian(sums, gamma, reml, xtvix, r_bar, q)
     try:
-        pcov = np.linalg.inv(-hess)
+        # on the boundary gamma is held at 0, not estimated: b's block alone
+        cov = np.linalg.inv(-hess)[:p, :p] if gamma > 0 else np.linalg.inv(-hess[:p, :p])
     except np.linalg.LinAlgError:
         return None
     return RandomInterceptFit(log_likelihood=llf, gamma=gamma, fe_params=beta,
-                              scale=q / (n - p if reml else n), cov_fe=pcov[:p, :p],
-                              hessian=hess)
+                              scale=q / (n - p if reml else n), cov_fe=cov, hessian=hess)
 
 
 def mixed_model_interaction_lrt(frame: pd.DataFrame, outcome: str, factor: str,
@@ -2172,8 +2186,9 @@ class _MixedEstimates:
 PROFILE_BOUNDARY_MESSAGE = ("the random-intercept variance is estimated at 0, on the boundary "
                             "of the parameter space: the fixed effects' covariance is the "
                             "linear model's")
-PROFILE_NO_FIT_MESSAGE = ("no interior maximum of the profile likelihood (the variance ratio "
-                          "is not identified, or the likelihood has no maximum)")
+PROFILE_NO_FIT_MESSAGE = ("the model has no estimate: the variance ratio is not identified, "
+                          "the likelihood has no maximum, or X fits y exactly "
+                          "(stats.random_intercept_fit)")
 HESSIAN_MESSAGE = ("The Hessian matrix at the estimated parameter values is not positive "
                    "definite.")
 
@@ -2186,18 +2201,14 @@ def _mixed_fit(method: str, y: np.ndarray, exog: np.ndarray, groups: np.ndarray,
         fit = random_intercept_fit(y, exog, groups, reml=reml)
         if fit is None:
             return method, None, (PROFILE_NO_FIT_MESSAGE,), False
-        messages = []
-        if fit.gamma == 0:  # gamma held at its bound: the fixed effects' own block
-            messages.append(PROFILE_BOUNDARY_MESSAGE)
-            cov = np.linalg.inv(-fit.hessian[:n_fe, :n_fe])
-            diag = np.diag(fit.hessian)[:n_fe]
-        else:
-            cov, diag = fit.cov_fe, np.diag(fit.hessian)
+        messages = [PROFILE_BOUNDARY_MESSAGE] if fit.gamma == 0 else []
+        # (gamma held at 0: its own second derivative is not a maximum's, and not asked)
+        diag = np.diag(fit.hessian)[:n_fe if fit.gamma == 0 else None]
         if np.any(diag >= 0):
             messages.append(HESSIAN_MESSAGE)
-        est = _MixedEstimates(fit.fe_params, cov, fit.random_intercept_variance, fit.scale,
-                              fit.log_likelihood)
-        clean = not np.any(diag >= 0) and bool(np.all(np.diag(cov) > 0))
+        est = _MixedEstimates(fit.fe_params, fit.cov_fe, fit.random_intercept_variance,
+                              fit.scale, fit.log_likelihood)
+        clean = not np.any(diag >= 0) and bool(np.all(np.diag(fit.cov_fe) > 0))
         return method, est, tuple(messages), clean
     from statsmodels.regression.mixed_linear_model import MixedLM
     from statsmodels.tools.sm_exceptions import ConvergenceWarning
@@ -2228,8 +2239,8 @@ def mixed_model_random_intercept(frame: pd.DataFrame, outcome: str, factor: str,
                                                            "bfgs"),
                                  covariates: Sequence[str] = (), lrt: bool = True,
                                  ) -> MixedModelResult:
-    """Random-intercept model ``outcome ~ C(factor)`` with ``groups=subject`` (statsmodels),
-    or with ``covariates`` ``outcome ~ C(factor) + C(covariate) + ...``.
+    """Random-intercept model ``outcome ~ C(factor) + (1 | subject)`` (REML by default),
+    or with ``covariates`` ``outcome ~ C(factor) + C(covariate) + ... + (1 | subject)``.
 
     The design is built explicitly (intercept plus treatment dummies against the first
     sorted level of the factor, then of each covariate), which is the model of that
@@ -2244,9 +2255,12 @@ def mixed_model_random_intercept(frame: pd.DataFrame, outcome: str, factor: str,
       the profile likelihood, with statsmodels' estimates and covariance in closed form
       (they agree with ``MixedLM``'s at the same parameters to rounding). At the boundary
       (variance 0) the fixed effects' covariance is the linear model's, sigma^2 (X'X)^-1
-      (gamma is fixed there, not estimated), and a message says so. It gives no fit when
-      the variance ratio is not identified or the likelihood has no maximum, and the
-      next method is tried.
+      (gamma is held there, not estimated), and a message says so. When the model has no
+      estimate (the variance ratio not identified, no maximum, an exact fit: see
+      :func:`random_intercept_fit`) no other method is tried (an optimizer would stop
+      somewhere arbitrary, statsmodels' even with ``converged`` set) and the estimates
+      are NaN. When its Hessian is not negative definite on the diagonal, the next
+      method is tried.
     - statsmodels ``MixedLM.fit(method=...)`` optimizers, started from the OLS fixed effects
       and the one-way ANOVA (moment) estimate of the variance ratio
       (:func:`_moment_start`; statsmodels' default start, a ratio of 1, sends L-BFGS to the
@@ -2294,6 +2308,8 @@ def mixed_model_random_intercept(frame: pd.DataFrame, outcome: str, factor: str,
         fits.append(_mixed_fit(method, y, exog, subj_codes, reml))
         if fits[-1][3]:  # converged cleanly
             break
+        if method == "profile" and fits[-1][1] is None:
+            break  # no estimate exists: an optimizer would only stop somewhere arbitrary
 
     chosen = next((f for f in fits if f[3]), None) or next((f for f in fits if f[1] is not None),
                                                           None)
@@ -2307,7 +2323,8 @@ def mixed_model_random_intercept(frame: pd.DataFrame, outcome: str, factor: str,
                                 reference_level=level_ref, fixed_effects=effects,
                                 random_intercept_variance=nan, residual_variance=nan, icc=nan,
                                 n_obs=n_obs, n_groups=n_groups, converged=False,
-                                method=",".join(methods), reml=reml, log_likelihood=nan,
+                                method=",".join(m for m, *_ in fits), reml=reml,
+                                log_likelihood=nan,
                                 wald_chi2=nan, wald_df=len(levels) - 1, wald_p=nan,
                                 warnings=all_msgs, covariate_tests=tuple(
                                     ChiSquareTest(c, nan, len(cols), nan)

@@ -1139,13 +1139,70 @@ def test_random_intercept_reml_is_the_dense_restricted_likelihood_maximised():
     assert fit.log_likelihood >= -ref.fun - 1e-10 * abs(ref.fun)
     assert fit.gamma == pytest.approx(10.0 ** ref.x, rel=1e-6)
     np.testing.assert_allclose(fit.fe_params, dense(fit.gamma)[1], rtol=1e-12)
-    # no interior answer: the variance ratio is not identified with one row per group
-    one = np.arange(y.size)
-    assert st.random_intercept_fit(y, x, one) is None
-    res = st.mixed_model_random_intercept(
-        pd.DataFrame({"y": y, "f": x[:, 1], "s": one}), "y", "f", "s")
-    assert res.method in ("lbfgs", "powell", "nm", "bfgs")  # the next methods were tried
-    assert res.warnings[0] == f"profile: {st.PROFILE_NO_FIT_MESSAGE}"
+
+
+def test_random_intercept_fit_edges_from_the_review():
+    # helper-43's cases (session 17):
+    # - no estimate exists (one row per group; REML with as many groups as group-level
+    #   columns, where log|X'V^-1X| cancels the between-group information and the profile
+    #   is flat): None, and the mixed model reports NaN without trying an optimizer
+    #   (statsmodels stopped at an arbitrary variance, 0.77 in the flat case)
+    # - the gamma = 0 decision does not depend on the units of y (it did with a tolerance
+    #   relative to the log-likelihood: gamma 8.6e-6 at y * 0.3, 0 at y * 1 or 1e3)
+    # - a model explaining all but 1e-12 of y's variance is still estimated (tau^2 =
+    #   0.38052 as without the slope; the residual floor was 1e-12 of the total)
+    rng = np.random.default_rng(0)
+    n = 60
+    f = rng.integers(0, 3, n)
+    frame = pd.DataFrame({"y": 0.3 * f + rng.normal(size=n), "f": f, "s": np.arange(n)})
+    x = np.column_stack([np.ones(n), f == 1, f == 2]).astype(float)
+    assert st.random_intercept_fit(frame.y.to_numpy(), x, np.arange(n)) is None
+    res = st.mixed_model_random_intercept(frame, "y", "f", "s")
+    assert (res.method, res.converged) == ("profile", False)
+    assert res.warnings == (f"profile: {st.PROFILE_NO_FIT_MESSAGE}",)
+    assert math.isnan(res.random_intercept_variance) and math.isnan(res.wald_chi2)
+    g = np.repeat([0, 1], 30)
+    f = np.tile([0, 1, 2], 20)
+    flat = pd.DataFrame({"y": 0.3 * f + 2.0 * g + rng.normal(size=60), "f": f, "s": g, "c": g})
+    res = st.mixed_model_random_intercept(flat, "y", "f", "s", covariates=("c",))
+    assert res.method == "profile" and math.isnan(res.random_intercept_variance)
+
+    rng = np.random.default_rng(3)
+    sizes = rng.integers(1, 6, 30)
+    g = np.repeat(np.arange(30), sizes)
+    n = g.size
+    x = np.column_stack([np.ones(n), rng.integers(0, 2, n), rng.normal(size=n),
+                         rng.normal(size=30)[g]])
+    y0 = x @ [1, 0.5, 0.2, 0.3] + rng.normal(size=n)
+    u = rng.normal(size=30)[g]
+
+    def gain(t: float) -> float:
+        sums = st._group_sums(y0 + t * u, x, g)
+        return st._profile_maximum(sums, True)[0] - sums.llf(0.0, True)
+
+    lo, hi = 0.2, 0.3  # no gain at 0.2, 0.03 at 0.3: the amplitude where it is 3e-9
+    for _ in range(60):
+        lo, hi = (lo, (lo + hi) / 2) if gain((lo + hi) / 2) > 3e-9 else ((lo + hi) / 2, hi)
+    assert 3e-9 < gain(hi) < 1e-8
+    y = y0 + hi * u
+    fits = [st.random_intercept_fit(c * y, x, g) for c in (1e-3, 0.3, 1.0, 1e3)]
+    assert all(f.gamma > 0 for f in fits)  # (a gain 30 times the tolerance, at any scale)
+    for c, fit in zip((1e-3, 0.3, 1.0, 1e3), fits, strict=True):
+        # (a profile this flat fixes gamma to a few digits only)
+        assert fit.gamma == pytest.approx(fits[2].gamma, rel=1e-2)
+        np.testing.assert_allclose(np.sqrt(np.diag(fit.cov_fe)) / c,
+                                   np.sqrt(np.diag(fits[2].cov_fe)), rtol=1e-4)
+
+    rng = np.random.default_rng(5)
+    g = np.repeat(np.arange(40), 5)
+    z = rng.normal(size=200)
+    x = np.column_stack([np.ones(200), z, rng.normal(size=40)[g]])
+    e = rng.normal(size=200) + 0.7 * rng.normal(size=40)[g]
+    base = st.random_intercept_fit(e, x, g)
+    steep = st.random_intercept_fit(1e6 * z + e, x, g)
+    assert steep is not None
+    assert steep.random_intercept_variance == pytest.approx(base.random_intercept_variance,
+                                                            rel=1e-4)
 
 
 def test_random_intercept_lrt_against_statsmodels_ml_fits(simulated_fit):
