@@ -19,6 +19,7 @@ from __future__ import annotations
 import csv
 import hashlib
 import json
+import stat
 import sys
 from dataclasses import dataclass
 from pathlib import Path
@@ -127,9 +128,18 @@ def cached_file_facts(paths: list[Path], cache_path: Path | None, map_fn=map
             cache = {}
     hashes, stats, fresh = {}, {}, {}
     keys = {}
+    folders: dict[Path, Path] = {}
     for path in paths:
-        st = path.stat()
-        keys[path] = f"{path.resolve()}|{st.st_size}|{st.st_mtime_ns}"
+        st = path.lstat()
+        if stat.S_ISLNK(st.st_mode):  # the target's real path and facts
+            real, st = path.resolve(), path.stat()
+        else:  # (each folder resolved once: Path.resolve per file was 1.4 s of 1.9 s for
+            # the 15,453 files of the 100M-row study, one lstat per path component)
+            parent = path.parent
+            if parent not in folders:
+                folders[parent] = parent.resolve()
+            real = folders[parent] / path.name
+        keys[path] = f"{real}|{st.st_size}|{st.st_mtime_ns}"
     # (an entry without "cr_only" predates counting CR-only lines: its count may be 0)
     missing = [p for p in paths if not isinstance(cache.get(keys[p]), dict)
                or "cr_only" not in cache[keys[p]]]

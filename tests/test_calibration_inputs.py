@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import hashlib
+import json
 import shutil
 from pathlib import Path
 
@@ -980,6 +981,40 @@ def test_digest_and_lines_match_their_definition_across_chunk_edges(tmp_path, ch
         bare_cr = data.count(b"\r") - crlf  # a CR no LF follows ends a line for DuckDB too
         assert stats.mixed_line_endings == ((crlf > 0 and bare > 0)
                                             or (bare_cr > 0 and b"\n" in data)), data
+
+
+def test_file_facts_are_cached_under_each_file_s_real_path(tmp_path):
+    # the cache key is (Path.resolve(), size, mtime): through a symlinked folder and a
+    # symlinked file alike (folders are resolved once, a symlinked file on its own);
+    # a second call reads nothing (every file from the cache), a rewritten target is
+    # read again, and a link moved to another target gets that target's facts
+    from pipeline import ingest
+
+    real = tmp_path / "real"
+    real.mkdir()
+    (real / "a.csv").write_bytes(b"h\n1\n")
+    (real / "b.csv").write_bytes(b"h\n1\n2\n")
+    (tmp_path / "via").symlink_to(real)
+    (real / "link.csv").symlink_to(real / "b.csv")
+    paths = [tmp_path / "via" / "a.csv", real / "link.csv", real / "a.csv"]
+    cache = tmp_path / "cache.json"
+    hashes, stats = ingest.cached_file_facts(paths, cache)
+    keys = set(json.loads(cache.read_text()))
+    assert {k.split("|")[0] for k in keys} == {str((real / "a.csv").resolve()),
+                                              str((real / "b.csv").resolve())}
+    assert [stats[str(p)].data_lines for p in paths] == [1, 2, 1]
+    assert hashes[str(paths[1])] == hashlib.sha256(b"h\n1\n2\n").hexdigest()
+
+    def no_read(path):
+        raise AssertionError(f"{path} read again")
+
+    assert ingest.cached_file_facts(paths, cache, lambda fn, todo: map(no_read, todo))[1] \
+        == stats
+    (real / "b.csv").write_bytes(b"h\n1\n2\n3\n")
+    assert ingest.cached_file_facts(paths, cache)[1][str(paths[1])].data_lines == 3
+    (real / "link.csv").unlink()
+    (real / "link.csv").symlink_to(real / "a.csv")
+    assert ingest.cached_file_facts(paths, cache)[1][str(paths[1])].data_lines == 1
 
 
 def test_out_of_disk_space_is_exit_3_not_bad_input(monkeypatch, capsys):
