@@ -327,6 +327,10 @@ def stage_line_by_line(con, files: list[SimFile], ctx: StudyContext
     :attr:`BatchResult.staged_runs`)); rows are None on a problem."""
     from pipeline import study
 
+    # (the staging models' variables and catalogs: only this path runs SQL on the rows,
+    # so a batch of well-formed files does not build them: 18 ms of a 64-file batch)
+    set_variables(con, ctx.variables)
+    _scenario_table(con, ctx)
     csvs = [f.csv for f in files]
     study.create_line_tables(con, csvs)
     study.create_raw_table(con, "raw_sim_log", csvs, [*study.SIM_REQUIRED, *study.SIM_OPTIONAL])
@@ -552,8 +556,6 @@ def clean_batch(con, files: list[SimFile], ctx: StudyContext, store_dir: Path) -
 
     t0 = time.perf_counter()
     seconds = {}
-    set_variables(con, ctx.variables)
-    _scenario_table(con, ctx)
     table, rejected = typed_read(con, files, ctx)
     seconds["read"] = time.perf_counter() - t0
     fid = table.column("file_id").to_numpy().astype(np.int64)
