@@ -251,9 +251,29 @@ def named_columns(header: tuple[str, ...] | list[str], display: str, key=str.low
 
 
 def _csv_header(path: Path, display: str) -> tuple[str, ...]:
+    return csv_head(path, display, data=False)[0]
+
+
+def csv_head(path: Path, display: str, data: bool = True
+             ) -> tuple[tuple[str, ...], str, bool]:
+    """A CSV file's column names (RFC 4180, as the rows are read: a quoted name may hold a
+    comma), its first line as DuckDB's reader returns it (no byte-order mark, no newline)
+    and whether a non-blank line follows (``data``; else False), from one open.
+
+    Raises
+    ------
+    InputError
+        The file cannot be read, its start is not UTF-8, or its first line is blank.
+    """
     try:
         with open(path, encoding="utf-8", newline="") as fh:
             first = fh.readline()
+            has_data = False
+            if data:
+                try:
+                    has_data = any(line.strip() for line in fh)
+                except UnicodeDecodeError:  # a byte that reads as U+FFFD: not blank
+                    has_data = True
     except UnicodeDecodeError as exc:
         raise InputError(f"{display}: not a UTF-8 text CSV file") from exc
     except OSError as exc:
@@ -261,21 +281,8 @@ def _csv_header(path: Path, display: str) -> tuple[str, ...]:
     first = first.removeprefix("\ufeff")  # a UTF-8 byte-order mark (DuckDB skips it too)
     if not first.strip():
         raise InputError(f"{display}: empty file (no header line)")
-    # RFC 4180 as the rows are read: a quoted column name may hold a comma
     names = next(csv.reader([first.rstrip("\r\n")], skipinitialspace=True), [])
-    return tuple(c.strip() for c in names)
-
-
-def _csv_first_line(path: Path) -> str:
-    """The header line as DuckDB's reader returns it (no byte-order mark, no newline)."""
-    with open(path, encoding="utf-8", errors="replace", newline="") as fh:
-        return fh.readline().rstrip("\r\n").removeprefix("\ufeff")
-
-
-def _csv_has_data(path: Path) -> bool:
-    with open(path, encoding="utf-8", errors="replace", newline="") as fh:
-        fh.readline()
-        return any(line.strip() for line in fh)
+    return tuple(c.strip() for c in names), first.rstrip("\r\n"), has_data
 
 
 def _parquet_header(path: Path, display: str) -> tuple[tuple[str, ...], int]:
@@ -315,9 +322,10 @@ def map_bus_file(con, path: Path, display: str) -> BusFile:
     fmt = "parquet" if path.suffix.lower() == ".parquet" else "csv"
     if path.stat().st_size == 0:
         raise InputError(f"{display}: empty file")
+    header_line = ""
     if fmt == "csv":
-        header = _csv_header(path, display)
-        if not _csv_has_data(path):
+        header, header_line, has_data = csv_head(path, display)
+        if not has_data:
             raise InputError(f"{display}: no data rows (header only)")
     else:
         header, n_rows = _parquet_header(path, display)
@@ -340,7 +348,6 @@ def map_bus_file(con, path: Path, display: str) -> BusFile:
     for name in OPTIONAL_PLAIN:
         if name in lowered:
             mapping[name] = lowered[name]
-    header_line = _csv_first_line(path) if fmt == "csv" else ""
     return BusFile(path=path, display=display, fmt=fmt, header=header, mapping=mapping,
                    speed_unit=speed_unit, fuel_unit=fuel_unit, altitude_unit=alt_unit,
                    header_line=header_line)

@@ -29,8 +29,10 @@ import sys
 import time
 import tomllib
 from dataclasses import asdict, dataclass, field, fields, replace
+from functools import lru_cache
 from itertools import combinations
 from pathlib import Path
+from stat import S_ISREG
 
 import numpy as np
 import pandas as pd
@@ -424,7 +426,9 @@ class CsvInput:
     """canonical column name -> 1-based field index."""
 
 
+@lru_cache(maxsize=4096)
 def _canonical(name: str) -> str:
+    """A column name as matched (cached: every simulator file repeats the same header)."""
     return re.sub(r"[^0-9a-z]+", "_", name.strip().lower()).strip("_")
 
 
@@ -438,17 +442,23 @@ def map_csv(path: Path, display: str, kind: str, required: tuple[str, ...],
     ingest.InputError
         Empty or unreadable file, no data rows, duplicate or missing required column.
     """
-    if not path.is_file():
+    try:
+        info = path.stat()
+    except OSError:
+        info = None
+    if info is None or not S_ISREG(info.st_mode):
         raise ingest.InputError(f"{display}: file not found")
-    if path.stat().st_size == 0:
+    if info.st_size == 0:
         raise ingest.InputError(f"{display}: empty file")
-    header = list(ingest._csv_header(path, display))
+    # (one open for the header and the first data line: three opens and two stats per
+    # file took 2.1 s of the 100M-row study's 15,456 files)
+    names, header_line, has_data = ingest.csv_head(path, display)
+    header = list(names)
     if header:
         header[0] = header[0].lstrip("\ufeff")
-    if not ingest._csv_has_data(path):
+    header_line = header_line.lstrip("\ufeff")
+    if not has_data:
         raise ingest.InputError(f"{display}: no data rows (header only)")
-    with open(path, encoding="utf-8", newline="") as fh:
-        header_line = fh.readline().rstrip("\r\n").lstrip("\ufeff")
     columns = ingest.named_columns(header, display, key=_canonical, unnamed_ok=False)
     for name in required:
         if name not in columns:
@@ -729,7 +739,8 @@ def stage_and_clean(con, source: StudySource, params: StudyParams,
     The connection must have the macros (``calibration.register_macros``). ``energy``
     defaults to :func:`resolve_energy_model` on the connection. ``store_dir`` is the
     study store (``None``: a temporary one, and ``sim_log_clean`` becomes a table);
-    ``facts`` the files' (hashes, line stats) when already known; ``pool`` a process
+    ``facts`` the simulator files' (hashes, line stats) when already known (their keys, in
+    order, are then the files read: the caller's listing); ``pool`` a process
     pool of ``workers`` prepared by ``calibration.start_worker``; ``timings`` gets the
     seconds of its stages.
 
@@ -748,8 +759,11 @@ def stage_and_clean(con, source: StudySource, params: StudyParams,
     energy = energy or resolve_energy_model(con, params)
     set_variables(con, sql_variables(params))
     set_variables(con, energy_variables(energy))
+    # the files the facts were gathered for, else the folder's (one listing of 15,453
+    # files is 0.2-0.3 s)
+    listed = [Path(p) for p in facts[0]] if facts is not None else simulator_files(raw)
     sims = [map_csv(p, str(p.relative_to(raw)), "simulator", SIM_REQUIRED, SIM_OPTIONAL)
-            for p in simulator_files(raw)]
+            for p in listed]
     if not sims:
         raise ingest.InputError("simulator: no simulator log files (*.csv)")
     scen = map_csv(raw / "scenarios.csv", "scenarios.csv", "scenarios", SCENARIO_REQUIRED,
@@ -2441,7 +2455,7 @@ def _run_study(source: StudySource, paths: list[Path], params: StudyParams,
             register_macros(con)
             energy = resolve_energy_model(con, params)
             store_dir = db_path.parent / study_ingest.CACHE_DIRNAME
-            sims = simulator_files(raw)
+            sims = [p for p in paths if p.parent == raw / "simulator"]  # (listed once)
             progress = Progress("ingest + clean", len(sims))
             _, stage_rows, outcome = stage_and_clean(
                 con, source, params, energy, store_dir,

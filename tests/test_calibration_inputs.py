@@ -1017,6 +1017,49 @@ def test_file_facts_are_cached_under_each_file_s_real_path(tmp_path):
     assert ingest.cached_file_facts(paths, cache)[1][str(paths[1])].data_lines == 1
 
 
+def test_csv_head_is_the_three_reads_it_replaces(tmp_path):
+    # reference: the header, "has a data row" and first-line reads csv_head folds into one
+    # open (session 17): strict UTF-8 for the header (the decoder's first chunk), errors
+    # replaced when looking for a non-blank line; CR-only, BOM, quoted comma, blank and
+    # whitespace-only lines, and bytes that are not UTF-8 before and after 8 KiB
+    import csv
+
+    def old(path):
+        try:
+            with open(path, encoding="utf-8", newline="") as fh:
+                first = fh.readline()
+        except UnicodeDecodeError:
+            return "not utf-8"
+        first = first.removeprefix("\ufeff")
+        if not first.strip():
+            return "blank header"
+        names = tuple(c.strip() for c in next(csv.reader([first.rstrip("\r\n")],
+                                                         skipinitialspace=True), []))
+        with open(path, encoding="utf-8", errors="replace", newline="") as fh:
+            fh.readline()
+            data = any(line.strip() for line in fh)
+        with open(path, encoding="utf-8", errors="replace", newline="") as fh:
+            line = fh.readline().rstrip("\r\n").removeprefix("\ufeff")
+        return names, line, data
+
+    def new(path):
+        try:
+            return ingest.csv_head(path, path.name)
+        except ingest.InputError as exc:
+            return {"not a UTF-8": "not utf-8", "no header": "blank header"}[
+                "not a UTF-8" if "UTF-8" in str(exc) else "no header"]
+
+    blank_kib = b"\n" * 9000
+    cases = [b"a,b\n1,2\n", b"\xef\xbb\xbfa, b \r\n1,2\r\n", b'"x,y",z\n1,2\n',
+             b"a,b\n\n\n", b"a,b\n \t \n" + "\u3000".encode() + b"\n",
+             b"a,b\r1,2\r", b"a,b\n" + blank_kib, b"a,b", b"\n\na,b\n1\n",
+             b"a,b\n\xff\n", b"a,b\n" + blank_kib + b"\xff\n", b"a,b\n" + blank_kib + b"1\n"]
+    for k, data in enumerate(cases):
+        path = tmp_path / f"c{k}.csv"
+        path.write_bytes(data)
+        assert new(path) == old(path), data[:40]
+
+
 def test_out_of_disk_space_is_exit_3_not_bad_input(monkeypatch, capsys):
     # DuckDB's "No space left on device" (its spill files filled the disk) is the
     # machine's problem, not the input's: exit 3 with one line, in the job's process or
