@@ -2251,10 +2251,13 @@ PARAM_TEXT = {
 
 def summary_rows(con) -> list[dict]:
     """Counts cited by the report, from the warehouse."""
-    # one scan of the (view over the) clean rows for every per-cell count below
-    con.execute("CREATE OR REPLACE TEMP TABLE summary_cells AS SELECT participant_id, "
-                "scenario, intersection, bool_or(in_zone AND information <> 'none') AS voice, "
-                "count(*) AS n FROM main.sim_log_clean GROUP BY ALL")
+    # the per-cell counts from the store's per-run and per-pass tables, not from a scan of
+    # the clean rows (1.5 s at 100M rows): a run's clean rows are counted in its entry, and
+    # every cell with samples in the area is one pass (test_study_pipeline checks both
+    # against sim_log_clean)
+    con.execute("CREATE OR REPLACE TEMP TABLE summary_voice_cells AS SELECT DISTINCT "
+                "p.participant_id, p.scenario, p.intersection FROM build.sim_pass AS p "
+                "JOIN main.scenario AS s USING (scenario) WHERE s.information <> 'none'")
     queries = (
         ("participants_surveyed", "SELECT count(*) FROM main.participant",
          "Participants in the pre-survey (the roster)."),
@@ -2267,18 +2270,18 @@ def summary_rows(con) -> list[dict]:
         ("simulator_files", "SELECT count(DISTINCT source_file) FROM build.file_rows "
                             "WHERE source_file LIKE 'simulator/%'", "Simulator log files."),
         ("runs", "SELECT count(*) FROM (SELECT DISTINCT participant_id, scenario "
-                 "FROM summary_cells)", "Runs (participant x scenario) with clean samples."),
-        ("clean_samples", "SELECT coalesce(sum(n), 0) FROM summary_cells", "Clean samples."),
+                 "FROM build.sim_run)", "Runs (participant x scenario) with clean samples."),
+        ("clean_samples", "SELECT coalesce(sum(n_samples), 0) FROM build.sim_run",
+         "Clean samples."),
         ("rejected_lines", "SELECT count(*) FROM main.sim_log_rejects", "Quarantined lines."),
         ("voice_cells_in_zone",
-         "SELECT count(*) FROM summary_cells WHERE voice",
+         "SELECT count(*) FROM summary_voice_cells",
          "Participant x scenario x intersection cells of voice scenarios with samples in the "
          "area."),
         ("follow_cells", "SELECT count(*) FROM main.follow_pct",
          "Cells with a follow percentage."),
         ("voice_cells_without_eligible",
-         "SELECT count(*) FROM (SELECT participant_id, scenario, intersection FROM "
-         "summary_cells WHERE voice) AS c ANTI JOIN "
+         "SELECT count(*) FROM summary_voice_cells AS c ANTI JOIN "
          "main.follow_pct AS f USING (participant_id, scenario, intersection)",
          "Voice cells with samples in the area but no eligible sample (no follow percentage)."),
         ("simulator_raw_lines", "SELECT coalesce(sum(raw_rows), 0) FROM build.file_rows "
@@ -2316,7 +2319,7 @@ def summary_rows(con) -> list[dict]:
               "description": "Quarantined simulator lines with this reason."}
              for reason, n in con.execute("SELECT reason, count(*) FROM main.sim_log_rejects "
                                           "GROUP BY reason ORDER BY reason").fetchall()]
-    con.execute("DROP TABLE summary_cells")
+    con.execute("DROP TABLE summary_voice_cells")
     return rows
 
 
