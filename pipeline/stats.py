@@ -1837,8 +1837,9 @@ the linear model: rounding, not a random intercept (a gain, unlike the log-likel
 itself, does not depend on the units of y; the tolerance is at least 1e-10 in all)."""
 
 RESIDUAL_FLOOR = 1e-20
-"""A residual quadratic form below this fraction of y's total sum of squares is rounding:
-X (or X and the groups) fit y exactly. (Rounding leaves about eps^2 cond(X)^2 of it; a
+"""A residual quadratic form below this fraction of y's total sum of squares, or below
+(100 eps)^2 y'y, is rounding: X (or X and the groups) fit y exactly. (Rounding leaves
+about eps^2 cond(X)^2 of the total, and eps^2 |y|^2 per row when y has a large mean; a
 model that explains all but 1e-12 of y's variance is still a model.)"""
 
 
@@ -1915,8 +1916,9 @@ def _group_sums(y: np.ndarray, exog: np.ndarray, groups: np.ndarray) -> _GroupSu
     within = yc - xc @ np.linalg.lstsq(xc, yc, rcond=None)[0]
     w_xx = xc.T @ xc
     total = float(np.sum((y - y.mean()) ** 2))
+    floor = max(RESIDUAL_FLOOR * total, (100.0 * np.finfo(float).eps) ** 2 * float(y @ y))
     return _GroupSums(y, x, g, n_i, x_bar, y_bar, w_xx, xc.T @ yc, float(within @ within),
-                      x.shape[1] - int(np.linalg.matrix_rank(w_xx)), RESIDUAL_FLOOR * total)
+                      x.shape[1] - int(np.linalg.matrix_rank(w_xx)), floor)
 
 
 def _profile_maximum(sums: _GroupSums, reml: bool) -> tuple[float, float]:
@@ -2091,11 +2093,11 @@ def random_intercept_fit(y: np.ndarray, exog: np.ndarray, groups: np.ndarray, *,
 
     Returns
     -------
-    RandomInterceptFit, or None when the model has no estimate to give: the data are not
-    finite, X is rank deficient, X (with the groups) fits y exactly, the likelihood has no
-    maximum (y constant within groups beyond X), gamma is not identified (one row per
-    group, one group, or, for REML, no more groups than columns varying between groups
-    only), or the Hessian is singular.
+    RandomInterceptFit (``cov_fe`` NaN when the Hessian is singular), or None when the
+    model has no estimate to give: the data are not finite, X is rank deficient, X (with
+    the groups) fits y exactly, the likelihood has no maximum (y constant within groups
+    beyond X), or gamma is not identified (one row per group, one group, or, for REML, no
+    more groups than columns varying between groups only).
     """
     sums = _group_sums(y, exog, groups)
     if sums is None:
@@ -2109,8 +2111,8 @@ def random_intercept_fit(y: np.ndarray, exog: np.ndarray, groups: np.ndarray, *,
     try:
         # on the boundary gamma is held at 0, not estimated: b's block alone
         cov = np.linalg.inv(-hess)[:p, :p] if gamma > 0 else np.linalg.inv(-hess[:p, :p])
-    except np.linalg.LinAlgError:
-        return None
+    except np.linalg.LinAlgError:  # an estimate without SEs: not a clean fit
+        cov = np.full((p, p), math.nan)
     return RandomInterceptFit(log_likelihood=llf, gamma=gamma, fe_params=beta,
                               scale=q / (n - p if reml else n), cov_fe=cov, hessian=hess)
 
@@ -2291,8 +2293,9 @@ def mixed_model_random_intercept(frame: pd.DataFrame, outcome: str, factor: str,
     -------
     MixedModelResult
         Fixed effects with Wald z tests, variance components, ICC, and the joint
-        Wald chi-square of the factor. If no optimizer produced a clean fit, the
-        first successful fit is returned with ``converged=False``; if every
+        Wald chi-square of the factor. If no method produced a clean fit, the
+        first successful fit is returned with ``converged=False``; if the profile fit
+        found that the model has no estimate (no optimizer is then tried) or every
         optimizer raised, estimates are NaN and ``converged=False``.
     """
     confidence = _check_confidence(confidence)

@@ -444,8 +444,10 @@ def map_csv(path: Path, display: str, kind: str, required: tuple[str, ...],
     """
     try:
         info = path.stat()
-    except OSError:
+    except (FileNotFoundError, NotADirectoryError):
         info = None
+    except OSError as exc:
+        raise ingest.InputError(f"{display}: cannot read file ({exc.strerror})") from exc
     if info is None or not S_ISREG(info.st_mode):
         raise ingest.InputError(f"{display}: file not found")
     if info.st_size == 0:
@@ -732,15 +734,17 @@ class StoreOutcome:
 def stage_and_clean(con, source: StudySource, params: StudyParams,
                     energy: EnergyModel | None = None, store_dir: Path | None = None,
                     facts: tuple[dict, dict] | None = None, pool=None, workers: int = 1,
-                    progress=None, timings: dict | None = None
+                    progress=None, timings: dict | None = None,
+                    sim_paths: list[Path] | None = None
                     ) -> tuple[list[CsvInput], dict, StoreOutcome]:
     """Ingest every raw file and build the SQL tables up to the marts.
 
     The connection must have the macros (``calibration.register_macros``). ``energy``
     defaults to :func:`resolve_energy_model` on the connection. ``store_dir`` is the
     study store (``None``: a temporary one, and ``sim_log_clean`` becomes a table);
-    ``facts`` the simulator files' (hashes, line stats) when already known (their keys, in
-    order, are then the files read: the caller's listing); ``pool`` a process
+    ``facts`` the simulator files' (hashes, line stats) when already known; ``sim_paths``
+    the simulator files (:func:`simulator_files` of the raw directory) when already
+    listed; ``pool`` a process
     pool of ``workers`` prepared by ``calibration.start_worker``; ``timings`` gets the
     seconds of its stages.
 
@@ -759,11 +763,9 @@ def stage_and_clean(con, source: StudySource, params: StudyParams,
     energy = energy or resolve_energy_model(con, params)
     set_variables(con, sql_variables(params))
     set_variables(con, energy_variables(energy))
-    # the files the facts were gathered for, else the folder's (one listing of 15,453
-    # files is 0.2-0.3 s)
-    listed = [Path(p) for p in facts[0]] if facts is not None else simulator_files(raw)
+    # (the caller's listing when it has one: one listing of 15,453 files is 0.2-0.3 s)
     sims = [map_csv(p, str(p.relative_to(raw)), "simulator", SIM_REQUIRED, SIM_OPTIONAL)
-            for p in listed]
+            for p in (sim_paths if sim_paths is not None else simulator_files(raw))]
     if not sims:
         raise ingest.InputError("simulator: no simulator log files (*.csv)")
     scen = map_csv(raw / "scenarios.csv", "scenarios.csv", "scenarios", SCENARIO_REQUIRED,
@@ -1112,8 +1114,8 @@ TABLES = {t.name: t for t in (
     _spec("mixed_model_result",
           "Within-subject re-analysis: random-intercept linear mixed model follow_pct ~ "
           "C(factor) + (1 | participant) per analysis (REML: the exact profile fit, "
-          "stats.random_intercept_fit, or statsmodels MixedLM where it gives none), with the "
-          "joint "
+          "stats.random_intercept_fit, or a statsmodels MixedLM optimizer where its Hessian "
+          "is not negative definite; NaN when the model has no estimate), with the joint "
           "Wald test of the factor and its Holm-adjusted p over the within-subject family.",
           AN, ("outcome", V, "Outcome column."), ("factor", V, "Fixed factor."),
           ("subject", V, "Random-intercept grouping."),
@@ -1833,7 +1835,9 @@ def _mixed_adjusted(a: Analysis, data: pd.DataFrame, params: StudyParams,
              "agrees_with_unadjusted": _same_conclusion(wald_p, None, unadjusted_wald_p, None,
                                                         params.alpha),
              "converged": res.converged, "method": res.method,
-             "warnings": "; ".join(sorted(set(res.warnings))) or None, "note": None}
+             "warnings": "; ".join(sorted(set(res.warnings))) or None,
+             "note": None if math.isfinite(res.log_likelihood) else
+             "not estimated: " + "; ".join(sorted(set(res.warnings)))}
     effects = [{"analysis": a.name, "term": e.term, "estimate": _finite(e.estimate),
                 "std_error": _finite(e.std_error), "z": _finite(e.z), "p": _finite(e.p),
                 "ci_low": _finite(e.ci_low), "ci_high": _finite(e.ci_high)}
@@ -2464,7 +2468,7 @@ def _run_study(source: StudySource, paths: list[Path], params: StudyParams,
                 con, source, params, energy, store_dir,
                 ({str(p): hashes[str(p)] for p in sims},
                  {str(p): line_stats[str(p)] for p in sims}),
-                pool, max(1, int(params.duckdb.threads)), progress, timings)
+                pool, max(1, int(params.duckdb.threads)), progress, timings, sims)
             progress.close()
             entries = outcome.entries
             # run state, not output: kept out of the (byte-reproducible) manifest

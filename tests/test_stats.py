@@ -1203,6 +1203,14 @@ def test_random_intercept_fit_edges_from_the_review():
     assert steep is not None
     assert steep.random_intercept_variance == pytest.approx(base.random_intercept_variance,
                                                             rel=1e-4)
+    # helper-44: X fits y exactly, with a large mean (rounding in y - Xb is eps |y|, far
+    # above 1e-20 of the centred total): no estimate, as at mean 0 (a "fit" with gamma
+    # 7e-7 and scale 2e-18, and an LR test at p 1e-184, under the centred floor alone)
+    x2 = np.column_stack([np.ones(200), z])
+    for mean in (0.0, 1e6, 1e8):
+        assert st.random_intercept_fit(mean + z, x2, g) is None
+        assert all(math.isnan(v) for v in st.random_intercept_ml(mean + z, x2, g))
+        assert all(math.isnan(v) for v in st.random_intercept_lrt(mean + z, x2, g))
 
 
 def test_random_intercept_lrt_against_statsmodels_ml_fits(simulated_fit):

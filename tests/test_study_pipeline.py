@@ -243,8 +243,8 @@ def test_view_derives_acceleration_and_speed_change_from_the_stored_columns(tmp_
 
 
 def test_summary_cell_counts_match_their_definitions(tmp_path):
-    # the summary counts its cells from one grouped scan; reference: each count's
-    # definition as its own query on sim_log_clean. One voice run loses its recommended
+    # the summary counts its cells from the store's per-run and per-pass tables;
+    # reference: each count's definition as its own query on sim_log_clean. One voice run loses its recommended
     # speeds, so its three cells have samples in the area but no eligible one.
     raw = tmp_path / "raw"
     write_tiny_study(raw, n_participants=3, seed=4)

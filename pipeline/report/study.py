@@ -961,6 +961,11 @@ def section_within(con, alpha: float, section) -> list[str]:
         own = sorted({n.split(": ", 1)[1] for n in notes if n.startswith(f"{m['method']}: ")})
         failed = sorted({n.split(": ", 1)[0] for n in notes if ": " in n
                          and not n.startswith(f"{m['method']}: ")})
+        llf = m["log_likelihood"]
+        if llf is None or math.isnan(llf):  # the model has no estimate
+            out += [f"- `{m['analysis']}`: **not estimated**: {'; '.join(sorted(set(notes)))}"
+                    " (all messages in `mixed_model_result.warnings`)."]
+            continue
         how = ("the exact profile likelihood" if m["method"] == "profile"
                else f"the {m['method']} optimizer")
         out += [f"- `{m['analysis']}`: fit by {how}"
