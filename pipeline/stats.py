@@ -2026,8 +2026,8 @@ class RandomInterceptFit:
         minus the Hessian of the profile log-likelihood in (b, gamma), as statsmodels'
         ``MixedLMResults.cov_params()`` (its observed b-gamma cross terms included). On the
         boundary (gamma = 0, held there, not estimated): the inverse of minus the b block
-        alone, sigma^2 (X'X)^-1, the linear model's. (So the SEs jump as gamma leaves 0,
-        by the cross terms: 5 % on one of the review's examples.)
+        alone, sigma^2 (X'X)^-1, the linear model's. (So the SEs jump by the cross terms
+        as gamma leaves 0.)
     hessian : numpy.ndarray
         That Hessian, (p + 1) x (p + 1), gamma last.
     """
@@ -2208,6 +2208,8 @@ def _mixed_fit(method: str, y: np.ndarray, exog: np.ndarray, groups: np.ndarray,
         diag = np.diag(fit.hessian)[:n_fe if fit.gamma == 0 else None]
         if np.any(diag >= 0):
             messages.append(HESSIAN_MESSAGE)
+        if not np.all(np.isfinite(fit.cov_fe)):
+            messages.append("the Hessian is singular: no standard errors")
         est = _MixedEstimates(fit.fe_params, fit.cov_fe, fit.random_intercept_variance,
                               fit.scale, fit.log_likelihood)
         clean = not np.any(diag >= 0) and bool(np.all(np.diag(fit.cov_fe) > 0))
