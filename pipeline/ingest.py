@@ -133,8 +133,9 @@ def cached_file_facts(paths: list[Path], cache_path: Path | None, map_fn=map
         st = path.lstat()
         if stat.S_ISLNK(st.st_mode):  # the target's real path and facts
             real, st = path.resolve(), path.stat()
-        else:  # (each folder resolved once: Path.resolve per file was 1.4 s of 1.9 s for
-            # the 15,453 files of the 100M-row study, one lstat per path component)
+        else:  # (each folder resolved once: Path.resolve of every file, one lstat per
+            # path component, took 0.72-0.74 s for the 100M-row study's 15,453 files; the
+            # whole call with every file cached now takes 0.34-0.49 s)
             parent = path.parent
             if parent not in folders:
                 folders[parent] = parent.resolve()

@@ -2256,7 +2256,8 @@ PARAM_TEXT = {
 def summary_rows(con) -> list[dict]:
     """Counts cited by the report, from the warehouse."""
     # the per-cell counts from the store's per-run and per-pass tables, not from a scan of
-    # the clean rows (1.5 s at 100M rows): a run's clean rows are counted in its entry, and
+    # the clean rows (the 100M bench's warehouse_swap stage, where this runs: 1.50-1.76 s
+    # with the scan, 0.20-0.35 s without): a run's clean rows are counted in its entry, and
     # every cell with samples in the area is one pass (test_study_pipeline checks both
     # against sim_log_clean)
     con.execute("CREATE OR REPLACE TEMP TABLE summary_voice_cells AS SELECT DISTINCT "

@@ -1046,8 +1046,11 @@ def test_csv_head_is_the_three_reads_it_replaces(tmp_path):
         try:
             return ingest.csv_head(path, path.name)
         except ingest.InputError as exc:
-            return {"not a UTF-8": "not utf-8", "no header": "blank header"}[
-                "not a UTF-8" if "UTF-8" in str(exc) else "no header"]
+            if "not a UTF-8" in str(exc):
+                return "not utf-8"
+            if "no header line" in str(exc):
+                return "blank header"
+            raise  # (any other error: not one the old reads could give here)
 
     blank_kib = b"\n" * 9000
     cases = [b"a,b\n1,2\n", b"\xef\xbb\xbfa, b \r\n1,2\r\n", b'"x,y",z\n1,2\n',
